@@ -1,0 +1,48 @@
+# make help lists the targets. Every Python command runs in .venv, made once by `make setup`.
+SHELL := /bin/bash
+.DELETE_ON_ERROR:
+.DEFAULT_GOAL := help
+
+VENV := .venv
+BIN := $(VENV)/bin
+PREPARE := $(BIN)/prepare
+DATASET ?= sample
+RAW ?= build/sample-raw
+WORK ?= build/sample
+JOBS ?=
+JOBS_FLAG := $(if $(JOBS),--jobs $(JOBS))
+
+help: ## List the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
+
+setup: $(VENV)/.installed ## Create .venv and install the package with its test extras (once)
+
+$(VENV)/.installed: setup.cfg pyproject.toml constraints.txt
+	python3 -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
+	touch $@
+
+build/sample-raw/.complete: $(VENV)/.installed $(wildcard prepare/sample/*.py)
+	rm -rf build/sample-raw
+	$(PREPARE) sample --dataset charades --out build/sample-raw
+	touch $@
+
+# The stages decide themselves what is stale: their fingerprints cover every raw file and parameter,
+# which Make cannot see cheaply, so `prepare` is always asked and does no work when nothing changed.
+prepare: $(VENV)/.installed $(if $(filter build/sample-raw,$(RAW)),build/sample-raw/.complete) ## Prepare RAW into WORK [DATASET= RAW= WORK= JOBS=]
+	$(PREPARE) run --dataset $(DATASET) --raw $(RAW) --work $(WORK) $(JOBS_FLAG)
+
+demo: prepare ## Prepare the embedded sample and print a summary
+	$(PREPARE) inspect $(WORK)
+
+test: $(VENV)/.installed ## Run the tests
+	$(BIN)/pytest -q
+
+bench: $(VENV)/.installed ## Measure the pipeline's speed on a larger generated sample
+	$(BIN)/python bench/bench_prepare.py
+
+clean: ## Remove build outputs (not .venv)
+	rm -rf build
+
+.PHONY: help setup prepare demo test bench clean

@@ -1,0 +1,92 @@
+"""SMPL-family forward passes through ``smplx``, returning BODY_25-ordered joints.
+
+Model files are licensed and never shipped: they come from ``--body-models DIR`` or the
+``PREPARE_BODY_MODELS`` environment variable, in the smplx folder convention
+(``smplx/SMPLX_NEUTRAL.npz``, ``smpl/SMPL_NEUTRAL.pkl``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import PrepareError
+from .joints import SMPL_TO_BODY_25, SMPLX_TO_BODY_25
+
+ENV = "PREPARE_BODY_MODELS"
+FILES = {"smplx": "smplx/SMPLX_{gender}.npz", "smpl": "smpl/SMPL_{gender}.pkl"}
+TO_BODY_25 = {"smplx": SMPLX_TO_BODY_25, "smpl": SMPL_TO_BODY_25}
+# SMPL-X inputs PROXD provides, with their sizes (hands as 12 PCA coefficients).
+SMPLX_INPUTS = {"betas": 10, "global_orient": 3, "body_pose": 63, "transl": 3, "left_hand_pose": 12,
+                "right_hand_pose": 12, "jaw_pose": 3, "leye_pose": 3, "reye_pose": 3, "expression": 10}
+
+
+def model_dir(option: str | os.PathLike | None = None, fallback: str | os.PathLike | None = None) -> Path:
+    """Where body models live: the option, else $PREPARE_BODY_MODELS, else ``fallback``."""
+    for candidate in (option, os.environ.get(ENV), fallback):
+        if candidate:
+            return Path(candidate)
+    raise PrepareError(None, f"no body models: pass --body-models DIR or set {ENV}")
+
+
+class BodyModel:
+    """A loaded SMPL or SMPL-X model that maps parameters to BODY_25 joints (metres)."""
+
+    def __init__(self, directory: str | os.PathLike, model_type: str = "smplx", gender: str = "neutral"):
+        import smplx  # torch is imported only where a body model is needed
+        import torch
+
+        path = Path(directory) / FILES[model_type].format(gender=gender.upper())
+        if not path.exists():
+            raise PrepareError(path, f"{model_type.upper()} model file not found")
+        self.model_type = model_type
+        self._torch = torch
+        # smplx reports with print(); keep that off the user's terminal.
+        with contextlib.redirect_stdout(io.StringIO()):
+            try:
+                self.model = smplx.create(os.fspath(directory), model_type=model_type, gender=gender,
+                                          use_pca=True, num_pca_comps=12, flat_hand_mean=False,
+                                          ext=path.suffix[1:])
+            except (KeyError, ValueError, OSError, RuntimeError) as exc:
+                raise PrepareError(path, f"not a usable {model_type.upper()} model ({exc})") from None
+        self.to_body_25 = torch.as_tensor(TO_BODY_25[model_type])
+
+    def forward(self, params: dict[str, np.ndarray], chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+        """Joints for (F, k) parameter arrays: BODY_25 (F, 25, 3) and all model joints (F, J, 3)."""
+        torch = self._torch
+        frames = len(params["global_orient"])
+        params = self._complete(params, frames)
+        body25, everything = [], []
+        with torch.no_grad():
+            for start in range(0, frames, chunk):
+                batch = {k: torch.as_tensor(np.asarray(v[start:start + chunk], np.float32)) for k, v in params.items()}
+                joints = self.model(**batch, return_verts=False).joints
+                body25.append(joints[:, self.to_body_25].numpy())
+                everything.append(joints.numpy())
+        if not body25:
+            return np.zeros((0, 25, 3), np.float32), np.zeros((0, 0, 3), np.float32)
+        return np.concatenate(body25), np.concatenate(everything)
+
+    def _complete(self, params: dict[str, np.ndarray], frames: int) -> dict[str, np.ndarray]:
+        """Every input smplx needs, zeros where not given (smplx would broadcast a batch of one)."""
+        sizes = SMPLX_INPUTS if self.model_type == "smplx" else {"betas": 10, "global_orient": 3,
+                                                                   "body_pose": 69, "transl": 3}
+        out = {key: np.zeros((frames, size), np.float32) for key, size in sizes.items()}
+        out.update({key: value for key, value in params.items() if key in sizes})
+        return out
+
+    def joints(self, params: dict[str, np.ndarray]) -> np.ndarray:
+        return self.forward(params)[0]
+
+    def vertices(self, params: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Posed vertices (F, V, 3) and faces (T, 3)."""
+        torch = self._torch
+        params = self._complete(params, len(params["global_orient"]))
+        with torch.no_grad():
+            batch = {k: torch.as_tensor(np.asarray(v, np.float32)) for k, v in params.items()}
+            out = self.model(**batch, return_verts=True)
+        return out.vertices.numpy(), np.asarray(self.model.faces, np.int64)

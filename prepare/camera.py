@@ -1,0 +1,60 @@
+"""Projection of 3D joints into the image, vectorised over frames.
+
+Weak perspective (VIBE's ``orig_cam``): u = W/2 (1 + sx (X + tx)), v = H/2 (1 + sy (Y + ty)), joints in
+the camera's orientation (x right, y down). Pinhole with OpenCV distortion (k1 k2 p1 p2 k3) for PROX.
+All functions take (frames, joints, 3) metres and return (frames, joints, 2) pixels.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .joints import BODY_25_FLIP
+
+
+def weak_perspective(joints: np.ndarray, cam: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Project (F, J, 3) joints with per-frame cameras (F, 4) = (sx, sy, tx, ty)."""
+    sx, sy, tx, ty = (cam[:, i, None] for i in range(4))
+    u = (width / 2) * (1 + sx * (joints[..., 0] + tx))
+    v = (height / 2) * (1 + sy * (joints[..., 1] + ty))
+    return np.stack([u, v], axis=-1)
+
+
+def weak_pixels_per_metre(cam: np.ndarray, width: int) -> np.ndarray:
+    """(F,) pixels per metre of a weak-perspective camera: sx W / 2."""
+    return cam[:, 0] * (width / 2)
+
+
+def pinhole(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
+    """Project camera-frame points (..., 3) through K and OpenCV's radial-tangential distortion."""
+    x = points[..., 0] / points[..., 2]
+    y = points[..., 1] / points[..., 2]
+    if dist is not None and np.any(dist):
+        k1, k2, p1, p2, k3 = (float(d) for d in np.asarray(dist, float)[:5])
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+    fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
+    return np.stack([fx * x + cx, fy * y + cy], axis=-1)
+
+
+def pinhole_opencv(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
+    """The same projection through ``cv2.projectPoints`` (one call per frame; the reference)."""
+    dist = np.zeros(5) if dist is None else np.asarray(dist, float)
+    flat = points.reshape(-1, 3).astype(np.float64)
+    uv, _ = cv2.projectPoints(flat, np.zeros(3), np.zeros(3), camera_matrix.astype(np.float64), dist)
+    return uv.reshape(points.shape[:-1] + (2,))
+
+
+def pinhole_pixels_per_metre(depth: np.ndarray, focal: float) -> np.ndarray:
+    """(F,) pixels per metre at depth Z: f / Z."""
+    return focal / depth
+
+
+def mirror(uv: np.ndarray, width: int) -> np.ndarray:
+    """BODY_25 pixels of a horizontally flipped image in the original image: u' = W - u, left <-> right."""
+    out = uv[..., BODY_25_FLIP, :].copy()
+    out[..., 0] = width - out[..., 0]
+    return out

@@ -1,0 +1,174 @@
+"""The command line: one thin command per stage over the library.
+
+Exit codes: 0 success; 1 a domain error (one line naming the file and the problem); 2 bad usage.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import PrepareError
+from .layout import DATASETS
+
+
+def _domain_errors(fn):
+    """Library errors become one-line messages with exit status 1; bad --set values exit 2."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except PrepareError as exc:
+            raise click.ClickException(str(exc)) from None
+    return wrapper
+
+
+def _context(work, overrides, jobs=None, force=False, body_models=None):
+    from . import params
+    from .executor import default_jobs
+    from .pipeline import Context
+    try:
+        resolved = params.load(overrides)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--set") from None
+    return Context(Path(work), resolved, jobs or default_jobs(), force, body_models,
+                   say=lambda message: click.echo(message, err=True))
+
+
+work_option = click.option("--work", required=True, type=click.Path(file_okay=False, path_type=Path),
+                           help="The work folder of this dataset run (stage outputs go under it).")
+set_option = click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE",
+                          help="Override a stage parameter, e.g. --set filter.tau=1.5 (repeatable).")
+jobs_option = click.option("--jobs", type=click.IntRange(min=1), default=None,
+                           help="Worker processes for per-video work [default: the number of cores].")
+force_option = click.option("--force", is_flag=True, help="Redo the work even if its fingerprint matches.")
+body_option = click.option("--body-models", type=click.Path(file_okay=False), default=None,
+                           help="Folder of SMPL/SMPL-X model files (or set PREPARE_BODY_MODELS).")
+dataset_option = click.option("--dataset", required=True, type=click.Choice(DATASETS),
+                              help="Which raw layout (manifests/<dataset>.toml).")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="prepare")
+@click.option("-v", "--verbose", is_flag=True, help="Log warnings about individual files.")
+def main(verbose):
+    """Turn action-recognition recordings into clean multi-action motion shards.
+
+    Stages: index -> extract -> filter -> shard (run them all with `prepare run`).
+    Example: prepare run --dataset charades --raw RAW --work WORK
+    """
+    logging.basicConfig(level=logging.WARNING if verbose else logging.ERROR, format="%(levelname)s %(message)s",
+                        stream=sys.stderr)
+
+
+def _report(result):
+    click.echo(f"{result.stage}: {'up to date' if result.skipped else 'done'}", err=True)
+
+
+@main.command()
+@dataset_option
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path), help="Folder to write.")
+@click.option("--videos", type=click.IntRange(min=1), default=None,
+              help="How many videos or recordings [default: one of each kind of problem].")
+@click.option("--seed", type=int, default=0, show_default=True)
+@_domain_errors
+def sample(dataset, out, videos, seed):
+    """Write the embedded sample raw dataset (deterministic; a few MB).
+
+    Example: prepare sample --dataset charades --out build/sample-raw
+    """
+    from . import sample as samples
+    name = "charades" if dataset == "sample" else dataset
+    samples.write(name, out, videos, seed)
+    click.echo(f"wrote the {name} sample to {out}", err=True)
+
+
+@main.command()
+@dataset_option
+@click.option("--raw", required=True, type=click.Path(exists=True, file_okay=False), help="The raw dataset folder.")
+@work_option
+@set_option
+@jobs_option
+@force_option
+@_domain_errors
+def index(dataset, raw, work, overrides, jobs, force):
+    """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
+    from .pipeline import index as stage
+    _report(stage.run(_context(work, overrides, jobs, force), dataset, raw))
+
+
+def _stage_command(name, doc):
+    @main.command(name=name, help=doc)
+    @work_option
+    @set_option
+    @jobs_option
+    @force_option
+    @body_option
+    @_domain_errors
+    def command(work, overrides, jobs, force, body_models):
+        from .pipeline.run import STAGES
+        _report(STAGES[name].run(_context(work, overrides, jobs, force, body_models)))
+    return command
+
+
+_stage_command("extract", "Per video: the subject's fit, projected joints and matching keypoints (WORK/extract/).")
+_stage_command("filter", "Flag bad frames, split at them and remap actions (WORK/filter/selection.csv, frames.csv).\n\n"
+               "Example: prepare filter --work WORK --set filter.tau=1.5")
+_stage_command("shard", "Write the kept segments as HDF5 shards with a manifest (WORK/shards/).")
+
+
+@main.command()
+@dataset_option
+@click.option("--raw", required=True, type=click.Path(exists=True, file_okay=False), help="The raw dataset folder.")
+@work_option
+@set_option
+@jobs_option
+@force_option
+@body_option
+@_domain_errors
+def run(dataset, raw, work, overrides, jobs, force, body_models):
+    """Run every stage: index, extract, filter, shard.
+
+    Example: prepare run --dataset charades --raw RAW --work WORK --jobs 4
+    """
+    from .pipeline.run import run_all
+    run_all(_context(work, overrides, jobs, force, body_models), dataset, raw)
+
+
+@main.command()
+@click.argument("shards", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@_domain_errors
+def verify(shards):
+    """Re-hash every shard against its manifest and check the schema and frame accounting.
+
+    Exits 1 naming the file on any mismatch. Example: prepare verify WORK/shards
+    """
+    from .pipeline.shard import verify as check
+    problems = check(shards)
+    for problem in problems:
+        click.echo(problem, err=True)
+    if problems:
+        raise click.exceptions.Exit(1)
+    click.echo(f"{shards}: all shards match the manifest", err=True)
+
+
+@main.command()
+@click.argument("work", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("video_id", required=False)
+@_domain_errors
+def inspect(work, video_id):
+    """Summarise a prepared work folder, or tell one video's filtering story.
+
+    Example: prepare inspect build/sample S0002
+    """
+    from . import summary
+    click.echo(summary.video(work, video_id) if video_id else summary.dataset(work))
+
+
+if __name__ == "__main__":
+    main()

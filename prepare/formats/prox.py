@@ -1,0 +1,132 @@
+"""PROX recordings: frame names with time stamps, calibration, cam2world and our action labels.
+
+Frame names: ``s001_frame_00001__00.00.00.029`` (1-based frame number, elapsed time HH.MM.SS.mmm).
+Recording names: ``<Scene>_<subject>_<seq>``. ``calibration/Color.json`` holds ``f``, ``c``, ``k``
+(OpenCV distortion k1 k2 p1 p2 k3) and ``camera_mtx``. Colour frames are mirrored relative to the
+fits: PROXD bodies project into the flipped image.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import PrepareError
+from .charades import Action
+
+_FRAME = re.compile(r"^s(\d+)_frame_(\d+)__(\d+)\.(\d+)\.(\d+)\.(\d+)$")
+_RECORDING = re.compile(r"^(.+)_(\d+)_(\d+)$")
+
+
+@dataclass(frozen=True)
+class FrameName:
+    stem: str
+    sensor: int
+    number: int  # 1-based
+    time: float  # seconds since the recording started
+
+
+def parse_frame_name(stem: str) -> FrameName:
+    match = _FRAME.match(stem)
+    if not match:
+        raise PrepareError(None, f"{stem!r} is not a PROX frame name (s001_frame_00001__00.00.00.029)")
+    sensor, number, h, m, s, ms = match.groups()
+    return FrameName(stem, int(sensor), int(number), int(h) * 3600 + int(m) * 60 + int(s) + int(ms) / 10 ** len(ms))
+
+
+def format_frame_name(number: int, time: float, sensor: int = 1) -> str:
+    ms = int(round(time * 1000))
+    h, rest = divmod(ms, 3_600_000)
+    m, rest = divmod(rest, 60_000)
+    s, ms = divmod(rest, 1000)
+    return f"s{sensor:03d}_frame_{number:05d}__{h:02d}.{m:02d}.{s:02d}.{ms:03d}"
+
+
+def parse_recording_name(name: str) -> tuple[str, str, str]:
+    """``N3OpenArea_00157_01`` -> (scene, subject, sequence)."""
+    match = _RECORDING.match(name)
+    if not match:
+        raise PrepareError(None, f"{name!r} is not a PROX recording name (<Scene>_<subject>_<seq>)")
+    return match[1], match[2], match[3]
+
+
+def list_frames(color_dir: str | os.PathLike) -> list[FrameName]:
+    """The colour frames of a recording, sorted by frame number (not by string)."""
+    frames = []
+    for name in os.listdir(color_dir):
+        stem, ext = os.path.splitext(name)
+        if ext.lower() in (".jpg", ".jpeg", ".png"):
+            frames.append(parse_frame_name(stem))
+    return sorted(frames, key=lambda f: f.number)
+
+
+@dataclass
+class Calibration:
+    """Pinhole intrinsics of the colour camera: camera_matrix (3, 3), dist (5,) OpenCV order."""
+
+    camera_matrix: np.ndarray
+    dist: np.ndarray
+
+    @property
+    def focal(self) -> float:
+        return float((self.camera_matrix[0, 0] + self.camera_matrix[1, 1]) / 2)
+
+
+def _read_json(path):
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise PrepareError(path, "file not found") from None
+    except json.JSONDecodeError as exc:
+        raise PrepareError(path, f"not valid JSON ({exc})") from None
+
+
+def read_calibration(path: str | os.PathLike) -> Calibration:
+    data = _read_json(path)
+    try:
+        f = np.asarray(data["f"], float)
+        c = np.asarray(data["c"], float)
+        k = np.asarray(data.get("k", [0] * 5), float)
+    except (KeyError, TypeError) as exc:
+        raise PrepareError(path, f"calibration lacks {exc}") from None
+    if f.shape != (2,) or c.shape != (2,) or k.size not in (4, 5, 8):
+        raise PrepareError(path, "expected f [fx, fy], c [cx, cy] and k with 5 distortion coefficients")
+    matrix = np.array([[f[0], 0, c[0]], [0, f[1], c[1]], [0, 0, 1]])
+    return Calibration(matrix, np.pad(k, (0, max(0, 5 - k.size)))[: max(5, k.size)])
+
+
+def write_calibration(path: str | os.PathLike, calibration: Calibration) -> None:
+    m = calibration.camera_matrix
+    data = {"c": [m[0, 2], m[1, 2]], "f": [m[0, 0], m[1, 1]], "k": list(map(float, calibration.dist)),
+            "camera_mtx": m.tolist(), "view_mtx": np.eye(3, 4).tolist(), "R": [0.0] * 3, "T": [0.0] * 3}
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=2)
+
+
+def read_cam2world(path: str | os.PathLike) -> np.ndarray:
+    matrix = np.asarray(_read_json(path), float)
+    if matrix.shape != (4, 4):
+        raise PrepareError(path, f"expected a 4x4 matrix, found shape {matrix.shape}")
+    return matrix
+
+
+def read_actions(path: str | os.PathLike) -> dict[str, list[Action]]:
+    """Read ``actions.csv`` (recording,label,start,end; seconds from the first frame)."""
+    actions: dict[str, list[Action]] = {}
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            for number, row in enumerate(csv.DictReader(f), 2):
+                try:
+                    action = Action(row["label"], float(row["start"]), float(row["end"]))
+                except (KeyError, TypeError, ValueError):
+                    raise PrepareError(path, f"line {number}: expected recording,label,start,end") from None
+                actions.setdefault(row["recording"], []).append(action)
+    except FileNotFoundError:
+        raise PrepareError(path, "file not found") from None
+    return actions

@@ -1,0 +1,78 @@
+"""Videos through OpenCV: frame rate, frame count, size and frame grabs."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import PrepareError
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    fps: float
+    frames: int
+    width: int
+    height: int
+
+    @property
+    def duration(self) -> float:
+        return self.frames / self.fps
+
+
+def _open(path) -> cv2.VideoCapture:
+    if not os.path.exists(path):
+        raise PrepareError(path, "video not found")
+    if os.path.getsize(path) == 0:
+        raise PrepareError(path, "video file is empty")
+    capture = cv2.VideoCapture(os.fspath(path))
+    if not capture.isOpened():
+        raise PrepareError(path, "OpenCV cannot open the video (unreadable or truncated)")
+    return capture
+
+
+def probe(path: str | os.PathLike) -> VideoInfo:
+    """Read a video's rate, frame count and size from its container, checking the last frame decodes."""
+    capture = _open(path)
+    try:
+        fps = capture.get(cv2.CAP_PROP_FPS)
+        frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        width = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH))
+        height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if not fps or fps <= 0 or frames <= 0 or width <= 0:
+            raise PrepareError(path, f"no usable stream (fps {fps}, {frames} frames, {width}x{height})")
+        capture.set(cv2.CAP_PROP_POS_FRAMES, frames - 1)
+        ok, _ = capture.read()
+        if not ok:
+            raise PrepareError(path, f"the container lists {frames} frames but the last one does not decode (truncated?)")
+    finally:
+        capture.release()
+    return VideoInfo(float(fps), frames, width, height)
+
+
+def grab(path: str | os.PathLike, frame: int) -> np.ndarray:
+    """One frame as a BGR uint8 image (H, W, 3)."""
+    capture = _open(path)
+    try:
+        capture.set(cv2.CAP_PROP_POS_FRAMES, frame)
+        ok, image = capture.read()
+    finally:
+        capture.release()
+    if not ok:
+        raise PrepareError(path, f"frame {frame} does not decode")
+    return image
+
+
+def write(path: str | os.PathLike, frames, fps: float, size: tuple[int, int]) -> None:
+    """Write BGR frames to an mp4 (MPEG-4 part 2, which every OpenCV build can encode)."""
+    writer = cv2.VideoWriter(os.fspath(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    if not writer.isOpened():
+        raise PrepareError(path, "OpenCV cannot write this video")
+    try:
+        for frame in frames:
+            writer.write(frame)
+    finally:
+        writer.release()

@@ -1,0 +1,65 @@
+"""Dataset layouts: where each input lives under RAW, from ``manifests/<dataset>.toml``."""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import PrepareError
+
+ROOT = Path(__file__).resolve().parent.parent
+MANIFESTS = ROOT / "manifests"
+STAGES = ROOT / "stages"
+DATASETS = ("charades", "charades-ego", "prox", "sample")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Path templates relative to RAW ({id}: video or recording, {scene}: PROX scene)."""
+
+    name: str
+    kind: str  # "charades" or "prox"
+    body_model: str
+    classes: str
+    keypoints: str
+    fits: str
+    annotations: dict[str, str] = field(default_factory=dict)
+    videos: str = ""
+    recordings: str = ""
+    color: str = ""
+    calibration: str = ""
+    cam2world: str = ""
+    actions: str = ""
+    body_models: str = ""
+    keypoints_mirrored: bool = False
+    test_scenes: tuple[str, ...] = ()
+
+    def path(self, raw: str | os.PathLike, template: str, **names) -> Path:
+        return Path(raw) / template.format(**names)
+
+    def as_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def load(name: str, directory: Path = MANIFESTS) -> Layout:
+    path = directory / f"{name}.toml"
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        known = ", ".join(sorted(p.stem for p in directory.glob("*.toml")))
+        raise PrepareError(path, f"unknown dataset {name!r} (known: {known})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PrepareError(path, f"not valid TOML ({exc})") from None
+    if "extends" in data:
+        base = load(data.pop("extends"), directory)
+        data = {**base.as_dict(), **data}
+    data["name"] = name
+    if "test_scenes" in data:
+        data["test_scenes"] = tuple(data["test_scenes"])
+    try:
+        return Layout(**data)
+    except TypeError as exc:
+        raise PrepareError(path, f"bad layout ({exc})") from None

@@ -1,0 +1,126 @@
+"""Stage manifests, fingerprints and atomic writes.
+
+Every stage writes its outputs under a temporary name, renames them when complete, and writes its
+``_manifest.json`` last: the fingerprint of its inputs and parameters, the resolved parameters, the
+stage version and counts. A stage whose stored fingerprint matches does no work.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+MANIFEST = "_manifest.json"
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+def digest(*parts) -> str:
+    """A stable hex digest of JSON-serialisable parts."""
+    text = json.dumps(parts, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def file_stamp(path: str | os.PathLike) -> list | None:
+    """(size, mtime_ns) of a file, or None if it does not exist: cheap change detection for raw inputs."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return [st.st_size, st.st_mtime_ns]
+
+
+def folder_stamp(path: str | os.PathLike) -> str | None:
+    """A digest of the names, sizes and mtimes of the files in a folder (not recursive)."""
+    try:
+        with os.scandir(path) as entries:
+            items = sorted((e.name, *_entry_stamp(e)) for e in entries)
+    except FileNotFoundError:
+        return None
+    return hashlib.sha1(repr(items).encode()).hexdigest()
+
+
+def _entry_stamp(entry: os.DirEntry) -> tuple[int, int]:
+    st = entry.stat()
+    return st.st_size, st.st_mtime_ns
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    os.close(fd)
+    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; give outputs the usual permissions
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def write_json(path: str | os.PathLike, data) -> None:
+    write_text(path, json.dumps(data, indent=2, sort_keys=False, default=str) + "\n")
+
+
+def read_json(path: str | os.PathLike):
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def read_manifest(folder: str | os.PathLike) -> dict | None:
+    try:
+        return read_json(Path(folder) / MANIFEST)
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def is_current(folder: str | os.PathLike, fingerprint: str) -> bool:
+    manifest = read_manifest(folder)
+    return manifest is not None and manifest.get("fingerprint") == fingerprint
+
+
+def write_manifest(folder: str | os.PathLike, stage: str, version: int, fingerprint: str, params: dict,
+                   counts: dict, **extra) -> dict:
+    manifest = {"stage": stage, "version": version, "fingerprint": fingerprint, "parameters": params,
+                "counts": counts, **extra}
+    write_json(Path(folder) / MANIFEST, manifest)
+    return manifest
+
+
+def invalidate(folder: str | os.PathLike) -> None:
+    """Remove a stage's manifest first, so an interrupted rewrite is never taken as complete."""
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(Path(folder) / MANIFEST)
+
+
+def replace_folder(new: Path, target: Path) -> None:
+    """Swap a completely written folder into place."""
+    old = target.with_name(f".{target.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(new, target)
+    if old.exists():
+        shutil.rmtree(old)

@@ -1,0 +1,177 @@
+"""extract: per video, the subject's fit, its joints, the camera and projection, and the matching keypoints.
+
+Writes ``WORK/extract/<video>.h5`` per video (uncompressed; read back by filter and shard):
+    keypoints (F, 25, 3) f4   the OpenPose person that best matches the projection (x, y, confidence)
+    projected (F, 25, 2) f4   the fit's BODY_25 joints projected into the image (pixels; NaN without a fit)
+    pixels_per_metre (F,) f4  at the head: sx W / 2 (weak perspective) or f / Z (pinhole)
+    status (F,) u1            quality.OK, NO_KEYPOINTS, NO_FIT or BAD_FIT
+    pose (F, P) f4, transl (F, 3) f4, joints (F, 25, 3) f4, betas (F, 10) f4   the fit
+attrs: video, fps, frames, width, height, body_model, fingerprint, problems (JSON list).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .. import camera, executor, manifest, quality
+from ..errors import PrepareError
+from ..formats import fits, openpose, prox
+from ..joints import NUM_BODY_25
+from . import Context, StageResult, index
+
+VERSION = 1
+HEAD = [0, 15, 16, 17, 18]  # nose, eyes, ears: where the pinhole scale is taken
+
+
+def _finite(*arrays: np.ndarray) -> np.ndarray:
+    return np.logical_and.reduce([np.isfinite(a.reshape(len(a), -1)).all(axis=1) for a in arrays])
+
+
+def _charades(raw: Path, row: dict, params: dict) -> dict:
+    frames, width, height = int(row["frames"]), int(row["width"]), int(row["height"])
+    kp_dir, fit_path = raw / row["keypoints"], raw / row["fits"]
+    people = (openpose.read_video(kp_dir, frames, params["max_people"]) if kp_dir.is_dir()
+              else openpose.VideoKeypoints(np.zeros((frames, 1, NUM_BODY_25, 3), np.float32),
+                                           np.zeros(frames, np.int32), np.zeros(frames, bool), {}))
+    joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
+    cam = np.full((frames, 4), np.nan, np.float32)
+    pose = np.zeros((frames, 72), np.float32)
+    betas = np.zeros((frames, 10), np.float32)
+    has_fit = np.zeros(frames, bool)
+    problems = list(people.problems.values())
+    track = fits.subject_track(fits.read_vibe(fit_path)) if fit_path.exists() else None
+    if track is not None:
+        inside = (track.frame_ids >= 0) & (track.frame_ids < frames)
+        if not inside.all():
+            problems.append(f"{fit_path}: {int((~inside).sum())} fitted frames lie outside the video; ignored")
+        ids = track.frame_ids[inside]
+        joints[ids], cam[ids], pose[ids], betas[ids] = (a[inside] for a in (track.joints, track.cam, track.pose, track.betas))
+        has_fit[ids] = True
+    usable = has_fit & _finite(joints, cam, pose) & (np.nan_to_num(cam[:, 0]) > 0)
+    projected = camera.weak_perspective(joints, cam, width, height).astype(np.float32)
+    ppm = camera.weak_pixels_per_metre(cam, width).astype(np.float32)
+    return _assemble(people, projected, ppm, has_fit, usable, params, problems, pose=pose, betas=betas,
+                     joints=joints, transl=np.zeros((frames, 3), np.float32), body_model="smpl")
+
+
+def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | None) -> dict:
+    from ..body import BodyModel, model_dir
+
+    color = raw / row["video"]
+    names = prox.list_frames(color)
+    frames, width = len(names), int(row["width"])
+    kp_dir, fit_dir = raw / row["keypoints"], raw / row["fits"]
+    present = set(os.listdir(kp_dir)) if kp_dir.is_dir() else set()
+    files = {i: f"{n.stem}{openpose.SUFFIX}" for i, n in enumerate(names) if f"{n.stem}{openpose.SUFFIX}" in present}
+    people = openpose.read_frames(kp_dir, files, frames, params["max_people"])
+    problems = list(people.problems.values())
+
+    inputs = {k: np.zeros((frames, n), np.float32) for k, n in fits.PROXD_SIZES.items()}
+    has_fit = np.zeros(frames, bool)
+    for i, name in enumerate(names):
+        path = fit_dir / name.stem / "000.pkl"
+        if not path.exists():
+            continue
+        try:
+            fit = fits.read_proxd(path)
+        except PrepareError as exc:
+            problems.append(str(exc))
+            continue
+        for k in inputs:
+            inputs[k][i] = fit[k]
+        has_fit[i] = True
+    usable = has_fit & _finite(*inputs.values())
+    joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
+    if usable.any():
+        model = BodyModel(model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None), "smplx")
+        joints[usable] = model.joints({k: v[usable] for k, v in inputs.items()})
+    calibration = prox.read_calibration(raw / layout["calibration"])
+    projected = camera.pinhole(joints, calibration.camera_matrix, calibration.dist)
+    if not layout["keypoints_mirrored"]:
+        projected = camera.mirror(projected, width)  # fits live in the flipped image; keypoints in the raw one
+    depth = np.full(frames, np.nan, np.float32)
+    depth[usable] = joints[usable][:, HEAD, 2].mean(axis=1)
+    usable &= np.nan_to_num(depth) > 0
+    ppm = camera.pinhole_pixels_per_metre(depth, calibration.focal).astype(np.float32)
+    pose = np.concatenate([inputs["global_orient"], inputs["body_pose"]], axis=1)
+    return _assemble(people, projected.astype(np.float32), ppm, has_fit, usable, params, problems, pose=pose,
+                     betas=inputs["betas"], joints=joints, transl=inputs["transl"], body_model="smplx")
+
+
+def _assemble(people, projected, ppm, has_fit, usable, params, problems, **fit) -> dict:
+    frames = len(has_fit)
+    person = quality.best_person(projected, people.people, people.count, ppm, params["match_min_confidence"])
+    keypoints = people.people[np.arange(frames), person]
+    status = np.full(frames, quality.OK, np.uint8)
+    status[people.count == 0] = quality.NO_KEYPOINTS
+    status[has_fit & ~usable] = quality.BAD_FIT
+    status[~has_fit] = quality.NO_FIT
+    return {"keypoints": keypoints, "projected": projected, "pixels_per_metre": ppm, "status": status,
+            "person": person.astype(np.int16), "problems": problems, **fit}
+
+
+def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, body_models, row: dict) -> dict:
+    """Extract one video into ``out/<id>.h5`` unless a file with the same fingerprint is there."""
+    target = out / f"{row['id']}.h5"
+    fingerprint = manifest.digest(VERSION, params, row["fingerprint"])[:20]
+    if target.exists():
+        try:
+            with h5py.File(target, "r") as f:
+                if f.attrs.get("fingerprint") == fingerprint:
+                    return _summary(f.attrs, f["status"][:])  # done by an earlier, interrupted run
+        except OSError:
+            pass  # unreadable leftovers are redone
+    data = _prox(raw, row, params, layout, body_models) if kind == "prox" else _charades(raw, row, params)
+    problems = data.pop("problems")
+    body_model = data.pop("body_model")
+    with manifest.atomic_path(target) as tmp:
+        with h5py.File(tmp, "w", track_order=False) as f:
+            for key, value in data.items():
+                f.create_dataset(key, data=value, track_times=False)
+            f.attrs.update(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]),
+                           width=int(row["width"]), height=int(row["height"]), body_model=body_model,
+                           fingerprint=fingerprint, problems=json.dumps(problems))
+            attrs = dict(f.attrs)
+    return _summary(attrs, data["status"])
+
+
+def _summary(attrs, status: np.ndarray) -> dict:
+    counts = np.bincount(status, minlength=4)
+    return {"frames": int(attrs["frames"]), "problems": len(json.loads(attrs["problems"])),
+            **{quality.STATUS_REASON[s]: int(counts[s]) for s in quality.STATUS_REASON}}
+
+
+def run(ctx: Context) -> StageResult:
+    upstream = ctx.upstream("index")
+    params = ctx.params["extract"]
+    out = ctx.folder("extract")
+    layout = upstream["layout"]
+    body_stamp = None
+    if layout["kind"] == "prox":
+        from ..body import ENV
+        body_stamp = [ctx.body_models or os.environ.get(ENV)]
+    fingerprint = manifest.digest("extract", VERSION, params, upstream["fingerprint"], body_stamp)
+    if not ctx.force and manifest.is_current(out, fingerprint):
+        return StageResult("extract", True, manifest.read_manifest(out))
+    manifest.invalidate(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
+    work = functools.partial(extract_video, Path(upstream["raw"]), layout["kind"], layout, params, out, ctx.body_models)
+    results = executor.run(work, rows, ctx.jobs, "extract")
+    videos = {}
+    for row, result in zip(rows, results):
+        if isinstance(result, executor.Failure):
+            videos[row["id"]] = {"status": "video_rejected", "message": result.message}
+        else:
+            videos[row["id"]] = {"status": "ok", **result}
+    ok = [v for v in videos.values() if v["status"] == "ok"]
+    counts = {"videos": len(rows), "videos_rejected": len(rows) - len(ok), "frames": sum(v["frames"] for v in ok),
+              **{reason: sum(v[reason] for v in ok) for reason in quality.STATUS_REASON.values()}}
+    found = manifest.write_manifest(out, "extract", VERSION, fingerprint, params, counts, videos=videos)
+    return StageResult("extract", False, found)

@@ -1,0 +1,130 @@
+"""index: one row per video with the inputs found, its rate, length and actions."""
+
+from __future__ import annotations
+
+import functools
+import os
+from pathlib import Path
+
+from .. import executor, manifest
+from ..errors import PrepareError
+from ..formats import charades, openpose, prox, video
+from ..layout import Layout, load as load_layout
+from . import Context, StageResult, read_csv, write_csv
+
+VERSION = 1
+COLUMNS = ["id", "split", "status", "message", "video", "keypoints", "fits", "has_video", "has_keypoints",
+           "has_fits", "fps", "frames", "width", "height", "actions", "fingerprint"]
+# actions: "code start end;..." in seconds, as annotated.
+
+
+def _rel(path: Path, raw: Path) -> str:
+    return os.path.relpath(path, raw)
+
+
+def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
+    rows = []
+    for split, name in layout.annotations.items():
+        path = raw / name
+        if not path.exists():
+            continue  # a dataset may ship one split only
+        for v in charades.read_annotations(path):
+            rows.append({"id": v.id, "split": split, "video": _rel(layout.path(raw, layout.videos, id=v.id), raw),
+                         "keypoints": _rel(layout.path(raw, layout.keypoints, id=v.id), raw),
+                         "fits": _rel(layout.path(raw, layout.fits, id=v.id), raw),
+                         "actions": ";".join(f"{a.label} {a.start!r} {a.end!r}" for a in v.actions)})
+    if not rows:
+        raise PrepareError(raw, f"no annotation file found ({', '.join(layout.annotations.values())})")
+    return rows
+
+
+def _prox_videos(layout: Layout, raw: Path) -> list[dict]:
+    recordings = raw / layout.recordings
+    if not recordings.is_dir():
+        raise PrepareError(recordings, "no recordings folder")
+    labels = prox.read_actions(raw / layout.actions) if (raw / layout.actions).exists() else {}
+    rows = []
+    for name in sorted(os.listdir(recordings)):
+        scene = prox.parse_recording_name(name)[0]
+        rows.append({"id": name, "split": "test" if scene in layout.test_scenes else "train",
+                     "video": _rel(layout.path(raw, layout.color, id=name), raw),
+                     "keypoints": _rel(layout.path(raw, layout.keypoints, id=name), raw),
+                     "fits": _rel(layout.path(raw, layout.fits, id=name), raw),
+                     "actions": ";".join(f"{a.label} {a.start!r} {a.end!r}" for a in labels.get(name, []))})
+    return rows
+
+
+def _stamp(raw: Path, row: dict) -> str:
+    """A per-video fingerprint of its raw inputs (sizes and mtimes)."""
+    video, keypoints, fits = (raw / row[k] for k in ("video", "keypoints", "fits"))
+    stamp = manifest.folder_stamp if video.is_dir() else manifest.file_stamp
+    fit_stamp = manifest.folder_stamp(fits) if fits.is_dir() else manifest.file_stamp(fits)
+    return manifest.digest(row["split"], row["actions"], stamp(video), manifest.folder_stamp(keypoints), fit_stamp)[:20]
+
+
+def _probe(raw: Path, kind: str, row: dict) -> dict:
+    """Fill in inputs found, rate, length and size; unreadable inputs reject the video."""
+    video_path, keypoints, fits = (raw / row[k] for k in ("video", "keypoints", "fits"))
+    row = {**row, "has_video": video_path.exists(), "has_keypoints": keypoints.is_dir(), "has_fits": fits.exists(),
+           "status": "ok", "message": "", "fps": "", "frames": "", "width": "", "height": ""}
+    try:
+        if kind == "prox":
+            frames = prox.list_frames(video_path) if video_path.is_dir() else []
+            if not frames:
+                raise PrepareError(video_path, "no colour frames")
+            span = frames[-1].time - frames[0].time
+            fps = (len(frames) - 1) / span if len(frames) > 1 and span > 0 else 30.0
+            import cv2
+            image = cv2.imread(os.fspath(video_path / f"{frames[0].stem}.jpg"))
+            if image is None:
+                raise PrepareError(video_path / f"{frames[0].stem}.jpg", "unreadable colour frame")
+            info = video.VideoInfo(fps, len(frames), image.shape[1], image.shape[0])
+        else:
+            info = video.probe(video_path)
+        row.update(fps=repr(info.fps), frames=info.frames, width=info.width, height=info.height)
+    except PrepareError as exc:
+        # Account for its frames all the same: as many as there are keypoint files.
+        count = len(openpose.list_frames(keypoints)) if keypoints.is_dir() else 0
+        row.update(status="video_rejected", message=str(exc), frames=count)
+    return row
+
+
+def run(ctx: Context, dataset: str, raw: str | os.PathLike) -> StageResult:
+    raw = Path(raw).resolve()
+    if not raw.is_dir():
+        raise PrepareError(raw, "raw dataset folder not found")
+    layout = load_layout(dataset)
+    params = ctx.params["index"]
+    out = ctx.folder("index")
+    rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
+    stamps = [_stamp(raw, row) for row in rows]
+    classes_path = raw / layout.classes
+    fingerprint = manifest.digest("index", VERSION, params, dataset, layout.as_dict(), str(raw), stamps,
+                                  manifest.file_stamp(classes_path),
+                                  [manifest.file_stamp(raw / a) for a in layout.annotations.values()])
+    if not ctx.force and manifest.is_current(out, fingerprint):
+        return StageResult("index", True, manifest.read_manifest(out))
+
+    manifest.invalidate(out)
+    classes = charades.read_code_file(classes_path)
+    probed = executor.run(functools.partial(_probe, raw, layout.kind), rows, ctx.jobs, "index")
+    rows = [{**(p if isinstance(p, dict) else {**dict.fromkeys(COLUMNS, ""), **r, "status": "video_rejected",
+                                               "message": p.message, "frames": 0}),
+             "fingerprint": s} for r, p, s in zip(rows, probed, stamps)]
+    write_csv(out / "videos.csv", COLUMNS, ([r[c] for c in COLUMNS] for r in rows))
+    write_csv(out / "classes.csv", ["code", "name"], classes.items())
+    rejected = sum(r["status"] != "ok" for r in rows)
+    counts = {"videos": len(rows), "videos_rejected": rejected,
+              "frames": sum(int(r["frames"] or 0) for r in rows),
+              "missing": {k: sum(not r[f"has_{k}"] for r in rows) for k in ("video", "keypoints", "fits")}}
+    found = manifest.write_manifest(out, "index", VERSION, fingerprint, params, counts, dataset=dataset,
+                                    raw=str(raw), layout=layout.as_dict())
+    return StageResult("index", False, found)
+
+
+def videos(ctx: Context) -> list[dict]:
+    return read_csv(ctx.folder("index") / "videos.csv")
+
+
+def classes(ctx: Context) -> dict[str, str]:
+    return {r["code"]: r["name"] for r in read_csv(ctx.folder("index") / "classes.csv")}

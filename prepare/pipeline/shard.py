@@ -1,0 +1,162 @@
+"""shard: the kept segments as HDF5 shards (schema v1), with ``manifest.json`` and ``sequences.csv``.
+
+Segments go to shards in a fixed order (split, video, segment), about ``shard_size_mb`` each; shards
+are written into a temporary folder that replaces ``WORK/shards`` only when complete.
+"""
+
+from __future__ import annotations
+
+import functools
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .. import executor, manifest, shards
+from ..errors import PrepareError
+from ..quality import REASONS
+from . import Context, StageResult, index, read_csv, write_csv
+
+VERSION = 1
+SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "actions"]
+
+
+def _frame_bytes(pose_size: int) -> int:
+    return 4 * (pose_size + 3 + 75 + 75) + 8
+
+
+def plan(selection: list[dict], shard_size_mb: float, pose_size: int) -> list[tuple[str, list[dict]]]:
+    """Group segments into shards: [(file name, segments)] in a deterministic order."""
+    limit = shard_size_mb * 1e6
+    ordered = sorted(selection, key=lambda r: (r["split"], r["video"], int(r["segment"])))
+    groups: list[tuple[str, list[dict]]] = []
+    size, current_split = 0.0, None
+    for row in ordered:
+        if row["split"] != current_split or size >= limit:
+            if row["split"] != current_split:
+                current_split, number = row["split"], 0
+            else:
+                number += 1
+            groups.append((f"{row['split']}-{number:05d}.h5", []))
+            size = 0.0
+        groups[-1][1].append(row)
+        size += int(row["length"]) * _frame_bytes(pose_size)
+    return groups
+
+
+def write_shard(extract_dir: Path, out: Path, classes: list, dataset: str, compression: str,
+                job: tuple[str, list[dict]]) -> dict:
+    name, rows = job
+    sequences, body_model = [], "smpl"
+    for row in rows:
+        a, b = int(row["start"]), int(row["end"])
+        with h5py.File(extract_dir / f"{row['video']}.h5", "r") as f:
+            body_model = f.attrs["body_model"]
+            data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
+        actions = [(lbl, int(s), int(e)) for lbl, s, e in (p.split() for p in filter(None, row["actions"].split(";")))]
+        sequences.append(shards.Sequence(
+            name=f"{row['video']}_{row['segment']}", video=row["video"], fps=float(row["fps"]),
+            betas=data["betas"].mean(axis=0), pose=data["pose"], transl=data["transl"], joints=data["joints"],
+            keypoints=data["keypoints"], source_frame=np.arange(a, b, dtype=np.int64), actions=actions))
+    path = out / name
+    shards.write(path, sequences, classes, dataset=dataset, split=rows[0]["split"], body_model=str(body_model),
+                 compression=compression)
+    return {"file": name, "split": rows[0]["split"], "sha256": manifest.sha256_file(path),
+            "bytes": path.stat().st_size, "sequences": len(sequences), "frames": sum(len(s) for s in sequences)}
+
+
+def run(ctx: Context) -> StageResult:
+    upstream = ctx.upstream("filter")
+    params = ctx.params["shard"]
+    if params["compression"] not in shards.COMPRESSION:
+        raise PrepareError(None, f"shard.compression must be one of {', '.join(shards.COMPRESSION)}")
+    out = ctx.folder("shards")
+    fingerprint = manifest.digest("shard", VERSION, params, upstream["fingerprint"])
+    if not ctx.force and manifest.is_current(out, fingerprint):
+        return StageResult("shard", True, manifest.read_manifest(out))
+    index_manifest = ctx.upstream("index")
+    dataset = index_manifest["dataset"]
+    classes = list(index.classes(ctx).items())
+    selection = read_csv(ctx.folder("filter") / "selection.csv")
+    pose_size = 66 if index_manifest["layout"]["body_model"] == "smplx" else 72
+    jobs = plan(selection, params["shard_size_mb"], pose_size)
+
+    partial = ctx.work / ".shards.partial"
+    if partial.exists():
+        shutil.rmtree(partial)  # left by an interrupted run
+    partial.mkdir(parents=True)
+    work = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset, params["compression"])
+    written = executor.run(work, jobs, ctx.jobs, "shard")
+    failed = [w for w in written if isinstance(w, executor.Failure)]
+    if failed:
+        raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
+
+    rows = []
+    for (file, group), info in zip(jobs, written):
+        start = 0
+        for row in group:
+            rows.append([f"{row['video']}_{row['segment']}", row["video"], file, start, row["length"],
+                         row["start"], row["end"], row["actions"]])
+            start += int(row["length"])
+    write_csv(partial / "sequences.csv", SEQUENCE_COLUMNS, rows)
+    counts = upstream["counts"]
+    totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
+              "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
+              "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
+              "actions": sum(len(list(filter(None, r[7].split(";")))) for r in rows)}
+    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
+                "body_model": index_manifest["layout"]["body_model"], "compression": params["compression"],
+                "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
+                "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
+                "fingerprint": fingerprint}
+    manifest.write_json(partial / "manifest.json", contents)
+    manifest.replace_folder(partial, out)
+    found = manifest.write_manifest(out, "shard", VERSION, fingerprint, params,
+                                    {"shards": len(written), "sequences": len(rows), "frames": totals["frames_kept"]})
+    return StageResult("shard", False, found)
+
+
+def verify(folder: str | Path) -> list[str]:
+    """Problems found re-hashing the shards against ``manifest.json`` and checking schema and accounting."""
+    folder = Path(folder)
+    try:
+        contents = manifest.read_json(folder / "manifest.json")
+    except FileNotFoundError:
+        return [f"{folder / 'manifest.json'}: not found"]
+    problems = []
+    frames = sequences = 0
+    for shard in contents["shards"]:
+        path = folder / shard["file"]
+        if not path.exists():
+            problems.append(f"{path}: listed in the manifest but missing")
+            continue
+        if manifest.sha256_file(path) != shard["sha256"]:
+            problems.append(f"{path}: sha256 differs from the manifest (the file changed or is damaged)")
+            continue
+        try:
+            with shards.ShardReader(path) as reader:
+                n = int(reader.lengths.sum())
+                if len(reader) != shard["sequences"] or n != shard["frames"]:
+                    problems.append(f"{path}: holds {len(reader)} sequences / {n} frames, "
+                                    f"manifest says {shard['sequences']} / {shard['frames']}")
+                f = reader._file
+                for field in shards.FRAME_FIELDS:
+                    if f[f"frames/{field}"].shape[0] != n:
+                        problems.append(f"{path}: frames/{field} has {f[f'frames/{field}'].shape[0]} rows, expected {n}")
+                if n and (reader.starts != np.concatenate([[0], np.cumsum(reader.lengths)[:-1]])).any():
+                    problems.append(f"{path}: sequences/start does not tile /frames")
+        except PrepareError as exc:
+            problems.append(str(exc))
+            continue
+        frames += shard["frames"]
+        sequences += shard["sequences"]
+    totals = contents["totals"]
+    dropped = sum(totals["frames_dropped"].get(r, 0) for r in REASONS)
+    if totals["frames_kept"] + dropped != totals["frames_in"]:
+        problems.append(f"{folder / 'manifest.json'}: kept {totals['frames_kept']} + dropped {dropped} "
+                        f"!= frames in {totals['frames_in']}")
+    if not problems and (frames != totals["frames_kept"] or sequences != totals["sequences"]):
+        problems.append(f"{folder / 'manifest.json'}: shards hold {frames} frames / {sequences} sequences, "
+                        f"totals say {totals['frames_kept']} / {totals['sequences']}")
+    return problems

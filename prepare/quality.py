@@ -1,0 +1,88 @@
+"""The quality filter: per-joint deviation in head sizes, the bad-frame rule and reason codes.
+
+d_j = |pi(P_j) - k_j| / s, with s = pixels per metre at the head x ``head_size_m``. Joint j is bad
+when d_j > tau or its keypoint confidence is below ``min_confidence``; a frame is bad when more than
+``max_bad_joints`` of the compared joints are bad. All functions are vectorised over frames.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from .joints import BODY_25
+
+# Reason codes (contract): exactly one per dropped frame.
+REASONS = ("no_keypoints", "no_fit", "bad_fit", "deviation", "short_segment", "video_rejected")
+KEPT = "kept"
+# Per-frame status written by extract: the problems known before any threshold is applied.
+OK, NO_KEYPOINTS, NO_FIT, BAD_FIT = 0, 1, 2, 3
+STATUS_REASON = {NO_KEYPOINTS: "no_keypoints", NO_FIT: "no_fit", BAD_FIT: "bad_fit"}
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    tau: float = 1.0
+    min_confidence: float = 0.1
+    max_bad_joints: int = 10
+    min_length: int = 30
+    head_size_m: float = 0.2
+    excluded_joints: tuple[str, ...] = ("Neck", "RHip", "LHip")
+
+    def compared(self) -> np.ndarray:
+        """Indices of the BODY_25 joints compared."""
+        unknown = set(self.excluded_joints) - set(BODY_25)
+        if unknown:
+            raise ValueError(f"unknown joints in excluded_joints: {', '.join(sorted(unknown))}")
+        return np.array([j for j, name in enumerate(BODY_25) if name not in self.excluded_joints])
+
+
+def deviation(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np.ndarray,
+              head_size_m: float) -> np.ndarray:
+    """(F, J) deviation in head sizes of projected joints (F, J, 2) from keypoints (F, J, >=2)."""
+    scale = pixels_per_metre * head_size_m
+    distance = np.linalg.norm(projected - keypoints[..., :2], axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return distance / scale[:, None]
+
+
+@dataclass
+class FrameVerdict:
+    """Per-frame figures: bad joints (F,), median deviation of confident joints (F,), bad (F,)."""
+
+    bad_joints: np.ndarray
+    median_deviation: np.ndarray
+    bad: np.ndarray
+
+
+def judge(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np.ndarray,
+          params: FilterParams) -> FrameVerdict:
+    """Apply the bad-frame rule to every frame."""
+    joints = params.compared()
+    d = deviation(projected[:, joints], keypoints[:, joints], pixels_per_metre, params.head_size_m)
+    confident = keypoints[:, joints, 2] >= params.min_confidence
+    bad_joint = ~confident | ~(d <= params.tau)  # NaN deviations count as bad
+    bad_joints = bad_joint.sum(axis=1)
+    masked = np.where(confident & np.isfinite(d), d, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows give NaN, as they should
+        median = np.nanmedian(masked, axis=1) if len(masked) else np.zeros(0)
+    return FrameVerdict(bad_joints, median, bad_joints > params.max_bad_joints)
+
+
+def best_person(projected: np.ndarray, people: np.ndarray, count: np.ndarray, pixels_per_metre: np.ndarray,
+                min_confidence: float) -> np.ndarray:
+    """(F,) index of the person whose keypoints (F, P, J, 3) best match the projection (F, J, 2).
+
+    The score is the mean deviation over joints confident in that person, with people who share
+    no confident joint with the fit ranked last. Frames without a usable projection get person 0.
+    """
+    d = np.linalg.norm(people[..., :2] - projected[:, None], axis=-1) / pixels_per_metre[:, None, None]
+    confident = people[..., 2] >= min_confidence
+    with np.errstate(invalid="ignore", divide="ignore"):
+        score = np.where(confident, d, 0).sum(-1) / confident.sum(-1)
+    present = np.arange(people.shape[1])[None] < count[:, None]
+    score = np.where(present & np.isfinite(score), score, np.inf)
+    return np.argmin(score, axis=1)

@@ -1,0 +1,362 @@
+"""The embedded sample raw datasets, written deterministically in the official raw layouts.
+
+``write(dataset, out, videos)`` makes a small dataset (a few MB, seconds) with real mp4 videos or
+colour frames, OpenPose JSON per frame, VIBE-style joblib pickles or PROXD pickles, and official-format
+annotations. A skeleton moves through each video's actions (``motion.py``); the fit is the motion plus
+small noise, the keypoints its projection plus pixel noise. Each video follows one of the templates
+below, which plant the problems the pipeline must handle.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import joblib
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .. import camera, layout as layouts
+from ..formats import charades, openpose, prox, video
+from ..joints import BODY_25_LIMBS
+from . import bodymodel, motion, skeleton
+
+CHARADES_SIZE = (320, 240)
+PROX_SIZE = (384, 216)  # PROX's 1920 x 1080 at 1/5
+PROX_FPS = 30.0
+# PROX Color intrinsics at 1/5 scale (fx, fy, cx, cy) with a little radial distortion.
+PROX_INTRINSICS = (1060.53 / 5, 1060.39 / 5, 951.30 / 5, 536.77 / 5)
+PROX_DIST = (0.03, -0.01, 0.0005, -0.0003, 0.0)
+PROX_SCENES = ("N3Office", "MPH11", "N3OpenArea", "BasementSittingBooth")
+TURN_TO_CAMERA = Rotation.from_rotvec([np.pi, 0, 0])  # SMPL is y up; cameras are y down, facing the body
+
+
+@dataclass
+class Template:
+    """How one sample video is made and what is wrong with it (frame ranges are [start, end))."""
+
+    fps: float
+    seconds: float
+    split: str = "train"
+    second_person: bool = False
+    drift: list[tuple[int, int, bool]] = field(default_factory=list)  # (start, end, ramp in)
+    low_confidence: list[tuple[int, int]] = field(default_factory=list)
+    missing_keypoints: tuple[int, ...] = ()
+    empty_keypoints: tuple[int, ...] = ()
+    corrupt_keypoints: tuple[int, ...] = ()
+    short_keypoints: tuple[int, ...] = ()  # 74 values instead of 75
+    missing_fits: tuple[int, int] | None = None
+    nan_fits: tuple[int, int] | None = None
+    no_fit_file: bool = False
+    truncated_video: bool = False
+    bad_actions: bool = False  # one past the end, one with start > end
+    openpose_version: float = 1.3
+
+
+TEMPLATES = (
+    Template(30.0, 10.0, second_person=True),
+    Template(25.0, 10.0, drift=[(120, 165, True)], low_confidence=[(200, 236)]),
+    # Good runs: 0-39 (40), 50-79 (30, kept), 90-118 (29, dropped as short), 129-158 (30), 171- (kept).
+    Template(30000 / 1001, 10.0, missing_keypoints=(40, 41, 42, 43, 44), empty_keypoints=(45, 46, 47),
+             corrupt_keypoints=(48,), short_keypoints=(49,), low_confidence=[(80, 90), (159, 171)],
+             drift=[(119, 129, False)]),
+    Template(24.0, 10.0, missing_fits=(50, 60), nan_fits=(150, 155), bad_actions=True, openpose_version=1.2),
+    Template(30.0, 8.0, split="test"),
+    Template(30.0, 6.0, truncated_video=True),
+    Template(30.0, 6.0, split="test", no_fit_file=True),
+)
+PROX_TEMPLATES = (
+    Template(PROX_FPS, 8.0, drift=[(100, 140, True)], missing_fits=(60, 65), nan_fits=(70, 71),
+             missing_keypoints=(180, 181, 182)),
+    Template(PROX_FPS, 8.0, low_confidence=[(30, 50)]),
+    Template(PROX_FPS, 8.0, split="test"),
+)
+
+
+def write(dataset: str, out: str | os.PathLike, videos: int | None = None, seed: int = 0) -> Path:
+    """Write the sample raw dataset ``dataset`` (charades, charades-ego, prox) into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    layout = layouts.load(dataset)
+    if layout.kind == "prox":
+        _write_prox(layout, out, videos or len(PROX_TEMPLATES), seed)
+    else:
+        _write_charades(layout, out, videos or len(TEMPLATES), seed, ego=dataset == "charades-ego")
+    return out
+
+
+# --- shared pieces ---------------------------------------------------------------------------
+
+def _clip_actions(rng: np.random.Generator, seconds: float) -> list[tuple[str, float, float]]:
+    """Three or four different actions in sequence, with small overlaps and gaps (2-decimal times)."""
+    codes = rng.choice(list(motion.CLASSES), size=int(rng.integers(3, 5)), replace=False)
+    actions, t = [], float(rng.uniform(0.0, 0.8))
+    share = (seconds - t) / len(codes)
+    for code in codes:
+        length = share * float(rng.uniform(0.8, 1.1))
+        actions.append((str(code), round(t, 2), round(min(t + length, seconds), 2)))
+        t += length + float(rng.uniform(-0.3, 0.2))
+    return actions
+
+
+def _keypoints(true_2d: np.ndarray, rng: np.random.Generator, template: Template, frames: int) -> np.ndarray:
+    """Observed keypoints: the true projection plus pixel noise, with confidences."""
+    kp = np.empty((frames, 25, 3))
+    kp[..., :2] = true_2d + rng.normal(0, 1.0, true_2d.shape)
+    kp[..., 2] = rng.uniform(0.55, 0.95, (frames, 25))
+    kp[:, [1, 9, 12], :2] += 3.0  # OpenPose's neck and hips are not SMPL's
+    for start, end in template.low_confidence:
+        kp[start:end, :15, 2] = 0.05
+    return kp
+
+
+def _drift(frames: int, template: Template, size: float) -> np.ndarray:
+    """(F,) offset the fit drifts by: ``size`` inside each drift range (ramped in when asked)."""
+    offset = np.zeros(frames)
+    for start, end, ramp in template.drift:
+        span = np.arange(end - start)
+        offset[start:end] = size * (np.minimum(1.0, (span + 1) / 8) if ramp else 1.0)
+    return offset
+
+
+def _stick_figure(image: np.ndarray, points: np.ndarray, colour) -> None:
+    for a, b in BODY_25_LIMBS:
+        pa, pb = points[a], points[b]
+        cv2.line(image, (int(pa[0]), int(pa[1])), (int(pb[0]), int(pb[1])), colour, 2, cv2.LINE_AA)
+    cv2.circle(image, (int(points[0, 0]), int(points[0, 1])), 6, colour, -1, cv2.LINE_AA)
+
+
+def _background(size, rng) -> np.ndarray:
+    width, height = size
+    base = rng.integers(60, 140, 3)
+    ramp = np.linspace(0.8, 1.2, height)[:, None, None]
+    return np.broadcast_to(np.clip(base * ramp, 0, 255), (height, width, 3)).astype(np.uint8)
+
+
+def _write_keypoint_files(folder: Path, stem: str, kp: np.ndarray, count: np.ndarray,
+                          template: Template, others: np.ndarray | None = None) -> None:
+    """One OpenPose JSON per frame; the planted problems replace or remove some files."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for f in range(len(kp)):
+        if f in template.missing_keypoints:
+            continue
+        path = folder / f"{stem}_{f:012d}{openpose.SUFFIX}"
+        people = kp[f:f + 1] if count[f] else kp[:0]
+        if others is not None:
+            people = np.concatenate([others[f:f + 1], people])  # the bystander is listed first
+        text = openpose.format_file(people, template.openpose_version)
+        if f in template.empty_keypoints:
+            text = openpose.format_file(kp[:0], template.openpose_version)
+        elif f in template.corrupt_keypoints:
+            text = text[: len(text) // 2]
+        elif f in template.short_keypoints:
+            head, _, rest = text.partition('"pose_keypoints_2d":[')
+            values, _, tail = rest.partition("]")
+            text = head + '"pose_keypoints_2d":[' + ",".join(values.split(",")[:74]) + "]" + tail
+        path.write_text(text)
+
+
+def _subject(rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    betas = rng.normal(0, 0.6, 10)
+    return betas, 1.0 + 0.05 * betas[0]
+
+
+# --- Charades and Charades-Ego ----------------------------------------------------------------
+
+SCENES = ("Kitchen", "Bedroom", "Living room", "Home Office / Study (A room in a house used for work)",
+          "Hallway", "Stairs", "Bathroom")
+
+
+def _write_charades(layout: layouts.Layout, out: Path, count: int, seed: int, ego: bool) -> None:
+    rows: dict[str, list[charades.Video]] = {"train": [], "test": []}
+    width, height = CHARADES_SIZE
+    for i in range(count):
+        template = TEMPLATES[i % len(TEMPLATES)]
+        rng = np.random.default_rng([seed, i])
+        video_id = f"S{i:04X}" + ("EGO" if ego and i % 2 else "")
+        frames = int(round(template.seconds * template.fps))
+        seconds = frames / template.fps
+        actions = _clip_actions(rng, seconds)
+        pose, shift = motion.synthesise(actions, frames, template.fps, rng)
+        betas, scale = _subject(rng)
+        pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
+        shift_cam = TURN_TO_CAMERA.apply(shift)
+        joints = skeleton.body_25(pose, None, scale)
+        sx = 0.6
+        cam = np.stack([np.full(frames, sx), np.full(frames, sx * width / height),
+                        shift_cam[:, 0], 0.104 + shift_cam[:, 1]], axis=1)
+        true_2d = camera.weak_perspective(joints, cam, width, height)
+        kp = _keypoints(true_2d, rng, template, frames)
+
+        others = None
+        if template.second_person:
+            bystander = skeleton.body_25(np.tile(pose[:1], (frames, 1)), None, 0.95)
+            other_cam = cam.copy()
+            other_cam[:, 2] += 0.95
+            others = _keypoints(camera.weak_perspective(bystander, other_cam, width, height), rng, template, frames)
+        _write_keypoint_files(out / layout.keypoints.format(id=video_id), video_id, kp,
+                              np.ones(frames, int), template, others)
+
+        # The fit: the motion plus a little noise, drifting where planted.
+        fit_cam = cam.copy()
+        fit_cam[:, 2] += _drift(frames, template, 0.6)
+        tracks = {1: _vibe_track(np.arange(frames), pose, betas, joints, fit_cam, true_2d, rng, template)}
+        if template.second_person:
+            part = np.arange(frames // 3)
+            tracks[0] = _vibe_track(part, pose[part], betas, bystander[part], other_cam[part],
+                                    true_2d[part], rng, Template(template.fps, 0))
+        if not template.no_fit_file:
+            fit_path = out / layout.fits.format(id=video_id)
+            fit_path.parent.mkdir(parents=True, exist_ok=True)
+            joblib.dump(tracks, fit_path)
+
+        video_path = out / layout.videos.format(id=video_id)
+        video_path.parent.mkdir(parents=True, exist_ok=True)
+        background = _background(CHARADES_SIZE, rng)
+
+        def images():
+            for f in range(frames):
+                image = background.copy()
+                if others is not None:
+                    _stick_figure(image, others[f, :, :2], (170, 170, 170))
+                _stick_figure(image, true_2d[f], (40, 200, 240))
+                yield image
+
+        video.write(video_path, images(), template.fps, CHARADES_SIZE)
+        if template.truncated_video:
+            data = video_path.read_bytes()
+            video_path.write_bytes(data[: len(data) * 2 // 5])
+
+        written = [charades.Action(code, start, end) for code, start, end in actions]
+        if template.bad_actions:
+            written += [charades.Action(str(actions[-1][0]), round(seconds - 1.5, 2), round(seconds + 2.0, 2)),
+                        charades.Action(str(actions[0][0]), 8.0, 5.0)]
+        rows[template.split].append(charades.Video(
+            id=video_id, length=round(seconds, 2), actions=written, subject=f"P{i % 7:03d}",
+            scene=SCENES[i % len(SCENES)], quality=None if i % 5 == 2 else int(rng.integers(4, 8)),
+            relevance=None if i % 6 == 3 else int(rng.integers(4, 8)), verified=i % 3 != 1,
+            script=f"{motion.CLASSES[actions[0][0]]}, then a pause, and more.",
+            objects=["doorway", "picture"][: 1 + i % 2],
+            descriptions=[f"A person moves through {len(actions)} actions."],
+            egocentric=video_id.endswith("EGO") if ego else None,
+            charades_video=video_id.removesuffix("EGO") if ego else None))
+
+    for split, path in layout.annotations.items():
+        charades.write_annotations(out / path, rows[split], ego=ego)
+    with resources.files("prepare.data").joinpath("Charades_v1_classes.txt").open("rb") as src, \
+            open(out / layout.classes, "wb") as dst:
+        shutil.copyfileobj(src, dst)
+
+
+def _vibe_track(frame_ids, pose, betas, joints, cam, true_2d, rng, template: Template) -> dict:
+    """One track in VIBE's output format (verts left out: nothing downstream reads them)."""
+    n = len(frame_ids)
+    fit_joints = joints + rng.normal(0, 0.004, joints.shape)
+    # SPIN's 49 joints: BODY_25, then 24 more that nothing here reads (copies of nearby joints).
+    extra = fit_joints[:, [11, 10, 9, 12, 13, 14, 4, 3, 2, 5, 6, 7, 1, 0, 8, 1, 1, 0, 0, 0, 16, 15, 18, 17]]
+    track = {
+        "pred_cam": np.tile(np.float32([0.9, 0.0, 0.0]), (n, 1)),
+        "orig_cam": cam.astype(np.float32),
+        "pose": (pose + rng.normal(0, 0.01, pose.shape)).astype(np.float32),
+        "betas": (betas + rng.normal(0, 0.02, (n, 10))).astype(np.float32),
+        "joints3d": np.concatenate([fit_joints, extra], axis=1).astype(np.float32),
+        "joints2d": None,
+        "bboxes": np.column_stack([true_2d[..., 0].mean(1), true_2d[..., 1].mean(1),
+                                   np.ptp(true_2d[..., 1], 1) * 1.2, np.ptp(true_2d[..., 1], 1) * 1.2]).astype(np.float32),
+        "frame_ids": np.asarray(frame_ids, np.int64),
+    }
+    keep = np.ones(n, bool)
+    if template.missing_fits:
+        keep[slice(*template.missing_fits)] = False
+    if template.nan_fits:
+        track["joints3d"][slice(*template.nan_fits)] = np.nan
+    return {k: (v if v is None else v[keep]) for k, v in track.items()}
+
+
+# --- PROX -------------------------------------------------------------------------------------
+
+def _write_prox(layout: layouts.Layout, out: Path, count: int, seed: int) -> None:
+    width, height = PROX_SIZE
+    fx, fy, cx, cy = PROX_INTRINSICS
+    calibration = prox.Calibration(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), np.array(PROX_DIST))
+    (out / layout.calibration).parent.mkdir(parents=True, exist_ok=True)
+    prox.write_calibration(out / layout.calibration, calibration)
+    bodymodel.write(out / layout.body_models)
+    label_rows = []
+    for i in range(count):
+        template = PROX_TEMPLATES[i % len(PROX_TEMPLATES)]
+        rng = np.random.default_rng([seed, 1000 + i])
+        scene = PROX_SCENES[2] if template.split == "test" else PROX_SCENES[i % 2 if i % 4 != 3 else 3]
+        recording = f"{scene}_{150 + i:05d}_{1 + i // len(PROX_TEMPLATES):02d}"
+        frames = int(round(template.seconds * template.fps))
+        times = 0.029 + np.arange(frames) / template.fps + rng.uniform(-0.003, 0.003, frames)
+        stems = [prox.format_frame_name(f + 1, t) for f, t in enumerate(times)]
+        actions = _clip_actions(rng, frames / template.fps)
+        label_rows += [(recording, code, start, end) for code, start, end in actions]
+        pose, shift = motion.synthesise(actions, frames, template.fps, rng)
+        betas, scale = _subject(rng)
+        pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
+        transl = np.array([0.0, 0.15, 3.0]) + TURN_TO_CAMERA.apply(shift)
+        transl[:, 0] += 0.3 * np.sin(np.arange(frames) / frames * 2 * np.pi)
+        joints = skeleton.body_25(pose, transl, scale)
+        flipped = camera.pinhole(joints, calibration.camera_matrix, calibration.dist)
+        true_2d = camera.mirror(flipped, width)  # OpenPose sees the raw, mirrored frames
+        kp = _keypoints(true_2d, rng, template, frames)
+        cam2world = np.eye(4)
+        cam2world[:3, 3] = (0.5 * i, 0.0, 1.2)
+        cam2world_path = out / layout.cam2world.format(scene=scene)
+        cam2world_path.parent.mkdir(parents=True, exist_ok=True)
+        cam2world_path.write_text(_json_matrix(cam2world))
+
+        keypoint_dir = out / layout.keypoints.format(id=recording)
+        keypoint_dir.mkdir(parents=True, exist_ok=True)
+        for f, stem in enumerate(stems):
+            if f not in template.missing_keypoints:
+                (keypoint_dir / f"{stem}{openpose.SUFFIX}").write_text(openpose.format_file(kp[f:f + 1]))
+
+        fit_transl = transl.copy()
+        fit_transl[:, 0] += _drift(frames, template, 0.4)
+        fit_dir = out / layout.fits.format(id=recording)
+        for f, stem in enumerate(stems):
+            if template.missing_fits and template.missing_fits[0] <= f < template.missing_fits[1]:
+                continue
+            fit = {
+                "camera_rotation": np.eye(3, dtype=np.float32)[None],
+                "camera_translation": np.zeros((1, 3), np.float32),
+                "betas": betas[None].astype(np.float32),
+                "global_orient": pose[f:f + 1, :3].astype(np.float32),
+                "body_pose": (pose[f:f + 1, 3:66] + rng.normal(0, 0.005, (1, 63))).astype(np.float32),
+                "transl": fit_transl[f:f + 1].astype(np.float32),
+                "left_hand_pose": np.zeros((1, 12), np.float32), "right_hand_pose": np.zeros((1, 12), np.float32),
+                "jaw_pose": np.zeros((1, 3), np.float32), "leye_pose": np.zeros((1, 3), np.float32),
+                "reye_pose": np.zeros((1, 3), np.float32), "expression": np.zeros((1, 10), np.float32),
+                "pose_embedding": np.zeros((1, 32), np.float32),
+            }
+            if template.nan_fits and template.nan_fits[0] <= f < template.nan_fits[1]:
+                fit["transl"][:] = np.nan
+            (fit_dir / stem).mkdir(parents=True, exist_ok=True)
+            with open(fit_dir / stem / "000.pkl", "wb") as fh:
+                pickle.dump(fit, fh, protocol=2)
+
+        color_dir = out / layout.color.format(id=recording)
+        color_dir.mkdir(parents=True, exist_ok=True)
+        background = _background(PROX_SIZE, rng)
+        for f, stem in enumerate(stems):
+            image = background.copy()
+            _stick_figure(image, true_2d[f], (40, 200, 240))
+            cv2.imwrite(str(color_dir / f"{stem}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+
+    with open(out / layout.actions, "w", encoding="utf-8") as f:
+        f.write("recording,label,start,end\n")
+        f.writelines(f"{r},{code},{start:.2f},{end:.2f}\n" for r, code, start, end in label_rows)
+    with open(out / layout.classes, "w", encoding="utf-8") as f:
+        f.writelines(f"{code} {name}\n" for code, name in motion.CLASSES.items())
+
+
+def _json_matrix(matrix: np.ndarray) -> str:
+    return "[\n" + ",\n".join("  [" + ", ".join(f"{v:.6f}" for v in row) + "]" for row in matrix) + "\n]\n"

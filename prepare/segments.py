@@ -1,0 +1,75 @@
+"""Split sequences at bad frames and remap action timestamps onto the kept pieces.
+
+Frame f (0-based) is at time f / fps. An action [start, end] seconds covers the frames with
+start <= f / fps < end, after clipping to the video. The arithmetic is exact: times are the decimals
+the annotation wrote and fps the rational rate of the container (29.97 = 30000/1001), so an action
+ending at 4.20 s at 30 fps ends before frame 126, not 127.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+
+import numpy as np
+
+
+def runs(good: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs [start, end) of True in a boolean array."""
+    padded = np.concatenate([[False], np.asarray(good, bool), [False]])
+    edges = np.flatnonzero(padded[1:] != padded[:-1])
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def exact(value: float) -> Fraction:
+    """The decimal a float was written as (``repr`` round-trips): 4.2 -> 21/5."""
+    return Fraction(repr(float(value)))
+
+
+def exact_fps(fps: float) -> Fraction:
+    """The rational frame rate behind a float one: 29.97002997 -> 30000/1001, 25.0 -> 25."""
+    return Fraction(fps).limit_denominator(1001)
+
+
+@dataclass(frozen=True)
+class FrameRange:
+    label: str
+    start: int  # first frame
+    end: int  # one past the last frame
+
+
+def action_frames(start: float, end: float, fps: float, frames: int) -> tuple[int, int] | None:
+    """Frames [a, b) of an action in a video of ``frames`` frames; None if start > end.
+
+    Clipping to [0, video length] in seconds equals clipping the frame range to [0, frames).
+    """
+    s, e, rate = exact(start), exact(end), exact_fps(fps)
+    if s > e:
+        return None
+    first = max(0, math.ceil(s * rate))
+    last = min(frames, math.ceil(e * rate))
+    return first, max(first, last)
+
+
+def remap(actions: list[FrameRange], start: int, end: int) -> list[FrameRange]:
+    """Actions of a kept segment [start, end): intersected, shifted by -start, empty ones dropped."""
+    out = []
+    for action in actions:
+        a, b = max(action.start, start), min(action.end, end)
+        if a < b:
+            out.append(FrameRange(action.label, a - start, b - start))
+    return sorted(out, key=lambda r: (r.start, r.label))
+
+
+def format_actions(actions: list[FrameRange]) -> str:
+    """``code start end;...`` (frames)."""
+    return ";".join(f"{a.label} {a.start} {a.end}" for a in actions)
+
+
+def parse_actions(text: str) -> list[FrameRange]:
+    out = []
+    for part in filter(None, text.split(";")):
+        label, a, b = part.split()
+        out.append(FrameRange(label, int(a), int(b)))
+    return out
