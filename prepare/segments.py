@@ -47,7 +47,7 @@ def action_frames(start: float, end: float, fps: float, frames: int) -> tuple[in
     s, e, rate = exact(start), exact(end), exact_fps(fps)
     if s > e:
         return None
-    first = max(0, math.ceil(s * rate))
+    first = min(frames, max(0, math.ceil(s * rate)))
     last = min(frames, math.ceil(e * rate))
     return first, max(first, last)
 

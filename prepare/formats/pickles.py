@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import struct
 
 from joblib import numpy_pickle
 
@@ -49,5 +50,5 @@ def load(path: str | os.PathLike):
         raise PrepareError(path, "file not found") from None
     except pickle.UnpicklingError as exc:
         raise PrepareError(path, str(exc)) from None
-    except (EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError, OSError) as exc:
+    except (EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError, OSError, struct.error) as exc:
         raise PrepareError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None

@@ -1,0 +1,41 @@
+import numpy as np
+import pytest
+
+from prepare.body import BodyModel, model_dir
+from prepare.errors import PrepareError
+from prepare.sample import bodymodel, skeleton
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("models")
+    bodymodel.write(folder)
+    return BodyModel(folder, "smplx")
+
+
+def test_smplx_forward_of_the_synthetic_model_equals_the_skeleton(model):
+    rng = np.random.default_rng(3)
+    frames = 6
+    params = {"global_orient": rng.normal(0, 0.5, (frames, 3)), "body_pose": rng.normal(0, 0.3, (frames, 63)),
+              "transl": rng.normal(0, 1, (frames, 3)), "betas": np.zeros((frames, 10))}
+    params["betas"][:, 0] = rng.normal(0, 1, frames)
+    joints = model.joints(params)
+    pose = np.concatenate([params["global_orient"], params["body_pose"], np.zeros((frames, 6))], axis=1)
+    expected = skeleton.body_25(pose, params["transl"], 1 + 0.05 * params["betas"][:, 0])
+    assert joints.shape == (frames, 25, 3)
+    assert np.abs(joints - expected).max() < 1e-5
+
+
+def test_mesh_of_the_synthetic_model(model):
+    vertices, faces = model.vertices({"global_orient": np.zeros((1, 3))})
+    assert vertices.shape == (1, bodymodel.NUM_VERTICES, 3) and faces.max() < bodymodel.NUM_VERTICES
+
+
+def test_missing_model_files(tmp_path, monkeypatch):
+    with pytest.raises(PrepareError, match="SMPLX_NEUTRAL.npz: SMPLX model file not found"):
+        BodyModel(tmp_path, "smplx")
+    monkeypatch.delenv("PREPARE_BODY_MODELS", raising=False)
+    with pytest.raises(PrepareError, match="--body-models"):
+        model_dir(None)
+    monkeypatch.setenv("PREPARE_BODY_MODELS", str(tmp_path))
+    assert model_dir(None) == tmp_path

@@ -1,0 +1,57 @@
+import pickle
+
+import joblib
+import numpy as np
+import pytest
+
+from prepare.errors import PrepareError
+from prepare.formats import fits
+
+
+def test_sample_vibe_file(charades_raw):
+    tracks = fits.read_vibe(charades_raw / "vibe" / "S0000" / "vibe_output.pkl")
+    assert sorted(t.track_id for t in tracks) == [0, 1]
+    subject = fits.subject_track(tracks)
+    assert subject.track_id == 1 and len(subject.frame_ids) == 300
+    assert subject.joints.shape == (300, 25, 3) and subject.cam.shape == (300, 4) and subject.pose.shape == (300, 72)
+
+
+def test_subject_is_the_track_covering_most_frames(tmp_path):
+    def track(n, start=0):
+        return {"pose": np.zeros((n, 72)), "betas": np.zeros((n, 10)), "joints3d": np.zeros((n, 49, 3)),
+                "orig_cam": np.ones((n, 4)), "frame_ids": np.arange(start, start + n)}
+    joblib.dump({3: track(10), 7: track(40, 5), 9: track(40, 50)}, tmp_path / "v.pkl")
+    assert fits.subject_track(fits.read_vibe(tmp_path / "v.pkl")).track_id == 7  # ties go to the lower id
+
+
+@pytest.mark.parametrize("change, problem", [
+    (lambda t: t.pop("orig_cam"), "lacks orig_cam"),
+    (lambda t: t.update(pose=np.zeros((5, 69))), "pose has shape"),
+    (lambda t: t.update(joints3d=np.zeros((5, 10, 3))), "joints3d has shape"),
+])
+def test_vibe_shape_errors(tmp_path, change, problem):
+    track = {"pose": np.zeros((5, 72)), "betas": np.zeros((5, 10)), "joints3d": np.zeros((5, 49, 3)),
+             "orig_cam": np.ones((5, 4)), "frame_ids": np.arange(5)}
+    change(track)
+    joblib.dump({1: track}, tmp_path / "vibe_output.pkl")
+    with pytest.raises(PrepareError, match=problem):
+        fits.read_vibe(tmp_path / "vibe_output.pkl")
+
+
+def test_sample_proxd_file(prox_raw):
+    path = next((prox_raw / "PROXD").glob("*/results/*/000.pkl"))
+    fit = fits.read_proxd(path)
+    assert fit["body_pose"].shape == (63,) and fit["left_hand_pose"].shape == (12,) and fit["transl"][2] > 1
+
+
+def test_proxd_beta_alias_and_missing_keys(tmp_path):
+    data = {"global_orient": np.zeros((1, 3)), "body_pose": np.zeros((1, 63)), "transl": np.zeros((1, 3)),
+            "beta": np.ones((1, 10))}
+    with open(tmp_path / "000.pkl", "wb") as f:
+        pickle.dump(data, f, protocol=2)
+    assert fits.read_proxd(tmp_path / "000.pkl")["betas"].tolist() == [1.0] * 10
+    del data["transl"]
+    with open(tmp_path / "000.pkl", "wb") as f:
+        pickle.dump(data, f, protocol=2)
+    with pytest.raises(PrepareError, match="lacks transl"):
+        fits.read_proxd(tmp_path / "000.pkl")

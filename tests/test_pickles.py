@@ -1,0 +1,60 @@
+import os
+import pickle
+
+import joblib
+import numpy as np
+import pytest
+
+from prepare.errors import PrepareError
+from prepare.formats import pickles
+
+
+class RunsACommand:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_refuses_a_pickle_that_would_run_a_command(tmp_path):
+    marker = tmp_path / "ran"
+    path = tmp_path / "vibe_output.pkl"
+    joblib.dump({1: {"pose": np.zeros((2, 72)), "evil": RunsACommand(marker)}}, path)
+    with pytest.raises(PrepareError) as info:
+        pickles.load(path)
+    assert str(path) in str(info.value) and "system" in str(info.value)
+    assert not marker.exists()
+
+
+def test_refuses_arbitrary_classes_by_name(tmp_path):
+    path = tmp_path / "fit.pkl"
+    with open(path, "wb") as f:
+        pickle.dump({"when": __import__("datetime").date(2020, 1, 1)}, f)
+    with pytest.raises(PrepareError, match="refused to load datetime.date"):
+        pickles.load(path)
+
+
+@pytest.mark.parametrize("compress", [0, 3])
+def test_loads_joblib_arrays_scalars_and_containers(tmp_path, compress):
+    data = {0: {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "s": np.float64(2.5), "l": [1, (2, "x")],
+                "n": None}}
+    joblib.dump(data, tmp_path / "x.pkl", compress=compress)
+    back = pickles.load(tmp_path / "x.pkl")
+    assert np.array_equal(back[0]["a"], data[0]["a"]) and back[0]["a"].dtype == np.float32
+    assert back[0]["s"] == 2.5 and back[0]["l"] == [1, (2, "x")] and back[0]["n"] is None
+
+
+def test_loads_protocol_2_pickles(tmp_path):
+    with open(tmp_path / "000.pkl", "wb") as f:
+        pickle.dump({"betas": np.ones((1, 10), np.float32), "dtype": np.dtype("f4")}, f, protocol=2)
+    back = pickles.load(tmp_path / "000.pkl")
+    assert back["betas"].shape == (1, 10) and back["dtype"] == np.float32
+
+
+def test_garbage_and_missing_files(tmp_path):
+    (tmp_path / "junk.pkl").write_bytes(b"\x80\x04junk")
+    with pytest.raises(PrepareError, match="junk.pkl: not a readable pickle"):
+        pickles.load(tmp_path / "junk.pkl")
+    with pytest.raises(PrepareError, match="file not found"):
+        pickles.load(tmp_path / "none.pkl")

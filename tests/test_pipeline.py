@@ -1,0 +1,195 @@
+"""The stages end to end on the sample datasets: the planted problems land where they should."""
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from prepare import manifest, quality
+from prepare.errors import PrepareError
+from prepare.pipeline import extract, filter as filter_stage, index, shard
+from prepare.pipeline.run import run_all
+from prepare.shards import ShardReader
+
+from conftest import make_context
+
+
+def rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def reasons(work, video):
+    return {int(r["frame"]): r["reason"] for r in rows(work / "filter" / "frames.csv") if r["video"] == video}
+
+
+def test_index_lists_every_video_and_rejects_the_unreadable(charades_work):
+    videos = {r["id"]: r for r in rows(charades_work / "index" / "videos.csv")}
+    assert len(videos) == 7
+    assert videos["S0005"]["status"] == "video_rejected" and "S0005.mp4" in videos["S0005"]["message"]
+    assert videos["S0006"]["has_fits"] == "False" and videos["S0006"]["status"] == "ok"
+    assert videos["S0004"]["split"] == "test" and int(videos["S0001"]["frames"]) == 250
+
+
+def test_accounting_is_exact_on_the_sample(charades_work):
+    total_in = 0
+    for row in rows(charades_work / "filter" / "videos.csv"):
+        dropped = sum(int(row[r]) for r in quality.REASONS)
+        assert int(row["kept"]) + dropped == int(row["frames"]), row["video"]
+        frames = [r for r in rows(charades_work / "filter" / "frames.csv") if r["video"] == row["video"]]
+        assert len(frames) == dropped and len({r["frame"] for r in frames}) == dropped
+        kept = sum(int(s["length"]) for s in rows(charades_work / "filter" / "selection.csv") if s["video"] == row["video"])
+        assert kept == int(row["kept"])
+        total_in += int(row["frames"])
+    totals = manifest.read_json(charades_work / "shards" / "manifest.json")["totals"]
+    assert totals["frames_in"] == total_in == 1690
+    assert totals["frames_kept"] + sum(totals["frames_dropped"].values()) == totals["frames_in"]
+    with_shards = sum(ShardReader(p).lengths.sum() for p in (charades_work / "shards").glob("*.h5"))
+    assert with_shards == totals["frames_kept"]
+
+
+def test_short_run_of_29_dropped_and_30_kept(charades_work):
+    found = reasons(charades_work, "S0002")
+    assert all(found[f] == "short_segment" for f in range(90, 119)) and 89 in found and 119 in found
+    assert not any(f in found for f in range(129, 159)) and not any(f in found for f in range(50, 80))
+    segments = [(int(r["start"]), int(r["end"])) for r in rows(charades_work / "filter" / "selection.csv")
+                if r["video"] == "S0002"]
+    assert (50, 80) in segments and (129, 159) in segments
+
+
+def test_keypoint_file_problems_are_no_keypoints(charades_work):
+    found = reasons(charades_work, "S0002")
+    assert all(found[f] == "no_keypoints" for f in range(40, 50))  # missing, empty, corrupt, 74 values
+    with h5py.File(charades_work / "extract" / "S0002.h5") as f:
+        problems = json.loads(f.attrs["problems"])
+    assert any("S0002_000000000048_keypoints.json: not valid JSON" in p for p in problems)
+    assert any("S0002_000000000049_keypoints.json: pose_keypoints_2d has 74 values" in p for p in problems)
+
+
+def test_missing_and_nan_fits(charades_work):
+    found = reasons(charades_work, "S0003")
+    assert [found.get(f) for f in range(48, 62)] == [None] * 2 + ["no_fit"] * 10 + [None] * 2
+    assert [found.get(f) for f in range(149, 156)] == [None] + ["bad_fit"] * 5 + [None]
+    assert set(reasons(charades_work, "S0006").values()) == {"no_fit"}  # no fit file at all
+
+
+def test_drift_is_caught_as_deviation(charades_work):
+    found = reasons(charades_work, "S0001")
+    assert sum(found.get(f) == "deviation" for f in range(120, 165)) >= 40
+    assert not any(f in found for f in range(0, 120))
+
+
+def test_subject_chosen_over_a_second_person_listed_first(charades_work, charades_raw):
+    with h5py.File(charades_work / "extract" / "S0000.h5") as f:
+        person, keypoints = f["person"][:], f["keypoints"][:]
+    assert (person == 1).all()
+    first = json.loads((charades_raw / "openpose" / "S0000" / "S0000_000000000010_keypoints.json").read_text())
+    assert len(first["people"]) == 2
+    assert np.allclose(keypoints[10].ravel(), first["people"][1]["pose_keypoints_2d"], atol=1e-3)
+    assert not reasons(charades_work, "S0000")
+
+
+def test_actions_remapped_and_dropped(charades_work):
+    dropped = rows(charades_work / "filter" / "actions_dropped.csv")
+    assert [(r["video"], r["reason"]) for r in dropped] == [("S0003", "start_after_end")]
+    last = [r for r in rows(charades_work / "filter" / "selection.csv") if r["video"] == "S0003"][-1]
+    assert int(last["end"]) == 240  # the action past the end is clipped to the video
+    assert all(0 <= int(a) < int(b) <= int(last["length"])
+               for _, a, b in (p.split() for p in last["actions"].split(";")))
+
+
+def test_prox_sample(prox_work):
+    videos = {r["video"]: r for r in rows(prox_work / "filter" / "videos.csv")}
+    office = videos["N3Office_00150_01"]
+    assert (int(office["no_fit"]), int(office["bad_fit"]), int(office["no_keypoints"])) == (5, 1, 3)
+    assert int(office["deviation"]) >= 30  # the translation drift, frames 100-139
+    clean = videos["N3OpenArea_00152_01"]
+    assert clean["split"] == "test" and int(clean["kept"]) == int(clean["frames"])
+    with ShardReader(prox_work / "shards" / "test-00000.h5") as reader:
+        assert reader.attrs["body_model"] == "smplx" and reader[0].pose.shape[1] == 66
+
+
+def test_rerun_does_no_work_and_force_gives_the_same_bytes(charades_raw, tmp_path):
+    work = tmp_path / "work"
+    run_all(make_context(work), "charades", charades_raw)
+    before = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
+    results = run_all(make_context(work), "charades", charades_raw)
+    assert all(r.skipped for r in results)
+    run_all(make_context(work, force=True, jobs=2), "charades", charades_raw)
+    after = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
+    assert after == before
+
+
+def test_retuning_tau_reruns_filter_not_extract(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work)
+    stamp = (work / "extract" / "S0001.h5").stat().st_mtime_ns
+    ctx = make_context(work, ["filter.tau=3.5"])
+    assert index.run(ctx, "charades", manifest.read_manifest(work / "index")["raw"]).skipped
+    assert extract.run(ctx).skipped
+    assert not filter_stage.run(ctx).skipped and not shard.run(ctx).skipped
+    assert (work / "extract" / "S0001.h5").stat().st_mtime_ns == stamp
+    assert manifest.read_manifest(work / "filter")["parameters"]["tau"] == 3.5
+    drift = sum(r == "deviation" for r in reasons(work, "S0001").values())
+    assert drift < sum(r == "deviation" for r in reasons(charades_work, "S0001").values())
+
+
+def test_a_failing_video_is_rejected_and_the_run_goes_on(charades_raw, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    (raw / "vibe" / "S0001" / "vibe_output.pkl").write_bytes(b"\x80\x04not a pickle")
+    work = tmp_path / "work"
+    run_all(make_context(work), "charades", raw)
+    videos = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
+    assert videos["S0001"]["status"] == "video_rejected" and "vibe_output.pkl" in videos["S0001"]["message"]
+    assert int(videos["S0001"]["video_rejected"]) == 250 and videos["S0002"]["status"] == "ok"
+
+
+def test_missing_upstream_stage_is_a_clear_error(tmp_path):
+    with pytest.raises(PrepareError, match="the filter stage has not completed"):
+        shard.run(make_context(tmp_path))
+
+
+def test_verify_passes_and_catches_a_flipped_byte(charades_work, tmp_path):
+    folder = tmp_path / "shards"
+    shutil.copytree(charades_work / "shards", folder)
+    assert shard.verify(folder) == []
+    path = folder / "train-00000.h5"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    problems = shard.verify(folder)
+    assert len(problems) == 1 and "train-00000.h5: sha256 differs" in problems[0]
+
+
+def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work)
+    expected = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
+    shutil.rmtree(work / "shards")
+    # A child process writes the shards and is killed after its first shard, before the stage completes.
+    code = ("import sys; from prepare import shards; real = shards.write\n"
+            "def slow(*a, **k):\n"
+            "    real(*a, **k); import time; time.sleep(30)\n"
+            "shards.write = slow\n"
+            "from prepare.pipeline import shard; from conftest import make_context\n"
+            f"shard.run(make_context({str(work)!r}))\n")
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parent)
+    partial = work / ".shards.partial"
+    for _ in range(200):
+        if partial.exists() and any(partial.glob("*.h5")):
+            break
+        time.sleep(0.05)
+    child.kill()
+    child.wait()
+    assert not (work / "shards" / "manifest.json").exists()
+    assert not shard.run(make_context(work)).skipped
+    assert {p.name: p.read_bytes() for p in (work / "shards").iterdir()} == expected
+    assert not partial.exists()

@@ -1,0 +1,58 @@
+import numpy as np
+import pytest
+
+from prepare.errors import PrepareError
+from prepare.formats import prox
+
+from conftest import DATA
+
+
+@pytest.mark.parametrize("stem, number, time", [
+    ("s001_frame_00001__00.00.00.029", 1, 0.029), ("s001_frame_00228__00.00.07.577", 228, 7.577),
+    ("s001_frame_02920__00.01.37.300", 2920, 97.3),
+])
+def test_frame_names(stem, number, time):
+    frame = prox.parse_frame_name(stem)
+    assert (frame.number, frame.sensor) == (number, 1) and frame.time == pytest.approx(time)
+    assert prox.format_frame_name(number, time) == stem
+
+
+def test_frames_sort_by_number_not_string(tmp_path):
+    for n in (2, 10, 1):
+        (tmp_path / f"{prox.format_frame_name(n, n / 30)}.jpg").touch()
+    assert [f.number for f in prox.list_frames(tmp_path)] == [1, 2, 10]
+
+
+def test_recording_names():
+    assert prox.parse_recording_name("N3OpenArea_00157_01") == ("N3OpenArea", "00157", "01")
+    with pytest.raises(PrepareError):
+        prox.parse_recording_name("N3OpenArea")
+
+
+def test_real_calibration_and_cam2world():
+    calibration = prox.read_calibration(DATA / "SLPfork_calibration_Color.json")
+    assert calibration.camera_matrix.tolist() == [[902.6, 0, 278.4], [0, 877.4, 525.1], [0, 0, 1]]
+    assert calibration.dist.shape == (5,) and calibration.focal == pytest.approx(890.0)
+    assert np.array_equal(prox.read_cam2world(DATA / "SLPfork_cam2world_uncover.json"), np.eye(4))
+
+
+def test_calibration_round_trip(tmp_path):
+    calibration = prox.Calibration(np.array([[212.1, 0, 190.3], [0, 212.0, 107.4], [0, 0, 1]]),
+                                   np.array([0.03, -0.01, 0.0005, -0.0003, 0]))
+    prox.write_calibration(tmp_path / "Color.json", calibration)
+    back = prox.read_calibration(tmp_path / "Color.json")
+    assert np.allclose(back.camera_matrix, calibration.camera_matrix) and np.allclose(back.dist, calibration.dist)
+
+
+def test_sample_actions(prox_raw):
+    actions = prox.read_actions(prox_raw / "actions.csv")
+    assert len(actions) == 3 and all(a.start < a.end for acts in actions.values() for a in acts)
+
+
+def test_bad_files(tmp_path):
+    (tmp_path / "c.json").write_text('{"f": [1, 2]}')
+    with pytest.raises(PrepareError, match="c.json: calibration lacks"):
+        prox.read_calibration(tmp_path / "c.json")
+    (tmp_path / "w.json").write_text("[[1, 0], [0, 1]]")
+    with pytest.raises(PrepareError, match="expected a 4x4 matrix"):
+        prox.read_cam2world(tmp_path / "w.json")

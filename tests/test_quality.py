@@ -1,0 +1,69 @@
+import numpy as np
+import pytest
+
+from prepare import quality
+from prepare.joints import BODY_25
+
+PARAMS = quality.FilterParams()  # tau 1, min_confidence 0.1, max_bad_joints 10, head 0.2 m
+
+
+def frame_with(offsets_px, confidence=0.9):
+    """One frame: projected joints at 0, keypoints shifted by offsets_px (per joint) along x."""
+    projected = np.zeros((1, 25, 2))
+    keypoints = np.zeros((1, 25, 3))
+    keypoints[0, :, 0] = offsets_px
+    keypoints[0, :, 2] = confidence
+    return projected, keypoints
+
+
+def test_scale_and_deviation_by_hand():
+    # 100 px per metre at the head -> one head size is 20 px; a 30 px miss is 1.5 head sizes.
+    projected, keypoints = frame_with(np.full(25, 30.0))
+    assert quality.deviation(projected, keypoints, np.array([100.0]), 0.2)[0, 0] == pytest.approx(1.5)
+
+
+def test_a_frame_is_bad_with_more_than_ten_bad_joints():
+    compared = PARAMS.compared()
+    assert len(compared) == 22 and BODY_25.index("Neck") not in compared
+    offsets = np.zeros(25)
+    offsets[compared[:10]] = 25.0  # 10 joints at 1.25 head sizes: not more than 10 -> good
+    verdict = quality.judge(*frame_with(offsets), np.array([100.0]), PARAMS)
+    assert verdict.bad_joints.tolist() == [10] and not verdict.bad[0]
+    offsets[compared[10]] = 25.0  # 11 -> bad
+    assert quality.judge(*frame_with(offsets), np.array([100.0]), PARAMS).bad[0]
+
+
+def test_excluded_joints_do_not_count():
+    offsets = np.zeros(25)
+    offsets[PARAMS.compared()[:10]] = 25.0
+    offsets[[BODY_25.index(n) for n in ("Neck", "RHip", "LHip")]] = 500.0
+    assert not quality.judge(*frame_with(offsets), np.array([100.0]), PARAMS).bad[0]
+
+
+def test_exactly_tau_is_not_bad_and_low_confidence_is():
+    projected, keypoints = frame_with(np.full(25, 20.0))  # exactly 1.0 head size everywhere
+    assert quality.judge(projected, keypoints, np.array([100.0]), PARAMS).bad_joints.tolist() == [0]
+    projected, keypoints = frame_with(np.zeros(25), confidence=0.09)
+    verdict = quality.judge(projected, keypoints, np.array([100.0]), PARAMS)
+    assert verdict.bad_joints.tolist() == [22] and verdict.bad[0] and np.isnan(verdict.median_deviation[0])
+
+
+def test_median_deviation_of_confident_joints():
+    offsets = np.arange(25, dtype=float) * 2  # deviation j / 10 head sizes
+    verdict = quality.judge(*frame_with(offsets), np.array([100.0]), PARAMS)
+    assert verdict.median_deviation[0] == pytest.approx(np.median(PARAMS.compared() / 10))
+
+
+def test_best_person_prefers_the_match_over_the_first_listed():
+    projected = np.zeros((2, 25, 2))
+    people = np.zeros((2, 2, 25, 3))
+    people[:, 0, :, 0] = 80.0  # a bystander, listed first
+    people[:, 1, :, 0] = 2.0  # the subject
+    people[..., 2] = 0.9
+    chosen = quality.best_person(projected, people, np.array([2, 1]), np.array([100.0, 100.0]), 0.1)
+    assert chosen.tolist() == [1, 0]  # frame 1 lists one person only
+
+
+def test_unknown_excluded_joint():
+    with pytest.raises(ValueError, match="Nek"):
+        quality.FilterParams(excluded_joints=("Nek",)).compared()

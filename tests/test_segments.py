@@ -1,0 +1,49 @@
+import numpy as np
+import pytest
+
+from prepare import segments
+from prepare.segments import FrameRange
+
+
+def test_runs():
+    assert segments.runs(np.array([1, 1, 0, 1, 0, 0, 1], bool)) == [(0, 2), (3, 4), (6, 7)]
+    assert segments.runs(np.zeros(3, bool)) == []
+
+
+def test_the_float_trap_4_20_s_at_30_fps():
+    assert segments.action_frames(0.0, 4.20, 30.0, 1000) == (0, 126)  # frame 126 is at exactly 4.2 s: excluded
+    assert segments.action_frames(4.20, 5.0, 30.0, 1000) == (126, 150)  # ... and is the next action's first
+
+
+def test_float_products_that_overshoot():
+    assert 2.2 * 25 > 55  # 55.00000000000001: a float ceil would start and end one frame late
+    assert segments.action_frames(2.2, 2.24, 25.0, 1000) == (55, 56)
+
+
+def test_29_97_fps():
+    fps = 30000 / 1001
+    assert segments.exact_fps(fps) == segments.Fraction(30000, 1001)
+    # 1.001 s is frame 30 exactly: it starts there and ends before it.
+    assert segments.action_frames(1.001, 2.002, fps, 1000) == (30, 60)
+    assert segments.action_frames(0.0, 10.0, fps, 1000) == (0, 300)  # 299.7 -> frames 0..299
+
+
+def test_clipping_and_start_after_end():
+    assert segments.action_frames(5.0, 40.0, 24.0, 240) == (120, 240)  # end past the video
+    assert segments.action_frames(-1.0, 1.0, 24.0, 240) == (0, 24)
+    assert segments.action_frames(18.0, 10.0, 24.0, 240) is None
+    assert segments.action_frames(20.0, 25.0, 24.0, 240) == (240, 240)  # starts after the end: empty
+
+
+def test_remap_onto_a_segment():
+    actions = [FrameRange("c002", 50, 80), FrameRange("c001", 0, 30), FrameRange("c003", 100, 120),
+               FrameRange("c000", 10, 60)]
+    kept = segments.remap(actions, 20, 100)
+    assert kept == [FrameRange("c000", 0, 40), FrameRange("c001", 0, 10), FrameRange("c002", 30, 60)]
+    assert segments.format_actions(kept) == "c000 0 40;c001 0 10;c002 30 60"
+    assert segments.parse_actions(segments.format_actions(kept)) == kept
+
+
+@pytest.mark.parametrize("value", [0.1, 4.2, 11.9, 18.9308559245, 33.8333333333])
+def test_exact_decimals(value):
+    assert float(segments.exact(value)) == value
