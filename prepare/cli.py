@@ -75,16 +75,19 @@ def _report(result):
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path), help="Folder to write.")
 @click.option("--videos", type=click.IntRange(min=1), default=None,
               help="How many videos or recordings [default: one of each kind of problem].")
+@click.option("--seconds", type=click.FloatRange(min=7), default=None,
+              help="Make every video this long [default: 6-10 s each].")
 @click.option("--seed", type=int, default=0, show_default=True)
+@jobs_option
 @_domain_errors
-def sample(dataset, out, videos, seed):
+def sample(dataset, out, videos, seconds, seed, jobs):
     """Write the embedded sample raw dataset (deterministic; a few MB).
 
     Example: prepare sample --dataset charades --out build/sample-raw
     """
     from . import sample as samples
     name = "charades" if dataset == "sample" else dataset
-    samples.write(name, out, videos, seed)
+    samples.write(name, out, videos, seed, seconds, jobs or 1)
     click.echo(f"wrote the {name} sample to {out}", err=True)
 
 

@@ -46,12 +46,23 @@ def progress(iterable, total: int, label: str, show: bool | None = None):
     return tqdm(iterable, total=total, desc=label, unit="video", disable=disable, leave=False)
 
 
-def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "") -> list:
-    """``[fn(item) ...]`` in order, in ``jobs`` processes; an exception becomes a ``Failure``."""
+def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = ""):
+    """Yield ``fn(item)`` for each item, in order, computed in ``jobs`` processes.
+
+    An exception becomes a ``Failure``. Results are yielded as they are ready, so a caller that
+    writes them out as they come holds one at a time, however long the list.
+    """
     items = list(items)
     if jobs <= 1 or len(items) <= 1:
-        return [_guarded(fn, item) for item in progress(items, len(items), label)]
+        yield from (_guarded(fn, item) for item in progress(items, len(items), label))
+        return
     context = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=context) as pool:
-        futures = pool.map(_guarded, [fn] * len(items), items, chunksize=1)
-        return list(progress(futures, len(items), label))
+        # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
+        chunk = max(1, min(16, len(items) // (jobs * 8)))
+        yield from progress(pool.map(_guarded, [fn] * len(items), items, chunksize=chunk), len(items), label)
+
+
+def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "") -> list:
+    """``[fn(item) ...]`` in order, in ``jobs`` processes; an exception becomes a ``Failure``."""
+    return list(imap(fn, items, jobs, label))

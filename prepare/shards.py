@@ -42,7 +42,7 @@ class Sequence:
     actions: list[tuple[str, int, int]]
 
     def __len__(self) -> int:
-        return len(self.pose)
+        return len(self.source_frame)
 
 
 def _filters(compression: str) -> dict:
@@ -59,43 +59,85 @@ def _filters(compression: str) -> dict:
     raise ValueError(f"unknown compression {compression!r} (one of {', '.join(COMPRESSION)})")
 
 
+class ShardWriter:
+    """Write one shard sequence by sequence, holding one sequence in memory at a time.
+
+    The frame datasets are created at their final size (``frames`` rows) and filled in order; the
+    sequence, action and class tables are written on ``close``. Labels index into ``classes``.
+    """
+
+    def __init__(self, path: str | os.PathLike, frames: int, pose_size: int, classes: list[tuple[str, str]], *,
+                 dataset: str, split: str, body_model: str, compression: str = "none"):
+        self.classes = classes
+        self._codes = {code: i for i, (code, _) in enumerate(classes)}
+        self._filters = _filters(compression)
+        self._file = h5py.File(path, "w", libver="earliest")
+        self._file.attrs.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, dataset=dataset, split=split,
+                                body_model=body_model)
+        shapes = {"pose": (pose_size,), "transl": (3,), "joints": (25, 3), "keypoints": (25, 3), "source_frame": ()}
+        self._frames = {name: self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name])
+                        for name in FRAME_FIELDS}
+        self._rows = 0
+        self._table_rows: list[tuple[str, str, int, int, float, np.ndarray]] = []  # one per sequence
+        self._actions: list[tuple[int, int, int, int]] = []
+
+    def _create(self, name, shape, dtype):
+        options = {}
+        if self._filters and shape[0]:
+            row = int(np.prod(shape[1:], dtype=np.int64)) * np.dtype(dtype).itemsize
+            options = dict(self._filters, chunks=(min(shape[0], max(1, (1 << 18) // row)),) + shape[1:])
+        return self._file.create_dataset(name, shape=shape, dtype=dtype, track_times=False, **options)
+
+    def _table(self, name, data, dtype):
+        if dtype is str:
+            data, dtype = np.array(data, dtype=object), h5py.string_dtype()
+        else:
+            data = np.asarray(data, dtype)
+        self._file.create_dataset(name, data=data, dtype=dtype, track_times=False)
+
+    def add(self, sequence: Sequence) -> None:
+        rows = slice(self._rows, self._rows + len(sequence))
+        for name, dataset in self._frames.items():
+            dataset[rows] = getattr(sequence, name)
+        self._actions += [(len(self._table_rows), self._codes[c], a, b) for c, a, b in sequence.actions]
+        self._table_rows.append((sequence.name, sequence.video, rows.start, len(sequence), sequence.fps,
+                                 sequence.betas))
+        self._rows = rows.stop
+
+    def close(self) -> None:
+        total = self._frames["pose"].shape[0]
+        if self._rows != total:
+            raise ValueError(f"{self._file.filename}: {self._rows} frames added, {total} declared")
+        columns = list(zip(*self._table_rows)) or [[]] * 6
+        for (field, dtype), values in zip(SEQUENCE_FIELDS.items(), columns):
+            if field == "betas":
+                values = np.stack(values) if values else np.zeros((0, 10))
+            self._table(f"sequences/{field}", list(values) if dtype is str else values, dtype)
+        table = np.array(self._actions, np.int64).reshape(-1, 4)
+        for j, field in enumerate(ACTION_FIELDS):
+            self._table(f"actions/{field}", table[:, j], np.int64)
+        self._table("classes/code", [c for c, _ in self.classes], str)
+        self._table("classes/name", [n for _, n in self.classes], str)
+        self._file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, *exc):
+        if kind is None:
+            self.close()
+        else:
+            self._file.close()
+
+
 def write(path: str | os.PathLike, sequences: list[Sequence], classes: list[tuple[str, str]], *,
           dataset: str, split: str, body_model: str, compression: str = "none") -> None:
     """Write sequences (in order) to one shard; labels index into ``classes`` [(code, name)]."""
-    codes = {code: i for i, (code, _) in enumerate(classes)}
-    filters = _filters(compression)
-    starts = np.cumsum([0] + [len(s) for s in sequences])[:-1]
-    with h5py.File(path, "w", libver="earliest") as f:
-        f.attrs.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, dataset=dataset, split=split,
-                       body_model=body_model)
-
-        def put(name, data, dtype):
-            if dtype is str:
-                f.create_dataset(name, data=np.array(data, dtype=object), dtype=h5py.string_dtype(), track_times=False)
-                return
-            data = np.asarray(data, dtype)
-            chunked = filters and data.size and data.ndim
-            options = dict(filters, chunks=(min(len(data), max(1, (1 << 18) // max(1, data[0].nbytes))),)
-                           + data.shape[1:]) if chunked else {}
-            f.create_dataset(name, data=data, track_times=False, **options)
-
-        for field, dtype in FRAME_FIELDS.items():
-            parts = [getattr(s, field) for s in sequences]
-            width = {"pose": (sequences[0].pose.shape[1],) if sequences else (0,), "transl": (3,),
-                     "joints": (25, 3), "keypoints": (25, 3), "source_frame": ()}[field]
-            put(f"frames/{field}", np.concatenate(parts) if parts else np.zeros((0,) + width), dtype)
-        put("sequences/name", [s.name for s in sequences], str)
-        put("sequences/video", [s.video for s in sequences], str)
-        put("sequences/start", starts, np.int64)
-        put("sequences/length", [len(s) for s in sequences], np.int64)
-        put("sequences/fps", [s.fps for s in sequences], np.float32)
-        put("sequences/betas", np.stack([s.betas for s in sequences]) if sequences else np.zeros((0, 10)), np.float32)
-        actions = [(i, codes[c], a, b) for i, s in enumerate(sequences) for c, a, b in s.actions]
-        table = np.array(actions, np.int64).reshape(-1, 4)
-        for j, field in enumerate(ACTION_FIELDS):
-            put(f"actions/{field}", table[:, j], np.int64)
-        put("classes/code", [c for c, _ in classes], str)
-        put("classes/name", [n for _, n in classes], str)
+    pose_size = sequences[0].pose.shape[1] if sequences else 72
+    with ShardWriter(path, sum(len(q) for q in sequences), pose_size, classes, dataset=dataset, split=split,
+                     body_model=body_model, compression=compression) as writer:
+        for sequence in sequences:
+            writer.add(sequence)
 
 
 class ShardReader:

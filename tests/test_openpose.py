@@ -57,7 +57,7 @@ def test_no_people_and_empty_body():
     (b'{"version":1.3,"people":[{"pose_', "not valid JSON"),
     (b'{"version":1.3,"people":[{"pose_keypoints_2d":[1,2,3]}]}', "has 3 values, expected 75"),
     (b'{"version":1.3}', 'no "people"'),
-    (b'{"people":[{"pose_keypoints_2d":["a",2,3]}]}', "not numbers"),
+    (b'{"people":[{"pose_keypoints_2d":["a"' + b",1" * 74 + b"]}]}", "not numbers"),
 ])
 def test_bad_files_name_the_file_and_problem(text, problem):
     with pytest.raises(PrepareError, match=problem) as info:

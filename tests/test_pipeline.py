@@ -175,10 +175,11 @@ def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work,
     expected = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
     shutil.rmtree(work / "shards")
     # A child process writes the shards and is killed after its first shard, before the stage completes.
-    code = ("import sys; from prepare import shards; real = shards.write\n"
-            "def slow(*a, **k):\n"
-            "    real(*a, **k); import time; time.sleep(30)\n"
-            "shards.write = slow\n"
+    code = ("from prepare import shards\n"
+            "real = shards.ShardWriter.close\n"
+            "def slow(self):\n"
+            "    real(self); import time; time.sleep(30)\n"
+            "shards.ShardWriter.close = slow\n"
             "from prepare.pipeline import shard; from conftest import make_context\n"
             f"shard.run(make_context({str(work)!r}))\n")
     child = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parent)

@@ -42,55 +42,66 @@ class VideoKeypoints:
     problems: dict[int, str]
 
 
+_DIGITS = slice(-len(SUFFIX) - _FRAME_DIGITS, -len(SUFFIX))
+_SEPARATOR = -len(SUFFIX) - _FRAME_DIGITS - 1
+
+
 def frame_index(name: str) -> int | None:
     """Frame number of ``<stem>_<frame:012d>_keypoints.json``; None for other names."""
-    if not name.endswith(SUFFIX):
-        return None
-    digits = name[-len(SUFFIX) - _FRAME_DIGITS:-len(SUFFIX)]
-    if len(digits) != _FRAME_DIGITS or not digits.isdigit() or name[-len(SUFFIX) - _FRAME_DIGITS - 1] != "_":
+    digits = name[_DIGITS]
+    if not name.endswith(SUFFIX) or len(name) <= -_SEPARATOR or name[_SEPARATOR] != "_" or not digits.isdigit():
         return None
     return int(digits)
 
 
-def _person_array(values: np.ndarray, path) -> np.ndarray:
-    if values.size == 3 * NUM_BODY_25:
-        return values.reshape(NUM_BODY_25, 3)
-    if values.size == 54:
+def _body_25_buffer(flat: simdjson.Array, path):
+    """One person's keypoints as a buffer of 75 float64s in BODY_25 order (COCO-18 is mapped)."""
+    size = len(flat)
+    if size == 3 * NUM_BODY_25:
+        return flat.as_buffer(of_type="d")
+    if size == 54:
         out = np.zeros((NUM_BODY_25, 3))
-        out[_COCO] = values.reshape(18, 3)
-        return out
-    raise PrepareError(path, f"pose_keypoints_2d has {values.size} values, expected 75 (BODY_25) or 54 (COCO-18)")
+        out[_COCO] = np.frombuffer(flat.as_buffer(of_type="d"), np.float64).reshape(18, 3)
+        return out.tobytes()
+    raise PrepareError(path, f"pose_keypoints_2d has {size} values, expected 75 (BODY_25) or 54 (COCO-18)")
 
 
-def parse(data: bytes, path, parser: simdjson.Parser | None = None) -> np.ndarray:
-    """Parse one OpenPose file's bytes into a (people, 25, 3) float64 array (people may be 0)."""
-    parser = parser or simdjson.Parser()
+def parse_buffers(data: bytes, path, parser: simdjson.Parser) -> list:
+    """Parse one OpenPose file's bytes: each person's BODY_25 keypoints as a buffer of 75 float64s.
+
+    simdjson copies the numbers straight into the buffer, so no Python floats are made.
+    """
     try:
         doc = parser.parse(data)
     except (ValueError, RuntimeError) as exc:
         raise PrepareError(path, f"not valid JSON ({exc})") from None
-    person = flat = None
+    found = person = flat = None
     try:
-        if not isinstance(doc, simdjson.Object) or "people" not in doc:
+        found = doc.get("people") if isinstance(doc, simdjson.Object) else None
+        if not isinstance(found, simdjson.Array):
             raise PrepareError(path, 'no "people" array')
         people = []
-        for person in doc["people"]:
-            key = "pose_keypoints_2d" if "pose_keypoints_2d" in person else "pose_keypoints"
-            if key not in person:
+        for person in found:
+            flat = person.get("pose_keypoints_2d")
+            if flat is None:
+                flat = person.get("pose_keypoints")  # builds before 1.0
+            if flat is None:
                 raise PrepareError(path, "a person has no pose_keypoints_2d")
-            flat = person[key]
             if len(flat) == 0:  # body not requested in this run
                 continue
             try:
-                values = np.frombuffer(flat.as_buffer(of_type="d"), dtype=np.float64)
+                people.append(_body_25_buffer(flat, path))
             except (TypeError, ValueError):
-                raise PrepareError(path, f"{key} holds values that are not numbers") from None
-            people.append(_person_array(values, path))
+                raise PrepareError(path, "pose_keypoints_2d holds values that are not numbers") from None
+        return people
     finally:
-        del doc, person, flat  # the parser can only be reused once nothing references its document
-    if not people:
-        return np.zeros((0, NUM_BODY_25, 3))
-    return np.stack(people)
+        del doc, found, person, flat  # the parser can only be reused once nothing references its document
+
+
+def parse(data: bytes, path, parser: simdjson.Parser | None = None) -> np.ndarray:
+    """Parse one OpenPose file's bytes into a (people, 25, 3) float64 array (people may be 0)."""
+    people = parse_buffers(data, path, parser or simdjson.Parser())
+    return np.frombuffer(b"".join(people), np.float64).reshape(len(people), NUM_BODY_25, 3)
 
 
 def read_file(path: str | os.PathLike) -> np.ndarray:
@@ -127,37 +138,53 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
     """
     folder = os.fspath(folder)
     parser = simdjson.Parser()
-    people = np.zeros((num_frames, 1, NUM_BODY_25, 3), np.float32)
     count = np.zeros(num_frames, np.int32)
-    present = np.zeros(num_frames, bool)
     problems: dict[int, str] = {}
-    for index, name in sorted(names.items()):
-        path = os.path.join(folder, name)
-        if index >= num_frames:
-            log.warning("%s: frame %d is past the video's %d frames; ignored", path, index, num_frames)
-            continue
-        try:
-            fd = os.open(path, os.O_RDONLY)
+    rows, columns, buffers = [], [], []  # gathered, then copied into the array in one go
+    directory = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        for index, name in sorted(names.items()):
+            if index >= num_frames:
+                log.warning("%s: frame %d is past the video's %d frames; ignored",
+                            os.path.join(folder, name), index, num_frames)
+                continue
             try:
-                data = os.read(fd, os.fstat(fd).st_size)
-            finally:
-                os.close(fd)
-            found = parse(data, path, parser)
-        except OSError as exc:
-            problems[index] = f"{path}: cannot read ({exc.strerror})"
-        except PrepareError as exc:
-            problems[index] = str(exc)
-        else:
-            n = min(len(found), max_people)
-            if n > people.shape[1]:
-                people = np.concatenate(
-                    [people, np.zeros((num_frames, n - people.shape[1], NUM_BODY_25, 3), np.float32)], axis=1)
-            people[index, :n] = found[:n]
-            count[index] = n
-            present[index] = True
-            continue
-        log.warning("%s; frame dropped as no_keypoints", problems[index])
+                found = parse_buffers(_read(name, directory), name, parser)
+            except OSError as exc:
+                problems[index] = f"{os.path.join(folder, name)}: cannot read ({exc.strerror})"
+            except PrepareError as exc:  # raised naming the file alone; name it in full
+                problems[index] = f"{os.path.join(folder, name)}: {exc.problem}"
+            else:
+                found = found[:max_people]
+                count[index] = len(found)
+                rows.extend([index] * len(found))
+                columns.extend(range(len(found)))
+                buffers.extend(found)
+                continue
+            log.warning("%s; frame dropped as no_keypoints", problems[index])
+    finally:
+        os.close(directory)
+    people = np.zeros((num_frames, max(1, int(count.max(initial=0))), NUM_BODY_25, 3), np.float32)
+    if buffers:
+        people[rows, columns] = np.frombuffer(b"".join(buffers), np.float64).reshape(-1, NUM_BODY_25, 3)
+    present = np.zeros(num_frames, bool)
+    present[[i for i in names if i < num_frames and i not in problems]] = True
     return VideoKeypoints(people, count, present, problems)
+
+
+def _read(name: str, directory: int, block: int = 1 << 16) -> bytes:
+    """A whole small file, opened relative to an open folder (no path joins, one read as a rule)."""
+    fd = os.open(name, os.O_RDONLY, dir_fd=directory)
+    try:
+        data = os.read(fd, block)
+        if len(data) == block:  # rare: files with faces and hands can be larger
+            parts = [data]
+            while chunk := os.read(fd, block):
+                parts.append(chunk)
+            data = b"".join(parts)
+        return data
+    finally:
+        os.close(fd)
 
 
 def format_file(people: np.ndarray, version: float = 1.3) -> str:

@@ -10,6 +10,8 @@ Writes a selection, not copies, so retuning tau never reruns extract:
 
 from __future__ import annotations
 
+import contextlib
+import csv
 import functools
 from pathlib import Path
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from .. import executor, manifest, quality, segments
 from ..quality import REASONS, FilterParams
-from . import Context, StageResult, index, write_csv
+from . import Context, StageResult, index
 
 VERSION = 1
 SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions"]
@@ -82,6 +84,24 @@ def _number(value: float) -> str:
     return "" if not np.isfinite(value) else f"{value:.4g}"
 
 
+def _video_rows(row: dict, result, message: str):
+    """(videos.csv row, selection rows, frames rows, dropped actions) of one video's result."""
+    if result is None or isinstance(result, executor.Failure):
+        message = result.message if isinstance(result, executor.Failure) else message
+        frames = int(row["frames"] or 0)
+        counts = [0] * len(REASONS)
+        counts[REASONS.index("video_rejected")] = frames
+        dropped = ([row["id"], f, "video_rejected", "", "", ""] for f in range(frames))
+        return [row["id"], row["split"], "video_rejected", frames, 0, *counts, message], [], dropped, []
+    frames, counts = result["frames"], result["counts"]
+    selection = [[row["id"], k, row["split"], a, b, b - a, repr(result["fps"]), acts]
+                 for k, a, b, acts in result["segments"]]
+    dropped = ([row["id"], int(f), REASONS[r], int(n), _number(m), _number(s)] for f, r, n, m, s in
+               zip(result["dropped"], result["reason"], result["bad_joints"], result["median"], result["scale"]))
+    video = [row["id"], row["split"], "ok", frames, frames - sum(counts), *counts, message]
+    return video, selection, dropped, result["actions_dropped"]
+
+
 def run(ctx: Context) -> StageResult:
     upstream = ctx.upstream("extract")
     params = ctx.params["filter"]
@@ -96,43 +116,37 @@ def run(ctx: Context) -> StageResult:
     classes = index.classes(ctx)
     extracted = upstream["videos"]
     todo = [r for r in rows if extracted.get(r["id"], {}).get("status") == "ok"]
-    results = dict(zip((r["id"] for r in todo), executor.run(
-        functools.partial(filter_video, ctx.folder("extract"), rule, classes), todo, ctx.jobs, "filter")))
+    todo_ids = {r["id"] for r in todo}
+    results = executor.imap(functools.partial(filter_video, ctx.folder("extract"), rule, classes), todo,
+                            ctx.jobs, "filter")
 
-    selection, frame_rows, video_rows, action_rows = [], [], [], []
     totals = dict.fromkeys(REASONS, 0)
-    frames_in = kept_total = 0
-    for row in rows:
-        result = results.get(row["id"])
-        message = row["message"] or extracted.get(row["id"], {}).get("message", "")
-        if result is None or isinstance(result, executor.Failure):
-            message = result.message if isinstance(result, executor.Failure) else message
-            frames = int(row["frames"] or 0)
-            counts = [0] * len(REASONS)
-            counts[REASONS.index("video_rejected")] = frames
-            frame_rows += ([row["id"], f, "video_rejected", "", "", ""] for f in range(frames))
-            kept = 0
-        else:
-            frames, counts = result["frames"], result["counts"]
-            kept = frames - sum(counts)
-            selection += ([row["id"], k, row["split"], a, b, b - a, repr(result["fps"]), acts]
-                          for k, a, b, acts in result["segments"])
-            frame_rows += ([row["id"], int(f), REASONS[r], int(n), _number(m), _number(s)] for f, r, n, m, s in
-                           zip(result["dropped"], result["reason"], result["bad_joints"], result["median"], result["scale"]))
-            action_rows += result["actions_dropped"]
-        status = "ok" if result is not None and not isinstance(result, executor.Failure) else "video_rejected"
-        video_rows.append([row["id"], row["split"], status, frames, kept, *counts, message])
-        frames_in += frames
-        kept_total += kept
-        for name, n in zip(REASONS, counts):
-            totals[name] += n
-
-    write_csv(out / "selection.csv", SELECTION_COLUMNS, selection)
-    write_csv(out / "frames.csv", FRAME_COLUMNS, frame_rows)
-    write_csv(out / "videos.csv", VIDEO_COLUMNS, video_rows)
-    write_csv(out / "actions_dropped.csv", ACTION_COLUMNS, action_rows)
-    counts = {"videos": len(rows), "videos_rejected": sum(r[2] != "ok" for r in video_rows), "frames_in": frames_in,
-              "frames_kept": kept_total, "frames_dropped": totals, "segments": len(selection),
-              "actions_dropped": len(action_rows)}
+    frames_in = kept = segments_kept = actions_dropped = rejected = 0
+    names = ("selection", "frames", "videos", "actions_dropped")
+    columns = (SELECTION_COLUMNS, FRAME_COLUMNS, VIDEO_COLUMNS, ACTION_COLUMNS)
+    with contextlib.ExitStack() as stack:  # written as results arrive: one video in memory at a time
+        writers = {}
+        for name, header in zip(names, columns):
+            tmp = stack.enter_context(manifest.atomic_path(out / f"{name}.csv"))
+            writers[name] = csv.writer(stack.enter_context(open(tmp, "w", newline="", encoding="utf-8")),
+                                       lineterminator="\n")
+            writers[name].writerow(header)
+        for row in rows:
+            result = next(results) if row["id"] in todo_ids else None
+            message = row["message"] or extracted.get(row["id"], {}).get("message", "")
+            video, selection, dropped, actions = _video_rows(row, result, message)
+            writers["videos"].writerow(video)
+            writers["selection"].writerows(selection)
+            writers["frames"].writerows(dropped)
+            writers["actions_dropped"].writerows(actions)
+            rejected += video[2] != "ok"
+            frames_in += video[3]
+            kept += video[4]
+            segments_kept += len(selection)
+            actions_dropped += len(actions)
+            for name, n in zip(REASONS, video[5:5 + len(REASONS)]):
+                totals[name] += n
+    counts = {"videos": len(rows), "videos_rejected": rejected, "frames_in": frames_in, "frames_kept": kept,
+              "frames_dropped": totals, "segments": segments_kept, "actions_dropped": actions_dropped}
     found = manifest.write_manifest(out, "filter", VERSION, fingerprint, params, counts)
     return StageResult("filter", False, found)

@@ -97,7 +97,10 @@ def run(ctx: Context, dataset: str, raw: str | os.PathLike) -> StageResult:
     params = ctx.params["index"]
     out = ctx.folder("index")
     rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
-    stamps = [_stamp(raw, row) for row in rows]
+    stamps = executor.run(functools.partial(_stamp, raw), rows, ctx.jobs, "fingerprint")
+    failed = next((s for s in stamps if isinstance(s, executor.Failure)), None)
+    if failed:
+        raise PrepareError(raw, f"cannot fingerprint the inputs: {failed.message}")
     classes_path = raw / layout.classes
     fingerprint = manifest.digest("index", VERSION, params, dataset, layout.as_dict(), str(raw), stamps,
                                   manifest.file_stamp(classes_path),

@@ -7,6 +7,7 @@ are written into a temporary folder that replaces ``WORK/shards`` only when comp
 from __future__ import annotations
 
 import functools
+import itertools
 import shutil
 from pathlib import Path
 
@@ -45,25 +46,27 @@ def plan(selection: list[dict], shard_size_mb: float, pose_size: int) -> list[tu
     return groups
 
 
-def write_shard(extract_dir: Path, out: Path, classes: list, dataset: str, compression: str,
-                job: tuple[str, list[dict]]) -> dict:
+def write_shard(extract_dir: Path, out: Path, classes: list, dataset: str, compression: str, pose_size: int,
+                body_model: str, job: tuple[str, list[dict]]) -> dict:
+    """Write one planned shard, reading each segment's rows from its video's extract file."""
     name, rows = job
-    sequences, body_model = [], "smpl"
-    for row in rows:
-        a, b = int(row["start"]), int(row["end"])
-        with h5py.File(extract_dir / f"{row['video']}.h5", "r") as f:
-            body_model = f.attrs["body_model"]
-            data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
-        actions = [(lbl, int(s), int(e)) for lbl, s, e in (p.split() for p in filter(None, row["actions"].split(";")))]
-        sequences.append(shards.Sequence(
-            name=f"{row['video']}_{row['segment']}", video=row["video"], fps=float(row["fps"]),
-            betas=data["betas"].mean(axis=0), pose=data["pose"], transl=data["transl"], joints=data["joints"],
-            keypoints=data["keypoints"], source_frame=np.arange(a, b, dtype=np.int64), actions=actions))
     path = out / name
-    shards.write(path, sequences, classes, dataset=dataset, split=rows[0]["split"], body_model=str(body_model),
-                 compression=compression)
+    with shards.ShardWriter(path, sum(int(r["length"]) for r in rows), pose_size, classes, dataset=dataset,
+                            split=rows[0]["split"], body_model=body_model, compression=compression) as writer:
+        for video, segments in itertools.groupby(rows, key=lambda r: r["video"]):
+            with h5py.File(extract_dir / f"{video}.h5", "r") as f:
+                for row in segments:
+                    a, b = int(row["start"]), int(row["end"])
+                    data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
+                    writer.add(shards.Sequence(
+                        name=f"{video}_{row['segment']}", video=video, fps=float(row["fps"]),
+                        betas=data["betas"].mean(axis=0), pose=data["pose"], transl=data["transl"],
+                        joints=data["joints"], keypoints=data["keypoints"],
+                        source_frame=np.arange(a, b, dtype=np.int64),
+                        actions=[(label, int(s), int(e)) for label, s, e in
+                                 (p.split() for p in filter(None, row["actions"].split(";")))]))
     return {"file": name, "split": rows[0]["split"], "sha256": manifest.sha256_file(path),
-            "bytes": path.stat().st_size, "sequences": len(sequences), "frames": sum(len(s) for s in sequences)}
+            "bytes": path.stat().st_size, "sequences": len(rows), "frames": sum(int(r["length"]) for r in rows)}
 
 
 def run(ctx: Context) -> StageResult:
@@ -79,14 +82,16 @@ def run(ctx: Context) -> StageResult:
     dataset = index_manifest["dataset"]
     classes = list(index.classes(ctx).items())
     selection = read_csv(ctx.folder("filter") / "selection.csv")
-    pose_size = 66 if index_manifest["layout"]["body_model"] == "smplx" else 72
+    body_model = index_manifest["layout"]["body_model"]
+    pose_size = 66 if body_model == "smplx" else 72
     jobs = plan(selection, params["shard_size_mb"], pose_size)
 
     partial = ctx.work / ".shards.partial"
     if partial.exists():
         shutil.rmtree(partial)  # left by an interrupted run
     partial.mkdir(parents=True)
-    work = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset, params["compression"])
+    work = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset, params["compression"],
+                             pose_size, body_model)
     written = executor.run(work, jobs, ctx.jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
@@ -106,7 +111,7 @@ def run(ctx: Context) -> StageResult:
               "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
               "actions": sum(len(list(filter(None, r[7].split(";")))) for r in rows)}
     contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
-                "body_model": index_manifest["layout"]["body_model"], "compression": params["compression"],
+                "body_model": body_model, "compression": params["compression"],
                 "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
                 "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
                 "fingerprint": fingerprint}

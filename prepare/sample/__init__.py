@@ -9,6 +9,8 @@ below, which plant the problems the pipeline must handle.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import os
 import pickle
 import shutil
@@ -21,7 +23,7 @@ import joblib
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .. import camera, layout as layouts
+from .. import camera, executor, layout as layouts
 from ..formats import charades, openpose, prox, video
 from ..joints import BODY_25_LIMBS
 from . import bodymodel, motion, skeleton
@@ -78,15 +80,23 @@ PROX_TEMPLATES = (
 )
 
 
-def write(dataset: str, out: str | os.PathLike, videos: int | None = None, seed: int = 0) -> Path:
-    """Write the sample raw dataset ``dataset`` (charades, charades-ego, prox) into ``out``."""
+def write(dataset: str, out: str | os.PathLike, videos: int | None = None, seed: int = 0,
+          seconds: float | None = None, jobs: int = 1) -> Path:
+    """Write the sample raw dataset ``dataset`` (charades, charades-ego, prox) into ``out``.
+
+    ``videos`` cycles through the templates; ``seconds`` makes every video that long; ``jobs``
+    processes write Charades videos in parallel (the output does not depend on it).
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     layout = layouts.load(dataset)
+    templates = PROX_TEMPLATES if layout.kind == "prox" else TEMPLATES
+    if seconds:
+        templates = tuple(dataclasses.replace(t, seconds=seconds) for t in templates)
     if layout.kind == "prox":
-        _write_prox(layout, out, videos or len(PROX_TEMPLATES), seed)
+        _write_prox(layout, out, templates, videos or len(templates), seed)
     else:
-        _write_charades(layout, out, videos or len(TEMPLATES), seed, ego=dataset == "charades-ego")
+        _write_charades(layout, out, templates, videos or len(templates), seed, dataset == "charades-ego", jobs)
     return out
 
 
@@ -135,7 +145,7 @@ def _background(size, rng) -> np.ndarray:
     width, height = size
     base = rng.integers(60, 140, 3)
     ramp = np.linspace(0.8, 1.2, height)[:, None, None]
-    return np.broadcast_to(np.clip(base * ramp, 0, 255), (height, width, 3)).astype(np.uint8)
+    return np.ascontiguousarray(np.broadcast_to(np.clip(base * ramp, 0, 255), (height, width, 3)), np.uint8)
 
 
 def _write_keypoint_files(folder: Path, stem: str, kp: np.ndarray, count: np.ndarray,
@@ -172,85 +182,94 @@ SCENES = ("Kitchen", "Bedroom", "Living room", "Home Office / Study (A room in a
           "Hallway", "Stairs", "Bathroom")
 
 
-def _write_charades(layout: layouts.Layout, out: Path, count: int, seed: int, ego: bool) -> None:
+def _write_charades(layout: layouts.Layout, out: Path, templates, count: int, seed: int, ego: bool,
+                    jobs: int = 1) -> None:
     rows: dict[str, list[charades.Video]] = {"train": [], "test": []}
-    width, height = CHARADES_SIZE
-    for i in range(count):
-        template = TEMPLATES[i % len(TEMPLATES)]
-        rng = np.random.default_rng([seed, i])
-        video_id = f"S{i:04X}" + ("EGO" if ego and i % 2 else "")
-        frames = int(round(template.seconds * template.fps))
-        seconds = frames / template.fps
-        actions = _clip_actions(rng, seconds)
-        pose, shift = motion.synthesise(actions, frames, template.fps, rng)
-        betas, scale = _subject(rng)
-        pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
-        shift_cam = TURN_TO_CAMERA.apply(shift)
-        joints = skeleton.body_25(pose, None, scale)
-        sx = 0.6
-        cam = np.stack([np.full(frames, sx), np.full(frames, sx * width / height),
-                        shift_cam[:, 0], 0.104 + shift_cam[:, 1]], axis=1)
-        true_2d = camera.weak_perspective(joints, cam, width, height)
-        kp = _keypoints(true_2d, rng, template, frames)
-
-        others = None
-        if template.second_person:
-            bystander = skeleton.body_25(np.tile(pose[:1], (frames, 1)), None, 0.95)
-            other_cam = cam.copy()
-            other_cam[:, 2] += 0.95
-            others = _keypoints(camera.weak_perspective(bystander, other_cam, width, height), rng, template, frames)
-        _write_keypoint_files(out / layout.keypoints.format(id=video_id), video_id, kp,
-                              np.ones(frames, int), template, others)
-
-        # The fit: the motion plus a little noise, drifting where planted.
-        fit_cam = cam.copy()
-        fit_cam[:, 2] += _drift(frames, template, 0.6)
-        tracks = {1: _vibe_track(np.arange(frames), pose, betas, joints, fit_cam, true_2d, rng, template)}
-        if template.second_person:
-            part = np.arange(frames // 3)
-            tracks[0] = _vibe_track(part, pose[part], betas, bystander[part], other_cam[part],
-                                    true_2d[part], rng, Template(template.fps, 0))
-        if not template.no_fit_file:
-            fit_path = out / layout.fits.format(id=video_id)
-            fit_path.parent.mkdir(parents=True, exist_ok=True)
-            joblib.dump(tracks, fit_path)
-
-        video_path = out / layout.videos.format(id=video_id)
-        video_path.parent.mkdir(parents=True, exist_ok=True)
-        background = _background(CHARADES_SIZE, rng)
-
-        def images():
-            for f in range(frames):
-                image = background.copy()
-                if others is not None:
-                    _stick_figure(image, others[f, :, :2], (170, 170, 170))
-                _stick_figure(image, true_2d[f], (40, 200, 240))
-                yield image
-
-        video.write(video_path, images(), template.fps, CHARADES_SIZE)
-        if template.truncated_video:
-            data = video_path.read_bytes()
-            video_path.write_bytes(data[: len(data) * 2 // 5])
-
-        written = [charades.Action(code, start, end) for code, start, end in actions]
-        if template.bad_actions:
-            written += [charades.Action(str(actions[-1][0]), round(seconds - 1.5, 2), round(seconds + 2.0, 2)),
-                        charades.Action(str(actions[0][0]), 8.0, 5.0)]
-        rows[template.split].append(charades.Video(
-            id=video_id, length=round(seconds, 2), actions=written, subject=f"P{i % 7:03d}",
-            scene=SCENES[i % len(SCENES)], quality=None if i % 5 == 2 else int(rng.integers(4, 8)),
-            relevance=None if i % 6 == 3 else int(rng.integers(4, 8)), verified=i % 3 != 1,
-            script=f"{motion.CLASSES[actions[0][0]]}, then a pause, and more.",
-            objects=["doorway", "picture"][: 1 + i % 2],
-            descriptions=[f"A person moves through {len(actions)} actions."],
-            egocentric=video_id.endswith("EGO") if ego else None,
-            charades_video=video_id.removesuffix("EGO") if ego else None))
-
+    work = functools.partial(_write_charades_video, layout, out, templates, seed, ego)
+    for result in executor.run(work, range(count), jobs, "sample"):
+        if isinstance(result, executor.Failure):
+            raise RuntimeError(f"writing a sample video failed: {result.message}")
+        rows[result[0]].append(result[1])
     for split, path in layout.annotations.items():
         charades.write_annotations(out / path, rows[split], ego=ego)
     with resources.files("prepare.data").joinpath("Charades_v1_classes.txt").open("rb") as src, \
             open(out / layout.classes, "wb") as dst:
         shutil.copyfileobj(src, dst)
+
+
+def _write_charades_video(layout: layouts.Layout, out: Path, templates, seed: int, ego: bool,
+                          i: int) -> tuple[str, charades.Video]:
+    """Write one video's mp4, keypoints and fit; return its annotation row."""
+    width, height = CHARADES_SIZE
+    template = templates[i % len(templates)]
+    rng = np.random.default_rng([seed, i])
+    video_id = f"S{i:04X}" + ("EGO" if ego and i % 2 else "")
+    frames = int(round(template.seconds * template.fps))
+    seconds = frames / template.fps
+    actions = _clip_actions(rng, seconds)
+    pose, shift = motion.synthesise(actions, frames, template.fps, rng)
+    betas, scale = _subject(rng)
+    pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
+    shift_cam = TURN_TO_CAMERA.apply(shift)
+    joints = skeleton.body_25(pose, None, scale)
+    sx = 0.6
+    cam = np.stack([np.full(frames, sx), np.full(frames, sx * width / height),
+                    shift_cam[:, 0], 0.104 + shift_cam[:, 1]], axis=1)
+    true_2d = camera.weak_perspective(joints, cam, width, height)
+    kp = _keypoints(true_2d, rng, template, frames)
+
+    others = None
+    if template.second_person:
+        bystander = skeleton.body_25(np.tile(pose[:1], (frames, 1)), None, 0.95)
+        other_cam = cam.copy()
+        other_cam[:, 2] += 0.95
+        others = _keypoints(camera.weak_perspective(bystander, other_cam, width, height), rng, template, frames)
+    _write_keypoint_files(out / layout.keypoints.format(id=video_id), video_id, kp,
+                          np.ones(frames, int), template, others)
+
+    # The fit: the motion plus a little noise, drifting where planted.
+    fit_cam = cam.copy()
+    fit_cam[:, 2] += _drift(frames, template, 0.6)
+    tracks = {1: _vibe_track(np.arange(frames), pose, betas, joints, fit_cam, true_2d, rng, template)}
+    if template.second_person:
+        part = np.arange(frames // 3)
+        tracks[0] = _vibe_track(part, pose[part], betas, bystander[part], other_cam[part],
+                                true_2d[part], rng, Template(template.fps, 0))
+    if not template.no_fit_file:
+        fit_path = out / layout.fits.format(id=video_id)
+        fit_path.parent.mkdir(parents=True, exist_ok=True)
+        joblib.dump(tracks, fit_path)
+
+    video_path = out / layout.videos.format(id=video_id)
+    video_path.parent.mkdir(parents=True, exist_ok=True)
+    background = _background(CHARADES_SIZE, rng)
+
+    def images():
+        for f in range(frames):
+            image = background.copy()
+            if others is not None:
+                _stick_figure(image, others[f, :, :2], (170, 170, 170))
+            _stick_figure(image, true_2d[f], (40, 200, 240))
+            yield image
+
+    video.write(video_path, images(), template.fps, CHARADES_SIZE)
+    if template.truncated_video:
+        data = video_path.read_bytes()
+        video_path.write_bytes(data[: len(data) * 2 // 5])
+
+    written = [charades.Action(code, start, end) for code, start, end in actions]
+    if template.bad_actions:
+        written += [charades.Action(str(actions[-1][0]), round(seconds - 1.5, 2), round(seconds + 2.0, 2)),
+                    charades.Action(str(actions[0][0]), 8.0, 5.0)]
+    return template.split, charades.Video(
+        id=video_id, length=round(seconds, 2), actions=written, subject=f"P{i % 7:03d}",
+        scene=SCENES[i % len(SCENES)], quality=None if i % 5 == 2 else int(rng.integers(4, 8)),
+        relevance=None if i % 6 == 3 else int(rng.integers(4, 8)), verified=i % 3 != 1,
+        script=f"{motion.CLASSES[actions[0][0]]}, then a pause, and more.",
+        objects=["doorway", "picture"][: 1 + i % 2],
+        descriptions=[f"A person moves through {len(actions)} actions."],
+        egocentric=video_id.endswith("EGO") if ego else None,
+        charades_video=video_id.removesuffix("EGO") if ego else None)
 
 
 def _vibe_track(frame_ids, pose, betas, joints, cam, true_2d, rng, template: Template) -> dict:
@@ -280,7 +299,7 @@ def _vibe_track(frame_ids, pose, betas, joints, cam, true_2d, rng, template: Tem
 
 # --- PROX -------------------------------------------------------------------------------------
 
-def _write_prox(layout: layouts.Layout, out: Path, count: int, seed: int) -> None:
+def _write_prox(layout: layouts.Layout, out: Path, templates, count: int, seed: int) -> None:
     width, height = PROX_SIZE
     fx, fy, cx, cy = PROX_INTRINSICS
     calibration = prox.Calibration(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), np.array(PROX_DIST))
@@ -289,10 +308,10 @@ def _write_prox(layout: layouts.Layout, out: Path, count: int, seed: int) -> Non
     bodymodel.write(out / layout.body_models)
     label_rows = []
     for i in range(count):
-        template = PROX_TEMPLATES[i % len(PROX_TEMPLATES)]
+        template = templates[i % len(templates)]
         rng = np.random.default_rng([seed, 1000 + i])
         scene = PROX_SCENES[2] if template.split == "test" else PROX_SCENES[i % 2 if i % 4 != 3 else 3]
-        recording = f"{scene}_{150 + i:05d}_{1 + i // len(PROX_TEMPLATES):02d}"
+        recording = f"{scene}_{150 + i:05d}_{1 + i // len(templates):02d}"
         frames = int(round(template.seconds * template.fps))
         times = 0.029 + np.arange(frames) / template.fps + rng.uniform(-0.003, 0.003, frames)
         stems = [prox.format_frame_name(f + 1, t) for f, t in enumerate(times)]
