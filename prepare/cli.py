@@ -123,6 +123,7 @@ _stage_command("extract", "Per video: the subject's fit, projected joints and ma
 _stage_command("filter", "Flag bad frames, split at them and remap actions (WORK/filter/selection.csv, frames.csv).\n\n"
                "Example: prepare filter --work WORK --set filter.tau=1.5")
 _stage_command("shard", "Write the kept segments as HDF5 shards with a manifest (WORK/shards/).")
+_stage_command("report", "Write the filtered-frame report: WORK/reports/index.html, plots, overlays, CSV tables.")
 
 
 @main.command()
@@ -135,12 +136,13 @@ _stage_command("shard", "Write the kept segments as HDF5 shards with a manifest 
 @body_option
 @_domain_errors
 def run(dataset, raw, work, overrides, jobs, force, body_models):
-    """Run every stage: index, extract, filter, shard.
+    """Run every stage: index, extract, filter, shard, report.
 
     Example: prepare run --dataset charades --raw RAW --work WORK --jobs 4
     """
     from .pipeline.run import run_all
-    run_all(_context(work, overrides, jobs, force, body_models), dataset, raw)
+    results = run_all(_context(work, overrides, jobs, force, body_models), dataset, raw)
+    click.echo(f"report: {results[-1].manifest['index']}", err=True)
 
 
 @main.command()

@@ -22,9 +22,15 @@ def test_make_prepare_twice_is_a_no_op_with_identical_shards(tmp_path):
     shards = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
     second = make("prepare", f"WORK={work}", "JOBS=2")
     assert second.returncode == 0, second.stderr
-    assert second.stderr.count("up to date") == 4 and " done " not in second.stderr
+    assert second.stderr.count("up to date") == 5 and " done " not in second.stderr
     assert {p.name: p.read_bytes() for p in (work / "shards").iterdir()} == shards
     assert subprocess.run([str(ROOT / ".venv" / "bin" / "prepare"), "verify", str(work / "shards")]).returncode == 0
+
+
+def test_make_demo_ends_with_the_report(tmp_path):
+    done = make("demo", f"WORK={tmp_path / 'work'}")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == f"report: {tmp_path / 'work' / 'reports' / 'index.html'}"
 
 
 def test_make_help_lists_the_targets():

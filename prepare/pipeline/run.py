@@ -1,12 +1,12 @@
-"""Every stage in order: index -> extract -> filter -> shard."""
+"""Every stage in order: index -> extract -> filter -> shard -> report."""
 
 from __future__ import annotations
 
 import time
 
-from . import Context, StageResult, extract, filter as filter_stage, index, shard
+from . import Context, StageResult, extract, filter as filter_stage, index, report, shard
 
-STAGES = {"index": index, "extract": extract, "filter": filter_stage, "shard": shard}
+STAGES = {"index": index, "extract": extract, "filter": filter_stage, "shard": shard, "report": report}
 
 
 def run_all(ctx: Context, dataset: str, raw) -> list[StageResult]:

@@ -1,0 +1,52 @@
+"""Overlays like the paper's Fig. 3: observed keypoints beside the projected fit on the video frame."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .joints import BODY_25_LIMBS
+
+# BGR colours: OpenPose keypoints green, projected joints pink, the miss between them white.
+OBSERVED = (80, 220, 60)
+PROJECTED = (200, 80, 255)
+MISS = (255, 255, 255)
+RADIUS = 3
+
+
+def _point(p) -> tuple[int, int]:
+    return int(round(float(p[0]))), int(round(float(p[1])))
+
+
+def draw(image: np.ndarray, keypoints: np.ndarray, projected: np.ndarray, min_confidence: float = 0.1,
+         joints=range(25)) -> np.ndarray:
+    """Draw keypoints (25, 3) and projected joints (25, 2) on a copy of a BGR image.
+
+    Limbs of each skeleton are drawn thin, a white line joins each pair of corresponding joints,
+    and the projected joints are drawn last, so the pixel at a projected joint is pink.
+    """
+    out = image.copy()
+    seen = keypoints[:, 2] >= min_confidence
+    fitted = np.isfinite(projected).all(axis=1)
+    for a, b in BODY_25_LIMBS:
+        if seen[a] and seen[b]:
+            cv2.line(out, _point(keypoints[a]), _point(keypoints[b]), OBSERVED, 1, cv2.LINE_AA)
+        if fitted[a] and fitted[b]:
+            cv2.line(out, _point(projected[a]), _point(projected[b]), PROJECTED, 1, cv2.LINE_AA)
+    for j in joints:
+        if seen[j] and fitted[j]:
+            cv2.line(out, _point(keypoints[j]), _point(projected[j]), MISS, 1, cv2.LINE_AA)
+    for j in joints:
+        if seen[j]:
+            cv2.circle(out, _point(keypoints[j]), RADIUS, OBSERVED, -1)
+    for j in joints:
+        if fitted[j]:
+            cv2.circle(out, _point(projected[j]), RADIUS, PROJECTED, -1)
+    return out
+
+
+def caption(image: np.ndarray, text: str) -> np.ndarray:
+    """A strip of text under the image."""
+    strip = np.full((22, image.shape[1], 3), 30, np.uint8)
+    cv2.putText(strip, text, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (240, 240, 240), 1, cv2.LINE_AA)
+    return np.concatenate([image, strip], axis=0)
