@@ -36,13 +36,22 @@ prepare: $(VENV)/.installed $(if $(filter build/sample-raw,$(RAW)),build/sample-
 demo: prepare ## Prepare the embedded sample and print a summary
 	$(PREPARE) inspect $(WORK)
 
+RUN ?= build/runs/sample
+train: prepare ## Train RTVAE-Multi briefly on WORK's shards and generate one sequence [RUN=]
+	$(PREPARE) train --shards $(WORK)/shards --out $(RUN) --steps 300
+	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.npz
+	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.bvh
+
 test: $(VENV)/.installed ## Run the tests
 	$(BIN)/pytest -q
 
 bench: $(VENV)/.installed ## Measure the pipeline's speed on a larger generated sample
 	$(BIN)/python bench/bench_prepare.py
 
+bench-train: prepare ## Time generation (100 to 100,000 frames) and training of RTVAE-Multi beside ACTOR-Multi
+	$(BIN)/python bench/bench_train.py --shards $(WORK)/shards $(if $(DEVICE),--device $(DEVICE))
+
 clean: ## Remove build outputs (not .venv)
 	rm -rf build
 
-.PHONY: help setup prepare demo test bench clean
+.PHONY: help setup prepare demo train test bench bench-train clean

@@ -163,6 +163,62 @@ def verify(shards):
 
 
 @main.command()
+@click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A shards folder (with manifest.json), e.g. WORK/shards.")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="The run folder: config.json, log.csv, checkpoint.pt.")
+@click.option("--model", type=click.Choice(["rtvae", "actor-multi", "actor"]), default="rtvae", show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=None, help="Optimiser steps [default: stages/train.toml].")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a model or training setting, e.g. --set latent_stats=average --set lr=1e-4.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt exactly where it stopped.")
+@_domain_errors
+def train(shards, out, model, steps, overrides, device, resume):
+    """Train RTVAE-Multi (or an ACTOR baseline) on prepared shards.
+
+    Example: prepare train --shards build/sample/shards --out build/runs/sample --steps 300
+    """
+    from .rtvae import train as trainer
+    try:
+        trainer.train(shards, out, model, steps, list(overrides), device, resume,
+                      say=lambda message: click.echo(message, err=True))
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--set") from None
+    click.echo(f"checkpoint: {out / trainer.CHECKPOINT}", err=True)
+
+
+@main.command()
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="RUN/checkpoint.pt written by `prepare train`.")
+@click.option("--actions", required=True, help="Ordered action codes, comma-separated, e.g. c092,c147.")
+@click.option("--frames", required=True, type=click.IntRange(min=1), help="How many frames to generate.")
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="FILE.npz, FILE.bvh, or a folder for --format mesh.")
+@click.option("--format", "fmt", type=click.Choice(["npz", "bvh", "mesh"]), default=None,
+              help="Output format [default: from the file name, else npz].")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@body_option
+@_domain_errors
+def generate(checkpoint, actions, frames, out, fmt, seed, device, body_models):
+    """Generate motion for an ordered list of actions and any number of frames.
+
+    Example: prepare generate --checkpoint build/runs/sample/checkpoint.pt --actions c097,c151 --frames 300 --out walk-sit.npz
+    """
+    from .rtvae import generate as gen
+    fmt = fmt or ("bvh" if out.suffix == ".bvh" else "npz")
+    motion = gen.generate(checkpoint, [a.strip() for a in actions.split(",") if a.strip()], frames, seed, device)
+    if fmt == "npz":
+        gen.write_npz(out, motion, body_models)
+    elif fmt == "bvh":
+        gen.write_bvh(out, motion)
+    else:
+        gen.write_meshes(out, motion, body_models)
+    click.echo(f"wrote {frames} frames of {actions} to {out}", err=True)
+
+
+@main.command()
 @click.argument("work", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("video_id", required=False)
 @_domain_errors

@@ -35,6 +35,17 @@ SMPL_JOINTS = (
     "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
     "left_wrist", "right_wrist", "left_hand", "right_hand",
 )
+# An approximate SMPL neutral rest skeleton (T-pose, metres, y up, pelvis at the origin): the sample's
+# synthetic body and the BVH export without a body model use it.
+SMPL_REST = (
+    [0.00, 0.00, 0.00], [0.07, -0.09, 0.00], [-0.07, -0.09, 0.00], [0.00, 0.11, -0.01],
+    [0.09, -0.47, 0.01], [-0.09, -0.47, 0.01], [0.00, 0.24, 0.00], [0.09, -0.87, -0.03],
+    [-0.09, -0.87, -0.03], [0.00, 0.30, 0.01], [0.11, -0.93, 0.09], [-0.11, -0.93, 0.09],
+    [0.00, 0.50, -0.01], [0.07, 0.42, 0.00], [-0.07, 0.42, 0.00], [0.00, 0.58, 0.02],
+    [0.17, 0.44, -0.01], [-0.17, 0.44, -0.01], [0.42, 0.42, -0.03], [-0.42, 0.42, -0.03],
+    [0.67, 0.43, -0.02], [-0.67, 0.43, -0.02], [0.75, 0.43, -0.03], [-0.75, 0.43, -0.03],
+)
+
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 
 # SMPL-X: the 22 body joints of SMPL, then jaw, eyes and 15 joints per hand.

@@ -35,5 +35,5 @@ def test_make_demo_ends_with_the_report(tmp_path):
 
 def test_make_help_lists_the_targets():
     out = make("help").stdout
-    for target in ("setup", "prepare", "demo", "test", "bench"):
+    for target in ("setup", "prepare", "demo", "train", "test", "bench", "bench-train"):
         assert f"  {target} " in out

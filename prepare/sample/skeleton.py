@@ -10,17 +10,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..joints import EXTRA_BODY_25, SMPL_PARENTS, SMPL_TO_BODY_25, SMPLX_PARENTS
+from ..joints import EXTRA_BODY_25, SMPL_PARENTS, SMPL_REST, SMPL_TO_BODY_25, SMPLX_PARENTS
 
-# Rest positions of the 24 SMPL joints (a T-pose).
-SMPL_REST = np.array([
-    [0.00, 0.00, 0.00], [0.07, -0.09, 0.00], [-0.07, -0.09, 0.00], [0.00, 0.11, -0.01],
-    [0.09, -0.47, 0.01], [-0.09, -0.47, 0.01], [0.00, 0.24, 0.00], [0.09, -0.87, -0.03],
-    [-0.09, -0.87, -0.03], [0.00, 0.30, 0.01], [0.11, -0.93, 0.09], [-0.11, -0.93, 0.09],
-    [0.00, 0.50, -0.01], [0.07, 0.42, 0.00], [-0.07, 0.42, 0.00], [0.00, 0.58, 0.02],
-    [0.17, 0.44, -0.01], [-0.17, 0.44, -0.01], [0.42, 0.42, -0.03], [-0.42, 0.42, -0.03],
-    [0.67, 0.43, -0.02], [-0.67, 0.43, -0.02], [0.75, 0.43, -0.03], [-0.75, 0.43, -0.03],
-])
+REST = np.array(SMPL_REST)
 
 # The 11 extra BODY_25 points (nose, eyes, ears, toes, heels) as (bone joint, rest position),
 # in the order of ``joints.EXTRA_BODY_25``.
@@ -37,7 +29,7 @@ EXTRA_REST = np.array([pos for _, pos in EXTRAS])
 def smplx_rest() -> np.ndarray:
     """Rest positions of the 55 SMPL-X joints: SMPL's 22, jaw, eyes, then fingers along each hand."""
     joints = np.zeros((55, 3))
-    joints[:22] = SMPL_REST[:22]
+    joints[:22] = REST[:22]
     joints[22] = (0.0, 0.57, 0.06)
     joints[23], joints[24] = (0.035, 0.65, 0.08), (-0.035, 0.65, 0.08)
     for side, wrist in ((0, 20), (1, 21)):
@@ -56,12 +48,13 @@ def rotations(axis_angle: np.ndarray) -> np.ndarray:
 
 
 def forward(pose: np.ndarray, transl: np.ndarray | None = None, scale: np.ndarray | float = 1.0,
-            rest: np.ndarray = SMPL_REST, parents=SMPL_PARENTS) -> tuple[np.ndarray, np.ndarray]:
+            rest: np.ndarray | None = None, parents=SMPL_PARENTS) -> tuple[np.ndarray, np.ndarray]:
     """Forward kinematics. pose (F, J*3) axis-angle -> joint positions (F, J, 3), global rotations (F, J, 3, 3).
 
     The root rotates about the rest pelvis (as in SMPL), ``scale`` (F,) scales the rest skeleton
     about the origin and ``transl`` (F, 3) is added last.
     """
+    rest = REST if rest is None else rest
     frames, count = len(pose), len(parents)
     local = rotations(pose.reshape(frames, count, 3))
     scale = np.broadcast_to(np.asarray(scale, float), (frames,))[:, None, None]
@@ -84,7 +77,7 @@ def body_25(pose: np.ndarray, transl: np.ndarray | None = None, scale: np.ndarra
     frames = len(pose)
     scale = np.broadcast_to(np.asarray(scale, float), (frames,))[:, None, None]
     bones = pos[:, EXTRA_BONES]
-    offsets = EXTRA_REST[None] * scale - SMPL_REST[EXTRA_BONES][None] * scale
+    offsets = EXTRA_REST[None] * scale - REST[EXTRA_BONES][None] * scale
     extras = bones + np.einsum("fkab,fkb->fka", glob[:, EXTRA_BONES], offsets)
     model = np.concatenate([pos, extras], axis=1)  # 24 SMPL joints, then the extras in smplx order
     order = [SMPL_TO_BODY_25[b] for b in range(25)]

@@ -1,0 +1,177 @@
+"""Train RTVAE-Multi or a baseline on prepare's shards, with exact resume.
+
+The loop is written out in full. Each step's batch and random numbers are a function of (seed, step)
+alone, so a run resumed from a checkpoint continues exactly as the uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .. import manifest
+from ..errors import PrepareError
+from ..layout import STAGES
+from ..params import parse_override
+from .data import MotionDataset, collate
+from .model import ModelConfig, build
+
+CHECKPOINT = "checkpoint.pt"
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 2000
+    batch_size: int = 16
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    seed: int = 0
+    log_every: int = 50
+    checkpoint_every: int = 500
+    balanced: bool = True  # class-balanced sampling of sequences
+
+
+class TrainingError(PrepareError):
+    pass
+
+
+def configs(model: str, overrides: list[str] = (), directory: Path = STAGES) -> tuple[dict, TrainConfig]:
+    """Model settings and the training config: stages/train.toml, then ``key=value`` overrides."""
+    with open(directory / "train.toml", "rb") as f:
+        defaults = tomllib.load(f)
+    model_values, train_values = {**defaults["model"], "model": model}, dict(defaults["train"])
+    model_fields = {f.name: f.type for f in dataclasses.fields(ModelConfig)}
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    for text in overrides:
+        stage, key, value = parse_override(f"x.{text}")
+        target = model_values if key in model_fields else train_values if key in train_fields else None
+        if target is None:
+            known = ", ".join(sorted(set(model_fields) - {"pose_dim", "num_classes"} | train_fields))
+            raise ValueError(f"unknown setting {key!r} (known: {known})")
+        target[key] = value
+    return model_values, TrainConfig(**train_values)
+
+
+def _batch(dataset: MotionDataset, weights: np.ndarray, cfg: TrainConfig, step: int, device) -> dict:
+    rng = np.random.default_rng([cfg.seed, step])
+    picks = rng.choice(len(dataset), size=cfg.batch_size, p=weights)
+    batch = collate([dataset.item(int(i), rng) for i in picks])
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def _save(path: Path, model, optimizer, step, model_cfg, train_cfg, dataset) -> None:
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+             "model_config": model_cfg.as_dict(), "train_config": dataclasses.asdict(train_cfg),
+             "classes": dataset.classes, "class_names": dataset.class_names, "fps": dataset.fps,
+             "trained_classes": sorted({dataset.classes[label] for labels in dataset.labels for label in labels}),
+             "body_model": dataset.manifest["body_model"], "data_fingerprint": dataset.manifest["fingerprint"]}
+    with manifest.atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def train(shards: str | Path, out: str | Path, model: str = "rtvae", steps: int | None = None,
+          overrides: list[str] = (), device: str = "cpu", resume: bool = False,
+          say: Callable[[str], None] = print) -> list[dict]:
+    """Train and return the logged history [{step, loss, rc, kl}]; RUN holds config, log and checkpoint."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if device == "cuda" and not torch.cuda.is_available():
+        raise PrepareError(None, "--device cuda: no CUDA device is available")
+    model_values, cfg = configs(model, list(overrides))
+    if steps is not None:
+        cfg.steps = steps
+    probe = ModelConfig(**{**model_values, "num_classes": 1})
+    mode = "single" if probe.model == "actor" else "multi"
+    dataset = MotionDataset(shards, "train", probe.num_frames, mode,
+                            probe.max_actions if probe.model == "actor-multi" else None)
+    model_cfg = ModelConfig(**{**model_values, "pose_dim": dataset.pose_dim, "num_classes": len(dataset.classes)})
+    torch.manual_seed(cfg.seed)  # the initial weights
+    net = build(model_cfg).to(device)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = 0
+    checkpoint_path = out / CHECKPOINT
+    if resume:
+        if not checkpoint_path.exists():
+            raise PrepareError(checkpoint_path, "no checkpoint to resume from")
+        state = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        if state["model_config"] != model_cfg.as_dict():
+            raise PrepareError(checkpoint_path, "the checkpoint's model config differs from this run's")
+        if state["data_fingerprint"] != dataset.manifest["fingerprint"]:
+            raise PrepareError(checkpoint_path, "the checkpoint was trained on other shards")
+        net.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        start = state["step"]
+    manifest.write_json(out / "config.json", {"model": model_cfg.as_dict(), "train": dataclasses.asdict(cfg),
+                                              "shards": str(Path(shards).resolve()), "device": device})
+    weights = dataset.weights() if cfg.balanced else np.full(len(dataset), 1 / len(dataset))
+    say(f"training {model_cfg.model} ({sum(p.numel() for p in net.parameters()):,} parameters) on "
+        f"{len(dataset)} sequences, {len(dataset.classes)} classes, steps {start}-{cfg.steps}, {device}")
+
+    history = []
+    log_path = out / "log.csv"
+    new_log = not (resume and log_path.exists())
+    with open(log_path, "w" if new_log else "a", newline="") as log_file:
+        log = csv.writer(log_file)
+        if new_log:
+            log.writerow(["step", "loss", "rc", "kl", "seconds"])
+        started = time.perf_counter()
+        net.train()
+        for step in range(start, cfg.steps):
+            batch = _batch(dataset, weights, cfg, step, device)
+            torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout and the latent noise of this step
+            _, losses = net(batch)
+            loss = losses["loss"]
+            if not torch.isfinite(loss):
+                raise TrainingError(out, f"step {step + 1}: the loss is {loss.item()} (rc {losses['rc'].item()}, "
+                                         f"kl {losses['kl'].item()}); lower lr or kl_weight")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+            optimizer.step()
+            done = step + 1
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                record = {"step": done, **{k: float(v.detach()) for k, v in losses.items()}}
+                history.append(record)
+                log.writerow([done, f"{record['loss']:.6g}", f"{record['rc']:.6g}", f"{record['kl']:.6g}",
+                              f"{time.perf_counter() - started:.1f}"])
+                log_file.flush()
+                say(f"step {done:>6}  loss {record['loss']:.5f}  rc {record['rc']:.5f}  kl {record['kl']:.1f}")
+            if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+                _save(checkpoint_path, net, optimizer, done, model_cfg, cfg, dataset)
+    return history
+
+
+def evaluate(net, dataset: MotionDataset, device="cpu", batch_size: int = 16) -> float:
+    """Mean reconstruction loss over the dataset's fixed windows, with the latents at their means."""
+    net.eval()
+    total = 0.0
+    with torch.no_grad():
+        for start in range(0, len(dataset), batch_size):
+            items = [dataset[i] for i in range(start, min(len(dataset), start + batch_size))]
+            batch = {k: v.to(device) for k, v in collate(items).items()}
+            total += float(net(batch, sample=False)[1]["rc"]) * len(items)
+    net.train()
+    return total / len(dataset)
+
+
+def load(checkpoint: str | Path, device: str = "cpu"):
+    """The model of a checkpoint (in eval mode) and the checkpoint's metadata."""
+    try:
+        state = torch.load(checkpoint, map_location=device, weights_only=False)
+    except FileNotFoundError:
+        raise PrepareError(checkpoint, "checkpoint not found") from None
+    except (RuntimeError, EOFError, OSError) as exc:
+        raise PrepareError(checkpoint, f"not a readable checkpoint ({exc})") from None
+    net = build(ModelConfig(**state["model_config"])).to(device)
+    net.load_state_dict(state["model"])
+    net.eval()
+    return net, state
