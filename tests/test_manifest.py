@@ -1,0 +1,48 @@
+import json
+import os
+from pathlib import Path
+
+import jsonschema
+import pytest
+
+from prepare import manifest
+
+SCHEMAS = Path(__file__).resolve().parent.parent / "manifests" / "schemas"
+
+
+def schema(name):
+    return json.loads((SCHEMAS / f"{name}.schema.json").read_text())
+
+
+@pytest.mark.parametrize("stage", ["index", "extract", "filter", "shards", "reports"])
+def test_stage_manifests_follow_their_schema(charades_work, prox_work, stage):
+    for work in (charades_work, prox_work):
+        jsonschema.validate(manifest.read_json(work / stage / manifest.MANIFEST), schema("stage-manifest"))
+
+
+def test_shard_manifest_follows_its_schema(charades_work, prox_work):
+    for work in (charades_work, prox_work):
+        jsonschema.validate(manifest.read_json(work / "shards" / "manifest.json"), schema("shards-manifest"))
+
+
+def test_atomic_path_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.txt"
+    with pytest.raises(RuntimeError):
+        with manifest.atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("interrupted")
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+    manifest.write_text(target, "whole")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.read_text() == "whole" and target.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_fingerprints_follow_content_stamps(tmp_path):
+    (tmp_path / "a.json").write_text("1")
+    before = manifest.folder_stamp(tmp_path)
+    assert manifest.folder_stamp(tmp_path) == before
+    (tmp_path / "a.json").write_text("22")  # rewritten in place, as a rerun of OpenPose would
+    assert manifest.folder_stamp(tmp_path) != before
+    assert manifest.folder_stamp(tmp_path / "missing") is None and manifest.file_stamp(tmp_path / "x") is None
+    assert manifest.digest({"a": 1, "b": 2}) == manifest.digest({"b": 2, "a": 1})
