@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BUILD = ROOT / "build" / "bench"
 SECONDS = 30.0  # Charades videos last 30 s on average
 REPEATS = 3
+PREPARATION = ("index", "extract", "filter", "shard")  # the whole run; the report is timed on its own
 
 
 def raw_dataset(videos: int) -> Path:
@@ -66,12 +67,11 @@ def child(raw: str, work: str, jobs: int) -> None:
 
     ctx = Context(Path(work), params.load(), jobs)
     timings = {}
-    started = time.perf_counter()
     for name, module in STAGES.items():
         t = time.perf_counter()
         module.run(ctx, "charades", raw) if name == "index" else module.run(ctx)
         timings[name] = time.perf_counter() - t
-    timings["run"] = time.perf_counter() - started
+    timings["run"] = sum(timings[s] for s in PREPARATION)
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
     print(json.dumps({"timings": timings, "frames": frames, "peak_mb": peak / 1024}))
@@ -129,12 +129,13 @@ def main() -> None:
     print(f"best of {REPEATS} runs; read + parse floor (one core): {floor:,.0f} frames/s "
           f"(runs: {', '.join(f'{f:,.0f}' for f in floors)})\n")
     print(f"{'stage':<10}{'jobs 1 frames/s':>18}{'jobs 2 frames/s':>18}{'speed-up':>10}")
-    for stage in ("index", "extract", "filter", "shard", "run"):
+    for stage in (*PREPARATION, "run", "report"):
         one, two = (frames / runs[j]["timings"][stage] for j in (1, 2))
         print(f"{stage:<10}{one:>18,.0f}{two:>18,.0f}{two / one:>9.2f}x")
     whole = frames / runs[1]["timings"]["run"]
-    print(f"\nwhole run, one core: {whole:,.0f} frames/s = {whole / floor:.2f} x the read + parse floor")
-    print(f"whole process (startup included): jobs 1 {runs[1]['process']:.2f} s, jobs 2 {runs[2]['process']:.2f} s")
+    print(f"\nwhole run (index to shard), one core: {whole:,.0f} frames/s = {whole / floor:.2f} x the read + parse floor")
+    print(f"whole process (startup and report included): jobs 1 {runs[1]['process']:.2f} s, "
+          f"jobs 2 {runs[2]['process']:.2f} s")
     print(f"no-op rerun (whole process): jobs 1 {runs[1]['noop']:.2f} s, jobs 2 {runs[2]['noop']:.2f} s")
     print(f"peak memory, jobs 1: {small_run['peak_mb']:.0f} MB at {small_run['frames']:,} frames, "
           f"{runs[1]['peak_mb']:.0f} MB at {frames:,} frames (jobs 2: {runs[2]['peak_mb']:.0f} MB per process)")

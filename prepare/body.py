@@ -8,6 +8,7 @@ Model files are licensed and never shipped: they come from ``--body-models DIR``
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 from pathlib import Path
@@ -31,6 +32,12 @@ def model_dir(option: str | os.PathLike | None = None, fallback: str | os.PathLi
         if candidate:
             return Path(candidate)
     raise PrepareError(None, f"no body models: pass --body-models DIR or set {ENV}")
+
+
+@functools.lru_cache(maxsize=4)
+def load_model(directory: Path, model_type: str = "smplx", gender: str = "neutral") -> "BodyModel":
+    """A body model loaded once per process (loading takes most of a second)."""
+    return BodyModel(directory, model_type, gender)
 
 
 class BodyModel:

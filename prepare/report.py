@@ -55,12 +55,12 @@ def _swatch(reason: str) -> str:
 
 
 def _save(fig, path: Path) -> None:
-    fig.savefig(path, dpi=90, bbox_inches="tight", metadata={"Software": None})
+    fig.savefig(path, dpi=90, metadata={"Software": None})
     plt.close(fig)
 
 
 def histogram(values, path: Path, title: str, xlabel: str, bins=20) -> None:
-    fig, ax = plt.subplots(figsize=(5, 2.6))
+    fig, ax = plt.subplots(figsize=(5, 2.6), layout="constrained")
     ax.hist(values, bins=bins, color="#4c78a8", edgecolor="white")
     ax.set(title=title, xlabel=xlabel, ylabel="sequences")
     _save(fig, path)
@@ -69,7 +69,7 @@ def histogram(values, path: Path, title: str, xlabel: str, bins=20) -> None:
 def coverage(before: dict[str, int], after: dict[str, int], names: dict[str, str], path: Path, top: int = 30) -> None:
     """Frames per class annotated in the input, and kept in the shards (the classes with most frames)."""
     codes = sorted(before, key=lambda c: -before[c])[:top]
-    fig, ax = plt.subplots(figsize=(7, 0.28 * len(codes) + 1.2))
+    fig, ax = plt.subplots(figsize=(7, 0.28 * len(codes) + 1.2), layout="constrained")
     y = np.arange(len(codes))
     ax.barh(y, [before[c] for c in codes], color="#c9d6e8", label="annotated")
     ax.barh(y, [after.get(c, 0) for c in codes], height=0.5, color="#4c78a8", label="kept")
@@ -84,7 +84,8 @@ def timeline(median: np.ndarray, bad_joints: np.ndarray, reason: np.ndarray, tau
              path: Path, title: str) -> None:
     """Per-frame deviation and bad-joint count, with tau drawn and kept/dropped bands by reason."""
     frames = np.arange(len(median))
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(10, 3.6), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(10, 3.6), sharex=True, gridspec_kw={"height_ratios": [3, 2]},
+                                      layout="constrained")
     labels = ["kept", *REASONS]
     for value, a, b in _bands(reason):
         colour = COLOURS[labels[value + 1]]

@@ -41,6 +41,12 @@ class VideoKeypoints:
     present: np.ndarray
     problems: dict[int, str]
 
+    @classmethod
+    def empty(cls, frames: int) -> "VideoKeypoints":
+        """A video without keypoint files."""
+        return cls(np.zeros((frames, 1, NUM_BODY_25, 3), np.float32), np.zeros(frames, np.int32),
+                   np.zeros(frames, bool), {})
+
 
 _DIGITS = slice(-len(SUFFIX) - _FRAME_DIGITS, -len(SUFFIX))
 _SEPARATOR = -len(SUFFIX) - _FRAME_DIGITS - 1

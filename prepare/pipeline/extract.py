@@ -37,8 +37,7 @@ def _charades(raw: Path, row: dict, params: dict) -> dict:
     frames, width, height = int(row["frames"]), int(row["width"]), int(row["height"])
     kp_dir, fit_path = raw / row["keypoints"], raw / row["fits"]
     people = (openpose.read_video(kp_dir, frames, params["max_people"]) if kp_dir.is_dir()
-              else openpose.VideoKeypoints(np.zeros((frames, 1, NUM_BODY_25, 3), np.float32),
-                                           np.zeros(frames, np.int32), np.zeros(frames, bool), {}))
+              else openpose.VideoKeypoints.empty(frames))
     joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
     cam = np.full((frames, 4), np.nan, np.float32)
     pose = np.zeros((frames, 72), np.float32)
@@ -61,7 +60,7 @@ def _charades(raw: Path, row: dict, params: dict) -> dict:
 
 
 def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | None) -> dict:
-    from ..body import BodyModel, model_dir
+    from ..body import load_model, model_dir
 
     color = raw / row["video"]
     names = prox.list_frames(color)
@@ -89,7 +88,7 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     usable = has_fit & _finite(*inputs.values())
     joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
     if usable.any():
-        model = BodyModel(model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None), "smplx")
+        model = load_model(model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None), "smplx")
         joints[usable] = model.joints({k: v[usable] for k, v in inputs.items()})
     calibration = prox.read_calibration(raw / layout["calibration"])
     projected = camera.pinhole(joints, calibration.camera_matrix, calibration.dist)
