@@ -194,3 +194,19 @@ def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work,
     assert not shard.run(make_context(work)).skipped
     assert {p.name: p.read_bytes() for p in (work / "shards").iterdir()} == expected
     assert not partial.exists()
+
+
+def test_an_interrupted_extract_resumes_with_the_videos_left(charades_raw, tmp_path):
+    work = tmp_path / "work"
+    ctx = make_context(work)
+    index.run(ctx, "charades", charades_raw)
+    extract.run(ctx)
+    done = work / "extract" / "S0001.h5"
+    stamp = done.stat().st_mtime_ns
+    # As if the run had stopped after some videos: no stage manifest, some outputs missing.
+    (work / "extract" / "_manifest.json").unlink()
+    (work / "extract" / "S0003.h5").unlink()
+    result = extract.run(ctx)
+    assert not result.skipped and (work / "extract" / "S0003.h5").exists()
+    assert done.stat().st_mtime_ns == stamp  # finished videos are not redone
+    assert result.manifest["counts"]["frames"] == 1510

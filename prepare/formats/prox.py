@@ -14,13 +14,16 @@ import os
 import re
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ..errors import PrepareError
 from .charades import Action
+from .video import VideoInfo
 
 _FRAME = re.compile(r"^s(\d+)_frame_(\d+)__(\d+)\.(\d+)\.(\d+)\.(\d+)$")
 _RECORDING = re.compile(r"^(.+)_(\d+)_(\d+)$")
+NOMINAL_FPS = 30.0
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,20 @@ def list_frames(color_dir: str | os.PathLike) -> list[FrameName]:
         if ext.lower() in (".jpg", ".jpeg", ".png"):
             frames.append(parse_frame_name(stem))
     return sorted(frames, key=lambda f: f.number)
+
+
+def probe(color_dir: str | os.PathLike) -> VideoInfo:
+    """A recording's rate (from the time stamps), frame count and image size."""
+    frames = list_frames(color_dir) if os.path.isdir(color_dir) else []
+    if not frames:
+        raise PrepareError(color_dir, "no colour frames")
+    span = frames[-1].time - frames[0].time
+    fps = (len(frames) - 1) / span if len(frames) > 1 and span > 0 else NOMINAL_FPS
+    first = os.path.join(color_dir, f"{frames[0].stem}.jpg")
+    image = cv2.imread(first)
+    if image is None:
+        raise PrepareError(first, "unreadable colour frame")
+    return VideoInfo(fps, len(frames), image.shape[1], image.shape[0])
 
 
 @dataclass

@@ -68,23 +68,11 @@ def _probe(raw: Path, kind: str, row: dict) -> dict:
     row = {**row, "has_video": video_path.exists(), "has_keypoints": keypoints.is_dir(), "has_fits": fits.exists(),
            "status": "ok", "message": "", "fps": "", "frames": "", "width": "", "height": ""}
     try:
-        if kind == "prox":
-            frames = prox.list_frames(video_path) if video_path.is_dir() else []
-            if not frames:
-                raise PrepareError(video_path, "no colour frames")
-            span = frames[-1].time - frames[0].time
-            fps = (len(frames) - 1) / span if len(frames) > 1 and span > 0 else 30.0
-            import cv2
-            image = cv2.imread(os.fspath(video_path / f"{frames[0].stem}.jpg"))
-            if image is None:
-                raise PrepareError(video_path / f"{frames[0].stem}.jpg", "unreadable colour frame")
-            info = video.VideoInfo(fps, len(frames), image.shape[1], image.shape[0])
-        else:
-            info = video.probe(video_path)
+        info = prox.probe(video_path) if kind == "prox" else video.probe(video_path)
         row.update(fps=repr(info.fps), frames=info.frames, width=info.width, height=info.height)
     except PrepareError as exc:
         # Account for its frames all the same: as many as there are keypoint files.
-        count = len(openpose.list_frames(keypoints)) if keypoints.is_dir() else 0
+        count = sum(name.endswith(openpose.SUFFIX) for name in os.listdir(keypoints)) if keypoints.is_dir() else 0
         row.update(status="video_rejected", message=str(exc), frames=count)
     return row
 

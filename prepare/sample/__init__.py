@@ -30,7 +30,6 @@ from . import bodymodel, motion, skeleton
 
 CHARADES_SIZE = (320, 240)
 PROX_SIZE = (384, 216)  # PROX's 1920 x 1080 at 1/5
-PROX_FPS = 30.0
 # PROX Color intrinsics at 1/5 scale (fx, fy, cx, cy) with a little radial distortion.
 PROX_INTRINSICS = (1060.53 / 5, 1060.39 / 5, 951.30 / 5, 536.77 / 5)
 PROX_DIST = (0.03, -0.01, 0.0005, -0.0003, 0.0)
@@ -73,10 +72,10 @@ TEMPLATES = (
     Template(30.0, 6.0, split="test", no_fit_file=True),
 )
 PROX_TEMPLATES = (
-    Template(PROX_FPS, 8.0, drift=[(100, 140, True)], missing_fits=(60, 65), nan_fits=(70, 71),
+    Template(prox.NOMINAL_FPS, 8.0, drift=[(100, 140, True)], missing_fits=(60, 65), nan_fits=(70, 71),
              missing_keypoints=(180, 181, 182)),
-    Template(PROX_FPS, 8.0, low_confidence=[(30, 50)]),
-    Template(PROX_FPS, 8.0, split="test"),
+    Template(prox.NOMINAL_FPS, 8.0, low_confidence=[(30, 50)]),
+    Template(prox.NOMINAL_FPS, 8.0, split="test"),
 )
 
 
