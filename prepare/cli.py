@@ -51,6 +51,15 @@ body_option = click.option("--body-models", type=click.Path(file_okay=False), de
                            help="Folder of SMPL/SMPL-X model files (or set PREPARE_BODY_MODELS).")
 dataset_option = click.option("--dataset", required=True, type=click.Choice(DATASETS),
                               help="Which raw layout (manifests/<dataset>.toml).")
+raw_option = click.option("--raw", required=True, type=click.Path(exists=True, file_okay=False),
+                          help="The raw dataset folder.")
+
+
+def stage_options(fn):
+    """The options every stage command shares."""
+    for option in (force_option, jobs_option, set_option, work_option):
+        fn = option(fn)
+    return fn
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -93,11 +102,8 @@ def sample(dataset, out, videos, seconds, seed, jobs):
 
 @main.command()
 @dataset_option
-@click.option("--raw", required=True, type=click.Path(exists=True, file_okay=False), help="The raw dataset folder.")
-@work_option
-@set_option
-@jobs_option
-@force_option
+@raw_option
+@stage_options
 @_domain_errors
 def index(dataset, raw, work, overrides, jobs, force):
     """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
@@ -107,10 +113,7 @@ def index(dataset, raw, work, overrides, jobs, force):
 
 def _stage_command(name, doc):
     @main.command(name=name, help=doc)
-    @work_option
-    @set_option
-    @jobs_option
-    @force_option
+    @stage_options
     @body_option
     @_domain_errors
     def command(work, overrides, jobs, force, body_models):
@@ -128,11 +131,8 @@ _stage_command("report", "Write the filtered-frame report: WORK/reports/index.ht
 
 @main.command()
 @dataset_option
-@click.option("--raw", required=True, type=click.Path(exists=True, file_okay=False), help="The raw dataset folder.")
-@work_option
-@set_option
-@jobs_option
-@force_option
+@raw_option
+@stage_options
 @body_option
 @_domain_errors
 def run(dataset, raw, work, overrides, jobs, force, body_models):
