@@ -219,6 +219,25 @@ def generate(checkpoint, actions, frames, out, fmt, seed, device, body_models):
 
 
 @main.command()
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="RUN/checkpoint.pt written by `prepare train`.")
+@click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A shards folder with the classes the checkpoint knows.")
+@click.option("--split", default="test", show_default=True, help="Which split to evaluate on.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@_domain_errors
+def evaluate(checkpoint, shards, split, device):
+    """Reconstruction error (MSE of 6D pose and translation) of a checkpoint on a split.
+
+    Example: prepare evaluate --checkpoint build/runs/sample/checkpoint.pt --shards build/sample/shards
+    """
+    from .rtvae.train import evaluate_checkpoint
+    result = evaluate_checkpoint(checkpoint, shards, split, device)
+    click.echo(f"{checkpoint} (step {result['step']}): reconstruction MSE {result['rc']:.5f} "
+               f"on {result['sequences']} {split} sequences")
+
+
+@main.command()
 @click.argument("work", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("video_id", required=False)
 @_domain_errors

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -9,6 +10,7 @@ import time
 from pathlib import Path
 
 import h5py
+import joblib
 import numpy as np
 import pytest
 
@@ -141,15 +143,36 @@ def test_retuning_tau_reruns_filter_not_extract(charades_work, tmp_path):
     assert drift < sum(r == "deviation" for r in reasons(charades_work, "S0001").values())
 
 
-def test_a_failing_video_is_rejected_and_the_run_goes_on(charades_raw, tmp_path):
+class RunsACommand:
+    def __reduce__(self):
+        return (os.system, ("echo ran > /dev/null",))
+
+
+def test_failing_videos_are_rejected_and_the_run_goes_on(charades_raw, tmp_path):
     raw = tmp_path / "raw"
     shutil.copytree(charades_raw, raw)
     (raw / "vibe" / "S0001" / "vibe_output.pkl").write_bytes(b"\x80\x04not a pickle")
+    joblib.dump({1: {"pose": RunsACommand()}}, raw / "vibe" / "S0003" / "vibe_output.pkl")
     work = tmp_path / "work"
     run_all(make_context(work), "charades", raw)
     videos = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
     assert videos["S0001"]["status"] == "video_rejected" and "vibe_output.pkl" in videos["S0001"]["message"]
     assert int(videos["S0001"]["video_rejected"]) == 250 and videos["S0002"]["status"] == "ok"
+    assert videos["S0003"]["status"] == "video_rejected" and "refused to load posix.system" in videos["S0003"]["message"]
+    totals = manifest.read_json(work / "shards" / "manifest.json")["totals"]
+    assert totals["frames_kept"] + sum(totals["frames_dropped"].values()) == totals["frames_in"] == 1690
+
+
+def test_unknown_action_codes_are_dropped_with_a_reason(charades_raw, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    train = raw / "Charades_v1_train.csv"
+    train.write_text(train.read_text().replace("c153 ", "c999 ", 1))
+    work = tmp_path / "work"
+    run_all(make_context(work), "charades", raw)
+    dropped = [r for r in rows(work / "filter" / "actions_dropped.csv") if r["reason"] == "unknown_label"]
+    assert [r["label"] for r in dropped] == ["c999"]
+    assert all("c999" not in r["actions"] for r in rows(work / "filter" / "selection.csv"))
 
 
 def test_missing_upstream_stage_is_a_clear_error(tmp_path):

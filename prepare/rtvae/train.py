@@ -163,6 +163,17 @@ def evaluate(net, dataset: MotionDataset, device="cpu", batch_size: int = 16) ->
     return total / len(dataset)
 
 
+def evaluate_checkpoint(checkpoint: str | Path, shards: str | Path, split: str = "test", device: str = "cpu") -> dict:
+    """Reconstruction error of a checkpoint on one split of a shard set."""
+    net, state = load(checkpoint, device)
+    cfg = net.cfg
+    dataset = MotionDataset(shards, split, cfg.num_frames, "single" if cfg.model == "actor" else "multi",
+                            cfg.max_actions if cfg.model == "actor-multi" else None)
+    if dataset.classes != state["classes"] or dataset.pose_dim != cfg.pose_dim:
+        raise PrepareError(shards, "these shards have other classes or poses than the checkpoint was trained on")
+    return {"split": split, "sequences": len(dataset), "rc": evaluate(net, dataset, device), "step": state["step"]}
+
+
 def load(checkpoint: str | Path, device: str = "cpu"):
     """The model of a checkpoint (in eval mode) and the checkpoint's metadata."""
     try:
