@@ -201,3 +201,17 @@ def test_train_and_generate_commands(shards, tmp_path):
     assert result.exit_code == 0 and "reconstruction MSE" in result.output and "on 1 test sequences" in result.output
     result = runner.invoke(cli.main, ["train", "--shards", str(shards), "--out", str(tmp_path), "--set", "nope=1"])
     assert result.exit_code == 2 and "unknown setting 'nope'" in result.output
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present: the GPU path runs instead")
+def test_cuda_without_a_device_is_a_clear_error(shards, tmp_path):
+    with pytest.raises(PrepareError, match="no CUDA device is available"):
+        train(shards, tmp_path, "rtvae", 1, TINY, device="cuda", say=lambda _: None)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
+def test_training_and_generation_on_cuda(shards, tmp_path):
+    history = train(shards, tmp_path, "rtvae", 50, TINY, device="cuda", say=lambda _: None)
+    assert history[-1]["rc"] < history[0]["rc"]
+    classes = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["trained_classes"]
+    assert gen.generate(tmp_path / "checkpoint.pt", classes[:3], 500, device="cuda")["pose"].shape == (500, 72)
