@@ -29,6 +29,8 @@ from ..joints import BODY_25_LIMBS
 from . import bodymodel, motion, skeleton
 
 CHARADES_SIZE = (320, 240)
+WEAK_SCALE = 0.6  # VIBE's sx: 96 pixels per metre on a 320-pixel-wide frame, a head is ~19 px
+PELVIS_BELOW_CENTRE = 0.104  # ty: the pelvis 10 px below the image centre
 PROX_SIZE = (384, 216)  # PROX's 1920 x 1080 at 1/5
 # PROX Color intrinsics at 1/5 scale (fx, fy, cx, cy) with a little radial distortion.
 PROX_INTRINSICS = (1060.53 / 5, 1060.39 / 5, 951.30 / 5, 536.77 / 5)
@@ -147,15 +149,15 @@ def _background(size, rng) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.clip(base * ramp, 0, 255), (height, width, 3)), np.uint8)
 
 
-def _write_keypoint_files(folder: Path, stem: str, kp: np.ndarray, count: np.ndarray,
-                          template: Template, others: np.ndarray | None = None) -> None:
+def _write_keypoint_files(folder: Path, stem: str, kp: np.ndarray, template: Template,
+                          others: np.ndarray | None = None) -> None:
     """One OpenPose JSON per frame; the planted problems replace or remove some files."""
     folder.mkdir(parents=True, exist_ok=True)
     for f in range(len(kp)):
         if f in template.missing_keypoints:
             continue
         path = folder / f"{stem}_{f:012d}{openpose.SUFFIX}"
-        people = kp[f:f + 1] if count[f] else kp[:0]
+        people = kp[f:f + 1]
         if others is not None:
             people = np.concatenate([others[f:f + 1], people])  # the bystander is listed first
         text = openpose.format_file(people, template.openpose_version)
@@ -211,9 +213,8 @@ def _write_charades_video(layout: layouts.Layout, out: Path, templates, seed: in
     pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
     shift_cam = TURN_TO_CAMERA.apply(shift)
     joints = skeleton.body_25(pose, None, scale)
-    sx = 0.6
-    cam = np.stack([np.full(frames, sx), np.full(frames, sx * width / height),
-                    shift_cam[:, 0], 0.104 + shift_cam[:, 1]], axis=1)
+    cam = np.stack([np.full(frames, WEAK_SCALE), np.full(frames, WEAK_SCALE * width / height),
+                    shift_cam[:, 0], PELVIS_BELOW_CENTRE + shift_cam[:, 1]], axis=1)
     true_2d = camera.weak_perspective(joints, cam, width, height)
     kp = _keypoints(true_2d, rng, template, frames)
 
@@ -223,8 +224,7 @@ def _write_charades_video(layout: layouts.Layout, out: Path, templates, seed: in
         other_cam = cam.copy()
         other_cam[:, 2] += 0.95
         others = _keypoints(camera.weak_perspective(bystander, other_cam, width, height), rng, template, frames)
-    _write_keypoint_files(out / layout.keypoints.format(id=video_id), video_id, kp,
-                          np.ones(frames, int), template, others)
+    _write_keypoint_files(out / layout.keypoints.format(id=video_id), video_id, kp, template, others)
 
     # The fit: the motion plus a little noise, drifting where planted.
     fit_cam = cam.copy()
