@@ -34,6 +34,8 @@ def test_real_calibration_and_cam2world():
     assert calibration.camera_matrix.tolist() == [[902.6, 0, 278.4], [0, 877.4, 525.1], [0, 0, 1]]
     assert calibration.dist.shape == (5,) and calibration.focal == pytest.approx(890.0)
     assert np.array_equal(prox.read_cam2world(DATA / "SLPfork_cam2world_uncover.json"), np.eye(4))
+    infrared = prox.read_calibration(DATA / "SLPfork_calibration_IR.json")
+    assert infrared.camera_matrix.shape == (3, 3) and infrared.focal > 0
 
 
 def test_calibration_round_trip(tmp_path):
