@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -73,6 +74,8 @@ def main(verbose):
     """
     logging.basicConfig(level=logging.WARNING if verbose else logging.ERROR, format="%(levelname)s %(message)s",
                         stream=sys.stderr)
+    if not verbose:  # FFmpeg's own complaints about a damaged video; the rejection message says it in one line
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 
 def _report(result):
