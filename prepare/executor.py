@@ -59,7 +59,7 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     context = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=context) as pool:
         # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
-        chunk = max(1, min(16, len(items) // (jobs * 8)))
+        chunk = max(1, min(16, len(items) // (jobs * 32)))
         yield from progress(pool.map(_guarded, [fn] * len(items), items, chunksize=chunk), len(items), label)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 import shutil
 from pathlib import Path
 
@@ -28,21 +29,24 @@ def _frame_bytes(pose_size: int) -> int:
 
 
 def plan(selection: list[dict], shard_size_mb: float, pose_size: int) -> list[tuple[str, list[dict]]]:
-    """Group segments into shards: [(file name, segments)] in a deterministic order."""
-    limit = shard_size_mb * 1e6
-    ordered = sorted(selection, key=lambda r: (r["split"], r["video"], int(r["segment"])))
+    """Group segments into shards: [(file name, segments)] in a deterministic order.
+
+    Each split gets as few shards as keep them under about ``shard_size_mb``, of about equal size,
+    so that they can be written in parallel in about equal time.
+    """
     groups: list[tuple[str, list[dict]]] = []
-    size, current_split = 0.0, None
-    for row in ordered:
-        if row["split"] != current_split or size >= limit:
-            if row["split"] != current_split:
-                current_split, number = row["split"], 0
-            else:
-                number += 1
-            groups.append((f"{row['split']}-{number:05d}.h5", []))
-            size = 0.0
-        groups[-1][1].append(row)
-        size += int(row["length"]) * _frame_bytes(pose_size)
+    ordered = sorted(selection, key=lambda r: (r["split"], r["video"], int(r["segment"])))
+    for split, rows in itertools.groupby(ordered, key=lambda r: r["split"]):
+        rows = list(rows)
+        sizes = [int(r["length"]) * _frame_bytes(pose_size) for r in rows]
+        count = max(1, math.ceil(sum(sizes) / (shard_size_mb * 1e6)))
+        target, done, shards = sum(sizes) / count, 0.0, []
+        for row, size in zip(rows, sizes):
+            if not shards or (done >= len(shards) * target and len(shards) < count):
+                shards.append((f"{split}-{len(shards):05d}.h5", []))
+            shards[-1][1].append(row)
+            done += size
+        groups += shards
     return groups
 
 
