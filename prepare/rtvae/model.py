@@ -203,10 +203,10 @@ class RTVAE(nn.Module):
     def memory(self, batch, sample: bool = True):
         """Encode a batch: the decoder's memory (B, M, d), which frame sees which item (B, T, M), and the KL."""
         mu, logvar = self.encode(batch)
-        per, labels, label_mask = self.cfg.latent_per, batch["labels"], batch["label_mask"]
+        per = self.cfg.latent_per
         if per == "action":
             mu, logvar = self._action_stats(mu, logvar, batch)
-            valid = label_mask.float()
+            valid = batch["label_mask"].float()
         elif per == "sequence":
             mu, logvar = self._sequence_stats(mu, logvar, batch)
             valid = torch.ones(mu.shape[:2], device=mu.device)
