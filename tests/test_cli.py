@@ -19,7 +19,8 @@ def test_every_command_has_help(path, command):
     result = CliRunner().invoke(cli.main, [*path, "--help"])
     assert result.exit_code == 0
     assert command.help and len(command.help.split()) >= 5
-    assert "Usage: main " + " ".join(path) in result.output or "Usage: " in result.output
+    assert result.output.startswith("Usage: ") and " ".join(path) in result.output.splitlines()[0]
+    assert " ".join(command.help.split("\n")[0].split()) in " ".join(result.output.split())  # the help is shown
 
 
 def test_sample_index_and_run_through_the_cli(tmp_path):

@@ -195,7 +195,8 @@ def test_train_and_generate_commands(shards, tmp_path):
     assert (tmp_path / "config.json").exists() and (tmp_path / "log.csv").read_text().count("\n") == 4
     result = runner.invoke(cli.main, ["generate", "--checkpoint", str(tmp_path / "checkpoint.pt"), "--actions",
                                       "c097,c151", "--frames", "40", "--out", str(tmp_path / "g.npz")])
-    assert result.exit_code == 0, result.output and np.load(tmp_path / "g.npz")["pose"].shape == (40, 72)
+    assert result.exit_code == 0, result.output
+    assert np.load(tmp_path / "g.npz")["pose"].shape == (40, 72)
     result = runner.invoke(cli.main, ["evaluate", "--checkpoint", str(tmp_path / "checkpoint.pt"), "--shards",
                                       str(shards)])
     assert result.exit_code == 0 and "reconstruction MSE" in result.output and "on 1 test sequences" in result.output

@@ -40,7 +40,11 @@ def _frame_image(raw: Path, row: dict, kind: str, frame: int, cache: dict) -> np
 
 def video_report(work: Path, out: Path, raw: Path, kind: str, rule: quality.FilterParams, params: dict,
                  job: tuple[dict, dict, list[dict]]) -> dict:
-    """The page, timeline and overlays of one video."""
+    """The page, timeline and overlays of one video.
+
+    The per-frame figures are recomputed from the extract file with the filter's own functions (cheap,
+    vectorised): frames.csv holds only the dropped frames, and the timeline needs all of them.
+    """
     row, video, kept_segments = job
     folder = out / "videos" / row["id"]
     folder.mkdir(parents=True, exist_ok=True)
