@@ -62,21 +62,17 @@ class BodyModel:
                 raise PrepareError(path, f"not a usable {model_type.upper()} model ({exc})") from None
         self.to_body_25 = torch.as_tensor(TO_BODY_25[model_type])
 
-    def forward(self, params: dict[str, np.ndarray], chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-        """Joints for (F, k) parameter arrays: BODY_25 (F, 25, 3) and all model joints (F, J, 3)."""
+    def joints(self, params: dict[str, np.ndarray], chunk: int = 1024) -> np.ndarray:
+        """BODY_25 joints (F, 25, 3) of (F, k) parameter arrays."""
         torch = self._torch
         frames = len(params["global_orient"])
         params = self._complete(params, frames)
-        body25, everything = [], []
+        body25 = [np.zeros((0, 25, 3), np.float32)]
         with torch.no_grad():
             for start in range(0, frames, chunk):
                 batch = {k: torch.as_tensor(np.asarray(v[start:start + chunk], np.float32)) for k, v in params.items()}
-                joints = self.model(**batch, return_verts=False).joints
-                body25.append(joints[:, self.to_body_25].numpy())
-                everything.append(joints.numpy())
-        if not body25:
-            return np.zeros((0, 25, 3), np.float32), np.zeros((0, 0, 3), np.float32)
-        return np.concatenate(body25), np.concatenate(everything)
+                body25.append(self.model(**batch, return_verts=False).joints[:, self.to_body_25].numpy())
+        return np.concatenate(body25)
 
     def _complete(self, params: dict[str, np.ndarray], frames: int) -> dict[str, np.ndarray]:
         """Every input smplx needs, zeros where not given (smplx would broadcast a batch of one)."""
@@ -85,9 +81,6 @@ class BodyModel:
         out = {key: np.zeros((frames, size), np.float32) for key, size in sizes.items()}
         out.update({key: value for key, value in params.items() if key in sizes})
         return out
-
-    def joints(self, params: dict[str, np.ndarray]) -> np.ndarray:
-        return self.forward(params)[0]
 
     def vertices(self, params: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Posed vertices (F, V, 3) and faces (T, 3)."""

@@ -17,11 +17,15 @@ def parse_override(text: str) -> tuple[str, str, object]:
     stage, dot, name = key.strip().partition(".")
     if not sep or not dot or not name:
         raise ValueError(f"expected stage.key=value, got {text!r}")
+    return stage, name.strip(), parse_value(value)
+
+
+def parse_value(value: str) -> object:
+    """A TOML literal (1.5, true, [1, 2], "x"); anything else is the bare string."""
     try:
-        parsed = tomllib.loads(f"v = {value}")["v"]
+        return tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError:
-        parsed = value.strip()
-    return stage, name.strip(), parsed
+        return value.strip()
 
 
 def load(overrides: tuple[str, ...] | list[str] = (), directory: Path = STAGES) -> dict[str, dict]:

@@ -87,7 +87,8 @@ def timeline(median: np.ndarray, bad_joints: np.ndarray, reason: np.ndarray, tau
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(10, 3.6), sharex=True, gridspec_kw={"height_ratios": [3, 2]},
                                       layout="constrained")
     labels = ["kept", *REASONS]
-    for value, a, b in _bands(reason):
+    bands = _bands(reason)
+    for value, a, b in bands:
         colour = COLOURS[labels[value + 1]]
         for ax in (top, bottom):
             ax.axvspan(a - 0.5, b - 0.5, color=colour, alpha=0.45 if value >= 0 else 0.3, lw=0)
@@ -100,7 +101,7 @@ def timeline(median: np.ndarray, bad_joints: np.ndarray, reason: np.ndarray, tau
     bottom.axhline(max_bad, color="#e45756", ls="--", lw=1)
     bottom.set(ylabel="bad joints", xlabel="frame")
     bottom.set_xlim(-0.5, len(median) - 0.5)
-    present = sorted({labels[v + 1] for v, _, _ in _bands(reason)}, key=labels.index)
+    present = sorted({labels[v + 1] for v, _, _ in bands}, key=labels.index)
     handles = [plt.Rectangle((0, 0), 1, 1, color=COLOURS[n], alpha=0.6) for n in present]
     top.legend(handles, present, fontsize=7, loc="upper left", ncol=len(present), framealpha=0.8)
     _save(fig, path)

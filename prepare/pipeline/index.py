@@ -22,6 +22,11 @@ def _rel(path: Path, raw: Path) -> str:
     return os.path.relpath(path, raw)
 
 
+def _actions_text(actions) -> str:
+    """``code start end;...`` in seconds, each time as it was written (repr round-trips the decimal)."""
+    return ";".join(f"{a.label} {a.start!r} {a.end!r}" for a in actions)
+
+
 def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
     rows = []
     for split, name in layout.annotations.items():
@@ -32,7 +37,7 @@ def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
             rows.append({"id": v.id, "split": split, "video": _rel(layout.path(raw, layout.videos, id=v.id), raw),
                          "keypoints": _rel(layout.path(raw, layout.keypoints, id=v.id), raw),
                          "fits": _rel(layout.path(raw, layout.fits, id=v.id), raw),
-                         "actions": ";".join(f"{a.label} {a.start!r} {a.end!r}" for a in v.actions)})
+                         "actions": _actions_text(v.actions)})
     if not rows:
         raise PrepareError(raw, f"no annotation file found ({', '.join(layout.annotations.values())})")
     return rows
@@ -50,7 +55,7 @@ def _prox_videos(layout: Layout, raw: Path) -> list[dict]:
                      "video": _rel(layout.path(raw, layout.color, id=name), raw),
                      "keypoints": _rel(layout.path(raw, layout.keypoints, id=name), raw),
                      "fits": _rel(layout.path(raw, layout.fits, id=name), raw),
-                     "actions": ";".join(f"{a.label} {a.start!r} {a.end!r}" for a in labels.get(name, []))})
+                     "actions": _actions_text(labels.get(name, []))})
     return rows
 
 

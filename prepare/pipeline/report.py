@@ -20,7 +20,7 @@ from .. import executor, manifest, overlay, quality, report, segments
 from ..errors import PrepareError
 from ..formats import prox, video as videos
 from ..quality import REASONS
-from . import Context, StageResult, filter as filter_stage, index, read_csv, write_csv
+from . import Context, StageResult, filter as filter_stage, index, read_csv
 
 VERSION = 1
 
@@ -151,8 +151,7 @@ def run(ctx: Context) -> StageResult:
     (partial / "index.html").write_text(page, encoding="utf-8")
     for name in ("videos.csv", "frames.csv"):
         shutil.copyfile(ctx.folder("filter") / name, partial / name)
-    write_csv(partial / "segments.csv", list(sequences[0]) if sequences else ["name"],
-              ([s[k] for k in s] for s in sequences))
+    shutil.copyfile(ctx.folder("shards") / "sequences.csv", partial / "segments.csv")
     manifest.replace_folder(partial, out)
     counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
     found = manifest.write_manifest(out, "report", VERSION, fingerprint, params, counts,

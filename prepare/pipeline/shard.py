@@ -15,7 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .. import executor, manifest, shards
+from .. import executor, manifest, segments, shards
 from ..errors import PrepareError
 from ..quality import REASONS
 from . import Context, StageResult, index, read_csv, write_csv
@@ -57,9 +57,9 @@ def write_shard(extract_dir: Path, out: Path, classes: list, dataset: str, compr
     path = out / name
     with shards.ShardWriter(path, sum(int(r["length"]) for r in rows), pose_size, classes, dataset=dataset,
                             split=rows[0]["split"], body_model=body_model, compression=compression) as writer:
-        for video, segments in itertools.groupby(rows, key=lambda r: r["video"]):
+        for video, pieces in itertools.groupby(rows, key=lambda r: r["video"]):
             with h5py.File(extract_dir / f"{video}.h5", "r") as f:
-                for row in segments:
+                for row in pieces:
                     a, b = int(row["start"]), int(row["end"])
                     data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
                     writer.add(shards.Sequence(
@@ -67,8 +67,7 @@ def write_shard(extract_dir: Path, out: Path, classes: list, dataset: str, compr
                         betas=data["betas"].mean(axis=0), pose=data["pose"], transl=data["transl"],
                         joints=data["joints"], keypoints=data["keypoints"],
                         source_frame=np.arange(a, b, dtype=np.int64),
-                        actions=[(label, int(s), int(e)) for label, s, e in
-                                 (p.split() for p in filter(None, row["actions"].split(";")))]))
+                        actions=[(a.label, a.start, a.end) for a in segments.parse_actions(row["actions"])]))
     return {"file": name, "split": rows[0]["split"], "sha256": manifest.sha256_file(path),
             "bytes": path.stat().st_size, "sequences": len(rows), "frames": sum(int(r["length"]) for r in rows)}
 
@@ -113,7 +112,7 @@ def run(ctx: Context) -> StageResult:
     totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
               "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
               "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
-              "actions": sum(len(list(filter(None, r[7].split(";")))) for r in rows)}
+              "actions": sum(len(segments.parse_actions(r[7])) for r in rows)}
     contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
                 "body_model": body_model, "compression": params["compression"],
                 "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],

@@ -82,15 +82,14 @@ class MotionDataset(Dataset):
             end = min(b, start + self.num_frames)
             actions = [(label, 0, end - start)]
         else:
-            start = int(rng.integers(0, max(0, length - self.num_frames) + 1))
-            end = min(length, start + self.num_frames)
-            inside = [(label, max(a, start) - start, min(b, end) - start) for label, a, b in actions
-                      if max(a, start) < min(b, end)]
-            if not inside:  # the window missed every action: start at the first one instead
-                start = actions[0][1]
+            def window(start):
                 end = min(length, start + self.num_frames)
-                inside = [(label, max(a, start) - start, min(b, end) - start) for label, a, b in actions
-                          if max(a, start) < min(b, end)]
+                return start, end, [(label, max(a, start) - start, min(b, end) - start) for label, a, b in actions
+                                    if max(a, start) < min(b, end)]
+
+            start, end, inside = window(int(rng.integers(0, max(0, length - self.num_frames) + 1)))
+            if not inside:  # the window missed every action: start at the first one instead
+                start, end, inside = window(actions[0][1])
             actions = sorted(inside, key=lambda x: (x[1], x[0]))[: self.max_actions]
         membership = torch.zeros(end - start, len(actions), dtype=torch.bool)
         for k, (_, a, b) in enumerate(actions):

@@ -20,7 +20,7 @@ import torch
 from .. import manifest
 from ..errors import PrepareError
 from ..layout import STAGES
-from ..params import parse_override
+from ..params import parse_value
 from .data import MotionDataset, collate
 from .model import ModelConfig, build
 
@@ -52,7 +52,10 @@ def configs(model: str, overrides: list[str] = (), directory: Path = STAGES) -> 
     model_fields = {f.name: f.type for f in dataclasses.fields(ModelConfig)}
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     for text in overrides:
-        stage, key, value = parse_override(f"x.{text}")
+        key, sep, raw = text.partition("=")
+        if not sep:
+            raise ValueError(f"expected key=value, got {text!r}")
+        key, value = key.strip(), parse_value(raw)
         target = model_values if key in model_fields else train_values if key in train_fields else None
         if target is None:
             known = ", ".join(sorted(set(model_fields) - {"pose_dim", "num_classes"} | train_fields))
