@@ -55,15 +55,24 @@ def probe(path: str | os.PathLike) -> VideoInfo:
 
 def grab(path: str | os.PathLike, frame: int) -> np.ndarray:
     """One frame as a BGR uint8 image (H, W, 3)."""
-    capture = _open(path)
-    try:
-        capture.set(cv2.CAP_PROP_POS_FRAMES, frame)
-        ok, image = capture.read()
-    finally:
-        capture.release()
-    if not ok:
+    image = grab_frames(path, [frame])[frame]
+    if image is None:
         raise PrepareError(path, f"frame {frame} does not decode")
     return image
+
+
+def grab_frames(path: str | os.PathLike, frames) -> dict[int, np.ndarray | None]:
+    """Several frames through one open capture: {frame: BGR image, or None where it does not decode}."""
+    capture = _open(path)
+    images = {}
+    try:
+        for frame in sorted(set(frames)):
+            capture.set(cv2.CAP_PROP_POS_FRAMES, frame)
+            ok, image = capture.read()
+            images[frame] = image if ok else None
+    finally:
+        capture.release()
+    return images
 
 
 def write(path: str | os.PathLike, frames, fps: float, size: tuple[int, int]) -> None:

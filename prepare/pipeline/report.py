@@ -25,17 +25,12 @@ from . import Context, StageResult, filter as filter_stage, index, read_csv
 VERSION = 1
 
 
-def _frame_image(raw: Path, row: dict, kind: str, frame: int, cache: dict) -> np.ndarray:
-    """The frame a person saw: from the mp4, or PROX's (mirrored) colour image."""
+def _frame_images(raw: Path, row: dict, kind: str, frames: list[int]) -> dict[int, np.ndarray | None]:
+    """The frames a person saw: from the mp4 (opened once), or PROX's (mirrored) colour images."""
     if kind == "prox":
-        if "names" not in cache:
-            cache["names"] = prox.list_frames(raw / row["video"])
-        names = cache["names"]
-        image = cv2.imread(os.fspath(raw / row["video"] / f"{names[frame].stem}.jpg"))
-        if image is None:
-            raise PrepareError(raw / row["video"], f"frame {frame} does not decode")
-        return image
-    return videos.grab(raw / row["video"], frame)
+        names = prox.list_frames(raw / row["video"])
+        return {f: cv2.imread(os.fspath(raw / row["video"] / f"{names[f].stem}.jpg")) for f in frames}
+    return videos.grab_frames(raw / row["video"], frames)
 
 
 def video_report(work: Path, out: Path, raw: Path, kind: str, rule: quality.FilterParams, params: dict,
@@ -66,14 +61,17 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: quality.Filt
         for s in kept_segments[: params["segment_overlays"]]:
             f = (int(s["start"]) + int(s["end"])) // 2
             chosen.append((f, f"frame {f}: kept ({row['id']}_{s['segment']}), median {median[f]:.2f} head sizes"))
-        cache: dict = {}
+        try:
+            images = _frame_images(raw, row, kind, [f for f, _ in chosen])
+        except PrepareError as exc:  # an unreadable video still gets its overlays, on a blank frame
+            images, missing = {}, exc.problem
+        else:
+            missing = "the frame does not decode"
         for f, text in chosen:
-            try:
-                image = _frame_image(raw, row, kind, f, cache)
-            except PrepareError as exc:
-                text += f" (no image: {exc.problem})"
-                width, height = int(row["width"]), int(row["height"])
-                image = np.full((height, width, 3), 40, np.uint8)
+            image = images.get(f)
+            if image is None:
+                text += f" (no image: {missing})"
+                image = np.full((int(row["height"]), int(row["width"]), 3), 40, np.uint8)
             drawn = overlay.draw(image, keypoints[f], projected[f], rule.min_confidence, rule.compared())
             cv2.imwrite(os.fspath(folder / f"frame-{f:06d}.png"), drawn)
             overlays.append((f"{row['id']}/frame-{f:06d}.png", text))
