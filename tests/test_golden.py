@@ -1,0 +1,74 @@
+"""The sample datasets' outputs, byte for byte, against digests recorded from an earlier release.
+
+Restructuring must not change a byte of what users read. What legitimately differs between two
+runs is left out: the fingerprints (they cover raw files' mtimes) and the RAW and WORK paths.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from pathlib import Path
+
+import h5py
+import pytest
+
+GOLDEN = Path(__file__).parent / "data" / "golden_outputs.json"
+VOLATILE_KEYS = {"fingerprint", "raw", "index"}
+
+
+def _scrub(value):
+    if isinstance(value, dict):
+        return {k: _scrub(v) for k, v in value.items() if k not in VOLATILE_KEYS}
+    if isinstance(value, list):
+        return [_scrub(v) for v in value]
+    return value
+
+
+def _text(path: Path, raw: Path, work: Path) -> bytes:
+    text = path.read_text(encoding="utf-8").replace(os.fspath(raw), "RAW").replace(os.fspath(work), "WORK")
+    if path.name == "videos.csv" and path.parent.name == "index":  # last column: per-video raw fingerprint
+        text = re.sub(r",[0-9a-f]{20}$", ",", text, flags=re.M)
+    if path.suffix == ".json":
+        text = json.dumps(_scrub(json.loads(text)), sort_keys=True)
+    return text.encode()
+
+
+def _h5(path: Path, raw: Path) -> bytes:
+    """An extract file's datasets and attributes, without its fingerprint attribute, RAW as a name."""
+    h = hashlib.sha256()
+    with h5py.File(path, "r") as f:
+        for name in sorted(f):
+            h.update(name.encode() + f[name][()].tobytes())
+        for name in sorted(set(f.attrs) - {"fingerprint"}):
+            h.update(name.encode() + repr(f.attrs[name]).replace(os.fspath(raw), "RAW").encode())
+    return h.digest()
+
+
+def digests(work: Path, raw: Path) -> dict[str, str]:
+    out = {}
+    for path in sorted(work.rglob("*")):
+        rel = path.relative_to(work)
+        if not path.is_file() or rel.parts[0] == "reports":
+            continue
+        if rel.parts[0] == "shards" and path.suffix == ".h5":
+            data = path.read_bytes()  # shards are deterministic bytes: compared whole
+        elif path.suffix == ".h5":
+            data = _h5(path, raw.resolve())
+        else:
+            data = _text(path, raw.resolve(), work)
+        out[rel.as_posix()] = hashlib.sha256(data).hexdigest()
+    return out
+
+
+@pytest.mark.parametrize("dataset", ["charades", "prox"])
+def test_outputs_are_byte_identical_to_the_recorded_release(dataset, request):
+    work = request.getfixturevalue(f"{dataset}_work")
+    raw = request.getfixturevalue(f"{dataset}_raw")
+    expected = json.loads(GOLDEN.read_text())[dataset]
+    found = digests(work, raw)
+    assert sorted(found) == sorted(expected)
+    changed = [name for name in expected if found[name] != expected[name]]
+    assert not changed, f"outputs differ from the recorded release: {changed}"
