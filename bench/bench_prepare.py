@@ -61,16 +61,14 @@ def parse_floor(raw: Path) -> tuple[int, float]:
 
 def child(raw: str, work: str, jobs: int) -> None:
     """Run the pipeline in this process and print stage timings and peak memory as JSON."""
-    from prepare import params
-    from prepare.pipeline import Context
-    from prepare.pipeline.run import STAGES
+    from prepare.pipeline import STAGES, Context, parameters, run
 
-    ctx = Context(Path(work), params.load(), jobs)
+    ctx = Context(Path(work), parameters(), jobs)
     timings = {}
-    for name, module in STAGES.items():
+    for stage in STAGES:
         t = time.perf_counter()
-        module.run(ctx, "charades", raw) if name == "index" else module.run(ctx)
-        timings[name] = time.perf_counter() - t
+        run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
+        timings[stage.name] = time.perf_counter() - t
     timings["run"] = sum(timings[s] for s in PREPARATION)
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)

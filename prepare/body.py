@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import PrepareError
-from .joints import SMPL_TO_BODY_25, SMPLX_TO_BODY_25
+from .joints import BODY_POSE_SIZE, SMPL_TO_BODY_25, SMPLX_TO_BODY_25
 
 ENV = "PREPARE_BODY_MODELS"
 FILES = {"smplx": "smplx/SMPLX_{gender}.npz", "smpl": "smpl/SMPL_{gender}.pkl"}
 TO_BODY_25 = {"smplx": SMPLX_TO_BODY_25, "smpl": SMPL_TO_BODY_25}
 # SMPL-X inputs PROXD provides, with their sizes (hands as 12 PCA coefficients).
-SMPLX_INPUTS = {"betas": 10, "global_orient": 3, "body_pose": 63, "transl": 3, "left_hand_pose": 12,
+SMPLX_INPUTS = {"betas": 10, "global_orient": 3, "body_pose": BODY_POSE_SIZE["smplx"], "transl": 3, "left_hand_pose": 12,
                 "right_hand_pose": 12, "jaw_pose": 3, "leye_pose": 3, "reye_pose": 3, "expression": 10}
 
 
@@ -77,7 +77,7 @@ class BodyModel:
     def _complete(self, params: dict[str, np.ndarray], frames: int) -> dict[str, np.ndarray]:
         """Every input smplx needs, zeros where not given (smplx would broadcast a batch of one)."""
         sizes = SMPLX_INPUTS if self.model_type == "smplx" else {"betas": 10, "global_orient": 3,
-                                                                   "body_pose": 69, "transl": 3}
+                                                                   "body_pose": BODY_POSE_SIZE["smpl"], "transl": 3}
         out = {key: np.zeros((frames, size), np.float32) for key, size in sizes.items()}
         out.update({key: value for key, value in params.items() if key in sizes})
         return out

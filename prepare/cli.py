@@ -16,28 +16,27 @@ import click
 from . import __version__
 from .errors import PrepareError
 from .layout import DATASETS
+from .params import SettingError
 
 
 def _domain_errors(fn):
-    """Library errors become one-line messages with exit status 1; bad --set values exit 2."""
+    """Library errors become one-line messages with exit status 1; a bad setting is bad usage (exit 2)."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except PrepareError as exc:
             raise click.ClickException(str(exc)) from None
+        except SettingError as exc:
+            click.echo(f"Error: --set {exc}", err=True)
+            raise click.exceptions.Exit(2) from None
     return wrapper
 
 
 def _context(work, overrides, jobs=None, force=False, body_models=None):
-    from . import params
     from .executor import default_jobs
-    from .pipeline import Context
-    try:
-        resolved = params.load(overrides)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--set") from None
-    return Context(Path(work), resolved, jobs or default_jobs(), force, body_models,
+    from .pipeline import Context, parameters
+    return Context(Path(work), parameters(overrides), jobs or default_jobs(), force, body_models,
                    say=lambda message: click.echo(message, err=True))
 
 
@@ -65,14 +64,15 @@ def stage_options(fn):
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="prepare")
-@click.option("-v", "--verbose", is_flag=True, help="Log warnings about individual files.")
+@click.option("-v", "--verbose", is_flag=True,
+              help="Say why each stage is redone, and log warnings about individual files.")
 def main(verbose):
     """Turn action-recognition recordings into clean multi-action motion shards.
 
     Stages: index -> extract -> filter -> shard (run them all with `prepare run`).
     Example: prepare run --dataset charades --raw RAW --work WORK
     """
-    logging.basicConfig(level=logging.WARNING if verbose else logging.ERROR, format="%(levelname)s %(message)s",
+    logging.basicConfig(level=logging.INFO if verbose else logging.ERROR, format="%(levelname)s %(message)s",
                         stream=sys.stderr)
     if not verbose:  # FFmpeg's own complaints about a damaged video; the rejection message says it in one line
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
@@ -110,8 +110,8 @@ def sample(dataset, out, videos, seconds, seed, jobs):
 @_domain_errors
 def index(dataset, raw, work, overrides, jobs, force):
     """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
-    from .pipeline import index as stage
-    _report(stage.run(_context(work, overrides, jobs, force), dataset, raw))
+    from .pipeline import run as run_stage
+    _report(run_stage(_context(work, overrides, jobs, force), "index", dataset, raw))
 
 
 def _stage_command(name, doc):
@@ -120,8 +120,8 @@ def _stage_command(name, doc):
     @body_option
     @_domain_errors
     def command(work, overrides, jobs, force, body_models):
-        from .pipeline.run import STAGES
-        _report(STAGES[name].run(_context(work, overrides, jobs, force, body_models)))
+        from .pipeline import run as run_stage
+        _report(run_stage(_context(work, overrides, jobs, force, body_models), name))
     return command
 
 
@@ -143,7 +143,7 @@ def run(dataset, raw, work, overrides, jobs, force, body_models):
 
     Example: prepare run --dataset charades --raw RAW --work WORK --jobs 4
     """
-    from .pipeline.run import run_all
+    from .pipeline import run_all
     results = run_all(_context(work, overrides, jobs, force, body_models), dataset, raw)
     click.echo(f"report: {results[-1].manifest['index']}", err=True)
 
@@ -183,11 +183,8 @@ def train(shards, out, model, steps, overrides, device, resume):
     Example: prepare train --shards build/sample/shards --out build/runs/sample --steps 300
     """
     from .rtvae import train as trainer
-    try:
-        trainer.train(shards, out, model, steps, list(overrides), device, resume,
-                      say=lambda message: click.echo(message, err=True))
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--set") from None
+    trainer.train(shards, out, model, steps, list(overrides), device, resume,
+                  say=lambda message: click.echo(message, err=True))
     click.echo(f"checkpoint: {out / trainer.CHECKPOINT}", err=True)
 
 

@@ -46,13 +46,13 @@ SMPL_REST = (
     [0.67, 0.43, -0.02], [-0.67, 0.43, -0.02], [0.75, 0.43, -0.03], [-0.75, 0.43, -0.03],
 )
 
+# Axis-angle values per frame: the global orientation (3), then the body joints (SMPL 23, SMPL-X 21).
+POSE_SIZE = {"smpl": 72, "smplx": 66}
+BODY_POSE_SIZE = {model: size - 3 for model, size in POSE_SIZE.items()}
+
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 
 # SMPL-X: the 22 body joints of SMPL, then jaw, eyes and 15 joints per hand.
-SMPLX_FINGERS = ("index", "middle", "pinky", "ring", "thumb")
-SMPLX_JOINTS = SMPL_JOINTS[:22] + ("jaw", "left_eye_smplhf", "right_eye_smplhf") + tuple(
-    f"{side}_{finger}{k}" for side in ("left", "right") for finger in SMPLX_FINGERS for k in (1, 2, 3)
-)
 SMPLX_PARENTS = SMPL_PARENTS[:22] + (15, 15, 15) + tuple(
     (wrist if k == 0 else 25 + 15 * s + 3 * f + k - 1)
     for s, wrist in enumerate((20, 21)) for f in range(5) for k in range(3)
@@ -62,12 +62,9 @@ SMPLX_PARENTS = SMPL_PARENTS[:22] + (15, 15, 15) + tuple(
 SMPL_TO_BODY_25 = (24, 12, 17, 19, 21, 16, 18, 20, 0, 2, 5, 8, 1, 4, 7, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34)
 SMPLX_TO_BODY_25 = (55, 12, 17, 19, 21, 16, 18, 20, 0, 2, 5, 8, 1, 4, 7, 56, 57, 58, 59, 60, 61, 62, 63, 64, 65)
 
-# The vertex each smplx extra joint is read from, in smplx's order: nose, reye, leye, rear, lear,
+# The vertex each SMPL-X extra joint is read from, in smplx's order: nose, reye, leye, rear, lear,
 # LBigToe, LSmallToe, LHeel, RBigToe, RSmallToe, RHeel (smplx vertex_ids.py).
-SMPL_EXTRA_VERTICES = (332, 6260, 2800, 4071, 583, 3216, 3226, 3387, 6617, 6624, 6787)
 SMPLX_EXTRA_VERTICES = (9120, 9929, 9448, 616, 6, 5770, 5780, 8846, 8463, 8474, 8635)
 # The BODY_25 joint each extra stands for, in the same order.
 EXTRA_BODY_25 = (0, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24)
 
-# Joints the quality filter skips by default: SMPL defines them differently from OpenPose.
-AMBIGUOUS_JOINTS = ("Neck", "RHip", "LHip")

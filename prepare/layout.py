@@ -5,13 +5,12 @@ from __future__ import annotations
 import os
 import tomllib
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
 from .errors import PrepareError
 
-ROOT = Path(__file__).resolve().parent.parent
-MANIFESTS = ROOT / "manifests"
-STAGES = ROOT / "stages"
+MANIFESTS = resources.files("prepare._manifests")  # the checkout's manifests/, shipped in the package
 DATASETS = ("charades", "charades-ego", "prox", "sample")
 
 
@@ -43,13 +42,12 @@ class Layout:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
 
 
-def load(name: str, directory: Path = MANIFESTS) -> Layout:
+def load(name: str, directory=MANIFESTS) -> Layout:
     path = directory / f"{name}.toml"
     try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        known = ", ".join(sorted(p.stem for p in directory.glob("*.toml")))
+        known = ", ".join(sorted(p.name[:-5] for p in directory.iterdir() if p.name.endswith(".toml")))
         raise PrepareError(path, f"unknown dataset {name!r} (known: {known})") from None
     except tomllib.TOMLDecodeError as exc:
         raise PrepareError(path, f"not valid TOML ({exc})") from None

@@ -43,10 +43,3 @@ def draw(image: np.ndarray, keypoints: np.ndarray, projected: np.ndarray, min_co
         if fitted[j]:
             cv2.circle(out, _point(projected[j]), RADIUS, PROJECTED, -1)
     return out
-
-
-def caption(image: np.ndarray, text: str) -> np.ndarray:
-    """A strip of text under the image."""
-    strip = np.full((22, image.shape[1], 3), 30, np.uint8)
-    cv2.putText(strip, text, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (240, 240, 240), 1, cv2.LINE_AA)
-    return np.concatenate([image, strip], axis=0)

@@ -1,58 +1,188 @@
-"""Stage parameters: ``stages/<stage>.toml``, overridden by ``--set stage.key=value``."""
+"""Settings: the stage files (``stages/<stage>.toml``) and the trainer's (``stages/train.toml``).
+
+One path serves both: ``--set name=value`` is a TOML literal (bare words are strings), coerced to the
+type of the file's default and checked against the rule for that name in ``RULES``, before any work
+is done. A bad value raises ``SettingError``, one line naming the setting, the value and what is
+allowed; the command line turns it into a usage error (exit 2).
+"""
 
 from __future__ import annotations
 
+import math
 import tomllib
-from pathlib import Path
+from dataclasses import dataclass
+from importlib import resources
+from typing import Callable
 
 from .errors import PrepareError
-from .layout import STAGES
+from .joints import BODY_25
+from .shards import COMPRESSION
 
-STAGE_NAMES = ("index", "extract", "filter", "shard", "report")
-
-
-def parse_override(text: str) -> tuple[str, str, object]:
-    """``filter.tau=1.5`` -> ("filter", "tau", 1.5); values are TOML literals, bare words are strings."""
-    key, sep, value = text.partition("=")
-    stage, dot, name = key.strip().partition(".")
-    if not sep or not dot or not name:
-        raise ValueError(f"expected stage.key=value, got {text!r}")
-    return stage, name.strip(), parse_value(value)
+STAGE_FILES = resources.files("prepare._stages")
+TRAINER = "train"  # stages/train.toml: tables [model] and [train], set with bare names
 
 
-def parse_value(value: str) -> object:
+class SettingError(ValueError):
+    """A setting that does not exist, or a value it does not allow."""
+
+
+@dataclass(frozen=True)
+class Rule:
+    allowed: str  # what a user is told is allowed
+    test: Callable[[object], bool]
+
+
+def at_least(low: int | float) -> Rule:
+    return Rule(f"a number >= {low}", lambda v: v >= low)
+
+
+def between(low: float, high: float) -> Rule:
+    return Rule(f"a number from {low} to {high}", lambda v: low <= v <= high)
+
+
+def one_of(*choices: str) -> Rule:
+    return Rule(f"one of {', '.join(choices)}", lambda v: v in choices)
+
+
+def names_from(choices: tuple[str, ...]) -> Rule:
+    return Rule(f"names from {', '.join(choices)}", lambda v: set(v) <= set(choices))
+
+
+POSITIVE = Rule("a number > 0", lambda v: v > 0)
+PROBABILITY = Rule("a number >= 0 and < 1", lambda v: 0 <= v < 1)
+
+# Checks beyond the type, by "table.name". A number must be finite wherever it appears.
+RULES: dict[str, Rule] = {
+    "extract.match_min_confidence": between(0, 1),
+    "extract.max_people": at_least(1),
+    "filter.tau": POSITIVE,
+    "filter.min_confidence": between(0, 1),
+    "filter.max_bad_joints": at_least(0),
+    "filter.min_length": at_least(1),
+    "filter.head_size_m": POSITIVE,
+    "filter.excluded_joints": names_from(BODY_25),
+    "report.worst_frames": at_least(0),
+    "report.segment_overlays": at_least(0),
+    "report.max_video_pages": at_least(0),
+    "shard.shard_size_mb": POSITIVE,
+    "shard.compression": one_of(*COMPRESSION),
+    "model.model": one_of("rtvae", "rtvae-single", "actor-multi", "actor"),
+    "model.d_model": at_least(1),
+    "model.heads": at_least(1),
+    "model.layers": at_least(1),
+    "model.ff": at_least(1),
+    "model.dropout": PROBABILITY,
+    "model.latent_stats": one_of("last", "average"),
+    "model.latent_per": one_of("action", "frame", "sequence"),
+    "model.max_actions": at_least(1),
+    "model.min_frames": at_least(1),
+    "model.num_frames": at_least(1),
+    "model.kl_weight": at_least(0),
+    "train.steps": at_least(1),
+    "train.batch_size": at_least(1),
+    "train.lr": POSITIVE,
+    "train.weight_decay": at_least(0),
+    "train.grad_clip": POSITIVE,
+    "train.seed": at_least(0),
+    "train.log_every": at_least(1),
+    "train.checkpoint_every": at_least(1),
+    "train.span_dropout": between(0, 1),
+    "train.top_classes": at_least(0),
+    "train.threads": at_least(0),
+}
+
+
+def parse_value(text: str) -> object:
     """A TOML literal (1.5, true, [1, 2], "x"); anything else is the bare string."""
     try:
-        return tomllib.loads(f"v = {value}")["v"]
+        return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
-        return value.strip()
+        return text.strip()
 
 
-def load(overrides: tuple[str, ...] | list[str] = (), directory: Path = STAGES) -> dict[str, dict]:
-    """Resolved parameters of every stage."""
-    params: dict[str, dict] = {}
-    for stage in STAGE_NAMES:
-        path = directory / f"{stage}.toml"
-        try:
-            with open(path, "rb") as f:
-                params[stage] = tomllib.load(f)
-        except FileNotFoundError:
-            params[stage] = {"version": 1}
-        except tomllib.TOMLDecodeError as exc:
-            raise PrepareError(path, f"not valid TOML ({exc})") from None
+def _kind(value) -> str:
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a word", list: "a list"}[type(value)]
+
+
+def coerce(name: str, value, default) -> object:
+    """``value`` as the type of ``default``, checked against ``RULES[name]``; else a SettingError."""
+    shown = f"{name}={value!r}" if not isinstance(value, str) else f"{name}={value}"
+    expected = type(default)
+    if expected is float and type(value) is int:
+        value = float(value)
+    if expected is list and isinstance(value, str):
+        value = [v.strip() for v in value.split(",") if v.strip()]
+    if type(value) is not expected or (expected is list and not all(isinstance(v, str) for v in value)):
+        raise SettingError(f"{shown}: must be {_kind(default)}")
+    rule = RULES.get(name)
+    if isinstance(value, float) and not math.isfinite(value):
+        raise SettingError(f"{shown}: must be a finite number" + (f", {rule.allowed}" if rule else ""))
+    if rule is not None and not rule.test(value):
+        raise SettingError(f"{shown}: must be {rule.allowed}")
+    return value
+
+
+def split(text: str) -> tuple[str, str]:
+    """``filter.tau=1.5`` -> ("filter.tau", "1.5")."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise SettingError(f"{text!r}: expected NAME=VALUE")
+    return key.strip(), value
+
+
+def _read(stage: str) -> dict:
+    path = STAGE_FILES / f"{stage}.toml"
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PrepareError(path, "the stage's settings file is missing from the installation") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PrepareError(path, f"not valid TOML ({exc})") from None
+    return data
+
+
+def _checked(table: str, values: dict, path) -> dict:
+    """A file's own values go through the same checks as --set: a bad edit fails before any work."""
+    try:
+        return {k: v if k == "version" else coerce(f"{table}.{k}", v, v) for k, v in values.items()}
+    except SettingError as exc:
+        raise PrepareError(path, f"bad value {exc}") from None
+
+
+def load(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = ()) -> dict[str, dict]:
+    """Resolved parameters of the named stages: their files, then ``stage.key=value`` overrides."""
+    params = {stage: _checked(stage, _read(stage), STAGE_FILES / f"{stage}.toml") for stage in stages}
     for text in overrides:
-        stage, name, value = parse_override(text)
+        key, value = split(text)
+        stage, _, name = key.partition(".")
         if stage not in params:
-            raise ValueError(f"unknown stage {stage!r} in --set {text} (stages: {', '.join(STAGE_NAMES)})")
+            raise SettingError(f"{key}: unknown stage {stage!r} (stages: {', '.join(stages)})")
         if name not in params[stage] or name == "version":
-            known = ", ".join(k for k in params[stage] if k != "version") or "none"
-            raise ValueError(f"unknown parameter {stage}.{name} (known: {known})")
-        expected = type(params[stage][name])
-        if expected is float and isinstance(value, int):
-            value = float(value)
-        if expected is list and isinstance(value, str):
-            value = [v for v in value.split(",") if v]
-        if not isinstance(value, expected):
-            raise ValueError(f"{stage}.{name} must be {expected.__name__}, got {value!r}")
-        params[stage][name] = value
+            known = ", ".join(f"{stage}.{k}" for k in params[stage] if k != "version") or "none"
+            raise SettingError(f"{key}: unknown parameter (known: {known})")
+        params[stage][name] = coerce(key, parse_value(value), params[stage][name])
     return params
+
+
+def load_trainer(overrides: tuple[str, ...] | list[str] = (), values: dict | None = None) -> dict[str, dict]:
+    """The trainer's tables {"model": ..., "train": ...}: stages/train.toml, then ``name=value`` overrides.
+
+    ``values`` are settings given by the caller (already typed), checked like overrides.
+    """
+    data = _read(TRAINER)
+    tables = {t: _checked(t, data[t], STAGE_FILES / f"{TRAINER}.toml") for t in ("model", "train")}
+    where = {name: table for table, entries in tables.items() for name in entries}
+
+    def put(name: str, value) -> None:
+        table, _, bare = name.rpartition(".")
+        table = table or where.get(bare)
+        if table not in tables or bare not in tables[table]:
+            raise SettingError(f"{name}: unknown setting (known: {', '.join(sorted(where))})")
+        tables[table][bare] = coerce(f"{table}.{bare}", value, tables[table][bare])
+
+    for name, value in (values or {}).items():
+        put(name, value)
+    for text in overrides:
+        name, value = split(text)
+        put(name, parse_value(value))
+    return tables

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .joints import BODY_25
+from .segments import runs
 
 # Reason codes (contract): exactly one per dropped frame.
 REASONS = ("no_keypoints", "no_fit", "bad_fit", "deviation", "short_segment", "video_rejected")
-KEPT = "kept"
 # Per-frame status written by extract: the problems known before any threshold is applied.
 OK, NO_KEYPOINTS, NO_FIT, BAD_FIT = 0, 1, 2, 3
 STATUS_REASON = {NO_KEYPOINTS: "no_keypoints", NO_FIT: "no_fit", BAD_FIT: "bad_fit"}
@@ -31,11 +31,14 @@ class FilterParams:
     head_size_m: float = 0.2
     excluded_joints: tuple[str, ...] = ("Neck", "RHip", "LHip")
 
+    @classmethod
+    def from_params(cls, params: dict) -> FilterParams:
+        """The rule from the filter stage's resolved parameters (checked by ``params``)."""
+        values = {k: v for k, v in params.items() if k != "version"}
+        return cls(**{**values, "excluded_joints": tuple(values["excluded_joints"])})
+
     def compared(self) -> np.ndarray:
         """Indices of the BODY_25 joints compared."""
-        unknown = set(self.excluded_joints) - set(BODY_25)
-        if unknown:
-            raise ValueError(f"unknown joints in excluded_joints: {', '.join(sorted(unknown))}")
         return np.array([j for j, name in enumerate(BODY_25) if name not in self.excluded_joints])
 
 
@@ -70,6 +73,22 @@ def judge(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np.nda
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows give NaN, as they should
         median = np.nanmedian(masked, axis=1) if len(masked) else np.zeros(0)
     return FrameVerdict(bad_joints, median, bad_joints > params.max_bad_joints)
+
+
+def decide(status: np.ndarray, verdict: FrameVerdict, min_length: int) -> np.ndarray:
+    """(F,) reason index into REASONS per frame, or -1 for a kept frame.
+
+    Problems known before any threshold (extract's status) come first, then the rule's verdict, then
+    good runs shorter than ``min_length`` frames.
+    """
+    reason = np.full(len(status), -1, np.int8)
+    for code, name in STATUS_REASON.items():
+        reason[status == code] = REASONS.index(name)
+    reason[(reason < 0) & verdict.bad] = REASONS.index("deviation")
+    for a, b in runs(reason < 0):
+        if b - a < min_length:
+            reason[a:b] = REASONS.index("short_segment")
+    return reason
 
 
 def best_person(projected: np.ndarray, people: np.ndarray, count: np.ndarray, pixels_per_metre: np.ndarray,

@@ -62,14 +62,41 @@ def remap(actions: list[FrameRange], start: int, end: int) -> list[FrameRange]:
     return sorted(out, key=lambda r: (r.start, r.label))
 
 
+def annotated_actions(times: str, fps: float, frames: int, classes) -> tuple[list[FrameRange], list[tuple]]:
+    """Frame ranges of a video's actions (``format_times`` text), and those dropped with their reason.
+
+    Dropped: (label, start, end, reason), reason one of unknown_label, start_after_end, outside_video.
+    """
+    kept, dropped = [], []
+    for label, start, end in parse_times(times):
+        span = action_frames(start, end, fps, frames)
+        reason = ("unknown_label" if label not in classes else "start_after_end" if span is None
+                  else "outside_video" if span[0] >= span[1] else None)
+        if reason:
+            dropped.append((label, start, end, reason))
+        else:
+            kept.append(FrameRange(label, *span))
+    return kept, dropped
+
+
+# Actions as text in the CSV tables: "code start end;..." in seconds (as annotated) or in frames.
+def format_times(actions) -> str:
+    """(code, start s, end s) -> ``code start end;...``, each time as written (repr round-trips the decimal)."""
+    return ";".join(f"{label} {start!r} {end!r}" for label, start, end in actions)
+
+
+def parse_times(text: str) -> list[tuple[str, float, float]]:
+    return [(label, float(start), float(end)) for label, start, end in _parts(text)]
+
+
 def format_actions(actions: list[FrameRange]) -> str:
     """``code start end;...`` (frames)."""
     return ";".join(f"{a.label} {a.start} {a.end}" for a in actions)
 
 
 def parse_actions(text: str) -> list[FrameRange]:
-    out = []
-    for part in filter(None, text.split(";")):
-        label, a, b = part.split()
-        out.append(FrameRange(label, int(a), int(b)))
-    return out
+    return [FrameRange(label, int(start), int(end)) for label, start, end in _parts(text)]
+
+
+def _parts(text: str):
+    return (part.split() for part in text.split(";") if part)

@@ -187,6 +187,10 @@ class ShardReader:
     def __iter__(self):
         return (self[i] for i in range(len(self)))
 
+    def frame_rows(self) -> dict[str, int]:
+        """Rows of each ``/frames`` dataset (all equal in a sound shard)."""
+        return {k: int(self._file[f"frames/{k}"].shape[0]) for k in FRAME_FIELDS}
+
     def close(self) -> None:
         self._file.close()
 

@@ -6,15 +6,14 @@ from pathlib import Path
 
 import pytest
 
-from prepare import params, sample
-from prepare.pipeline import Context
-from prepare.pipeline.run import run_all
+from prepare import sample
+from prepare.pipeline import Context, parameters, run_all
 
 DATA = Path(__file__).parent / "data"
 
 
 def make_context(work: Path, overrides=(), jobs: int = 1, force: bool = False) -> Context:
-    return Context(Path(work), params.load(overrides), jobs, force)
+    return Context(Path(work), parameters(overrides), jobs, force)
 
 
 @pytest.fixture(scope="session")

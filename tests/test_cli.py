@@ -16,7 +16,7 @@ def all_commands(group=cli.main, prefix=()):
 
 @pytest.mark.parametrize("path, command", list(all_commands()), ids=lambda v: " ".join(v) if isinstance(v, tuple) else "")
 def test_every_command_has_help(path, command):
-    result = CliRunner().invoke(cli.main, [*path, "--help"])
+    result = CliRunner().invoke(cli.main, [*path, "--help"], catch_exceptions=False)
     assert result.exit_code == 0
     assert command.help and len(command.help.split()) >= 5
     assert result.output.startswith("Usage: ") and " ".join(path) in result.output.splitlines()[0]
@@ -26,34 +26,62 @@ def test_every_command_has_help(path, command):
 def test_sample_index_and_run_through_the_cli(tmp_path):
     runner = CliRunner()
     raw, work = tmp_path / "raw", tmp_path / "work"
-    assert runner.invoke(cli.main, ["sample", "--dataset", "charades", "--out", str(raw), "--videos", "3"]).exit_code == 0
-    result = runner.invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(raw), "--work", str(work)])
+    assert runner.invoke(cli.main, ["sample", "--dataset", "charades", "--out", str(raw), "--videos", "3"], catch_exceptions=False).exit_code == 0
+    result = runner.invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(raw), "--work", str(work)], catch_exceptions=False)
     assert result.exit_code == 0, result.output
     assert (work / "index" / "videos.csv").read_text().count("\n") == 4
     result = runner.invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(raw), "--work", str(work),
-                                      "--jobs", "1", "--set", "filter.min_length=20"])
+                                      "--jobs", "1", "--set", "filter.min_length=20"], catch_exceptions=False)
     assert result.exit_code == 0, result.output
     assert json.loads((work / "filter" / "_manifest.json").read_text())["parameters"]["min_length"] == 20
-    assert runner.invoke(cli.main, ["verify", str(work / "shards")]).exit_code == 0
-    result = runner.invoke(cli.main, ["inspect", str(work)])
+    assert runner.invoke(cli.main, ["verify", str(work / "shards")], catch_exceptions=False).exit_code == 0
+    result = runner.invoke(cli.main, ["inspect", str(work)], catch_exceptions=False)
     assert result.exit_code == 0 and "frames in" in result.output
-    result = runner.invoke(cli.main, ["inspect", str(work), "S0002"])
+    result = runner.invoke(cli.main, ["inspect", str(work), "S0002"], catch_exceptions=False)
     assert result.exit_code == 0 and "S0002_1  frames 50-80 (30)" in result.output
+
+
+BAD_SETTINGS = {"filter.tua=2": "filter.tua: unknown parameter", "filter.tau=high": "filter.tau=high: must be a number",
+                "filter.excluded_joints=Nek": "must be names from Nose", "shard.shard_size_mb=0": "must be a number > 0"}
+
+
+def _stage_commands(raw, work):
+    yield ["index", "--dataset", "charades", "--raw", str(raw), "--work", str(work)]
+    for name in ("extract", "filter", "shard", "report"):
+        yield [name, "--work", str(work)]
+    yield ["run", "--dataset", "charades", "--raw", str(raw), "--work", str(work)]
+
+
+@pytest.mark.parametrize("setting", list(BAD_SETTINGS))
+def test_a_bad_setting_is_one_line_and_exit_2_before_any_stage_runs(setting, charades_raw, tmp_path):
+    for args in _stage_commands(charades_raw, tmp_path / "work"):
+        result = CliRunner().invoke(cli.main, [*args, "--set", setting], catch_exceptions=False)
+        assert result.exit_code == 2, (args, result.output)
+        assert result.output.strip().count("\n") == 0 and BAD_SETTINGS[setting] in result.output, result.output
+        assert not (tmp_path / "work").exists()  # nothing ran
+
+
+@pytest.mark.parametrize("setting, problem", [("steps=abc", "steps=abc: must be an integer"),
+                                              ("d_model=abc", "d_model=abc: must be an integer"),
+                                              ("lr=fast", "lr=fast: must be a number"),
+                                              ("d_model=-4", "d_model=-4: must be a number >= 1"),
+                                              ("heads=3", "d_model=128: must divide by heads=3")])
+def test_a_bad_trainer_setting_is_one_line_and_exit_2(setting, problem, charades_work, tmp_path):
+    result = CliRunner().invoke(cli.main, ["train", "--shards", str(charades_work / "shards"), "--out",
+                                           str(tmp_path / "run"), "--set", setting], catch_exceptions=False)
+    assert result.exit_code == 2 and problem in result.output and result.output.strip().count("\n") == 0, result.output
+    assert not (tmp_path / "run").exists()
 
 
 def test_bad_usage_exits_2_and_domain_errors_exit_1(tmp_path):
     runner = CliRunner()
-    result = runner.invoke(cli.main, ["filter", "--work", str(tmp_path), "--set", "filter.tua=2"])
-    assert result.exit_code == 2 and "unknown parameter filter.tua" in result.output
-    result = runner.invoke(cli.main, ["filter", "--work", str(tmp_path), "--set", "filter.tau=high"])
-    assert result.exit_code == 2 and "filter.tau must be float" in result.output
-    result = runner.invoke(cli.main, ["filter", "--work", str(tmp_path)])
-    assert result.exit_code == 1 and "the extract stage has not completed" in result.output
+    result = runner.invoke(cli.main, ["filter", "--work", str(tmp_path)], catch_exceptions=False)
+    assert result.exit_code == 1 and "the extract stage has not completed; run `prepare extract` first" in result.output
     (tmp_path / "raw").mkdir()
     result = runner.invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(tmp_path / "raw"),
-                                      "--work", str(tmp_path / "w")])
+                                      "--work", str(tmp_path / "w")], catch_exceptions=False)
     assert result.exit_code == 1 and "no annotation file found" in result.output
-    result = runner.invoke(cli.main, ["verify", str(tmp_path)])
+    result = runner.invoke(cli.main, ["verify", str(tmp_path)], catch_exceptions=False)
     assert result.exit_code == 1 and "manifest.json: not found" in result.output
 
 

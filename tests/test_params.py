@@ -1,26 +1,62 @@
 import pytest
 
 from prepare import params
+from prepare.errors import PrepareError
+from prepare.pipeline import parameters
 
 
 def test_defaults_from_the_stage_files():
-    resolved = params.load()
+    resolved = parameters()
     assert resolved["filter"] == {"version": 1, "tau": 1.0, "min_confidence": 0.1, "max_bad_joints": 10,
                                   "min_length": 30, "head_size_m": 0.2, "excluded_joints": ["Neck", "RHip", "LHip"]}
     assert resolved["shard"]["compression"] == "none"
+    assert set(resolved) == {"index", "extract", "filter", "shard", "report"}
 
 
 def test_overrides_are_typed():
-    resolved = params.load(["filter.tau=1.5", "filter.max_bad_joints=8", "shard.compression=blosc-lz4",
-                            "filter.excluded_joints=Neck", "filter.head_size_m=1"])
+    resolved = parameters(["filter.tau=1.5", "filter.max_bad_joints=8", "shard.compression=blosc-lz4",
+                           "filter.excluded_joints=Neck,LHip", "filter.head_size_m=1"])
     assert resolved["filter"]["tau"] == 1.5 and resolved["filter"]["max_bad_joints"] == 8
-    assert resolved["shard"]["compression"] == "blosc-lz4" and resolved["filter"]["excluded_joints"] == ["Neck"]
+    assert resolved["shard"]["compression"] == "blosc-lz4"
+    assert resolved["filter"]["excluded_joints"] == ["Neck", "LHip"]
     assert resolved["filter"]["head_size_m"] == 1.0 and isinstance(resolved["filter"]["head_size_m"], float)
 
 
-@pytest.mark.parametrize("text, problem", [("tau=1", "expected stage.key=value"), ("nope.tau=1", "unknown stage"),
-                                           ("filter.version=2", "unknown parameter"),
-                                           ("filter.min_length=1.5", "must be int")])
-def test_bad_overrides(text, problem):
-    with pytest.raises(ValueError, match=problem):
-        params.load([text])
+@pytest.mark.parametrize("text, problem", [
+    ("tau=1", "unknown stage 'tau'"), ("nope.tau=1", "unknown stage 'nope'"), ("filter.tau", "expected NAME=VALUE"),
+    ("filter.version=2", "unknown parameter"), ("filter.min_length=1.5", "filter.min_length=1.5: must be an integer"),
+    ("filter.tau=abc", "filter.tau=abc: must be a number"), ("filter.tau=0", "must be a number > 0"),
+    ("filter.tau=-1", "must be a number > 0"), ("filter.tau=nan", "must be a finite number"),
+    ("filter.tau=inf", "must be a finite number"), ("filter.head_size_m=0", "filter.head_size_m=0: must be a number > 0"),
+    ("filter.min_length=0", "must be a number >= 1"), ("filter.excluded_joints=Nek", "names from Nose, Neck"),
+    ("filter.min_confidence=1.5", "from 0 to 1"), ("extract.max_people=0", "extract.max_people=0: must be a number >= 1"),
+    ("shard.shard_size_mb=-4", "must be a number > 0"), ("shard.compression=lzma", "one of none, blosc-lz4"),
+    ("report.worst_frames=true", "must be an integer"), ("filter.max_bad_joints=[1]", "must be an integer")])
+def test_bad_overrides_name_the_setting_and_what_is_allowed(text, problem):
+    with pytest.raises(params.SettingError, match=problem.replace("[", r"\[")):
+        parameters([text])
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("steps=abc", "steps=abc: must be an integer"), ("d_model=abc", "d_model=abc: must be an integer"),
+    ("lr=fast", "lr=fast: must be a number"), ("d_model=-4", "d_model=-4: must be a number >= 1"),
+    ("latent_per=action2", "one of action"), ("stepz=3", "stepz: unknown setting"), ("model.steps=3", "unknown setting"),
+    ("dropout=1", "must be a number >= 0 and < 1"), ("balanced=yes", "must be true or false")])
+def test_trainer_settings_take_the_same_path(text, problem):
+    with pytest.raises(params.SettingError, match=problem):
+        params.load_trainer([text])
+
+
+def test_trainer_settings_by_bare_or_table_name():
+    tables = params.load_trainer(["steps=7", "model.d_model=64", "lr=1"], {"model": "actor"})
+    assert tables["train"]["steps"] == 7 and tables["model"]["d_model"] == 64
+    assert tables["train"]["lr"] == 1.0 and tables["model"]["model"] == "actor"
+
+
+def test_a_bad_value_in_a_stage_file_names_the_file(monkeypatch, tmp_path):
+    (tmp_path / "filter.toml").write_text("version = 1\ntau = -2.0\n")
+    monkeypatch.setattr(params, "STAGE_FILES", tmp_path)
+    with pytest.raises(PrepareError, match=r"filter.toml: bad value filter.tau=-2.0: must be a number > 0"):
+        params.load(("filter",))
+    with pytest.raises(PrepareError, match=r"shard.toml: the stage's settings file is missing"):
+        params.load(("shard",))

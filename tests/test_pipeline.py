@@ -16,8 +16,7 @@ import pytest
 
 from prepare import manifest, quality
 from prepare.errors import PrepareError
-from prepare.pipeline import extract, filter as filter_stage, index, shard
-from prepare.pipeline.run import run_all
+from prepare.pipeline import run, run_all, shard
 from prepare.shards import ShardReader
 
 from conftest import make_context
@@ -134,9 +133,9 @@ def test_retuning_tau_reruns_filter_not_extract(charades_work, tmp_path):
     shutil.copytree(charades_work, work)
     stamp = (work / "extract" / "S0001.h5").stat().st_mtime_ns
     ctx = make_context(work, ["filter.tau=3.5"])
-    assert index.run(ctx, "charades", manifest.read_manifest(work / "index")["raw"]).skipped
-    assert extract.run(ctx).skipped
-    assert not filter_stage.run(ctx).skipped and not shard.run(ctx).skipped
+    assert run(ctx, "index", "charades", manifest.read_manifest(work / "index")["raw"]).skipped
+    assert run(ctx, "extract").skipped
+    assert not run(ctx, "filter").skipped and not run(ctx, "shard").skipped
     assert (work / "extract" / "S0001.h5").stat().st_mtime_ns == stamp
     assert manifest.read_manifest(work / "filter")["parameters"]["tau"] == 3.5
     drift = sum(r == "deviation" for r in reasons(work, "S0001").values())
@@ -177,7 +176,7 @@ def test_unknown_action_codes_are_dropped_with_a_reason(charades_raw, tmp_path):
 
 def test_missing_upstream_stage_is_a_clear_error(tmp_path):
     with pytest.raises(PrepareError, match="the filter stage has not completed"):
-        shard.run(make_context(tmp_path))
+        run(make_context(tmp_path), "shard")
 
 
 def test_verify_passes_and_catches_a_flipped_byte(charades_work, tmp_path):
@@ -203,8 +202,8 @@ def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work,
             "def slow(self):\n"
             "    real(self); import time; time.sleep(30)\n"
             "shards.ShardWriter.close = slow\n"
-            "from prepare.pipeline import shard; from conftest import make_context\n"
-            f"shard.run(make_context({str(work)!r}))\n")
+            "from prepare.pipeline import run; from conftest import make_context\n"
+            f"run(make_context({str(work)!r}), 'shard')\n")
     child = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parent)
     partial = work / ".shards.partial"
     for _ in range(200):
@@ -214,7 +213,7 @@ def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work,
     child.kill()
     child.wait()
     assert not (work / "shards" / "manifest.json").exists()
-    assert not shard.run(make_context(work)).skipped
+    assert not run(make_context(work), "shard").skipped
     assert {p.name: p.read_bytes() for p in (work / "shards").iterdir()} == expected
     assert not partial.exists()
 
@@ -222,14 +221,14 @@ def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work,
 def test_an_interrupted_extract_resumes_with_the_videos_left(charades_raw, tmp_path):
     work = tmp_path / "work"
     ctx = make_context(work)
-    index.run(ctx, "charades", charades_raw)
-    extract.run(ctx)
+    run(ctx, "index", "charades", charades_raw)
+    run(ctx, "extract")
     done = work / "extract" / "S0001.h5"
     stamp = done.stat().st_mtime_ns
     # As if the run had stopped after some videos: no stage manifest, some outputs missing.
     (work / "extract" / "_manifest.json").unlink()
     (work / "extract" / "S0003.h5").unlink()
-    result = extract.run(ctx)
+    result = run(ctx, "extract")
     assert not result.skipped and (work / "extract" / "S0003.h5").exists()
     assert done.stat().st_mtime_ns == stamp  # finished videos are not redone
     assert result.manifest["counts"]["frames"] == 1510
@@ -238,10 +237,10 @@ def test_an_interrupted_extract_resumes_with_the_videos_left(charades_raw, tmp_p
 def test_shard_plan_splits_evenly_and_in_order():
     selection = [{"split": split, "video": f"V{i:03d}", "segment": "0", "length": "1000"}
                  for i, split in enumerate(["train"] * 10 + ["test"] * 3)]
-    plan = shard.plan(selection, shard_size_mb=0.9, pose_size=72)  # 1000 frames are 0.93 MB
+    plan = shard.plan_shards(selection, shard_size_mb=0.9, pose_size=72)  # 1000 frames are 0.93 MB
     assert [name for name, _ in plan] == ["test-00000.h5", "test-00001.h5", "test-00002.h5"] + \
         [f"train-{n:05d}.h5" for n in range(10)]
-    plan = shard.plan(selection, shard_size_mb=4, pose_size=72)  # 9.3 MB of train in 3 shards of 3-4 videos
+    plan = shard.plan_shards(selection, shard_size_mb=4, pose_size=72)  # 9.3 MB of train in 3 shards of 3-4 videos
     assert [len(rows) for _, rows in plan] == [3, 4, 3, 3]
     assert [r["video"] for _, rows in plan for r in rows] == sorted(r["video"] for r in selection if r["split"] == "test") \
         + [f"V{i:03d}" for i in range(10)]

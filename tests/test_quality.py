@@ -64,6 +64,25 @@ def test_best_person_prefers_the_match_over_the_first_listed():
     assert chosen.tolist() == [1, 0]  # frame 1 lists one person only
 
 
-def test_unknown_excluded_joint():
-    with pytest.raises(ValueError, match="Nek"):
-        quality.FilterParams(excluded_joints=("Nek",)).compared()
+def test_decide_gives_one_reason_per_dropped_frame():
+    status = np.zeros(100, np.uint8)
+    status[5:8] = quality.NO_KEYPOINTS
+    status[50:52] = quality.NO_FIT
+    status[51] = quality.BAD_FIT
+    bad = np.zeros(100, bool)
+    bad[7:12] = True  # frame 7 has no keypoints too: the status comes first
+    verdict = quality.FrameVerdict(np.zeros(100, int), np.zeros(100), bad)
+    reason = quality.decide(status, verdict, min_length=30)
+    names = [quality.REASONS[r] if r >= 0 else "kept" for r in reason]
+    assert names[:5] == ["short_segment"] * 5  # a good run of 5 frames
+    assert names[5:8] == ["no_keypoints"] * 3 and names[8:12] == ["deviation"] * 4
+    assert names[12:50] == ["kept"] * 38 and names[50:52] == ["no_fit", "bad_fit"]
+    assert names[52:] == ["kept"] * 48
+    assert (quality.decide(status, verdict, min_length=39)[12:50] == quality.REASONS.index("short_segment")).all()
+
+
+def test_the_rule_from_the_stage_parameters():
+    rule = quality.FilterParams.from_params({"version": 1, "tau": 2.0, "min_confidence": 0.2, "max_bad_joints": 3,
+                                             "min_length": 5, "head_size_m": 0.25, "excluded_joints": ["Neck"]})
+    assert rule == quality.FilterParams(2.0, 0.2, 3, 5, 0.25, ("Neck",))
+    assert BODY_25.index("Neck") not in rule.compared() and len(rule.compared()) == 24

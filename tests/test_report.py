@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from prepare import manifest, overlay, quality
-from prepare.pipeline import report as report_stage
+from prepare.pipeline import run
 
 from conftest import make_context
 
@@ -87,8 +87,8 @@ def test_prox_report_draws_on_the_mirrored_colour_frames(prox_work):
 def test_report_reruns_only_when_upstream_changes(charades_work, tmp_path):
     work = tmp_path / "work"
     shutil.copytree(charades_work, work)
-    assert report_stage.run(make_context(work)).skipped
-    assert not report_stage.run(make_context(work, ["report.worst_frames=1"])).skipped
+    assert run(make_context(work), "report").skipped
+    assert not run(make_context(work, ["report.worst_frames=1"]), "report").skipped
     assert len(list((work / "reports" / "videos" / "S0001").glob("frame-*.png"))) == 1 + 2
 
 

@@ -16,8 +16,9 @@ def test_the_float_trap_4_20_s_at_30_fps():
 
 
 def test_float_products_that_overshoot():
-    assert 2.2 * 25 > 55  # 55.00000000000001: a float ceil would start and end one frame late
+    # 2.2 * 25 is 55.00000000000001 in floats: a float ceil would start the action one frame late.
     assert segments.action_frames(2.2, 2.24, 25.0, 1000) == (55, 56)
+    assert segments.action_frames(0.0, 2.2, 25.0, 1000) == (0, 55)  # ... and end it one frame late
 
 
 def test_29_97_fps():
@@ -47,3 +48,14 @@ def test_remap_onto_a_segment():
 @pytest.mark.parametrize("value", [0.1, 4.2, 11.9, 18.9308559245, 33.8333333333])
 def test_exact_decimals(value):
     assert float(segments.exact(value)) == value
+
+
+def test_annotated_actions_keep_the_good_and_say_why_the_others_go():
+    times = segments.format_times([("c001", 0.0, 4.2), ("c999", 1.0, 2.0), ("c002", 5.0, 3.0), ("c003", 20.0, 25.0),
+                                   ("c004", 9.5, 40.0)])
+    assert segments.parse_times(times)[0] == ("c001", 0.0, 4.2) and "c001 0.0 4.2;" in times
+    kept, dropped = segments.annotated_actions(times, 30.0, 300, {"c001", "c002", "c003", "c004"})
+    assert kept == [FrameRange("c001", 0, 126), FrameRange("c004", 285, 300)]
+    assert [d[0] for d in dropped] == ["c999", "c002", "c003"]
+    assert [d[3] for d in dropped] == ["unknown_label", "start_after_end", "outside_video"]
+    assert segments.annotated_actions("", 30.0, 300, {"c001"}) == ([], [])

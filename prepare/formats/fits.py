@@ -16,14 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import PrepareError
-from ..joints import NUM_BODY_25
+from ..joints import BODY_POSE_SIZE, NUM_BODY_25, POSE_SIZE
 from . import pickles
 
 VIBE_KEYS = ("pose", "betas", "joints3d", "orig_cam", "frame_ids")
 PROXD_KEYS = ("global_orient", "body_pose", "transl", "betas")
 PROXD_OPTIONAL = {"left_hand_pose": 12, "right_hand_pose": 12, "jaw_pose": 3, "leye_pose": 3, "reye_pose": 3,
                   "expression": 10}
-PROXD_SIZES = {"global_orient": 3, "body_pose": 63, "transl": 3, "betas": 10, **PROXD_OPTIONAL}
+PROXD_SIZES = {"global_orient": 3, "body_pose": BODY_POSE_SIZE["smplx"], "transl": 3, "betas": 10, **PROXD_OPTIONAL}
 
 
 @dataclass
@@ -57,7 +57,7 @@ def read_vibe(path: str | os.PathLike) -> list[VibeTrack]:
             raise PrepareError(path, f"track {track_id!r} lacks {', '.join(missing)}")
         arrays = {k: np.asarray(track[k]) for k in VIBE_KEYS}
         n = len(arrays["frame_ids"])
-        expected = {"pose": (n, 72), "betas": (n, 10), "orig_cam": (n, 4)}
+        expected = {"pose": (n, POSE_SIZE["smpl"]), "betas": (n, 10), "orig_cam": (n, 4)}
         for key, shape in expected.items():
             if arrays[key].shape != shape:
                 raise PrepareError(path, f"track {track_id!r}: {key} has shape {arrays[key].shape}, expected {shape}")

@@ -18,10 +18,6 @@ class VideoInfo:
     width: int
     height: int
 
-    @property
-    def duration(self) -> float:
-        return self.frames / self.fps
-
 
 def _open(path) -> cv2.VideoCapture:
     if not os.path.exists(path):

@@ -22,8 +22,8 @@ import numpy as np
 from .. import camera, executor, manifest, quality
 from ..errors import PrepareError
 from ..formats import fits, openpose, prox
-from ..joints import NUM_BODY_25
-from . import Context, StageResult, index
+from ..joints import NUM_BODY_25, POSE_SIZE
+from . import Context, Plan, index
 
 VERSION = 1
 HEAD = [0, 15, 16, 17, 18]  # nose, eyes, ears: where the pinhole scale is taken
@@ -40,7 +40,7 @@ def _charades(raw: Path, row: dict, params: dict) -> dict:
               else openpose.VideoKeypoints.empty(frames))
     joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
     cam = np.full((frames, 4), np.nan, np.float32)
-    pose = np.zeros((frames, 72), np.float32)
+    pose = np.zeros((frames, POSE_SIZE["smpl"]), np.float32)
     betas = np.zeros((frames, 10), np.float32)
     has_fit = np.zeros(frames, bool)
     problems = list(people.problems.values())
@@ -146,7 +146,7 @@ def _summary(attrs, status: np.ndarray) -> dict:
             **{quality.STATUS_REASON[s]: int(counts[s]) for s in quality.STATUS_REASON}}
 
 
-def run(ctx: Context) -> StageResult:
+def plan(ctx: Context) -> Plan:
     upstream = ctx.upstream("index")
     params = ctx.params["extract"]
     out = ctx.folder("extract")
@@ -155,22 +155,21 @@ def run(ctx: Context) -> StageResult:
     if layout["kind"] == "prox":
         from ..body import ENV
         body_stamp = [ctx.body_models or os.environ.get(ENV)]
-    fingerprint = manifest.digest("extract", VERSION, params, upstream["fingerprint"], body_stamp)
-    if not ctx.force and manifest.is_current(out, fingerprint):
-        return StageResult("extract", True, manifest.read_manifest(out))
-    manifest.invalidate(out)
-    out.mkdir(parents=True, exist_ok=True)
-    rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
-    work = functools.partial(extract_video, Path(upstream["raw"]), layout["kind"], layout, params, out, ctx.body_models)
-    results = executor.run(work, rows, ctx.jobs, "extract")
-    videos = {}
-    for row, result in zip(rows, results):
-        if isinstance(result, executor.Failure):
-            videos[row["id"]] = {"status": "video_rejected", "message": result.message}
-        else:
-            videos[row["id"]] = {"status": "ok", **result}
-    ok = [v for v in videos.values() if v["status"] == "ok"]
-    counts = {"videos": len(rows), "videos_rejected": len(rows) - len(ok), "frames": sum(v["frames"] for v in ok),
-              **{reason: sum(v[reason] for v in ok) for reason in quality.STATUS_REASON.values()}}
-    found = manifest.write_manifest(out, "extract", VERSION, fingerprint, params, counts, videos=videos)
-    return StageResult("extract", False, found)
+
+    def work(_fingerprint):
+        out.mkdir(parents=True, exist_ok=True)
+        rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
+        run = functools.partial(extract_video, Path(upstream["raw"]), layout["kind"], layout, params, out,
+                                ctx.body_models)
+        videos = {}
+        for row, result in zip(rows, executor.run(run, rows, ctx.jobs, "extract")):
+            if isinstance(result, executor.Failure):
+                videos[row["id"]] = {"status": "video_rejected", "message": result.message}
+            else:
+                videos[row["id"]] = {"status": "ok", **result}
+        ok = [v for v in videos.values() if v["status"] == "ok"]
+        counts = {"videos": len(rows), "videos_rejected": len(rows) - len(ok), "frames": sum(v["frames"] for v in ok),
+                  **{reason: sum(v[reason] for v in ok) for reason in quality.STATUS_REASON.values()}}
+        return counts, {"videos": videos}
+
+    return Plan([upstream["fingerprint"], body_stamp], work)

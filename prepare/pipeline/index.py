@@ -6,25 +6,20 @@ import functools
 import os
 from pathlib import Path
 
-from .. import executor, manifest
+from .. import executor, manifest, segments
 from ..errors import PrepareError
 from ..formats import charades, openpose, prox, video
 from ..layout import Layout, load as load_layout
-from . import Context, StageResult, read_csv, write_csv
+from . import Context, Plan, read_csv, write_csv
 
 VERSION = 1
 COLUMNS = ["id", "split", "status", "message", "video", "keypoints", "fits", "has_video", "has_keypoints",
            "has_fits", "fps", "frames", "width", "height", "actions", "fingerprint"]
-# actions: "code start end;..." in seconds, as annotated.
+# actions: segments.format_times, in seconds as annotated.
 
 
 def _rel(path: Path, raw: Path) -> str:
     return os.path.relpath(path, raw)
-
-
-def _actions_text(actions) -> str:
-    """``code start end;...`` in seconds, each time as it was written (repr round-trips the decimal)."""
-    return ";".join(f"{a.label} {a.start!r} {a.end!r}" for a in actions)
 
 
 def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
@@ -37,7 +32,7 @@ def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
             rows.append({"id": v.id, "split": split, "video": _rel(layout.path(raw, layout.videos, id=v.id), raw),
                          "keypoints": _rel(layout.path(raw, layout.keypoints, id=v.id), raw),
                          "fits": _rel(layout.path(raw, layout.fits, id=v.id), raw),
-                         "actions": _actions_text(v.actions)})
+                         "actions": segments.format_times((a.label, a.start, a.end) for a in v.actions)})
     if not rows:
         raise PrepareError(raw, f"no annotation file found ({', '.join(layout.annotations.values())})")
     return rows
@@ -55,7 +50,7 @@ def _prox_videos(layout: Layout, raw: Path) -> list[dict]:
                      "video": _rel(layout.path(raw, layout.color, id=name), raw),
                      "keypoints": _rel(layout.path(raw, layout.keypoints, id=name), raw),
                      "fits": _rel(layout.path(raw, layout.fits, id=name), raw),
-                     "actions": _actions_text(labels.get(name, []))})
+                     "actions": segments.format_times((a.label, a.start, a.end) for a in labels.get(name, []))})
     return rows
 
 
@@ -82,12 +77,11 @@ def _probe(raw: Path, kind: str, row: dict) -> dict:
     return row
 
 
-def run(ctx: Context, dataset: str, raw: str | os.PathLike) -> StageResult:
+def plan(ctx: Context, dataset: str, raw: str | os.PathLike) -> Plan:
     raw = Path(raw).resolve()
     if not raw.is_dir():
         raise PrepareError(raw, "raw dataset folder not found")
     layout = load_layout(dataset)
-    params = ctx.params["index"]
     out = ctx.folder("index")
     rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
     stamps = executor.run(functools.partial(_stamp, raw), rows, ctx.jobs, "fingerprint")
@@ -95,27 +89,23 @@ def run(ctx: Context, dataset: str, raw: str | os.PathLike) -> StageResult:
     if failed:
         raise PrepareError(raw, f"cannot fingerprint the inputs: {failed.message}")
     classes_path = raw / layout.classes
-    fingerprint = manifest.digest("index", VERSION, params, dataset, layout.as_dict(), str(raw), stamps,
-                                  manifest.file_stamp(classes_path),
-                                  [manifest.file_stamp(raw / a) for a in layout.annotations.values()])
-    if not ctx.force and manifest.is_current(out, fingerprint):
-        return StageResult("index", True, manifest.read_manifest(out))
 
-    manifest.invalidate(out)
-    classes = charades.read_code_file(classes_path)
-    probed = executor.run(functools.partial(_probe, raw, layout.kind), rows, ctx.jobs, "index")
-    rows = [{**(p if isinstance(p, dict) else {**dict.fromkeys(COLUMNS, ""), **r, "status": "video_rejected",
-                                               "message": p.message, "frames": 0}),
-             "fingerprint": s} for r, p, s in zip(rows, probed, stamps)]
-    write_csv(out / "videos.csv", COLUMNS, ([r[c] for c in COLUMNS] for r in rows))
-    write_csv(out / "classes.csv", ["code", "name"], classes.items())
-    rejected = sum(r["status"] != "ok" for r in rows)
-    counts = {"videos": len(rows), "videos_rejected": rejected,
-              "frames": sum(int(r["frames"] or 0) for r in rows),
-              "missing": {k: sum(not r[f"has_{k}"] for r in rows) for k in ("video", "keypoints", "fits")}}
-    found = manifest.write_manifest(out, "index", VERSION, fingerprint, params, counts, dataset=dataset,
-                                    raw=str(raw), layout=layout.as_dict())
-    return StageResult("index", False, found)
+    def work(_fingerprint):
+        classes = charades.read_code_file(classes_path)
+        probed = executor.run(functools.partial(_probe, raw, layout.kind), rows, ctx.jobs, "index")
+        found = [{**(p if isinstance(p, dict) else {**dict.fromkeys(COLUMNS, ""), **r, "status": "video_rejected",
+                                                    "message": p.message, "frames": 0}),
+                  "fingerprint": s} for r, p, s in zip(rows, probed, stamps)]
+        write_csv(out / "videos.csv", COLUMNS, ([r[c] for c in COLUMNS] for r in found))
+        write_csv(out / "classes.csv", ["code", "name"], classes.items())
+        counts = {"videos": len(found), "videos_rejected": sum(r["status"] != "ok" for r in found),
+                  "frames": sum(int(r["frames"] or 0) for r in found),
+                  "missing": {k: sum(not r[f"has_{k}"] for r in found) for k in ("video", "keypoints", "fits")}}
+        return counts, {"dataset": dataset, "raw": str(raw), "layout": layout.as_dict()}
+
+    inputs = [dataset, layout.as_dict(), str(raw), stamps, manifest.file_stamp(classes_path),
+              [manifest.file_stamp(raw / a) for a in layout.annotations.values()]]
+    return Plan(inputs, work)
 
 
 def videos(ctx: Context) -> list[dict]:

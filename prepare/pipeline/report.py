@@ -19,8 +19,8 @@ import numpy as np
 from .. import executor, manifest, overlay, quality, report, segments
 from ..errors import PrepareError
 from ..formats import prox, video as videos
-from ..quality import REASONS
-from . import Context, StageResult, filter as filter_stage, index, read_csv
+from ..quality import REASONS, FilterParams
+from . import Context, Plan, index, read_csv
 
 VERSION = 1
 
@@ -49,7 +49,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: quality.Filt
             keypoints, projected = f["keypoints"][:], f["projected"][:]
             ppm, status = f["pixels_per_metre"][:], f["status"][:]
         verdict = quality.judge(projected, keypoints, ppm, rule)
-        reason = filter_stage.decide(status, verdict, rule.min_length)
+        reason = quality.decide(status, verdict, rule.min_length)
         report.timeline(verdict.median_deviation, verdict.bad_joints, reason, rule.tau, rule.max_bad_joints,
                         folder / "timeline.png", f"{row['id']}: per-frame deviation")
         timeline_src = f"{row['id']}/timeline.png"
@@ -85,7 +85,7 @@ def _coverage(rows: list[dict], selection: list[dict], classes: dict) -> tuple[C
     for row in rows:
         if not row["fps"]:
             continue
-        actions, _ = filter_stage.annotated_actions(row, float(row["fps"]), int(row["frames"]), classes)
+        actions, _ = segments.annotated_actions(row["actions"], float(row["fps"]), int(row["frames"]), classes)
         for a in actions:
             before[a.label] += a.end - a.start
     for s in selection:
@@ -94,64 +94,61 @@ def _coverage(rows: list[dict], selection: list[dict], classes: dict) -> tuple[C
     return before, after
 
 
-def run(ctx: Context) -> StageResult:
-    upstream = ctx.upstream("shards")
+def plan(ctx: Context) -> Plan:
+    upstream = ctx.upstream("shard")
     params = ctx.params["report"]
-    out = ctx.folder("reports")
-    fingerprint = manifest.digest("report", VERSION, params, upstream["fingerprint"])
-    if not ctx.force and manifest.is_current(out, fingerprint):
-        return StageResult("report", True, manifest.read_manifest(out))
-    index_manifest = ctx.upstream("index")
-    filter_params = ctx.upstream("filter")["parameters"]
-    rule = filter_stage.filter_params(filter_params)
-    contents = manifest.read_json(ctx.folder("shards") / "manifest.json")
-    rows = index.videos(ctx)
-    classes = index.classes(ctx)
-    filtered = {r["video"]: r for r in read_csv(ctx.folder("filter") / "videos.csv")}
-    selection = read_csv(ctx.folder("filter") / "selection.csv")
-    by_video: dict[str, list[dict]] = {}
-    for s in selection:
-        by_video.setdefault(s["video"], []).append(s)
+    out = ctx.folder("report")
 
-    partial = ctx.work / ".reports.partial"
-    if partial.exists():
-        shutil.rmtree(partial)
-    (partial / "videos").mkdir(parents=True)
-    ranked = sorted(rows, key=lambda r: -(int(filtered[r["id"]]["frames"]) - int(filtered[r["id"]]["kept"])))
-    pages = {r["id"] for r in ranked[: params["max_video_pages"]]}
-    jobs = [(r, filtered[r["id"]], by_video.get(r["id"], [])) for r in rows if r["id"] in pages]
-    work = functools.partial(video_report, ctx.work, partial, Path(index_manifest["raw"]),
-                             index_manifest["layout"]["kind"], rule, params)
-    results = executor.run(work, jobs, ctx.jobs, "report")
-    failed = [(job[0]["id"], r.message) for job, r in zip(jobs, results) if isinstance(r, executor.Failure)]
-    if failed:
-        raise PrepareError(partial, f"the report of video {failed[0][0]} failed: {failed[0][1]}")
+    def work(_fingerprint):
+        index_manifest = ctx.upstream("index")
+        rule = FilterParams.from_params(ctx.upstream("filter")["parameters"])
+        contents = manifest.read_json(ctx.folder("shard") / "manifest.json")
+        rows = index.videos(ctx)
+        classes = index.classes(ctx)
+        filtered = {r["video"]: r for r in read_csv(ctx.folder("filter") / "videos.csv")}
+        selection = read_csv(ctx.folder("filter") / "selection.csv")
+        by_video: dict[str, list[dict]] = {}
+        for s in selection:
+            by_video.setdefault(s["video"], []).append(s)
 
-    sequences = read_csv(ctx.folder("shards") / "sequences.csv")
-    lengths = [int(s["length"]) for s in sequences]
-    per_sequence = [len(segments.parse_actions(s["actions"])) for s in sequences]
-    plots = []
-    if sequences:
-        report.histogram(lengths, partial / "sequence_lengths.png", "Sequence length", "frames")
-        report.histogram(per_sequence, partial / "actions_per_sequence.png", "Actions per sequence", "actions",
-                         bins=np.arange(max(per_sequence) + 2) - 0.5)
-        plots += [("sequence_lengths.png", "sequence length histogram"),
-                  ("actions_per_sequence.png", "actions per sequence histogram")]
-    before, after = _coverage(rows, selection, classes)
-    if before:
-        report.coverage(before, after, classes, partial / "class_coverage.png")
-        plots.append(("class_coverage.png", "frames per action class before and after filtering"))
-    dropped_actions = read_csv(ctx.folder("filter") / "actions_dropped.csv")
-    parameters = {s: ctx.upstream(folder)["parameters"] for s, folder in
-                  (("index", "index"), ("extract", "extract"), ("filter", "filter"), ("shard", "shards"))}
-    page = report.index_page(contents["totals"], list(filtered.values()), dropped_actions, parameters,
-                             contents["dataset"], plots, pages)
-    (partial / "index.html").write_text(page, encoding="utf-8")
-    for name in ("videos.csv", "frames.csv"):
-        shutil.copyfile(ctx.folder("filter") / name, partial / name)
-    shutil.copyfile(ctx.folder("shards") / "sequences.csv", partial / "segments.csv")
-    manifest.replace_folder(partial, out)
-    counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
-    found = manifest.write_manifest(out, "report", VERSION, fingerprint, params, counts,
-                                    index=str(out / "index.html"))
-    return StageResult("report", False, found)
+        partial = ctx.work / ".reports.partial"
+        if partial.exists():
+            shutil.rmtree(partial)
+        (partial / "videos").mkdir(parents=True)
+        ranked = sorted(rows, key=lambda r: -(int(filtered[r["id"]]["frames"]) - int(filtered[r["id"]]["kept"])))
+        pages = {r["id"] for r in ranked[: params["max_video_pages"]]}
+        jobs = [(r, filtered[r["id"]], by_video.get(r["id"], [])) for r in rows if r["id"] in pages]
+        pages_of = functools.partial(video_report, ctx.work, partial, Path(index_manifest["raw"]),
+                                     index_manifest["layout"]["kind"], rule, params)
+        results = executor.run(pages_of, jobs, ctx.jobs, "report")
+        failed = [(job[0]["id"], r.message) for job, r in zip(jobs, results) if isinstance(r, executor.Failure)]
+        if failed:
+            raise PrepareError(partial, f"the report of video {failed[0][0]} failed: {failed[0][1]}")
+
+        sequences = read_csv(ctx.folder("shard") / "sequences.csv")
+        lengths = [int(s["length"]) for s in sequences]
+        per_sequence = [len(segments.parse_actions(s["actions"])) for s in sequences]
+        plots = []
+        if sequences:
+            report.histogram(lengths, partial / "sequence_lengths.png", "Sequence length", "frames")
+            report.histogram(per_sequence, partial / "actions_per_sequence.png", "Actions per sequence", "actions",
+                             bins=np.arange(max(per_sequence) + 2) - 0.5)
+            plots += [("sequence_lengths.png", "sequence length histogram"),
+                      ("actions_per_sequence.png", "actions per sequence histogram")]
+        before, after = _coverage(rows, selection, classes)
+        if before:
+            report.coverage(before, after, classes, partial / "class_coverage.png")
+            plots.append(("class_coverage.png", "frames per action class before and after filtering"))
+        dropped_actions = read_csv(ctx.folder("filter") / "actions_dropped.csv")
+        parameters = {s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter", "shard")}
+        page = report.index_page(contents["totals"], list(filtered.values()), dropped_actions, parameters,
+                                 contents["dataset"], plots, pages)
+        (partial / "index.html").write_text(page, encoding="utf-8")
+        for name in ("videos.csv", "frames.csv"):
+            shutil.copyfile(ctx.folder("filter") / name, partial / name)
+        shutil.copyfile(ctx.folder("shard") / "sequences.csv", partial / "segments.csv")
+        manifest.replace_folder(partial, out)
+        counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
+        return counts, {"index": str(out / "index.html")}
+
+    return Plan([upstream["fingerprint"]], work)

@@ -17,8 +17,9 @@ import numpy as np
 
 from .. import executor, manifest, segments, shards
 from ..errors import PrepareError
+from ..joints import POSE_SIZE
 from ..quality import REASONS
-from . import Context, StageResult, index, read_csv, write_csv
+from . import Context, Plan, index, read_csv, write_csv
 
 VERSION = 1
 SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "actions"]
@@ -28,7 +29,7 @@ def _frame_bytes(pose_size: int) -> int:
     return 4 * (pose_size + 3 + 75 + 75) + 8
 
 
-def plan(selection: list[dict], shard_size_mb: float, pose_size: int) -> list[tuple[str, list[dict]]]:
+def plan_shards(selection: list[dict], shard_size_mb: float, pose_size: int) -> list[tuple[str, list[dict]]]:
     """Group segments into shards: [(file name, segments)] in a deterministic order.
 
     Each split gets as few shards as keep them under about ``shard_size_mb``, of about equal size,
@@ -72,57 +73,55 @@ def write_shard(extract_dir: Path, out: Path, classes: list, dataset: str, compr
             "bytes": path.stat().st_size, "sequences": len(rows), "frames": sum(int(r["length"]) for r in rows)}
 
 
-def run(ctx: Context) -> StageResult:
+def plan(ctx: Context) -> Plan:
     upstream = ctx.upstream("filter")
     params = ctx.params["shard"]
-    if params["compression"] not in shards.COMPRESSION:
-        raise PrepareError(None, f"shard.compression must be one of {', '.join(shards.COMPRESSION)}")
-    out = ctx.folder("shards")
-    fingerprint = manifest.digest("shard", VERSION, params, upstream["fingerprint"])
-    if not ctx.force and manifest.is_current(out, fingerprint):
-        return StageResult("shard", True, manifest.read_manifest(out))
-    index_manifest = ctx.upstream("index")
-    dataset = index_manifest["dataset"]
-    classes = list(index.classes(ctx).items())
-    selection = read_csv(ctx.folder("filter") / "selection.csv")
-    body_model = index_manifest["layout"]["body_model"]
-    pose_size = 66 if body_model == "smplx" else 72
-    jobs = plan(selection, params["shard_size_mb"], pose_size)
+    out = ctx.folder("shard")
 
-    partial = ctx.work / ".shards.partial"
-    if partial.exists():
-        shutil.rmtree(partial)  # left by an interrupted run
-    partial.mkdir(parents=True)
-    work = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset, params["compression"],
-                             pose_size, body_model)
-    written = executor.run(work, jobs, ctx.jobs, "shard")
-    failed = [w for w in written if isinstance(w, executor.Failure)]
-    if failed:
-        raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
+    def work(fingerprint):
+        index_manifest = ctx.upstream("index")
+        dataset = index_manifest["dataset"]
+        classes = list(index.classes(ctx).items())
+        selection = read_csv(ctx.folder("filter") / "selection.csv")
+        body_model = index_manifest["layout"]["body_model"]
+        pose_size = POSE_SIZE[body_model]
+        jobs = plan_shards(selection, params["shard_size_mb"], pose_size)
 
-    rows = []
-    for (file, group), info in zip(jobs, written):
-        start = 0
-        for row in group:
-            rows.append([f"{row['video']}_{row['segment']}", row["video"], file, start, row["length"],
-                         row["start"], row["end"], row["actions"]])
-            start += int(row["length"])
-    write_csv(partial / "sequences.csv", SEQUENCE_COLUMNS, rows)
-    counts = upstream["counts"]
-    totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
-              "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
-              "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
-              "actions": sum(len(segments.parse_actions(r[7])) for r in rows)}
-    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
-                "body_model": body_model, "compression": params["compression"],
-                "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
-                "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
-                "fingerprint": fingerprint}
-    manifest.write_json(partial / "manifest.json", contents)
-    manifest.replace_folder(partial, out)
-    found = manifest.write_manifest(out, "shard", VERSION, fingerprint, params,
-                                    {"shards": len(written), "sequences": len(rows), "frames": totals["frames_kept"]})
-    return StageResult("shard", False, found)
+        partial = ctx.work / ".shards.partial"
+        if partial.exists():
+            shutil.rmtree(partial)  # left by an interrupted run
+        partial.mkdir(parents=True)
+        write = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset,
+                                  params["compression"], pose_size, body_model)
+        written = executor.run(write, jobs, ctx.jobs, "shard")
+        failed = [w for w in written if isinstance(w, executor.Failure)]
+        if failed:
+            raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
+
+        rows = []
+        for (file, group), info in zip(jobs, written):
+            start = 0
+            for row in group:
+                rows.append({"name": f"{row['video']}_{row['segment']}", "video": row["video"], "shard": file,
+                             "start": start, "length": row["length"], "source_start": row["start"],
+                             "source_end": row["end"], "actions": row["actions"]})
+                start += int(row["length"])
+        write_csv(partial / "sequences.csv", SEQUENCE_COLUMNS, ([r[c] for c in SEQUENCE_COLUMNS] for r in rows))
+        counts = upstream["counts"]
+        totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
+                  "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
+                  "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
+                  "actions": sum(len(segments.parse_actions(r["actions"])) for r in rows)}
+        contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
+                    "body_model": body_model, "compression": params["compression"],
+                    "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
+                    "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
+                    "fingerprint": fingerprint}
+        manifest.write_json(partial / "manifest.json", contents)
+        manifest.replace_folder(partial, out)
+        return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_kept"]}, {}
+
+    return Plan([upstream["fingerprint"]], work)
 
 
 def verify(folder: str | Path) -> list[str]:
@@ -148,10 +147,9 @@ def verify(folder: str | Path) -> list[str]:
                 if len(reader) != shard["sequences"] or n != shard["frames"]:
                     problems.append(f"{path}: holds {len(reader)} sequences / {n} frames, "
                                     f"manifest says {shard['sequences']} / {shard['frames']}")
-                f = reader._file
-                for field in shards.FRAME_FIELDS:
-                    if f[f"frames/{field}"].shape[0] != n:
-                        problems.append(f"{path}: frames/{field} has {f[f'frames/{field}'].shape[0]} rows, expected {n}")
+                for field, rows in reader.frame_rows().items():
+                    if rows != n:
+                        problems.append(f"{path}: frames/{field} has {rows} rows, expected {n}")
                 if n and (reader.starts != np.concatenate([[0], np.cumsum(reader.lengths)[:-1]])).any():
                     problems.append(f"{path}: sequences/start does not tile /frames")
         except PrepareError as exc:

@@ -1,0 +1,133 @@
+"""filter: the bad-frame rule, good runs, the minimum length and each kept segment's actions.
+
+Writes a selection, not copies, so retuning tau never reruns extract:
+    selection.csv        kept segments: video, segment, split, start, end (source frames, end exclusive),
+                         length, fps, actions ("code start end;..." frames relative to the segment)
+    frames.csv           one row per dropped frame: video, frame, reason, bad_joints, median_deviation, scale
+    videos.csv           per video: frames, kept and dropped by reason (they add up to frames)
+    actions_dropped.csv  annotated actions that reach no frame: start_after_end, outside_video, unknown_label
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import h5py
+import numpy as np
+
+from .. import executor, manifest, quality, segments
+from ..quality import REASONS, FilterParams
+from . import Context, Plan, index
+
+VERSION = 1
+SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions"]
+FRAME_COLUMNS = ["video", "frame", "reason", "bad_joints", "median_deviation", "scale"]
+VIDEO_COLUMNS = ["video", "split", "status", "frames", "kept", *REASONS, "message"]
+ACTION_COLUMNS = ["video", "label", "start", "end", "reason"]
+
+
+@dataclass
+class VideoRows:
+    """One video's rows in the four tables: videos.csv (its accounting), selection, frames, actions_dropped."""
+
+    status: str
+    frames: int
+    kept: int
+    dropped: list[int]  # frames per reason, in REASONS order
+    video: list
+    selection: list[list]
+    frame_rows: Iterable[list]
+    actions: list[tuple]
+
+
+def filter_video(extract_dir: Path, params: FilterParams, classes: dict, row: dict) -> dict:
+    with h5py.File(extract_dir / f"{row['id']}.h5", "r") as f:
+        keypoints, projected = f["keypoints"][:], f["projected"][:]
+        ppm, status = f["pixels_per_metre"][:], f["status"][:]
+        fps, frames = float(f.attrs["fps"]), int(f.attrs["frames"])
+    verdict = quality.judge(projected, keypoints, ppm, params)
+    reason = quality.decide(status, verdict, params.min_length)
+    actions, dropped_actions = segments.annotated_actions(row["actions"], fps, frames, classes)
+    kept = [(k, a, b, segments.format_actions(segments.remap(actions, a, b)))
+            for k, (a, b) in enumerate(segments.runs(reason < 0))]
+    dropped = np.flatnonzero(reason >= 0)
+    return {"fps": fps, "frames": frames, "segments": kept, "dropped": dropped, "reason": reason[dropped],
+            "bad_joints": verdict.bad_joints[dropped], "median": verdict.median_deviation[dropped],
+            "scale": ppm[dropped] * params.head_size_m,
+            "actions_dropped": [(row["id"], *action) for action in dropped_actions],
+            "counts": np.bincount(reason[dropped], minlength=len(REASONS)).tolist()}
+
+
+def _number(value: float) -> str:
+    return "" if not np.isfinite(value) else f"{value:.4g}"
+
+
+def _video_rows(row: dict, result, message: str) -> VideoRows:
+    """One video's rows from its result (None or a Failure: the video is rejected, every frame with it)."""
+    if result is None or isinstance(result, executor.Failure):
+        message = result.message if isinstance(result, executor.Failure) else message
+        frames = int(row["frames"] or 0)
+        counts = [0] * len(REASONS)
+        counts[REASONS.index("video_rejected")] = frames
+        dropped = ([row["id"], f, "video_rejected", "", "", ""] for f in range(frames))
+        video = [row["id"], row["split"], "video_rejected", frames, 0, *counts, message]
+        return VideoRows("video_rejected", frames, 0, counts, video, [], dropped, [])
+    frames, counts = result["frames"], result["counts"]
+    selection = [[row["id"], k, row["split"], a, b, b - a, repr(result["fps"]), acts]
+                 for k, a, b, acts in result["segments"]]
+    dropped = ([row["id"], int(f), REASONS[r], int(n), _number(m), _number(s)] for f, r, n, m, s in
+               zip(result["dropped"], result["reason"], result["bad_joints"], result["median"], result["scale"]))
+    kept = frames - sum(counts)
+    video = [row["id"], row["split"], "ok", frames, kept, *counts, message]
+    return VideoRows("ok", frames, kept, counts, video, selection, dropped, result["actions_dropped"])
+
+
+def plan(ctx: Context) -> Plan:
+    upstream = ctx.upstream("extract")
+    rule = FilterParams.from_params(ctx.params["filter"])
+    out = ctx.folder("filter")
+
+    def work(_fingerprint):
+        rows = index.videos(ctx)
+        classes = index.classes(ctx)
+        extracted = upstream["videos"]
+        todo = [r for r in rows if extracted.get(r["id"], {}).get("status") == "ok"]
+        todo_ids = {r["id"] for r in todo}
+        results = executor.imap(functools.partial(filter_video, ctx.folder("extract"), rule, classes), todo,
+                                ctx.jobs, "filter")
+        totals = dict.fromkeys(REASONS, 0)
+        frames_in = kept = segments_kept = actions_dropped = rejected = 0
+        tables = {"selection": SELECTION_COLUMNS, "frames": FRAME_COLUMNS, "videos": VIDEO_COLUMNS,
+                  "actions_dropped": ACTION_COLUMNS}
+        with contextlib.ExitStack() as stack:  # written as results arrive: one video in memory at a time
+            writers = {}
+            for name, header in tables.items():
+                tmp = stack.enter_context(manifest.atomic_path(out / f"{name}.csv"))
+                writers[name] = csv.writer(stack.enter_context(open(tmp, "w", newline="", encoding="utf-8")),
+                                           lineterminator="\n")
+                writers[name].writerow(header)
+            for row in rows:
+                result = next(results) if row["id"] in todo_ids else None
+                message = row["message"] or extracted.get(row["id"], {}).get("message", "")
+                video = _video_rows(row, result, message)
+                writers["videos"].writerow(video.video)
+                writers["selection"].writerows(video.selection)
+                writers["frames"].writerows(video.frame_rows)
+                writers["actions_dropped"].writerows(video.actions)
+                rejected += video.status != "ok"
+                frames_in += video.frames
+                kept += video.kept
+                segments_kept += len(video.selection)
+                actions_dropped += len(video.actions)
+                for name, n in zip(REASONS, video.dropped):
+                    totals[name] += n
+        counts = {"videos": len(rows), "videos_rejected": rejected, "frames_in": frames_in, "frames_kept": kept,
+                  "frames_dropped": totals, "segments": segments_kept, "actions_dropped": actions_dropped}
+        return counts, {}
+
+    return Plan([upstream["fingerprint"]], work)
