@@ -37,3 +37,31 @@ def test_make_help_lists_the_targets():
     out = make("help").stdout
     for target in ("setup", "prepare", "demo", "train", "test", "bench", "bench-train"):
         assert f"  {target} " in out
+
+
+def test_the_installed_wheel_runs_the_sample_outside_the_checkout(tmp_path):
+    """``pip install .`` (not editable) carries the stage settings and layouts: a run needs no checkout."""
+    python = ROOT / ".venv" / "bin" / "python"
+    source = tmp_path / "source"  # a clean copy: no build folder left from an earlier wheel
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".*", "build", "*.egg-info", "__pycache__"))
+    built = subprocess.run([str(python), "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
+                            "-w", str(tmp_path / "dist"), str(source)], capture_output=True, text=True)
+    assert built.returncode == 0, built.stderr
+    wheel = next((tmp_path / "dist").glob("prepare-*.whl"))
+    venv = tmp_path / "venv"
+    subprocess.run([str(python), "-m", "venv", "--without-pip", str(venv)], check=True)
+    site = next((venv / "lib").glob("python3*/site-packages"))
+    # The dependencies come from the checkout's environment; the package itself only from the wheel.
+    deps = subprocess.run([str(python), "-c", "import numpy, os; print(os.path.dirname(os.path.dirname(numpy.__file__)))"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    (site / "deps.pth").write_text(deps + "\n")
+    subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(site), str(wheel)],
+                   check=True)
+    run = dict(cwd=tmp_path, capture_output=True, text=True, env={"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)})
+    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import prepare; print(prepare.__file__)"], **run)
+    assert where.stdout.startswith(str(site)), where.stdout + where.stderr
+    tool = [str(venv / "bin" / "python"), "-m", "prepare"]
+    assert subprocess.run([*tool, "sample", "--dataset", "charades", "--out", "raw", "--videos", "3"], **run).returncode == 0
+    done = subprocess.run([*tool, "run", "--dataset", "charades", "--raw", "raw", "--work", "work", "--jobs", "1"], **run)
+    assert done.returncode == 0, done.stderr
+    assert subprocess.run([*tool, "verify", "work/shards"], **run).returncode == 0

@@ -123,19 +123,24 @@ def test_rerun_does_no_work_and_force_gives_the_same_bytes(charades_raw, tmp_pat
     before = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
     results = run_all(make_context(work), "charades", charades_raw)
     assert all(r.skipped for r in results)
+    (work / "reports" / "_manifest.json").unlink()
+    results = run_all(make_context(work), "charades", charades_raw)
+    assert [r.skipped for r in results] == [True] * 4 + [False]  # an interrupted stage is redone, alone
     run_all(make_context(work, force=True, jobs=2), "charades", charades_raw)
     after = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
     assert after == before
 
 
-def test_retuning_tau_reruns_filter_not_extract(charades_work, tmp_path):
+def test_retuning_tau_reruns_filter_not_extract_and_says_why(charades_work, tmp_path, caplog):
     work = tmp_path / "work"
     shutil.copytree(charades_work, work)
     stamp = (work / "extract" / "S0001.h5").stat().st_mtime_ns
     ctx = make_context(work, ["filter.tau=3.5"])
     assert run(ctx, "index", "charades", manifest.read_manifest(work / "index")["raw"]).skipped
     assert run(ctx, "extract").skipped
-    assert not run(ctx, "filter").skipped and not run(ctx, "shard").skipped
+    with caplog.at_level("INFO", logger="prepare"):
+        assert not run(ctx, "filter").skipped and not run(ctx, "shard").skipped
+    assert caplog.messages == ["filter: parameters changed: tau 1.0 -> 3.5", "shard: its inputs changed"]
     assert (work / "extract" / "S0001.h5").stat().st_mtime_ns == stamp
     assert manifest.read_manifest(work / "filter")["parameters"]["tau"] == 3.5
     drift = sum(r == "deviation" for r in reasons(work, "S0001").values())

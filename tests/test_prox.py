@@ -46,9 +46,17 @@ def test_calibration_round_trip(tmp_path):
     assert np.allclose(back.camera_matrix, calibration.camera_matrix) and np.allclose(back.dist, calibration.dist)
 
 
-def test_sample_actions(prox_raw):
-    actions = prox.read_actions(prox_raw / "actions.csv")
-    assert len(actions) == 3 and all(a.start < a.end for acts in actions.values() for a in acts)
+def test_read_actions(tmp_path):
+    path = tmp_path / "actions.csv"
+    path.write_text("recording,label,start,end\nN3Office_00150_01,a01,0.0,4.2\nMPH11_00151_01,a07,1.5,3\n"
+                    "N3Office_00150_01,a02,4.2,10.33333\n")
+    actions = prox.read_actions(path)
+    assert sorted(actions) == ["MPH11_00151_01", "N3Office_00150_01"]
+    assert [(a.label, a.start, a.end) for a in actions["N3Office_00150_01"]] == [("a01", 0.0, 4.2), ("a02", 4.2, 10.33333)]
+    assert [(a.label, a.start, a.end) for a in actions["MPH11_00151_01"]] == [("a07", 1.5, 3.0)]
+    path.write_text("recording,label,start,end\nN3Office_00150_01,a01,zero,4.2\n")
+    with pytest.raises(PrepareError, match="actions.csv: line 2: expected recording,label,start,end"):
+        prox.read_actions(path)
 
 
 def test_bad_files(tmp_path):

@@ -1,5 +1,6 @@
 """The filtered-frame report: its numbers, its files, its overlays, and that a browser opens it."""
 
+import csv
 import re
 import shutil
 import subprocess
@@ -37,8 +38,12 @@ def test_every_file_the_pages_reference_exists(charades_work):
         for target in referenced(page):
             assert (page.parent / target).exists(), f"{page.name} -> {target}"
     assert "S0005.mp4: OpenCV cannot open" in (reports / "index.html").read_text()  # rejected, with its message
-    for table in ("videos.csv", "frames.csv", "segments.csv"):
-        assert (reports / table).stat().st_size > 0
+    tables = {"videos.csv": charades_work / "filter" / "videos.csv", "frames.csv": charades_work / "filter" / "frames.csv",
+              "segments.csv": charades_work / "shards" / "sequences.csv"}
+    for table, source in tables.items():
+        with open(reports / table, newline="") as copy, open(source, newline="") as original:
+            copied, rows = list(csv.DictReader(copy)), list(csv.DictReader(original))
+        assert len(copied) == len(rows) > 0 and copied == rows, table
 
 
 def _overlay(work, video, frame):

@@ -1,14 +1,16 @@
 """The preparation stages: index -> extract -> filter -> shard -> report, and the one runner they share.
 
-Each stage module gives a ``plan(ctx)``: what its fingerprint covers, and the work. The runner does the
-rest, the same way for every stage: it skips the work when the stored fingerprint matches, says why a
-stage is stale when it is not, removes the old manifest before the work starts (so an interrupted
-rewrite is never taken as complete) and writes ``_manifest.json`` last.
+Each stage module gives ``work(step)``, or, when its fingerprint covers more than its upstream stage and
+its parameters, ``plan(step, ...)``: those inputs and the work. The runner does the rest, the same way for every stage: it reads the upstream
+manifest, skips the work when the stored fingerprint matches, says why a stage is stale when it is not,
+removes the old manifest before the work starts (so an interrupted rewrite is never taken as complete)
+and writes ``_manifest.json`` last.
 """
 
 from __future__ import annotations
 
 import csv
+import functools
 import importlib
 import logging
 import os
@@ -25,19 +27,20 @@ log = logging.getLogger("prepare")
 
 @dataclass(frozen=True)
 class Stage:
-    """A stage: its name (the command and the settings table), its folder under WORK, its module."""
+    """A stage: its name (the command and the settings table), its folder under WORK, its module, its upstream."""
 
     name: str
     folder: str
     module: str
+    upstream: str | None
 
     def load(self):
         return importlib.import_module(f"{__name__}.{self.module}")
 
 
-STAGES = (Stage("index", "index", "index"), Stage("extract", "extract", "extract"),
-          Stage("filter", "filter", "selection"), Stage("shard", "shards", "shard"),
-          Stage("report", "reports", "report"))
+STAGES = (Stage("index", "index", "index", None), Stage("extract", "extract", "extract", "index"),
+          Stage("filter", "filter", "selection", "extract"), Stage("shard", "shards", "shard", "filter"),
+          Stage("report", "reports", "report", "shard"))
 BY_NAME = {s.name: s for s in STAGES}
 
 
@@ -70,14 +73,25 @@ class Context:
 
 
 @dataclass
-class Plan:
-    """A stage's fingerprint inputs (beside its name, version and parameters) and its work.
+class Step:
+    """One run of a stage, as the runner resolved it."""
 
-    ``work(fingerprint)`` writes the stage folder and returns (counts, other manifest fields).
+    ctx: Context
+    params: dict  # the stage's resolved parameters
+    out: Path  # the stage's folder
+    upstream: dict | None  # the upstream stage's manifest
+    fingerprint: str = ""  # set before the work starts
+
+
+@dataclass
+class Plan:
+    """A stage's own fingerprint inputs (beside its name, version, parameters and upstream) and its work.
+
+    ``work()`` writes the stage folder and returns (counts, other manifest fields).
     """
 
     inputs: list
-    work: Callable[[str], tuple[dict, dict]]
+    work: Callable[[], tuple[dict, dict]]
 
 
 @dataclass
@@ -89,20 +103,22 @@ class StageResult:
 
 def run(ctx: Context, name: str, *args) -> StageResult:
     """Run one stage unless it is up to date."""
-    module = BY_NAME[name].load()
-    folder = ctx.folder(name)
-    plan = module.plan(ctx, *args)
-    params = ctx.params[name]
-    fingerprint = manifest.digest(name, module.VERSION, params, *plan.inputs)
-    found = manifest.read_manifest(folder)
-    if found is not None and found.get("fingerprint") == fingerprint and not ctx.force:
+    stage = BY_NAME[name]
+    module = stage.load()
+    upstream = ctx.upstream(stage.upstream) if stage.upstream else None
+    step = Step(ctx, ctx.params[name], ctx.folder(name), upstream)
+    plan = module.plan(step, *args) if hasattr(module, "plan") else Plan([], functools.partial(module.work, step))
+    step.fingerprint = manifest.digest(name, module.VERSION, step.params, upstream and upstream["fingerprint"],
+                                       *plan.inputs)
+    found = manifest.read_manifest(step.out)
+    current = found is not None and found.get("fingerprint") == step.fingerprint
+    if current and not ctx.force:
         return StageResult(name, True, found)
-    log.info("%s: %s", name, "--force" if found is not None and found.get("fingerprint") == fingerprint
-             else stale_because(found, module.VERSION, params))
-    manifest.invalidate(folder)
-    counts, extra = plan.work(fingerprint)
-    return StageResult(name, False, manifest.write_manifest(folder, name, module.VERSION, fingerprint, params,
-                                                            counts, **extra))
+    log.info("%s: %s", name, "--force" if current else stale_because(found, module.VERSION, step.params))
+    manifest.invalidate(step.out)
+    counts, extra = plan.work()
+    return StageResult(name, False, manifest.write_manifest(step.out, name, module.VERSION, step.fingerprint,
+                                                            step.params, counts, **extra))
 
 
 def stale_because(found: dict | None, version: int, params: dict) -> str:

@@ -23,7 +23,7 @@ from .. import camera, executor, manifest, quality
 from ..errors import PrepareError
 from ..formats import fits, openpose, prox
 from ..joints import NUM_BODY_25, POSE_SIZE
-from . import Context, Plan, index
+from . import Plan, Step, index
 
 VERSION = 1
 HEAD = [0, 15, 16, 17, 18]  # nose, eyes, ears: where the pinhole scale is taken
@@ -146,30 +146,28 @@ def _summary(attrs, status: np.ndarray) -> dict:
             **{quality.STATUS_REASON[s]: int(counts[s]) for s in quality.STATUS_REASON}}
 
 
-def plan(ctx: Context) -> Plan:
-    upstream = ctx.upstream("index")
-    params = ctx.params["extract"]
-    out = ctx.folder("extract")
-    layout = upstream["layout"]
+def plan(step: Step) -> Plan:
+    layout = step.upstream["layout"]
     body_stamp = None
     if layout["kind"] == "prox":
         from ..body import ENV
-        body_stamp = [ctx.body_models or os.environ.get(ENV)]
+        body_stamp = [step.ctx.body_models or os.environ.get(ENV)]
+    return Plan([body_stamp], functools.partial(_extract_all, step))
 
-    def work(_fingerprint):
-        out.mkdir(parents=True, exist_ok=True)
-        rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
-        run = functools.partial(extract_video, Path(upstream["raw"]), layout["kind"], layout, params, out,
-                                ctx.body_models)
-        videos = {}
-        for row, result in zip(rows, executor.run(run, rows, ctx.jobs, "extract")):
-            if isinstance(result, executor.Failure):
-                videos[row["id"]] = {"status": "video_rejected", "message": result.message}
-            else:
-                videos[row["id"]] = {"status": "ok", **result}
-        ok = [v for v in videos.values() if v["status"] == "ok"]
-        counts = {"videos": len(rows), "videos_rejected": len(rows) - len(ok), "frames": sum(v["frames"] for v in ok),
-                  **{reason: sum(v[reason] for v in ok) for reason in quality.STATUS_REASON.values()}}
-        return counts, {"videos": videos}
 
-    return Plan([upstream["fingerprint"], body_stamp], work)
+def _extract_all(step: Step) -> tuple[dict, dict]:
+    ctx, layout = step.ctx, step.upstream["layout"]
+    step.out.mkdir(parents=True, exist_ok=True)
+    rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
+    run = functools.partial(extract_video, Path(step.upstream["raw"]), layout["kind"], layout, step.params, step.out,
+                            ctx.body_models)
+    videos = {}
+    for row, result in zip(rows, executor.run(run, rows, ctx.jobs, "extract")):
+        if isinstance(result, executor.Failure):
+            videos[row["id"]] = {"status": "video_rejected", "message": result.message}
+        else:
+            videos[row["id"]] = {"status": "ok", **result}
+    ok = [v for v in videos.values() if v["status"] == "ok"]
+    counts = {"videos": len(rows), "videos_rejected": len(rows) - len(ok), "frames": sum(v["frames"] for v in ok),
+              **{reason: sum(v[reason] for v in ok) for reason in quality.STATUS_REASON.values()}}
+    return counts, {"videos": videos}

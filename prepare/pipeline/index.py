@@ -10,7 +10,7 @@ from .. import executor, manifest, segments
 from ..errors import PrepareError
 from ..formats import charades, openpose, prox, video
 from ..layout import Layout, load as load_layout
-from . import Context, Plan, read_csv, write_csv
+from . import Context, Plan, Step, read_csv, write_csv
 
 VERSION = 1
 COLUMNS = ["id", "split", "status", "message", "video", "keypoints", "fits", "has_video", "has_keypoints",
@@ -77,12 +77,12 @@ def _probe(raw: Path, kind: str, row: dict) -> dict:
     return row
 
 
-def plan(ctx: Context, dataset: str, raw: str | os.PathLike) -> Plan:
+def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
+    ctx, out = step.ctx, step.out
     raw = Path(raw).resolve()
     if not raw.is_dir():
         raise PrepareError(raw, "raw dataset folder not found")
     layout = load_layout(dataset)
-    out = ctx.folder("index")
     rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
     stamps = executor.run(functools.partial(_stamp, raw), rows, ctx.jobs, "fingerprint")
     failed = next((s for s in stamps if isinstance(s, executor.Failure)), None)
@@ -90,7 +90,7 @@ def plan(ctx: Context, dataset: str, raw: str | os.PathLike) -> Plan:
         raise PrepareError(raw, f"cannot fingerprint the inputs: {failed.message}")
     classes_path = raw / layout.classes
 
-    def work(_fingerprint):
+    def work():
         classes = charades.read_code_file(classes_path)
         probed = executor.run(functools.partial(_probe, raw, layout.kind), rows, ctx.jobs, "index")
         found = [{**(p if isinstance(p, dict) else {**dict.fromkeys(COLUMNS, ""), **r, "status": "video_rejected",

@@ -20,7 +20,7 @@ from .. import executor, manifest, overlay, quality, report, segments
 from ..errors import PrepareError
 from ..formats import prox, video as videos
 from ..quality import REASONS, FilterParams
-from . import Context, Plan, index, read_csv
+from . import Step, index, read_csv
 
 VERSION = 1
 
@@ -94,61 +94,55 @@ def _coverage(rows: list[dict], selection: list[dict], classes: dict) -> tuple[C
     return before, after
 
 
-def plan(ctx: Context) -> Plan:
-    upstream = ctx.upstream("shard")
-    params = ctx.params["report"]
-    out = ctx.folder("report")
+def work(step: Step) -> tuple[dict, dict]:
+    ctx, out, params = step.ctx, step.out, step.params
+    index_manifest = ctx.upstream("index")
+    rule = FilterParams.from_params(ctx.upstream("filter")["parameters"])
+    contents = manifest.read_json(ctx.folder("shard") / "manifest.json")
+    rows = index.videos(ctx)
+    classes = index.classes(ctx)
+    filtered = {r["video"]: r for r in read_csv(ctx.folder("filter") / "videos.csv")}
+    selection = read_csv(ctx.folder("filter") / "selection.csv")
+    by_video: dict[str, list[dict]] = {}
+    for s in selection:
+        by_video.setdefault(s["video"], []).append(s)
 
-    def work(_fingerprint):
-        index_manifest = ctx.upstream("index")
-        rule = FilterParams.from_params(ctx.upstream("filter")["parameters"])
-        contents = manifest.read_json(ctx.folder("shard") / "manifest.json")
-        rows = index.videos(ctx)
-        classes = index.classes(ctx)
-        filtered = {r["video"]: r for r in read_csv(ctx.folder("filter") / "videos.csv")}
-        selection = read_csv(ctx.folder("filter") / "selection.csv")
-        by_video: dict[str, list[dict]] = {}
-        for s in selection:
-            by_video.setdefault(s["video"], []).append(s)
+    partial = ctx.work / ".reports.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    (partial / "videos").mkdir(parents=True)
+    ranked = sorted(rows, key=lambda r: -(int(filtered[r["id"]]["frames"]) - int(filtered[r["id"]]["kept"])))
+    pages = {r["id"] for r in ranked[: params["max_video_pages"]]}
+    jobs = [(r, filtered[r["id"]], by_video.get(r["id"], [])) for r in rows if r["id"] in pages]
+    pages_of = functools.partial(video_report, ctx.work, partial, Path(index_manifest["raw"]),
+                                 index_manifest["layout"]["kind"], rule, params)
+    results = executor.run(pages_of, jobs, ctx.jobs, "report")
+    failed = [(job[0]["id"], r.message) for job, r in zip(jobs, results) if isinstance(r, executor.Failure)]
+    if failed:
+        raise PrepareError(partial, f"the report of video {failed[0][0]} failed: {failed[0][1]}")
 
-        partial = ctx.work / ".reports.partial"
-        if partial.exists():
-            shutil.rmtree(partial)
-        (partial / "videos").mkdir(parents=True)
-        ranked = sorted(rows, key=lambda r: -(int(filtered[r["id"]]["frames"]) - int(filtered[r["id"]]["kept"])))
-        pages = {r["id"] for r in ranked[: params["max_video_pages"]]}
-        jobs = [(r, filtered[r["id"]], by_video.get(r["id"], [])) for r in rows if r["id"] in pages]
-        pages_of = functools.partial(video_report, ctx.work, partial, Path(index_manifest["raw"]),
-                                     index_manifest["layout"]["kind"], rule, params)
-        results = executor.run(pages_of, jobs, ctx.jobs, "report")
-        failed = [(job[0]["id"], r.message) for job, r in zip(jobs, results) if isinstance(r, executor.Failure)]
-        if failed:
-            raise PrepareError(partial, f"the report of video {failed[0][0]} failed: {failed[0][1]}")
-
-        sequences = read_csv(ctx.folder("shard") / "sequences.csv")
-        lengths = [int(s["length"]) for s in sequences]
-        per_sequence = [len(segments.parse_actions(s["actions"])) for s in sequences]
-        plots = []
-        if sequences:
-            report.histogram(lengths, partial / "sequence_lengths.png", "Sequence length", "frames")
-            report.histogram(per_sequence, partial / "actions_per_sequence.png", "Actions per sequence", "actions",
-                             bins=np.arange(max(per_sequence) + 2) - 0.5)
-            plots += [("sequence_lengths.png", "sequence length histogram"),
-                      ("actions_per_sequence.png", "actions per sequence histogram")]
-        before, after = _coverage(rows, selection, classes)
-        if before:
-            report.coverage(before, after, classes, partial / "class_coverage.png")
-            plots.append(("class_coverage.png", "frames per action class before and after filtering"))
-        dropped_actions = read_csv(ctx.folder("filter") / "actions_dropped.csv")
-        parameters = {s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter", "shard")}
-        page = report.index_page(contents["totals"], list(filtered.values()), dropped_actions, parameters,
-                                 contents["dataset"], plots, pages)
-        (partial / "index.html").write_text(page, encoding="utf-8")
-        for name in ("videos.csv", "frames.csv"):
-            shutil.copyfile(ctx.folder("filter") / name, partial / name)
-        shutil.copyfile(ctx.folder("shard") / "sequences.csv", partial / "segments.csv")
-        manifest.replace_folder(partial, out)
-        counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
-        return counts, {"index": str(out / "index.html")}
-
-    return Plan([upstream["fingerprint"]], work)
+    sequences = read_csv(ctx.folder("shard") / "sequences.csv")
+    lengths = [int(s["length"]) for s in sequences]
+    per_sequence = [len(segments.parse_actions(s["actions"])) for s in sequences]
+    plots = []
+    if sequences:
+        report.histogram(lengths, partial / "sequence_lengths.png", "Sequence length", "frames")
+        report.histogram(per_sequence, partial / "actions_per_sequence.png", "Actions per sequence", "actions",
+                         bins=np.arange(max(per_sequence) + 2) - 0.5)
+        plots += [("sequence_lengths.png", "sequence length histogram"),
+                  ("actions_per_sequence.png", "actions per sequence histogram")]
+    before, after = _coverage(rows, selection, classes)
+    if before:
+        report.coverage(before, after, classes, partial / "class_coverage.png")
+        plots.append(("class_coverage.png", "frames per action class before and after filtering"))
+    dropped_actions = read_csv(ctx.folder("filter") / "actions_dropped.csv")
+    parameters = {s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter", "shard")}
+    page = report.index_page(contents["totals"], list(filtered.values()), dropped_actions, parameters,
+                             contents["dataset"], plots, pages)
+    (partial / "index.html").write_text(page, encoding="utf-8")
+    for name in ("videos.csv", "frames.csv"):
+        shutil.copyfile(ctx.folder("filter") / name, partial / name)
+    shutil.copyfile(ctx.folder("shard") / "sequences.csv", partial / "segments.csv")
+    manifest.replace_folder(partial, out)
+    counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
+    return counts, {"index": str(out / "index.html")}

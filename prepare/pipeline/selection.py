@@ -22,7 +22,7 @@ import numpy as np
 
 from .. import executor, manifest, quality, segments
 from ..quality import REASONS, FilterParams
-from . import Context, Plan, index
+from . import Step, index
 
 VERSION = 1
 SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions"]
@@ -87,47 +87,42 @@ def _video_rows(row: dict, result, message: str) -> VideoRows:
     return VideoRows("ok", frames, kept, counts, video, selection, dropped, result["actions_dropped"])
 
 
-def plan(ctx: Context) -> Plan:
-    upstream = ctx.upstream("extract")
-    rule = FilterParams.from_params(ctx.params["filter"])
-    out = ctx.folder("filter")
-
-    def work(_fingerprint):
-        rows = index.videos(ctx)
-        classes = index.classes(ctx)
-        extracted = upstream["videos"]
-        todo = [r for r in rows if extracted.get(r["id"], {}).get("status") == "ok"]
-        todo_ids = {r["id"] for r in todo}
-        results = executor.imap(functools.partial(filter_video, ctx.folder("extract"), rule, classes), todo,
-                                ctx.jobs, "filter")
-        totals = dict.fromkeys(REASONS, 0)
-        frames_in = kept = segments_kept = actions_dropped = rejected = 0
-        tables = {"selection": SELECTION_COLUMNS, "frames": FRAME_COLUMNS, "videos": VIDEO_COLUMNS,
-                  "actions_dropped": ACTION_COLUMNS}
-        with contextlib.ExitStack() as stack:  # written as results arrive: one video in memory at a time
-            writers = {}
-            for name, header in tables.items():
-                tmp = stack.enter_context(manifest.atomic_path(out / f"{name}.csv"))
-                writers[name] = csv.writer(stack.enter_context(open(tmp, "w", newline="", encoding="utf-8")),
-                                           lineterminator="\n")
-                writers[name].writerow(header)
-            for row in rows:
-                result = next(results) if row["id"] in todo_ids else None
-                message = row["message"] or extracted.get(row["id"], {}).get("message", "")
-                video = _video_rows(row, result, message)
-                writers["videos"].writerow(video.video)
-                writers["selection"].writerows(video.selection)
-                writers["frames"].writerows(video.frame_rows)
-                writers["actions_dropped"].writerows(video.actions)
-                rejected += video.status != "ok"
-                frames_in += video.frames
-                kept += video.kept
-                segments_kept += len(video.selection)
-                actions_dropped += len(video.actions)
-                for name, n in zip(REASONS, video.dropped):
-                    totals[name] += n
-        counts = {"videos": len(rows), "videos_rejected": rejected, "frames_in": frames_in, "frames_kept": kept,
-                  "frames_dropped": totals, "segments": segments_kept, "actions_dropped": actions_dropped}
-        return counts, {}
-
-    return Plan([upstream["fingerprint"]], work)
+def work(step: Step) -> tuple[dict, dict]:
+    ctx, upstream, out = step.ctx, step.upstream, step.out
+    rule = FilterParams.from_params(step.params)
+    rows = index.videos(ctx)
+    classes = index.classes(ctx)
+    extracted = upstream["videos"]
+    todo = [r for r in rows if extracted.get(r["id"], {}).get("status") == "ok"]
+    todo_ids = {r["id"] for r in todo}
+    results = executor.imap(functools.partial(filter_video, ctx.folder("extract"), rule, classes), todo,
+                            ctx.jobs, "filter")
+    totals = dict.fromkeys(REASONS, 0)
+    frames_in = kept = segments_kept = actions_dropped = rejected = 0
+    tables = {"selection": SELECTION_COLUMNS, "frames": FRAME_COLUMNS, "videos": VIDEO_COLUMNS,
+              "actions_dropped": ACTION_COLUMNS}
+    with contextlib.ExitStack() as stack:  # written as results arrive: one video in memory at a time
+        writers = {}
+        for name, header in tables.items():
+            tmp = stack.enter_context(manifest.atomic_path(out / f"{name}.csv"))
+            writers[name] = csv.writer(stack.enter_context(open(tmp, "w", newline="", encoding="utf-8")),
+                                       lineterminator="\n")
+            writers[name].writerow(header)
+        for row in rows:
+            result = next(results) if row["id"] in todo_ids else None
+            message = row["message"] or extracted.get(row["id"], {}).get("message", "")
+            video = _video_rows(row, result, message)
+            writers["videos"].writerow(video.video)
+            writers["selection"].writerows(video.selection)
+            writers["frames"].writerows(video.frame_rows)
+            writers["actions_dropped"].writerows(video.actions)
+            rejected += video.status != "ok"
+            frames_in += video.frames
+            kept += video.kept
+            segments_kept += len(video.selection)
+            actions_dropped += len(video.actions)
+            for name, n in zip(REASONS, video.dropped):
+                totals[name] += n
+    counts = {"videos": len(rows), "videos_rejected": rejected, "frames_in": frames_in, "frames_kept": kept,
+              "frames_dropped": totals, "segments": segments_kept, "actions_dropped": actions_dropped}
+    return counts, {}

@@ -19,7 +19,7 @@ from .. import executor, manifest, segments, shards
 from ..errors import PrepareError
 from ..joints import POSE_SIZE
 from ..quality import REASONS
-from . import Context, Plan, index, read_csv, write_csv
+from . import Step, index, read_csv, write_csv
 
 VERSION = 1
 SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "actions"]
@@ -73,55 +73,49 @@ def write_shard(extract_dir: Path, out: Path, classes: list, dataset: str, compr
             "bytes": path.stat().st_size, "sequences": len(rows), "frames": sum(int(r["length"]) for r in rows)}
 
 
-def plan(ctx: Context) -> Plan:
-    upstream = ctx.upstream("filter")
-    params = ctx.params["shard"]
-    out = ctx.folder("shard")
+def work(step: Step) -> tuple[dict, dict]:
+    ctx, upstream, out, params, fingerprint = step.ctx, step.upstream, step.out, step.params, step.fingerprint
+    index_manifest = ctx.upstream("index")
+    dataset = index_manifest["dataset"]
+    classes = list(index.classes(ctx).items())
+    selection = read_csv(ctx.folder("filter") / "selection.csv")
+    body_model = index_manifest["layout"]["body_model"]
+    pose_size = POSE_SIZE[body_model]
+    jobs = plan_shards(selection, params["shard_size_mb"], pose_size)
 
-    def work(fingerprint):
-        index_manifest = ctx.upstream("index")
-        dataset = index_manifest["dataset"]
-        classes = list(index.classes(ctx).items())
-        selection = read_csv(ctx.folder("filter") / "selection.csv")
-        body_model = index_manifest["layout"]["body_model"]
-        pose_size = POSE_SIZE[body_model]
-        jobs = plan_shards(selection, params["shard_size_mb"], pose_size)
+    partial = ctx.work / ".shards.partial"
+    if partial.exists():
+        shutil.rmtree(partial)  # left by an interrupted run
+    partial.mkdir(parents=True)
+    write = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset,
+                              params["compression"], pose_size, body_model)
+    written = executor.run(write, jobs, ctx.jobs, "shard")
+    failed = [w for w in written if isinstance(w, executor.Failure)]
+    if failed:
+        raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
 
-        partial = ctx.work / ".shards.partial"
-        if partial.exists():
-            shutil.rmtree(partial)  # left by an interrupted run
-        partial.mkdir(parents=True)
-        write = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset,
-                                  params["compression"], pose_size, body_model)
-        written = executor.run(write, jobs, ctx.jobs, "shard")
-        failed = [w for w in written if isinstance(w, executor.Failure)]
-        if failed:
-            raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
-
-        rows = []
-        for (file, group), info in zip(jobs, written):
-            start = 0
-            for row in group:
-                rows.append({"name": f"{row['video']}_{row['segment']}", "video": row["video"], "shard": file,
-                             "start": start, "length": row["length"], "source_start": row["start"],
-                             "source_end": row["end"], "actions": row["actions"]})
-                start += int(row["length"])
-        write_csv(partial / "sequences.csv", SEQUENCE_COLUMNS, ([r[c] for c in SEQUENCE_COLUMNS] for r in rows))
-        counts = upstream["counts"]
-        totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
-                  "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
-                  "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
-                  "actions": sum(len(segments.parse_actions(r["actions"])) for r in rows)}
-        contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
-                    "body_model": body_model, "compression": params["compression"],
-                    "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
-                    "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
-                    "fingerprint": fingerprint}
-        manifest.write_json(partial / "manifest.json", contents)
-        manifest.replace_folder(partial, out)
-        return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_kept"]}, {}
-
-    return Plan([upstream["fingerprint"]], work)
+    rows = []
+    for (file, group), info in zip(jobs, written):
+        start = 0
+        for row in group:
+            rows.append({"name": f"{row['video']}_{row['segment']}", "video": row["video"], "shard": file,
+                         "start": start, "length": row["length"], "source_start": row["start"],
+                         "source_end": row["end"], "actions": row["actions"]})
+            start += int(row["length"])
+    write_csv(partial / "sequences.csv", SEQUENCE_COLUMNS, ([r[c] for c in SEQUENCE_COLUMNS] for r in rows))
+    counts = upstream["counts"]
+    totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
+              "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
+              "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
+              "actions": sum(len(segments.parse_actions(r["actions"])) for r in rows)}
+    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
+                "body_model": body_model, "compression": params["compression"],
+                "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
+                "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
+                "fingerprint": fingerprint}
+    manifest.write_json(partial / "manifest.json", contents)
+    manifest.replace_folder(partial, out)
+    return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_kept"]}, {}
 
 
 def verify(folder: str | Path) -> list[str]:
