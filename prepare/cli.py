@@ -90,16 +90,19 @@ def _report(result):
 @click.option("--seconds", type=click.FloatRange(min=7), default=None,
               help="Make every video this long [default: 6-10 s each].")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--profile", type=click.Choice(["default", "eval"]), default="default", show_default=True,
+              help="default: a few videos, each planting the problems the pipeline handles; eval: a larger, "
+                   "mostly clean dataset of 32 varied action classes for evaluating motion models.")
 @jobs_option
 @_domain_errors
-def sample(dataset, out, videos, seconds, seed, jobs):
-    """Write the embedded sample raw dataset (deterministic; a few MB).
+def sample(dataset, out, videos, seconds, seed, profile, jobs):
+    """Write the embedded sample raw dataset (deterministic; a few MB, or ~100 MB with --profile eval).
 
     Example: prepare sample --dataset charades --out build/sample-raw
     """
     from . import sample as samples
     name = "charades" if dataset == "sample" else dataset
-    samples.write(name, out, videos, seed, seconds, jobs or 1)
+    samples.write(name, out, videos, seed, seconds, jobs or 1, profile=profile)
     click.echo(f"wrote the {name} sample to {out}", err=True)
 
 

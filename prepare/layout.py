@@ -42,15 +42,20 @@ class Layout:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
 
 
-def load(name: str, directory=MANIFESTS) -> Layout:
-    path = directory / f"{name}.toml"
+def read_toml(path, missing: str) -> dict:
+    """A layout or settings file's tables, or one line naming the file and the problem."""
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        known = ", ".join(sorted(p.name[:-5] for p in directory.iterdir() if p.name.endswith(".toml")))
-        raise PrepareError(path, f"unknown dataset {name!r} (known: {known})") from None
+        raise PrepareError(path, missing) from None
     except tomllib.TOMLDecodeError as exc:
         raise PrepareError(path, f"not valid TOML ({exc})") from None
+
+
+def load(name: str, directory=MANIFESTS) -> Layout:
+    path = directory / f"{name}.toml"
+    known = ", ".join(sorted(p.name[:-5] for p in directory.iterdir() if p.name.endswith(".toml")))
+    data = read_toml(path, f"unknown dataset {name!r} (known: {known})")
     if "extends" in data:
         base = load(data.pop("extends"), directory)
         data = {**base.as_dict(), **data}

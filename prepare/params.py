@@ -16,6 +16,7 @@ from typing import Callable
 
 from .errors import PrepareError
 from .joints import BODY_25
+from .layout import read_toml
 from .shards import COMPRESSION
 
 STAGE_FILES = resources.files("prepare._stages")
@@ -131,14 +132,7 @@ def split(text: str) -> tuple[str, str]:
 
 
 def _read(stage: str) -> dict:
-    path = STAGE_FILES / f"{stage}.toml"
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PrepareError(path, "the stage's settings file is missing from the installation") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise PrepareError(path, f"not valid TOML ({exc})") from None
-    return data
+    return read_toml(STAGE_FILES / f"{stage}.toml", "the stage's settings file is missing from the installation")
 
 
 def _checked(table: str, values: dict, path) -> dict:
