@@ -14,7 +14,7 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import PrepareError
+from .errors import PrepareError, WorkError
 from .layout import DATASETS
 from .params import SettingError
 
@@ -27,6 +27,9 @@ def _domain_errors(fn):
             return fn(*args, **kwargs)
         except PrepareError as exc:
             raise click.ClickException(str(exc)) from None
+        except WorkError as exc:  # not the input's fault: nothing was recorded, a rerun redoes the work
+            logging.getLogger("prepare").info("%s", exc.details.rstrip())
+            raise click.ClickException(f"{exc} (nothing was recorded; rerun to redo it, -v for the traceback)") from None
         except SettingError as exc:
             click.echo(f"Error: --set {exc}", err=True)
             raise click.exceptions.Exit(2) from None

@@ -1,4 +1,9 @@
-"""Run per-video work on a local process pool, with progress, never stopping at one failure."""
+"""Run per-video work on a local process pool, with progress.
+
+Bad input never stops a dataset: a worker's ``PrepareError`` becomes a ``Failure``, which the stage
+records as that video's rejection. Anything else (a bug, a full disk, no memory) is not the input's
+fault: it stops the stage with a ``WorkError`` naming the item, so that nothing is cached as rejected.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,7 @@ import traceback
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterable, TypeVar
 
-from .errors import PrepareError
+from .errors import PrepareError, WorkError
 
 T = TypeVar("T")
 
@@ -28,14 +33,38 @@ class Failure:
         return f"Failure({self.message!r})"
 
 
+class _Broken:
+    """What a worker raised that is not an input problem, carried back to the parent to be raised there."""
+
+    def __init__(self, message: str, details: str):
+        self.message, self.details = message, details
+
+
+def _name(item) -> str:
+    """How an item is named in an error: a video's id, a shard's file name."""
+    if isinstance(item, dict):
+        return str(item.get("id", item))
+    if isinstance(item, tuple) and item:
+        return _name(item[0])
+    return str(item)
+
+
 def _guarded(fn: Callable, item):
     try:
         return fn(item)
     except PrepareError as exc:
         return Failure(str(exc))
-    except Exception as exc:  # one bad video never stops a dataset run; say what broke
+    except Exception as exc:
         where = traceback.extract_tb(exc.__traceback__)[-1]
-        return Failure(f"{type(exc).__name__}: {exc} (at {os.path.basename(where.filename)}:{where.lineno})")
+        return _Broken(f"{_name(item)}: {type(exc).__name__}: {exc} (at {os.path.basename(where.filename)}:"
+                       f"{where.lineno})", traceback.format_exc())
+
+
+def _checked(results, label: str):
+    for result in results:
+        if isinstance(result, _Broken):
+            raise WorkError(f"{label} stopped at {result.message}", result.details)
+        yield result
 
 
 def progress(iterable, total: int, label: str, show: bool | None = None):
@@ -49,20 +78,24 @@ def progress(iterable, total: int, label: str, show: bool | None = None):
 def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = ""):
     """Yield ``fn(item)`` for each item, in order, computed in ``jobs`` processes.
 
-    An exception becomes a ``Failure``. Results are yielded as they are ready, so a caller that
+    A ``PrepareError`` becomes a ``Failure``; any other exception raises ``WorkError``. Results are yielded as they are ready, so a caller that
     writes them out as they come holds one at a time, however long the list.
     """
     items = list(items)
     if jobs <= 1 or len(items) <= 1:
-        yield from (_guarded(fn, item) for item in progress(items, len(items), label))
+        yield from _checked((_guarded(fn, item) for item in progress(items, len(items), label)), label)
         return
     context = multiprocessing.get_context("fork")
-    with ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=context) as pool:
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=context)
+    try:
         # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
         chunk = max(1, min(16, len(items) // (jobs * 32)))
-        yield from progress(pool.map(_guarded, [fn] * len(items), items, chunksize=chunk), len(items), label)
+        yield from _checked(progress(pool.map(_guarded, [fn] * len(items), items, chunksize=chunk), len(items),
+                                     label), label)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # a stopped stage does not wait for the rest
 
 
 def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "") -> list:
-    """``[fn(item) ...]`` in order, in ``jobs`` processes; an exception becomes a ``Failure``."""
+    """``[fn(item) ...]`` in order, in ``jobs`` processes; bad input becomes a ``Failure`` (see ``imap``)."""
     return list(imap(fn, items, jobs, label))

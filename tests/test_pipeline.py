@@ -249,3 +249,28 @@ def test_shard_plan_splits_evenly_and_in_order():
     assert [len(rows) for _, rows in plan] == [3, 4, 3, 3]
     assert [r["video"] for _, rows in plan for r in rows] == sorted(r["video"] for r in selection if r["split"] == "test") \
         + [f"V{i:03d}" for i in range(10)]
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_bug_in_a_stage_stops_it_and_is_never_cached_as_a_rejection(jobs, charades_raw, tmp_path, monkeypatch):
+    from prepare.errors import WorkError
+    from prepare.pipeline import extract
+
+    work = tmp_path / "work"
+    ctx = make_context(work, jobs=jobs)
+    run(ctx, "index", "charades", charades_raw)
+    real = extract._charades
+
+    def broken(raw, row, params):
+        if row["id"] == "S0003":
+            raise AttributeError("'NoneType' object has no attribute 'frame_ids'")
+        return real(raw, row, params)
+
+    monkeypatch.setattr(extract, "_charades", broken)
+    with pytest.raises(WorkError, match=r"extract stopped at S0003: AttributeError: 'NoneType' object"):
+        run(ctx, "extract")
+    assert manifest.read_manifest(work / "extract") is None  # nothing recorded as complete
+    monkeypatch.setattr(extract, "_charades", real)
+    result = run(ctx, "extract")
+    assert not result.skipped and result.manifest["videos"]["S0003"]["status"] == "ok"
+    assert result.manifest["counts"]["videos_rejected"] == 0
