@@ -224,23 +224,69 @@ def generate(checkpoint, actions, frames, out, fmt, seed, device, body_models):
     click.echo(f"wrote {frames} frames of {actions} to {out}", err=True)
 
 
+@main.command("train-recognizer")
+@click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A shards folder (with manifest.json): trained on its train split, scored on its test split.")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="The run folder: recognizer.pt and recognizer.json (its accuracies).")
+@click.option("--steps", type=click.IntRange(min=1), default=300, show_default=True, help="Optimiser steps.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-2, show_default=True)
+@click.option("--frames", type=click.IntRange(min=2), default=60, show_default=True,
+              help="Window length: the recogniser sees at most this many frames of one action.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@_domain_errors
+def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
+    """Train the action recogniser that scores generated motion (an ST-GCN on real single-action windows).
+
+    Example: prepare train-recognizer --shards build/sample/shards --out build/runs/recognizer
+    """
+    from .rtvae.recognition import RECOGNIZER, train_recognizer as fit
+    fit(shards, out, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, num_frames=frames,
+        say=lambda message: click.echo(message, err=True))
+    click.echo(f"recogniser: {out / RECOGNIZER}", err=True)
+
+
 @main.command()
 @click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="RUN/checkpoint.pt written by `prepare train`.")
 @click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="A shards folder with the classes the checkpoint knows.")
-@click.option("--split", default="test", show_default=True, help="Which split to evaluate on.")
+@click.option("--recognizer", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="RUN/recognizer.pt from `prepare train-recognizer`: run the paper's metrics (accuracy, FID, "
+                   "diversity, multimodality, semantic consistency). Without it: the reconstruction error.")
+@click.option("--split", default="test", show_default=True, help="Without --recognizer: which split to evaluate on.")
+@click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True,
+              help="Length of the generated sequences (the conditioning windows' length).")
+@click.option("--repetitions", type=click.IntRange(min=1), default=20, show_default=True,
+              help="Generations per window; metrics are given as mean ± 1.96 sigma / sqrt(repetitions).")
+@click.option("--match", type=click.Choice(["ordered", "set"]), default="ordered", show_default=True,
+              help="Semantic consistency: the label lists must be equal in order, or as sets.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the results to this JSON file.")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @_domain_errors
-def evaluate(checkpoint, shards, split, device):
-    """Reconstruction error (MSE of 6D pose and translation) of a checkpoint on a split.
+def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, seed, json_path, device):
+    """Score a trained generator: the paper's metrics with --recognizer, else its reconstruction error.
 
     Example: prepare evaluate --checkpoint build/runs/sample/checkpoint.pt --shards build/sample/shards
+    --recognizer build/runs/recognizer/recognizer.pt
     """
-    from .rtvae.train import evaluate_checkpoint
-    result = evaluate_checkpoint(checkpoint, shards, split, device)
-    click.echo(f"{checkpoint} (step {result['step']}): reconstruction MSE {result['rc']:.5f} "
-               f"on {result['sequences']} {split} sequences")
+    if recognizer is None:
+        from .rtvae.train import evaluate_checkpoint
+        result = evaluate_checkpoint(checkpoint, shards, split, device)
+        click.echo(f"{checkpoint} (step {result['step']}): reconstruction MSE {result['rc']:.5f} "
+                   f"on {result['sequences']} {split} sequences")
+    else:
+        from .rtvae import evaluate as protocol
+        result = protocol.evaluate(checkpoint, recognizer, shards, frames, device, repetitions=repetitions, seed=seed,
+                                   match=match, say=lambda message: click.echo(message, err=True))
+        click.echo(protocol.format_results(result))
+    if json_path is not None:
+        from .manifest import write_json
+        write_json(json_path, result)
 
 
 @main.command()

@@ -39,6 +39,7 @@ semantic_consistency(generated, generated_labels, reference, reference_labels, m
 
 from __future__ import annotations
 
+import warnings
 from typing import Callable, Sequence
 
 import numpy as np
@@ -64,10 +65,12 @@ def fid(a, b, eps: float = 1e-6) -> float:
         raise ValueError("fid needs at least two feature vectors on each side")
     mu_a, mu_b = a.mean(0), b.mean(0)
     cov_a, cov_b = np.atleast_2d(np.cov(a, rowvar=False)), np.atleast_2d(np.cov(b, rowvar=False))
-    root = linalg.sqrtm(cov_a @ cov_b)
-    if not np.isfinite(root).all():
-        offset = eps * np.eye(len(cov_a))
-        root = linalg.sqrtm((cov_a + offset) @ (cov_b + offset))
+    with warnings.catch_warnings():  # fewer samples than dimensions give a singular product: expected
+        warnings.simplefilter("ignore", linalg.LinAlgWarning)
+        root = linalg.sqrtm(cov_a @ cov_b)
+        if not np.isfinite(root).all():
+            offset = eps * np.eye(len(cov_a))
+            root = linalg.sqrtm((cov_a + offset) @ (cov_b + offset))
     root = np.real(root)
     diff = mu_a - mu_b
     return float(diff @ diff + np.trace(cov_a) + np.trace(cov_b) - 2 * np.trace(root))
@@ -113,16 +116,23 @@ def repeat(fn: Callable[[np.random.Generator], float], times: int = 20, seed: in
     return summarise([fn(np.random.default_rng([seed, i])) for i in range(times)])
 
 
+def pose_distances(a, b) -> np.ndarray:
+    """Euclidean distances (T1, T2) between the rows of a (T1, D) and b (T2, D), through one matrix product
+    (much faster than cdist for long reference sets; accurate to ~1e-7 of the poses' scale)."""
+    a, b = _matrix(a), _matrix(b)
+    squared = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2 * (a @ b.T)
+    return np.sqrt(np.maximum(squared, 0.0))
+
+
 def matching_cost(a, b) -> tuple[float, np.ndarray]:
     """Hungarian matching of the frames of two sequences (T1, D) and (T2, D).
 
     Returns the mean distance over the min(T1, T2) matched pairs and the pairs (m, 2) of frame indices
     (row i of ``a`` matched to frame j of ``b``).
     """
-    a, b = _matrix(a), _matrix(b)
-    rows, cols = linear_sum_assignment(cdist(a, b))
-    cost = cdist(a[rows], b[cols], "euclidean").diagonal() if len(rows) else np.zeros(0)
-    return float(cost.mean()), np.stack([rows, cols], 1)
+    distances = cdist(_matrix(a), _matrix(b))
+    rows, cols = linear_sum_assignment(distances)
+    return float(distances[rows, cols].mean()), np.stack([rows, cols], 1)
 
 
 def nearest_references(generated: Sequence, reference: Sequence) -> tuple[np.ndarray, np.ndarray]:
@@ -138,10 +148,11 @@ def nearest_references(generated: Sequence, reference: Sequence) -> tuple[np.nda
     nearest, costs = np.empty(len(generated), dtype=np.int64), np.empty(len(generated))
     for g, sequence in enumerate(generated):
         sequence = _matrix(sequence)
-        distances = cdist(sequence, frames)  # (T, total reference frames)
+        distances = pose_distances(sequence, frames)  # (T, every reference frame)
+        row_bound = np.minimum.reduceat(distances, offsets[:-1], axis=1).mean(0)  # this sequence is shorter
+        col_bound = np.add.reduceat(distances.min(0), offsets[:-1]) / lengths  # the reference is shorter
+        bounds = np.where(len(sequence) <= lengths, row_bound, col_bound)
         blocks = [distances[:, offsets[r]:offsets[r + 1]] for r in range(len(reference))]
-        bounds = np.array([block.min(1).mean() if block.shape[0] <= block.shape[1] else block.min(0).mean()
-                           for block in blocks])
         best, best_cost = -1, np.inf
         for r in np.argsort(bounds, kind="stable"):
             if bounds[r] > best_cost:
