@@ -290,6 +290,28 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
 
 
 @main.command()
+@click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="The shard set every model is trained and scored on (e.g. the PROX evaluation sample's).")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="The report folder: table2-6.md/.csv, figure5.png, report.md, and runs/ (resumable).")
+@click.option("--subset-shards", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="A second shard set for table 6 (the paper's 30 most frequent Charades classes).")
+@click.option("--set", "overrides", multiple=True, metavar="paper.KEY=VALUE",
+              help="Override stages/paper.toml, e.g. --set paper.seeds=5 --set paper.steps=20000.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@_domain_errors
+def paper(shards, out, subset_shards, overrides, device):
+    """Regenerate the paper's tables 2-6 and figure 5: train every model and ablation with several seeds and
+    score them with a recogniser trained on the real data.
+
+    Example: prepare paper --shards build/eval-prox/shards --subset-shards build/eval-charades/shards
+    --out build/paper
+    """
+    from .rtvae.paper import run as regenerate
+    regenerate(shards, out, list(overrides), subset_shards, device, say=lambda message: click.echo(message, err=True))
+
+
+@main.command()
 @click.argument("work", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("video_id", required=False)
 @_domain_errors

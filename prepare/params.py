@@ -46,7 +46,7 @@ def one_of(*choices: str) -> Rule:
 
 
 def names_from(choices: tuple[str, ...]) -> Rule:
-    return Rule(f"names from {', '.join(choices)}", lambda v: set(v) <= set(choices))
+    return Rule(f"names from {', '.join(choices)}", lambda v: v in choices)  # for each item of a list
 
 
 POSITIVE = Rule("a number > 0", lambda v: v > 0)
@@ -79,6 +79,19 @@ RULES: dict[str, Rule] = {
     "model.min_frames": at_least(1),
     "model.num_frames": at_least(1),
     "model.kl_weight": at_least(0),
+    "paper.seeds": at_least(1),
+    "paper.steps": at_least(1),
+    "paper.recognizer_steps": at_least(1),
+    "paper.recognizer_frames": at_least(2),
+    "paper.repetitions": at_least(1),
+    "paper.windows": at_least(2),
+    "paper.lengths": at_least(2),
+    "paper.ablation_length": at_least(2),
+    "paper.curve_lengths": at_least(2),
+    "paper.curve_length": at_least(2),
+    "paper.curve_actions": at_least(1),
+    "paper.curve_repetitions": at_least(1),
+    "paper.subset_classes": at_least(1),
     "train.steps": at_least(1),
     "train.batch_size": at_least(1),
     "train.lr": POSITIVE,
@@ -101,24 +114,55 @@ def parse_value(text: str) -> object:
         return text.strip()
 
 
+KINDS = {bool: "true or false", int: "an integer", float: "a number", str: "a word"}
+
+
 def _kind(value) -> str:
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a word", list: "a list"}[type(value)]
+    if isinstance(value, list):
+        return f"a list of {KINDS[_element(value)].split(' ', 1)[1]}s, comma-separated"
+    return KINDS[type(value)]
+
+
+def _element(default: list) -> type:
+    return type(default[0]) if default else str
+
+
+def _as(expected: type, value):
+    """``value`` as ``expected`` where that loses nothing (3 -> 3.0, "60" -> 60 in a list); else unchanged."""
+    if expected is float and type(value) is int:
+        return float(value)
+    if expected in (int, float) and isinstance(value, str):
+        parsed = parse_value(value)
+        return _as(expected, parsed) if type(parsed) in (int, float) else value
+    return value
 
 
 def coerce(name: str, value, default) -> object:
-    """``value`` as the type of ``default``, checked against ``RULES[name]``; else a SettingError."""
+    """``value`` as the type of ``default``, checked against ``RULES[name]``; else a SettingError.
+
+    A list takes a TOML list or comma-separated words; its items have the type of the default's items.
+    """
     shown = f"{name}={value!r}" if not isinstance(value, str) else f"{name}={value}"
     expected = type(default)
-    if expected is float and type(value) is int:
-        value = float(value)
-    if expected is list and isinstance(value, str):
-        value = [v.strip() for v in value.split(",") if v.strip()]
-    if type(value) is not expected or (expected is list and not all(isinstance(v, str) for v in value)):
-        raise SettingError(f"{shown}: must be {_kind(default)}")
+    if expected is list:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        elif type(value) in (int, float):  # one item
+            value = [value]
+        if isinstance(value, list):
+            value = [_as(_element(default), v) for v in value]
+        items = value if isinstance(value, list) else []
+        if type(value) is not list or any(type(v) is not _element(default) for v in items):
+            raise SettingError(f"{shown}: must be {_kind(default)}")
+    else:
+        value = _as(expected, value) if expected is float else value
+        if type(value) is not expected:
+            raise SettingError(f"{shown}: must be {_kind(default)}")
+        items = [value]
     rule = RULES.get(name)
-    if isinstance(value, float) and not math.isfinite(value):
+    if any(isinstance(v, float) and not math.isfinite(v) for v in items):
         raise SettingError(f"{shown}: must be a finite number" + (f", {rule.allowed}" if rule else ""))
-    if rule is not None and not rule.test(value):
+    if rule is not None and not all(rule.test(v) for v in items):  # a list's rule holds for each item
         raise SettingError(f"{shown}: must be {rule.allowed}")
     return value
 

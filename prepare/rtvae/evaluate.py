@@ -89,14 +89,29 @@ def cut(x: torch.Tensor, ends: Sequence[int], joints: int, max_frames: int | Non
 
 
 def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str = "multi",
-                         max_actions: int | None = None) -> tuple[list[dict], MotionDataset]:
-    """The fixed windows of a split: {x (T, F), labels [K], ends [K]} and the dataset."""
+                         max_actions: int | None = None, *, actions: int | None = None,
+                         classes: Sequence[str] | None = None,
+                         limit: int | None = None) -> tuple[list[dict], MotionDataset]:
+    """The fixed windows of a split: {x (T, F), labels [K], ends [K]} and the dataset.
+
+    ``actions``: only windows with exactly that many actions; ``classes``: only windows whose actions
+    are all of these codes (a generator trained on a class subset); ``limit``: the first so many.
+    """
     dataset = MotionDataset(shards, split, frames, mode, max_actions)
+    allowed = None if classes is None else {dataset.classes.index(c) for c in classes if c in dataset.classes}
     windows = []
     for i in range(len(dataset)):
+        if limit is not None and len(windows) >= limit:
+            break
         item = dataset[i]
-        windows.append({"x": item["x"], "labels": item["labels"].tolist(),
-                        "ends": partition(spans(item["membership"]), len(item["x"]))})
+        labels = item["labels"].tolist()
+        if (actions is not None and len(labels) != actions) or (allowed is not None and not set(labels) <= allowed):
+            continue
+        windows.append({"x": item["x"], "labels": labels, "ends": partition(spans(item["membership"]), len(item["x"]))})
+    if not windows:
+        raise PrepareError(shards, f"no {split} window of {frames} frames"
+                           + (f" with exactly {actions} actions" if actions is not None else "")
+                           + (" of the generator's classes" if classes is not None else ""))
     return windows, dataset
 
 
@@ -128,16 +143,22 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
                    seed: int = 0, labels_from: Sequence[str] = ("train", "test"), reference_split: str = "train",
                    match: str = "ordered", mode: str | None = None, max_actions: int | None = None,
                    min_segment: int = 1, recognizer_frames: int | None = None, chunk: int = 64,
-                   classes: Sequence[str] | None = None, device: str = "cpu",
-                   say: Callable[[str], None] = print) -> dict:
+                   classes: Sequence[str] | None = None, trained: Sequence[str] | None = None,
+                   actions: int | None = None, limit: int | None = None, semantic: bool = True,
+                   standard: bool = True, device: str = "cpu", say: Callable[[str], None] = print) -> dict:
     """The metrics of a generator ``net`` (anything with the ``generate(labels, frames, chunk, generator,
-    ends)`` method) on a shard set, scored by ``recognizer``; see the module docstring."""
+    ends)`` method) on a shard set, scored by ``recognizer``; see the module docstring.
+
+    ``trained``: the classes the generator was trained on (windows of other classes are left out);
+    ``actions``: only windows with exactly this many actions; ``limit``: at most this many windows per
+    split; ``standard`` / ``semantic``: compute the recogniser's metrics / semantic consistency.
+    """
     metrics.labels_match([], [], match)
     if "train" not in labels_from:
         raise ValueError("labels_from must include train (FID, diversity and multimodality use it)")
     cfg = getattr(net, "cfg", None)
     model = getattr(cfg, "model", "rtvae")
-    mode = mode or ("single" if model == "actor" else "multi")
+    mode = mode or ("single" if getattr(cfg, "single", model == "actor") else "multi")
     if max_actions is None and model == "actor-multi":
         max_actions = cfg.max_actions
     joints = recognizer.cfg.joints
@@ -146,7 +167,8 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
     windows, datasets = {}, {}
     for split in dict.fromkeys([*labels_from, reference_split]):
         try:
-            windows[split], datasets[split] = conditioning_windows(shards, split, frames, mode, max_actions)
+            windows[split], datasets[split] = conditioning_windows(shards, split, frames, mode, max_actions,
+                                                                   actions=actions, classes=trained, limit=limit)
         except PrepareError:
             if split == "train" or split == reference_split:
                 raise
@@ -178,6 +200,12 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
             sequences = [generate_sequence(net, w["labels"], w["ends"], len(w["x"]),
                                            torch.Generator(device=device).manual_seed(_seed(seed, r, s, i)), chunk,
                                            device) for i, w in enumerate(windows[split])]
+            if semantic:
+                record(f"semantic_{tag}_gen", metrics.semantic_consistency(
+                    [x.numpy() for x in sequences], [w["labels"] for w in windows[split]], reference,
+                    reference_labels, match))
+            if not standard:
+                continue
             segs, labels = _segments(sequences, windows[split], joints, max_frames, min_segment)
             feats, predicted = features_and_predictions(recognizer, segs, device=device)
             record(f"accuracy_{tag}_gt", real[split]["accuracy"])
@@ -190,15 +218,13 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
                     record(f"diversity_tr_{kind}", metrics.diversity(f, np.random.default_rng([seed, r])))
                     record(f"multimodality_tr_{kind}",
                            metrics.multimodality(f, lab, np.random.default_rng([seed, r, 1])))
-            record(f"semantic_{tag}_gen", metrics.semantic_consistency(
-                [x.numpy() for x in sequences], [w["labels"] for w in windows[split]], reference, reference_labels,
-                match))
         say(f"repetition {r + 1}/{repetitions}")
     summary = {name: dict(zip(("mean", "interval"), metrics.summarise(values))) for name, values in runs.items()}
     return {"frames": frames, "repetitions": repetitions, "seed": seed, "mode": mode, "max_actions": max_actions,
             "match": match, "labels_from": splits, "reference_split": reference_split,
             "sequences": {s: len(windows[s]) for s in splits},
-            "segments": {s: len(real[s]["labels"]) for s in splits}, "metrics": summary}
+            "actions": {s: float(np.mean([len(w["labels"]) for w in windows[s]])) for s in splits},
+            "segments": {s: len(real[s]["labels"]) for s in splits}, "metrics": summary, "values": runs}
 
 
 def evaluate(checkpoint: str | Path, recognizer: str | Path, shards: str | Path, frames: int = 60,
@@ -211,6 +237,7 @@ def evaluate(checkpoint: str | Path, recognizer: str | Path, shards: str | Path,
     if list(meta["classes"]) != list(state["classes"]):
         raise PrepareError(recognizer, "the recogniser and the generator were trained on other class lists")
     options.setdefault("recognizer_frames", meta.get("num_frames"))
+    options.setdefault("trained", state.get("trained_classes"))
     result = evaluate_model(net, model, shards, frames, classes=state["classes"], device=device, **options)
     return {"checkpoint": str(checkpoint), "recognizer": str(recognizer), "step": state.get("step"), **result}
 
