@@ -58,3 +58,30 @@ def test_garbage_and_missing_files(tmp_path):
         pickles.load(tmp_path / "junk.pkl")
     with pytest.raises(PrepareError, match="file not found"):
         pickles.load(tmp_path / "none.pkl")
+
+
+@pytest.mark.parametrize("compress", [0, 3])
+def test_refuses_an_array_of_python_objects_before_joblib_reads_it(tmp_path, compress):
+    """Some joblib versions read such an array with a plain pickle.load: refused in our unpickler itself."""
+    path = tmp_path / "vibe_output.pkl"
+    joblib.dump({1: {"pose": np.array([1, "a", None], dtype=object)}}, path, compress=compress)
+    with pytest.raises(PrepareError, match="vibe_output.pkl: refused an array of Python objects"):
+        pickles.load(path)
+
+
+def test_a_file_that_expands_past_the_limit_is_refused(tmp_path):
+    path = tmp_path / "bomb.pkl"
+    joblib.dump({1: {"verts": np.zeros((1000, 6890, 3), np.float32)}}, path, compress=9)  # 83 MB in ~80 kB
+    assert path.stat().st_size < 1 << 20
+    with pytest.raises(PrepareError, match="bomb.pkl: holds more than 16 MB of data"):
+        pickles.load(path, max_bytes=16 << 20)
+    assert pickles.load(path, max_bytes=100 << 20)[1]["verts"].shape == (1000, 6890, 3)
+
+
+def test_only_regular_files_are_read(tmp_path):
+    fifo = tmp_path / "000.pkl"
+    os.mkfifo(fifo)  # opening a FIFO for reading would wait for a writer forever
+    with pytest.raises(PrepareError, match="000.pkl: not a regular file"):
+        pickles.load(fifo)
+    with pytest.raises(PrepareError, match="not a regular file"):
+        pickles.load(tmp_path)

@@ -2,18 +2,25 @@
 
 Fits arrive as pickles (VIBE's ``joblib.dump``, PROXD's ``pickle.dump``), and unpickling can run any
 code the file names. This loader admits only the classes below; anything else is refused before it
-is imported or called, with an error naming the file and the class.
+is imported or called, with an error naming the file and the class. It is safe by itself, whatever
+joblib does: arrays of Python objects are refused before joblib reads them (some joblib versions
+read those with a plain, unrestricted ``pickle.load``). Only regular files are read, and a file that
+decompresses to more than ``max_bytes`` is refused, so a small compressed file cannot fill memory.
 """
 
 from __future__ import annotations
 
 import os
 import pickle
+import stat
 import struct
 
+import numpy as np
 from joblib import numpy_pickle
 
 from ..errors import PrepareError
+
+MAX_BYTES = 4 << 30  # 4 GiB: a VIBE file of a long video with vertices is a few hundred MB
 
 ALLOWED = frozenset({
     ("builtins", "dict"), ("builtins", "list"), ("builtins", "tuple"), ("builtins", "set"),
@@ -31,24 +38,79 @@ ALLOWED = frozenset({
 class _Unpickler(numpy_pickle.NumpyUnpickler):
     """joblib's unpickler (it reads the arrays joblib stores beside the pickle stream), restricted."""
 
+    dispatch = dict(numpy_pickle.NumpyUnpickler.dispatch)
+
     def find_class(self, module: str, name: str):
         if (module, name) in ALLOWED or (module == "numpy.dtypes" and name.endswith("DType")):
             return super().find_class(module, name)
         raise pickle.UnpicklingError(f"refused to load {module}.{name}: only numpy arrays and builtin containers are allowed")
 
+    def load_build(self):
+        """Refuse an array of Python objects before joblib reads its payload."""
+        target, state = self.stack[-2], self.stack[-1]
+        if isinstance(target, numpy_pickle.NumpyArrayWrapper) and isinstance(state, dict):
+            if np.dtype(state.get("dtype", np.float64)).hasobject:
+                raise pickle.UnpicklingError("refused an array of Python objects: only arrays of numbers are allowed")
+        numpy_pickle.NumpyUnpickler.load_build(self)
 
-def load(path: str | os.PathLike):
-    """Load a pickle or joblib file, admitting only plain data."""
+    dispatch[pickle.BUILD[0]] = load_build
+
+
+class _Bounded:
+    """A read-only stream that refuses to give more than ``limit`` bytes."""
+
+    def __init__(self, stream, limit: int):
+        self._stream, self._left, self._limit = stream, limit, limit
+
+    def _count(self, data):
+        self._left -= len(data)
+        if self._left < 0:
+            raise pickle.UnpicklingError(f"holds more than {self._limit / 2**20:.0f} MB of data (the limit)")
+        return data
+
+    def read(self, size=-1):
+        return self._count(self._stream.read(size if size is None or size < 0 or size <= self._left + 1
+                                             else self._left + 1))
+
+    def readline(self, size=-1):
+        return self._count(self._stream.readline(size))
+
+    def readinto(self, buffer):
+        view = memoryview(buffer)[: self._left + 1]
+        n = self._stream.readinto(view)
+        self._count(view[:n])
+        return n
+
+    def peek(self, size=0):
+        return self._stream.peek(size)
+
+    def __getattr__(self, name):  # seek, tell and the like, for joblib's array reader
+        return getattr(self._stream, name)
+
+
+def load(path: str | os.PathLike, max_bytes: int = MAX_BYTES):
+    """Load a pickle or joblib file, admitting only plain data of at most ``max_bytes`` decompressed."""
     path = os.fspath(path)
     try:
-        with open(path, "rb") as raw:
+        with open(path, "rb", opener=_regular_file) as raw:
             with numpy_pickle._validate_fileobject_and_memmap(raw, path, None) as (stream, _):
-                unpickler = _Unpickler(path, stream, ensure_native_byte_order=True)
+                unpickler = _Unpickler(path, _Bounded(stream, max_bytes), ensure_native_byte_order=True)
                 unpickler.encoding = "latin1"  # pickles written by Python 2 (PROXD)
                 return unpickler.load()
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None
     except pickle.UnpicklingError as exc:
         raise PrepareError(path, str(exc)) from None
+    except MemoryError:
+        raise PrepareError(path, "does not fit in memory") from None
     except (EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError, OSError, struct.error) as exc:
         raise PrepareError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+
+
+def _regular_file(path: str, flags: int) -> int:
+    """Open a regular file only: not a FIFO (which would block), a device or a folder."""
+    fd = os.open(path, flags | os.O_NONBLOCK)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise pickle.UnpicklingError("not a regular file")
+    return fd
