@@ -1,4 +1,5 @@
 import logging
+import os
 
 import numpy as np
 import pytest
@@ -81,3 +82,20 @@ def test_format_matches_openpose_and_round_trips():
     text = openpose.format_file(people)
     assert text.startswith('{"version":1.3,"people":[{"person_id":[-1],"pose_keypoints_2d":[1042.44,341.911,0.920342,')
     assert np.allclose(openpose.parse(text.encode(), "x"), people)
+
+
+def test_a_fifo_a_symlink_or_a_huge_file_drops_its_frame_and_the_rest_is_read(tmp_path, monkeypatch):
+    good = openpose.format_file(np.ones((1, 25, 3)))
+    for frame in range(5):
+        (tmp_path / f"v_{frame:012d}_keypoints.json").write_text(good)
+    (tmp_path / "v_000000000001_keypoints.json").unlink()
+    os.mkfifo(tmp_path / "v_000000000001_keypoints.json")  # reading it would wait for a writer forever
+    (tmp_path / "v_000000000002_keypoints.json").unlink()
+    (tmp_path / "v_000000000002_keypoints.json").symlink_to("/etc/hostname")
+    (tmp_path / "v_000000000003_keypoints.json").write_text(good + " ")
+    monkeypatch.setattr(openpose, "MAX_FILE_BYTES", len(good))
+    kp = openpose.read_video(tmp_path, 5)
+    assert kp.present.tolist() == [True, False, False, False, True]
+    assert "000000000001_keypoints.json: not a regular file" in kp.problems[1]
+    assert "000000000002_keypoints.json: is a symbolic link" in kp.problems[2]
+    assert "000000000003_keypoints.json: 0 MB is too large" in kp.problems[3]

@@ -7,8 +7,10 @@ Coordinates are pixels of the input image, confidence in [0, 1]; ``0,0,0`` is a 
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -178,10 +180,27 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
     return VideoKeypoints(people, count, present, problems)
 
 
+MAX_FILE_BYTES = 16 << 20  # an OpenPose file with faces and hands for many people is well under 1 MB
+
+
 def _read(name: str, directory: int, block: int = 1 << 16) -> bytes:
-    """A whole small file, opened relative to an open folder (no path joins, one read as a rule)."""
-    fd = os.open(name, os.O_RDONLY, dir_fd=directory)
+    """A whole small file, opened relative to an open folder (no path joins, one read as a rule).
+
+    Only a regular file is read (not a FIFO, which would block, a device or a symbolic link), and only
+    up to ``MAX_FILE_BYTES``.
+    """
     try:
+        fd = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=directory)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise PrepareError(name, "is a symbolic link; keypoint files must be regular files") from None
+        raise
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise PrepareError(name, "not a regular file")
+        if info.st_size > MAX_FILE_BYTES:
+            raise PrepareError(name, f"{info.st_size / 2**20:.0f} MB is too large for a keypoint file")
         data = os.read(fd, block)
         if len(data) == block:  # rare: files with faces and hands can be larger
             parts = [data]
