@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -12,6 +13,14 @@ from .errors import PrepareError
 
 MANIFESTS = resources.files("prepare._manifests")  # the checkout's manifests/, shipped in the package
 DATASETS = ("charades", "charades-ego", "prox", "sample")
+
+
+SAFE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,199}")
+
+
+def safe_id(text: str) -> bool:
+    """A video or recording id that is a plain file name: used in paths, it cannot leave its folder."""
+    return SAFE_ID.fullmatch(text) is not None
 
 
 @dataclass(frozen=True)

@@ -274,3 +274,42 @@ def test_a_bug_in_a_stage_stops_it_and_is_never_cached_as_a_rejection(jobs, char
     result = run(ctx, "extract")
     assert not result.skipped and result.manifest["videos"]["S0003"]["status"] == "ok"
     assert result.manifest["counts"]["videos_rejected"] == 0
+
+
+def test_hostile_and_malformed_rows_reject_their_video_and_the_rest_runs(charades_raw, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    train = raw / "Charades_v1_train.csv"
+    lines = train.read_text().splitlines()
+    s0000 = lines[1]
+    lines += [s0000.replace("S0000,", "../X/S0000,", 1), s0000.replace("S0000,", "/abs/evil,", 1),
+              s0000.replace("S0000,", "S0100,", 1).replace("c153 0.65 3.16", "c001 abc 2.0"),
+              "S0101,P000,Kitchen,5"]
+    lines[2] = lines[2].replace("c149 0.05 2.21", "c149 -1.5 2.21")  # S0001
+    train.write_text("\ufeff" + "\r\n".join(lines) + "\r\n")  # as a spreadsheet writes it: a BOM, CRLF
+    test = raw / "Charades_v1_test.csv"
+    test.write_text(test.read_text() + s0000 + "\n")  # S0000 in train and in test
+    work = tmp_path / "work"
+    run_all(make_context(work), "charades", raw)
+    videos = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
+    for hostile in ("../X/S0000", "/abs/evil"):
+        assert videos[hostile]["status"] == "video_rejected" and "is not a plain name" in videos[hostile]["message"]
+    assert "line 9: malformed action segment 'c001 abc 2.0'" in videos["S0100"]["message"]
+    assert "line 10: has another number of fields" in videos["S0101"]["message"]
+    assert videos["S0000"]["status"] == "video_rejected" and "listed more than once (train and test)" in \
+        videos["S0000"]["message"] and len([r for r in rows(work / "index" / "videos.csv") if r["id"] == "S0000"]) == 1
+    assert videos["S0001"]["status"] == "ok" and int(videos["S0001"]["kept"]) > 0  # the others are unharmed
+    first = next(a for a in rows(work / "filter" / "selection.csv") if a["video"] == "S0001")
+    assert first["start"] == "0" and first["actions"].startswith("c149 0 ")  # a negative start is clipped
+    escaped = [p for p in tmp_path.rglob("*") if "evil" in p.name or p.name == "X"]
+    assert escaped == [] and not (tmp_path / "X").exists()
+    assert not any("evil" in p.name for p in (work / "reports").rglob("*"))
+
+
+def test_a_stray_file_among_the_prox_recordings_is_skipped(prox_raw, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(prox_raw, raw)
+    (raw / "recordings" / ".DS_Store").write_bytes(b"\0\0\0\1Bud1")
+    work = tmp_path / "work"
+    run(make_context(work), "index", "prox", raw)
+    assert [r["id"] for r in rows(work / "index" / "videos.csv")] == sorted(p.name for p in (prox_raw / "recordings").iterdir())

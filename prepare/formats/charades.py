@@ -3,8 +3,11 @@
 ``Charades_v1_{train,test}.csv``: ``id,subject,scene,quality,relevance,verified,script,objects,
 descriptions,actions,length`` (Charades-Ego v1 adds ``egocentric,charades_video``). ``actions`` is
 ``"c092 11.90 21.20;c147 0.00 12.60"`` (class, start s, end s), possibly empty; ``quality`` and
-``relevance`` may be empty. Segments are returned as written: clipping and start > end are the
-remapping's business (``prepare.segments``).
+``relevance`` may be empty. Segments are returned as written: clipping (a negative start, an end past
+the video) and start > end are the remapping's business (``prepare.segments``). A row that cannot be
+read (a malformed action, a length that is not a number, too few fields) does not stop the file: it
+comes back with its ``problem``, for the video to be rejected with that reason. A UTF-8 byte order
+mark and CRLF line ends, as spreadsheets write them, read as the plain file does.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from ..errors import PrepareError
 COLUMNS = ("id", "subject", "scene", "quality", "relevance", "verified", "script", "objects",
            "descriptions", "actions", "length")
 EGO_COLUMNS = ("egocentric", "charades_video")
-_SEGMENT = re.compile(r"^(c\d{3}) (\d+(?:\.\d+)?) (\d+(?:\.\d+)?)$")
+_SEGMENT = re.compile(r"^(c\d{3}) (-?\d+(?:\.\d+)?) (-?\d+(?:\.\d+)?)$")
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,7 @@ class Video:
     descriptions: list[str] = field(default_factory=list)
     egocentric: bool | None = None  # Charades-Ego v1 only
     charades_video: str | None = None
+    problem: str | None = None  # why the row cannot be used (the video is then rejected)
 
 
 def parse_actions(text: str, where: str = "") -> list[Action]:
@@ -61,42 +65,49 @@ def parse_actions(text: str, where: str = "") -> list[Action]:
     return actions
 
 
-def _optional_int(text: str, path, row_id: str, column: str) -> int | None:
+def _video(row: dict) -> Video:
+    """One row, or a PrepareError (naming no file: the caller adds the line) saying what is wrong."""
+    if None in row or None in row.values():
+        raise PrepareError(None, "has another number of fields than the header")
+    try:
+        length = float(row["length"])
+    except ValueError:
+        raise PrepareError(None, f"video {row['id']}: length {row['length']!r} is not a number") from None
+    ego = row.get("egocentric")
+    return Video(id=row["id"], length=length, actions=parse_actions(row["actions"]),
+                 subject=row["subject"], scene=row["scene"], quality=_optional_int(row, "quality"),
+                 relevance=_optional_int(row, "relevance"), verified=row["verified"] == "Yes", script=row["script"],
+                 objects=[o for o in row["objects"].split(";") if o],
+                 descriptions=[d for d in row["descriptions"].split(";") if d],
+                 egocentric=None if ego is None else ego == "Yes", charades_video=row.get("charades_video"))
+
+
+def _optional_int(row: dict, column: str) -> int | None:
+    text = row[column]
     if not text.strip():
         return None
     try:
         return int(text)
     except ValueError:
-        raise PrepareError(path, f"video {row_id}: {column} {text!r} is not an integer") from None
+        raise PrepareError(None, f"video {row['id']}: {column} {text!r} is not an integer") from None
 
 
 def read_annotations(path: str | os.PathLike) -> list[Video]:
     """Read a Charades or Charades-Ego annotation CSV (v0 or v1 columns)."""
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:
             reader = csv.DictReader(f)
             header = tuple(reader.fieldnames or ())
             missing = [c for c in COLUMNS if c not in header]
             if missing:
                 raise PrepareError(path, f"missing columns {', '.join(missing)}; header is {','.join(header)}")
             videos = []
-            for row in reader:
-                where = f"{os.fspath(path)} (video {row['id']})"
+            for number, row in enumerate(reader, 2):
                 try:
-                    length = float(row["length"])
-                except (TypeError, ValueError):
-                    raise PrepareError(path, f"video {row['id']}: length {row['length']!r} is not a number") from None
-                ego = row.get("egocentric")
-                videos.append(Video(
-                    id=row["id"], length=length, actions=parse_actions(row["actions"] or "", where),
-                    subject=row["subject"], scene=row["scene"],
-                    quality=_optional_int(row["quality"], path, row["id"], "quality"),
-                    relevance=_optional_int(row["relevance"], path, row["id"], "relevance"),
-                    verified=row["verified"] == "Yes", script=row["script"],
-                    objects=[o for o in row["objects"].split(";") if o],
-                    descriptions=[d for d in row["descriptions"].split(";") if d],
-                    egocentric=None if ego is None else ego == "Yes",
-                    charades_video=row.get("charades_video")))
+                    videos.append(_video(row))
+                except PrepareError as exc:
+                    videos.append(Video(id=row.get("id") or "", length=0.0, actions=[],
+                                        problem=f"line {number}: {exc.problem}"))
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None
     except (csv.Error, UnicodeDecodeError) as exc:

@@ -9,7 +9,7 @@ from pathlib import Path
 from .. import executor, manifest, segments
 from ..errors import PrepareError
 from ..formats import charades, openpose, prox, video
-from ..layout import Layout, load as load_layout
+from ..layout import Layout, load as load_layout, safe_id
 from . import Context, Plan, Step, read_csv, write_csv
 
 VERSION = 1
@@ -22,20 +22,43 @@ def _rel(path: Path, raw: Path) -> str:
     return os.path.relpath(path, raw)
 
 
+def _row(layout: Layout, raw: Path, video_id: str, split: str, actions, problem: str | None = None) -> dict:
+    """One video's row: where its inputs are. An id that is not a plain name gets no paths at all."""
+    if not safe_id(video_id):
+        return {"id": video_id, "split": split, "video": "", "keypoints": "", "fits": "", "actions": "",
+                "problem": f"video id {video_id!r} is not a plain name (letters, digits, '.', '_', '-'); "
+                           "no file is read or written for it"}
+    where = {k: _rel(layout.path(raw, template, id=video_id), raw) for k, template in
+             (("video", layout.color if layout.kind == "prox" else layout.videos), ("keypoints", layout.keypoints),
+              ("fits", layout.fits))}
+    return {"id": video_id, "split": split, **where, "problem": problem,
+            "actions": segments.format_times((a.label, a.start, a.end) for a in actions)}
+
+
+def _once(rows: list[dict]) -> list[dict]:
+    """A video listed twice (in one split, or in train and test) is one row, rejected: never counted twice."""
+    first: dict[str, dict] = {}
+    for row in rows:
+        if row["id"] in first:
+            kept = first[row["id"]]
+            splits = " and ".join(dict.fromkeys([kept["split"], row["split"]]))
+            kept["problem"] = f"listed more than once ({splits}); which annotation holds is unknown"
+        else:
+            first[row["id"]] = row
+    return list(first.values())
+
+
 def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
     rows = []
     for split, name in layout.annotations.items():
         path = raw / name
         if not path.exists():
             continue  # a dataset may ship one split only
-        for v in charades.read_annotations(path):
-            rows.append({"id": v.id, "split": split, "video": _rel(layout.path(raw, layout.videos, id=v.id), raw),
-                         "keypoints": _rel(layout.path(raw, layout.keypoints, id=v.id), raw),
-                         "fits": _rel(layout.path(raw, layout.fits, id=v.id), raw),
-                         "actions": segments.format_times((a.label, a.start, a.end) for a in v.actions)})
+        rows += [_row(layout, raw, v.id, split, v.actions, v.problem and f"{path}: {v.problem}")
+                 for v in charades.read_annotations(path)]
     if not rows:
         raise PrepareError(raw, f"no annotation file found ({', '.join(layout.annotations.values())})")
-    return rows
+    return _once(rows)
 
 
 def _prox_videos(layout: Layout, raw: Path) -> list[dict]:
@@ -45,17 +68,17 @@ def _prox_videos(layout: Layout, raw: Path) -> list[dict]:
     labels = prox.read_actions(raw / layout.actions) if (raw / layout.actions).exists() else {}
     rows = []
     for name in sorted(os.listdir(recordings)):
+        if not (recordings / name).is_dir():
+            continue  # a stray file beside the recordings
         scene = prox.parse_recording_name(name)[0]
-        rows.append({"id": name, "split": "test" if scene in layout.test_scenes else "train",
-                     "video": _rel(layout.path(raw, layout.color, id=name), raw),
-                     "keypoints": _rel(layout.path(raw, layout.keypoints, id=name), raw),
-                     "fits": _rel(layout.path(raw, layout.fits, id=name), raw),
-                     "actions": segments.format_times((a.label, a.start, a.end) for a in labels.get(name, []))})
+        rows.append(_row(layout, raw, name, "test" if scene in layout.test_scenes else "train", labels.get(name, [])))
     return rows
 
 
 def _stamp(raw: Path, row: dict) -> str:
     """A per-video fingerprint of its raw inputs (sizes and mtimes)."""
+    if not row["video"]:
+        return manifest.digest(row["split"], row["problem"])[:20]
     video, keypoints, fits = (raw / row[k] for k in ("video", "keypoints", "fits"))
     stamp = manifest.folder_stamp if video.is_dir() else manifest.file_stamp
     fit_stamp = manifest.folder_stamp(fits) if fits.is_dir() else manifest.file_stamp(fits)
@@ -65,9 +88,14 @@ def _stamp(raw: Path, row: dict) -> str:
 def _probe(raw: Path, kind: str, row: dict) -> dict:
     """Fill in inputs found, rate, length and size; unreadable inputs reject the video."""
     video_path, keypoints, fits = (raw / row[k] for k in ("video", "keypoints", "fits"))
+    if not row["video"]:
+        return {**row, "has_video": False, "has_keypoints": False, "has_fits": False, "status": "video_rejected",
+                "message": row["problem"], "fps": "", "frames": 0, "width": "", "height": ""}
     row = {**row, "has_video": video_path.exists(), "has_keypoints": keypoints.is_dir(), "has_fits": fits.exists(),
            "status": "ok", "message": "", "fps": "", "frames": "", "width": "", "height": ""}
     try:
+        if row["problem"]:
+            raise PrepareError(None, row["problem"])
         info = prox.probe(video_path) if kind == "prox" else video.probe(video_path)
         row.update(fps=repr(info.fps), frames=info.frames, width=info.width, height=info.height)
     except PrepareError as exc:

@@ -18,6 +18,7 @@ import numpy as np
 
 from .. import executor, manifest, overlay, quality, report, segments
 from ..errors import PrepareError
+from ..layout import safe_id
 from ..formats import prox, video as videos
 from ..quality import REASONS, FilterParams
 from . import Step, index, read_csv
@@ -112,7 +113,7 @@ def work(step: Step) -> tuple[dict, dict]:
         shutil.rmtree(partial)
     (partial / "videos").mkdir(parents=True)
     ranked = sorted(rows, key=lambda r: -(int(filtered[r["id"]]["frames"]) - int(filtered[r["id"]]["kept"])))
-    pages = {r["id"] for r in ranked[: params["max_video_pages"]]}
+    pages = {r["id"] for r in [r for r in ranked if safe_id(r["id"])][: params["max_video_pages"]]}
     jobs = [(r, filtered[r["id"]], by_video.get(r["id"], [])) for r in rows if r["id"] in pages]
     pages_of = functools.partial(video_report, ctx.work, partial, Path(index_manifest["raw"]),
                                  index_manifest["layout"]["kind"], rule, params)
