@@ -40,7 +40,7 @@ RUN ?= build/runs/sample
 train: prepare ## Train RTVAE-Multi briefly on WORK's shards and generate one sequence [RUN=]
 	$(PREPARE) train --shards $(WORK)/shards --out $(RUN) --steps 300
 	$(PREPARE) evaluate --checkpoint $(RUN)/checkpoint.pt --shards $(WORK)/shards
-	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.npz
+	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097:100,c151:100,c083 --frames 300 --out $(RUN)/walk-sit-reach.npz
 	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.bvh
 
 test: $(VENV)/.installed ## Run the tests

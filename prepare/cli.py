@@ -176,7 +176,8 @@ def verify(shards):
               help="A shards folder (with manifest.json), e.g. WORK/shards.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="The run folder: config.json, log.csv, checkpoint.pt.")
-@click.option("--model", type=click.Choice(["rtvae", "actor-multi", "actor"]), default="rtvae", show_default=True)
+@click.option("--model", type=click.Choice(["rtvae", "rtvae-single", "actor-multi", "actor"]), default="rtvae",
+              show_default=True, help="RTVAE-Multi, RTVAE-Single (single-action windows), or the ACTOR baselines.")
 @click.option("--steps", type=click.IntRange(min=1), default=None, help="Optimiser steps [default: stages/train.toml].")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a model or training setting, e.g. --set latent_stats=average --set lr=1e-4.")
@@ -197,8 +198,13 @@ def train(shards, out, model, steps, overrides, device, resume):
 @main.command()
 @click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="RUN/checkpoint.pt written by `prepare train`.")
-@click.option("--actions", required=True, help="Ordered action codes, comma-separated, e.g. c092,c147.")
-@click.option("--frames", required=True, type=click.IntRange(min=1), help="How many frames to generate.")
+@click.option("--actions", required=True, metavar="CODE[:FRAMES],...",
+              help="The ordered actions, each with an optional frame count, e.g. c097:60,c151:90,c083 (only the "
+                   "last may omit its count and takes the rest). Without counts the model decides the timing.")
+@click.option("--frames", type=click.IntRange(min=1), default=None,
+              help="How many frames to generate [default: the sum of the frame counts].")
+@click.option("--chunk", type=click.IntRange(min=1), default=64, show_default=True,
+              help="Frames decoded per step of the recurrence (memory stays constant whatever --frames).")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="FILE.npz, FILE.bvh, or a folder for --format mesh.")
 @click.option("--format", "fmt", type=click.Choice(["npz", "bvh", "mesh"]), default=None,
@@ -207,14 +213,18 @@ def train(shards, out, model, steps, overrides, device, resume):
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @body_option
 @_domain_errors
-def generate(checkpoint, actions, frames, out, fmt, seed, device, body_models):
+def generate(checkpoint, actions, frames, chunk, out, fmt, seed, device, body_models):
     """Generate motion for an ordered list of actions and any number of frames.
 
-    Example: prepare generate --checkpoint build/runs/sample/checkpoint.pt --actions c097,c151 --frames 300 --out walk-sit.npz
+    Example: prepare generate --checkpoint build/runs/sample/checkpoint.pt --actions c097:120,c151 --frames 300
+    --out walk-sit.npz
     """
     from .rtvae import generate as gen
     fmt = fmt or ("bvh" if out.suffix == ".bvh" else "npz")
-    motion = gen.generate(checkpoint, [a.strip() for a in actions.split(",") if a.strip()], frames, seed, device)
+    if fmt != "mesh" and not out.parent.is_dir():
+        raise PrepareError(out.parent, "the output folder does not exist")
+    codes, ends, frames = gen.parse_actions(actions, frames)
+    motion = gen.generate(checkpoint, codes, frames, seed, device, chunk, ends)
     if fmt == "npz":
         gen.write_npz(out, motion, body_models)
     elif fmt == "bvh":

@@ -9,14 +9,17 @@ from prepare import cli
 from prepare.errors import PrepareError
 from prepare.rtvae import generate as gen
 from prepare.rtvae import rotation
+from prepare.rtvae import train as trainer
 from prepare.rtvae.data import MotionDataset, collate
 from prepare.rtvae.model import CausalLinearAttention, ModelConfig, build
-from prepare.rtvae.train import TrainingError, evaluate, load, train
+from prepare.rtvae.train import TrainingError, dataset_for, evaluate, load, train
 
-TINY = ["d_model=32", "heads=2", "ff=64", "layers=1", "num_frames=40", "batch_size=8", "lr=3e-3", "log_every=1",
-        "checkpoint_every=1000"]
+TINY = ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=20", "num_frames=40", "batch_size=8", "lr=3e-3",
+        "log_every=1", "checkpoint_every=1000"]
 VARIANTS = [("rtvae", []), ("rtvae", ["latent_stats=average"]), ("rtvae", ["latent_per=frame"]),
-            ("rtvae", ["latent_per=sequence"]), ("rtvae", ["look_back_ahead=false"]), ("actor-multi", []), ("actor", [])]
+            ("rtvae", ["latent_per=sequence"]), ("rtvae", ["look_back_ahead=false"]), ("rtvae-single", []),
+            ("actor-multi", []), ("actor", [])]
+SMALL = {"pose_dim": 72, "num_classes": 10, "d_model": 32, "heads": 2, "ff": 64, "layers": 1, "dropout": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -84,21 +87,32 @@ def test_batches_of_unequal_length(shards):
 
 
 def test_features_are_6d_rotations_of_the_poses(shards):
-    data = MotionDataset(shards, "train")
+    from scipy.spatial.transform import Rotation
+    data = MotionDataset(shards, "train", num_frames=10**6)  # the window is the whole sequence
     pose, transl, _ = data._read(0)
     x = data.item(0, np.random.default_rng(1))["x"]
-    assert x.shape[1] == 24 * 6 + 3
-    six = x[:, :144].reshape(len(x), 24, 6)
-    assert torch.allclose(rotation.six_d_to_matrix(six)[..., :, :2].transpose(-1, -2).reshape(len(x), 24, 6), six,
-                          atol=1e-5)
+    assert x.shape == (len(pose), 24 * 6 + 3)
+    matrices = rotation.six_d_to_matrix(x[:, :144].reshape(len(x), 24, 6).double())
+    expected = Rotation.from_rotvec(pose.reshape(-1, 3)).as_matrix().reshape(len(x), 24, 3, 3)
+    assert np.allclose(matrices.numpy(), expected, atol=1e-5)
+    assert np.allclose(x[:, 144:].numpy(), transl - transl[:1], atol=1e-5)
 
 
 def test_class_balanced_weights(shards):
-    data = MotionDataset(shards, "train")
-    weights = data.weights()
-    counts = np.bincount([l for labels in data.labels for l in set(labels)])
-    expected = np.array([np.mean([1 / counts[l] for l in labels]) for labels in data.labels])
-    assert np.allclose(weights, expected / expected.sum()) and weights.std() > 0
+    """Balanced draws: every class is the action of equally many single-action windows, and is in at least
+    as many multi-action windows."""
+    rng, n = np.random.default_rng(0), 3000
+    for mode in ("single", "multi"):
+        data = MotionDataset(shards, "train", num_frames=40, mode=mode, min_frames=20)
+        seen = np.zeros(len(data.classes))
+        for _ in range(n):
+            seen[list(set(data.draw(rng)["labels"].tolist()))] += 1
+        seen = seen[data.present]
+        assert len(seen) > 2 and seen.sum() >= n
+        if mode == "single":
+            assert np.allclose(seen, n / len(seen), rtol=0.2), seen
+        else:
+            assert (seen > 0.8 * n / len(seen)).all(), seen
     assert len(MotionDataset(shards, "test")) == 1  # the test split is separate
 
 
@@ -109,8 +123,7 @@ def test_training_lowers_the_reconstruction_loss(shards, tmp_path, model, extra)
     last = np.mean([h["rc"] for h in history[-10:]])
     assert last < 0.3 * first, (first, last)
     net, _ = load(tmp_path / "checkpoint.pt")
-    assert evaluate(net, MotionDataset(shards, "train", 40, "single" if model == "actor" else "multi",
-                                       4 if model == "actor-multi" else None)) < first
+    assert evaluate(net, dataset_for(shards, "train", net.cfg, {})) < first
 
 
 def test_resume_continues_exactly(shards, tmp_path):
@@ -119,20 +132,26 @@ def test_resume_continues_exactly(shards, tmp_path):
     resumed = train(shards, tmp_path / "b", "rtvae", 24, TINY, resume=True, say=lambda _: None)
     assert resumed[0]["step"] == 13
     assert [h["loss"] for h in resumed] == pytest.approx([h["loss"] for h in straight[12:]], rel=1e-6, abs=1e-9)
-    a, b = (torch.load(p / "checkpoint.pt", weights_only=False) for p in (tmp_path / "a", tmp_path / "b"))
+    a, b = (torch.load(p / "checkpoint.pt", weights_only=True) for p in (tmp_path / "a", tmp_path / "b"))
     assert a["step"] == b["step"] == 24 and set(a["optimizer"]) == {"state", "param_groups"}
     assert all(torch.allclose(a["model"][k], b["model"][k], atol=1e-6) for k in a["model"])
 
 
-def test_nan_loss_stops_with_a_clear_message(shards, tmp_path):
+def test_nan_loss_stops_with_a_clear_message(shards, tmp_path, monkeypatch):
+    def poisoned(items):
+        batch = collate(items)
+        batch["x"][0, 0, 0] = float("nan")
+        return batch
+
+    monkeypatch.setattr(trainer, "collate", poisoned)
     with pytest.raises(TrainingError, match="step 1: the loss is nan"):
-        train(shards, tmp_path, "rtvae", 5, TINY + ["kl_weight=nan"], say=lambda _: None)
+        train(shards, tmp_path, "rtvae", 5, TINY, say=lambda _: None)
 
 
 @pytest.mark.parametrize("frames", [10, 5000])
 @pytest.mark.parametrize("count", [1, 8])
 def test_generation_of_any_length_and_action_count(trained, frames, count):
-    classes = torch.load(trained, weights_only=False)["trained_classes"]
+    classes = torch.load(trained, weights_only=True)["trained_classes"]
     actions = (classes * 2)[:count]
     motion = gen.generate(trained, actions, frames, seed=3)
     assert motion["pose"].shape == (frames, 72) and motion["transl"].shape == (frames, 3)
@@ -141,12 +160,125 @@ def test_generation_of_any_length_and_action_count(trained, frames, count):
     assert np.array_equal(again["pose"], motion["pose"])  # seeded
 
 
-def test_recurrent_generation_matches_one_shot_decoding(trained):
+@pytest.mark.parametrize("ends", [None, [20, 45, 90]])
+def test_recurrent_generation_matches_one_shot_decoding(trained, ends):
     net, state = load(trained)
     labels = torch.tensor([state["classes"].index(c) for c in state["trained_classes"][:3]])
-    one = torch.cat(list(net.generate(labels, 90, chunk=1, generator=torch.Generator().manual_seed(0))))
-    shot = torch.cat(list(net.generate(labels, 90, chunk=90, generator=torch.Generator().manual_seed(0))))
-    assert torch.allclose(one, shot, atol=1e-4)
+    one, shot = (torch.cat(list(net.generate(labels, 90, chunk=chunk, generator=torch.Generator().manual_seed(0),
+                                             ends=ends))) for chunk in (1, 90))
+    assert one.shape == (90, 147) and torch.allclose(one, shot, atol=1e-4)
+
+
+def _decode(net, labels, z, ends=None, frames=60):
+    """Decode given latents (1, K, d) for ``labels``, one shot."""
+    k = len(labels)
+    owner = torch.arange(frames) * k // frames if ends is None else torch.searchsorted(torch.tensor(ends),
+                                                                                       torch.arange(frames), right=True)
+    batch = {"labels": labels[None], "label_mask": torch.ones(1, k, dtype=torch.bool), "lengths": torch.tensor([frames]),
+             "spans": torch.tensor([ends is not None]), "membership": torch.nn.functional.one_hot(owner, k).bool()[None]}
+    memory, allowed = net._memory_from(z, batch)
+    return net.decode(memory, allowed, net.queries(batch, 0, frames))[0][0]
+
+
+@pytest.mark.parametrize("extra", [{}, {"latent_per": "sequence"}])
+def test_the_decoder_knows_the_order_of_the_actions(extra):
+    torch.manual_seed(0)
+    net = build(ModelConfig(**SMALL, **extra)).eval()
+    labels, z = torch.tensor([1, 2, 3]), torch.randn(1, 1 if extra else 3, 32)
+    forward, backward = _decode(net, labels, z), _decode(net, labels.flip(0), z.flip(1))
+    assert (forward - backward).abs().mean() > 1e-2  # used to be equal to 1e-6
+
+
+def test_the_frames_of_each_action_change_the_output():
+    torch.manual_seed(0)
+    net = build(ModelConfig(**SMALL)).eval()
+    labels, z = torch.tensor([1, 2, 3]), torch.randn(1, 3, 32)
+    unknown, even, late = (_decode(net, labels, z, ends) for ends in (None, [20, 40, 60], [5, 10, 60]))
+    assert (unknown - even).abs().mean() > 1e-2 and (even - late).abs().mean() > 1e-2
+    one = torch.cat(list(net.generate(labels, 60, chunk=7, generator=torch.Generator().manual_seed(0), ends=[5, 10, 60])))
+    two = torch.cat(list(net.generate(labels, 60, chunk=7, generator=torch.Generator().manual_seed(0))))
+    assert (one - two).abs().mean() > 1e-2
+    with pytest.raises(ValueError, match="strictly increasing"):
+        next(net.generate(labels, 60, ends=[30, 20, 60]))
+    with pytest.raises(ValueError, match="the last 60"):
+        next(net.generate(labels, 60, ends=[10, 20, 50]))
+
+
+def test_the_ablation_switches_do_what_they_say(shards):
+    data = MotionDataset(shards, "train", num_frames=80, min_frames=60)
+    rng = np.random.default_rng(0)
+    batch = collate([data.draw(rng) for _ in range(6)])
+    membership, label_mask = batch["membership"], batch["label_mask"]
+
+    def make(**switch):
+        return build(ModelConfig(**{**SMALL, "num_classes": 157, **switch})).eval()
+
+    for stats in ("last", "average"):  # the latent of an action: mu at its last frame, or averaged over its frames
+        net = make(latent_stats=stats)
+        mu, logvar = net.encode(batch)
+        got, _ = net._action_stats(mu, logvar, batch)
+        for n in range(len(mu)):
+            for k in range(int(label_mask[n].sum())):
+                frames = membership[n, :, k].nonzero()[:, 0]
+                want = mu[n, frames[-1]] if stats == "last" else mu[n, frames].mean(0)
+                assert torch.allclose(got[n, k], want, atol=1e-5)
+    net = make(latent_per="frame")  # a latent per frame, which only its frame sees
+    memory, allowed, _ = net.memory(batch, sample=False)
+    assert memory.shape[1] == batch["x"].shape[1] and torch.equal(allowed[0], torch.eye(len(allowed[0]), dtype=torch.bool))
+    net = make(latent_per="sequence")  # one latent, plus each of the k actions' embeddings
+    memory, allowed, _ = net.memory(batch, sample=False)
+    z = memory - net.actions(batch["labels"])
+    assert memory.shape[1] == batch["labels"].shape[1] and torch.allclose(z, z[:, :1].expand_as(z), atol=1e-5)
+    for look in (True, False):  # look-back-ahead: a frame sees every latent, else only its own action's
+        net = make(look_back_ahead=look)
+        _, allowed, _ = net.memory(batch, sample=False)
+        inside = membership.any(-1) & batch["mask"]
+        want = label_mask[:, None].expand_as(allowed) if look else membership
+        assert torch.equal(allowed[inside], want[inside])
+        labels, z = torch.tensor([1, 2]), torch.randn(1, 2, 32)
+        changed = z.clone()
+        changed[:, 1] += 3  # the second action's latent: frames of the first see it only with look-back-ahead
+        first = slice(0, 30)
+        differs = (_decode(net, labels, z, [30, 60]) - _decode(net, labels, changed, [30, 60]))[first].abs().max()
+        assert (differs > 1e-3) == look
+
+
+def test_parse_actions():
+    assert gen.parse_actions("c097:60,c151:90,c083", 200) == (["c097", "c151", "c083"], [60, 150, 200], 200)
+    assert gen.parse_actions("c097, c151", 200) == (["c097", "c151"], None, 200)
+    assert gen.parse_actions("c097:60,c151:140", 200) == (["c097", "c151"], [60, 200], 200)
+    assert gen.parse_actions("c097:60,c151:90", None) == (["c097", "c151"], [60, 150], 150)  # --frames from the counts
+    for bad, frames, why in [("c097:60,c151,c083", 200, "only the last"), ("c097:0", 200, "whole number"),
+                             ("c097:x", 200, "whole number"), ("c097:150,c151:60", 200, "sum to 210, not --frames 200"),
+                             ("c097:60,c151:90", 200, "sum to 150, not --frames 200"),
+                             ("c097:200,c151", 200, "no frame for the last"), ("c097,,c151", 200, "expected CODE"),
+                             ("", 200, "expected CODE"), ("c097,c151", None, "give --frames"),
+                             ("c097:60,c151", None, "give --frames")]:
+        with pytest.raises(PrepareError, match=why) as error:
+            gen.parse_actions(bad, frames)
+        assert error.value.path is None and "\n" not in str(error.value)
+
+
+def test_generation_with_spans(trained):
+    classes = torch.load(trained, weights_only=True)["trained_classes"]
+    codes, ends, _ = gen.parse_actions(f"{classes[0]}:10,{classes[1]}", 40)
+    motion = gen.generate(trained, codes, 40, seed=1, ends=ends)
+    assert motion["pose"].shape == (40, 72)
+    assert not np.array_equal(motion["pose"], gen.generate(trained, codes, 40, seed=1)["pose"])
+    with pytest.raises(PrepareError, match="strictly increasing"):
+        gen.generate(trained, codes, 40, ends=[10, 30])
+
+
+def test_class_subset_and_variable_windows(shards, tmp_path):
+    data = MotionDataset(shards, "train", num_frames=60, min_frames=20, top_classes=3)
+    assert len(data.present) == 3 and set(data.present) <= set(MotionDataset(shards, "train").present)
+    rng = np.random.default_rng(0)
+    lengths = [len(data.draw(rng)["x"]) for _ in range(200)]
+    assert min(lengths) < 40 and max(lengths) == 60 and all(set(l) <= set(data.present) for l in data.labels)
+    train(shards, tmp_path, "rtvae", 2, TINY + ["classes=c097,c151"], say=lambda _: None)
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["trained_classes"] == ["c097", "c151"]
+    with pytest.raises(PrepareError, match="unknown code c999"):
+        MotionDataset(shards, "train", classes=["c999"])
 
 
 def test_unknown_action_lists_the_known_ones(trained):
@@ -155,8 +287,9 @@ def test_unknown_action_lists_the_known_ones(trained):
 
 
 def test_actor_multi_takes_at_most_m_actions(shards, tmp_path):
-    train(shards, tmp_path, "actor-multi", 2, TINY, say=lambda _: None)
-    classes = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["trained_classes"]
+    assert ModelConfig().max_actions == 8  # the paper: at most 8 actions per sequence
+    train(shards, tmp_path, "actor-multi", 2, TINY + ["max_actions=4"], say=lambda _: None)
+    classes = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["trained_classes"]
     assert gen.generate(tmp_path / "checkpoint.pt", classes[:4], 60)["pose"].shape == (60, 72)
     with pytest.raises(PrepareError, match="at most 4 action"):
         gen.generate(tmp_path / "checkpoint.pt", classes[:5], 60)
@@ -165,7 +298,7 @@ def test_actor_multi_takes_at_most_m_actions(shards, tmp_path):
 def test_outputs_with_a_body_model(prox_work, prox_raw, tmp_path):
     train(prox_work / "shards", tmp_path / "run", "rtvae", 5, TINY, say=lambda _: None)
     checkpoint = tmp_path / "run" / "checkpoint.pt"
-    classes = torch.load(checkpoint, weights_only=False)["trained_classes"]
+    classes = torch.load(checkpoint, weights_only=True)["trained_classes"]
     motion = gen.generate(checkpoint, classes[:2], 20)
     assert motion["pose"].shape == (20, 66)
     gen.write_npz(tmp_path / "m.npz", motion, prox_raw / "body_models")
@@ -201,7 +334,7 @@ def test_train_and_generate_commands(shards, tmp_path):
                                       str(shards)])
     assert result.exit_code == 0 and "reconstruction MSE" in result.output and "on 1 test sequences" in result.output
     result = runner.invoke(cli.main, ["train", "--shards", str(shards), "--out", str(tmp_path), "--set", "nope=1"])
-    assert result.exit_code == 2 and "unknown setting 'nope'" in result.output
+    assert result.exit_code == 2 and "nope" in result.output and "unknown setting" in result.output
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present: the GPU path runs instead")
@@ -214,5 +347,5 @@ def test_cuda_without_a_device_is_a_clear_error(shards, tmp_path):
 def test_training_and_generation_on_cuda(shards, tmp_path):
     history = train(shards, tmp_path, "rtvae", 50, TINY, device="cuda", say=lambda _: None)
     assert history[-1]["rc"] < history[0]["rc"]
-    classes = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["trained_classes"]
+    classes = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["trained_classes"]
     assert gen.generate(tmp_path / "checkpoint.pt", classes[:3], 500, device="cuda")["pose"].shape == (500, 72)

@@ -1,13 +1,17 @@
 """Training data from prepare's shards: windows of motion with their ordered actions.
 
-Each item is a window of at most ``num_frames`` frames of one sequence: x (T, F) = the 6D rotation of
-every joint plus the root translation relative to the window's first frame, the ordered action labels
-(K,) and per-frame membership (T, K). ``collate`` pads a list of items into a batch with masks.
+Each item is a window of one sequence, of a length drawn from [``min_frames``, ``num_frames``]: x (T, F)
+= the 6D rotation of every joint plus the root translation relative to the window's first frame, the
+ordered action labels (K,) and per-frame membership (T, K). ``collate`` pads items into a batch with masks.
+
+Class balance (``draw``): a class first, uniformly over the classes present, then one of its action
+instances, uniformly, and a window around it; so every class is the focus of equally many windows.
 """
 
 from __future__ import annotations
 
 import functools
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -29,14 +33,16 @@ def features(pose: np.ndarray, transl: np.ndarray) -> torch.Tensor:
 
 
 class MotionDataset(Dataset):
-    """The sequences of one split of a shard set that carry at least one action.
+    """The sequences of one split of a shard set that carry at least one action (of the kept classes).
 
-    mode "multi": windows with all the actions in them (at most ``max_actions`` when given);
-    mode "single": the frames of one action (ACTOR), cut to ``num_frames``.
+    mode "multi": windows with the actions in them (at most ``max_actions`` consecutive ones when given);
+    mode "single": the frames of one action (ACTOR, RTVAE-Single), cut to the drawn length.
+    ``classes`` (codes) or ``top_classes`` (the N most frequent in the training split) keep a subset of
+    the classes: the actions of the others are dropped (their frames stay, unlabelled).
     """
 
     def __init__(self, shards: str | Path, split: str = "train", num_frames: int = 80, mode: str = "multi",
-                 max_actions: int | None = None):
+                 max_actions: int | None = None, min_frames: int | None = None, classes=(), top_classes: int = 0):
         self.root = Path(shards)
         try:
             self.manifest = read_json(self.root / "manifest.json")
@@ -44,15 +50,40 @@ class MotionDataset(Dataset):
             raise PrepareError(self.root / "manifest.json", "no shard manifest; run `prepare shard` first") from None
         self.classes = [c["code"] for c in self.manifest["classes"]]
         self.class_names = [c["name"] for c in self.manifest["classes"]]
-        self.num_frames, self.mode, self.max_actions = num_frames, mode, max_actions
+        self.num_frames, self.min_frames = num_frames, min(min_frames or num_frames, num_frames)
+        self.mode, self.max_actions = mode, max_actions
         self.readers = [ShardReader(self.root / s["file"]) for s in self.manifest["shards"] if s["split"] == split]
-        self.index = [(r, i) for r, reader in enumerate(self.readers) for i in range(len(reader)) if reader.actions[i]]
+        keep = self._subset(list(classes), top_classes)
+        self.index, self.actions = [], []
+        for r, reader in enumerate(self.readers):
+            for i, actions in enumerate(reader.actions):
+                kept = [a for a in actions if keep is None or a[0] in keep]
+                if kept:
+                    self.index.append((r, i))
+                    self.actions.append(kept)
         if not self.index:
-            raise PrepareError(self.root, f"no {split} sequence with an action in these shards")
+            raise PrepareError(self.root, f"no {split} sequence with an action (of the kept classes) in these shards")
         self.pose_dim = self.readers[0][0].pose.shape[1]
         self.fps = float(np.median([self.readers[r].fps[i] for r, i in self.index]))
-        self.labels = [[self.classes.index(a[0]) for a in self.readers[r].actions[i]] for r, i in self.index]
+        self.labels = [[self.classes.index(a[0]) for a in actions] for actions in self.actions]
+        self.occurrences: dict[int, list[tuple[int, int]]] = {}  # class -> its (sequence, action) instances
+        for i, labels in enumerate(self.labels):
+            for j, label in enumerate(labels):
+                self.occurrences.setdefault(label, []).append((i, j))
+        self.present = sorted(self.occurrences)
         self._load = functools.lru_cache(maxsize=4096)(self._read)
+
+    def _subset(self, codes: list[str], top: int) -> set[str] | None:
+        if not codes and not top:
+            return None
+        unknown = [c for c in codes if c not in self.classes]
+        if unknown:
+            raise PrepareError(self.root, f"classes: unknown code {', '.join(unknown)}")
+        if top:  # the N most frequent action classes of the training split (ties by code)
+            counts = Counter(a[0] for s in self.manifest["shards"] if s["split"] == "train"
+                             for actions in ShardReader(self.root / s["file"]).actions for a in actions)
+            codes = codes + [c for c, _ in sorted(counts.items(), key=lambda x: (-x[1], x[0]))[:top]]
+        return set(codes)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -60,42 +91,68 @@ class MotionDataset(Dataset):
     def _read(self, i: int):
         r, j = self.index[i]
         seq = self.readers[r][j]
-        return seq.pose, seq.transl, seq.actions
+        return seq.pose, seq.transl, self.actions[i]
 
     def weights(self) -> np.ndarray:
-        """Sampling weights: inversely proportional to how often a sequence's action labels occur."""
+        """Per-sequence sampling weights, inversely proportional to how often its labels occur (the
+        paper's sequence-level balancing; the trainer uses ``draw``, which balances the windows)."""
         counts = np.bincount([label for labels in self.labels for label in set(labels)], minlength=len(self.classes))
         weights = np.array([np.mean([1.0 / counts[label] for label in labels]) for labels in self.labels])
         return weights / weights.sum()
 
     def sampler(self, num_samples: int, generator: torch.Generator | None = None) -> WeightedRandomSampler:
-        """A class-balanced sampler for a DataLoader."""
         return WeightedRandomSampler(self.weights().tolist(), num_samples, replacement=True, generator=generator)
 
-    def item(self, i: int, rng: np.random.Generator) -> dict:
-        """Sequence i: a random window (or action) drawn with ``rng``."""
+    def draw(self, rng: np.random.Generator, balanced: bool = True) -> dict:
+        """A training item: balanced, a window around an instance of a class drawn uniformly; else a
+        random window of a uniformly drawn sequence."""
+        if not balanced:
+            return self.item(int(rng.integers(len(self))), rng)
+        instances = self.occurrences[self.present[rng.integers(len(self.present))]]
+        i, j = instances[rng.integers(len(instances))]
+        return self.item(i, rng, focus=j)
+
+    def item(self, i: int, rng: np.random.Generator, focus: int | None = None) -> dict:
+        """Sequence i: a random window (or action) drawn with ``rng``, around its action ``focus`` if given."""
         pose, transl, actions = self._load(i)
-        length = len(pose)
+        length, size = len(pose), int(rng.integers(self.min_frames, self.num_frames + 1))
         if self.mode == "single":
-            label, a, b = actions[rng.integers(len(actions))]
-            start = int(rng.integers(a, max(a, b - self.num_frames) + 1))
-            end = min(b, start + self.num_frames)
+            label, a, b = actions[rng.integers(len(actions)) if focus is None else focus]
+            start = int(rng.integers(a, max(a, b - size) + 1))
+            end = min(b, start + size)
             actions = [(label, 0, end - start)]
         else:
-            def window(start):
-                end = min(length, start + self.num_frames)
-                return start, end, [(label, max(a, start) - start, min(b, end) - start) for label, a, b in actions
-                                    if max(a, start) < min(b, end)]
-
-            start, end, inside = window(int(rng.integers(0, max(0, length - self.num_frames) + 1)))
-            if not inside:  # the window missed every action: start at the first one instead
-                start, end, inside = window(actions[0][1])
-            actions = sorted(inside, key=lambda x: (x[1], x[0]))[: self.max_actions]
+            start, end, actions = self._window(actions, length, size, rng, focus)
         membership = torch.zeros(end - start, len(actions), dtype=torch.bool)
         for k, (_, a, b) in enumerate(actions):
             membership[a:b, k] = True
         return {"x": features(pose[start:end], transl[start:end]), "membership": membership,
                 "labels": torch.tensor([self.classes.index(label) for label, _, _ in actions], dtype=torch.long)}
+
+    def _window(self, actions, length: int, size: int, rng: np.random.Generator, focus: int | None):
+        """[start, end) of ``size`` frames (overlapping action ``focus``) and its actions, relative to start."""
+        if focus is None:
+            low, high = 0, max(0, length - size)
+        else:
+            a, b = actions[focus][1:]
+            high = max(0, min(b - 1, length - size))
+            low = min(max(0, a - size + 1), high)
+
+        def overlaps(start):
+            end = min(length, start + size)
+            return start, end, [(n, max(a, start), min(b, end)) for n, (_, a, b) in enumerate(actions)
+                                if max(a, start) < min(b, end)]
+
+        start, end, inside = overlaps(int(rng.integers(low, high + 1)))
+        if not inside:  # the window missed every action: start at the first one instead
+            start, end, inside = overlaps(actions[0][1])
+        inside.sort(key=lambda x: (x[1], actions[x[0]][0]))
+        if self.max_actions and len(inside) > self.max_actions:  # M consecutive actions, with the focus
+            at = next((p for p, x in enumerate(inside) if x[0] == focus), 0)
+            first = int(rng.integers(max(0, at - self.max_actions + 1), min(at, len(inside) - self.max_actions) + 1))
+            inside = inside[first:first + self.max_actions]
+            start, end = min(x[1] for x in inside), max(x[2] for x in inside)
+        return start, end, [(actions[n][0], a - start, b - start) for n, a, b in inside]
 
     def __getitem__(self, i: int) -> dict:
         return self.item(i, np.random.default_rng(i))  # a fixed window per index: evaluation is repeatable
@@ -105,7 +162,8 @@ def collate(items: list[dict]) -> dict:
     """Pad items of unequal length and action count into a batch with masks.
 
     x (B, T, F), mask (B, T), lengths (B,), labels (B, K), label_mask (B, K), membership (B, T, K),
-    action_end (B, K) one past the last frame of each action.
+    action_end (B, K) one past the last frame of each action, spans (B,) whether the decoder is told
+    the frames of each action (the trainer hides them from some items).
     """
     b = len(items)
     t = max(len(it["x"]) for it in items)
@@ -114,7 +172,8 @@ def collate(items: list[dict]) -> dict:
     batch = {"x": torch.zeros(b, t, f), "mask": torch.zeros(b, t, dtype=torch.bool),
              "lengths": torch.tensor([len(it["x"]) for it in items]),
              "labels": torch.zeros(b, k, dtype=torch.long), "label_mask": torch.zeros(b, k, dtype=torch.bool),
-             "membership": torch.zeros(b, t, k, dtype=torch.bool), "action_end": torch.zeros(b, k, dtype=torch.long)}
+             "membership": torch.zeros(b, t, k, dtype=torch.bool), "action_end": torch.zeros(b, k, dtype=torch.long),
+             "spans": torch.ones(b, dtype=torch.bool)}
     for n, it in enumerate(items):
         length, count = len(it["x"]), len(it["labels"])
         batch["x"][n, :length] = it["x"]

@@ -15,11 +15,42 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from ..errors import PrepareError
-from ..joints import SMPL_JOINTS, SMPL_PARENTS, SMPL_REST
+from ..joints import BODY_POSE_SIZE, SMPL_JOINTS, SMPL_PARENTS, SMPL_REST
 from .rotation import six_d_to_axis_angle
-from .train import load
+from .train import load, torch_threads
 
-FORMATS = ("npz", "bvh", "mesh")
+
+def parse_actions(text: str, frames: int | None) -> tuple[list[str], list[int] | None, int]:
+    """``c097:60,c151:90,c083`` -> (codes, ends, frames): each action's code with an optional frame count.
+
+    Only the last may omit its count, and takes the rest of ``frames``; when every count is given they
+    must sum to ``frames``, which may then be left out (None). Without any count, ends is None: only the
+    total length is known, and ``frames`` must be given.
+    """
+    parts = [p.strip() for p in text.split(",")]
+    if not parts or not all(p.partition(":")[0].strip() for p in parts):
+        raise PrepareError(None, f"--actions {text!r}: expected CODE[:FRAMES],... e.g. c097:60,c151:90,c083")
+    codes = [p.partition(":")[0].strip() for p in parts]
+    counts = [p.partition(":")[2].strip() if ":" in p else None for p in parts]
+    if all(c is None for c in counts):
+        if frames is None:
+            raise PrepareError(None, f"--actions {text!r}: give --frames, or a frame count for each action")
+        return codes, None, frames
+    if any(c is None for c in counts[:-1]):
+        raise PrepareError(None, f"--actions {text!r}: only the last action may omit its frame count")
+    if not all(c.isdigit() and int(c) > 0 for c in counts if c is not None):
+        raise PrepareError(None, f"--actions {text!r}: a frame count must be a whole number > 0")
+    ends = np.cumsum([int(c) for c in counts if c is not None]).tolist()
+    if counts[-1] is not None:
+        if frames is not None and ends[-1] != frames:
+            raise PrepareError(None, f"--actions {text!r}: the frame counts sum to {ends[-1]}, not --frames {frames}")
+        return codes, ends, ends[-1]
+    if frames is None:
+        raise PrepareError(None, f"--actions {text!r}: give --frames, or a frame count for the last action too")
+    if ends[-1] >= frames:
+        raise PrepareError(None, f"--actions {text!r}: the frame counts sum to {ends[-1]}, leaving no frame for "
+                                 f"the last action of --frames {frames}")
+    return codes, ends + [frames], frames
 
 
 def labels_for(codes: list[str], classes: list[str], trained: list[str]) -> list[int]:
@@ -41,10 +72,16 @@ def to_pose(features: torch.Tensor, pose_dim: int) -> tuple[np.ndarray, np.ndarr
 
 
 def generate(checkpoint: str | Path, actions: list[str], frames: int, seed: int = 0, device: str = "cpu",
-             chunk: int = 64) -> dict:
-    """Pose and translation for ``frames`` frames of ``actions`` (codes) from a trained checkpoint."""
+             chunk: int = 64, ends: list[int] | None = None) -> dict:
+    """Pose and translation for ``frames`` frames of ``actions`` (codes) from a trained checkpoint;
+    ``ends``: the cumulative end frame of each action (``parse_actions``), or None."""
     if frames < 1:
         raise PrepareError(None, "--frames must be at least 1")
+    with torch_threads(0):
+        return _generate(checkpoint, actions, frames, seed, device, chunk, ends)
+
+
+def _generate(checkpoint, actions, frames, seed, device, chunk, ends) -> dict:
     net, state = load(checkpoint, device)
     labels = torch.tensor(labels_for(actions, state["classes"], state["trained_classes"]), device=device)
     generator = torch.Generator(device=device).manual_seed(seed)
@@ -53,7 +90,7 @@ def generate(checkpoint: str | Path, actions: list[str], frames: int, seed: int 
     transl = np.empty((frames, 3), np.float32)
     at = 0
     try:
-        for block in net.generate(labels, frames, chunk=chunk, generator=generator):
+        for block in net.generate(labels, frames, chunk=chunk, generator=generator, ends=ends):
             pose[at:at + len(block)], transl[at:at + len(block)] = to_pose(block, pose_dim)
             at += len(block)
     except ValueError as exc:
@@ -63,8 +100,7 @@ def generate(checkpoint: str | Path, actions: list[str], frames: int, seed: int 
 
 
 def _model_params(pose: np.ndarray, transl: np.ndarray, body_model: str) -> dict:
-    body = 63 if body_model == "smplx" else 69
-    return {"global_orient": pose[:, :3], "body_pose": pose[:, 3:3 + body], "transl": transl}
+    return {"global_orient": pose[:, :3], "body_pose": pose[:, 3:3 + BODY_POSE_SIZE[body_model]], "transl": transl}
 
 
 def body_joints(motion: dict, models: str | os.PathLike | None):

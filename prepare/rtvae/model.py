@@ -7,11 +7,22 @@ the action's embedding is added. The decoder's queries are positional embeddings
 they attend causally to the frames before (linear attention, so it runs as a recurrence with a state
 of constant size) and to the stack of all k latents ("look-back-ahead").
 
-Baselines: ``actor`` (ACTOR: softmax transformer VAE, one action, a fixed-length window) and
-``actor-multi`` (at most M actions, the latent split into M sub-vectors of size d/M).
+Order and timing. Softmax cross-attention over a set of latents cannot tell [A, B, C] from [C, B, A],
+so every action embedding (encoder input and decoder memory item) carries its place k in the list:
+``place(k)``, a learned projection of a sinusoid of k, defined for any number of actions. Each decoder
+query also carries ``place`` of its progress in action units, (t + 1/2) K / T - 1/2 (the index of its
+action were the T frames split evenly; T, the total length, is always known), and, when the spans are
+known (always in training except for a ``span_dropout`` fraction of items; at generation when the caller
+gives ``ends``), the embeddings of its own action(s); otherwise a learned "unknown" vector. So the model
+is trained both ways: with the spans, and weakly supervised with only the total length (the paper's).
 
-Batches (``data.collate``): x (B, T, F) features, mask (B, T) valid frames, labels (B, K) action
-classes in order, label_mask (B, K), membership (B, T, K) frame t inside action k.
+``rtvae-single`` is the same network trained on single-action windows (the paper's RTVAE-Single).
+Baselines: ``actor`` (ACTOR: softmax transformer VAE, one action, one-shot over the window) and
+``actor-multi`` (at most M = ``max_actions`` actions, the latent split into M sub-vectors of size d/M;
+the paper uses at most 8 actions per sequence).
+
+Batches (``data.collate``): x (B, T, F) features, mask (B, T) valid frames, lengths (B,), labels (B, K)
+action classes in order, label_mask (B, K), membership (B, T, K) frame t inside action k, spans (B,).
 """
 
 from __future__ import annotations
@@ -23,13 +34,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-MODELS = ("rtvae", "actor-multi", "actor")
+from .. import params as settings
+
 EPS = 1e-6
 
 
 @dataclass
 class ModelConfig:
-    model: str = "rtvae"  # rtvae | actor-multi | actor
+    model: str = "rtvae"  # rtvae | rtvae-single | actor-multi | actor
     pose_dim: int = 72  # axis-angle values per frame: 72 SMPL, 66 SMPL-X body
     num_classes: int = 1
     d_model: int = 128
@@ -38,19 +50,24 @@ class ModelConfig:
     ff: int = 256
     dropout: float = 0.1
     latent_stats: str = "last"  # rtvae: mu/sigma of an action from its last frame, or the average over it
-    latent_per: str = "action"  # rtvae: a latent per action, per frame, or one per sequence (+ k action embeddings)
+    latent_per: str = "action"  # rtvae: a latent per action, per frame, or one per sequence (z + each action's embedding)
     look_back_ahead: bool = True  # rtvae: every frame sees all k latents (else only its own action's)
-    max_actions: int = 4  # actor-multi: M
-    num_frames: int = 80  # training window; the fixed length of the ACTOR models
+    max_actions: int = 8  # at most this many actions per training window; actor-multi: M
+    min_frames: int = 60  # training windows: min(min_frames, num_frames)..num_frames frames, drawn per item
+    num_frames: int = 240
     kl_weight: float = 1e-5  # ACTOR's weight of the summed KL
 
     def __post_init__(self):
-        choices = {"model": MODELS, "latent_stats": ("last", "average"), "latent_per": ("action", "frame", "sequence")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        for name, value in self.as_dict().items():  # the same checks as the settings files and --set
+            settings.coerce(f"model.{name}", value, value)
         if self.d_model % self.heads or (self.model == "actor-multi" and self.d_model % self.max_actions):
-            raise ValueError("d_model must divide by heads (and by max_actions for actor-multi)")
+            raise settings.SettingError(f"d_model={self.d_model}: must divide by heads={self.heads}"
+                                        + (f" and by max_actions={self.max_actions}" if self.model == "actor-multi" else ""))
+
+    @property
+    def single(self) -> bool:
+        """Trained on single-action windows."""
+        return self.model in ("actor", "rtvae-single")
 
     @property
     def features(self) -> int:
@@ -66,6 +83,20 @@ def positional(t: torch.Tensor, d: int) -> torch.Tensor:
     freqs = torch.exp(torch.arange(0, d, 2, device=t.device, dtype=torch.float32) * (-math.log(10000.0) / d))
     angles = t.float()[..., None] * freqs
     return torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(-2)[..., :d]
+
+
+def check_ends(ends, k: int, frames: int) -> None:
+    """``ends``: None (only the total length is known) or k cumulative end frames, increasing, to ``frames``."""
+    if ends is not None and (len(ends) != k or int(ends[-1]) != frames or
+                             any(int(b) <= int(a) for a, b in zip([0, *ends], ends))):
+        raise ValueError(f"ends {list(ends)}: must be {k} strictly increasing end frames, the last {frames}")
+
+
+def owners(t: torch.Tensor, k: int, frames: int, ends=None) -> torch.Tensor:
+    """The action of each frame t: from ``ends``, else from an even split of the frames."""
+    if ends is None:
+        return t * k // frames
+    return torch.searchsorted(torch.as_tensor(ends, device=t.device), t, right=True)
 
 
 def feature_map(x: torch.Tensor) -> torch.Tensor:
@@ -164,6 +195,8 @@ class RTVAE(nn.Module):
         d = cfg.d_model
         self.pose_in = nn.Linear(cfg.features, d)
         self.action = nn.Embedding(cfg.num_classes, d)
+        self.order = nn.Linear(d, d)  # place(k) = order(sinusoid(k)): an action's index in the list
+        self.unknown = nn.Parameter(torch.randn(d) * 0.02)  # a frame whose action is not given
         self.encoder = nn.ModuleList(RecurrentLayer(cfg, cross=False) for _ in range(cfg.layers))
         self.encoder_norm = nn.LayerNorm(d)
         self.mu, self.logvar = nn.Linear(d, d), nn.Linear(d, d)
@@ -171,11 +204,19 @@ class RTVAE(nn.Module):
         self.decoder_norm = nn.LayerNorm(d)
         self.pose_out = nn.Linear(d, cfg.features)
 
+    def place(self, index: torch.Tensor) -> torch.Tensor:
+        """(...) integer or fractional action indices -> (..., d)."""
+        return self.order(positional(index, self.cfg.d_model))
+
+    def actions(self, labels: torch.Tensor) -> torch.Tensor:
+        """(B, K) ordered labels -> (B, K, d): each action's class embedding plus its place in the list."""
+        return self.action(labels) + self.place(torch.arange(labels.shape[1], device=labels.device))
+
     # -- encoder ---------------------------------------------------------------------------------
     def encode(self, batch):
         x, mask, membership = batch["x"], batch["mask"], batch["membership"].float()
         t = torch.arange(x.shape[1], device=x.device)
-        h = self.pose_in(x) + membership @ self.action(batch["labels"]) + positional(t, self.cfg.d_model)
+        h = self.pose_in(x) + membership @ self.actions(batch["labels"]) + positional(t, self.cfg.d_model)
         for layer in self.encoder:
             h, _ = layer(h, mask)
         h = self.encoder_norm(h)
@@ -217,64 +258,72 @@ class RTVAE(nn.Module):
         return self._memory_from(z, batch) + (kl,)
 
     def _memory_from(self, z, batch):
-        """Add the action embeddings to sampled latents and say which frames see which memory items."""
+        """The memory: each latent plus its action's embedding and place (per sequence: the one latent plus
+        each of the k); and which frames see which memory items."""
         labels, label_mask, membership = batch["labels"], batch["label_mask"], batch["membership"]
         b, t = membership.shape[:2]
-        per = self.cfg.latent_per
-        if per == "action":
-            memory = z + self.action(labels)
+        actions = self.actions(labels)
+        if self.cfg.latent_per == "frame":  # a latent per frame, with the embeddings of the actions active there
+            memory = z + membership.float() @ actions
+            allowed = torch.eye(t, dtype=torch.bool, device=z.device).expand(b, t, t)
+        else:
+            memory = z + actions
             allowed = label_mask[:, None, :].expand(b, t, -1)
             if not self.cfg.look_back_ahead:  # each frame sees only its own action's latent
                 own = membership & label_mask[:, None, :]
                 allowed = torch.where(own.any(-1, keepdim=True), own, allowed)
-        elif per == "sequence":
-            memory = torch.cat([z, self.action(labels)], dim=1)
-            allowed = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=z.device), label_mask], 1)
-            allowed = allowed[:, None, :].expand(b, t, -1)
-        else:  # a latent per frame, with the embeddings of the actions active there
-            memory = z + membership.float() @ self.action(labels)
-            allowed = torch.eye(t, dtype=torch.bool, device=z.device).expand(b, t, t)
         return memory, allowed | ~allowed.any(-1, keepdim=True)  # a frame that may see nothing sees all
 
     # -- decoder ---------------------------------------------------------------------------------
-    def decode(self, memory, allowed, length: int, start: int = 0, state=None, mask=None):
-        """Frames [start, start + length): queries are the timestamps' positional embeddings."""
-        t = torch.arange(start, start + length, device=memory.device)
-        h = positional(t, self.cfg.d_model).expand(memory.shape[0], -1, -1)
-        state = state or [None] * len(self.decoder)
-        new_state = []
-        for layer, s in zip(self.decoder, state):
+    def queries(self, batch, start: int, length: int) -> torch.Tensor:
+        """Queries (B, length, d) of frames [start, start + length) of sequences of ``lengths`` frames: the
+        timestamp, the progress in action units and, where ``spans``, the frame's own actions (else "unknown")."""
+        labels, membership = batch["labels"], batch["membership"].float()
+        t = torch.arange(start, start + length, device=labels.device)
+        count, total = batch["label_mask"].sum(1, keepdim=True), batch["lengths"][:, None]
+        progress = (t + 0.5) * count / total - 0.5  # the index of the frame's action, were the frames split evenly
+        own = (membership / membership.sum(-1, keepdim=True).clamp_min(1)) @ self.actions(labels)
+        span = torch.where(batch["spans"][:, None, None], own, self.unknown)
+        return positional(t, self.cfg.d_model) + self.place(progress) + span
+
+    def decode(self, memory, allowed, queries, state=None, mask=None):
+        """Decode the frames of ``queries``, carrying the recurrent ``state`` from the frames before."""
+        h, new_state = queries, []
+        for layer, s in zip(self.decoder, state or [None] * len(self.decoder)):
             h, s = layer(h, mask, s, memory, allowed)
             new_state.append(s)
         return self.pose_out(self.decoder_norm(h)), new_state
 
     def forward(self, batch, sample: bool = True):
         memory, allowed, kl = self.memory(batch, sample)
-        out, _ = self.decode(memory, allowed, batch["x"].shape[1], mask=batch["mask"])
+        out, _ = self.decode(memory, allowed, self.queries(batch, 0, batch["x"].shape[1]), mask=batch["mask"])
         rc = reconstruction(out, batch["x"], batch["mask"])
         return out, {"rc": rc, "kl": kl, "loss": rc + self.cfg.kl_weight * kl}
 
     @torch.no_grad()
-    def generate(self, labels: torch.Tensor, frames: int, chunk: int = 64, generator=None):
-        """Yield (chunk, F) feature blocks for ``frames`` frames of the ordered actions ``labels`` (K,).
+    def generate(self, labels: torch.Tensor, frames: int, chunk: int = 64, generator=None, ends=None):
+        """Yield (n, F) feature blocks, ``chunk`` frames at a time, of ``frames`` frames of the ordered actions
+        ``labels`` (K,). ``ends``: the K cumulative end frames of the actions, or None (only the total length
+        is known; the latents per frame and the no-look-back-ahead masks then split the frames evenly).
 
-        The decoder runs as a recurrence: its state has a fixed size, so memory does not grow with
-        the number of frames. Frames are split evenly between the actions wherever the model needs to
-        know which action a frame belongs to (latents per frame, no look-back-ahead).
+        The decoder runs as a recurrence: its state has a fixed size, so memory does not grow with frames.
         """
+        check_ends(ends, len(labels), frames)
         device = labels.device
         k, d = len(labels), self.cfg.d_model
-        batch = {"labels": labels[None], "label_mask": torch.ones(1, k, dtype=torch.bool, device=device)}
+        batch = {"labels": labels[None], "label_mask": torch.ones(1, k, dtype=torch.bool, device=device),
+                 "lengths": torch.tensor([frames], device=device),
+                 "spans": torch.tensor([ends is not None], device=device)}
         shape = (1, 1 if self.cfg.latent_per == "sequence" else k, d)
         z = torch.randn(shape, generator=generator, device=device) if self.cfg.latent_per != "frame" else None
         state = None
         for start in range(0, frames, chunk):
             length = min(chunk, frames - start)
-            owner = (torch.arange(start, start + length, device=device) * k) // frames
+            owner = owners(torch.arange(start, start + length, device=device), k, frames, ends)
             batch["membership"] = F.one_hot(owner, k).bool()[None]
             latents = z if z is not None else torch.randn((1, length, d), generator=generator, device=device)
             memory, allowed = self._memory_from(latents, batch)
-            out, state = self.decode(memory, allowed, length, start, state)
+            out, state = self.decode(memory, allowed, self.queries(batch, start, length), state)
             yield out[0]
 
 
@@ -343,8 +392,10 @@ class ActorVAE(nn.Module):
         return out, {"rc": rc, "kl": kl, "loss": rc + self.cfg.kl_weight * kl}
 
     @torch.no_grad()
-    def generate(self, labels: torch.Tensor, frames: int, chunk: int = 0, generator=None):
-        """All ``frames`` frames in one shot (attention over all of them: time and memory grow as frames^2)."""
+    def generate(self, labels: torch.Tensor, frames: int, chunk: int = 0, generator=None, ends=None):
+        """All ``frames`` frames in one shot (attention over all of them: time and memory grow as frames^2).
+        ``ends`` is checked but not used: the baseline, as the paper defines it, has no timing input."""
+        check_ends(ends, len(labels), frames)
         if len(labels) > self.slots:
             raise ValueError(f"{self.cfg.model} takes at most {self.slots} action(s), got {len(labels)}")
         device = labels.device
@@ -355,4 +406,4 @@ class ActorVAE(nn.Module):
 
 
 def build(cfg: ModelConfig) -> nn.Module:
-    return RTVAE(cfg) if cfg.model == "rtvae" else ActorVAE(cfg)
+    return RTVAE(cfg) if cfg.model.startswith("rtvae") else ActorVAE(cfg)

@@ -6,11 +6,13 @@ alone, so a run resumed from a checkpoint continues exactly as the uninterrupted
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import os
+import pickle
 import time
-import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -18,9 +20,8 @@ import numpy as np
 import torch
 
 from .. import manifest
+from .. import params as settings
 from ..errors import PrepareError
-from ..layout import STAGES
-from ..params import parse_value
 from .data import MotionDataset, collate
 from .model import ModelConfig, build
 
@@ -37,37 +38,49 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 500
-    balanced: bool = True  # class-balanced sampling of sequences
+    balanced: bool = True  # class-balanced windows: a class drawn uniformly, then a window around one of its actions
+    span_dropout: float = 0.5  # the fraction of items whose decoder is not told the frames of each action
+    classes: list = field(default_factory=list)  # train on these action codes only (empty: all) ...
+    top_classes: int = 0  # ... and/or the N most frequent classes of the training split (0: all)
+    threads: int = 0  # torch CPU threads; 0: 1 on machines with <= 2 cores, else torch's default
 
 
 class TrainingError(PrepareError):
     pass
 
 
-def configs(model: str, overrides: list[str] = (), directory: Path = STAGES) -> tuple[dict, TrainConfig]:
-    """Model settings and the training config: stages/train.toml, then ``key=value`` overrides."""
-    with open(directory / "train.toml", "rb") as f:
-        defaults = tomllib.load(f)
-    model_values, train_values = {**defaults["model"], "model": model}, dict(defaults["train"])
-    model_fields = {f.name: f.type for f in dataclasses.fields(ModelConfig)}
-    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    for text in overrides:
-        key, sep, raw = text.partition("=")
-        if not sep:
-            raise ValueError(f"expected key=value, got {text!r}")
-        key, value = key.strip(), parse_value(raw)
-        target = model_values if key in model_fields else train_values if key in train_fields else None
-        if target is None:
-            known = ", ".join(sorted(set(model_fields) - {"pose_dim", "num_classes"} | train_fields))
-            raise ValueError(f"unknown setting {key!r} (known: {known})")
-        target[key] = value
-    return model_values, TrainConfig(**train_values)
+def configs(model: str, overrides: list[str] = (), steps: int | None = None) -> tuple[dict, TrainConfig]:
+    """Model settings and the training config: stages/train.toml, then ``key=value`` overrides, checked."""
+    values = {"model": model, **({} if steps is None else {"steps": steps})}
+    tables = settings.load_trainer(overrides, values)
+    ModelConfig(**tables["model"])  # the checks across settings (d_model by heads), before any work
+    return tables["model"], TrainConfig(**tables["train"])
 
 
-def _batch(dataset: MotionDataset, weights: np.ndarray, cfg: TrainConfig, step: int, device) -> dict:
+@contextlib.contextmanager
+def torch_threads(threads: int = 0):
+    """Run with ``threads`` torch CPU threads (0: 1 where there are <= 2 cores, which on a loaded 2-core
+    machine ran 6x faster per step than torch's default); the previous number is restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads or (1 if (os.cpu_count() or 1) <= 2 else before))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def dataset_for(shards, split: str, model_cfg: ModelConfig, train_cfg: dict) -> MotionDataset:
+    """The windows a model trains on (single- or multi-action, the lengths, the classes kept)."""
+    return MotionDataset(shards, split, model_cfg.num_frames, "single" if model_cfg.single else "multi",
+                         None if model_cfg.single else model_cfg.max_actions, model_cfg.min_frames,
+                         train_cfg.get("classes", []), train_cfg.get("top_classes", 0))
+
+
+def _batch(dataset: MotionDataset, cfg: TrainConfig, step: int, device) -> dict:
+    """The batch of a step: a function of (seed, step) alone."""
     rng = np.random.default_rng([cfg.seed, step])
-    picks = rng.choice(len(dataset), size=cfg.batch_size, p=weights)
-    batch = collate([dataset.item(int(i), rng) for i in picks])
+    batch = collate([dataset.draw(rng, cfg.balanced) for _ in range(cfg.batch_size)])
+    batch["spans"] = torch.as_tensor(rng.random(cfg.batch_size) >= cfg.span_dropout)
     return {k: v.to(device) for k, v in batch.items()}
 
 
@@ -85,17 +98,16 @@ def train(shards: str | Path, out: str | Path, model: str = "rtvae", steps: int 
           overrides: list[str] = (), device: str = "cpu", resume: bool = False,
           say: Callable[[str], None] = print) -> list[dict]:
     """Train and return the logged history [{step, loss, rc, kl}]; RUN holds config, log and checkpoint."""
-    out = Path(out)
+    model_values, cfg = configs(model, list(overrides), steps)  # a bad setting fails before any work
+    with torch_threads(cfg.threads):
+        return _train(shards, Path(out), model_values, cfg, device, resume, say)
+
+
+def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str, resume: bool, say) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     if device == "cuda" and not torch.cuda.is_available():
         raise PrepareError(None, "--device cuda: no CUDA device is available")
-    model_values, cfg = configs(model, list(overrides))
-    if steps is not None:
-        cfg.steps = steps
-    probe = ModelConfig(**{**model_values, "num_classes": 1})
-    mode = "single" if probe.model == "actor" else "multi"
-    dataset = MotionDataset(shards, "train", probe.num_frames, mode,
-                            probe.max_actions if probe.model == "actor-multi" else None)
+    dataset = dataset_for(shards, "train", ModelConfig(**{**model_values, "num_classes": 1}), dataclasses.asdict(cfg))
     model_cfg = ModelConfig(**{**model_values, "pose_dim": dataset.pose_dim, "num_classes": len(dataset.classes)})
     torch.manual_seed(cfg.seed)  # the initial weights
     net = build(model_cfg).to(device)
@@ -105,7 +117,7 @@ def train(shards: str | Path, out: str | Path, model: str = "rtvae", steps: int 
     if resume:
         if not checkpoint_path.exists():
             raise PrepareError(checkpoint_path, "no checkpoint to resume from")
-        state = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        state = torch.load(checkpoint_path, map_location=device, weights_only=True)
         if state["model_config"] != model_cfg.as_dict():
             raise PrepareError(checkpoint_path, "the checkpoint's model config differs from this run's")
         if state["data_fingerprint"] != dataset.manifest["fingerprint"]:
@@ -115,9 +127,8 @@ def train(shards: str | Path, out: str | Path, model: str = "rtvae", steps: int 
         start = state["step"]
     manifest.write_json(out / "config.json", {"model": model_cfg.as_dict(), "train": dataclasses.asdict(cfg),
                                               "shards": str(Path(shards).resolve()), "device": device})
-    weights = dataset.weights() if cfg.balanced else np.full(len(dataset), 1 / len(dataset))
     say(f"training {model_cfg.model} ({sum(p.numel() for p in net.parameters()):,} parameters) on "
-        f"{len(dataset)} sequences, {len(dataset.classes)} classes, steps {start}-{cfg.steps}, {device}")
+        f"{len(dataset)} sequences, {len(dataset.present)} classes, steps {start}-{cfg.steps}, {device}")
 
     history = []
     log_path = out / "log.csv"
@@ -129,7 +140,7 @@ def train(shards: str | Path, out: str | Path, model: str = "rtvae", steps: int 
         started = time.perf_counter()
         net.train()
         for step in range(start, cfg.steps):
-            batch = _batch(dataset, weights, cfg, step, device)
+            batch = _batch(dataset, cfg, step, device)
             torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout and the latent noise of this step
             _, losses = net(batch)
             loss = losses["loss"]
@@ -170,8 +181,7 @@ def evaluate_checkpoint(checkpoint: str | Path, shards: str | Path, split: str =
     """Reconstruction error of a checkpoint on one split of a shard set."""
     net, state = load(checkpoint, device)
     cfg = net.cfg
-    dataset = MotionDataset(shards, split, cfg.num_frames, "single" if cfg.model == "actor" else "multi",
-                            cfg.max_actions if cfg.model == "actor-multi" else None)
+    dataset = dataset_for(shards, split, cfg, state["train_config"])
     if dataset.classes != state["classes"] or dataset.pose_dim != cfg.pose_dim:
         raise PrepareError(shards, "these shards have other classes or poses than the checkpoint was trained on")
     return {"split": split, "sequences": len(dataset), "rc": evaluate(net, dataset, device), "step": state["step"]}
@@ -180,10 +190,10 @@ def evaluate_checkpoint(checkpoint: str | Path, shards: str | Path, split: str =
 def load(checkpoint: str | Path, device: str = "cpu"):
     """The model of a checkpoint (in eval mode) and the checkpoint's metadata."""
     try:
-        state = torch.load(checkpoint, map_location=device, weights_only=False)
+        state = torch.load(checkpoint, map_location=device, weights_only=True)
     except FileNotFoundError:
         raise PrepareError(checkpoint, "checkpoint not found") from None
-    except (RuntimeError, EOFError, OSError) as exc:
+    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError) as exc:
         raise PrepareError(checkpoint, f"not a readable checkpoint ({exc})") from None
     net = build(ModelConfig(**state["model_config"])).to(device)
     net.load_state_dict(state["model"])
