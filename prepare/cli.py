@@ -308,9 +308,12 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
               help="A second shard set for table 6 (the paper's 30 most frequent Charades classes).")
 @click.option("--set", "overrides", multiple=True, metavar="paper.KEY=VALUE",
               help="Override stages/paper.toml, e.g. --set paper.seeds=5 --set paper.steps=20000.")
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Trainings and evaluations run at a time, each in its own process [default: the number of cores; "
+                   "1 with --device cuda].")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @_domain_errors
-def paper(shards, out, subset_shards, overrides, device):
+def paper(shards, out, subset_shards, overrides, jobs, device):
     """Regenerate the paper's tables 2-6 and figure 5: train every model and ablation with several seeds and
     score them with a recogniser trained on the real data.
 
@@ -318,7 +321,8 @@ def paper(shards, out, subset_shards, overrides, device):
     --out build/paper
     """
     from .rtvae.paper import run as regenerate
-    regenerate(shards, out, list(overrides), subset_shards, device, say=lambda message: click.echo(message, err=True))
+    regenerate(shards, out, list(overrides), subset_shards, device, jobs,
+               say=lambda message: click.echo(message, err=True))
 
 
 @main.command()

@@ -75,17 +75,19 @@ def progress(iterable, total: int, label: str, show: bool | None = None):
     return tqdm(iterable, total=total, desc=label, unit="video", disable=disable, leave=False)
 
 
-def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = ""):
+def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork"):
     """Yield ``fn(item)`` for each item, in order, computed in ``jobs`` processes.
 
-    A ``PrepareError`` becomes a ``Failure``; any other exception raises ``WorkError``. Results are yielded as they are ready, so a caller that
+    Workers are forked, or started afresh with ``start="spawn"`` (for work that uses torch's threads:
+    ``fn`` and the items must then be picklable). A ``PrepareError`` becomes a ``Failure``; any other
+    exception raises ``WorkError``. Results are yielded as they are ready, so a caller that
     writes them out as they come holds one at a time, however long the list.
     """
     items = list(items)
     if jobs <= 1 or len(items) <= 1:
         yield from _checked((_guarded(fn, item) for item in progress(items, len(items), label)), label)
         return
-    context = multiprocessing.get_context("fork")
+    context = multiprocessing.get_context(start)
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=context)
     try:
         # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
@@ -96,6 +98,6 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
         pool.shutdown(wait=True, cancel_futures=True)  # a stopped stage does not wait for the rest
 
 
-def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "") -> list:
+def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork") -> list:
     """``[fn(item) ...]`` in order, in ``jobs`` processes; bad input becomes a ``Failure`` (see ``imap``)."""
-    return list(imap(fn, items, jobs, label))
+    return list(imap(fn, items, jobs, label, start))

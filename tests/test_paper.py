@@ -15,8 +15,8 @@ TOY = ["paper.seeds=1", "paper.steps=3", "paper.recognizer_steps=3", "paper.repe
 def test_the_paper_runs_end_to_end_and_resumes(charades_work, tmp_path):
     shards, out = charades_work / "shards", tmp_path / "paper"
     said = []
-    result = paper.run(shards, out, TOY, subset_shards=shards, say=said.append)
-    assert any(m.startswith("training RTVAE-Multi") for m in said)
+    result = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append)
+    assert any(m.startswith("trained") and m.endswith("RTVAE-Multi, seed 0") for m in said)
     for name, variants in {"table2": paper.MULTI, "table3": paper.SINGLE, "table4": paper.ABLATIONS,
                            "table5": paper.ABLATIONS, "table6": paper.MULTI}.items():
         with open(out / f"{name}.csv", newline="") as f:
@@ -29,8 +29,8 @@ def test_the_paper_runs_end_to_end_and_resumes(charades_work, tmp_path):
     assert (out / "figure5.png").stat().st_size > 10_000 and "figure5.png" in (out / "report.md").read_text()
 
     said.clear()
-    again = paper.run(shards, out, TOY, subset_shards=shards, say=said.append)  # everything is kept: no work
-    assert not any(m.startswith(("training", "evaluating")) for m in said) and again["tables"] == result["tables"]
+    again = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append)  # everything is kept: no work
+    assert not any(m.startswith(("train", "evaluat", "running")) for m in said) and again["tables"] == result["tables"]
 
 
 def test_a_bad_paper_setting_is_one_line_before_any_work(charades_work, tmp_path):

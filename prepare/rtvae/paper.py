@@ -33,8 +33,9 @@ from typing import Callable
 
 import numpy as np
 
-from .. import manifest, params as settings
+from .. import executor, manifest, params as settings
 from ..errors import PrepareError
+from ..executor import default_jobs
 from .train import configs
 
 # name: (model, settings beside the paper's trainer settings)
@@ -99,71 +100,114 @@ def _slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
-class Paper:
-    """The runs and evaluations of one report folder."""
+def _run_folder(out: Path, variant: str, seed: int, subset: bool) -> Path:
+    return out / "runs" / f"{_slug(variant)}{'-subset' if subset else ''}" / f"seed{seed}"
 
-    def __init__(self, shards: Path, out: Path, p: dict, subset_shards: Path | None, device: str,
+
+def _recognizer_folder(out: Path, subset: bool) -> Path:
+    return out / "runs" / ("recognizer-subset" if subset else "recognizer")
+
+
+def _train(job: dict) -> str:
+    """One training run (or the recogniser), in a worker process; an interrupted run resumes."""
+    import torch
+
+    from .recognition import train_recognizer
+    from .train import CHECKPOINT, train
+
+    folder = Path(job["folder"])
+    if job["model"] == "recognizer":
+        torch.set_num_threads(job["threads"])
+        train_recognizer(job["shards"], folder, steps=job["steps"], num_frames=job["frames"], device=job["device"],
+                         say=lambda m: None)
+    else:
+        train(job["shards"], folder, job["model"], job["steps"], job["overrides"] + [f"threads={job['threads']}"],
+              job["device"], resume=(folder / CHECKPOINT).exists(), say=lambda m: None)
+        manifest.write_json(folder / "done.json", {"model": job["model"], "settings": job["overrides"]})
+    return job["name"]
+
+
+def _score(job: dict) -> str:
+    """One evaluation of one trained run, in a worker process, written to its JSON file."""
+    import torch
+
+    from .evaluate import evaluate
+
+    torch.set_num_threads(job["threads"])
+    try:
+        result = evaluate(job["checkpoint"], job["recognizer"], job["shards"], job["frames"], job["device"],
+                          say=lambda m: None, **job["options"])
+    except PrepareError as exc:  # e.g. no window with exactly k actions at this length
+        result = {"missing": str(exc)}
+    manifest.write_json(job["path"], result)
+    return job["name"]
+
+
+class Paper:
+    """The runs and evaluations of one report folder, as jobs for a pool of worker processes."""
+
+    def __init__(self, shards: Path, out: Path, p: dict, subset_shards: Path | None, device: str, jobs: int,
                  say: Callable[[str], None]):
         self.shards, self.out, self.p, self.subset_shards = Path(shards), Path(out), p, subset_shards
-        self.device, self.say = device, say
-        self.trainer = list(p["trainer"])
+        self.device, self.jobs, self.say = device, jobs, say
+        self.threads = max(1, default_jobs() // jobs)
         for model, extra in VARIANTS.values():  # every run's settings are checked before any work
-            configs(model, [*self.trainer, *extra], p["steps"])
+            configs(model, [*p["trainer"], *extra], p["steps"])
 
-    def _shards(self, subset: bool) -> Path:
-        return self.subset_shards if subset else self.shards
+    def _shards(self, subset: bool) -> str:
+        return str(self.subset_shards if subset else self.shards)
 
-    def recognizer(self, subset: bool) -> Path:
-        """The recogniser of a shard set, trained once."""
-        from .recognition import RECOGNIZER, train_recognizer
+    def _pool(self, fn, jobs: list[dict], what: str) -> None:
+        for n, result in enumerate(executor.imap(fn, jobs, self.jobs, what, start="spawn"), 1):
+            if isinstance(result, executor.Failure):
+                raise PrepareError(None, f"{what}: {result.message}")
+            self.say(f"{what} {n}/{len(jobs)}: {result}")
 
-        folder = self.out / "runs" / ("recognizer-subset" if subset else "recognizer")
-        path = folder / RECOGNIZER
-        if not path.exists():
-            self.say(f"training the recogniser on {self._shards(subset)}")
-            summary = train_recognizer(self._shards(subset), folder, steps=self.p["recognizer_steps"],
-                                       num_frames=self.p["recognizer_frames"], device=self.device, say=lambda m: None)
-            self.say(f"recogniser: train {summary['accuracy_train']:.1%}, test "
-                     f"{summary['accuracy_test'] if summary['accuracy_test'] is None else format(summary['accuracy_test'], '.1%')}")
-        return path
+    def train(self, evaluations: list[Evaluation]) -> None:
+        """Train the recognisers and every run the evaluations need that is not complete."""
+        jobs = []
+        for subset in sorted({e.subset for e in evaluations}):
+            folder = _recognizer_folder(self.out, subset)
+            if not (folder / "recognizer.pt").exists():
+                jobs.append({"name": f"recogniser{' (class subset)' if subset else ''}", "model": "recognizer",
+                             "folder": str(folder), "shards": self._shards(subset), "steps": self.p["recognizer_steps"],
+                             "frames": self.p["recognizer_frames"], "device": self.device, "threads": self.threads})
+        for variant, subset in dict.fromkeys((e.variant, e.subset) for e in evaluations):
+            model, extra = VARIANTS[variant]
+            for seed in range(self.p["seeds"]):
+                folder = _run_folder(self.out, variant, seed, subset)
+                if (folder / "done.json").exists():
+                    continue
+                overrides = [*self.p["trainer"], *extra, f"seed={seed}", f"checkpoint_every={self.p['steps']}"]
+                overrides += [f"top_classes={self.p['subset_classes']}"] if subset else []
+                jobs.append({"name": f"{variant}{' (class subset)' if subset else ''}, seed {seed}", "model": model,
+                             "folder": str(folder), "shards": self._shards(subset), "steps": self.p["steps"],
+                             "overrides": overrides, "device": self.device, "threads": self.threads})
+        if jobs:
+            self.say(f"training {len(jobs)} runs, {self.jobs} at a time")
+            self._pool(_train, jobs, "trained")
 
-    def checkpoint(self, variant: str, seed: int, subset: bool) -> Path:
-        """A trained run of a variant (trained now unless it is complete; an interrupted one resumes)."""
-        from .train import CHECKPOINT, train
+    def _path(self, e: Evaluation, seed: int) -> Path:
+        return _run_folder(self.out, e.variant, seed, e.subset) / "eval" / f"{e.key}.json"
 
-        model, extra = VARIANTS[variant]
-        folder = self.out / "runs" / f"{_slug(variant)}{'-subset' if subset else ''}" / f"seed{seed}"
-        overrides = [*self.trainer, *extra, f"seed={seed}", f"checkpoint_every={self.p['steps']}"]
-        if subset:
-            overrides.append(f"top_classes={self.p['subset_classes']}")
-        done = folder / "done.json"
-        if not done.exists():
-            self.say(f"training {variant}{' (class subset)' if subset else ''}, seed {seed}")
-            train(self._shards(subset), folder, model, self.p["steps"], overrides, self.device,
-                  resume=(folder / CHECKPOINT).exists(), say=lambda m: None)
-            manifest.write_json(done, {"variant": variant, "seed": seed, "settings": overrides})
-        return folder / CHECKPOINT
-
-    def evaluate(self, e: Evaluation) -> list[dict]:
-        """Each seed's result of an evaluation (cached beside its run)."""
-        from .evaluate import evaluate
-
-        results = []
-        for seed in range(self.p["seeds"]):
-            checkpoint = self.checkpoint(e.variant, seed, e.subset)
-            path = checkpoint.parent / "eval" / f"{e.key}.json"
-            if not path.exists():
-                self.say(f"evaluating {e.variant}, seed {seed}: {e.key}")
-                try:
-                    result = evaluate(checkpoint, self.recognizer(e.subset), self._shards(e.subset), e.frames,
-                                      self.device, repetitions=e.repetitions or self.p["repetitions"],
-                                      limit=self.p["windows"], actions=e.actions, max_actions=e.max_actions,
-                                      standard=e.standard, semantic=e.semantic, say=lambda m: None)
-                except PrepareError as exc:  # e.g. no window with exactly k actions at this length
-                    result = {"missing": str(exc)}
-                manifest.write_json(path, result)
-            results.append(manifest.read_json(path))
-        return results
+    def evaluate(self, evaluations: list[Evaluation]) -> dict[Evaluation, list[dict]]:
+        """Each evaluation's result for every seed (computed where not kept from an earlier run)."""
+        jobs = []
+        for e in evaluations:
+            for seed in range(self.p["seeds"]):
+                if not self._path(e, seed).exists():
+                    options = {"repetitions": e.repetitions or self.p["repetitions"], "limit": self.p["windows"],
+                               "actions": e.actions, "max_actions": e.max_actions, "standard": e.standard,
+                               "semantic": e.semantic}
+                    jobs.append({"name": f"{e.variant}{' (class subset)' if e.subset else ''}, seed {seed}: {e.key}",
+                                 "checkpoint": str(_run_folder(self.out, e.variant, seed, e.subset) / "checkpoint.pt"),
+                                 "recognizer": str(_recognizer_folder(self.out, e.subset) / "recognizer.pt"),
+                                 "shards": self._shards(e.subset), "frames": e.frames, "device": self.device,
+                                 "threads": self.threads, "options": options, "path": str(self._path(e, seed))})
+        if jobs:
+            self.say(f"running {len(jobs)} evaluations, {self.jobs} at a time")
+            self._pool(_score, jobs, "evaluated")
+        return {e: [manifest.read_json(self._path(e, seed)) for seed in range(self.p["seeds"])] for e in evaluations}
 
 
 def combine(results: list[dict], name: str) -> tuple[float, float] | None:
@@ -255,17 +299,20 @@ def plot(panels: dict, path: Path) -> None:
 
 
 def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_shards: str | Path | None = None,
-        device: str = "cpu", say: Callable[[str], None] = print) -> dict:
-    """Train, evaluate and write the report; returns {table: (header, rows)} and the curves."""
+        device: str = "cpu", jobs: int | None = None, say: Callable[[str], None] = print) -> dict:
+    """Train, evaluate and write the report; returns {table: (header, rows)} and the curves.
+
+    ``jobs`` runs (trainings, then evaluations) go at a time, each in its own process with
+    cores / jobs torch threads [default: one per core, the fastest on a small CPU].
+    """
     p = settings.load(("paper",), list(overrides))["paper"]  # a bad setting fails before any work
     out = Path(out)
-    paper = Paper(Path(shards), out, p, Path(subset_shards) if subset_shards else None, device, say)
+    jobs = 1 if device == "cuda" else (jobs or default_jobs())
+    paper = Paper(Path(shards), out, p, Path(subset_shards) if subset_shards else None, device, jobs, say)
     evaluations = plan(p, subset_shards is not None)
     everything = list(dict.fromkeys(e for group in evaluations.values() for e in group))
-    results = {}
-    for n, e in enumerate(everything, 1):
-        say(f"[{n}/{len(everything)}] {e.variant}{' (class subset)' if e.subset else ''}, {e.key}")
-        results[e] = paper.evaluate(e)
+    paper.train(everything)
+    results = paper.evaluate(everything)
 
     tables = {name: table(name, evaluations[name], results) for name in TITLES if name in evaluations}
     panels = curves(evaluations, results)
