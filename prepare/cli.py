@@ -91,19 +91,22 @@ def _report(result):
 @click.option("--videos", type=click.IntRange(min=1), default=None,
               help="How many videos or recordings [default: one of each kind of problem].")
 @click.option("--seconds", type=click.FloatRange(min=7), default=None,
-              help="Make every video this long [default: 6-10 s each].")
+              help="Make every video this long [default: 6-10 s each; not with --profile eval].")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--profile", type=click.Choice(["default", "eval"]), default="default", show_default=True,
-              help="default: a few videos, each planting the problems the pipeline handles; eval: a larger, "
-                   "mostly clean dataset of 32 varied action classes for evaluating motion models.")
+              help="default: a few videos, each planting the problems the pipeline handles; eval: 560 mostly clean "
+                   "videos of 32 varied action classes (100+ instances each, 4-8 actions per video) for "
+                   "evaluating motion models.")
 @jobs_option
 @_domain_errors
 def sample(dataset, out, videos, seconds, seed, profile, jobs):
-    """Write the embedded sample raw dataset (deterministic; a few MB, or ~100 MB with --profile eval).
+    """Write the embedded sample raw dataset (deterministic; a few MB, or 0.6 GB with --profile eval).
 
     Example: prepare sample --dataset charades --out build/sample-raw
     """
     from . import sample as samples
+    if seconds is not None and profile == "eval":
+        raise click.BadParameter("the eval profile draws each video's length itself", param_hint="--seconds")
     name = "charades" if dataset == "sample" else dataset
     samples.write(name, out, videos, seed, seconds, jobs or 1, profile=profile)
     click.echo(f"wrote the {name} sample to {out}", err=True)

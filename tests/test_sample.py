@@ -1,10 +1,16 @@
 import hashlib
+import itertools
+import os
+from collections import Counter
+from importlib import resources
 
 import numpy as np
 
 from prepare import sample
-from prepare.formats import charades, openpose
-from prepare.sample import motion, skeleton
+from prepare.formats import charades, openpose, prox
+from prepare.pipeline import Context, parameters, run
+from prepare.sample import actions, motion, skeleton
+from prepare.shards import ShardReader
 
 
 def digest_tree(root, exclude=(".mp4", ".jpg")):
@@ -55,3 +61,118 @@ def test_keypoint_files_are_openpose_json(charades_raw):
     files = openpose.list_frames(charades_raw / "openpose" / "S0001")
     assert len(files) == 250 and files[0] == "S0001_000000000000_keypoints.json"
     assert openpose.read_file(charades_raw / "openpose" / "S0001" / files[0]).shape == (1, 25, 3)
+
+
+# --- the eval profile ---------------------------------------------------------------------------
+
+def _features(pose, shift, scale=1.0):
+    """Simple features of a clip's joint trajectories: the pose relative to the pelvis in each third
+    of the clip, its spread and mean speed per joint, the pelvis path and height."""
+    joints = skeleton.body_25(pose, shift, scale)
+    rel = joints - joints[:, 8:9]
+    thirds = [part.mean(0).ravel() for part in np.array_split(rel, 3)]
+    speed = np.abs(np.diff(rel, axis=0)).mean(0).ravel() * 10
+    return np.concatenate(thirds + [rel.std(0).ravel(), speed, joints[-1, 8] - joints[0, 8], [joints[:, 8, 1].mean()]])
+
+
+def _single(code, style, rng, fps=30.0):
+    length = float(rng.uniform(1.6, 2.8))
+    return actions.synthesise([actions.Instance(code, 0.0, length, style)], int(length * fps), fps, rng)
+
+
+def test_eval_classes_are_charades_codes():
+    names = charades.read_code_file(resources.files("prepare.data").joinpath("Charades_v1_classes.txt"))
+    assert len(actions.classes()) == 32 and all(names[c] == n for c, n in actions.classes().items())
+
+
+def test_eval_plan_shapes_the_default_size():
+    """Each class >= 100 times at the default size; 4-8 different actions per sequence; some overlap."""
+    scripts = actions.plan(sample.EVAL_VIDEOS)
+    counts = Counter(x.code for s in scripts for x in s.instances)
+    assert len(counts) == 32 and min(counts.values()) >= 100
+    overlaps = []
+    for script in scripts:
+        codes = [x.code for x in script.instances]
+        assert 4 <= len(codes) <= 8 and len(set(codes)) == len(codes)
+        assert script.instances[-1].end < script.seconds
+        for a, b in zip(script.instances, script.instances[1:]):
+            overlaps.append((a.end - b.start) / (a.end - a.start))
+    overlaps = np.array(overlaps)
+    share = np.mean(overlaps > 0)
+    assert 0.25 < share < 0.55 and overlaps.max() < 0.32 and overlaps[overlaps > 0].min() > 0.08
+    assert {len(s.instances) for s in scripts} == set(range(4, 9))
+
+
+def test_eval_instances_vary():
+    """Two instances of one class differ: in speed, amplitude, phase, asymmetry and offset pose."""
+    rng = np.random.default_rng(3)
+    styles = [actions.Style.sample(rng) for _ in range(200)]
+    speeds, amplitudes = [s.speed for s in styles], [s.amplitude for s in styles]
+    assert 0.75 <= min(speeds) < 0.8 and 1.25 < max(speeds) <= 1.3
+    assert 0.7 <= min(amplitudes) < 0.75 and 1.25 < max(amplitudes) <= 1.3
+    for code in actions.BY_CODE:
+        clips = [actions.synthesise([actions.Instance(code, 0.0, 2.5, style)], 75, 30.0, np.random.default_rng(0))
+                 for style in styles[:2]]
+        a, b = (skeleton.body_25(pose, shift) for pose, shift in clips)
+        assert np.linalg.norm(a - b, axis=-1).mean() > 0.02, code  # more than 2 cm apart on average
+
+
+def test_eval_classes_are_separable():
+    """A nearest-centroid classifier on joint-trajectory features of single-action clips, each with
+    its own style and body scale, gets >= 90 % of held-out instances right."""
+    rng = np.random.default_rng(1)
+    train, test = 6, 5
+    features = {code: np.array([_features(*_single(code, actions.Style.sample(rng), rng), rng.uniform(0.9, 1.1))
+                                for _ in range(train + test)]) for code in actions.BY_CODE}
+    centroids = np.array([f[:train].mean(0) for f in features.values()])
+    codes = list(features)
+    right = [codes[int(np.argmin(np.linalg.norm(centroids - x, axis=1)))] == code
+             for code, f in features.items() for x in f[train:]]
+    assert np.mean(right) >= 0.9
+
+
+def test_eval_profile_is_deterministic(tmp_path):
+    """Same bytes twice (videos and images included), whatever the number of jobs; the seed matters."""
+    a = sample.write("charades", tmp_path / "a", videos=2, profile="eval")
+    actions.plan.cache_clear()
+    b = sample.write("charades", tmp_path / "b", videos=2, jobs=2, profile="eval")
+    assert digest_tree(a, exclude=()) == digest_tree(b, exclude=()) and len(digest_tree(a)) > 600
+    c = sample.write("prox", tmp_path / "c", videos=2, profile="eval")
+    d = sample.write("prox", tmp_path / "d", videos=2, jobs=2, profile="eval")
+    assert digest_tree(c, exclude=()) == digest_tree(d, exclude=())
+    assert actions.plan(2, seed=1) != actions.plan(2, seed=0)
+
+
+def test_eval_prox_layout(tmp_path):
+    raw = sample.write("prox", tmp_path, videos=4, profile="eval")
+    labels = prox.read_actions(raw / "actions.csv")
+    classes = charades.read_code_file(raw / "classes.txt")
+    assert len(classes) == 32 and len(labels) == 4
+    assert all(4 <= len(acts) <= 8 and {a.label for a in acts} <= set(classes) for acts in labels.values())
+    assert any(r.startswith("N3OpenArea_") for r in labels) and not all(r.startswith("N3OpenArea_") for r in labels)
+    for recording in labels:
+        assert len(prox.list_frames(raw / "recordings" / recording / "Color")) == len(
+            os.listdir(raw / "keypoints" / recording)) == len(os.listdir(raw / "PROXD" / recording / "results"))
+
+
+def test_eval_sample_passes_the_pipeline(tmp_path):
+    """12 eval videos through index, extract, filter and shard: 30+ classes, 4-8 actions per sequence
+    with overlaps, both splits, and nearly every frame kept."""
+    raw = sample.write("charades", tmp_path / "raw", videos=12, jobs=2, profile="eval")
+    ctx = Context(tmp_path / "work", parameters(), 2, False)
+    run(ctx, "index", "charades", raw)
+    for stage in ("extract", "filter", "shard"):
+        run(ctx, stage)
+    written = sum(round(s.seconds * sample.EVAL_FPS) for s in actions.plan(12))
+    kept, codes, splits, overlaps = 0, set(), set(), 0
+    for path in sorted((tmp_path / "work" / "shards").glob("*.h5")):
+        splits.add(path.name.split("-")[0])
+        with ShardReader(path) as shard:
+            for seq in shard:
+                kept += len(seq)
+                acts = sorted(seq.actions, key=lambda a: a[1])
+                assert 4 <= len(acts) <= 8, seq.name
+                codes |= {a[0] for a in acts}
+                overlaps += sum(b[1] < a[2] for a, b in itertools.pairwise(acts))
+    assert len(codes) >= 30 and overlaps >= 5 and splits == {"train", "test"}
+    assert 0.95 <= kept / written < 1.0  # a drift or two is cut out

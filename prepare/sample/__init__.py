@@ -1,10 +1,22 @@
 """The embedded sample raw datasets, written deterministically in the official raw layouts.
 
-``write(dataset, out, videos)`` makes a small dataset (a few MB, seconds) with real mp4 videos or
-colour frames, OpenPose JSON per frame, VIBE-style joblib pickles or PROXD pickles, and official-format
-annotations. A skeleton moves through each video's actions (``motion.py``); the fit is the motion plus
-small noise, the keypoints its projection plus pixel noise. Each video follows one of the templates
-below, which plant the problems the pipeline must handle.
+``write(dataset, out, videos, seed, seconds, jobs, profile)`` has two profiles, both with real mp4
+videos or colour frames, OpenPose JSON per frame, VIBE-style joblib pickles or PROXD pickles, and
+official-format annotations. A skeleton moves through each video's actions; the fit is the motion plus
+small noise, the keypoints its projection plus pixel noise.
+
+``profile="default"`` makes a small dataset (a few MB, seconds) to test the pipeline: 3-4 of 8
+stereotyped classes per video (``motion.py``), each video following one of the templates below, which
+plant the problems the pipeline must handle.
+
+``profile="eval"`` makes a dataset that can tell motion models apart (``actions.py``): 32 classes with
+clearly different movements under real Charades codes, each performance with its own speed,
+amplitude, phase, asymmetry and offset pose on a body of its own shape; 4-8 actions per video, some
+overlapping; ~85/15 train/test (PROX: the test recordings are in its test scene, N3OpenArea). The data
+are clean but for keypoint noise and, in half of the 8-action videos, a short fit drift that the
+filter cuts out. Its default size, ``EVAL_VIDEOS`` = 560 videos at 30 fps, holds each class 105-106
+times: Charades ~239,000 frames, ~590 MB (1.3 GB on disk), written in ~75 s with ``jobs=2``;
+``prepare run`` keeps 99.5 % of the frames. ``videos=`` makes a smaller one.
 """
 
 from __future__ import annotations
@@ -26,6 +38,7 @@ from scipy.spatial.transform import Rotation
 from .. import camera, executor, layout as layouts
 from ..formats import charades, openpose, prox, video
 from ..joints import BODY_25_LIMBS
+from . import actions as eval_actions
 from . import bodymodel, motion, skeleton
 
 CHARADES_SIZE = (320, 240)
@@ -81,24 +94,105 @@ PROX_TEMPLATES = (
 )
 
 
+PROFILES = ("default", "eval")
+EVAL_VIDEOS = 560  # the eval profile's default size: >= 100 instances of each of its 32 classes
+EVAL_FPS = 30.0
+EVAL_TEST = 0.15  # the share of test videos (PROX: recordings in its test scene)
+EVAL_DRIFT = 0.5  # the share of 8-action videos whose fit drifts for 15-25 frames in the 4th action
+# (the filter splits them into two sequences of 4 and 5 actions)
+
+
 def write(dataset: str, out: str | os.PathLike, videos: int | None = None, seed: int = 0,
-          seconds: float | None = None, jobs: int = 1) -> Path:
+          seconds: float | None = None, jobs: int = 1, profile: str = "default") -> Path:
     """Write the sample raw dataset ``dataset`` (charades, charades-ego, prox) into ``out``.
 
-    ``videos`` cycles through the templates; ``seconds`` makes every video that long; ``jobs``
-    processes write Charades videos in parallel (the output does not depend on it).
+    ``profile="default"``: ``videos`` cycles through the templates and ``seconds`` makes every video
+    that long. ``profile="eval"``: ``videos`` sequences (default ``EVAL_VIDEOS``) planned by
+    ``actions.plan``, whose lengths follow their actions (``seconds`` does not apply). ``jobs``
+    processes write the videos or recordings in parallel (the output does not depend on it).
     """
+    if profile not in PROFILES:
+        raise ValueError(f"unknown sample profile {profile!r} (one of {', '.join(PROFILES)})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     layout = layouts.load(dataset)
-    templates = PROX_TEMPLATES if layout.kind == "prox" else TEMPLATES
-    if seconds:
-        templates = tuple(dataclasses.replace(t, seconds=seconds) for t in templates)
-    if layout.kind == "prox":
-        _write_prox(layout, out, templates, videos or len(templates), seed)
+    if profile == "eval":
+        if seconds:
+            raise ValueError("seconds does not apply to the eval profile: its videos last as long as their actions")
+        source: _Default | _Eval = _Eval(videos or EVAL_VIDEOS, seed)
     else:
-        _write_charades(layout, out, templates, videos or len(templates), seed, dataset == "charades-ego", jobs)
+        templates = PROX_TEMPLATES if layout.kind == "prox" else TEMPLATES
+        if seconds:
+            templates = tuple(dataclasses.replace(t, seconds=seconds) for t in templates)
+        source = _Default(templates, videos or len(templates))
+    if layout.kind == "prox":
+        _write_prox(layout, out, source, seed, jobs)
+    else:
+        _write_charades(layout, out, source, seed, dataset == "charades-ego", jobs)
     return out
+
+
+# --- what each video holds: the default templates or the eval profile's plan ------------------
+
+@dataclass(frozen=True)
+class _Default:
+    """The default sample: the templates in turn, 3-4 of ``motion.CLASSES`` in each video."""
+
+    templates: tuple[Template, ...]
+    count: int
+    classes = motion.CLASSES
+
+    def template(self, i: int) -> Template:
+        return self.templates[i % len(self.templates)]
+
+    def recording(self, scene: str, i: int) -> str:
+        return f"{scene}_{150 + i:05d}_{1 + i // len(self.templates):02d}"
+
+    def motion(self, i: int, rng: np.random.Generator, frames: int, fps: float):
+        """(actions, pose, translation, betas, scale) of video ``i``."""
+        actions = _clip_actions(rng, frames / fps)
+        pose, shift = motion.synthesise(actions, frames, fps, rng)
+        return (actions, pose, shift) + _subject(rng)
+
+
+@dataclass(frozen=True)
+class _Eval:
+    """The eval profile: ``actions.plan``'s sequences, clean but for a little noise and a few drifts."""
+
+    count: int
+    seed: int
+
+    @property
+    def classes(self) -> dict[str, str]:
+        return eval_actions.classes()
+
+    @functools.cached_property
+    def _templates(self) -> tuple[Template, ...]:
+        rng = np.random.default_rng([self.seed, 4242])
+        test = set(rng.permutation(self.count)[:max(1, round(EVAL_TEST * self.count))].tolist())
+        templates = []
+        for i, script in enumerate(eval_actions.plan(self.count, self.seed)):
+            drift, fourth = [], script.instances[3]
+            if len(script.instances) == 8 and rng.random() < EVAL_DRIFT:
+                start = round((fourth.start + fourth.end) / 2 * EVAL_FPS)
+                drift = [(start, start + int(rng.integers(15, 26)), False)]
+            templates.append(Template(EVAL_FPS, script.seconds, "test" if i in test else "train", drift=drift))
+        return tuple(templates)
+
+    def template(self, i: int) -> Template:
+        return self._templates[i]
+
+    def recording(self, scene: str, i: int) -> str:
+        return f"{scene}_{300 + i // 4:05d}_{1 + i % 4:02d}"
+
+    def motion(self, i: int, rng: np.random.Generator, frames: int, fps: float):
+        instances = eval_actions.plan(self.count, self.seed)[i].instances
+        pose, shift = eval_actions.synthesise(list(instances), frames, fps, rng)
+        actions = [(x.code, x.start, x.end) for x in instances]
+        return (actions, pose, shift) + _subject(rng, spread=1.0)
+
+    def __getstate__(self):  # the worker processes rebuild the plan (cached per process)
+        return {"count": self.count, "seed": self.seed}
 
 
 # --- shared pieces ---------------------------------------------------------------------------
@@ -113,6 +207,14 @@ def _clip_actions(rng: np.random.Generator, seconds: float) -> list[tuple[str, f
         actions.append((str(code), round(t, 2), round(min(t + length, seconds), 2)))
         t += length + float(rng.uniform(-0.3, 0.2))
     return actions
+
+
+def _each(work, count: int, jobs: int):
+    """``work(i)`` for each video, in order, in ``jobs`` processes; a failure stops the sample."""
+    for result in executor.run(work, range(count), jobs, "sample"):
+        if isinstance(result, executor.Failure):
+            raise RuntimeError(f"writing a sample video failed: {result.message}")
+        yield result
 
 
 def _keypoints(true_2d: np.ndarray, rng: np.random.Generator, template: Template, frames: int) -> np.ndarray:
@@ -172,8 +274,8 @@ def _write_keypoint_files(folder: Path, stem: str, kp: np.ndarray, template: Tem
         path.write_text(text)
 
 
-def _subject(rng: np.random.Generator) -> tuple[np.ndarray, float]:
-    betas = rng.normal(0, 0.6, 10)
+def _subject(rng: np.random.Generator, spread: float = 0.6) -> tuple[np.ndarray, float]:
+    betas = rng.normal(0, spread, 10)
     return betas, 1.0 + 0.05 * betas[0]
 
 
@@ -183,13 +285,10 @@ SCENES = ("Kitchen", "Bedroom", "Living room", "Home Office / Study (A room in a
           "Hallway", "Stairs", "Bathroom")
 
 
-def _write_charades(layout: layouts.Layout, out: Path, templates, count: int, seed: int, ego: bool,
-                    jobs: int = 1) -> None:
+def _write_charades(layout: layouts.Layout, out: Path, source, seed: int, ego: bool, jobs: int = 1) -> None:
     rows: dict[str, list[charades.Video]] = {"train": [], "test": []}
-    work = functools.partial(_write_charades_video, layout, out, templates, seed, ego)
-    for result in executor.run(work, range(count), jobs, "sample"):
-        if isinstance(result, executor.Failure):
-            raise RuntimeError(f"writing a sample video failed: {result.message}")
+    work = functools.partial(_write_charades_video, layout, out, source, seed, ego)
+    for result in _each(work, source.count, jobs):
         rows[result[0]].append(result[1])
     for split, path in layout.annotations.items():
         charades.write_annotations(out / path, rows[split], ego=ego)
@@ -198,18 +297,16 @@ def _write_charades(layout: layouts.Layout, out: Path, templates, count: int, se
         shutil.copyfileobj(src, dst)
 
 
-def _write_charades_video(layout: layouts.Layout, out: Path, templates, seed: int, ego: bool,
+def _write_charades_video(layout: layouts.Layout, out: Path, source, seed: int, ego: bool,
                           i: int) -> tuple[str, charades.Video]:
     """Write one video's mp4, keypoints and fit; return its annotation row."""
     width, height = CHARADES_SIZE
-    template = templates[i % len(templates)]
+    template = source.template(i)
     rng = np.random.default_rng([seed, i])
     video_id = f"S{i:04X}" + ("EGO" if ego and i % 2 else "")
     frames = int(round(template.seconds * template.fps))
     seconds = frames / template.fps
-    actions = _clip_actions(rng, seconds)
-    pose, shift = motion.synthesise(actions, frames, template.fps, rng)
-    betas, scale = _subject(rng)
+    actions, pose, shift, betas, scale = source.motion(i, rng, frames, template.fps)
     pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
     shift_cam = TURN_TO_CAMERA.apply(shift)
     joints = skeleton.body_25(pose, None, scale)
@@ -264,7 +361,7 @@ def _write_charades_video(layout: layouts.Layout, out: Path, templates, seed: in
         id=video_id, length=round(seconds, 2), actions=written, subject=f"P{i % 7:03d}",
         scene=SCENES[i % len(SCENES)], quality=None if i % 5 == 2 else int(rng.integers(4, 8)),
         relevance=None if i % 6 == 3 else int(rng.integers(4, 8)), verified=i % 3 != 1,
-        script=f"{motion.CLASSES[actions[0][0]]}, then a pause, and more.",
+        script=f"{source.classes[actions[0][0]]}, then a pause, and more.",
         objects=["doorway", "picture"][: 1 + i % 2],
         descriptions=[f"A person moves through {len(actions)} actions."],
         egocentric=video_id.endswith("EGO") if ego else None,
@@ -298,82 +395,93 @@ def _vibe_track(frame_ids, pose, betas, joints, cam, true_2d, rng, template: Tem
 
 # --- PROX -------------------------------------------------------------------------------------
 
-def _write_prox(layout: layouts.Layout, out: Path, templates, count: int, seed: int) -> None:
-    width, height = PROX_SIZE
+def _prox_calibration() -> prox.Calibration:
     fx, fy, cx, cy = PROX_INTRINSICS
-    calibration = prox.Calibration(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), np.array(PROX_DIST))
+    return prox.Calibration(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), np.array(PROX_DIST))
+
+
+def _write_prox(layout: layouts.Layout, out: Path, source, seed: int, jobs: int = 1) -> None:
+    calibration = _prox_calibration()
     (out / layout.calibration).parent.mkdir(parents=True, exist_ok=True)
     prox.write_calibration(out / layout.calibration, calibration)
     bodymodel.write(out / layout.body_models)
     label_rows = []
-    for i in range(count):
-        template = templates[i % len(templates)]
-        rng = np.random.default_rng([seed, 1000 + i])
-        scene = PROX_SCENES[2] if template.split == "test" else PROX_SCENES[i % 2 if i % 4 != 3 else 3]
-        recording = f"{scene}_{150 + i:05d}_{1 + i // len(templates):02d}"
-        frames = int(round(template.seconds * template.fps))
-        times = 0.029 + np.arange(frames) / template.fps + rng.uniform(-0.003, 0.003, frames)
-        stems = [prox.format_frame_name(f + 1, t) for f, t in enumerate(times)]
-        actions = _clip_actions(rng, frames / template.fps)
-        label_rows += [(recording, code, start, end) for code, start, end in actions]
-        pose, shift = motion.synthesise(actions, frames, template.fps, rng)
-        betas, scale = _subject(rng)
-        pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
-        transl = np.array([0.0, 0.15, 3.0]) + TURN_TO_CAMERA.apply(shift)
-        transl[:, 0] += 0.3 * np.sin(np.arange(frames) / frames * 2 * np.pi)
-        joints = skeleton.body_25(pose, transl, scale)
-        flipped = camera.pinhole(joints, calibration.camera_matrix, calibration.dist)
-        true_2d = camera.mirror(flipped, width)  # OpenPose sees the raw, mirrored frames
-        kp = _keypoints(true_2d, rng, template, frames)
-        cam2world = np.eye(4)
-        cam2world[:3, 3] = (0.5 * i, 0.0, 1.2)
+    work = functools.partial(_write_prox_recording, layout, out, source, seed)
+    for result in _each(work, source.count, jobs):
+        scene, cam2world, rows = result
         cam2world_path = out / layout.cam2world.format(scene=scene)
         cam2world_path.parent.mkdir(parents=True, exist_ok=True)
-        cam2world_path.write_text(_json_matrix(cam2world))
-
-        keypoint_dir = out / layout.keypoints.format(id=recording)
-        keypoint_dir.mkdir(parents=True, exist_ok=True)
-        for f, stem in enumerate(stems):
-            if f not in template.missing_keypoints:
-                (keypoint_dir / f"{stem}{openpose.SUFFIX}").write_text(openpose.format_file(kp[f:f + 1]))
-
-        fit_transl = transl.copy()
-        fit_transl[:, 0] += _drift(frames, template, 0.4)
-        fit_dir = out / layout.fits.format(id=recording)
-        for f, stem in enumerate(stems):
-            if template.missing_fits and template.missing_fits[0] <= f < template.missing_fits[1]:
-                continue
-            fit = {
-                "camera_rotation": np.eye(3, dtype=np.float32)[None],
-                "camera_translation": np.zeros((1, 3), np.float32),
-                "betas": betas[None].astype(np.float32),
-                "global_orient": pose[f:f + 1, :3].astype(np.float32),
-                "body_pose": (pose[f:f + 1, 3:66] + rng.normal(0, 0.005, (1, 63))).astype(np.float32),
-                "transl": fit_transl[f:f + 1].astype(np.float32),
-                "left_hand_pose": np.zeros((1, 12), np.float32), "right_hand_pose": np.zeros((1, 12), np.float32),
-                "jaw_pose": np.zeros((1, 3), np.float32), "leye_pose": np.zeros((1, 3), np.float32),
-                "reye_pose": np.zeros((1, 3), np.float32), "expression": np.zeros((1, 10), np.float32),
-                "pose_embedding": np.zeros((1, 32), np.float32),
-            }
-            if template.nan_fits and template.nan_fits[0] <= f < template.nan_fits[1]:
-                fit["transl"][:] = np.nan
-            (fit_dir / stem).mkdir(parents=True, exist_ok=True)
-            with open(fit_dir / stem / "000.pkl", "wb") as fh:
-                pickle.dump(fit, fh, protocol=2)
-
-        color_dir = out / layout.color.format(id=recording)
-        color_dir.mkdir(parents=True, exist_ok=True)
-        background = _background(PROX_SIZE, rng)
-        for f, stem in enumerate(stems):
-            image = background.copy()
-            _stick_figure(image, true_2d[f], (40, 200, 240))
-            cv2.imwrite(str(color_dir / f"{stem}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+        cam2world_path.write_text(cam2world)  # in order: the last recording of a scene sets it
+        label_rows += rows
 
     with open(out / layout.actions, "w", encoding="utf-8") as f:
         f.write("recording,label,start,end\n")
         f.writelines(f"{r},{code},{start:.2f},{end:.2f}\n" for r, code, start, end in label_rows)
     with open(out / layout.classes, "w", encoding="utf-8") as f:
-        f.writelines(f"{code} {name}\n" for code, name in motion.CLASSES.items())
+        f.writelines(f"{code} {name}\n" for code, name in source.classes.items())
+
+
+def _write_prox_recording(layout: layouts.Layout, out: Path, source, seed: int, i: int):
+    """Write one recording's frames, keypoints and fits; return (scene, cam2world JSON, label rows)."""
+    width = PROX_SIZE[0]
+    calibration = _prox_calibration()
+    template = source.template(i)
+    rng = np.random.default_rng([seed, 1000 + i])
+    scene = PROX_SCENES[2] if template.split == "test" else PROX_SCENES[i % 2 if i % 4 != 3 else 3]
+    recording = source.recording(scene, i)
+    frames = int(round(template.seconds * template.fps))
+    times = 0.029 + np.arange(frames) / template.fps + rng.uniform(-0.003, 0.003, frames)
+    stems = [prox.format_frame_name(f + 1, t) for f, t in enumerate(times)]
+    actions, pose, shift, betas, scale = source.motion(i, rng, frames, template.fps)
+    label_rows = [(recording, code, start, end) for code, start, end in actions]
+    pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
+    transl = np.array([0.0, 0.15, 3.0]) + TURN_TO_CAMERA.apply(shift)
+    transl[:, 0] += 0.3 * np.sin(np.arange(frames) / frames * 2 * np.pi)
+    joints = skeleton.body_25(pose, transl, scale)
+    flipped = camera.pinhole(joints, calibration.camera_matrix, calibration.dist)
+    true_2d = camera.mirror(flipped, width)  # OpenPose sees the raw, mirrored frames
+    kp = _keypoints(true_2d, rng, template, frames)
+    cam2world = np.eye(4)
+    cam2world[:3, 3] = (0.5 * i, 0.0, 1.2)
+
+    keypoint_dir = out / layout.keypoints.format(id=recording)
+    keypoint_dir.mkdir(parents=True, exist_ok=True)
+    for f, stem in enumerate(stems):
+        if f not in template.missing_keypoints:
+            (keypoint_dir / f"{stem}{openpose.SUFFIX}").write_text(openpose.format_file(kp[f:f + 1]))
+
+    fit_transl = transl.copy()
+    fit_transl[:, 0] += _drift(frames, template, 0.4)
+    fit_dir = out / layout.fits.format(id=recording)
+    for f, stem in enumerate(stems):
+        if template.missing_fits and template.missing_fits[0] <= f < template.missing_fits[1]:
+            continue
+        fit = {
+            "camera_rotation": np.eye(3, dtype=np.float32)[None],
+            "camera_translation": np.zeros((1, 3), np.float32),
+            "betas": betas[None].astype(np.float32),
+            "global_orient": pose[f:f + 1, :3].astype(np.float32),
+            "body_pose": (pose[f:f + 1, 3:66] + rng.normal(0, 0.005, (1, 63))).astype(np.float32),
+            "transl": fit_transl[f:f + 1].astype(np.float32),
+            "left_hand_pose": np.zeros((1, 12), np.float32), "right_hand_pose": np.zeros((1, 12), np.float32),
+            "jaw_pose": np.zeros((1, 3), np.float32), "leye_pose": np.zeros((1, 3), np.float32),
+            "reye_pose": np.zeros((1, 3), np.float32), "expression": np.zeros((1, 10), np.float32),
+            "pose_embedding": np.zeros((1, 32), np.float32),
+        }
+        if template.nan_fits and template.nan_fits[0] <= f < template.nan_fits[1]:
+            fit["transl"][:] = np.nan
+        (fit_dir / stem).mkdir(parents=True, exist_ok=True)
+        with open(fit_dir / stem / "000.pkl", "wb") as fh:
+            pickle.dump(fit, fh, protocol=2)
+
+    color_dir = out / layout.color.format(id=recording)
+    color_dir.mkdir(parents=True, exist_ok=True)
+    background = _background(PROX_SIZE, rng)
+    for f, stem in enumerate(stems):
+        image = background.copy()
+        _stick_figure(image, true_2d[f], (40, 200, 240))
+        cv2.imwrite(str(color_dir / f"{stem}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    return scene, _json_matrix(cam2world), label_rows
 
 
 def _json_matrix(matrix: np.ndarray) -> str:

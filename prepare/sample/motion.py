@@ -115,19 +115,28 @@ MOVES = {"c097": walk, "c151": sit, "c083": reach, "c149": laugh, "c150": run, "
 
 
 def synthesise(actions: list[tuple[str, float, float]], frames: int, fps: float,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Pose (F, 72) and translation (F, 3, SMPL frame, metres) of a clip with these actions."""
+               rng: np.random.Generator, moves=None) -> tuple[np.ndarray, np.ndarray]:
+    """Pose (F, 72) and translation (F, 3, SMPL frame, metres) of a clip with these actions.
+
+    ``moves`` gives each action its movement ``move(t, pose, transl)`` (default ``MOVES[code]``); a
+    movement that returns a velocity (F, 3, m/s) travels: the weighted velocity is integrated.
+    """
     t = np.arange(frames) / fps
     pose = base_pose(frames)
     transl = np.zeros((frames, 3))
-    for code, start, end in actions:
+    velocity = np.zeros((frames, 3))
+    for (code, start, end), move in zip(actions, moves or [MOVES[code] for code, _, _ in actions]):
         if end <= start:
             continue
         weight = _smooth((t - start) / RAMP_S) * _smooth((end - t) / RAMP_S)
         offset, shift = np.zeros_like(pose), np.zeros_like(transl)
-        MOVES[code](t - start, offset, shift)
+        travel = move(t - start, offset, shift)
         pose += weight[:, None, None] * offset
         transl += weight[:, None] * shift
+        if travel is not None:
+            velocity += weight[:, None] * travel
+    if velocity.any():
+        transl += np.cumsum(velocity, axis=0) / fps
     # Idle sway, so no two frames are identical.
     for joint, axis in ((SPINE1, Y), (SPINE3, X), (HEAD, Y), (0, Y)):
         pose[:, joint, axis] += 0.04 * np.sin(2 * np.pi * rng.uniform(0.1, 0.4) * t + rng.uniform(0, 2 * np.pi))
