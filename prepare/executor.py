@@ -7,8 +7,10 @@ fault: it stops the stage with a ``WorkError`` naming the item, so that nothing 
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
 import os
+import signal
 import sys
 import traceback
 from concurrent.futures import ProcessPoolExecutor
@@ -17,6 +19,17 @@ from typing import Callable, Iterable, TypeVar
 from .errors import PrepareError, WorkError
 
 T = TypeVar("T")
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In a worker: end when the parent process dies (Linux), instead of working on for nobody."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass  # not Linux: the pool's own shutdown is all there is
+    if os.getppid() == 1:  # the parent died before the call took effect
+        os._exit(1)
 
 
 def default_jobs() -> int:
@@ -88,7 +101,7 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
         yield from _checked((_guarded(fn, item) for item in progress(items, len(items), label)), label)
         return
     context = multiprocessing.get_context(start)
-    pool = ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=context)
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=context, initializer=_die_with_parent)
     try:
         # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
         chunk = max(1, min(16, len(items) // (jobs * 32)))

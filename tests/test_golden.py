@@ -51,7 +51,7 @@ def digests(work: Path, raw: Path) -> dict[str, str]:
     out = {}
     for path in sorted(work.rglob("*")):
         rel = path.relative_to(work)
-        if not path.is_file() or rel.parts[0] == "reports":
+        if not path.is_file() or rel.parts[0] == "reports" or rel.name == ".lock":
             continue
         if rel.parts[0] == "shards" and path.suffix == ".h5":
             data = path.read_bytes()  # shards are deterministic bytes: compared whole

@@ -194,6 +194,9 @@ def test_verify_passes_and_catches_a_flipped_byte(charades_work, tmp_path):
     path.write_bytes(bytes(data))
     problems = shard.verify(folder)
     assert len(problems) == 1 and "train-00000.h5: sha256 differs" in problems[0]
+    shutil.copyfile(charades_work / "shards" / "train-00000.h5", path)
+    shutil.copyfile(path, folder / "train-00001.h5")  # a stray shard of another run
+    assert shard.verify(folder) == [f"{folder / 'train-00001.h5'}: a shard the manifest does not list"]
 
 
 def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work, tmp_path):
@@ -313,3 +316,63 @@ def test_a_stray_file_among_the_prox_recordings_is_skipped(prox_raw, tmp_path):
     work = tmp_path / "work"
     run(make_context(work), "index", "prox", raw)
     assert [r["id"] for r in rows(work / "index" / "videos.csv")] == sorted(p.name for p in (prox_raw / "recordings").iterdir())
+
+
+def test_one_command_at_a_time_in_a_work_folder(charades_work, tmp_path):
+    from prepare.pipeline import locked
+
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work)
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; sys.path.insert(0, 'tests');"
+                               "from prepare.pipeline import locked\n"
+                               f"with locked({str(work)!r}):\n print('held', flush=True); time.sleep(30)"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(PrepareError, match="another prepare command is working in this folder"):
+            run(make_context(work, ["filter.tau=2.0"]), "filter")
+        assert manifest.read_manifest(work / "filter")["parameters"]["tau"] == 1.0  # untouched
+    finally:
+        holder.kill()
+        holder.wait()
+    with locked(work), locked(work):  # re-entrant within a process
+        assert not run(make_context(work, ["filter.tau=2.0"]), "filter").skipped
+
+
+def test_leftovers_of_a_killed_run_are_swept_and_a_failed_stage_leaves_none(charades_work, tmp_path, monkeypatch):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work)
+    (work / ".shards.k1l2m3.partial").mkdir()
+    (work / ".shards.k1l2m3.partial" / "train-00000.h5").write_bytes(b"half a shard")
+    (work / "filter" / ".frames.csv.x1y2.partial").write_text("half a table")
+    assert not run(make_context(work, ["filter.tau=2.0"]), "filter").skipped
+    assert not list((work / "filter").glob(".*.partial"))
+
+    def full_disk(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(shard, "write_shard", full_disk)
+    with pytest.raises(Exception, match="No space left on device"):
+        run(make_context(work, ["filter.tau=2.0"], jobs=1), "shard")
+    assert not list(work.glob(".*.partial"))  # neither the old leftover nor this run's scratch folder
+    assert manifest.read_manifest(work / "shards") is None
+
+
+def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
+    script = ("import os, time\nfrom prepare import executor\n"
+              f"def work(i):\n    open({str(tmp_path)!r} + f'/{{os.getpid()}}', 'w').close(); time.sleep(60)\n"
+              "list(executor.imap(work, range(2), jobs=2))\n")
+    parent = subprocess.Popen([sys.executable, "-c", script])
+    deadline = time.time() + 20
+    while len(list(tmp_path.iterdir())) < 2 and time.time() < deadline:
+        time.sleep(0.1)
+    workers = [int(p.name) for p in tmp_path.iterdir()]
+    assert len(workers) == 2
+    parent.kill()
+    parent.wait()
+    deadline = time.time() + 10
+    while any(os.path.exists(f"/proc/{pid}") and "Z" not in open(f"/proc/{pid}/stat").read().split()[2]
+              for pid in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not any(os.path.exists(f"/proc/{pid}") and "Z" not in open(f"/proc/{pid}/stat").read().split()[2]
+                   for pid in workers)

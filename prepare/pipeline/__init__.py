@@ -4,16 +4,21 @@ Each stage module gives ``work(step)``, or, when its fingerprint covers more tha
 its parameters, ``plan(step, ...)``: those inputs and the work. The runner does the rest, the same way for every stage: it reads the upstream
 manifest, skips the work when the stored fingerprint matches, says why a stage is stale when it is not,
 removes the old manifest before the work starts (so an interrupted rewrite is never taken as complete)
-and writes ``_manifest.json`` last.
+and writes ``_manifest.json`` last. One command at a time works in a WORK folder (a lock); leftovers
+of an interrupted run are swept away before a stage starts, and a stage that fails leaves none.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import functools
 import importlib
 import logging
 import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -81,6 +86,14 @@ class Step:
     out: Path  # the stage's folder
     upstream: dict | None  # the upstream stage's manifest
     fingerprint: str = ""  # set before the work starts
+    scratches: list[Path] = field(default_factory=list)
+
+    def scratch(self) -> Path:
+        """A new empty folder in WORK for outputs swapped into place when complete (removed if not)."""
+        path = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".partial", dir=self.ctx.work))
+        path.chmod(0o777 & ~manifest.UMASK)  # mkdtemp makes 0700 folders; outputs get the usual permissions
+        self.scratches.append(path)
+        return path
 
 
 @dataclass
@@ -101,8 +114,52 @@ class StageResult:
     manifest: dict
 
 
+_HELD: dict[Path, int] = {}
+
+
+@contextlib.contextmanager
+def locked(work: Path):
+    """Hold WORK for this process (re-entrant); a second command on the same WORK is refused."""
+    work = Path(work).resolve()
+    if work in _HELD:
+        _HELD[work] += 1
+        try:
+            yield
+        finally:
+            _HELD[work] -= 1
+        return
+    work.mkdir(parents=True, exist_ok=True)
+    fd = os.open(work / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise PrepareError(work, "another prepare command is working in this folder; wait for it to end") from None
+        _HELD[work] = 1
+        try:
+            yield
+        finally:
+            del _HELD[work]
+    finally:
+        os.close(fd)
+
+
+def _sweep(work: Path, out: Path) -> None:
+    """Remove what an interrupted run left: scratch folders in WORK, temporary files in the stage folder."""
+    for leftover in [*work.glob(f".{out.name}.*.partial"), *(out.glob(".*.partial") if out.is_dir() else [])]:
+        if leftover.is_dir():
+            shutil.rmtree(leftover, ignore_errors=True)
+        else:
+            leftover.unlink(missing_ok=True)
+
+
 def run(ctx: Context, name: str, *args) -> StageResult:
     """Run one stage unless it is up to date."""
+    with locked(ctx.work):
+        return _run(ctx, name, *args)
+
+
+def _run(ctx: Context, name: str, *args) -> StageResult:
     stage = BY_NAME[name]
     module = stage.load()
     upstream = ctx.upstream(stage.upstream) if stage.upstream else None
@@ -115,8 +172,13 @@ def run(ctx: Context, name: str, *args) -> StageResult:
     if current and not ctx.force:
         return StageResult(name, True, found)
     log.info("%s: %s", name, "--force" if current else stale_because(found, module.VERSION, step.params))
+    _sweep(ctx.work, step.out)
     manifest.invalidate(step.out)
-    counts, extra = plan.work()
+    try:
+        counts, extra = plan.work()
+    finally:
+        for scratch in step.scratches:  # swapped into place when the work succeeded; else not wanted
+            shutil.rmtree(scratch, ignore_errors=True)
     return StageResult(name, False, manifest.write_manifest(step.out, name, module.VERSION, step.fingerprint,
                                                             step.params, counts, **extra))
 
@@ -135,6 +197,11 @@ def stale_because(found: dict | None, version: int, params: dict) -> str:
 
 def run_all(ctx: Context, dataset: str, raw: str | os.PathLike) -> list[StageResult]:
     """Every stage in order, each saying what it did."""
+    with locked(ctx.work):
+        return _run_all(ctx, dataset, raw)
+
+
+def _run_all(ctx: Context, dataset: str, raw: str | os.PathLike) -> list[StageResult]:
     results = []
     for stage in STAGES:
         started = time.perf_counter()

@@ -108,10 +108,8 @@ def work(step: Step) -> tuple[dict, dict]:
     for s in selection:
         by_video.setdefault(s["video"], []).append(s)
 
-    partial = ctx.work / ".reports.partial"
-    if partial.exists():
-        shutil.rmtree(partial)
-    (partial / "videos").mkdir(parents=True)
+    partial = step.scratch()
+    (partial / "videos").mkdir()
     ranked = sorted(rows, key=lambda r: -(int(filtered[r["id"]]["frames"]) - int(filtered[r["id"]]["kept"])))
     pages = {r["id"] for r in [r for r in ranked if safe_id(r["id"])][: params["max_video_pages"]]}
     jobs = [(r, filtered[r["id"]], by_video.get(r["id"], [])) for r in rows if r["id"] in pages]

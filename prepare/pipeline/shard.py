@@ -9,7 +9,6 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-import shutil
 from pathlib import Path
 
 import h5py
@@ -83,10 +82,7 @@ def work(step: Step) -> tuple[dict, dict]:
     pose_size = POSE_SIZE[body_model]
     jobs = plan_shards(selection, params["shard_size_mb"], pose_size)
 
-    partial = ctx.work / ".shards.partial"
-    if partial.exists():
-        shutil.rmtree(partial)  # left by an interrupted run
-    partial.mkdir(parents=True)
+    partial = step.scratch()
     write = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset,
                               params["compression"], pose_size, body_model)
     written = executor.run(write, jobs, ctx.jobs, "shard")
@@ -126,6 +122,9 @@ def verify(folder: str | Path) -> list[str]:
     except FileNotFoundError:
         return [f"{folder / 'manifest.json'}: not found"]
     problems = []
+    listed = {shard["file"] for shard in contents["shards"]}
+    problems += [f"{path}: a shard the manifest does not list" for path in sorted(folder.glob("*.h5"))
+                 if path.name not in listed]
     frames = sequences = 0
     for shard in contents["shards"]:
         path = folder / shard["file"]
