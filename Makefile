@@ -43,6 +43,18 @@ train: prepare ## Train RTVAE-Multi briefly on WORK's shards and generate one se
 	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097:100,c151:100,c083 --frames 300 --out $(RUN)/walk-sit-reach.npz
 	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.bvh
 
+EVAL_RAW ?= build/eval-raw
+EVAL ?= build/eval
+PAPER ?= build/paper
+$(EVAL_RAW)/.complete: $(VENV)/.installed $(wildcard prepare/sample/*.py)
+	rm -rf $(EVAL_RAW)
+	$(PREPARE) sample --dataset charades --profile eval --out $(EVAL_RAW) $(JOBS_FLAG)
+	touch $@
+
+paper: $(EVAL_RAW)/.complete ## Regenerate the paper's tables 2-6 and figure 5 on the evaluation sample (~1 h on 2 cores) [PAPER= DEVICE=]
+	$(PREPARE) run --dataset charades --raw $(EVAL_RAW) --work $(EVAL) $(JOBS_FLAG)
+	$(PREPARE) paper --shards $(EVAL)/shards --subset-shards $(EVAL)/shards --out $(PAPER) $(if $(DEVICE),--device $(DEVICE))
+
 test: $(VENV)/.installed ## Run the tests
 	$(BIN)/pytest -q
 
@@ -55,4 +67,4 @@ bench-train: prepare ## Time generation (100 to 100,000 frames) and training of 
 clean: ## Remove build outputs (not .venv)
 	rm -rf build
 
-.PHONY: help setup prepare demo train test bench bench-train clean
+.PHONY: help setup prepare demo train paper test bench bench-train clean
