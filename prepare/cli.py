@@ -242,7 +242,7 @@ def generate(checkpoint, actions, frames, chunk, out, fmt, seed, device, body_mo
               help="A shards folder (with manifest.json): trained on its train split, scored on its test split.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="The run folder: recognizer.pt and recognizer.json (its accuracies).")
-@click.option("--steps", type=click.IntRange(min=1), default=300, show_default=True, help="Optimiser steps.")
+@click.option("--steps", type=click.IntRange(min=1), default=1000, show_default=True, help="Optimiser steps.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-2, show_default=True)
 @click.option("--frames", type=click.IntRange(min=2), default=60, show_default=True,

@@ -97,3 +97,24 @@ def test_the_adjacency_follows_the_smpl_tree():
     assert torch.allclose(full, full.T)
     assert full[0, 3] > 0 and full[0, 4] == 0  # pelvis - spine1 are linked; pelvis - left knee are not
     assert rec.adjacency(22, partitioned=False).shape == (1, 22, 22)
+
+
+@pytest.fixture(scope="module")
+def eval_shards(tmp_path_factory):
+    """A small evaluation sample (96 videos of 32 classes) through the pipeline."""
+    from prepare import sample
+    from prepare.pipeline import run
+
+    from conftest import make_context
+
+    raw = sample.write("charades", tmp_path_factory.mktemp("eval-raw"), videos=96, jobs=2, profile="eval")
+    work = tmp_path_factory.mktemp("eval-work")
+    ctx = make_context(work, jobs=2)
+    for stage in ("index", "extract", "filter", "shard"):
+        run(ctx, stage, *(("charades", raw) if stage == "index" else ()))
+    return work / "shards"
+
+
+def test_the_recogniser_learns_the_evaluation_sample(eval_shards, tmp_path):
+    summary = rec.train_recognizer(eval_shards, tmp_path / "rec", steps=1000, say=lambda m: None)
+    assert summary["windows_test"] >= 80 and summary["accuracy_test"] >= 0.9, summary

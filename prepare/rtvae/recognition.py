@@ -139,7 +139,9 @@ class Recognizer(nn.Module):
 
     def set_normalisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         self.mean.copy_(mean)
-        self.std.copy_(std.clamp_min(1e-2))  # a feature that never moves in training must not blow up
+        # A feature that hardly moves in the real data (a hand, the translation of a fit without one) must not
+        # turn the small errors of generated motion into huge features: its scale is at least 0.1.
+        self.std.copy_(std.clamp_min(0.1))
 
     def graph(self, x: torch.Tensor) -> torch.Tensor:
         """(B, T, F) features -> (B, 9, T, J): 6 rotation values per joint, the translation on the root."""
