@@ -6,7 +6,7 @@ import torch
 
 from prepare.rtvae import evaluate as ev
 from prepare.rtvae.data import MotionDataset
-from prepare.rtvae.recognition import Recognizer, RecognizerConfig, _normalisation
+from prepare.rtvae.recognition import Recognizer, RecognizerConfig
 
 torch.set_num_threads(1)
 FRAMES = 60
@@ -21,7 +21,7 @@ def shards(charades_work):
 def recognizer(shards):
     torch.manual_seed(0)  # untrained: the protocol, not the recogniser, is under test here
     model = Recognizer(RecognizerConfig(pose_dim=72, num_classes=157))
-    model.set_normalisation(*_normalisation(MotionDataset(shards, "train", FRAMES, "single")))
+    model.scale.fit(*MotionDataset(shards, "train", FRAMES, "single").feature_stats())
     return model.eval()
 
 

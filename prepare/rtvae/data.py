@@ -93,6 +93,11 @@ class MotionDataset(Dataset):
         seq = self.readers[r][j]
         return seq.pose, seq.transl, self.actions[i]
 
+    def feature_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-feature mean and standard deviation over every frame of the split's sequences."""
+        x = torch.cat([features(pose, transl) for pose, transl, _ in (self._load(i) for i in range(len(self)))])
+        return x.mean(0), x.std(0)
+
     def weights(self) -> np.ndarray:
         """Per-sequence sampling weights, inversely proportional to how often its labels occur (the
         paper's sequence-level balancing; the trainer uses ``draw``, which balances the windows)."""

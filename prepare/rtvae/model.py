@@ -182,6 +182,30 @@ def kl_divergence(mu, logvar, mask):
     return (kl * mask).sum()
 
 
+class FeatureScale(nn.Module):
+    """The training data's per-feature mean and scale: networks read and write standardised features.
+
+    A feature that hardly moves in the data (a hand, the translation of fits without one) gets a scale of
+    at least ``floor``, so that small errors on it are not blown up.
+    """
+
+    def __init__(self, features: int, floor: float = 0.1):
+        super().__init__()
+        self.floor = floor
+        self.register_buffer("mean", torch.zeros(features))
+        self.register_buffer("std", torch.ones(features))
+
+    def fit(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.mean.copy_(mean)
+        self.std.copy_(std.clamp_min(self.floor))
+
+    def unit(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    def real(self, y: torch.Tensor) -> torch.Tensor:
+        return y * self.std + self.mean
+
+
 def reconstruction(out, x, mask):
     """MSE over the valid frames (6D pose and translation)."""
     weights = mask[..., None].float()
@@ -193,6 +217,7 @@ class RTVAE(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
+        self.scale = FeatureScale(cfg.features)
         self.pose_in = nn.Linear(cfg.features, d)
         self.action = nn.Embedding(cfg.num_classes, d)
         self.order = nn.Linear(d, d)  # place(k) = order(sinusoid(k)): an action's index in the list
@@ -216,7 +241,7 @@ class RTVAE(nn.Module):
     def encode(self, batch):
         x, mask, membership = batch["x"], batch["mask"], batch["membership"].float()
         t = torch.arange(x.shape[1], device=x.device)
-        h = self.pose_in(x) + membership @ self.actions(batch["labels"]) + positional(t, self.cfg.d_model)
+        h = self.pose_in(self.scale.unit(x)) + membership @ self.actions(batch["labels"]) + positional(t, self.cfg.d_model)
         for layer in self.encoder:
             h, _ = layer(h, mask)
         h = self.encoder_norm(h)
@@ -297,8 +322,8 @@ class RTVAE(nn.Module):
     def forward(self, batch, sample: bool = True):
         memory, allowed, kl = self.memory(batch, sample)
         out, _ = self.decode(memory, allowed, self.queries(batch, 0, batch["x"].shape[1]), mask=batch["mask"])
-        rc = reconstruction(out, batch["x"], batch["mask"])
-        return out, {"rc": rc, "kl": kl, "loss": rc + self.cfg.kl_weight * kl}
+        rc = reconstruction(out, self.scale.unit(batch["x"]), batch["mask"])  # in standardised features
+        return self.scale.real(out), {"rc": rc, "kl": kl, "loss": rc + self.cfg.kl_weight * kl}
 
     @torch.no_grad()
     def generate(self, labels: torch.Tensor, frames: int, chunk: int = 64, generator=None, ends=None):
@@ -324,7 +349,7 @@ class RTVAE(nn.Module):
             latents = z if z is not None else torch.randn((1, length, d), generator=generator, device=device)
             memory, allowed = self._memory_from(latents, batch)
             out, state = self.decode(memory, allowed, self.queries(batch, start, length), state)
-            yield out[0]
+            yield self.scale.real(out[0])
 
 
 class ActorVAE(nn.Module):
@@ -341,6 +366,7 @@ class ActorVAE(nn.Module):
         d = cfg.d_model
         self.slots = cfg.max_actions if cfg.model == "actor-multi" else 1
         self.sub = d // self.slots
+        self.scale = FeatureScale(cfg.features)
         self.pose_in = nn.Linear(cfg.features, d)
         self.mu_query = nn.Embedding(cfg.num_classes, d)
         self.sigma_query = nn.Embedding(cfg.num_classes, d)
@@ -367,7 +393,7 @@ class ActorVAE(nn.Module):
         slot = self.slot.weight[None]
         queries = torch.cat([self.mu_query(labels) + slot, self.sigma_query(labels) + slot], dim=1)
         t = torch.arange(x.shape[1], device=x.device)
-        h = torch.cat([queries, self.pose_in(x) + positional(t, self.cfg.d_model)], dim=1)
+        h = torch.cat([queries, self.pose_in(self.scale.unit(x)) + positional(t, self.cfg.d_model)], dim=1)
         padding = torch.cat([~valid, ~valid, ~mask], dim=1)
         h = self.encoder(h, src_key_padding_mask=padding)
         mu, logvar = self.mu(h[:, : self.slots]), self.logvar(h[:, self.slots: 2 * self.slots])
@@ -388,8 +414,8 @@ class ActorVAE(nn.Module):
     def forward(self, batch, sample: bool = True):
         memory, _, kl = self.memory(batch, sample)
         out = self.decode(memory, batch["x"].shape[1], batch["mask"])
-        rc = reconstruction(out, batch["x"], batch["mask"])
-        return out, {"rc": rc, "kl": kl, "loss": rc + self.cfg.kl_weight * kl}
+        rc = reconstruction(out, self.scale.unit(batch["x"]), batch["mask"])  # in standardised features
+        return self.scale.real(out), {"rc": rc, "kl": kl, "loss": rc + self.cfg.kl_weight * kl}
 
     @torch.no_grad()
     def generate(self, labels: torch.Tensor, frames: int, chunk: int = 0, generator=None, ends=None):
@@ -402,7 +428,7 @@ class ActorVAE(nn.Module):
         padded = F.pad(labels, (0, self.slots - len(labels)))[None]
         valid = (torch.arange(self.slots, device=device) < len(labels))[None]
         z = torch.randn((1, self.slots, self.sub), generator=generator, device=device)
-        yield self.decode(self._memory_from(z, padded, valid), frames)[0]
+        yield self.scale.real(self.decode(self._memory_from(z, padded, valid), frames)[0])
 
 
 def build(cfg: ModelConfig) -> nn.Module:

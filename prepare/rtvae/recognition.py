@@ -37,6 +37,7 @@ from .. import manifest
 from ..errors import PrepareError
 from ..joints import SMPL_PARENTS
 from .data import MotionDataset, collate, features
+from .model import FeatureScale
 
 RECOGNIZER = "recognizer.pt"
 FORMAT = "prepare-recognizer"
@@ -130,24 +131,17 @@ class Recognizer(nn.Module):
         self.cfg = cfg
         a = adjacency(cfg.joints, cfg.partitioned)
         self.register_buffer("a", a)
-        self.register_buffer("mean", torch.zeros(cfg.features))
-        self.register_buffer("std", torch.ones(cfg.features))
+        self.scale = FeatureScale(cfg.features)
         widths = [9] + cfg.channels
         self.blocks = nn.ModuleList(Block(c_in, c_out, s, cfg.kernel, len(a), cfg.dropout, cfg.norm)
                                     for c_in, c_out, s in zip(widths, widths[1:], cfg.strides))
         self.classify = nn.Linear(cfg.channels[-1], cfg.num_classes)
 
-    def set_normalisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
-        self.mean.copy_(mean)
-        # A feature that hardly moves in the real data (a hand, the translation of a fit without one) must not
-        # turn the small errors of generated motion into huge features: its scale is at least 0.1.
-        self.std.copy_(std.clamp_min(0.1))
-
     def graph(self, x: torch.Tensor) -> torch.Tensor:
         """(B, T, F) features -> (B, 9, T, J): 6 rotation values per joint, the translation on the root."""
         b, t, _ = x.shape
         j = self.cfg.joints
-        x = (x - self.mean) / self.std
+        x = self.scale.unit(x)
         nodes = torch.zeros(b, t, j, 9, dtype=x.dtype, device=x.device)
         nodes[..., :6] = x[..., : j * 6].reshape(b, t, j, 6)
         nodes[:, :, 0, 6:] = x[..., j * 6:]
@@ -232,12 +226,6 @@ def _draw(dataset: MotionDataset, i: int, rng: np.random.Generator, min_frames: 
     return item
 
 
-def _normalisation(dataset: MotionDataset) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-feature mean and standard deviation over every frame of the split's sequences."""
-    x = torch.cat([features(seq.pose, seq.transl) for seq in (dataset.readers[r][j] for r, j in dataset.index)])
-    return x.mean(0), x.std(0)
-
-
 # -- training --------------------------------------------------------------------------------------
 def train_recognizer(shards: str | Path, out: str | Path, steps: int = 300, batch_size: int = 16, lr: float = 1e-2,
                      seed: int = 0, device: str = "cpu", num_frames: int = 60, min_frames: int = 15,
@@ -259,7 +247,7 @@ def train_recognizer(shards: str | Path, out: str | Path, steps: int = 300, batc
     cfg = RecognizerConfig(**{**(config or {}), "pose_dim": train_set.pose_dim, "num_classes": len(train_set.classes)})
     torch.manual_seed(seed)  # the initial weights
     model = Recognizer(cfg)
-    model.set_normalisation(*_normalisation(train_set))
+    model.scale.fit(*train_set.feature_stats())
     model.to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, lr, total_steps=steps, pct_start=0.1)

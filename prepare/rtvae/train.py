@@ -110,7 +110,9 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
     dataset = dataset_for(shards, "train", ModelConfig(**{**model_values, "num_classes": 1}), dataclasses.asdict(cfg))
     model_cfg = ModelConfig(**{**model_values, "pose_dim": dataset.pose_dim, "num_classes": len(dataset.classes)})
     torch.manual_seed(cfg.seed)  # the initial weights
-    net = build(model_cfg).to(device)
+    net = build(model_cfg)
+    net.scale.fit(*dataset.feature_stats())  # the networks read and write standardised features
+    net = net.to(device)
     optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
     checkpoint_path = out / CHECKPOINT
