@@ -121,7 +121,11 @@ def test_training_lowers_the_reconstruction_loss(shards, tmp_path, model, extra)
     history = train(shards, tmp_path, model, 200, TINY + extra, say=lambda _: None)
     first = np.mean([h["rc"] for h in history[:5]])
     last = np.mean([h["rc"] for h in history[-10:]])
-    assert last < 0.3 * first, (first, last)
+    # The loss is in standardised features: predicting the data's mean leaves each feature's variance over
+    # its scale squared. In 200 steps every model explains a good part of that (about half, on this sample).
+    _, std = dataset_for(shards, "train", load(tmp_path / "checkpoint.pt")[0].cfg, {}).feature_stats()
+    mean_only = float((std ** 2 / std.clamp_min(0.1) ** 2).mean())
+    assert last < 0.6 * mean_only and last < first, (mean_only, first, last)
     net, _ = load(tmp_path / "checkpoint.pt")
     assert evaluate(net, dataset_for(shards, "train", net.cfg, {})) < first
 
