@@ -38,3 +38,9 @@ def prox_work(prox_raw, tmp_path_factory) -> Path:
     work = tmp_path_factory.mktemp("prox-work")
     run_all(make_context(work), "prox", prox_raw)
     return work
+
+
+@pytest.fixture(scope="session")
+def shards(charades_work) -> Path:
+    """The Charades sample's shards."""
+    return charades_work / "shards"

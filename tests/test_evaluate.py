@@ -13,11 +13,6 @@ FRAMES = 60
 
 
 @pytest.fixture(scope="module")
-def shards(charades_work):
-    return charades_work / "shards"
-
-
-@pytest.fixture(scope="module")
 def recognizer(shards):
     torch.manual_seed(0)  # untrained: the protocol, not the recogniser, is under test here
     model = Recognizer(RecognizerConfig(pose_dim=72, num_classes=157))

@@ -13,11 +13,6 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def shards(charades_work):
-    return charades_work / "shards"
-
-
-@pytest.fixture(scope="module")
 def trained(shards, tmp_path_factory):
     out = tmp_path_factory.mktemp("recognizer")
     summary = rec.train_recognizer(shards, out, steps=150, seed=0, say=lambda _: None)

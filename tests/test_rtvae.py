@@ -23,11 +23,6 @@ SMALL = {"pose_dim": 72, "num_classes": 10, "d_model": 32, "heads": 2, "ff": 64,
 
 
 @pytest.fixture(scope="module")
-def shards(charades_work):
-    return charades_work / "shards"
-
-
-@pytest.fixture(scope="module")
 def trained(shards, tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
     train(shards, run, "rtvae", 30, TINY, say=lambda _: None)
