@@ -1,5 +1,6 @@
 """The trainer: linear attention, batches, every model and ablation learning, exact resume, generation."""
 
+import json
 import numpy as np
 import pytest
 import torch
@@ -319,20 +320,34 @@ def test_bvh_export(trained, tmp_path):
     assert len(frame_lines) == 30 and all(len(line.split()) == 6 + 23 * 3 for line in frame_lines)
 
 
-def test_train_and_generate_commands(shards, tmp_path):
-    runner = CliRunner()
-    result = runner.invoke(cli.main, ["train", "--shards", str(shards), "--out", str(tmp_path), "--steps", "3",
-                                      *sum((["--set", s] for s in TINY), [])])
+def test_train_generate_and_evaluate_commands(shards, tmp_path):
+    def invoke(*args):
+        return CliRunner().invoke(cli.main, [str(a) for a in args], catch_exceptions=False)
+
+    result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", "3", *sum((["--set", s] for s in TINY), []))
     assert result.exit_code == 0, result.output
     assert (tmp_path / "config.json").exists() and (tmp_path / "log.csv").read_text().count("\n") == 4
-    result = runner.invoke(cli.main, ["generate", "--checkpoint", str(tmp_path / "checkpoint.pt"), "--actions",
-                                      "c097,c151", "--frames", "40", "--out", str(tmp_path / "g.npz")])
+    checkpoint = tmp_path / "checkpoint.pt"
+    result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097,c151", "--frames", "40", "--out",
+                    tmp_path / "g.npz")
     assert result.exit_code == 0, result.output
     assert np.load(tmp_path / "g.npz")["pose"].shape == (40, 72)
-    result = runner.invoke(cli.main, ["evaluate", "--checkpoint", str(tmp_path / "checkpoint.pt"), "--shards",
-                                      str(shards)])
+    result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097:25,c151:15", "--out", tmp_path / "s.npz")
+    assert result.exit_code == 0 and np.load(tmp_path / "s.npz")["pose"].shape == (40, 72), result.output
+    result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097,c151", "--out", tmp_path / "x.npz")
+    assert result.exit_code == 1 and "give --frames" in result.output and not (tmp_path / "x.npz").exists()
+    result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097", "--frames", "9", "--out",
+                    tmp_path / "nowhere" / "g.npz")
+    assert result.exit_code == 1 and "the output folder does not exist" in result.output
+    result = invoke("evaluate", "--checkpoint", checkpoint, "--shards", shards)
     assert result.exit_code == 0 and "reconstruction MSE" in result.output and "on 1 test sequences" in result.output
-    result = runner.invoke(cli.main, ["train", "--shards", str(shards), "--out", str(tmp_path), "--set", "nope=1"])
+    result = invoke("train-recognizer", "--shards", shards, "--out", tmp_path / "rec", "--steps", "3")
+    assert result.exit_code == 0 and (tmp_path / "rec" / "recognizer.pt").exists(), result.output
+    result = invoke("evaluate", "--checkpoint", checkpoint, "--shards", shards, "--recognizer",
+                    tmp_path / "rec" / "recognizer.pt", "--frames", "40", "--repetitions", "2", "--json", tmp_path / "e.json")
+    assert result.exit_code == 0 and "accuracy_tr_gen" in result.output and "fid_tr_gen" in result.output, result.output
+    assert json.loads((tmp_path / "e.json").read_text())["repetitions"] == 2
+    result = invoke("train", "--shards", shards, "--out", tmp_path, "--set", "nope=1")
     assert result.exit_code == 2 and "nope" in result.output and "unknown setting" in result.output
 
 
