@@ -33,6 +33,9 @@ def _domain_errors(fn):
         except SettingError as exc:
             click.echo(f"Error: --set {exc}", err=True)
             raise click.exceptions.Exit(2) from None
+        except OSError as exc:  # a read-only or full WORK, a folder that cannot be read: the environment
+            where = f"{exc.filename}: " if exc.filename else ""
+            raise click.ClickException(f"{where}{exc.strerror or exc}") from None
     return wrapper
 
 

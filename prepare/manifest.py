@@ -15,6 +15,8 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from .errors import PrepareError
+
 MANIFEST = "_manifest.json"
 UMASK = os.umask(0o022)
 os.umask(UMASK)
@@ -84,14 +86,18 @@ def write_json(path: str | os.PathLike, data) -> None:
 
 
 def read_json(path: str | os.PathLike):
+    """A JSON file this tool wrote; a damaged one is one line naming it (a missing one: FileNotFoundError)."""
     with open(path, encoding="utf-8") as f:
-        return json.load(f)
+        try:
+            return json.load(f)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise PrepareError(path, f"damaged: not valid JSON ({exc})") from None
 
 
 def read_manifest(folder: str | os.PathLike) -> dict | None:
     try:
         return read_json(Path(folder) / MANIFEST)
-    except (FileNotFoundError, json.JSONDecodeError):
+    except (FileNotFoundError, PrepareError):  # never completed, or damaged: not complete either way
         return None
 
 

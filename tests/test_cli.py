@@ -1,4 +1,6 @@
 import json
+import os
+import shutil
 
 import click
 import pytest
@@ -90,3 +92,27 @@ def test_module_entry_point():
     import sys
     done = subprocess.run([sys.executable, "-m", "prepare", "--help"], capture_output=True, text=True)
     assert done.returncode == 0 and "Turn action-recognition recordings" in done.stdout
+
+
+def test_the_environment_gets_one_line(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work)
+    (work / "shards" / "manifest.json").write_text('{"shards": [')  # damaged
+    for args in (["verify", str(work / "shards")], ["inspect", str(work)]):
+        result = CliRunner().invoke(cli.main, args, catch_exceptions=False)
+        assert result.exit_code == 1 and "manifest.json: damaged: not valid JSON" in result.output, result.output
+        assert result.output.strip().count("\n") == 0
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")  # WORK cannot be made below a file (as root, a read-only folder would not stop us)
+    result = CliRunner().invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(charades_work), "--work",
+                                           str(blocked / "w")], catch_exceptions=False)
+    assert result.exit_code == 1 and result.output == f"Error: {blocked / 'w'}: Not a directory\n", result.output
+
+
+def test_an_empty_classes_file_is_an_error(charades_raw, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    (raw / "Charades_v1_classes.txt").write_text("\n")
+    result = CliRunner().invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(raw), "--work",
+                                           str(tmp_path / "w")], catch_exceptions=False)
+    assert result.exit_code == 1 and "Charades_v1_classes.txt: no entries" in result.output

@@ -134,10 +134,12 @@ def write_annotations(path: str | os.PathLike, videos: list[Video], ego: bool = 
 def read_code_file(path: str | os.PathLike) -> dict[str, str]:
     """Read ``code<space>description`` lines (classes, objects, verbs), split on the first space."""
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(path, encoding="utf-8-sig") as f:
             lines = [line.rstrip("\r\n") for line in f]
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None
+    except UnicodeDecodeError as exc:
+        raise PrepareError(path, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     codes = {}
     for number, line in enumerate(lines, 1):
         if not line.strip():
@@ -146,6 +148,8 @@ def read_code_file(path: str | os.PathLike) -> dict[str, str]:
         if not sep:
             raise PrepareError(path, f"line {number}: expected 'code description', found {line!r}")
         codes[code] = name
+    if not codes:
+        raise PrepareError(path, "no entries: expected 'code description' lines")
     return codes
 
 
