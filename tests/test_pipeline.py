@@ -376,3 +376,21 @@ def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
         time.sleep(0.1)
     assert not any(os.path.exists(f"/proc/{pid}") and "Z" not in open(f"/proc/{pid}/stat").read().split()[2]
                    for pid in workers)
+
+
+def test_non_finite_betas_make_the_frame_a_bad_fit(charades_raw, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    path = raw / "vibe" / "S0001" / "vibe_output.pkl"
+    tracks = joblib.load(path)
+    track = max(tracks.values(), key=lambda t: len(t["frame_ids"]))
+    track["betas"][10:15] = np.inf
+    joblib.dump(tracks, path)
+    work = tmp_path / "work"
+    ctx = make_context(work)
+    run(ctx, "index", "charades", raw)
+    run(ctx, "extract")
+    with h5py.File(work / "extract" / "S0001.h5") as f:
+        status = f["status"][:]
+    bad = {int(track["frame_ids"][i]) for i in range(10, 15)}
+    assert {int(f) for f in np.flatnonzero(status == quality.BAD_FIT)} == bad

@@ -52,7 +52,7 @@ def _charades(raw: Path, row: dict, params: dict) -> dict:
         ids = track.frame_ids[inside]
         joints[ids], cam[ids], pose[ids], betas[ids] = (a[inside] for a in (track.joints, track.cam, track.pose, track.betas))
         has_fit[ids] = True
-    usable = has_fit & _finite(joints, cam, pose) & (np.nan_to_num(cam[:, 0]) > 0)
+    usable = has_fit & _finite(joints, cam, pose, betas) & (np.nan_to_num(cam[:, 0]) > 0)
     projected = camera.weak_perspective(joints, cam, width, height).astype(np.float32)
     ppm = camera.weak_pixels_per_metre(cam, width).astype(np.float32)
     return _assemble(people, projected, ppm, has_fit, usable, params, problems, pose=pose, betas=betas,
