@@ -25,7 +25,9 @@ definitions. The protocol, and the choices the paper leaves open:
   segments), diversity and multimodality of tr_gt and tr_gen (pairs drawn with the same generator on
   both sides in a repetition, 200 pairs and 20 per class), and semantic_<split>_gen: the whole generated
   sequences against the real windows of ``reference_split`` (train, the paper's "GT training set") with
-  their label lists, matched ``ordered`` or as a ``set``.
+  their label lists, matched ``ordered`` or as a ``set``. The reference windows are the split's first
+  ``references`` windows of any number of actions, also when the generated ones are chosen to have
+  exactly k: a k-action sequence must find its own labels among all of them.
 * Randomness: repetition r draws the latent noise of window i of split s from a torch generator seeded
   by SeedSequence([seed, r, s, i]) and the metric pairs from numpy's default_rng([seed, r]), so an
   evaluation is repeatable.
@@ -144,14 +146,16 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
                    match: str = "ordered", mode: str | None = None, max_actions: int | None = None,
                    min_segment: int = 1, recognizer_frames: int | None = None, chunk: int = 64,
                    classes: Sequence[str] | None = None, trained: Sequence[str] | None = None,
-                   actions: int | None = None, limit: int | None = None, semantic: bool = True,
+                   actions: int | None = None, limit: int | None = None, references: int | None = None,
+                   semantic: bool = True,
                    standard: bool = True, device: str = "cpu", say: Callable[[str], None] = print) -> dict:
     """The metrics of a generator ``net`` (anything with the ``generate(labels, frames, chunk, generator,
     ends)`` method) on a shard set, scored by ``recognizer``; see the module docstring.
 
     ``trained``: the classes the generator was trained on (windows of other classes are left out);
     ``actions``: only windows with exactly this many actions; ``limit``: at most this many windows per
-    split; ``standard`` / ``semantic``: compute the recogniser's metrics / semantic consistency.
+    split; ``references``: how many real windows semantic consistency matches against [default: limit,
+    else all]; ``standard`` / ``semantic``: compute the recogniser's metrics / semantic consistency.
     """
     metrics.labels_match([], [], match)
     if "train" not in labels_from:
@@ -185,8 +189,13 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
         segs, labels = _segments([w["x"] for w in windows[split]], windows[split], joints, max_frames, min_segment)
         feats, predicted = features_and_predictions(recognizer, segs, device=device)
         real[split] = {"features": feats, "labels": labels, "accuracy": metrics.accuracy(predicted, labels)}
-    reference = [w["x"].numpy() for w in windows[reference_split]]
-    reference_labels = [w["labels"] for w in windows[reference_split]]
+    # The real sequences a generated one is matched against: windows of every action count (a generated
+    # k-action sequence must find its labels among all of them), the first ``references`` of the split.
+    if semantic:
+        found, _ = conditioning_windows(shards, reference_split, frames, mode, max_actions, classes=trained,
+                                        limit=references or limit)
+        reference = [w["x"].numpy() for w in found]
+        reference_labels = [w["labels"] for w in found]
 
     runs: dict[str, list[float]] = {}
 
