@@ -85,6 +85,7 @@ RULES: dict[str, Rule] = {
     "paper.recognizer_frames": at_least(2),
     "paper.repetitions": at_least(1),
     "paper.windows": at_least(2),
+    "paper.references": at_least(1),
     "paper.lengths": at_least(2),
     "paper.ablation_length": at_least(2),
     "paper.curve_lengths": at_least(2),

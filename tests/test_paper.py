@@ -12,7 +12,7 @@ TOY = ["paper.seeds=1", "paper.steps=3", "paper.recognizer_steps=3", "paper.repe
        "paper.subset_classes=5", "paper.trainer=d_model=16,ff=32,heads=2,min_frames=30,num_frames=60"]
 
 
-def test_the_paper_runs_end_to_end_and_resumes(charades_work, tmp_path):
+def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work, tmp_path):
     shards, out = charades_work / "shards", tmp_path / "paper"
     said = []
     result = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append)
@@ -31,6 +31,12 @@ def test_the_paper_runs_end_to_end_and_resumes(charades_work, tmp_path):
     said.clear()
     again = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append)  # everything is kept: no work
     assert not any(m.startswith(("train", "evaluat", "running")) for m in said) and again["tables"] == result["tables"]
+
+    said.clear()
+    paper.run(shards, out, [*TOY, "paper.steps=4"], subset_shards=shards, jobs=2, say=said.append)
+    retrained = [m for m in said if m.startswith("trained")]
+    assert len(retrained) == len(paper.VARIANTS) + len(paper.MULTI) and not any("recogniser" in m for m in retrained)
+    assert any(m.startswith("running") for m in said)  # and their evaluations
 
 
 def test_a_bad_paper_setting_is_one_line_before_any_work(charades_work, tmp_path):

@@ -90,6 +90,10 @@ def cut(x: torch.Tensor, ends: Sequence[int], joints: int, max_frames: int | Non
     return segments
 
 
+class NoWindows(PrepareError):
+    """No window of a split fits what an evaluation asks for (a length, an action count, the classes)."""
+
+
 def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str = "multi",
                          max_actions: int | None = None, *, actions: int | None = None,
                          classes: Sequence[str] | None = None,
@@ -107,11 +111,12 @@ def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str 
             break
         item = dataset[i]
         labels = item["labels"].tolist()
-        if (actions is not None and len(labels) != actions) or (allowed is not None and not set(labels) <= allowed):
+        if (actions is not None and len(labels) != actions) or (allowed is not None and not set(labels) <= allowed) \
+                or len(labels) > len(item["x"]):  # every action needs a frame of its own
             continue
         windows.append({"x": item["x"], "labels": labels, "ends": partition(spans(item["membership"]), len(item["x"]))})
     if not windows:
-        raise PrepareError(shards, f"no {split} window of {frames} frames"
+        raise NoWindows(shards, f"no {split} window of {frames} frames"
                            + (f" with exactly {actions} actions" if actions is not None else "")
                            + (" of the generator's classes" if classes is not None else ""))
     return windows, dataset
@@ -154,8 +159,8 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
 
     ``trained``: the classes the generator was trained on (windows of other classes are left out);
     ``actions``: only windows with exactly this many actions; ``limit``: at most this many windows per
-    split; ``references``: how many real windows semantic consistency matches against [default: limit,
-    else all]; ``standard`` / ``semantic``: compute the recogniser's metrics / semantic consistency.
+    split; ``references``: how many real windows semantic consistency matches against [default: all];
+    ``standard`` / ``semantic``: compute the recogniser's metrics / semantic consistency.
     """
     metrics.labels_match([], [], match)
     if "train" not in labels_from:
@@ -173,10 +178,10 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
         try:
             windows[split], datasets[split] = conditioning_windows(shards, split, frames, mode, max_actions,
                                                                    actions=actions, classes=trained, limit=limit)
-        except PrepareError:
+        except NoWindows:
             if split == "train" or split == reference_split:
                 raise
-            say(f"no {split} sequence with an action: its metrics are left out")
+            say(f"no {split} window fits: its metrics are left out")
     shard_classes = datasets["train"].classes
     if classes is not None and list(classes) != list(shard_classes):
         raise PrepareError(shards, "these shards have other classes than the generator was trained on")
@@ -187,13 +192,15 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
     real = {}
     for split in splits:
         segs, labels = _segments([w["x"] for w in windows[split]], windows[split], joints, max_frames, min_segment)
+        if not len(labels):
+            raise NoWindows(shards, f"no {split} action segment of at least {min_segment} frames")
         feats, predicted = features_and_predictions(recognizer, segs, device=device)
         real[split] = {"features": feats, "labels": labels, "accuracy": metrics.accuracy(predicted, labels)}
     # The real sequences a generated one is matched against: windows of every action count (a generated
     # k-action sequence must find its labels among all of them), the first ``references`` of the split.
     if semantic:
         found, _ = conditioning_windows(shards, reference_split, frames, mode, max_actions, classes=trained,
-                                        limit=references or limit)
+                                        limit=references)
         reference = [w["x"].numpy() for w in found]
         reference_labels = [w["labels"] for w in found]
 

@@ -3,11 +3,13 @@
 Every model of section 4 is trained with several seeds on one shard set, and scored by a recogniser
 trained on the same shards' real train split (``evaluate.py`` holds the protocol, ``metrics.py`` the
 definitions). The report folder gets one Markdown and one CSV file per table, ``figure5.png`` and
-``report.md`` with everything in one page. Each run and each evaluation is kept under ``runs/``, so an
-interrupted ``prepare paper`` resumes where it stopped and a rerun does no work.
+``report.md`` with everything in one page. Each run and each evaluation is kept under ``runs/`` with
+the settings and data it was made from: an interrupted ``prepare paper`` resumes where it stopped, a
+rerun does no work, and a run or evaluation whose settings or data changed is made again.
 
 Tables (as in the paper):
-  2  RTVAE-Multi against ACTOR-Multi on multi-action windows of each length (at most 8 actions);
+  2  RTVAE-Multi against ACTOR-Multi on the same multi-action windows of each length (at most 8
+     actions, ACTOR-Multi's M);
   3  RTVAE-Single against ACTOR on single-action windows of each length;
   4  the ablations at ``ablation_length`` frames: accuracy and FID;
   5  the ablations: semantic consistency (the share of correctly matched sequences);
@@ -27,6 +29,7 @@ import csv
 import io
 import json
 import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -50,6 +53,7 @@ VARIANTS = {
     "W/o look-b.-a.": ("rtvae", ["look_back_ahead=false"]),
 }
 MULTI, SINGLE = ("ACTOR-Multi", "RTVAE-Multi"), ("ACTOR", "RTVAE-Single")
+MAX_ACTIONS = 8  # the paper's "at most 8 actions per sequence": ACTOR-Multi's M, and every multi-action window
 ABLATIONS = ("RTVAE-Multi", "Average stats", "All diff-latent", "Single latent", "W/o look-b.-a.")
 STANDARD = ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gen", "fid_tr_gen", "diversity_tr_gt",
             "multimodality_tr_gt", "diversity_tr_gen", "multimodality_tr_gen")
@@ -71,19 +75,20 @@ class Evaluation:
 
     @property
     def key(self) -> str:
-        parts = [f"{self.frames}f", f"a{self.actions}" if self.actions else "", f"m{self.max_actions}" if
-                 self.max_actions else "", "std" if self.standard else "", "sem" if self.semantic else "",
-                 f"r{self.repetitions}" if self.repetitions else ""]
+        """A readable name for the evaluation's file (which also carries a digest of what it depends on)."""
+        parts = [f"{self.frames}f", f"a{self.actions}" if self.actions else "", "std" if self.standard else "",
+                 "sem" if self.semantic else ""]
         return "-".join(p for p in parts if p)
 
 
 def plan(p: dict, subset: bool) -> dict[str, list[Evaluation]]:
     """The evaluations behind each table and figure panel."""
     out = {
-        "table2": [Evaluation(v, n) for n in p["lengths"] for v in MULTI],
+        "table2": [Evaluation(v, n, max_actions=MAX_ACTIONS) for n in p["lengths"] for v in MULTI],
         "table3": [Evaluation(v, n) for n in p["lengths"] for v in SINGLE],
-        "table4": [Evaluation(v, p["ablation_length"]) for v in ABLATIONS],
-        "table5": [Evaluation(v, p["ablation_length"], standard=False, semantic=True) for v in ABLATIONS],
+        "table4": [Evaluation(v, p["ablation_length"], max_actions=MAX_ACTIONS) for v in ABLATIONS],
+        "table5": [Evaluation(v, p["ablation_length"], max_actions=MAX_ACTIONS, standard=False, semantic=True)
+                   for v in ABLATIONS],
         "figure5a": [Evaluation(v, n, standard=False, semantic=True, repetitions=p["curve_repetitions"])
                      for n in p["curve_lengths"] for v in SINGLE],
         "figure5b": [Evaluation(v, n, actions=4, max_actions=4, standard=False, semantic=True,
@@ -92,7 +97,7 @@ def plan(p: dict, subset: bool) -> dict[str, list[Evaluation]]:
                                 repetitions=p["curve_repetitions"]) for k in p["curve_actions"] for v in MULTI],
     }
     if subset:
-        out["table6"] = [Evaluation(v, n, subset=True) for n in p["lengths"] for v in MULTI]
+        out["table6"] = [Evaluation(v, n, subset=True, max_actions=MAX_ACTIONS) for n in p["lengths"] for v in MULTI]
     return out
 
 
@@ -108,36 +113,45 @@ def _recognizer_folder(out: Path, subset: bool) -> Path:
     return out / "runs" / ("recognizer-subset" if subset else "recognizer")
 
 
-def _train(job: dict) -> str:
-    """One training run (or the recogniser), in a worker process; an interrupted run resumes."""
-    import torch
+DONE = "done.json"  # what a finished run was made from; a run made from anything else is made again
 
+
+def _current(folder: Path, made_from: dict) -> bool:
+    """Whether ``folder`` holds a finished run made from exactly ``made_from``; a stale one is removed."""
+    done = folder / DONE
+    if done.exists() and manifest.read_json(done) == made_from:
+        return True
+    if folder.exists():
+        shutil.rmtree(folder)
+    return False
+
+
+def _train(job: dict) -> str:
+    """One training run (or the recogniser), in a worker process; ``done.json`` is written when it is complete."""
     from .recognition import train_recognizer
-    from .train import CHECKPOINT, train
+    from .train import train, torch_threads
 
     folder = Path(job["folder"])
-    if job["model"] == "recognizer":
-        torch.set_num_threads(job["threads"])
-        train_recognizer(job["shards"], folder, steps=job["steps"], num_frames=job["frames"], device=job["device"],
-                         say=lambda m: None)
-    else:
-        train(job["shards"], folder, job["model"], job["steps"], job["overrides"] + [f"threads={job['threads']}"],
-              job["device"], resume=(folder / CHECKPOINT).exists(), say=lambda m: None)
-        manifest.write_json(folder / "done.json", {"model": job["model"], "settings": job["overrides"]})
+    with torch_threads(job["threads"]):
+        if job["model"] == "recognizer":
+            train_recognizer(job["shards"], folder, steps=job["steps"], num_frames=job["frames"],
+                             device=job["device"], say=lambda m: None)
+        else:
+            train(job["shards"], folder, job["model"], job["steps"], job["overrides"], job["device"], say=lambda m: None)
+    manifest.write_json(folder / DONE, job["made_from"])
     return job["name"]
 
 
 def _score(job: dict) -> str:
     """One evaluation of one trained run, in a worker process, written to its JSON file."""
-    import torch
+    from .evaluate import NoWindows, evaluate
+    from .train import torch_threads
 
-    from .evaluate import evaluate
-
-    torch.set_num_threads(job["threads"])
     try:
-        result = evaluate(job["checkpoint"], job["recognizer"], job["shards"], job["frames"], job["device"],
-                          say=lambda m: None, **job["options"])
-    except PrepareError as exc:  # e.g. no window with exactly k actions at this length
+        with torch_threads(job["threads"]):
+            result = evaluate(job["checkpoint"], job["recognizer"], job["shards"], job["frames"], job["device"],
+                              say=lambda m: None, **job["options"])
+    except NoWindows as exc:  # e.g. no window with exactly k actions at this length: the point is left out
         result = {"missing": str(exc)}
     manifest.write_json(job["path"], result)
     return job["name"]
@@ -152,7 +166,12 @@ class Paper:
         self.device, self.jobs, self.say = device, jobs, say
         self.threads = max(1, default_jobs() // jobs)
         for model, extra in VARIANTS.values():  # every run's settings are checked before any work
-            configs(model, [*p["trainer"], *extra], p["steps"])
+            model_values, _ = configs(model, [*p["trainer"], *extra], p["steps"])
+            if model == "actor-multi" and max(p["curve_actions"]) > model_values["max_actions"]:
+                raise settings.SettingError(f"paper.curve_actions={max(p['curve_actions'])}: must be at most "
+                                            f"ACTOR-Multi's max_actions={model_values['max_actions']}")
+        self.data = {s: manifest.read_json(Path(self._shards(s)) / "manifest.json")["fingerprint"]
+                     for s in ((False, True) if subset_shards else (False,))}
 
     def _shards(self, subset: bool) -> str:
         return str(self.subset_shards if subset else self.shards)
@@ -163,47 +182,62 @@ class Paper:
                 raise PrepareError(None, f"{what}: {result.message}")
             self.say(f"{what} {n}/{len(jobs)}: {result}")
 
+    def _recognizer(self, subset: bool) -> dict:
+        """What a recogniser is made from."""
+        return {"steps": self.p["recognizer_steps"], "frames": self.p["recognizer_frames"], "data": self.data[subset]}
+
+    def _run(self, variant: str, seed: int, subset: bool) -> dict:
+        """What a training run is made from."""
+        model, extra = VARIANTS[variant]
+        overrides = [*self.p["trainer"], *extra, f"seed={seed}", f"checkpoint_every={self.p['steps']}"]
+        overrides += [f"top_classes={self.p['subset_classes']}"] if subset else []
+        return {"model": model, "settings": overrides, "steps": self.p["steps"], "data": self.data[subset]}
+
     def train(self, evaluations: list[Evaluation]) -> None:
-        """Train the recognisers and every run the evaluations need that is not complete."""
+        """Train the recognisers and every run the evaluations need that is not complete and current."""
         jobs = []
         for subset in sorted({e.subset for e in evaluations}):
-            folder = _recognizer_folder(self.out, subset)
-            if not (folder / "recognizer.pt").exists():
+            folder, made_from = _recognizer_folder(self.out, subset), self._recognizer(subset)
+            if not _current(folder, made_from):
                 jobs.append({"name": f"recogniser{' (class subset)' if subset else ''}", "model": "recognizer",
-                             "folder": str(folder), "shards": self._shards(subset), "steps": self.p["recognizer_steps"],
-                             "frames": self.p["recognizer_frames"], "device": self.device, "threads": self.threads})
+                             "folder": str(folder), "shards": self._shards(subset), "steps": made_from["steps"],
+                             "frames": made_from["frames"], "device": self.device, "threads": self.threads,
+                             "made_from": made_from})
         for variant, subset in dict.fromkeys((e.variant, e.subset) for e in evaluations):
-            model, extra = VARIANTS[variant]
             for seed in range(self.p["seeds"]):
-                folder = _run_folder(self.out, variant, seed, subset)
-                if (folder / "done.json").exists():
-                    continue
-                overrides = [*self.p["trainer"], *extra, f"seed={seed}", f"checkpoint_every={self.p['steps']}"]
-                overrides += [f"top_classes={self.p['subset_classes']}"] if subset else []
-                jobs.append({"name": f"{variant}{' (class subset)' if subset else ''}, seed {seed}", "model": model,
-                             "folder": str(folder), "shards": self._shards(subset), "steps": self.p["steps"],
-                             "overrides": overrides, "device": self.device, "threads": self.threads})
+                folder, made_from = _run_folder(self.out, variant, seed, subset), self._run(variant, seed, subset)
+                if not _current(folder, made_from):
+                    jobs.append({"name": f"{variant}{' (class subset)' if subset else ''}, seed {seed}",
+                                 "model": made_from["model"], "folder": str(folder), "shards": self._shards(subset),
+                                 "steps": self.p["steps"], "overrides": made_from["settings"], "device": self.device,
+                                 "threads": self.threads, "made_from": made_from})
         if jobs:
             self.say(f"training {len(jobs)} runs, {self.jobs} at a time")
             self._pool(_train, jobs, "trained")
 
+    def _options(self, e: Evaluation) -> dict:
+        return {"repetitions": e.repetitions or self.p["repetitions"], "limit": self.p["windows"],
+                "references": self.p["references"], "actions": e.actions, "max_actions": e.max_actions,
+                "standard": e.standard, "semantic": e.semantic,
+                "labels_from": ["train", "test"] if e.standard else ["train"]}  # the curves use tr_gen alone
+
     def _path(self, e: Evaluation, seed: int) -> Path:
-        return _run_folder(self.out, e.variant, seed, e.subset) / "eval" / f"{e.key}.json"
+        """An evaluation's file, named by all it depends on: a change of settings is a new evaluation."""
+        made_from = [self._options(e), e.frames, self._recognizer(e.subset), self._run(e.variant, seed, e.subset)]
+        return _run_folder(self.out, e.variant, seed, e.subset) / "eval" / f"{e.key}-{manifest.digest(made_from)[:10]}.json"
 
     def evaluate(self, evaluations: list[Evaluation]) -> dict[Evaluation, list[dict]]:
         """Each evaluation's result for every seed (computed where not kept from an earlier run)."""
         jobs = []
         for e in evaluations:
             for seed in range(self.p["seeds"]):
-                if not self._path(e, seed).exists():
-                    options = {"repetitions": e.repetitions or self.p["repetitions"], "limit": self.p["windows"],
-                               "actions": e.actions, "max_actions": e.max_actions, "standard": e.standard,
-                               "semantic": e.semantic}
+                path = self._path(e, seed)
+                if not path.exists():
                     jobs.append({"name": f"{e.variant}{' (class subset)' if e.subset else ''}, seed {seed}: {e.key}",
                                  "checkpoint": str(_run_folder(self.out, e.variant, seed, e.subset) / "checkpoint.pt"),
                                  "recognizer": str(_recognizer_folder(self.out, e.subset) / "recognizer.pt"),
                                  "shards": self._shards(e.subset), "frames": e.frames, "device": self.device,
-                                 "threads": self.threads, "options": options, "path": str(self._path(e, seed))})
+                                 "threads": self.threads, "options": self._options(e), "path": str(path)})
         if jobs:
             self.say(f"running {len(jobs)} evaluations, {self.jobs} at a time")
             self._pool(_score, jobs, "evaluated")
@@ -307,7 +341,7 @@ def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_s
     """
     p = settings.load(("paper",), list(overrides))["paper"]  # a bad setting fails before any work
     out = Path(out)
-    jobs = 1 if device == "cuda" else (jobs or default_jobs())
+    jobs = jobs or (1 if device == "cuda" else default_jobs())
     paper = Paper(Path(shards), out, p, Path(subset_shards) if subset_shards else None, device, jobs, say)
     evaluations = plan(p, subset_shards is not None)
     everything = list(dict.fromkeys(e for group in evaluations.values() for e in group))
