@@ -210,7 +210,8 @@ def train(shards, out, model, steps, overrides, device, resume):
 @click.option("--frames", type=click.IntRange(min=1), default=None,
               help="How many frames to generate [default: the sum of the frame counts].")
 @click.option("--chunk", type=click.IntRange(min=1), default=64, show_default=True,
-              help="Frames decoded per step of the recurrence (memory stays constant whatever --frames).")
+              help="RTVAE: frames decoded per step of the recurrence (memory stays constant whatever --frames). "
+                   "The ACTOR models decode all frames at once and take no frame counts.")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="FILE.npz, FILE.bvh, or a folder for --format mesh.")
 @click.option("--format", "fmt", type=click.Choice(["npz", "bvh", "mesh"]), default=None,
@@ -274,12 +275,13 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
                    "diversity, multimodality, semantic consistency). Without it: the reconstruction error.")
 @click.option("--split", default="test", show_default=True, help="Without --recognizer: which split to evaluate on.")
 @click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True,
-              help="Length of the generated sequences (the conditioning windows' length).")
+              help="With --recognizer: the length of the generated sequences (the conditioning windows').")
 @click.option("--repetitions", type=click.IntRange(min=1), default=20, show_default=True,
-              help="Generations per window; metrics are given as mean ± 1.96 sigma / sqrt(repetitions).")
+              help="With --recognizer: generations per window; metrics are mean ± 1.96 sigma / sqrt(repetitions).")
 @click.option("--match", type=click.Choice(["ordered", "set"]), default="ordered", show_default=True,
-              help="Semantic consistency: the label lists must be equal in order, or as sets.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+              help="With --recognizer: semantic consistency wants the label lists equal in order, or as sets.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="With --recognizer: the seed of the generations and of the metrics' random pairs.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the results to this JSON file.")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)

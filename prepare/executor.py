@@ -14,6 +14,7 @@ import signal
 import sys
 import traceback
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, TypeVar
 
 from .errors import PrepareError, WorkError
@@ -56,7 +57,7 @@ class _Broken:
 def _name(item) -> str:
     """How an item is named in an error: a video's id, a shard's file name."""
     if isinstance(item, dict):
-        return str(item.get("id", item))
+        return str(item.get("id") or item.get("name") or "an item")
     if isinstance(item, tuple) and item:
         return _name(item[0])
     return str(item)
@@ -69,7 +70,8 @@ def _guarded(fn: Callable, item):
         return Failure(str(exc))
     except Exception as exc:
         where = traceback.extract_tb(exc.__traceback__)[-1]
-        return _Broken(f"{_name(item)}: {type(exc).__name__}: {exc} (at {os.path.basename(where.filename)}:"
+        first = (str(exc).strip().splitlines() or [""])[0]
+        return _Broken(f"{_name(item)}: {type(exc).__name__}: {first} (at {os.path.basename(where.filename)}:"
                        f"{where.lineno})", traceback.format_exc())
 
 
@@ -107,6 +109,8 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
         chunk = max(1, min(16, len(items) // (jobs * 32)))
         yield from _checked(progress(pool.map(_guarded, [fn] * len(items), items, chunksize=chunk), len(items),
                                      label), label)
+    except BrokenProcessPool as exc:  # a worker was killed (out of memory, a signal): not the input's fault
+        raise WorkError(f"{label} stopped: a worker process died ({exc})", traceback.format_exc()) from None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)  # a stopped stage does not wait for the rest
 

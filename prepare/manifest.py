@@ -101,11 +101,6 @@ def read_manifest(folder: str | os.PathLike) -> dict | None:
         return None
 
 
-def is_current(folder: str | os.PathLike, fingerprint: str) -> bool:
-    manifest = read_manifest(folder)
-    return manifest is not None and manifest.get("fingerprint") == fingerprint
-
-
 def write_manifest(folder: str | os.PathLike, stage: str, version: int, fingerprint: str, params: dict,
                    counts: dict, **extra) -> dict:
     manifest = {"stage": stage, "version": version, "fingerprint": fingerprint, "parameters": params,

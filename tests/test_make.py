@@ -35,7 +35,7 @@ def test_make_demo_ends_with_the_report(tmp_path):
 
 def test_make_help_lists_the_targets():
     out = make("help").stdout
-    for target in ("setup", "prepare", "demo", "train", "test", "bench", "bench-train"):
+    for target in ("setup", "prepare", "demo", "train", "paper", "test", "bench", "bench-train"):
         assert f"  {target} " in out
 
 

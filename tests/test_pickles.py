@@ -85,3 +85,7 @@ def test_only_regular_files_are_read(tmp_path):
         pickles.load(fifo)
     with pytest.raises(PrepareError, match="not a regular file"):
         pickles.load(tmp_path)
+    joblib.dump({1: {}}, tmp_path / "elsewhere.pkl")
+    (tmp_path / "vibe_output.pkl").symlink_to(tmp_path / "elsewhere.pkl")  # a link could point out of RAW
+    with pytest.raises(PrepareError, match="vibe_output.pkl: is a symbolic link"):
+        pickles.load(tmp_path / "vibe_output.pkl")

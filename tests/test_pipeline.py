@@ -313,9 +313,13 @@ def test_a_stray_file_among_the_prox_recordings_is_skipped(prox_raw, tmp_path):
     raw = tmp_path / "raw"
     shutil.copytree(prox_raw, raw)
     (raw / "recordings" / ".DS_Store").write_bytes(b"\0\0\0\1Bud1")
+    (raw / "recordings" / "backup").mkdir()  # a folder that is not a recording: rejected, not the dataset
     work = tmp_path / "work"
     run(make_context(work), "index", "prox", raw)
-    assert [r["id"] for r in rows(work / "index" / "videos.csv")] == sorted(p.name for p in (prox_raw / "recordings").iterdir())
+    found = {r["id"]: r for r in rows(work / "index" / "videos.csv")}
+    assert sorted(found) == sorted([*(p.name for p in (prox_raw / "recordings").iterdir()), "backup"])
+    assert found["backup"]["status"] == "video_rejected" and found["backup"]["message"]
+    assert all(r["status"] == "ok" for name, r in found.items() if name != "backup")
 
 
 def test_one_command_at_a_time_in_a_work_folder(charades_work, tmp_path):
@@ -352,7 +356,9 @@ def test_leftovers_of_a_killed_run_are_swept_and_a_failed_stage_leaves_none(char
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(shard, "write_shard", full_disk)
-    with pytest.raises(Exception, match="No space left on device"):
+    from prepare.errors import WorkError
+
+    with pytest.raises(WorkError, match="No space left on device"):
         run(make_context(work, ["filter.tau=2.0"], jobs=1), "shard")
     assert not list(work.glob(".*.partial"))  # neither the old leftover nor this run's scratch folder
     assert manifest.read_manifest(work / "shards") is None
@@ -394,3 +400,18 @@ def test_non_finite_betas_make_the_frame_a_bad_fit(charades_raw, tmp_path):
         status = f["status"][:]
     bad = {int(track["frame_ids"][i]) for i in range(10, 15)}
     assert {int(f) for f in np.flatnonzero(status == quality.BAD_FIT)} == bad
+
+
+def test_a_worker_killed_by_the_system_stops_the_stage_with_one_line():
+    from prepare import executor
+    from prepare.errors import WorkError
+
+    with pytest.raises(WorkError, match=r"^extract stopped: a worker process died") as error:
+        list(executor.imap(_die, range(4), jobs=2, label="extract"))
+    assert "\n" not in str(error.value)
+
+
+def _die(item):
+    if item == 2:
+        os.kill(os.getpid(), 9)  # as the out-of-memory killer would
+    return item

@@ -105,8 +105,8 @@ def read_annotations(path: str | os.PathLike) -> list[Video]:
             for number, row in enumerate(reader, 2):
                 try:
                     videos.append(_video(row))
-                except PrepareError as exc:
-                    videos.append(Video(id=row.get("id") or "", length=0.0, actions=[],
+                except PrepareError as exc:  # an empty id is named by its line, so that no two rows merge
+                    videos.append(Video(id=row.get("id") or f"line-{number}", length=0.0, actions=[],
                                         problem=f"line {number}: {exc.problem}"))
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None

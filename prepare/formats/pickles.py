@@ -4,12 +4,14 @@ Fits arrive as pickles (VIBE's ``joblib.dump``, PROXD's ``pickle.dump``), and un
 code the file names. This loader admits only the classes below; anything else is refused before it
 is imported or called, with an error naming the file and the class. It is safe by itself, whatever
 joblib does: arrays of Python objects are refused before joblib reads them (some joblib versions
-read those with a plain, unrestricted ``pickle.load``). Only regular files are read, and a file that
-decompresses to more than ``max_bytes`` is refused, so a small compressed file cannot fill memory.
+read those with a plain, unrestricted ``pickle.load``). Only regular files are read (no FIFO, device
+or symbolic link), and a file that decompresses to more than ``max_bytes`` is refused, so a small
+compressed file cannot fill memory.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import pickle
 import stat
@@ -101,15 +103,18 @@ def load(path: str | os.PathLike, max_bytes: int = MAX_BYTES):
         raise PrepareError(path, "file not found") from None
     except pickle.UnpicklingError as exc:
         raise PrepareError(path, str(exc)) from None
-    except MemoryError:
-        raise PrepareError(path, "does not fit in memory") from None
     except (EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError, OSError, struct.error) as exc:
         raise PrepareError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
 
 
 def _regular_file(path: str, flags: int) -> int:
-    """Open a regular file only: not a FIFO (which would block), a device or a folder."""
-    fd = os.open(path, flags | os.O_NONBLOCK)
+    """Open a regular file only: not a FIFO (which would block), a device, a folder or a symbolic link."""
+    try:
+        fd = os.open(path, flags | os.O_NONBLOCK | os.O_NOFOLLOW)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise pickle.UnpicklingError("is a symbolic link; fit files must be regular files") from None
+        raise
     if not stat.S_ISREG(os.fstat(fd).st_mode):
         os.close(fd)
         raise pickle.UnpicklingError("not a regular file")

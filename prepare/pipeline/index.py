@@ -70,8 +70,12 @@ def _prox_videos(layout: Layout, raw: Path) -> list[dict]:
     for name in sorted(os.listdir(recordings)):
         if not (recordings / name).is_dir():
             continue  # a stray file beside the recordings
-        scene = prox.parse_recording_name(name)[0]
-        rows.append(_row(layout, raw, name, "test" if scene in layout.test_scenes else "train", labels.get(name, [])))
+        try:
+            scene, problem = prox.parse_recording_name(name)[0], None
+        except PrepareError as exc:  # a folder that is not a recording: rejected with the reason, the rest go on
+            scene, problem = "", exc.problem
+        rows.append(_row(layout, raw, name, "test" if scene in layout.test_scenes else "train", labels.get(name, []),
+                         problem))
     return rows
 
 
