@@ -206,7 +206,8 @@ def load(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = ()) -
 def load_trainer(overrides: tuple[str, ...] | list[str] = (), values: dict | None = None) -> dict[str, dict]:
     """The trainer's tables {"model": ..., "train": ...}: stages/train.toml, then ``name=value`` overrides.
 
-    ``values`` are settings given by the caller (already typed), checked like overrides.
+    ``values`` are settings given by the caller (already typed, e.g. ``--steps``), checked like
+    overrides; they are applied last, so an explicit option wins over a ``--set`` of the same setting.
     """
     data = _read(TRAINER)
     tables = {t: _checked(t, data[t], STAGE_FILES / f"{TRAINER}.toml") for t in ("model", "train")}
@@ -219,9 +220,9 @@ def load_trainer(overrides: tuple[str, ...] | list[str] = (), values: dict | Non
             raise SettingError(f"{name}: unknown setting (known: {', '.join(sorted(where))})")
         tables[table][bare] = coerce(f"{table}.{bare}", value, tables[table][bare])
 
-    for name, value in (values or {}).items():
-        put(name, value)
     for text in overrides:
         name, value = split(text)
         put(name, parse_value(value))
+    for name, value in (values or {}).items():
+        put(name, value)
     return tables

@@ -50,6 +50,7 @@ def test_trainer_settings_take_the_same_path(text, problem):
 def test_trainer_settings_by_bare_or_table_name():
     tables = params.load_trainer(["steps=7", "model.d_model=64", "lr=1"], {"model": "actor"})
     assert tables["train"]["steps"] == 7 and tables["model"]["d_model"] == 64
+    assert params.load_trainer(["steps=7"], {"steps": 9})["train"]["steps"] == 9  # --steps wins over --set steps
     assert tables["train"]["lr"] == 1.0 and tables["model"]["model"] == "actor"
 
 
