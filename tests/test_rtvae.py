@@ -363,3 +363,31 @@ def test_training_and_generation_on_cuda(shards, tmp_path):
     assert history[-1]["rc"] < history[0]["rc"]
     classes = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["trained_classes"]
     assert gen.generate(tmp_path / "checkpoint.pt", classes[:3], 500, device="cuda")["pose"].shape == (500, 72)
+
+
+class _RunsACommand:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_crafted_checkpoint_is_refused_and_its_payload_does_not_run(trained, tmp_path):
+    marker = tmp_path / "ran"
+    state = torch.load(trained, weights_only=True)
+    state["model_config"] = _RunsACommand(marker)
+    torch.save(state, tmp_path / "checkpoint.pt")
+    for attempt in (lambda: gen.generate(tmp_path / "checkpoint.pt", ["c097"], 10),
+                    lambda: train(shards_of(trained), tmp_path, "rtvae", 2, TINY, resume=True, say=lambda _: None)):
+        with pytest.raises(PrepareError, match=r"checkpoint.pt: not a readable checkpoint \(UnpicklingError: ") as error:
+            attempt()
+        assert "\n" not in str(error.value) and not marker.exists()
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(PrepareError, match="not a readable checkpoint"):
+        gen.generate(tmp_path / "checkpoint.pt", ["c097"], 10)
+
+
+def shards_of(checkpoint):
+    return json.loads((checkpoint.parent / "config.json").read_text())["shards"]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, WeightedRandomSampler
+from torch.utils.data import Dataset
 
 from ..errors import PrepareError
 from ..manifest import read_json
@@ -80,8 +80,11 @@ class MotionDataset(Dataset):
         if unknown:
             raise PrepareError(self.root, f"classes: unknown code {', '.join(unknown)}")
         if top:  # the N most frequent action classes of the training split (ties by code)
-            counts = Counter(a[0] for s in self.manifest["shards"] if s["split"] == "train"
-                             for actions in ShardReader(self.root / s["file"]).actions for a in actions)
+            counts = Counter()
+            for s in self.manifest["shards"]:
+                if s["split"] == "train":
+                    with ShardReader(self.root / s["file"]) as reader:
+                        counts.update(a[0] for actions in reader.actions for a in actions)
             codes = codes + [c for c, _ in sorted(counts.items(), key=lambda x: (-x[1], x[0]))[:top]]
         return set(codes)
 
@@ -94,9 +97,21 @@ class MotionDataset(Dataset):
         return seq.pose, seq.transl, self.actions[i]
 
     def feature_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-feature mean and standard deviation over every frame of the split's sequences."""
-        x = torch.cat([features(pose, transl) for pose, transl, _ in (self._load(i) for i in range(len(self)))])
-        return x.mean(0), x.std(0)
+        """Per-feature mean and standard deviation over every frame of the split's sequences.
+
+        Summed sequence by sequence (in float64), so memory holds one sequence, however large the split.
+        """
+        total = squares = None
+        frames = 0
+        for r, j in self.index:
+            seq = self.readers[r][j]
+            x = features(seq.pose, seq.transl).double()
+            total = x.sum(0) if total is None else total + x.sum(0)
+            squares = (x ** 2).sum(0) if squares is None else squares + (x ** 2).sum(0)
+            frames += len(x)
+        mean = total / frames
+        variance = (squares - frames * mean ** 2).clamp_min(0) / max(frames - 1, 1)
+        return mean.float(), variance.sqrt().float()
 
     def weights(self) -> np.ndarray:
         """Per-sequence sampling weights, inversely proportional to how often its labels occur (the
@@ -104,9 +119,6 @@ class MotionDataset(Dataset):
         counts = np.bincount([label for labels in self.labels for label in set(labels)], minlength=len(self.classes))
         weights = np.array([np.mean([1.0 / counts[label] for label in labels]) for labels in self.labels])
         return weights / weights.sum()
-
-    def sampler(self, num_samples: int, generator: torch.Generator | None = None) -> WeightedRandomSampler:
-        return WeightedRandomSampler(self.weights().tolist(), num_samples, replacement=True, generator=generator)
 
     def draw(self, rng: np.random.Generator, balanced: bool = True) -> dict:
         """A training item: balanced, a window around an instance of a class drawn uniformly; else a

@@ -15,9 +15,10 @@ Padded frames are zeroed after every block and normalisation never mixes frames,
 does not depend on how much padding its batch has. Masked global average pooling over frames and joints
 gives the feature vector (used for FID, diversity and multimodality); a linear layer gives the logits.
 
-``train_recognizer`` trains it on single-action windows of the train split (random crops, class-balanced)
-and reports accuracy on fixed windows (``action_windows``: every action of every sequence, centre-cropped)
-of the test and train splits.
+``train_recognizer`` trains it on single-action windows of the train split (random crops of sequences
+drawn with weights inversely proportional to how often their labels occur) and reports accuracy on
+fixed windows (``action_windows``: every action of every sequence, centre-cropped) of the test and
+train splits.
 """
 
 from __future__ import annotations
@@ -237,6 +238,7 @@ def train_recognizer(shards: str | Path, out: str | Path, steps: int = 300, batc
     (test None when the split has no action), window counts, steps and seconds.
     """
     out = Path(out)
+    min_frames = min(min_frames, num_frames)
     if device == "cuda" and not torch.cuda.is_available():
         raise PrepareError(None, "--device cuda: no CUDA device is available")
     train_set = MotionDataset(shards, "train", num_frames, mode="single")

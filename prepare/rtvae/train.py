@@ -10,7 +10,6 @@ import contextlib
 import csv
 import dataclasses
 import os
-import pickle
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -119,7 +118,7 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
     if resume:
         if not checkpoint_path.exists():
             raise PrepareError(checkpoint_path, "no checkpoint to resume from")
-        state = torch.load(checkpoint_path, map_location=device, weights_only=True)
+        state = read_checkpoint(checkpoint_path, device)
         if state["model_config"] != model_cfg.as_dict():
             raise PrepareError(checkpoint_path, "the checkpoint's model config differs from this run's")
         if state["data_fingerprint"] != dataset.manifest["fingerprint"]:
@@ -189,15 +188,28 @@ def evaluate_checkpoint(checkpoint: str | Path, shards: str | Path, split: str =
     return {"split": split, "sequences": len(dataset), "rc": evaluate(net, dataset, device), "step": state["step"]}
 
 
+def read_checkpoint(path: str | Path, device: str = "cpu") -> dict:
+    """A checkpoint's contents, read with ``weights_only=True`` (tensors and plain data only: nothing runs)."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise PrepareError(path, "checkpoint not found") from None
+    except Exception as exc:  # noqa: BLE001 - whatever torch raises for a file it will not read
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise PrepareError(path, f"not a readable checkpoint ({type(exc).__name__}: {first})") from None
+    if not isinstance(state, dict) or not {"model", "model_config", "step"} <= set(state):
+        raise PrepareError(path, "not a checkpoint of `prepare train`")
+    return state
+
+
 def load(checkpoint: str | Path, device: str = "cpu"):
     """The model of a checkpoint (in eval mode) and the checkpoint's metadata."""
+    state = read_checkpoint(checkpoint, device)
     try:
-        state = torch.load(checkpoint, map_location=device, weights_only=True)
-    except FileNotFoundError:
-        raise PrepareError(checkpoint, "checkpoint not found") from None
-    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError) as exc:
-        raise PrepareError(checkpoint, f"not a readable checkpoint ({exc})") from None
-    net = build(ModelConfig(**state["model_config"])).to(device)
-    net.load_state_dict(state["model"])
+        net = build(ModelConfig(**state["model_config"])).to(device)
+        net.load_state_dict(state["model"])
+    except (TypeError, ValueError, RuntimeError) as exc:  # SettingError is a ValueError
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise PrepareError(checkpoint, f"not a checkpoint this version can load ({first})") from None
     net.eval()
     return net, state
