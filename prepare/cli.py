@@ -287,7 +287,8 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @_domain_errors
 def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, seed, json_path, device):
-    """Score a trained generator: the paper's metrics with --recognizer, else its reconstruction error.
+    """Score a trained generator: the paper's metrics with --recognizer, else its reconstruction error
+    (the MSE of standardised features, as the loss).
 
     Example: prepare evaluate --checkpoint build/runs/sample/checkpoint.pt --shards build/sample/shards
     --recognizer build/runs/recognizer/recognizer.pt
@@ -296,7 +297,7 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
         from .rtvae.train import evaluate_checkpoint
         result = evaluate_checkpoint(checkpoint, shards, split, device)
         click.echo(f"{checkpoint} (step {result['step']}): reconstruction MSE {result['rc']:.5f} "
-                   f"on {result['sequences']} {split} sequences")
+                   f"(standardised features) on {result['sequences']} {split} sequences")
     else:
         from .rtvae import evaluate as protocol
         result = protocol.evaluate(checkpoint, recognizer, shards, frames, device, repetitions=repetitions, seed=seed,
