@@ -1,7 +1,8 @@
 """The sample datasets' outputs, byte for byte, against digests recorded from an earlier release.
 
 Restructuring must not change a byte of what users read. What legitimately differs between two
-runs is left out: the fingerprints (they cover raw files' mtimes) and the RAW and WORK paths.
+runs is left out: the fingerprints (they cover raw files' mtimes), the RAW and WORK paths, and the
+sha256 of each extract file in extract's manifest (the file holds its fingerprint).
 """
 
 from __future__ import annotations
@@ -32,7 +33,10 @@ def _text(path: Path, raw: Path, work: Path) -> bytes:
     if path.name == "videos.csv" and path.parent.name == "index":  # last column: per-video raw fingerprint
         text = re.sub(r",[0-9a-f]{20}$", ",", text, flags=re.M)
     if path.suffix == ".json":
-        text = json.dumps(_scrub(json.loads(text)), sort_keys=True)
+        data = _scrub(json.loads(text))
+        for video in data.get("videos", {}).values() if path.parent.name == "extract" else ():
+            video.pop("sha256", None)
+        text = json.dumps(data, sort_keys=True)
     return text.encode()
 
 

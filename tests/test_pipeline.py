@@ -415,3 +415,22 @@ def _die(item):
     if item == 2:
         os.kill(os.getpid(), 9)  # as the out-of-memory killer would
     return item
+
+
+def test_a_damaged_extract_file_is_never_used_and_the_next_run_makes_it_again(charades_work, charades_raw, tmp_path):
+    from prepare.errors import WorkError
+
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work)
+    shards_before = {p.name: p.read_bytes() for p in (work / "shards").glob("*.h5")}
+    path = work / "extract" / "S0001.h5"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # inside the arrays: h5py reads it without complaint
+    path.write_bytes(bytes(data))
+    with pytest.raises(WorkError, match=r"S0001.h5: changed since extract wrote it; it is removed"):
+        run(make_context(work, ["filter.tau=2.0"]), "filter")
+    assert not path.exists() and manifest.read_manifest(work / "extract") is None
+    stamp = (work / "extract" / "S0002.h5").stat().st_mtime_ns
+    run_all(make_context(work), "charades", charades_raw)
+    assert path.exists() and (work / "extract" / "S0002.h5").stat().st_mtime_ns == stamp  # only S0001 redone
+    assert {p.name: p.read_bytes() for p in (work / "shards").glob("*.h5")} == shards_before

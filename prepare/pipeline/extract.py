@@ -20,7 +20,7 @@ import h5py
 import numpy as np
 
 from .. import camera, executor, manifest, quality
-from ..errors import PrepareError
+from ..errors import PrepareError, WorkError
 from ..formats import fits, openpose, prox
 from ..joints import NUM_BODY_25, POSE_SIZE
 from . import Plan, Step, index
@@ -123,7 +123,7 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
         try:
             with h5py.File(target, "r") as f:
                 if f.attrs.get("fingerprint") == fingerprint:
-                    return _summary(f.attrs, f["status"][:])  # done by an earlier, interrupted run
+                    return _summary(f.attrs, f["status"][:], target)  # done by an earlier, interrupted run
         except OSError:
             pass  # unreadable leftovers are redone
     data = _prox(raw, row, params, layout, body_models) if kind == "prox" else _charades(raw, row, params)
@@ -137,13 +137,30 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
                            width=int(row["width"]), height=int(row["height"]), body_model=body_model,
                            fingerprint=fingerprint, problems=json.dumps(problems))
             attrs = dict(f.attrs)
-    return _summary(attrs, data["status"])
+    return _summary(attrs, data["status"], target)
 
 
-def _summary(attrs, status: np.ndarray) -> dict:
+def _summary(attrs, status: np.ndarray, path: Path) -> dict:
     counts = np.bincount(status, minlength=4)
     return {"frames": int(attrs["frames"]), "problems": len(json.loads(attrs["problems"])),
-            **{quality.STATUS_REASON[s]: int(counts[s]) for s in quality.STATUS_REASON}}
+            **{quality.STATUS_REASON[s]: int(counts[s]) for s in quality.STATUS_REASON},
+            "sha256": manifest.sha256_file(path)}
+
+
+def read(extract_dir: Path, video: str, sha256: str | None) -> h5py.File:
+    """A video's extract file, opened for reading once its checksum is the one extract recorded.
+
+    A file that is missing or differs is not the input's fault: it is removed with the extract stage's
+    manifest, so that the next run makes it again, and the stage reading it stops (``WorkError``).
+    """
+    path = extract_dir / f"{video}.h5"
+    found = manifest.sha256_file(path) if path.exists() else None
+    if sha256 is not None and found != sha256:
+        path.unlink(missing_ok=True)
+        manifest.invalidate(extract_dir)
+        raise WorkError(f"{path}: {'missing' if found is None else 'changed since extract wrote it'}; it is "
+                        "removed and the next run makes it again")
+    return h5py.File(path, "r")
 
 
 def plan(step: Step) -> Plan:

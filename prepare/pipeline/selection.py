@@ -17,12 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-import h5py
 import numpy as np
 
 from .. import executor, manifest, quality, segments
 from ..quality import REASONS, FilterParams
-from . import Step, index
+from . import Step, extract, index
 
 VERSION = 1
 SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions"]
@@ -46,7 +45,7 @@ class VideoRows:
 
 
 def filter_video(extract_dir: Path, params: FilterParams, classes: dict, row: dict) -> dict:
-    with h5py.File(extract_dir / f"{row['id']}.h5", "r") as f:
+    with extract.read(extract_dir, row["id"], row.get("sha256")) as f:
         keypoints, projected = f["keypoints"][:], f["projected"][:]
         ppm, status = f["pixels_per_metre"][:], f["status"][:]
         fps, frames = float(f.attrs["fps"]), int(f.attrs["frames"])
@@ -93,7 +92,8 @@ def work(step: Step) -> tuple[dict, dict]:
     rows = index.videos(ctx)
     classes = index.classes(ctx)
     extracted = upstream["videos"]
-    todo = [r for r in rows if extracted.get(r["id"], {}).get("status") == "ok"]
+    todo = [{**r, "sha256": extracted[r["id"]].get("sha256")} for r in rows
+            if extracted.get(r["id"], {}).get("status") == "ok"]
     todo_ids = {r["id"] for r in todo}
     results = executor.imap(functools.partial(filter_video, ctx.folder("extract"), rule, classes), todo,
                             ctx.jobs, "filter")

@@ -11,14 +11,13 @@ import itertools
 import math
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from .. import executor, manifest, segments, shards
 from ..errors import PrepareError
 from ..joints import POSE_SIZE
 from ..quality import REASONS
-from . import Step, index, read_csv, write_csv
+from . import Step, extract, index, read_csv, write_csv
 
 VERSION = 1
 SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "actions"]
@@ -50,15 +49,15 @@ def plan_shards(selection: list[dict], shard_size_mb: float, pose_size: int) -> 
     return groups
 
 
-def write_shard(extract_dir: Path, out: Path, classes: list, dataset: str, compression: str, pose_size: int,
-                body_model: str, job: tuple[str, list[dict]]) -> dict:
-    """Write one planned shard, reading each segment's rows from its video's extract file."""
+def write_shard(extract_dir: Path, checksums: dict, out: Path, classes: list, dataset: str, compression: str,
+                pose_size: int, body_model: str, job: tuple[str, list[dict]]) -> dict:
+    """Write one planned shard, reading each segment's rows from its video's extract file (checked)."""
     name, rows = job
     path = out / name
     with shards.ShardWriter(path, sum(int(r["length"]) for r in rows), pose_size, classes, dataset=dataset,
                             split=rows[0]["split"], body_model=body_model, compression=compression) as writer:
         for video, pieces in itertools.groupby(rows, key=lambda r: r["video"]):
-            with h5py.File(extract_dir / f"{video}.h5", "r") as f:
+            with extract.read(extract_dir, video, checksums.get(video)) as f:
                 for row in pieces:
                     a, b = int(row["start"]), int(row["end"])
                     data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
@@ -83,7 +82,8 @@ def work(step: Step) -> tuple[dict, dict]:
     jobs = plan_shards(selection, params["shard_size_mb"], pose_size)
 
     partial = step.scratch()
-    write = functools.partial(write_shard, ctx.folder("extract"), partial, classes, dataset,
+    checksums = {v: found.get("sha256") for v, found in ctx.upstream("extract")["videos"].items()}
+    write = functools.partial(write_shard, ctx.folder("extract"), checksums, partial, classes, dataset,
                               params["compression"], pose_size, body_model)
     written = executor.run(write, jobs, ctx.jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
