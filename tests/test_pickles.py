@@ -73,8 +73,12 @@ def test_a_file_that_expands_past_the_limit_is_refused(tmp_path):
     path = tmp_path / "bomb.pkl"
     joblib.dump({1: {"verts": np.zeros((1000, 6890, 3), np.float32)}}, path, compress=9)  # 83 MB in ~80 kB
     assert path.stat().st_size < 1 << 20
-    with pytest.raises(PrepareError, match="bomb.pkl: holds more than 16 MB of data"):
-        pickles.load(path, max_bytes=16 << 20)
+    with pytest.raises(PrepareError, match="bomb.pkl: an array of 79 MB, more than the limit"):
+        pickles.load(path, max_bytes=16 << 20)  # refused from its header, before anything is allocated
+    many = tmp_path / "many.pkl"
+    joblib.dump({1: [np.zeros(1 << 18, np.float32) for _ in range(20)]}, many, compress=9)  # 20 arrays of 1 MB
+    with pytest.raises(PrepareError, match="many.pkl: holds more than 16 MB of data"):
+        pickles.load(many, max_bytes=16 << 20)
     assert pickles.load(path, max_bytes=100 << 20)[1]["verts"].shape == (1000, 6890, 3)
 
 

@@ -47,15 +47,34 @@ class _Unpickler(numpy_pickle.NumpyUnpickler):
             return super().find_class(module, name)
         raise pickle.UnpicklingError(f"refused to load {module}.{name}: only numpy arrays and builtin containers are allowed")
 
+    max_bytes = MAX_BYTES
+
     def load_build(self):
-        """Refuse an array of Python objects before joblib reads its payload."""
+        """Refuse an array of Python objects, or one larger than the file may hold, before joblib reads it."""
         target, state = self.stack[-2], self.stack[-1]
         if isinstance(target, numpy_pickle.NumpyArrayWrapper) and isinstance(state, dict):
-            if np.dtype(state.get("dtype", np.float64)).hasobject:
+            try:
+                dtype = np.dtype(state.get("dtype", np.float64))
+                size = int(np.prod([int(n) for n in state.get("shape", ())], dtype=object)) * dtype.itemsize
+            except (TypeError, ValueError) as exc:
+                raise pickle.UnpicklingError(f"a malformed array header ({exc})") from None
+            if dtype.hasobject:
                 raise pickle.UnpicklingError("refused an array of Python objects: only arrays of numbers are allowed")
+            if size > self.max_bytes:
+                raise pickle.UnpicklingError(f"an array of {size / 2**20:.0f} MB, more than the limit")
         numpy_pickle.NumpyUnpickler.load_build(self)
 
+    def load_bytearray8(self):
+        """Protocol 5 allocates the bytearray before reading it: check the claimed size first."""
+        (size,) = struct.unpack("<Q", self.read(8))
+        if size > self.max_bytes:
+            raise pickle.UnpicklingError(f"a bytearray of {size / 2**20:.0f} MB, more than the limit")
+        buffer = bytearray(size)
+        self.readinto(buffer)
+        self.append(buffer)
+
     dispatch[pickle.BUILD[0]] = load_build
+    dispatch[pickle.BYTEARRAY8[0]] = load_bytearray8
 
 
 class _Bounded:
@@ -97,14 +116,18 @@ def load(path: str | os.PathLike, max_bytes: int = MAX_BYTES):
         with open(path, "rb", opener=_regular_file) as raw:
             with numpy_pickle._validate_fileobject_and_memmap(raw, path, None) as (stream, _):
                 unpickler = _Unpickler(path, _Bounded(stream, max_bytes), ensure_native_byte_order=True)
+                unpickler.max_bytes = max_bytes
                 unpickler.encoding = "latin1"  # pickles written by Python 2 (PROXD)
                 return unpickler.load()
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None
     except pickle.UnpicklingError as exc:
         raise PrepareError(path, str(exc)) from None
-    except (EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError, OSError, struct.error) as exc:
-        raise PrepareError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+    except MemoryError:
+        raise  # the machine's problem, not the file's: the stage stops and nothing is cached
+    except Exception as exc:  # noqa: BLE001 - anything decoding a malformed file raises (zlib, struct, numpy, ...)
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise PrepareError(path, f"not a readable pickle ({type(exc).__name__}: {first})") from None
 
 
 def _regular_file(path: str, flags: int) -> int:

@@ -100,7 +100,7 @@ def _read_json(path):
             return json.load(f)
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PrepareError(path, f"not valid JSON ({exc})") from None
 
 
@@ -110,8 +110,9 @@ def read_calibration(path: str | os.PathLike) -> Calibration:
         f = np.asarray(data["f"], float)
         c = np.asarray(data["c"], float)
         k = np.asarray(data.get("k", [0] * 5), float)
-    except (KeyError, TypeError) as exc:
-        raise PrepareError(path, f"calibration lacks {exc}") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise PrepareError(path, f"calibration lacks {exc}" if isinstance(exc, KeyError)
+                           else f"not a calibration ({type(exc).__name__}: {exc})") from None
     if f.shape != (2,) or c.shape != (2,) or k.size not in (4, 5, 8):
         raise PrepareError(path, "expected f [fx, fy], c [cx, cy] and k with 5 distortion coefficients")
     matrix = np.array([[f[0], 0, c[0]], [0, f[1], c[1]], [0, 0, 1]])
@@ -127,7 +128,10 @@ def write_calibration(path: str | os.PathLike, calibration: Calibration) -> None
 
 
 def read_cam2world(path: str | os.PathLike) -> np.ndarray:
-    matrix = np.asarray(_read_json(path), float)
+    try:
+        matrix = np.asarray(_read_json(path), float)
+    except (TypeError, ValueError) as exc:
+        raise PrepareError(path, f"expected a 4x4 matrix of numbers ({exc})") from None
     if matrix.shape != (4, 4):
         raise PrepareError(path, f"expected a 4x4 matrix, found shape {matrix.shape}")
     return matrix
