@@ -40,11 +40,14 @@ def _flip(seed: bytes, flips) -> bytearray:
     return data
 
 
-def _reads(fn, path: Path) -> None:
-    try:
-        fn(path)
-    except PrepareError as error:
-        assert "\n" not in str(error) and str(path) in str(error)
+def _reads(path: Path, data: bytes, *readers) -> None:
+    """Write ``data`` to ``path``; each reader returns data or raises one line naming the file."""
+    path.write_bytes(data)
+    for read in readers:
+        try:
+            read(path)
+        except PrepareError as error:
+            assert "\n" not in str(error) and str(path) in str(error)
 
 
 OPENPOSE = (DATA / "openpose_body25_v1.2_spin_im1010_keypoints.json").read_bytes()  # a real file, face and hands
@@ -53,9 +56,7 @@ OPENPOSE = (DATA / "openpose_body25_v1.2_spin_im1010_keypoints.json").read_bytes
 @FUZZ
 @given(data=_mutations(OPENPOSE))
 def test_openpose_files(tmp_path, data):
-    path = tmp_path / "v_000000000000_keypoints.json"
-    path.write_bytes(data)
-    _reads(openpose.read_file, path)
+    _reads(tmp_path / "v_000000000000_keypoints.json", data, openpose.read_file)
     kp = openpose.read_video(tmp_path, 1)  # a whole folder never fails: the frame is dropped with its reason
     assert kp.present[0] == (0 not in kp.problems)
 
@@ -72,9 +73,7 @@ def _vibe_bytes() -> bytes:
 @FUZZ
 @given(data=_mutations(_vibe_bytes()))
 def test_vibe_fits(tmp_path, data):
-    path = tmp_path / "vibe_output.pkl"
-    path.write_bytes(data)
-    _reads(fits.read_vibe, path)
+    _reads(tmp_path / "vibe_output.pkl", data, fits.read_vibe)
 
 
 def _proxd_bytes() -> bytes:
@@ -86,10 +85,7 @@ def _proxd_bytes() -> bytes:
 @FUZZ
 @given(data=_mutations(_proxd_bytes()))
 def test_proxd_fits_and_any_pickle(tmp_path, data):
-    path = tmp_path / "000.pkl"
-    path.write_bytes(data)
-    _reads(fits.read_proxd, path)
-    _reads(pickles.load, path)
+    _reads(tmp_path / "000.pkl", data, fits.read_proxd, pickles.load)
 
 
 ROW = (DATA / "Charades_v1_train.HEAD11LINES.csv").read_text(encoding="utf-8").splitlines()[1]  # a real row
@@ -114,17 +110,13 @@ def test_charades_annotations(tmp_path, extra, cut):
 @FUZZ
 @given(text=st.text(alphabet=st.sampled_from(list("c0123 abAB\n\r\t;,\ufeff")), max_size=80))
 def test_class_files(tmp_path, text):
-    path = tmp_path / "Charades_v1_classes.txt"
-    path.write_text(text, encoding="utf-8")
-    _reads(charades.read_code_file, path)
+    _reads(tmp_path / "Charades_v1_classes.txt", text.encode(), charades.read_code_file)
 
 
 @FUZZ
 @given(text=st.text(alphabet=st.sampled_from(list("N3Office_0150,a01.5-e\n\"")), max_size=120))
 def test_prox_actions(tmp_path, text):
-    path = tmp_path / "actions.csv"
-    path.write_text("recording,label,start,end\n" + text, encoding="utf-8")
-    _reads(prox.read_actions, path)
+    _reads(tmp_path / "actions.csv", ("recording,label,start,end\n" + text).encode(), prox.read_actions)
 
 
 @pytest.mark.parametrize("reader, sample", [(prox.read_calibration, "SLPfork_calibration_Color.json"),
@@ -135,8 +127,6 @@ def test_prox_json_files(tmp_path, reader, sample):
     @FUZZ
     @given(data=_mutations(seed))
     def check(data):
-        path = tmp_path / name
-        path.write_bytes(data)
-        _reads(reader, path)
+        _reads(tmp_path / name, data, reader)
 
     check()

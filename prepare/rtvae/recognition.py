@@ -307,12 +307,9 @@ def load_recognizer(path: str | Path, device: str | torch.device = "cpu") -> tup
     def refuse(problem: str):
         return PrepareError(path, problem.strip().splitlines()[0] if problem.strip() else "unreadable")
 
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except FileNotFoundError:
-        raise PrepareError(path, "recogniser not found") from None
-    except Exception as exc:  # noqa: BLE001 - any failure to decode (UnpicklingError, KeyError, EOFError, ...)
-        raise refuse(f"not a recogniser file ({type(exc).__name__}: {exc})") from None
+    from .train import read_weights
+
+    state = read_weights(path, device, "recogniser not found", "not a recogniser file")
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise refuse("not a recogniser file (no recogniser format marker)")
     if state.get("version") != VERSION:

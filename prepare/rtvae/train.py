@@ -188,15 +188,21 @@ def evaluate_checkpoint(checkpoint: str | Path, shards: str | Path, split: str =
     return {"split": split, "sequences": len(dataset), "rc": evaluate(net, dataset, device), "step": state["step"]}
 
 
-def read_checkpoint(path: str | Path, device: str = "cpu") -> dict:
-    """A checkpoint's contents, read with ``weights_only=True`` (tensors and plain data only: nothing runs)."""
+def read_weights(path: str | Path, device, missing: str, unreadable: str):
+    """A file of weights, read with ``weights_only=True`` (tensors and plain data only: nothing runs);
+    a file that is not there or will not read is one line naming it."""
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        return torch.load(path, map_location=device, weights_only=True)
     except FileNotFoundError:
-        raise PrepareError(path, "checkpoint not found") from None
+        raise PrepareError(path, missing) from None
     except Exception as exc:  # noqa: BLE001 - whatever torch raises for a file it will not read
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise PrepareError(path, f"not a readable checkpoint ({type(exc).__name__}: {first})") from None
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise PrepareError(path, f"{unreadable} ({type(exc).__name__}: {first})") from None
+
+
+def read_checkpoint(path: str | Path, device: str = "cpu") -> dict:
+    """A checkpoint's contents."""
+    state = read_weights(path, device, "checkpoint not found", "not a readable checkpoint")
     if not isinstance(state, dict) or not {"model", "model_config", "step"} <= set(state):
         raise PrepareError(path, "not a checkpoint of `prepare train`")
     return state
