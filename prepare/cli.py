@@ -17,6 +17,7 @@ from . import __version__
 from .errors import PrepareError, WorkError
 from .layout import DATASETS
 from .params import SettingError
+from .pipeline import BY_NAME as STAGE_BY_NAME
 
 
 def _domain_errors(fn):
@@ -84,8 +85,17 @@ def main(verbose):
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 
-def _report(result):
+def _report(result, work):
     click.echo(f"{result.stage}: {'up to date' if result.skipped else 'done'}", err=True)
+    for note in result.notes:
+        click.echo(f"  {note}", err=True)
+    _warn_out_of_date(work)
+
+
+def _warn_out_of_date(work) -> None:
+    from .pipeline import out_of_date
+    if (line := out_of_date(work)) is not None:
+        click.echo(f"warning: {line}", err=True)
 
 
 @main.command()
@@ -123,7 +133,7 @@ def sample(dataset, out, videos, seconds, seed, profile, jobs):
 def index(dataset, raw, work, overrides, jobs, force):
     """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
     from .pipeline import run as run_stage
-    _report(run_stage(_context(work, overrides, jobs, force), "index", dataset, raw))
+    _report(run_stage(_context(work, overrides, jobs, force), "index", dataset, raw), work)
 
 
 def _stage_command(name, doc):
@@ -133,7 +143,7 @@ def _stage_command(name, doc):
     @_domain_errors
     def command(work, overrides, jobs, force, body_models):
         from .pipeline import run as run_stage
-        _report(run_stage(_context(work, overrides, jobs, force, body_models), name))
+        _report(run_stage(_context(work, overrides, jobs, force, body_models), name), work)
     return command
 
 
@@ -149,15 +159,22 @@ _stage_command("report", "Write the filtered-frame report: WORK/reports/index.ht
 @raw_option
 @stage_options
 @body_option
+@click.option("--until", type=click.Choice(list(STAGE_BY_NAME)), default="report", show_default=True,
+              help="Stop after this stage.")
+@click.option("--no-report", is_flag=True, help="Stop after shard (the same as --until shard): a quick tau sweep.")
 @_domain_errors
-def run(dataset, raw, work, overrides, jobs, force, body_models):
+def run(dataset, raw, work, overrides, jobs, force, body_models, until, no_report):
     """Run every stage: index, extract, filter, shard, report.
 
+    Each stage does no work when its inputs and settings are unchanged.
     Example: prepare run --dataset charades --raw RAW --work WORK --jobs 4
     """
     from .pipeline import run_all
-    results = run_all(_context(work, overrides, jobs, force, body_models), dataset, raw)
-    click.echo(f"report: {results[-1].manifest['index']}", err=True)
+    results = run_all(_context(work, overrides, jobs, force, body_models), dataset, raw,
+                      "shard" if no_report else until)
+    if results[-1].stage == "report":
+        click.echo(f"report: {results[-1].manifest['index']}", err=True)
+    _warn_out_of_date(work)
 
 
 @main.command()
@@ -169,6 +186,7 @@ def verify(shards):
     Exits 1 naming the file on any mismatch. Example: prepare verify WORK/shards
     """
     from .pipeline.shard import verify as check
+    _warn_out_of_date(Path(shards).parent)
     problems = check(shards)
     for problem in problems:
         click.echo(problem, err=True)
@@ -181,23 +199,36 @@ def verify(shards):
 @click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="A shards folder (with manifest.json), e.g. WORK/shards.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="The run folder: config.json, log.csv, checkpoint.pt.")
-@click.option("--model", type=click.Choice(["rtvae", "rtvae-single", "actor-multi", "actor"]), default="rtvae",
-              show_default=True, help="RTVAE-Multi, RTVAE-Single (single-action windows), or the ACTOR baselines.")
-@click.option("--steps", type=click.IntRange(min=1), default=None, help="Optimiser steps [default: stages/train.toml].")
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override a model or training setting, e.g. --set latent_stats=average --set lr=1e-4.")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
-@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt exactly where it stopped.")
+              help="The run folder: config.json, checkpoint.pt, log.csv, loss.png (and tensorboard/ when "
+                   "TensorBoard is installed).")
+@click.option("--model", type=click.Choice(["rtvae", "rtvae-single", "actor-multi", "actor"]), default=None,
+              help="RTVAE-Multi, RTVAE-Single (single-action windows), or the ACTOR baselines "
+                   "[default: rtvae; on --resume the run's own].")
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Train until this step [default: stages/train.toml; on --resume the run's own].")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override a model or training setting, e.g. --set model.latent_stats=average --set train.lr=1e-4 "
+                   "(repeatable). On --resume: the settings to change on purpose.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+              help="auto: cuda when a CUDA device is available, else cpu.")
+@click.option("--resume", is_flag=True,
+              help="Continue from OUT/checkpoint.pt exactly where it stopped, with the run's own settings.")
 @_domain_errors
 def train(shards, out, model, steps, overrides, device, resume):
     """Train RTVAE-Multi (or an ACTOR baseline) on prepared shards.
 
+    Shows a progress bar on a terminal and a log line every log_every steps; Ctrl-C saves a checkpoint.
+
     Example: prepare train --shards build/sample/shards --out build/runs/sample --steps 300
     """
     from .rtvae import train as trainer
-    trainer.train(shards, out, model, steps, list(overrides), device, resume,
-                  say=lambda message: click.echo(message, err=True))
+    try:
+        trainer.train(shards, out, model, steps, list(overrides), device, resume,
+                      say=lambda message: click.echo(message, err=True), progress=True)
+    except trainer.Interrupted as stopped:
+        click.echo(str(stopped), err=True)
+        raise click.exceptions.Exit(130) from None
+    click.echo(f"log: {out / trainer.LOG}, plot: {out / trainer.PLOT}", err=True)
     click.echo(f"checkpoint: {out / trainer.CHECKPOINT}", err=True)
 
 
@@ -339,7 +370,8 @@ def paper(shards, out, subset_shards, overrides, jobs, device):
 @click.argument("video_id", required=False)
 @_domain_errors
 def inspect(work, video_id):
-    """Summarise a prepared work folder, or tell one video's filtering story.
+    """Summarise a prepared work folder, or tell one video's filtering story (its dropped runs and why),
+    with what each reason code shown means.
 
     Example: prepare inspect build/sample S0002
     """

@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+import errno
 import os
+
+# The OS errors that are the input's own: a file missing, unreadable to this user or not a file. Any other
+# (an I/O error, too many open files, no memory) is the machine's, and never a rejection.
+INPUT_ERRNOS = frozenset({errno.ENOENT, errno.EACCES, errno.EPERM, errno.EISDIR, errno.ENOTDIR, errno.ELOOP,
+                          errno.ENXIO, errno.ENAMETOOLONG})
+
+
+def is_input_error(exc: OSError) -> bool:
+    """Whether an OSError reading an input is the input's fault (errno None: a decoder's, e.g. a bad gzip)."""
+    return exc.errno is None or exc.errno in INPUT_ERRNOS
 
 
 class PrepareError(Exception):

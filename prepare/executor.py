@@ -71,7 +71,8 @@ def _guarded(fn: Callable, item):
     except Exception as exc:
         where = traceback.extract_tb(exc.__traceback__)[-1]
         first = (str(exc).strip().splitlines() or [""])[0]
-        return _Broken(f"{_name(item)}: {type(exc).__name__}: {first} (at {os.path.basename(where.filename)}:"
+        cause = f"{os.strerror(exc.errno).lower()}: " if isinstance(exc, OSError) and exc.errno else ""
+        return _Broken(f"{_name(item)}: {cause}{type(exc).__name__}: {first} (at {os.path.basename(where.filename)}:"
                        f"{where.lineno})", traceback.format_exc())
 
 

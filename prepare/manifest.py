@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -76,6 +77,23 @@ def atomic_path(path: str | os.PathLike):
             os.unlink(tmp)
 
 
+@contextlib.contextmanager
+def hdf5_file(path: str | os.PathLike, **options):
+    """An HDF5 file built in memory, written to ``path`` (atomically, in one plain write) when the block succeeds.
+
+    The HDF5 library never writes to the disk itself: a full disk is an ordinary ``OSError``, not a failed
+    write inside the library, after which h5py can crash the process when the file is closed.
+    """
+    import h5py
+
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w", **options) as f:
+        yield f
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as out:
+            out.write(buffer.getbuffer())
+
+
 def write_text(path: str | os.PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
@@ -113,6 +131,31 @@ def invalidate(folder: str | os.PathLike) -> None:
     """Remove a stage's manifest first, so an interrupted rewrite is never taken as complete."""
     with contextlib.suppress(FileNotFoundError):
         os.unlink(Path(folder) / MANIFEST)
+
+
+def publish(new: Path, link: Path) -> Path:
+    """Make the completely written folder ``new`` the generation that ``link`` points to, in one atomic step.
+
+    Generations are ``.<link name>.<n>`` beside the link. A reader that resolved the link once keeps reading
+    its generation whole: the previous one stays until the next switch; older ones are removed.
+    """
+    generations = {int(p.name.rsplit(".", 1)[1]): p for p in link.parent.glob(f".{link.name}.*")
+                   if p.name.rsplit(".", 1)[1].isdigit()}
+    previous = link.resolve() if link.is_symlink() else None
+    if link.is_dir() and not link.is_symlink():  # a plain folder, as versions before generations wrote it
+        number = max(generations, default=0) + 1
+        previous = generations[number] = link.parent / f".{link.name}.{number}"
+        os.rename(link, previous)
+    current = link.parent / f".{link.name}.{max(generations, default=0) + 1}"
+    os.rename(new, current)
+    pointer = link.parent / f".{link.name}.link.partial"
+    pointer.unlink(missing_ok=True)
+    os.symlink(current.name, pointer)
+    os.replace(pointer, link)
+    for old in generations.values():
+        if old != previous:
+            shutil.rmtree(old, ignore_errors=True)
+    return current
 
 
 def replace_folder(new: Path, target: Path) -> None:

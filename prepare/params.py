@@ -20,7 +20,7 @@ from .layout import read_toml
 from .shards import COMPRESSION
 
 STAGE_FILES = resources.files("prepare._stages")
-TRAINER = "train"  # stages/train.toml: tables [model] and [train], set with bare names
+TRAINER = "train"  # stages/train.toml: tables [model] and [train], set as model.key or train.key
 
 
 class SettingError(ValueError):
@@ -54,8 +54,11 @@ PROBABILITY = Rule("a number >= 0 and < 1", lambda v: 0 <= v < 1)
 
 # Checks beyond the type, by "table.name". A number must be finite wherever it appears.
 RULES: dict[str, Rule] = {
+    "index.max_length_mismatch_s": POSITIVE,
     "extract.match_min_confidence": between(0, 1),
     "extract.max_people": at_least(1),
+    "extract.max_fit_mb": POSITIVE,
+    "extract.max_keypoint_file_mb": POSITIVE,
     "filter.tau": POSITIVE,
     "filter.min_confidence": between(0, 1),
     "filter.max_bad_joints": at_least(0),
@@ -101,6 +104,7 @@ RULES: dict[str, Rule] = {
     "train.seed": at_least(0),
     "train.log_every": at_least(1),
     "train.checkpoint_every": at_least(1),
+    "train.validate_every": at_least(0),
     "train.span_dropout": between(0, 1),
     "train.top_classes": at_least(0),
     "train.threads": at_least(0),
@@ -203,10 +207,14 @@ def load(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = ()) -
     return params
 
 
-def load_trainer(overrides: tuple[str, ...] | list[str] = (), values: dict | None = None) -> dict[str, dict]:
-    """The trainer's tables {"model": ..., "train": ...}: stages/train.toml, then ``name=value`` overrides.
+def load_trainer(overrides: tuple[str, ...] | list[str] = (), values: dict | None = None,
+                 run: dict | None = None) -> dict[str, dict]:
+    """The trainer's tables {"model": ..., "train": ...}: stages/train.toml, then ``section.key=value``
+    overrides (``model.d_model=64``, ``train.lr=1e-3``; a bare ``key=value`` names the one table with it).
 
-    ``values`` are settings given by the caller (already typed, e.g. ``--steps``), checked like
+    ``run`` holds a run's own tables (to resume it): they take the place of the file's values, checked
+    the same way; a setting the run predates keeps the file's value, one the file no longer has is
+    ignored. ``values`` are settings given by the caller (already typed, e.g. ``--steps``), checked like
     overrides; they are applied last, so an explicit option wins over a ``--set`` of the same setting.
     """
     data = _read(TRAINER)
@@ -217,9 +225,14 @@ def load_trainer(overrides: tuple[str, ...] | list[str] = (), values: dict | Non
         table, _, bare = name.rpartition(".")
         table = table or where.get(bare)
         if table not in tables or bare not in tables[table]:
-            raise SettingError(f"{name}: unknown setting (known: {', '.join(sorted(where))})")
+            known = ", ".join(f"{t}.{k}" for t, entries in tables.items() for k in entries)
+            raise SettingError(f"{name}: unknown setting (known: {known})")
         tables[table][bare] = coerce(f"{table}.{bare}", value, tables[table][bare])
 
+    for table, entries in (run or {}).items():
+        for bare, value in entries.items():
+            if bare in tables.get(table, {}):
+                put(f"{table}.{bare}", value)
     for text in overrides:
         name, value = split(text)
         put(name, parse_value(value))

@@ -51,13 +51,28 @@ def deviation(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np
         return distance / scale[:, None]
 
 
+# Which part of the rule made a frame bad (``FrameVerdict.part``): the deviation alone, low confidence alone,
+# or both (each alone too many, or neither alone but together).
+PARTS = ("", "deviation", "confidence", "both")
+
+
 @dataclass
 class FrameVerdict:
-    """Per-frame figures: bad joints (F,), median deviation of confident joints (F,), bad (F,)."""
+    """Per-frame figures (F,): bad joints, of them those whose keypoint is not confident (``unsure``; the
+    rest lie beyond tau), the median deviation of confident joints, and bad."""
 
     bad_joints: np.ndarray
+    unsure: np.ndarray
     median_deviation: np.ndarray
     bad: np.ndarray
+    max_bad_joints: int
+
+    def part(self) -> np.ndarray:
+        """(F,) index into PARTS: 0 for a frame the rule keeps."""
+        far, unsure = self.bad_joints - self.unsure, self.unsure
+        limit = self.max_bad_joints
+        part = np.where(far > limit, np.where(unsure > limit, 3, 1), np.where(unsure > limit, 2, 3))
+        return np.where(self.bad, part, 0).astype(np.int8)
 
 
 def judge(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np.ndarray,
@@ -68,11 +83,12 @@ def judge(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np.nda
     confident = keypoints[:, joints, 2] >= params.min_confidence
     bad_joint = ~confident | ~(d <= params.tau)  # NaN deviations count as bad
     bad_joints = bad_joint.sum(axis=1)
+    unsure = (~confident).sum(axis=1)
     masked = np.where(confident & np.isfinite(d), d, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows give NaN, as they should
         median = np.nanmedian(masked, axis=1) if len(masked) else np.zeros(0)
-    return FrameVerdict(bad_joints, median, bad_joints > params.max_bad_joints)
+    return FrameVerdict(bad_joints, unsure, median, bad_joints > params.max_bad_joints, params.max_bad_joints)
 
 
 def decide(status: np.ndarray, verdict: FrameVerdict, min_length: int) -> np.ndarray:

@@ -1,12 +1,21 @@
-"""HDF5 motion shards, schema version 1: writer and random-access reader.
+"""HDF5 motion shards, schema version 2: writer and random-access reader.
 
 Columnar: every frame of every sequence in one dataset per quantity (``/frames/*``), sequences and
 actions as tables that point into it. Written with ``track_times=False`` so equal content gives
 equal bytes. Uncompressed contiguous data reads with plain h5py; compressed shards need hdf5plugin.
+
+Version 2 states the conventions as file attributes (``CONVENTIONS``): camera coordinates (x right,
+y down, z forward) in metres, joints and keypoints in BODY_25 order, actions as half-open
+[start, end) frame ranges. Version 1 shards hold the same conventions without saying so; the reader
+reads both and gives every shard's ``attrs`` the conventions.
+
+The reader opens the HDF5 file only when frames are first read, once per process, and pickles
+without it: it works in ``spawn`` and ``forkserver`` worker processes (PyTorch's DataLoader).
 """
 
 from __future__ import annotations
 
+import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,9 +24,21 @@ import h5py
 import numpy as np
 
 from .errors import PrepareError
+from .joints import BODY_25
 
 SCHEMA = "prepare.motion-shard"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READS_VERSIONS = (1, 2)
+# File attributes of a version 2 shard that say how to read the frames.
+CONVENTIONS = {
+    "coordinates": "camera: x right, y down, z forward",
+    "units": "metres (joints, transl)",
+    "rotations": "axis-angle in radians (pose: global orientation, then the body joints in the body model's order)",
+    "keypoints": "OpenPose pixels (x, y) and confidence",
+    "joint_order": "BODY_25",
+    "joint_names": ", ".join(BODY_25),
+    "action_ranges": "half-open [start, end) frames of the sequence",
+}
 FRAME_FIELDS = {"pose": np.float32, "transl": np.float32, "joints": np.float32, "keypoints": np.float32,
                 "source_frame": np.int64}
 SEQUENCE_FIELDS = {"name": str, "video": str, "start": np.int64, "length": np.int64, "fps": np.float32,
@@ -26,9 +47,9 @@ ACTION_FIELDS = {"sequence": np.int64, "label": np.int64, "start": np.int64, "en
 COMPRESSION = ("none", "blosc-lz4", "zstd", "gzip")
 
 
-@dataclass
+@dataclass(repr=False)
 class Sequence:
-    """One sequence: frames (N, ...) and its ordered actions [(code, start, end)] in frames."""
+    """One sequence: frames (N, ...) and its ordered actions [(code, start, end)]: half-open frame ranges."""
 
     name: str
     video: str
@@ -43,6 +64,16 @@ class Sequence:
 
     def __len__(self) -> int:
         return len(self.source_frame)
+
+    def __repr__(self) -> str:
+        return (f"Sequence(name={self.name!r}, video={self.video!r}, frames={len(self)}, fps={self.fps:g}, "
+                f"actions={len(self.actions)})")
+
+
+def clip_actions(actions: list[tuple[str, int, int]], start: int, stop: int) -> list[tuple[str, int, int]]:
+    """The actions that overlap frames [start, stop), cut to them and counted from ``start``."""
+    return [(code, max(a, start) - start, min(b, stop) - start) for code, a, b in actions
+            if max(a, start) < min(b, stop)]
 
 
 def _filters(compression: str) -> dict:
@@ -60,10 +91,13 @@ def _filters(compression: str) -> dict:
 
 
 class ShardWriter:
-    """Write one shard sequence by sequence, holding one sequence in memory at a time.
+    """Write one shard sequence by sequence.
 
     The frame datasets are created at their final size (``frames`` rows) and filled in order; the
-    sequence, action and class tables are written on ``close``. Labels index into ``classes``.
+    sequence, action and class tables are written on ``close``. Labels index into ``classes``. The shard
+    is built in memory and written to ``path`` in one plain write on ``close``: HDF5 never writes to the
+    disk itself, so a full disk is an ordinary ``OSError`` (h5py can crash the process when a file whose
+    write failed is closed).
     """
 
     def __init__(self, path: str | os.PathLike, frames: int, pose_size: int, classes: list[tuple[str, str]], *,
@@ -71,9 +105,11 @@ class ShardWriter:
         self.classes = classes
         self._codes = {code: i for i, (code, _) in enumerate(classes)}
         self._filters = _filters(compression)
-        self._file = h5py.File(path, "w", libver="earliest")
+        self.path = Path(path)
+        self._buffer = io.BytesIO()
+        self._file = h5py.File(self._buffer, "w", libver="earliest")
         self._file.attrs.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, dataset=dataset, split=split,
-                                body_model=body_model)
+                                body_model=body_model, **CONVENTIONS)
         shapes = {"pose": (pose_size,), "transl": (3,), "joints": (25, 3), "keypoints": (25, 3), "source_frame": ()}
         self._frames = {name: self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name])
                         for name in FRAME_FIELDS}
@@ -107,7 +143,7 @@ class ShardWriter:
     def close(self) -> None:
         total = self._frames["pose"].shape[0]
         if self._rows != total:
-            raise ValueError(f"{self._file.filename}: {self._rows} frames added, {total} declared")
+            raise ValueError(f"{self.path}: {self._rows} frames added, {total} declared")
         columns = list(zip(*self._table_rows)) or [[]] * 6
         for (field, dtype), values in zip(SEQUENCE_FIELDS.items(), columns):
             if field == "betas":
@@ -119,6 +155,8 @@ class ShardWriter:
         self._table("classes/code", [c for c, _ in self.classes], str)
         self._table("classes/name", [n for _, n in self.classes], str)
         self._file.close()
+        with open(self.path, "wb") as out:
+            out.write(self._buffer.getbuffer())
 
     def __enter__(self):
         return self
@@ -141,58 +179,105 @@ def write(path: str | os.PathLike, sequences: list[Sequence], classes: list[tupl
 
 
 class ShardReader:
-    """Random access to the sequences of one shard, by index or name, without loading the shard."""
+    """Random access to the sequences of one shard, by index or name, without loading the shard.
+
+    The small tables (names, lengths, actions, classes) are read on opening; the file is then closed
+    and reopened on the first frame read in each process. A pickled reader carries no file handle.
+    """
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
-        try:
-            self._file = h5py.File(self.path, "r")
-        except OSError as exc:
-            raise PrepareError(self.path, f"not a readable HDF5 shard ({exc})") from None
-        f = self._file
-        if f.attrs.get("schema") != SCHEMA or int(f.attrs.get("schema_version", -1)) != SCHEMA_VERSION:
-            raise PrepareError(self.path, f"not a {SCHEMA} v{SCHEMA_VERSION} shard")
-        try:
-            import hdf5plugin  # noqa: F401  (registers the filters of compressed shards)
-        except ImportError:
-            pass
-        self.attrs = dict(f.attrs)
-        self.names = list(f["sequences/name"].asstr()[:])
-        self.videos = list(f["sequences/video"].asstr()[:])
-        self.starts = f["sequences/start"][:]
-        self.lengths = f["sequences/length"][:]
-        self.fps = f["sequences/fps"][:]
-        self.betas = f["sequences/betas"][:]
-        self.classes = list(zip(f["classes/code"].asstr()[:], f["classes/name"].asstr()[:]))
-        table = np.stack([f[f"actions/{k}"][:] for k in ACTION_FIELDS], axis=1) if len(f["actions/sequence"]) \
-            else np.zeros((0, 4), np.int64)
+        self._file: h5py.File | None = None
+        self._pid: int | None = None
+        with self._open() as f:
+            if f.attrs.get("schema") != SCHEMA:
+                raise PrepareError(self.path, f"not a {SCHEMA} shard")
+            version = int(f.attrs.get("schema_version", -1))
+            if version not in READS_VERSIONS:
+                raise PrepareError(self.path, f"{SCHEMA} schema version {version}; this reader reads versions "
+                                              f"{', '.join(map(str, READS_VERSIONS))}")
+            self.schema_version = version
+            self.attrs = {**CONVENTIONS, **f.attrs}
+            self.names = list(f["sequences/name"].asstr()[:])
+            self.videos = list(f["sequences/video"].asstr()[:])
+            self.starts = f["sequences/start"][:]
+            self.lengths = f["sequences/length"][:]
+            self.fps = f["sequences/fps"][:]
+            self.betas = f["sequences/betas"][:]
+            self.classes = list(zip(f["classes/code"].asstr()[:], f["classes/name"].asstr()[:]))
+            table = np.stack([f[f"actions/{k}"][:] for k in ACTION_FIELDS], axis=1) if len(f["actions/sequence"]) \
+                else np.zeros((0, 4), np.int64)
         self.actions: list[list[tuple[str, int, int]]] = [[] for _ in self.names]
         for seq, label, a, b in table:
             self.actions[seq].append((self.classes[label][0], int(a), int(b)))
         self._index = {name: i for i, name in enumerate(self.names)}
 
+    def _open(self) -> h5py.File:
+        try:
+            import hdf5plugin  # noqa: F401  (registers the filters of compressed shards)
+        except ImportError:
+            pass
+        try:
+            return h5py.File(self.path, "r")
+        except OSError as exc:
+            raise PrepareError(self.path, f"not a readable HDF5 shard ({exc})") from None
+
+    def _frames(self) -> h5py.File:
+        """This process's handle on the file, opened on first use (a forked child opens its own)."""
+        if self._file is None or self._pid != os.getpid():
+            self._file, self._pid = self._open(), os.getpid()
+        return self._file
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_file": None, "_pid": None}
+
     def __len__(self) -> int:
         return len(self.names)
 
-    def __getitem__(self, key: int | str) -> Sequence:
-        i = self._index[key] if isinstance(key, str) else int(key)
+    def __repr__(self) -> str:
+        return (f"ShardReader({os.fspath(self.path)!r}, split={self.attrs.get('split')!r}, "
+                f"sequences={len(self)}, frames={int(self.lengths.sum())})")
+
+    def _position(self, key: int | str) -> int:
+        if isinstance(key, str):
+            if key not in self._index:
+                raise KeyError(f"{self.path}: no sequence named {key!r}")
+            return self._index[key]
+        i = int(key)
         if not -len(self) <= i < len(self):
             raise IndexError(f"{self.path}: sequence {key} out of range ({len(self)} sequences)")
-        i %= len(self)
-        rows = slice(int(self.starts[i]), int(self.starts[i] + self.lengths[i]))
-        frames = {k: self._file[f"frames/{k}"][rows] for k in FRAME_FIELDS}
-        return Sequence(self.names[i], self.videos[i], float(self.fps[i]), self.betas[i], actions=self.actions[i],
-                        **frames)
+        return i % len(self)
+
+    def __getitem__(self, key: int | str) -> Sequence:
+        return self.window(key)
+
+    def window(self, key: int | str, start: int = 0, stop: int | None = None) -> Sequence:
+        """Frames [start, stop) of a sequence (all of it by default), reading only those rows; its
+        actions cut to the window and counted from its first frame."""
+        i = self._position(key)
+        length = int(self.lengths[i])
+        stop = length if stop is None else min(stop, length)
+        if not 0 <= start <= stop:
+            raise IndexError(f"{self.path}: frames [{start}, {stop}) of {self.names[i]} ({length} frames)")
+        first = int(self.starts[i])
+        f = self._frames()
+        frames = {k: f[f"frames/{k}"][first + start:first + stop] for k in FRAME_FIELDS}
+        actions = list(self.actions[i]) if (start, stop) == (0, length) else clip_actions(self.actions[i], start, stop)
+        return Sequence(self.names[i], self.videos[i], float(self.fps[i]), self.betas[i], actions=actions, **frames)
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))
 
     def frame_rows(self) -> dict[str, int]:
         """Rows of each ``/frames`` dataset (all equal in a sound shard)."""
-        return {k: int(self._file[f"frames/{k}"].shape[0]) for k in FRAME_FIELDS}
+        f = self._frames()
+        return {k: int(f[f"frames/{k}"].shape[0]) for k in FRAME_FIELDS}
 
     def close(self) -> None:
-        self._file.close()
+        """Close this process's handle on the file (a later frame read opens it again)."""
+        if self._file is not None and self._pid == os.getpid():
+            self._file.close()
+        self._file = self._pid = None
 
     def __enter__(self):
         return self

@@ -116,3 +116,31 @@ def test_an_empty_classes_file_is_an_error(charades_raw, tmp_path):
     result = CliRunner().invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(raw), "--work",
                                            str(tmp_path / "w")], catch_exceptions=False)
     assert result.exit_code == 1 and "Charades_v1_classes.txt: no entries" in result.output
+
+
+def test_a_stage_run_alone_says_what_is_now_out_of_date_and_an_empty_result_warns(charades_work, tmp_path):
+    runner = CliRunner()
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    result = runner.invoke(cli.main, ["filter", "--work", str(work), "--set", "filter.tau=0.01"], catch_exceptions=False)
+    assert result.exit_code == 0
+    assert "warning: no frame kept; most (1305 of 1690) were dropped as deviation: is filter.tau" in result.output
+    stale = f"warning: {work / 'shards'} is out of date: `prepare filter` ran after it"
+    assert stale in result.output
+    assert stale in runner.invoke(cli.main, ["verify", str(work / "shards")], catch_exceptions=False).output
+    result = runner.invoke(cli.main, ["shard", "--work", str(work), "--set", "filter.tau=0.01"], catch_exceptions=False)
+    assert result.exit_code == 0 and "out of date" in result.output  # the report is now behind the shards
+    assert "out of date" not in runner.invoke(cli.main, ["report", "--work", str(work), "--set", "filter.tau=0.01"],
+                                              catch_exceptions=False).output
+
+
+def test_run_until_a_stage_stops_there(charades_raw, tmp_path):
+    work = tmp_path / "work"
+    result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work",
+                                           str(work), "--until", "filter"], catch_exceptions=False)
+    assert result.exit_code == 0 and (work / "filter" / "_manifest.json").exists()
+    assert not (work / "shards").exists() and "report:" not in result.output
+    result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work",
+                                           str(work), "--no-report"], catch_exceptions=False)
+    assert result.exit_code == 0 and (work / "shards" / "manifest.json").exists() and not (work / "reports").exists()
+    assert "filter   up to date" in result.output

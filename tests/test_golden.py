@@ -2,7 +2,8 @@
 
 Restructuring must not change a byte of what users read. What legitimately differs between two
 runs is left out: the fingerprints (they cover raw files' mtimes), the RAW and WORK paths, and the
-sha256 of each extract file in extract's manifest (the file holds its fingerprint).
+sha256 of each extract file in extract's manifest (the file holds its fingerprint). Regenerate after a
+deliberate change with ``python tests/test_golden.py RAW_CHARADES WORK_CHARADES RAW_PROX WORK_PROX``.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import h5py
 import pytest
 
 GOLDEN = Path(__file__).parent / "data" / "golden_outputs.json"
-VOLATILE_KEYS = {"fingerprint", "raw", "index"}
+VOLATILE_KEYS = {"fingerprint", "upstream", "raw", "index"}
 
 
 def _scrub(value):
@@ -45,17 +46,20 @@ def _h5(path: Path, raw: Path) -> bytes:
     h = hashlib.sha256()
     with h5py.File(path, "r") as f:
         for name in sorted(f):
-            h.update(name.encode() + f[name][()].tobytes())
+            value = f[name][()]
+            h.update(name.encode() + (repr(value.tolist()).encode() if value.dtype == object else value.tobytes()))
         for name in sorted(set(f.attrs) - {"fingerprint"}):
             h.update(name.encode() + repr(f.attrs[name]).replace(os.fspath(raw), "RAW").encode())
     return h.digest()
 
 
 def digests(work: Path, raw: Path) -> dict[str, str]:
+    """Per output file; ``shards`` is a link to its generation, and hidden names (generations, the lock) are not read."""
     out = {}
-    for path in sorted(work.rglob("*")):
+    stages = sorted(p for p in work.iterdir() if not p.name.startswith(".") and p.name != "reports")
+    for path in sorted(path for stage in stages for path in [stage, *stage.rglob("*")]):
         rel = path.relative_to(work)
-        if not path.is_file() or rel.parts[0] == "reports" or rel.name == ".lock":
+        if not path.is_file():
             continue
         if rel.parts[0] == "shards" and path.suffix == ".h5":
             data = path.read_bytes()  # shards are deterministic bytes: compared whole
@@ -76,3 +80,11 @@ def test_outputs_are_byte_identical_to_the_recorded_release(dataset, request):
     assert sorted(found) == sorted(expected)
     changed = [name for name in expected if found[name] != expected[name]]
     assert not changed, f"outputs differ from the recorded release: {changed}"
+
+
+if __name__ == "__main__":  # record a deliberate change; the work folders are fresh runs of the samples, jobs 1 and 2
+    import sys
+
+    raw_c, work_c, raw_p, work_p = map(Path, sys.argv[1:5])
+    GOLDEN.write_text(json.dumps({"charades": digests(work_c, raw_c), "prox": digests(work_p, raw_p)}, indent=1,
+                                 sort_keys=True) + "\n")

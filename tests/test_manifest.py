@@ -46,3 +46,20 @@ def test_fingerprints_follow_content_stamps(tmp_path):
     assert manifest.folder_stamp(tmp_path) != before
     assert manifest.folder_stamp(tmp_path / "missing") is None and manifest.file_stamp(tmp_path / "x") is None
     assert manifest.digest({"a": 1, "b": 2}) == manifest.digest({"b": 2, "a": 1})
+
+
+def test_publish_switches_generations_atomically_and_keeps_the_one_being_read(tmp_path):
+    link = tmp_path / "shards"
+    link.mkdir()  # a plain folder, as older versions wrote it
+    (link / "manifest.json").write_text("first")
+    made = []
+    for text in ("second", "third", "fourth"):
+        new = tmp_path / f".shards.{text}.partial"
+        new.mkdir()
+        (new / "manifest.json").write_text(text)
+        reading = link.resolve()  # a reader in the middle of the folder when the switch happens
+        made.append(manifest.publish(new, link))
+        assert (reading / "manifest.json").exists() and (link / "manifest.json").read_text() == text
+        assert link.is_symlink() and link.resolve() == made[-1] and not new.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".shards.3", ".shards.4", "shards"]
+    assert (tmp_path / ".shards.3" / "manifest.json").read_text() == "third"

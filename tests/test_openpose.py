@@ -1,3 +1,4 @@
+import errno
 import logging
 import os
 
@@ -93,9 +94,27 @@ def test_a_fifo_a_symlink_or_a_huge_file_drops_its_frame_and_the_rest_is_read(tm
     (tmp_path / "v_000000000002_keypoints.json").unlink()
     (tmp_path / "v_000000000002_keypoints.json").symlink_to("/etc/hostname")
     (tmp_path / "v_000000000003_keypoints.json").write_text(good + " ")
-    monkeypatch.setattr(openpose, "MAX_FILE_BYTES", len(good))
-    kp = openpose.read_video(tmp_path, 5)
+    kp = openpose.read_video(tmp_path, 5, max_file_bytes=len(good))
     assert kp.present.tolist() == [True, False, False, False, True]
     assert "000000000001_keypoints.json: not a regular file" in kp.problems[1]
     assert "000000000002_keypoints.json: is a symbolic link" in kp.problems[2]
-    assert "000000000003_keypoints.json: 0 MB is too large" in kp.problems[3]
+    assert f"000000000003_keypoints.json: {len(good) + 1:,} bytes, more than the {len(good):,}" in kp.problems[3]
+
+
+def test_an_io_error_is_the_machines_and_is_raised_not_taken_as_a_bad_frame(tmp_path, monkeypatch):
+    good = openpose.format_file(np.ones((1, 25, 3)))
+    for frame in range(2):
+        (tmp_path / f"v_{frame:012d}_keypoints.json").write_text(good)
+    real = openpose._read
+
+    def failing(name, *args):
+        if name.endswith("1_keypoints.json"):
+            raise OSError(errno.EACCES, "Permission denied")  # what a user without root gets
+        return real(name, *args)
+
+    monkeypatch.setattr(openpose, "_read", failing)
+    kp = openpose.read_video(tmp_path, 2)
+    assert kp.present.tolist() == [True, False] and "cannot read (Permission denied)" in kp.problems[1]
+    monkeypatch.setattr(openpose, "_read", lambda *a: (_ for _ in ()).throw(OSError(errno.EIO, "Input/output error")))
+    with pytest.raises(OSError, match="Input/output error"):
+        openpose.read_video(tmp_path, 2)

@@ -1,3 +1,4 @@
+import errno
 import os
 import pickle
 
@@ -93,3 +94,20 @@ def test_only_regular_files_are_read(tmp_path):
     (tmp_path / "vibe_output.pkl").symlink_to(tmp_path / "elsewhere.pkl")  # a link could point out of RAW
     with pytest.raises(PrepareError, match="vibe_output.pkl: is a symbolic link"):
         pickles.load(tmp_path / "vibe_output.pkl")
+
+
+def test_an_io_error_is_raised_and_a_bad_gzip_is_the_files_fault(tmp_path, monkeypatch):
+    path = tmp_path / "vibe_output.pkl"
+    joblib.dump({1: {"pose": np.zeros((2, 72))}}, path, compress=("gzip", 3))
+    data = bytearray(path.read_bytes())
+    path.write_bytes(bytes(data[:10]) + b"\0" * 16)  # a gzip header, then garbage
+    with pytest.raises(PrepareError, match="not a readable pickle"):
+        pickles.load(path)
+
+    def failing(*args):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(pickles, "_regular_file", failing)
+    with pytest.raises(OSError, match="Input/output error") as info:
+        pickles.load(path)
+    assert not isinstance(info.value, PrepareError)

@@ -81,6 +81,47 @@ def test_missing_and_nan_fits(charades_work):
     assert set(reasons(charades_work, "S0006").values()) == {"no_fit"}  # no fit file at all
 
 
+def test_every_dropped_frame_says_why_in_words(charades_work):
+    found = {(r["video"], int(r["frame"])): r for r in rows(charades_work / "filter" / "frames.csv")}
+    assert found["S0002", 48]["detail"].startswith("openpose/S0002/S0002_000000000048_keypoints.json: not valid JSON")
+    assert found["S0002", 49]["detail"] == ("openpose/S0002/S0002_000000000049_keypoints.json: pose_keypoints_2d has "
+                                            "74 values, expected 75 (BODY_25) or 54 (COCO-18)")
+    assert found["S0003", 150]["detail"] == "bad fit: joints not finite"
+    assert found["S0003", 50]["detail"] == "the fit's subject track misses this frame"
+    assert found["S0006", 0]["detail"] == "no fit file vibe/S0006/vibe_output.pkl"
+    assert found["S0005", 0]["detail"] == "Charades_v1_480/S0005.mp4: OpenCV cannot open the video (unreadable or truncated)"
+    assert found["S0002", 90]["detail"] == "a good run of 29 frames, shorter than min_length 30"
+    drift = [r for (video, _), r in found.items() if video == "S0001" and r["reason"] == "deviation"]
+    assert {r["rule"] for r in drift} == {"deviation", "confidence"}  # the drift, then joints not confident
+    assert all(r["rule"] == "" for r in found.values() if r["reason"] != "deviation")
+    far = next(r for r in drift if r["rule"] == "deviation")
+    assert f"{far['bad_joints']} of 22 joints bad (more than 10): {far['bad_joints']} beyond tau 1" in far["detail"]
+    videos = {r["video"]: r for r in rows(charades_work / "filter" / "videos.csv")}
+    assert videos["S0006"]["status"] == "empty" and videos["S0000"]["status"] == "ok"  # read, but nothing kept
+
+
+def test_a_container_that_contradicts_the_annotation_rejects_its_video(charades_raw, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    test = raw / "Charades_v1_test.csv"
+    test.write_text(test.read_text().replace(",8.00\n", ",20.00\n"))  # S0004 lasts 8 s
+    shutil.rmtree(raw / "openpose" / "S0005")  # unreadable video, no keypoints: its annotated 6 s at 30 fps
+    (raw / "Charades_v1_480" / "S0001.mp4").write_bytes(b"not a video")  # its keypoints say 250 frames
+    for frame in range(10):
+        (raw / "openpose" / "S0001" / f"S0001_{frame:012d}_keypoints.json").unlink()
+    work = tmp_path / "work"
+    run_all(make_context(work), "charades", raw)
+    videos = {r["id"]: r for r in rows(work / "index" / "videos.csv")}
+    assert videos["S0004"]["status"] == "video_rejected"
+    assert videos["S0004"]["message"] == "Charades_v1_480/S0004.mp4: lasts 8.00 s (240 frames at 30 fps) but is " \
+                                         "annotated as 20 s"
+    assert (videos["S0004"]["frames"], videos["S0004"]["frames_from"]) == ("240", "container")
+    assert (videos["S0005"]["frames"], videos["S0005"]["frames_from"]) == ("180", "annotation")
+    assert (videos["S0001"]["frames"], videos["S0001"]["frames_from"]) == ("250", "keypoints")
+    filtered = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
+    assert [int(filtered[v]["video_rejected"]) for v in ("S0001", "S0004", "S0005")] == [250, 240, 180]
+
+
 def test_drift_is_caught_as_deviation(charades_work):
     found = reasons(charades_work, "S0001")
     assert sum(found.get(f) == "deviation" for f in range(120, 165)) >= 40
@@ -236,9 +277,14 @@ def test_an_interrupted_extract_resumes_with_the_videos_left(charades_raw, tmp_p
     # As if the run had stopped after some videos: no stage manifest, some outputs missing.
     (work / "extract" / "_manifest.json").unlink()
     (work / "extract" / "S0003.h5").unlink()
+    damaged = work / "extract" / "S0002.h5"  # a flipped value in a file the stopped run had finished
+    expected = damaged.read_bytes()
+    with h5py.File(damaged, "r+") as f:
+        f["keypoints"][45, 3, 0] += 1
     result = run(ctx, "extract")
     assert not result.skipped and (work / "extract" / "S0003.h5").exists()
     assert done.stat().st_mtime_ns == stamp  # finished videos are not redone
+    assert damaged.read_bytes() == expected  # a damaged one is
     assert result.manifest["counts"]["frames"] == 1510
 
 

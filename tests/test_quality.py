@@ -48,6 +48,20 @@ def test_exactly_tau_is_not_bad_and_low_confidence_is():
     assert verdict.bad_joints.tolist() == [22] and verdict.bad[0] and np.isnan(verdict.median_deviation[0])
 
 
+def test_which_part_of_the_rule_dropped_a_frame():
+    compared = PARAMS.compared()
+    frames = []
+    for far, unsure in [(11, 0), (0, 11), (6, 6), (11, 11), (3, 3)]:  # deviation, confidence, both, both, kept
+        projected, keypoints = frame_with(np.zeros(25))
+        keypoints[0, compared[:far], 0] = 25.0  # 1.25 head sizes: beyond tau
+        keypoints[0, compared[far:far + unsure], 2] = 0.05  # below min_confidence
+        frames.append((projected, keypoints))
+    projected, keypoints = (np.concatenate(a) for a in zip(*frames))
+    verdict = quality.judge(projected, keypoints, np.full(5, 100.0), PARAMS)
+    assert verdict.unsure.tolist() == [0, 11, 6, 11, 3] and verdict.bad_joints.tolist() == [11, 11, 12, 22, 6]
+    assert [quality.PARTS[p] for p in verdict.part()] == ["deviation", "confidence", "both", "both", ""]
+
+
 def test_median_deviation_of_confident_joints():
     offsets = np.arange(25, dtype=float) * 2  # deviation j / 10 head sizes
     verdict = quality.judge(*frame_with(offsets), np.array([100.0]), PARAMS)
@@ -71,7 +85,7 @@ def test_decide_gives_one_reason_per_dropped_frame():
     status[51] = quality.BAD_FIT
     bad = np.zeros(100, bool)
     bad[7:12] = True  # frame 7 has no keypoints too: the status comes first
-    verdict = quality.FrameVerdict(np.zeros(100, int), np.zeros(100), bad)
+    verdict = quality.FrameVerdict(np.zeros(100, int), np.zeros(100, int), np.zeros(100), bad, 10)
     reason = quality.decide(status, verdict, min_length=30)
     names = [quality.REASONS[r] if r >= 0 else "kept" for r in reason]
     assert names[:5] == ["short_segment"] * 5  # a good run of 5 frames

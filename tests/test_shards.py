@@ -1,3 +1,5 @@
+import pickle
+
 import h5py
 import numpy as np
 import pytest
@@ -37,7 +39,11 @@ def test_plain_h5py_reads_the_schema(tmp_path):
     shards.write(path, sequences(np.random.default_rng(1), [5, 6]), [("c000", "zero"), ("c001", "one")],
                  dataset="sample", split="test", body_model="smpl")
     with h5py.File(path) as f:
-        assert f.attrs["schema"] == "prepare.motion-shard" and f.attrs["schema_version"] == 1
+        assert f.attrs["schema"] == "prepare.motion-shard" and f.attrs["schema_version"] == 2
+        assert f.attrs["coordinates"] == "camera: x right, y down, z forward"
+        assert f.attrs["units"].startswith("metres") and f.attrs["joint_order"] == "BODY_25"
+        assert f.attrs["joint_names"].split(", ")[:2] == ["Nose", "Neck"]
+        assert f.attrs["action_ranges"].startswith("half-open")
         assert f["frames/pose"].shape == (11, 72) and f["frames/pose"].chunks is None  # contiguous
         assert f["sequences/start"][:].tolist() == [0, 5]
         assert list(f["classes/code"].asstr()[:]) == ["c000", "c001"]
@@ -53,8 +59,74 @@ def test_equal_content_gives_equal_bytes(tmp_path):
 def test_not_a_shard(tmp_path):
     with h5py.File(tmp_path / "x.h5", "w") as f:
         f["a"] = 1
-    with pytest.raises(PrepareError, match="not a prepare.motion-shard v1 shard"):
+    with pytest.raises(PrepareError, match="x.h5: not a prepare.motion-shard shard"):
         shards.ShardReader(tmp_path / "x.h5")
+    shards.write(tmp_path / "z.h5", [], [], dataset="d", split="train", body_model="smpl")
+    with h5py.File(tmp_path / "z.h5", "r+") as f:
+        f.attrs["schema_version"] = 3
+    newer = "z.h5: prepare.motion-shard schema version 3; this reader reads versions 1, 2$"
+    with pytest.raises(PrepareError, match=newer):
+        shards.ShardReader(tmp_path / "z.h5")
     (tmp_path / "y.h5").write_text("nope")
     with pytest.raises(PrepareError, match="y.h5: not a readable HDF5"):
         shards.ShardReader(tmp_path / "y.h5")
+
+
+def test_version_1_shards_still_read(tmp_path):
+    """A shard as version 1 wrote it (no convention attributes) reads, with the conventions it kept."""
+    written = sequences(np.random.default_rng(3), [12, 8])
+    path = tmp_path / "v1.h5"
+    shards.write(path, written, [("c000", "zero"), ("c001", "one")], dataset="d", split="train", body_model="smpl")
+    with h5py.File(path, "r+") as f:
+        for name in shards.CONVENTIONS:
+            del f.attrs[name]
+        f.attrs["schema_version"] = 1
+    with shards.ShardReader(path) as reader:
+        assert reader.schema_version == 1 and reader.attrs["joint_order"] == "BODY_25"
+        assert reader.attrs["coordinates"] == shards.CONVENTIONS["coordinates"]
+        assert np.array_equal(reader[1].pose, written[1].pose) and reader[1].actions == [("c001", 0, 4), ("c000", 1, 8)]
+
+
+def test_a_window_reads_its_frames_and_cuts_its_actions(tmp_path):
+    written = sequences(np.random.default_rng(4), [30, 20])
+    path = tmp_path / "s.h5"
+    shards.write(path, written, [("c000", "zero"), ("c001", "one")], dataset="d", split="train", body_model="smpl")
+    with shards.ShardReader(path) as reader:
+        window = reader.window("V1_0", 10, 25)  # runs past the end: cut at frame 20
+        assert np.array_equal(window.joints, written[1].joints[10:20].astype(np.float32))
+        assert np.array_equal(window.source_frame, np.arange(20, 30))
+        assert window.actions == [("c000", 0, 10)]  # c001 covers [0, 10): it ends where the window starts
+        assert reader.window(0, 5, 20).actions == [("c001", 0, 10), ("c000", 0, 15)]
+        with pytest.raises(IndexError):
+            reader.window(0, 31)
+
+
+def test_clip_actions_uses_half_open_ranges():
+    actions = [("a", 0, 10), ("b", 10, 20), ("c", 5, 25)]
+    assert shards.clip_actions(actions, 10, 20) == [("b", 0, 10), ("c", 0, 10)]
+    assert shards.clip_actions(actions, 0, 10) == [("a", 0, 10), ("c", 5, 10)]
+    assert shards.clip_actions(actions, 25, 30) == []
+
+
+def test_a_reader_pickles_without_its_file_and_reopens_it(tmp_path):
+    written = sequences(np.random.default_rng(5), [6, 9])
+    path = tmp_path / "s.h5"
+    shards.write(path, written, [("c000", "zero"), ("c001", "one")], dataset="d", split="train", body_model="smpl")
+    reader = shards.ShardReader(path)
+    assert np.array_equal(reader[0].pose, written[0].pose)  # the file is open now
+    copy = pickle.loads(pickle.dumps(reader))
+    assert copy.names == reader.names and np.array_equal(copy[1].pose, written[1].pose)
+    reader.close()
+    assert np.array_equal(reader[1].transl, written[1].transl.astype(np.float32))  # reopened after close
+    copy.close()
+    reader.close()
+
+
+def test_reprs_are_short(tmp_path):
+    written = sequences(np.random.default_rng(6), [250, 4])
+    assert repr(written[0]) == "Sequence(name='V0_0', video='V0', frames=250, fps=30, actions=2)"
+    path = tmp_path / "s.h5"
+    shards.write(path, written, [("c000", "zero"), ("c001", "one")], dataset="d", split="test", body_model="smpl")
+    with shards.ShardReader(path) as reader:
+        assert repr(reader) == f"ShardReader({str(path)!r}, split='test', sequences=2, frames=254)"
+        assert repr(reader[1]) == "Sequence(name='V1_0', video='V1', frames=4, fps=30, actions=2)"

@@ -43,9 +43,9 @@ class VibeTrack:
     cam: np.ndarray
 
 
-def read_vibe(path: str | os.PathLike) -> list[VibeTrack]:
+def read_vibe(path: str | os.PathLike, max_bytes: int = pickles.MAX_BYTES) -> list[VibeTrack]:
     """Read every track of a VIBE-style ``vibe_output.pkl``, checking keys and shapes."""
-    data = pickles.load(path)
+    data = pickles.load(path, max_bytes)
     if not isinstance(data, dict):
         raise PrepareError(path, f"expected a dict of tracks, found {type(data).__name__}")
     tracks = []
@@ -78,9 +78,9 @@ def subject_track(tracks: list[VibeTrack]) -> VibeTrack | None:
     return max(tracks, key=lambda t: (len(np.unique(t.frame_ids)), -t.track_id))
 
 
-def read_proxd(path: str | os.PathLike) -> dict[str, np.ndarray]:
+def read_proxd(path: str | os.PathLike, max_bytes: int = pickles.MAX_BYTES) -> dict[str, np.ndarray]:
     """Read one PROXD frame fit into flat float32 vectors keyed like smplx's SMPL-X inputs."""
-    data = pickles.load(path)
+    data = pickles.load(path, max_bytes)
     if not isinstance(data, dict):
         raise PrepareError(path, f"expected a dict, found {type(data).__name__}")
     if "betas" not in data and "beta" in data:  # some qualitative files

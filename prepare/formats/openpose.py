@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import simdjson
 
-from ..errors import PrepareError
+from ..errors import PrepareError, is_input_error
 from ..joints import COCO_18_TO_BODY_25, NUM_BODY_25
 
 log = logging.getLogger(__name__)
@@ -117,6 +117,8 @@ def read_file(path: str | os.PathLike) -> np.ndarray:
     try:
         data = Path(path).read_bytes()
     except OSError as exc:
+        if not is_input_error(exc):
+            raise
         raise PrepareError(path, f"cannot read ({exc.strerror})") from None
     return parse(data, path)
 
@@ -132,17 +134,22 @@ def list_frames(folder: str | os.PathLike) -> dict[int, str]:
     return frames
 
 
-def read_video(folder: str | os.PathLike, num_frames: int, max_people: int = 8) -> VideoKeypoints:
+MAX_FILE_BYTES = 16 << 20  # an OpenPose file with faces and hands for many people is well under 1 MB
+
+
+def read_video(folder: str | os.PathLike, num_frames: int, max_people: int = 8,
+               max_file_bytes: int = MAX_FILE_BYTES) -> VideoKeypoints:
     """Read every ``<stem>_<frame:012d>_keypoints.json`` of a video (``--video`` output) into one array."""
-    return read_frames(folder, list_frames(folder), num_frames, max_people)
+    return read_frames(folder, list_frames(folder), num_frames, max_people, max_file_bytes)
 
 
-def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: int,
-                max_people: int = 8) -> VideoKeypoints:
+def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: int, max_people: int = 8,
+                max_file_bytes: int = MAX_FILE_BYTES) -> VideoKeypoints:
     """Read the keypoint files ``names`` ({frame: file name in folder}) into one array.
 
-    A corrupt or wrong-length file drops that frame with a warning naming the file; a missing file
-    leaves the frame absent. Files past ``num_frames`` are ignored with a warning.
+    A corrupt, unreadable, wrong-length or too large file drops that frame with a warning naming the
+    file; a missing file leaves the frame absent. Files past ``num_frames`` are ignored with a warning.
+    An OS error that is not the file's (an I/O error, too many open files) is raised.
     """
     folder = os.fspath(folder)
     parser = simdjson.Parser()
@@ -157,8 +164,10 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
                             os.path.join(folder, name), index, num_frames)
                 continue
             try:
-                found = parse_buffers(_read(name, directory), name, parser)
+                found = parse_buffers(_read(name, directory, max_file_bytes), name, parser)
             except OSError as exc:
+                if not is_input_error(exc):
+                    raise
                 problems[index] = f"{os.path.join(folder, name)}: cannot read ({exc.strerror})"
             except PrepareError as exc:  # raised naming the file alone; name it in full
                 problems[index] = f"{os.path.join(folder, name)}: {exc.problem}"
@@ -180,14 +189,11 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
     return VideoKeypoints(people, count, present, problems)
 
 
-MAX_FILE_BYTES = 16 << 20  # an OpenPose file with faces and hands for many people is well under 1 MB
-
-
-def _read(name: str, directory: int, block: int = 1 << 16) -> bytes:
+def _read(name: str, directory: int, max_bytes: int, block: int = 1 << 16) -> bytes:
     """A whole small file, opened relative to an open folder (no path joins, one read as a rule).
 
     Only a regular file is read (not a FIFO, which would block, a device or a symbolic link), and only
-    up to ``MAX_FILE_BYTES``.
+    up to ``max_bytes``.
     """
     try:
         fd = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=directory)
@@ -199,8 +205,9 @@ def _read(name: str, directory: int, block: int = 1 << 16) -> bytes:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
             raise PrepareError(name, "not a regular file")
-        if info.st_size > MAX_FILE_BYTES:
-            raise PrepareError(name, f"{info.st_size / 2**20:.0f} MB is too large for a keypoint file")
+        if info.st_size > max_bytes:
+            raise PrepareError(name, f"{info.st_size:,} bytes, more than the {max_bytes:,} a keypoint file may have "
+                                     "(extract.max_keypoint_file_mb)")
         data = os.read(fd, block)
         if len(data) == block:  # rare: files with faces and hands can be larger
             parts = [data]

@@ -20,7 +20,7 @@ import struct
 import numpy as np
 from joblib import numpy_pickle
 
-from ..errors import PrepareError
+from ..errors import PrepareError, is_input_error
 
 MAX_BYTES = 4 << 30  # 4 GiB: a VIBE file of a long video with vertices is a few hundred MB
 
@@ -121,6 +121,11 @@ def load(path: str | os.PathLike, max_bytes: int = MAX_BYTES):
                 return unpickler.load()
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None
+    except OSError as exc:
+        if not is_input_error(exc):
+            raise  # the machine's problem (an I/O error, too many open files): the stage stops, nothing is cached
+        problem = f"cannot read ({exc.strerror})" if exc.errno else f"not a readable pickle ({type(exc).__name__}: {exc})"
+        raise PrepareError(path, problem) from None
     except pickle.UnpicklingError as exc:
         raise PrepareError(path, str(exc)) from None
     except MemoryError:

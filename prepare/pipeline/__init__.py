@@ -112,6 +112,7 @@ class StageResult:
     stage: str
     skipped: bool
     manifest: dict
+    notes: list[str] = field(default_factory=list)  # what a user should know: problems and where to read them
 
 
 _HELD: dict[Path, int] = {}
@@ -170,7 +171,7 @@ def _run(ctx: Context, name: str, *args) -> StageResult:
     found = manifest.read_manifest(step.out)
     current = found is not None and found.get("fingerprint") == step.fingerprint
     if current and not ctx.force:
-        return StageResult(name, True, found)
+        return StageResult(name, True, found, _notes(module, ctx, found))
     log.info("%s: %s", name, "--force" if current else stale_because(found, module.VERSION, step.params))
     _sweep(ctx.work, step.out)
     manifest.invalidate(step.out)
@@ -179,8 +180,27 @@ def _run(ctx: Context, name: str, *args) -> StageResult:
     finally:
         for scratch in step.scratches:  # swapped into place when the work succeeded; else not wanted
             shutil.rmtree(scratch, ignore_errors=True)
-    return StageResult(name, False, manifest.write_manifest(step.out, name, module.VERSION, step.fingerprint,
-                                                            step.params, counts, **extra))
+    written = manifest.write_manifest(step.out, name, module.VERSION, step.fingerprint, step.params, counts,
+                                      upstream=upstream and upstream["fingerprint"], **extra)
+    return StageResult(name, False, written, _notes(module, ctx, written))
+
+
+def _notes(module, ctx: Context, found: dict) -> list[str]:
+    return module.notes(ctx, found) if hasattr(module, "notes") else []
+
+
+def out_of_date(work: str | os.PathLike) -> str | None:
+    """One line when a stage's outputs no longer follow its upstream stage's (an earlier stage was run alone
+    since), naming the first such stage and the command that brings WORK up to date; else None."""
+    work = Path(work)
+    for stage in STAGES[1:]:
+        mine = manifest.read_manifest(work / stage.folder)
+        before = manifest.read_manifest(work / BY_NAME[stage.upstream].folder)
+        if mine is not None and (before is None or mine.get("upstream") != before["fingerprint"]):
+            later = [s.name for s in STAGES[STAGES.index(stage):]]
+            return (f"{work / stage.folder} is out of date: `prepare {stage.upstream}` ran after it; "
+                    f"run `prepare run` (or {', '.join(f'`prepare {n}`' for n in later)}) to bring it up to date")
+    return None
 
 
 def stale_because(found: dict | None, version: int, params: dict) -> str:
@@ -195,22 +215,29 @@ def stale_because(found: dict | None, version: int, params: dict) -> str:
     return f"parameters changed: {', '.join(changed)}" if changed else "its inputs changed"
 
 
-def run_all(ctx: Context, dataset: str, raw: str | os.PathLike) -> list[StageResult]:
-    """Every stage in order, each saying what it did."""
+def run_all(ctx: Context, dataset: str, raw: str | os.PathLike, until: str = STAGES[-1].name) -> list[StageResult]:
+    """Every stage in order up to ``until``, each saying what it did."""
     with locked(ctx.work):
-        return _run_all(ctx, dataset, raw)
+        return _run_all(ctx, dataset, raw, until)
 
 
-def _run_all(ctx: Context, dataset: str, raw: str | os.PathLike) -> list[StageResult]:
+def _run_all(ctx: Context, dataset: str, raw: str | os.PathLike, until: str) -> list[StageResult]:
     results = []
-    for stage in STAGES:
+    for stage in STAGES[:[s.name for s in STAGES].index(until) + 1]:
         started = time.perf_counter()
         result = run(ctx, stage.name, dataset, raw) if stage.name == "index" else run(ctx, stage.name)
         counts = ", ".join(f"{k} {v}" for k, v in result.manifest.get("counts", {}).items() if isinstance(v, int))
         ctx.say(f"{stage.name:8s} {'up to date' if result.skipped else 'done'} "
                 f"({time.perf_counter() - started:.2f} s) {counts}")
+        for note in result.notes:
+            ctx.say(f"         {note}")
         results.append(result)
     return results
+
+
+def plural(count: int, noun: str) -> str:
+    """``1 video``, ``2 videos``."""
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

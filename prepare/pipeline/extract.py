@@ -5,13 +5,17 @@ Writes ``WORK/extract/<video>.h5`` per video (uncompressed; read back by filter 
     projected (F, 25, 2) f4   the fit's BODY_25 joints projected into the image (pixels; NaN without a fit)
     pixels_per_metre (F,) f4  at the head: sx W / 2 (weak perspective) or f / Z (pinhole)
     status (F,) u1            quality.OK, NO_KEYPOINTS, NO_FIT or BAD_FIT
+    why_start (R,) i8, why (R,) str   why each frame has its status, in runs: frames why_start[r] up to the
+                              next run's start share why[r] ("" for OK frames; paths relative to RAW)
     pose (F, P) f4, transl (F, 3) f4, joints (F, 25, 3) f4, betas (F, 10) f4   the fit
-attrs: video, fps, frames, width, height, body_model, fingerprint, problems (JSON list).
+attrs: video, fps, frames, width, height, body_model, fingerprint, problems (JSON list), content (the
+sha256 of the datasets: an interrupted run's file is reused only when its content is still what was written).
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -23,7 +27,7 @@ from .. import camera, executor, manifest, quality
 from ..errors import PrepareError, WorkError
 from ..formats import fits, openpose, prox
 from ..joints import NUM_BODY_25, POSE_SIZE
-from . import Plan, Step, index
+from . import Plan, Step, index, plural
 
 VERSION = 1
 HEAD = [0, 15, 16, 17, 18]  # nose, eyes, ears: where the pinhole scale is taken
@@ -33,10 +37,26 @@ def _finite(*arrays: np.ndarray) -> np.ndarray:
     return np.logical_and.reduce([np.isfinite(a.reshape(len(a), -1)).all(axis=1) for a in arrays])
 
 
+def _bytes(megabytes: float) -> int:
+    return int(megabytes * (1 << 20))
+
+
+def _fit_why(has_fit: np.ndarray, missing, checks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Usable fit frames (F,) and why each other frame has no usable fit: ``missing`` (text, or (F,) texts)
+    where there is no fit, else the failed ``checks`` ({what is wrong: (F,) bool, True where sound})."""
+    sound = np.logical_and.reduce(list(checks.values())) if checks else np.ones(len(has_fit), bool)
+    why = np.full(len(has_fit), "", object)
+    why[~has_fit] = missing if isinstance(missing, str) else missing[~has_fit]
+    for f in np.flatnonzero(has_fit & ~sound):
+        why[f] = "bad fit: " + ", ".join(what for what, ok in checks.items() if not ok[f])
+    return has_fit & sound, why
+
+
 def _charades(raw: Path, row: dict, params: dict) -> dict:
     frames, width, height = int(row["frames"]), int(row["width"]), int(row["height"])
     kp_dir, fit_path = raw / row["keypoints"], raw / row["fits"]
-    people = (openpose.read_video(kp_dir, frames, params["max_people"]) if kp_dir.is_dir()
+    people = (openpose.read_video(kp_dir, frames, params["max_people"], _bytes(params["max_keypoint_file_mb"]))
+              if kp_dir.is_dir()
               else openpose.VideoKeypoints.empty(frames))
     joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
     cam = np.full((frames, 4), np.nan, np.float32)
@@ -44,19 +64,25 @@ def _charades(raw: Path, row: dict, params: dict) -> dict:
     betas = np.zeros((frames, 10), np.float32)
     has_fit = np.zeros(frames, bool)
     problems = list(people.problems.values())
-    track = fits.subject_track(fits.read_vibe(fit_path)) if fit_path.exists() else None
-    if track is not None:
+    missing = f"no fit file {row['fits']}"
+    if fit_path.exists():
+        track = fits.subject_track(fits.read_vibe(fit_path, _bytes(params["max_fit_mb"])))
+        missing = f"{row['fits']} holds no track" if track is None else "the fit's subject track misses this frame"
+    if fit_path.exists() and track is not None:
         inside = (track.frame_ids >= 0) & (track.frame_ids < frames)
         if not inside.all():
             problems.append(f"{fit_path}: {int((~inside).sum())} fitted frames lie outside the video; ignored")
         ids = track.frame_ids[inside]
         joints[ids], cam[ids], pose[ids], betas[ids] = (a[inside] for a in (track.joints, track.cam, track.pose, track.betas))
         has_fit[ids] = True
-    usable = has_fit & _finite(joints, cam, pose, betas) & (np.nan_to_num(cam[:, 0]) > 0)
+    usable, fit_why = _fit_why(has_fit, missing, {
+        "joints not finite": _finite(joints), "camera not finite": _finite(cam), "pose not finite": _finite(pose),
+        "betas not finite": _finite(betas), "camera scale not positive": np.nan_to_num(cam[:, 0]) > 0})
     projected = camera.weak_perspective(joints, cam, width, height).astype(np.float32)
     ppm = camera.weak_pixels_per_metre(cam, width).astype(np.float32)
-    return _assemble(people, projected, ppm, has_fit, usable, params, problems, pose=pose, betas=betas,
-                     joints=joints, transl=np.zeros((frames, 3), np.float32), body_model="smpl")
+    keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
+    return _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
+                     pose=pose, betas=betas, joints=joints, transl=np.zeros((frames, 3), np.float32), body_model="smpl")
 
 
 def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | None) -> dict:
@@ -68,24 +94,28 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     kp_dir, fit_dir = raw / row["keypoints"], raw / row["fits"]
     present = set(os.listdir(kp_dir)) if kp_dir.is_dir() else set()
     files = {i: f"{n.stem}{openpose.SUFFIX}" for i, n in enumerate(names) if f"{n.stem}{openpose.SUFFIX}" in present}
-    people = openpose.read_frames(kp_dir, files, frames, params["max_people"])
+    people = openpose.read_frames(kp_dir, files, frames, params["max_people"], _bytes(params["max_keypoint_file_mb"]))
     problems = list(people.problems.values())
 
     inputs = {k: np.zeros((frames, n), np.float32) for k, n in fits.PROXD_SIZES.items()}
     has_fit = np.zeros(frames, bool)
+    missing = np.full(frames, "", object)
     for i, name in enumerate(names):
         path = fit_dir / name.stem / "000.pkl"
         if not path.exists():
+            missing[i] = f"no fit file {Path(row['fits']) / name.stem / '000.pkl'}"
             continue
         try:
-            fit = fits.read_proxd(path)
+            fit = fits.read_proxd(path, _bytes(params["max_fit_mb"]))
         except PrepareError as exc:
             problems.append(str(exc))
+            missing[i] = str(exc)
             continue
         for k in inputs:
             inputs[k][i] = fit[k]
         has_fit[i] = True
-    usable = has_fit & _finite(*inputs.values())
+    finite = {f"{k} not finite": _finite(v) for k, v in inputs.items()}
+    usable = has_fit & np.logical_and.reduce(list(finite.values()))
     joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
     if usable.any():
         model = load_model(model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None), "smplx")
@@ -96,14 +126,17 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
         projected = camera.mirror(projected, width)  # fits live in the flipped image; keypoints in the raw one
     depth = np.full(frames, np.nan, np.float32)
     depth[usable] = joints[usable][:, HEAD, 2].mean(axis=1)
-    usable &= np.nan_to_num(depth) > 0
+    usable, fit_why = _fit_why(has_fit, missing, {**finite, "head not in front of the camera": ~usable | (depth > 0)})
     ppm = camera.pinhole_pixels_per_metre(depth, calibration.focal).astype(np.float32)
     pose = np.concatenate([inputs["global_orient"], inputs["body_pose"]], axis=1)
-    return _assemble(people, projected.astype(np.float32), ppm, has_fit, usable, params, problems, pose=pose,
-                     betas=inputs["betas"], joints=joints, transl=inputs["transl"], body_model="smplx")
+    keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
+    return _assemble(raw, people, keypoints_missing, projected.astype(np.float32), ppm, has_fit, usable, fit_why,
+                     params, problems, pose=pose, betas=inputs["betas"], joints=joints, transl=inputs["transl"],
+                     body_model="smplx")
 
 
-def _assemble(people, projected, ppm, has_fit, usable, params, problems, **fit) -> dict:
+def _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
+              **fit) -> dict:
     frames = len(has_fit)
     person = quality.best_person(projected, people.people, people.count, ppm, params["match_min_confidence"])
     keypoints = people.people[np.arange(frames), person]
@@ -111,32 +144,66 @@ def _assemble(people, projected, ppm, has_fit, usable, params, problems, **fit) 
     status[people.count == 0] = quality.NO_KEYPOINTS
     status[has_fit & ~usable] = quality.BAD_FIT
     status[~has_fit] = quality.NO_FIT
+    why = np.where(people.present, "OpenPose found no person in this frame", keypoints_missing).astype(object)
+    for frame, problem in people.problems.items():
+        why[frame] = problem
+    why = np.where(status == quality.NO_KEYPOINTS, why, fit_why)
+    why[status == quality.OK] = ""
+    starts = np.flatnonzero(np.r_[True, why[1:] != why[:-1]]) if frames else np.zeros(0, np.int64)
+    prefix = f"{raw}{os.sep}"
+    texts = np.array([str(w).replace(prefix, "") for w in why[starts]], dtype=object)
     return {"keypoints": keypoints, "projected": projected, "pixels_per_metre": ppm, "status": status,
-            "person": person.astype(np.int16), "problems": problems, **fit}
+            "person": person.astype(np.int16), "why_start": starts.astype(np.int64), "why": texts,
+            "problems": problems, **fit}
+
+
+def read_why(f: h5py.File) -> np.ndarray:
+    """(F,) why each frame of an extract file has its status ("" for OK frames)."""
+    starts, texts = f["why_start"][:], f["why"].asstr()[:]
+    return np.repeat(np.array(texts, dtype=object), np.diff(np.r_[starts, int(f.attrs["frames"])]))
+
+
+def _content(data: dict) -> str:
+    """The sha256 of an extract file's datasets, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(data):
+        value = data[name]
+        h.update(name.encode())
+        h.update("\0".join(value).encode() if value.dtype == object else np.ascontiguousarray(value).tobytes())
+    return h.hexdigest()
+
+
+def _reusable(target: Path, fingerprint: str) -> dict | None:
+    """The summary of a file an earlier, interrupted run wrote with this fingerprint, if its content is sound."""
+    try:
+        with h5py.File(target, "r") as f:
+            if f.attrs.get("fingerprint") != fingerprint:
+                return None
+            data = {k: f[k].asstr()[:].astype(object) if f[k].dtype.kind == "O" else f[k][:] for k in f}
+            if f.attrs.get("content") == _content(data):
+                return _summary(f.attrs, data["status"], target)
+    except (OSError, KeyError):
+        pass  # unreadable or incomplete leftovers are redone
+    return None
 
 
 def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, body_models, row: dict) -> dict:
-    """Extract one video into ``out/<id>.h5`` unless a file with the same fingerprint is there."""
+    """Extract one video into ``out/<id>.h5`` unless a sound file with the same fingerprint is there."""
     target = out / f"{row['id']}.h5"
     fingerprint = manifest.digest(VERSION, params, row["fingerprint"])[:20]
-    if target.exists():
-        try:
-            with h5py.File(target, "r") as f:
-                if f.attrs.get("fingerprint") == fingerprint:
-                    return _summary(f.attrs, f["status"][:], target)  # done by an earlier, interrupted run
-        except OSError:
-            pass  # unreadable leftovers are redone
+    if target.exists() and (done := _reusable(target, fingerprint)) is not None:
+        return done
     data = _prox(raw, row, params, layout, body_models) if kind == "prox" else _charades(raw, row, params)
     problems = data.pop("problems")
     body_model = data.pop("body_model")
-    with manifest.atomic_path(target) as tmp:
-        with h5py.File(tmp, "w", track_order=False) as f:
-            for key, value in data.items():
-                f.create_dataset(key, data=value, track_times=False)
-            f.attrs.update(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]),
-                           width=int(row["width"]), height=int(row["height"]), body_model=body_model,
-                           fingerprint=fingerprint, problems=json.dumps(problems))
-            attrs = dict(f.attrs)
+    with manifest.hdf5_file(target, track_order=False) as f:
+        for key, value in data.items():
+            dtype = h5py.string_dtype() if value.dtype == object else None
+            f.create_dataset(key, data=value, dtype=dtype, track_times=False)
+        f.attrs.update(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]),
+                       width=int(row["width"]), height=int(row["height"]), body_model=body_model,
+                       fingerprint=fingerprint, problems=json.dumps(problems), content=_content(data))
+        attrs = dict(f.attrs)
     return _summary(attrs, data["status"], target)
 
 
@@ -186,5 +253,16 @@ def _extract_all(step: Step) -> tuple[dict, dict]:
             videos[row["id"]] = {"status": "ok", **result}
     ok = [v for v in videos.values() if v["status"] == "ok"]
     counts = {"videos": len(rows), "videos_rejected": len(rows) - len(ok), "frames": sum(v["frames"] for v in ok),
-              **{reason: sum(v[reason] for v in ok) for reason in quality.STATUS_REASON.values()}}
+              **{reason: sum(v[reason] for v in ok) for reason in quality.STATUS_REASON.values()},
+              "problems": sum(v["problems"] for v in ok)}
     return counts, {"videos": videos}
+
+
+def notes(ctx, found: dict) -> list[str]:
+    counts, where = found["counts"], ctx.folder("filter") / "frames.csv"
+    said = [f"{plural(counts['videos_rejected'], 'video')} rejected, each with its reason in the extract manifest and in "
+            f"{where} (detail)"] if counts["videos_rejected"] else []
+    if counts.get("problems"):
+        said.append(f"{plural(counts['problems'], 'input file')} could not be used; the detail column of {where} names "
+                    "each with its problem")
+    return said

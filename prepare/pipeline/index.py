@@ -1,4 +1,10 @@
-"""index: one row per video with the inputs found, its rate, length and actions."""
+"""index: one row per video with the inputs found, its rate, length and actions.
+
+A rejected video's frames are accounted for all the same, counted from the best evidence there is
+(``frames_from``): its container, else its keypoint files (highest frame number + 1), else its annotated
+length at the dataset's median frame rate; a container whose duration disagrees with the annotated
+length by more than ``max_length_mismatch_s`` rejects the video. Messages name files relative to RAW.
+"""
 
 from __future__ import annotations
 
@@ -10,28 +16,31 @@ from .. import executor, manifest, segments
 from ..errors import PrepareError
 from ..formats import charades, openpose, prox, video
 from ..layout import Layout, load as load_layout, safe_id
-from . import Context, Plan, Step, read_csv, write_csv
+from . import Context, Plan, Step, plural, read_csv, write_csv
 
 VERSION = 1
 COLUMNS = ["id", "split", "status", "message", "video", "keypoints", "fits", "has_video", "has_keypoints",
-           "has_fits", "fps", "frames", "width", "height", "actions", "fingerprint"]
-# actions: segments.format_times, in seconds as annotated.
+           "has_fits", "fps", "frames", "frames_from", "width", "height", "length", "actions", "fingerprint"]
+# length: the annotated duration in seconds ("" where the dataset has none); actions: segments.format_times,
+# in seconds as annotated; frames_from: container, keypoints, annotation or none.
 
 
 def _rel(path: Path, raw: Path) -> str:
     return os.path.relpath(path, raw)
 
 
-def _row(layout: Layout, raw: Path, video_id: str, split: str, actions, problem: str | None = None) -> dict:
+def _row(layout: Layout, raw: Path, video_id: str, split: str, actions, problem: str | None = None,
+         length: float | None = None) -> dict:
     """One video's row: where its inputs are. An id that is not a plain name gets no paths at all."""
     if not safe_id(video_id):
         return {"id": video_id, "split": split, "video": "", "keypoints": "", "fits": "", "actions": "",
+                "length": "" if length is None else repr(length),
                 "problem": f"video id {video_id!r} is not a plain name (letters, digits, '.', '_', '-'); "
                            "no file is read or written for it"}
     where = {k: _rel(layout.path(raw, template, id=video_id), raw) for k, template in
              (("video", layout.color if layout.kind == "prox" else layout.videos), ("keypoints", layout.keypoints),
               ("fits", layout.fits))}
-    return {"id": video_id, "split": split, **where, "problem": problem,
+    return {"id": video_id, "split": split, **where, "problem": problem, "length": "" if length is None else repr(length),
             "actions": segments.format_times((a.label, a.start, a.end) for a in actions)}
 
 
@@ -54,7 +63,7 @@ def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
         path = raw / name
         if not path.exists():
             continue  # a dataset may ship one split only
-        rows += [_row(layout, raw, v.id, split, v.actions, v.problem and f"{path}: {v.problem}")
+        rows += [_row(layout, raw, v.id, split, v.actions, v.problem and f"{path}: {v.problem}", v.length)
                  for v in charades.read_annotations(path)]
     if not rows:
         raise PrepareError(raw, f"no annotation file found ({', '.join(layout.annotations.values())})")
@@ -89,24 +98,43 @@ def _stamp(raw: Path, row: dict) -> str:
     return manifest.digest(row["split"], row["actions"], stamp(video), manifest.folder_stamp(keypoints), fit_stamp)[:20]
 
 
-def _probe(raw: Path, kind: str, row: dict) -> dict:
-    """Fill in inputs found, rate, length and size; unreadable inputs reject the video."""
+def _probe(raw: Path, kind: str, tolerance: float, row: dict) -> dict:
+    """Fill in inputs found, rate, length and size; unreadable or contradictory inputs reject the video."""
     video_path, keypoints, fits = (raw / row[k] for k in ("video", "keypoints", "fits"))
     if not row["video"]:
         return {**row, "has_video": False, "has_keypoints": False, "has_fits": False, "status": "video_rejected",
-                "message": row["problem"], "fps": "", "frames": 0, "width": "", "height": ""}
+                "message": row["problem"], "fps": "", "frames": "", "frames_from": "", "width": "", "height": ""}
     row = {**row, "has_video": video_path.exists(), "has_keypoints": keypoints.is_dir(), "has_fits": fits.exists(),
-           "status": "ok", "message": "", "fps": "", "frames": "", "width": "", "height": ""}
+           "status": "ok", "message": "", "fps": "", "frames": "", "frames_from": "", "width": "", "height": ""}
     try:
         if row["problem"]:
             raise PrepareError(None, row["problem"])
         info = prox.probe(video_path) if kind == "prox" else video.probe(video_path)
-        row.update(fps=repr(info.fps), frames=info.frames, width=info.width, height=info.height)
+        row.update(fps=repr(info.fps), frames=info.frames, frames_from="container", width=info.width,
+                   height=info.height)
+        lasts = info.frames / info.fps
+        if row["length"] and abs(lasts - float(row["length"])) > tolerance:
+            raise PrepareError(video_path, f"lasts {lasts:.2f} s ({info.frames} frames at {info.fps:g} fps) but "
+                                           f"is annotated as {float(row['length']):g} s")
     except PrepareError as exc:
-        # Account for its frames all the same: as many as there are keypoint files.
-        count = sum(name.endswith(openpose.SUFFIX) for name in os.listdir(keypoints)) if keypoints.is_dir() else 0
-        row.update(status="video_rejected", message=str(exc), frames=count)
+        row.update(status="video_rejected", message=str(exc).replace(f"{raw}{os.sep}", ""))
+        if not row["frames_from"] and keypoints.is_dir():
+            names = [n for n in os.listdir(keypoints) if n.endswith(openpose.SUFFIX)]
+            numbers = [i for i in map(openpose.frame_index, names) if i is not None]
+            if names:
+                row.update(frames=max(numbers) + 1 if numbers else len(names), frames_from="keypoints")
     return row
+
+
+def _count_the_rest(rows: list[dict]) -> None:
+    """Rejected videos with no count yet: their annotated length at the dataset's median frame rate."""
+    rates = sorted(float(r["fps"]) for r in rows if r["frames_from"] == "container")
+    median = rates[len(rates) // 2] if rates else None
+    for row in rows:
+        if not row["frames_from"]:
+            known = median is not None and row.get("length")
+            row.update(frames=round(float(row["length"]) * median) if known else 0,
+                       frames_from="annotation" if known else "none")
 
 
 def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
@@ -124,10 +152,9 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
 
     def work():
         classes = charades.read_code_file(classes_path)
-        probed = executor.run(functools.partial(_probe, raw, layout.kind), rows, ctx.jobs, "index")
-        found = [{**(p if isinstance(p, dict) else {**dict.fromkeys(COLUMNS, ""), **r, "status": "video_rejected",
-                                                    "message": p.message, "frames": 0}),
-                  "fingerprint": s} for r, p, s in zip(rows, probed, stamps)]
+        probe = functools.partial(_probe, raw, layout.kind, step.params["max_length_mismatch_s"])
+        found = [{**p, "fingerprint": s} for p, s in zip(executor.run(probe, rows, ctx.jobs, "index"), stamps)]
+        _count_the_rest(found)
         write_csv(out / "videos.csv", COLUMNS, ([r[c] for c in COLUMNS] for r in found))
         write_csv(out / "classes.csv", ["code", "name"], classes.items())
         counts = {"videos": len(found), "videos_rejected": sum(r["status"] != "ok" for r in found),
@@ -138,6 +165,12 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
     inputs = [dataset, layout.as_dict(), str(raw), stamps, manifest.file_stamp(classes_path),
               [manifest.file_stamp(raw / a) for a in layout.annotations.values()]]
     return Plan(inputs, work)
+
+
+def notes(ctx: Context, found: dict) -> list[str]:
+    rejected = found["counts"]["videos_rejected"]
+    return [f"{plural(rejected, 'video')} rejected, each with its reason in {ctx.folder('index') / 'videos.csv'} (message)"] \
+        if rejected else []
 
 
 def videos(ctx: Context) -> list[dict]:

@@ -1,7 +1,8 @@
 """shard: the kept segments as HDF5 shards (schema v1), with ``manifest.json`` and ``sequences.csv``.
 
-Segments go to shards in a fixed order (split, video, segment), about ``shard_size_mb`` each; shards
-are written into a temporary folder that replaces ``WORK/shards`` only when complete.
+Segments go to shards in a fixed order (split, video, segment), about ``shard_size_mb`` each. They are
+written into a temporary folder which, once complete, becomes the generation that the link ``WORK/shards``
+points to (``manifest.publish``): a reader that resolves the folder once never mixes two generations.
 """
 
 from __future__ import annotations
@@ -110,13 +111,13 @@ def work(step: Step) -> tuple[dict, dict]:
                 "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
                 "fingerprint": fingerprint}
     manifest.write_json(partial / "manifest.json", contents)
-    manifest.replace_folder(partial, out)
+    manifest.publish(partial, out)
     return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_kept"]}, {}
 
 
 def verify(folder: str | Path) -> list[str]:
     """Problems found re-hashing the shards against ``manifest.json`` and checking schema and accounting."""
-    folder = Path(folder)
+    folder = Path(folder).resolve()  # one generation throughout
     try:
         contents = manifest.read_json(folder / "manifest.json")
     except FileNotFoundError:

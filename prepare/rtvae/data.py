@@ -4,6 +4,9 @@ Each item is a window of one sequence, of a length drawn from [``min_frames``, `
 = the 6D rotation of every joint plus the root translation relative to the window's first frame, the
 ordered action labels (K,) and per-frame membership (T, K). ``collate`` pads items into a batch with masks.
 
+The shard folder is opened through ``prepare.dataset.ShardFolder`` (resolved once; readers that open
+their files lazily per process), so a dataset pickles into DataLoader workers of any start method.
+
 Class balance (``draw``): a class first, uniformly over the classes present, then one of its action
 instances, uniformly, and a window around it; so every class is the focus of equally many windows.
 """
@@ -18,18 +21,14 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..dataset import ShardFolder, membership, pose_6d
 from ..errors import PrepareError
-from ..manifest import read_json
-from ..shards import ShardReader
-from .rotation import axis_angle_to_6d
 
 
 def features(pose: np.ndarray, transl: np.ndarray) -> torch.Tensor:
     """(T, P) axis-angle and (T, 3) metres -> (T, P/3*6 + 3): 6D rotations, translation from frame 0."""
-    pose = torch.as_tensor(pose, dtype=torch.float32)
-    six = axis_angle_to_6d(pose.reshape(len(pose), -1, 3)).reshape(len(pose), -1)
     transl = torch.as_tensor(transl, dtype=torch.float32)
-    return torch.cat([six, transl - transl[:1]], dim=1)
+    return torch.cat([pose_6d(pose), transl - transl[:1]], dim=1)
 
 
 class MotionDataset(Dataset):
@@ -43,16 +42,12 @@ class MotionDataset(Dataset):
 
     def __init__(self, shards: str | Path, split: str = "train", num_frames: int = 80, mode: str = "multi",
                  max_actions: int | None = None, min_frames: int | None = None, classes=(), top_classes: int = 0):
-        self.root = Path(shards)
-        try:
-            self.manifest = read_json(self.root / "manifest.json")
-        except FileNotFoundError:
-            raise PrepareError(self.root / "manifest.json", "no shard manifest; run `prepare shard` first") from None
-        self.classes = [c["code"] for c in self.manifest["classes"]]
-        self.class_names = [c["name"] for c in self.manifest["classes"]]
-        self.num_frames, self.min_frames = num_frames, min(min_frames or num_frames, num_frames)
+        self.folder = ShardFolder(shards)
+        self.root, self.manifest = self.folder.root, self.folder.manifest
+        self.classes, self.class_names = self.folder.classes, self.folder.class_names
+        self.split, self.num_frames, self.min_frames = split, num_frames, min(min_frames or num_frames, num_frames)
         self.mode, self.max_actions = mode, max_actions
-        self.readers = [ShardReader(self.root / s["file"]) for s in self.manifest["shards"] if s["split"] == split]
+        self.readers = self.folder.readers(split)
         keep = self._subset(list(classes), top_classes)
         self.index, self.actions = [], []
         for r, reader in enumerate(self.readers):
@@ -73,6 +68,17 @@ class MotionDataset(Dataset):
         self.present = sorted(self.occurrences)
         self._load = functools.lru_cache(maxsize=4096)(self._read)
 
+    def __getstate__(self) -> dict:  # the cache stays in its process
+        return {k: v for k, v in self.__dict__.items() if k != "_load"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._load = functools.lru_cache(maxsize=4096)(self._read)
+
+    def __repr__(self) -> str:
+        return (f"MotionDataset({str(self.root)!r}, split={self.split!r}, mode={self.mode!r}, sequences={len(self)}, "
+                f"classes={len(self.present)}, frames={self.min_frames}-{self.num_frames})")
+
     def _subset(self, codes: list[str], top: int) -> set[str] | None:
         if not codes and not top:
             return None
@@ -80,11 +86,8 @@ class MotionDataset(Dataset):
         if unknown:
             raise PrepareError(self.root, f"classes: unknown code {', '.join(unknown)}")
         if top:  # the N most frequent action classes of the training split (ties by code)
-            counts = Counter()
-            for s in self.manifest["shards"]:
-                if s["split"] == "train":
-                    with ShardReader(self.root / s["file"]) as reader:
-                        counts.update(a[0] for actions in reader.actions for a in actions)
+            counts = Counter(a[0] for reader in self.folder.readers("train") for actions in reader.actions
+                             for a in actions)
             codes = codes + [c for c, _ in sorted(counts.items(), key=lambda x: (-x[1], x[0]))[:top]]
         return set(codes)
 
@@ -140,10 +143,8 @@ class MotionDataset(Dataset):
             actions = [(label, 0, end - start)]
         else:
             start, end, actions = self._window(actions, length, size, rng, focus)
-        membership = torch.zeros(end - start, len(actions), dtype=torch.bool)
-        for k, (_, a, b) in enumerate(actions):
-            membership[a:b, k] = True
-        return {"x": features(pose[start:end], transl[start:end]), "membership": membership,
+        return {"x": features(pose[start:end], transl[start:end]),
+                "membership": membership([(a, b) for _, a, b in actions], end - start),
                 "labels": torch.tensor([self.classes.index(label) for label, _, _ in actions], dtype=torch.long)}
 
     def _window(self, actions, length: int, size: int, rng: np.random.Generator, focus: int | None):
