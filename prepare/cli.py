@@ -40,10 +40,10 @@ def _domain_errors(fn):
     return wrapper
 
 
-def _context(work, overrides, jobs=None, force=False, body_models=None):
+def _context(work, overrides, jobs=None, force=False, body_models=None, config=None):
     from .executor import default_jobs
     from .pipeline import Context, parameters
-    return Context(Path(work), parameters(overrides), jobs or default_jobs(), force, body_models,
+    return Context(Path(work), parameters(overrides, config), jobs or default_jobs(), force, body_models,
                    say=lambda message: click.echo(message, err=True))
 
 
@@ -62,9 +62,14 @@ raw_option = click.option("--raw", required=True, type=click.Path(exists=True, f
                           help="The raw dataset folder.")
 
 
+config_option = click.option("--config", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+                              help="A TOML file of stage settings, one table per stage ([filter] tau = 1.5); "
+                                   "--set wins over it. `prepare params` shows what is resolved.")
+
+
 def stage_options(fn):
     """The options every stage command shares."""
-    for option in (force_option, jobs_option, set_option, work_option):
+    for option in (force_option, jobs_option, set_option, config_option, work_option):
         fn = option(fn)
     return fn
 
@@ -130,10 +135,10 @@ def sample(dataset, out, videos, seconds, seed, profile, jobs):
 @raw_option
 @stage_options
 @_domain_errors
-def index(dataset, raw, work, overrides, jobs, force):
+def index(dataset, raw, work, config, overrides, jobs, force):
     """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
     from .pipeline import run as run_stage
-    _report(run_stage(_context(work, overrides, jobs, force), "index", dataset, raw), work)
+    _report(run_stage(_context(work, overrides, jobs, force, config=config), "index", dataset, raw), work)
 
 
 def _stage_command(name, doc):
@@ -141,9 +146,9 @@ def _stage_command(name, doc):
     @stage_options
     @body_option
     @_domain_errors
-    def command(work, overrides, jobs, force, body_models):
+    def command(work, config, overrides, jobs, force, body_models):
         from .pipeline import run as run_stage
-        _report(run_stage(_context(work, overrides, jobs, force, body_models), name), work)
+        _report(run_stage(_context(work, overrides, jobs, force, body_models, config), name), work)
     return command
 
 
@@ -155,26 +160,124 @@ _stage_command("report", "Write the filtered-frame report: WORK/reports/index.ht
 
 
 @main.command()
-@dataset_option
+@click.option("--dataset", type=click.Choice(DATASETS), default=None,
+              help="Which raw layout (manifests/<dataset>.toml) [required, unless --recipe gives it].")
 @raw_option
 @stage_options
 @body_option
 @click.option("--until", type=click.Choice(list(STAGE_BY_NAME)), default="report", show_default=True,
               help="Stop after this stage.")
 @click.option("--no-report", is_flag=True, help="Stop after shard (the same as --until shard): a quick tau sweep.")
+@click.option("--recipe", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Rebuild the dataset a recipe describes (`prepare recipe`): its layout and settings, after "
+                   "checking RAW against its fingerprints; the shards are then compared with its sha256s.")
 @_domain_errors
-def run(dataset, raw, work, overrides, jobs, force, body_models, until, no_report):
+def run(dataset, raw, work, config, overrides, jobs, force, body_models, until, no_report, recipe):
     """Run every stage: index, extract, filter, shard, report.
 
     Each stage does no work when its inputs and settings are unchanged.
     Example: prepare run --dataset charades --raw RAW --work WORK --jobs 4
     """
+    from . import recipe as recipes
+    from .executor import default_jobs
     from .pipeline import run_all
-    results = run_all(_context(work, overrides, jobs, force, body_models), dataset, raw,
+    wanted = None
+    if recipe is not None:
+        if config is not None:
+            raise click.UsageError("--recipe gives every setting; leave --config out")
+        wanted = recipes.read(recipe)
+        dataset = dataset or wanted["dataset"]
+        if dataset != wanted["dataset"]:
+            raise click.UsageError(f"--dataset {dataset}: the recipe is of {wanted['dataset']}")
+        differs = recipes.check(wanted, raw, jobs or default_jobs())
+        if differs:
+            for line in differs:
+                click.echo(line, err=True)
+            raise click.ClickException(f"RAW differs from the recipe in {len(differs)} inputs (above); nothing was run")
+        config = recipes.parameters(wanted)
+    elif dataset is None:
+        raise click.UsageError("Missing option '--dataset' (or give --recipe).")
+    results = run_all(_context(work, overrides, jobs, force, body_models, config), dataset, raw,
                       "shard" if no_report else until)
     if results[-1].stage == "report":
         click.echo(f"report: {results[-1].manifest['index']}", err=True)
     _warn_out_of_date(work)
+    if wanted is not None and results[-1].stage in ("shard", "report"):
+        differs = recipes.compare_shards(wanted, work)
+        for line in differs:
+            click.echo(line, err=True)
+        if differs:
+            raise click.ClickException(f"{len(differs)} shards differ from the recipe's (above)")
+        click.echo(f"the shards are byte-identical to the recipe's ({len(wanted['shards'])} shards)", err=True)
+
+
+@main.command()
+@work_option
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="The recipe file to write.")
+@jobs_option
+@_domain_errors
+def recipe(work, out, jobs):
+    """Write a recipe: everything needed to rebuild WORK's dataset exactly, without the licensed data.
+
+    It holds the layout, the settings, each kept sequence and dropped frame, each shard's sha256 and a
+    fingerprint of every raw input (no pixel, keypoint or body parameter). Rebuild with
+    `prepare run --recipe recipe.json --raw RAW --work NEW`.
+    Example: prepare recipe --work build/sample --out recipe.json
+    """
+    from . import manifest, recipe as recipes
+    from .executor import default_jobs
+    made = recipes.build(work, jobs or default_jobs())
+    manifest.write_json(out, made)
+    click.echo(f"{out}: {len(made['sequences'])} sequences, {len(made['videos'])} videos, "
+               f"{out.stat().st_size / 1e3:,.0f} kB", err=True)
+
+
+@main.command()
+@click.argument("first", type=click.Path(exists=True, path_type=Path))
+@click.argument("second", type=click.Path(exists=True, path_type=Path))
+@_domain_errors
+def diff(first, second):
+    """Say where two builds differ: each a WORK folder or a recipe file.
+
+    Parameters, videos, frames kept per reason, sequences, actions and shard bytes, one line each; exit 1
+    when they differ. Example: prepare diff build/sample recipe.json
+    """
+    from . import recipe as recipes
+    lines = recipes.diff(recipes.load(first), recipes.load(second))
+    for line in lines:
+        click.echo(line)
+    if lines:
+        raise click.exceptions.Exit(1)
+    click.echo(f"{first} and {second} are the same build", err=True)
+
+
+@main.command()
+@click.argument("stage", required=False, type=click.Choice(list(STAGE_BY_NAME)))
+@config_option
+@set_option
+@_domain_errors
+def params(stage, config, overrides):
+    """Print the resolved stage settings and where each comes from (stage file, --config or --set).
+
+    Example: prepare params filter --set filter.tau=1.5
+    """
+    from .params import resolve
+    values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config)
+    for name in [stage] if stage else list(STAGE_BY_NAME):
+        for key, value in values[name].items():
+            if key != "version":
+                click.echo(f"{name}.{key} = {_toml(value)}    # {sources[name][key]}")
+
+
+def _toml(value) -> str:
+    """A value as it is written in a settings file and after --set."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, list):
+        return "[" + ", ".join(map(_toml, value)) + "]"
+    return repr(value)
 
 
 @main.command()
@@ -235,41 +338,55 @@ def train(shards, out, model, steps, overrides, device, resume):
 @main.command()
 @click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="RUN/checkpoint.pt written by `prepare train`.")
-@click.option("--actions", required=True, metavar="CODE[:FRAMES],...",
-              help="The ordered actions, each with an optional frame count, e.g. c097:60,c151:90,c083 (only the "
-                   "last may omit its count and takes the rest). Without counts the model decides the timing.")
+@click.option("--actions", required=True, metavar="ACTION[:FRAMES],...",
+              help="The ordered actions, each a code or a class name (case-insensitive; a part of a name the "
+                   "checkpoint knows will do) with an optional frame count, e.g. c097:60,c151:90,c083 or "
+                   "'walk:60,sitting' (only the last may omit its count and takes the rest). Without counts the "
+                   "model decides the timing.")
 @click.option("--frames", type=click.IntRange(min=1), default=None,
               help="How many frames to generate [default: the sum of the frame counts].")
 @click.option("--chunk", type=click.IntRange(min=1), default=64, show_default=True,
               help="RTVAE: frames decoded per step of the recurrence (memory stays constant whatever --frames). "
                    "The ACTOR models decode all frames at once and take no frame counts.")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
-              help="FILE.npz, FILE.bvh, or a folder for --format mesh.")
-@click.option("--format", "fmt", type=click.Choice(["npz", "bvh", "mesh"]), default=None,
-              help="Output format [default: from the file name, else npz].")
+              help="FILE.npz (camera coordinates, as the shards), FILE.amass.npz (AMASS, Z-up), FILE.bvh (Y-up), "
+                   "FILE.npy (SMPL joint positions, Y-up), FILE.zip (a PLY mesh per frame, Y-up; needs a body "
+                   "model), or a folder with --format mesh.")
+@click.option("--format", "fmt", type=click.Choice(["npz", "amass", "bvh", "joints", "mesh"]), default=None,
+              help="Output format [default: from the file name].")
+@click.option("--preview", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write a skeleton animation, FILE.mp4 or FILE.gif, with each frame's action written on it.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @body_option
 @_domain_errors
-def generate(checkpoint, actions, frames, chunk, out, fmt, seed, device, body_models):
+def generate(checkpoint, actions, frames, chunk, out, fmt, preview, seed, device, body_models):
     """Generate motion for an ordered list of actions and any number of frames.
 
     Example: prepare generate --checkpoint build/runs/sample/checkpoint.pt --actions c097:120,c151 --frames 300
-    --out walk-sit.npz
+    --out walk-sit.bvh --preview walk-sit.mp4
     """
+    from . import export
     from .rtvae import generate as gen
-    fmt = fmt or ("bvh" if out.suffix == ".bvh" else "npz")
-    if fmt != "mesh" and not out.parent.is_dir():
-        raise PrepareError(out.parent, "the output folder does not exist")
-    codes, ends, frames = gen.parse_actions(actions, frames)
-    motion = gen.generate(checkpoint, codes, frames, seed, device, chunk, ends)
-    if fmt == "npz":
-        gen.write_npz(out, motion, body_models)
-    elif fmt == "bvh":
-        gen.write_bvh(out, motion)
-    else:
-        gen.write_meshes(out, motion, body_models)
-    click.echo(f"wrote {frames} frames of {actions} to {out}", err=True)
+    fmt = export.format_for(out, fmt)
+    targets = [out] if fmt != "mesh" or out.suffix.lower() == ".zip" else []
+    if preview is not None:
+        if preview.suffix.lower() not in export.PREVIEWS:
+            raise PrepareError(preview, f"unknown preview suffix {preview.suffix or '(none)'!r}: use "
+                                        f"{', '.join(export.PREVIEWS)}")
+        targets.append(preview)
+    for target in targets:
+        if not target.parent.is_dir():
+            raise PrepareError(target.parent, "the output folder does not exist")
+    names, ends, frames = gen.parse_actions(actions, frames)
+    motion = gen.generate(checkpoint, names, frames, seed, device, chunk, ends)
+    export.write(out, motion, fmt, body_models, say=lambda message: click.echo(message, err=True))
+    spans = ", ".join(f"{code} {start}-{end}" for code, start, end in
+                      zip(motion["actions"], [0, *motion["ends"][:-1]], motion["ends"]))
+    click.echo(f"wrote {frames} frames of {spans} ({motion['timing']} timing) to {out}", err=True)
+    if preview is not None:
+        export.write_preview(preview, motion, body_models)
+        click.echo(f"preview: {preview}", err=True)
 
 
 @main.command("train-recognizer")

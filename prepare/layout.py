@@ -23,6 +23,17 @@ def safe_id(text: str) -> bool:
     return SAFE_ID.fullmatch(text) is not None
 
 
+def within(folder: str | os.PathLike, name: str) -> Path:
+    """``folder / name`` for a file a stage writes or reads back: refused unless ``name`` is a plain file name.
+
+    Ids are checked where they are read (``safe_id``); this second guard keeps a bug from writing
+    anywhere but inside the stage's own folder.
+    """
+    if not safe_id(name):
+        raise ValueError(f"{name!r} is not a plain file name; nothing is written for it under {folder}")
+    return Path(folder) / name
+
+
 @dataclass(frozen=True)
 class Layout:
     """Path templates relative to RAW ({id}: video or recording, {scene}: PROX scene)."""

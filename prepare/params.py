@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from importlib import resources
 from typing import Callable
 
@@ -192,19 +193,44 @@ def _checked(table: str, values: dict, path) -> dict:
         raise PrepareError(path, f"bad value {exc}") from None
 
 
-def load(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = ()) -> dict[str, dict]:
-    """Resolved parameters of the named stages: their files, then ``stage.key=value`` overrides."""
+def load(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = (), config=None) -> dict[str, dict]:
+    """Resolved parameters of the named stages: their files, then a run's ``config`` file (TOML, one table
+    per stage), then ``stage.key=value`` overrides."""
+    return resolve(stages, overrides, config)[0]
+
+
+def resolve(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = (),
+            config=None) -> tuple[dict[str, dict], dict[str, dict]]:
+    """``load``'s parameters, and where each value came from: the stage file, the config file or --set."""
     params = {stage: _checked(stage, _read(stage), STAGE_FILES / f"{stage}.toml") for stage in stages}
+    sources = {stage: {k: f"stages/{stage}.toml" for k in params[stage]} for stage in stages}
+    if config is not None:  # a settings file, or tables given whole (a recipe's)
+        tables = config if isinstance(config, dict) else read_toml(Path(config), "run settings file not found")
+        for stage, table in tables.items():
+            if not isinstance(table, dict):
+                raise PrepareError(config, f"{stage} = ...: expected a table per stage, e.g. [filter] tau = 1.5")
+            for name, value in table.items():
+                try:
+                    _put(params, stage, name, value, stages)
+                except SettingError as exc:
+                    raise PrepareError(None if isinstance(config, dict) else config, str(exc)) from None
+                sources[stage][name] = "the recipe" if isinstance(config, dict) else str(config)
     for text in overrides:
         key, value = split(text)
         stage, _, name = key.partition(".")
-        if stage not in params:
-            raise SettingError(f"{key}: unknown stage {stage!r} (stages: {', '.join(stages)})")
-        if name not in params[stage] or name == "version":
-            known = ", ".join(f"{stage}.{k}" for k in params[stage] if k != "version") or "none"
-            raise SettingError(f"{key}: unknown parameter (known: {known})")
-        params[stage][name] = coerce(key, parse_value(value), params[stage][name])
-    return params
+        _put(params, stage, name, parse_value(value), stages)
+        sources[stage][name] = "--set"
+    return params, sources
+
+
+def _put(params: dict, stage: str, name: str, value, stages) -> None:
+    key = f"{stage}.{name}"
+    if stage not in params:
+        raise SettingError(f"{key}: unknown stage {stage!r} (stages: {', '.join(stages)})")
+    if name not in params[stage] or name == "version":
+        known = ", ".join(f"{stage}.{k}" for k in params[stage] if k != "version") or "none"
+        raise SettingError(f"{key}: unknown parameter (known: {known})")
+    params[stage][name] = coerce(key, value, params[stage][name])
 
 
 def load_trainer(overrides: tuple[str, ...] | list[str] = (), values: dict | None = None,

@@ -1,66 +1,175 @@
-"""Filtered-frame reports: plots (matplotlib, Agg) and static HTML pages that open from disk.
+"""Filtered-frame reports: static HTML pages that open from disk, built from Jinja2 templates.
 
-The pages are plain HTML with inline CSS: no scripts, no server, no network. Every figure on them is
-a PNG beside the HTML.
+The pages are HTML with inline CSS and SVG (the per-video timeline is drawn from the data, no image);
+the index has a small inline script that sorts and filters its video table, which reads the same
+without it. The dataset plots are PNGs beside the HTML (matplotlib, Agg). The templates ship in
+``prepare/templates``; every value they print is escaped.
 """
 
 from __future__ import annotations
 
-import html
+import functools
+import math
+import os
 from pathlib import Path
 
-import matplotlib
+import jinja2
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .quality import REASONS  # noqa: E402
+from . import reasons, segments
+from .quality import REASONS
 
 COLOURS = {"kept": "#b7e4b0", "no_keypoints": "#9e9e9e", "no_fit": "#8e6cc9", "bad_fit": "#333333",
            "deviation": "#e45756", "short_segment": "#f2a541", "video_rejected": "#5b5b5b"}
-STYLE = """
-body { font: 14px/1.45 system-ui, sans-serif; margin: 24px auto; max-width: 1100px; color: #222; padding: 0 16px; }
-h1 { font-size: 22px; } h2 { font-size: 18px; margin-top: 28px; border-bottom: 1px solid #ddd; }
-table { border-collapse: collapse; margin: 8px 0; } td, th { padding: 3px 10px; border-bottom: 1px solid #eee; }
-th { text-align: left; background: #f6f6f6; } td.n { text-align: right; font-variant-numeric: tabular-nums; }
-.swatch { display: inline-block; width: 11px; height: 11px; border-radius: 2px; margin-right: 5px; }
-figure { display: inline-block; margin: 6px; } figcaption { font-size: 12px; color: #555; max-width: 480px; }
-img.frame { width: 480px; image-rendering: pixelated; border: 1px solid #ccc; }
-img.plot { max-width: 100%; } .muted { color: #777; } code { background: #f3f3f3; padding: 0 3px; }
-"""
+# A deviation run by the part of the rule that fired (frames.csv's rule column).
+RULE_COLOURS = {"deviation": "#e45756", "confidence": "#4c9be8", "both": "#9d1d20"}
 
 
-def _page(title: str, body: str) -> str:
-    return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
-            f"<style>{STYLE}</style></head><body>\n{body}\n</body></html>\n")
+def colour(reason: str, rule: str = "") -> str:
+    return RULE_COLOURS.get(rule, COLOURS[reason]) if reason == "deviation" else COLOURS[reason]
 
 
-def _table(header: list[str], rows: list[list], numeric: set[int] = frozenset(), ids: dict | None = None) -> str:
-    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
-    lines = []
-    for r, row in enumerate(rows):
-        cells = []
-        for c, value in enumerate(row):
-            cell_id = f' id="{ids[(r, c)]}"' if ids and (r, c) in ids else ""
-            css = ' class="n"' if c in numeric else ""
-            text = f"{value:,}" if isinstance(value, (int, np.integer)) else str(value)
-            cells.append(f"<td{css}{cell_id}>{text}</td>")
-        lines.append("<tr>" + "".join(cells) + "</tr>")
-    return f"<table><tr>{head}</tr>\n" + "\n".join(lines) + "</table>"
+@functools.cache
+def _templates() -> jinja2.Environment:
+    env = jinja2.Environment(loader=jinja2.PackageLoader("prepare", "templates"), autoescape=True,
+                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
+    env.filters["num"] = lambda n: f"{int(n):,}"
+    env.globals.update(colour=colour, COLOURS=COLOURS, RULE_PARTS=reasons.RULE_PARTS, REASONS=REASONS)
+    return env
 
 
-def _swatch(reason: str) -> str:
-    return f'<span class="swatch" style="background:{COLOURS[reason]}"></span>{reason}'
+def render(template: str, **values) -> str:
+    return _templates().get_template(template).render(**values)
+
+
+def value_text(value) -> str:
+    """A parameter as a person writes it: 1.5, true, Neck, RHip, LHip (not Python's repr)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return ", ".join(value_text(v) for v in value) or "(none)"
+    if isinstance(value, dict):
+        return ", ".join(f"{k} = {value_text(v)}" for k, v in value.items()) or "(none)"
+    return "(none)" if value is None or value == "" else str(value)
+
+
+def relative(text: str, *folders: str | os.PathLike) -> str:
+    """``text`` with every path under one of ``folders`` (RAW, WORK) written relative to it."""
+    for folder in folders:
+        for form in {os.fspath(folder), os.path.abspath(folder)}:
+            text = text.replace(form.rstrip(os.sep) + os.sep, "")
+    return text
+
+
+def actions_text(actions: str, classes: dict[str, str]) -> list[str]:
+    """A segment's actions ("code start end;...") as "c097 Sitting in a chair: frames 0-80"."""
+    return [f"{named(a.label, classes)}: frames {a.start}–{a.end}" for a in segments.parse_actions(actions)]
+
+
+def named(code: str, classes: dict[str, str]) -> str:
+    return f"{code} {classes[code]}" if code in classes else code
+
+
+def neighbours(order: list[str], dropped: dict[str, set[str]]) -> dict[str, dict]:
+    """Per page, in ``order``: the previous and next page, and the next page with drops of each reason."""
+    found, after = {}, {}
+    for i in range(len(order) - 1, -1, -1):
+        video = order[i]
+        found[video] = {"previous": order[i - 1] if i else None, "next": order[i + 1] if i + 1 < len(order) else None,
+                        "next_with": dict(after)}
+        after.update(dict.fromkeys(dropped[video], video))
+    return found
+
+
+def pick_runs(runs: list[reasons.Run], cap: int) -> list[reasons.Run]:
+    """The runs that get an overlay, at most ``cap``, in frame order: the longest run of each reason first
+    (longest first), then the second longest of each, and so on."""
+    rank = {}
+    for reason in REASONS:
+        mine = sorted((r for r in runs if r.reason == reason), key=lambda r: -r.length)
+        rank.update({id(r): k for k, r in enumerate(mine)})
+    turns = sorted(runs, key=lambda r: (rank[id(r)], -r.length, r.start))
+    return sorted(turns[:cap], key=lambda r: r.start)
+
+
+def _nice_step(span: float, ticks: int = 10) -> float:
+    raw = span / ticks
+    power = 10 ** math.floor(math.log10(raw)) if raw > 0 else 1
+    return next(m * power for m in (1, 2, 5, 10) if m * power >= raw)
+
+
+def _path(x: np.ndarray, y: np.ndarray) -> str:
+    """An SVG path through the finite points, broken where y is not finite."""
+    parts, pen = [], "M"
+    for a, b in zip(x, y):
+        if not np.isfinite(b):
+            pen = "M"
+            continue
+        parts.append(f"{pen}{a:.1f},{b:.1f}")
+        pen = "L"
+    return " ".join(parts)
+
+
+def timeline(median: np.ndarray, bad_joints: np.ndarray, runs: list[reasons.Run], tau: float, max_bad: int,
+             joints: int, width: int = 1000) -> dict:
+    """The geometry of a video's timeline (median deviation above, bad joints below, dropped runs as bands)."""
+    frames = len(median)
+    left, right, top_h, gap, bottom_h = 64, 12, 130, 14, 70
+    plot_w = width - left - right
+    x_of = lambda f: left + np.asarray(f, float) * plot_w / max(frames, 1)  # noqa: E731 (frame f spans [f, f+1))
+    finite = median[np.isfinite(median)]
+    ceiling = max(2 * tau, min(float(finite.max(initial=0)), 5 * tau))
+    top_y = lambda v: 8 + top_h * (1 - np.clip(v, 0, ceiling) / ceiling)  # noqa: E731
+    base = 8 + top_h + gap
+    bottom_y = lambda n: base + bottom_h * (1 - np.asarray(n, float) / joints)  # noqa: E731
+    centres = x_of(np.arange(frames) + 0.5)
+    steps = " ".join(f"H{x_of(f + 1):.1f} V{bottom_y(n):.1f}" for f, n in enumerate(bad_joints[1:]))
+    bad_path = f"M{left},{bottom_y(bad_joints[0]):.1f} {steps} H{left + plot_w}" if frames else ""
+    step = max(1, int(_nice_step(frames)))
+    return {
+        "width": width, "height": base + bottom_h + 30, "left": left, "right": left + plot_w,
+        "top": 8, "top_bottom": 8 + top_h, "base": base, "bottom": base + bottom_h,
+        "deviation_path": _path(centres, np.where(np.isfinite(median), top_y(median), np.nan)),
+        "bad_path": bad_path, "tau_y": f"{top_y(tau):.1f}", "tau_label_y": f"{top_y(tau) - 3:.1f}",
+        "tau": f"{tau:g}", "ceiling": f"{ceiling:.3g}",
+        "clipped": bool(finite.size and finite.max() > ceiling),
+        "max_bad_y": f"{bottom_y(max_bad):.1f}", "max_bad_label_y": f"{bottom_y(max_bad) - 3:.1f}",
+        "max_bad": max_bad, "joints": joints,
+        "bands": [{"x": f"{x_of(r.start):.1f}", "w": f"{x_of(r.end) - x_of(r.start):.1f}",
+                   "colour": colour(r.reason, r.rule), "title": f"{r.frames}: {r.label}"}
+                  for r in runs],
+        "ticks": [(f"{x_of(f):.1f}", f) for f in range(0, frames + 1, step)],
+    }
+
+
+def index_page(**values) -> str:
+    """The dataset's page (see templates/index.html for the values it takes)."""
+    return render("index.html", **values)
+
+
+def video_page(**values) -> str:
+    """One video's page (see templates/video.html for the values it takes)."""
+    return render("video.html", **values)
+
+
+# Dataset plots: PNGs, drawn once per report (matplotlib is imported only here).
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
 
 
 def _save(fig, path: Path) -> None:
     fig.savefig(path, dpi=90, metadata={"Software": None})
-    plt.close(fig)
+    _pyplot().close(fig)
 
 
 def histogram(values, path: Path, title: str, xlabel: str, bins=20) -> None:
-    fig, ax = plt.subplots(figsize=(5, 2.6), layout="constrained")
+    fig, ax = _pyplot().subplots(figsize=(5, 2.6), layout="constrained")
     ax.hist(values, bins=bins, color="#4c78a8", edgecolor="white")
     ax.set(title=title, xlabel=xlabel, ylabel="sequences")
     _save(fig, path)
@@ -69,7 +178,7 @@ def histogram(values, path: Path, title: str, xlabel: str, bins=20) -> None:
 def coverage(before: dict[str, int], after: dict[str, int], names: dict[str, str], path: Path, top: int = 30) -> None:
     """Frames per class annotated in the input, and kept in the shards (the classes with most frames)."""
     codes = sorted(before, key=lambda c: -before[c])[:top]
-    fig, ax = plt.subplots(figsize=(7, 0.28 * len(codes) + 1.2), layout="constrained")
+    fig, ax = _pyplot().subplots(figsize=(7, 0.28 * len(codes) + 1.2), layout="constrained")
     y = np.arange(len(codes))
     ax.barh(y, [before[c] for c in codes], color="#c9d6e8", label="annotated")
     ax.barh(y, [after.get(c, 0) for c in codes], height=0.5, color="#4c78a8", label="kept")
@@ -78,104 +187,3 @@ def coverage(before: dict[str, int], after: dict[str, int], names: dict[str, str
     ax.set(xlabel="frames", title="Frames per action class")
     ax.legend(loc="lower right", fontsize=8)
     _save(fig, path)
-
-
-def timeline(median: np.ndarray, bad_joints: np.ndarray, reason: np.ndarray, tau: float, max_bad: int,
-             path: Path, title: str) -> None:
-    """Per-frame deviation and bad-joint count, with tau drawn and kept/dropped bands by reason."""
-    frames = np.arange(len(median))
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(10, 3.6), sharex=True, gridspec_kw={"height_ratios": [3, 2]},
-                                      layout="constrained")
-    labels = ["kept", *REASONS]
-    bands = _bands(reason)
-    for value, a, b in bands:
-        colour = COLOURS[labels[value + 1]]
-        for ax in (top, bottom):
-            ax.axvspan(a - 0.5, b - 0.5, color=colour, alpha=0.45 if value >= 0 else 0.3, lw=0)
-    ceiling = max(3 * tau, float(np.nanmax(median, initial=0)) if np.isfinite(median).any() else 0)
-    top.plot(frames, np.clip(median, 0, ceiling), color="#1f3b73", lw=1)
-    top.axhline(tau, color="#e45756", ls="--", lw=1)
-    top.text(len(median), tau, f" τ = {tau:g}", va="center", fontsize=8, color="#e45756")
-    top.set(ylabel="median deviation\n(head sizes)", title=title)
-    bottom.plot(frames, bad_joints, color="#444", lw=1, drawstyle="steps-mid")
-    bottom.axhline(max_bad, color="#e45756", ls="--", lw=1)
-    bottom.set(ylabel="bad joints", xlabel="frame")
-    bottom.set_xlim(-0.5, len(median) - 0.5)
-    present = sorted({labels[v + 1] for v, _, _ in bands}, key=labels.index)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=COLOURS[n], alpha=0.6) for n in present]
-    top.legend(handles, present, fontsize=7, loc="upper left", ncol=len(present), framealpha=0.8)
-    _save(fig, path)
-
-
-def _bands(reason: np.ndarray):
-    """(value, start, end) runs of equal values."""
-    if not len(reason):
-        return []
-    edges = np.flatnonzero(np.diff(reason)) + 1
-    starts = np.concatenate([[0], edges])
-    ends = np.concatenate([edges, [len(reason)]])
-    return [(int(reason[a]), int(a), int(b)) for a, b in zip(starts, ends)]
-
-
-def index_page(totals: dict, videos: list[dict], dropped_actions: list[dict], parameters: dict,
-               dataset: str, plots: list[tuple[str, str]], pages: set[str]) -> str:
-    t = totals
-    share = (lambda n: f"{100 * n / t['frames_in']:.1f} %") if t["frames_in"] else (lambda n: "")
-    ids = {(0, 1): "videos", (1, 1): "videos_rejected", (2, 1): "frames_in", (3, 1): "frames_kept",
-           (4, 1): "sequences", (5, 1): "actions"}
-    summary = _table(["", "count", ""], [
-        ["videos", t["videos"], ""], ["videos rejected", t["videos_rejected"], ""],
-        ["frames in", t["frames_in"], ""], ["frames kept", t["frames_kept"], share(t["frames_kept"])],
-        ["sequences", t["sequences"], ""], ["actions in sequences", t["actions"], ""]], {1, 2}, ids)
-    dropped = _table(["reason", "frames", ""], [[_swatch(r), t["frames_dropped"][r], share(t["frames_dropped"][r])]
-                                                 for r in REASONS],
-                     {1, 2}, {(i, 1): f"dropped_{r}" for i, r in enumerate(REASONS)})
-    figures = "".join(f'<figure><img class="plot" src="{src}" alt="{html.escape(alt)}"></figure>' for src, alt in plots)
-    rows = []
-    for v in videos:
-        name = html.escape(v["video"])
-        link = f'<a href="videos/{name}.html">{name}</a>' if v["video"] in pages else name
-        rows.append([link, v["split"], v["status"], int(v["frames"]), int(v["kept"]),
-                     *(int(v[r]) for r in REASONS)])
-    video_table = _table(["video", "split", "status", "frames", "kept", *REASONS], rows, set(range(3, 5 + len(REASONS))))
-    rejected = [v for v in videos if v["status"] != "ok"]
-    rejected_html = _table(["video", "message"], [[html.escape(v["video"]), html.escape(v["message"])] for v in rejected]) \
-        if rejected else '<p class="muted">none</p>'
-    actions_html = _table(["video", "label", "start s", "end s", "reason"],
-                          [[html.escape(a["video"]), a["label"], a["start"], a["end"], a["reason"]]
-                           for a in dropped_actions]) if dropped_actions else '<p class="muted">none</p>'
-    params = "".join(f"<h3>{stage}</h3>" + _table(["parameter", "value"], [[k, html.escape(str(v))]
-                                                                            for k, v in values.items()])
-                     for stage, values in parameters.items())
-    body = (f"<h1>Filtered-frame report: {html.escape(dataset)}</h1>"
-            f"<h2>Summary</h2>{summary}<h2>Dropped frames by reason</h2>{dropped}"
-            f"<h2>Sequences and actions</h2>{figures}"
-            f"<h2>Videos</h2>{video_table}"
-            f"<h2>Rejected videos</h2>{rejected_html}"
-            f"<h2>Annotated actions that reach no frame</h2>{actions_html}"
-            f"<h2>Parameters</h2>{params}"
-            f'<p class="muted">Tables for pandas: <a href="videos.csv">videos.csv</a>, '
-            f'<a href="frames.csv">frames.csv</a>, <a href="segments.csv">segments.csv</a>.</p>')
-    return _page(f"{dataset} report", body)
-
-
-def video_page(video: dict, segments_rows: list[dict], overlays: list[tuple[str, str]], timeline_src: str | None,
-               tau: float) -> str:
-    name = html.escape(video["video"])
-    counts = _table(["", "frames"], [["kept", int(video["kept"])]] +
-                    [[_swatch(r), int(video[r])] for r in REASONS if int(video[r])], {1})
-    seg = _table(["sequence", "source frames", "length", "actions (frames in the sequence)"],
-                 [[f"{name}_{s['segment']}", f"{s['start']}–{s['end']}", int(s["length"]),
-                   html.escape(s["actions"].replace(";", "; ")) or "—"] for s in segments_rows], {2}) \
-        if segments_rows else '<p class="muted">no segment kept</p>'
-    plot = f'<img class="plot" src="{timeline_src}" alt="per-frame deviation of {name}">' if timeline_src else ""
-    figures = "".join(f'<figure><img class="frame" src="{src}" alt="{html.escape(text)}">'
-                      f"<figcaption>{html.escape(text)}</figcaption></figure>" for src, text in overlays)
-    legend = ('<p class="muted"><span class="swatch" style="background:#3cdc50"></span>OpenPose keypoints '
-              '<span class="swatch" style="background:#ff50c8"></span>projected fit, white lines join each pair. '
-              f'A joint is bad when they are more than τ = {tau:g} head sizes apart.</p>')
-    message = f"<p>Rejected: {html.escape(video['message'])}</p>" if video["status"] != "ok" else ""
-    body = (f'<p><a href="../index.html">← report</a></p><h1>{name} <span class="muted">({video["split"]}, '
-            f'{int(video["frames"]):,} frames)</span></h1>{message}{counts}{plot}'
-            f"<h2>Kept segments</h2>{seg}<h2>Frames</h2>{legend}{figures}")
-    return _page(f"{video['video']} report", body)

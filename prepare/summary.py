@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
-from . import manifest
+from . import manifest, reasons
 from .errors import PrepareError
-from .pipeline import read_csv
-from .quality import REASONS
+from .pipeline import out_of_date, read_csv
+from .quality import REASONS, FilterParams
 
 
 def _need(path: Path):
@@ -15,6 +16,16 @@ def _need(path: Path):
     if found is None:
         raise PrepareError(path, "not complete; run `prepare run` first")
     return found
+
+
+def _definitions(work: Path, codes: list[str]) -> list[str]:
+    """The definitions of the reason codes shown, with the filter's values."""
+    if not codes:
+        return []
+    found = manifest.read_manifest(work / "filter")
+    text = reasons.definitions(FilterParams.from_params(found["parameters"]) if found else None)
+    width = max(len(c) for c in codes)
+    return ["reasons:", *(f"  {code:<{width}}  {text[code]}" for code in codes)]
 
 
 def dataset(work: str | Path) -> str:
@@ -26,12 +37,22 @@ def dataset(work: str | Path) -> str:
     lines = [f"dataset {contents['dataset']}: {t['videos']} videos ({t['videos_rejected']} rejected), "
              f"{t['sequences']} sequences, {t['actions']} actions in {len(contents['shards'])} shards",
              f"  frames in  {t['frames_in']:>9,d}", f"  kept       {share(t['frames_kept'])}"]
-    lines += [f"  {reason:<13}{share(t['frames_dropped'][reason])}" for reason in REASONS if t["frames_dropped"][reason]]
+    shown = [reason for reason in REASONS if t["frames_dropped"][reason]]
+    lines += [f"  {reason:<13}{share(t['frames_dropped'][reason])}" for reason in shown]
+    lines += _definitions(work, shown)
+    if (stale := out_of_date(work)) is not None:
+        lines.append(f"warning: {stale}")
     lines.append(f"shards: {work / 'shards'}")
     report = work / "reports" / "index.html"
     if report.exists():
         lines.append(f"report: {report}")
     return "\n".join(lines)
+
+
+def _frames_of(path: Path, video_id: str) -> list[dict]:
+    """frames.csv's rows of one video (the file lists a video's frames together)."""
+    with open(path, newline="", encoding="utf-8") as f:
+        return [r for r in csv.DictReader(f) if r["video"] == video_id]
 
 
 def video(work: str | Path, video_id: str) -> str:
@@ -41,15 +62,21 @@ def video(work: str | Path, video_id: str) -> str:
     if not rows:
         raise PrepareError(work / "filter" / "videos.csv", f"no video {video_id!r}")
     row = rows[0]
-    lines = [f"video {video_id} ({row['split']}): {row['frames']} frames, {row['kept']} kept"
-             + (f" - rejected: {row['message']}" if row["status"] != "ok" else "")]
-    lines += [f"  {reason:<13}{int(row[reason]):>7,d}" for reason in REASONS if int(row[reason])]
+    status = "" if row["status"] == "ok" else f" - {reasons.STATUS_TEXT.get(row['status'], row['status'])}"
+    lines = [f"video {video_id} ({row['split']}): {row['frames']} frames, {row['kept']} kept{status}"
+             + (f": {row['message']}" if status and row["message"] else "")]
+    shown = [reason for reason in REASONS if int(row[reason])]
+    lines += [f"  {reason:<13}{int(row[reason]):>7,d}" for reason in shown]
+    frames = _frames_of(work / "filter" / "frames.csv", video_id)
+    runs = list(reasons.runs(frames))
+    lines.append(f"dropped runs ({len(runs)}):")
+    lines += [f"  {r.frames}  {r.label}"
+              + (f"  {'frame ' + str(r.shown) + ': ' if r.varies else ''}{r.detail}" if r.detail else "") for r in runs]
     segments = [r for r in read_csv(work / "filter" / "selection.csv") if r["video"] == video_id]
     lines.append(f"segments ({len(segments)}):")
     lines += [f"  {video_id}_{s['segment']}  frames {s['start']}-{s['end']} ({s['length']})  {s['actions'] or '-'}"
               for s in segments]
-    frames = [r for r in read_csv(work / "filter" / "frames.csv") if r["video"] == video_id and r["median_deviation"]]
-    worst = sorted(frames, key=lambda r: -float(r["median_deviation"]))[:5]
+    worst = sorted((r for r in frames if r["median_deviation"]), key=lambda r: -float(r["median_deviation"]))[:5]
     if worst:
         lines.append("worst frames (median deviation in head sizes):")
         lines += [f"  frame {r['frame']:>6}  {r['reason']:<13} median {float(r['median_deviation']):6.2f}  "
@@ -59,4 +86,4 @@ def video(work: str | Path, video_id: str) -> str:
     overlays = work / "reports" / "videos" / video_id
     if overlays.exists():
         lines.append(f"overlays: {overlays}")
-    return "\n".join(lines)
+    return "\n".join(lines + _definitions(work, shown))

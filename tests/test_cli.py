@@ -128,6 +128,7 @@ def test_a_stage_run_alone_says_what_is_now_out_of_date_and_an_empty_result_warn
     stale = f"warning: {work / 'shards'} is out of date: `prepare filter` ran after it"
     assert stale in result.output
     assert stale in runner.invoke(cli.main, ["verify", str(work / "shards")], catch_exceptions=False).output
+    assert stale in runner.invoke(cli.main, ["inspect", str(work)], catch_exceptions=False).output
     result = runner.invoke(cli.main, ["shard", "--work", str(work), "--set", "filter.tau=0.01"], catch_exceptions=False)
     assert result.exit_code == 0 and "out of date" in result.output  # the report is now behind the shards
     assert "out of date" not in runner.invoke(cli.main, ["report", "--work", str(work), "--set", "filter.tau=0.01"],
@@ -144,3 +145,30 @@ def test_run_until_a_stage_stops_there(charades_raw, tmp_path):
                                            str(work), "--no-report"], catch_exceptions=False)
     assert result.exit_code == 0 and (work / "shards" / "manifest.json").exists() and not (work / "reports").exists()
     assert "filter   up to date" in result.output
+
+
+def test_a_run_takes_its_settings_from_one_file_and_params_shows_their_sources(charades_raw, tmp_path):
+    config = tmp_path / "run.toml"
+    config.write_text('[filter]\nmin_length = 20\ntau = 3.0\n[shard]\ncompression = "gzip"\n')
+    result = CliRunner().invoke(cli.main, ["params", "--config", str(config), "--set", "filter.tau=2"],
+                                catch_exceptions=False)
+    assert result.exit_code == 0
+    lines = result.output.splitlines()
+    assert "filter.tau = 2.0    # --set" in lines and f"filter.min_length = 20    # {config}" in lines
+    assert "filter.min_confidence = 0.1    # stages/filter.toml" in lines
+    echoed = tmp_path / "echoed.toml"  # what params prints is itself a settings file
+    echoed.write_text(result.output)
+    again = CliRunner().invoke(cli.main, ["params", "filter", "--config", str(echoed)], catch_exceptions=False)
+    assert [line.split("#")[0] for line in again.output.splitlines()] == \
+        [line.split("#")[0] for line in lines if line.startswith("filter.")]
+    work = tmp_path / "work"
+    result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work",
+                                           str(work), "--config", str(config), "--no-report"], catch_exceptions=False)
+    assert result.exit_code == 0
+    assert json.loads((work / "filter" / "_manifest.json").read_text())["parameters"]["min_length"] == 20
+    config.write_text("[filter]\nmin_lenth = 20\n")
+    result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work",
+                                           str(work), "--config", str(config)], catch_exceptions=False)
+    assert result.exit_code == 1 and result.output.strip() == \
+        f"Error: {config}: filter.min_lenth: unknown parameter (known: filter.tau, filter.min_confidence, " \
+        "filter.max_bad_joints, filter.min_length, filter.head_size_m, filter.excluded_joints)"

@@ -1,3 +1,4 @@
+import json
 import numpy as np
 import pytest
 
@@ -66,3 +67,12 @@ def test_bad_files(tmp_path):
     (tmp_path / "w.json").write_text("[[1, 0], [0, 1]]")
     with pytest.raises(PrepareError, match="expected a 4x4 matrix"):
         prox.read_cam2world(tmp_path / "w.json")
+
+
+@pytest.mark.parametrize("f", [[float("nan"), 877.4], [902.6, float("inf")], [0.0, 877.4]])
+def test_a_calibration_with_values_that_are_not_finite_is_refused(tmp_path, f):
+    data = json.loads((DATA / "SLPfork_calibration_Color.json").read_text())
+    data["f"] = f
+    (tmp_path / "Color.json").write_text(json.dumps(data))  # Python's json writes NaN and Infinity
+    with pytest.raises(PrepareError, match="not finite, or a focal length <= 0"):
+        prox.read_calibration(tmp_path / "Color.json")

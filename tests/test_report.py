@@ -1,6 +1,8 @@
-"""The filtered-frame report: its numbers, its files, its overlays, and that a browser opens it."""
+"""The filtered-frame report: its numbers, its files, its overlays, why frames were dropped, and that a
+browser opens it."""
 
 import csv
+import itertools
 import re
 import shutil
 import subprocess
@@ -9,8 +11,10 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+from click.testing import CliRunner
+from markupsafe import escape
 
-from prepare import manifest, overlay, quality
+from prepare import __version__, cli, manifest, overlay, quality, reasons, report
 from prepare.pipeline import run
 
 from conftest import make_context
@@ -18,6 +22,30 @@ from conftest import make_context
 
 def referenced(page):
     return re.findall(r'(?:src|href)="([^"#]+)"', page.read_text())
+
+
+def read(path):
+    with open(path, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def dropped_runs(work, video):
+    """(reason, rule, first, last) of the runs of consecutive frames.csv rows with the same reason and rule."""
+    frames = [r for r in read(work / "filter" / "frames.csv") if r["video"] == video]
+    found = []
+    for (reason, rule), group in itertools.groupby(frames, key=lambda r: (r["reason"], r.get("rule", ""))):
+        numbers = [int(r["frame"]) for r in group]
+        for _, run_ in itertools.groupby(enumerate(numbers), key=lambda p: p[1] - p[0]):  # consecutive frames
+            run_ = [f for _, f in run_]
+            found.append((reason, rule, run_[0], run_[-1]))
+    return found
+
+
+def run_rows(page):
+    """The dropped-run table of a video page: (first, last, reason, part of the rule, overlay cell)."""
+    return [(int(a), int(b or a), reason, part, cell) for a, b, reason, part, cell in re.findall(
+        r'<tr class="run" data-reason="\w+"><td class="nowrap">(\d+)(?:–(\d+))?</td>.*?<code>(\w+)</code></td>'
+        r'<td>([^<]*)</td>\n<td>.*?</td>\n<td>(.*?)</td></tr>', page.read_text(), re.S)]
 
 
 def test_report_numbers_equal_the_shard_manifest(charades_work):
@@ -82,7 +110,9 @@ def test_prox_report_draws_on_the_mirrored_colour_frames(prox_work):
     video = "N3Office_00150_01"
     shown = sorted((prox_work / "reports" / "videos" / video).glob("frame-*.png"))
     assert any(100 <= int(p.stem[6:]) < 140 for p in shown)  # the planted drift
-    image, keypoints, projected, head = _overlay(prox_work, video, int(shown[-1].stem[6:]))  # a kept frame
+    last = read(prox_work / "filter" / "selection.csv")[-1]
+    kept = (int(last["start"]) + int(last["end"])) // 2  # the middle of the last kept segment
+    image, keypoints, projected, head = _overlay(prox_work, last["video"], kept)
     assert image.shape == (216, 384, 3)
     for j in quality.FilterParams().compared():
         assert _pixel(image, projected[j]) == overlay.PROJECTED
@@ -111,3 +141,232 @@ def test_headless_chromium_opens_the_report(charades_work, tmp_path):
     assert "Failed to load resource" not in done.stderr and "Uncaught" not in done.stderr
     image = cv2.imread(str(shot))
     assert image.shape[:2] == (2000, 1200) and image.std() > 10  # a page was drawn, not a blank
+    for page, shown in [("index.html", "7 of 7 videos shown"), ("videos/S0001.html", "Dropped runs")]:
+        done = subprocess.run(
+            ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-sync",
+             "--disable-background-networking", "--disable-component-update", f"--user-data-dir={tmp_path / 'profile'}",
+             "--enable-logging=stderr", "--dump-dom", (charades_work / "reports" / page).as_uri()],
+            capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0 and "Uncaught" not in done.stderr, done.stderr[-2000:]
+        assert shown in done.stdout  # the index's script ran: it counts the rows its filters show
+
+
+@pytest.fixture(scope="module")
+def edited_work(charades_work, tmp_path_factory):
+    """The Charades sample's work folder with hostile text in its tables and a run whose rule part is both,
+    and the report made again from them."""
+    work = tmp_path_factory.mktemp("edited") / "work"
+    shutil.copytree(charades_work, work)
+    hostile = '<img src=x onerror="alert(1)">&S0005'
+
+    def edit(path, change):
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            columns, rows = reader.fieldnames, [change(r) or r for r in reader]
+        with open(path, "w", newline="", encoding="utf-8") as f:
+            writer = csv.DictWriter(f, columns, lineterminator="\n")
+            writer.writeheader()
+            writer.writerows(rows)
+
+    def rename(key):
+        return lambda row: row.update({key: hostile}) if row[key] == "S0005" else None
+
+    absolute = f"{manifest.read_manifest(work / 'index')['raw']}/Charades_v1_480/S0005.mp4: OpenCV cannot open it"
+
+    edit(work / "index" / "videos.csv", rename("id"))
+    edit(work / "filter" / "videos.csv", lambda row: row.update(message=absolute) if row["video"] == "S0005" else None)
+    edit(work / "filter" / "videos.csv", rename("video"))
+    edit(work / "filter" / "frames.csv", rename("video"))
+    edit(work / "filter" / "videos.csv",
+         lambda row: row.update(message="<script>alert('gone')</script> & more") if row["video"] == "S0006" else None)
+    edit(work / "filter" / "frames.csv",
+         lambda row: row.update(rule="both") if row["video"] == "S0001" and 122 <= int(row["frame"]) < 130 else None)
+    run(make_context(work, force=True), "report")
+    return work
+
+
+def test_hostile_video_ids_and_messages_are_escaped(edited_work):
+    index = (edited_work / "reports" / "index.html").read_text()
+    assert "<img src=x" not in index and str(escape('<img src=x onerror="alert(1)">&S0005')) in index
+    page = (edited_work / "reports" / "videos" / "S0006.html").read_text()
+    assert "<script>alert" not in page and "&lt;script&gt;alert(&#39;gone&#39;)&lt;/script&gt; &amp; more" in page
+    assert not any("img" in p.name for p in (edited_work / "reports" / "videos").iterdir())  # no page for that id
+
+
+def test_each_deviation_run_says_which_part_of_the_rule_fired(charades_work, edited_work):
+    for work in (charades_work, edited_work):
+        page = work / "reports" / "videos" / "S0001.html"
+        expected = [(a, b, reason, reasons.RULE_PARTS.get(rule, "")) for reason, rule, a, b in dropped_runs(work, "S0001")]
+        assert [row[:4] for row in run_rows(page)] == expected
+        text = page.read_text()
+        for a, b, reason, part, cell in run_rows(page):
+            if part:  # the timeline band and the overlay's caption name the part too
+                frames = f"frames {a}–{b} ({b - a + 1} frames)"
+                assert f"<title>{frames}: deviation ({part})</title>" in text
+                assert "href=" not in cell or f"{frames} dropped: deviation ({part}). Frame" in text
+    parts = {rule for reason, rule, _, _ in dropped_runs(charades_work, "S0001") if reason == "deviation"}
+    assert parts == {"deviation", "confidence"}  # the sample's two planted kinds
+    text = (charades_work / "reports" / "videos" / "S0001.html").read_text()
+    assert "frames 200–235 (36 frames) dropped: deviation (low confidence). Frame" in text
+    assert "<td>deviation above τ and low confidence</td>" in (edited_work / "reports" / "videos" / "S0001.html").read_text()
+    index = (edited_work / "reports" / "index.html").read_text()
+    frames = read(edited_work / "filter" / "frames.csv")
+    for rule in reasons.RULE_PARTS:
+        count = sum(r["reason"] == "deviation" and r["rule"] == rule for r in frames)
+        assert re.search(rf'id="dropped_deviation_{rule}">([\d,]+)<', index)[1] == f"{count:,}"
+
+
+def _runs_and_overlays(work):
+    for page in sorted((work / "reports" / "videos").glob("*.html")):
+        text = page.read_text()
+        figures = set(re.findall(r'<figure id="(frame-\d+)"><img class="frame" src="([^"]+)"', text))
+        yield page, run_rows(page), dict(figures), text
+
+
+def test_every_dropped_run_has_an_overlay_or_is_counted_as_left_out(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work)
+    left = 0
+    for page, rows, figures, text in _runs_and_overlays(charades_work):
+        assert len(rows) == len(dropped_runs(charades_work, page.stem))
+        anchors = [re.search(r'href="#(frame-\d+)"', cell) for *_, cell in rows]
+        for anchor in filter(None, anchors):
+            assert (page.parent / figures[anchor[1]]).exists()
+        missing = anchors.count(None)
+        left += missing
+        if missing and "the video was not read" not in text:
+            assert f"{missing} of the {len(rows)} dropped runs have no overlay on this page" in text
+        for (a, b, *_), anchor in zip(rows, anchors):
+            assert anchor is None or a <= int(anchor[1][6:]) <= b  # the overlay shows a frame of its own run
+    assert left > 0  # the sample has more runs than the default cap on some page
+    run(make_context(work, ["report.worst_frames=100"]), "report")
+    for page, rows, figures, text in _runs_and_overlays(work):
+        if "the video was not read" not in text:
+            assert all("href=" in cell for *_, cell in rows), page.name
+            assert "have no overlay on this page" not in text
+
+
+def test_previous_next_and_next_with_reason_links_resolve(charades_work):
+    videos = charades_work / "reports" / "videos"
+    counts = {r["video"]: r for r in read(charades_work / "filter" / "videos.csv")}
+    pages = sorted(videos.glob("*.html"))
+    first = [p for p in pages if 'rel="prev"' not in p.read_text()]
+    assert len(first) == 1
+    order, page = [], first[0]
+    while page:  # following "next" visits every page once
+        order.append(page.stem)
+        found = re.search(r'<a href="([^"]+)" rel="next">', page.read_text())
+        page = videos / found[1] if found else None
+        assert page is None or page.exists()
+    assert sorted(order) == [p.stem for p in pages]
+    for i, video in enumerate(order):
+        text = (videos / f"{video}.html").read_text()
+        if i:
+            assert f'<a href="{order[i - 1]}.html" rel="prev">' in text
+        for target, reason in re.findall(r'<a href="([^"]+)\.html" class="next-with" data-reason="(\w+)"', text):
+            later = [v for v in order[i + 1:] if int(counts[v][reason])]
+            assert (videos / f"{target}.html").exists() and target == later[0]
+    assert 'data-reason="short_segment">next video with short_segment → S0002' in (videos / "S0001.html").read_text()
+
+
+def test_a_video_without_a_fit_says_so_with_a_keypoint_only_frame(charades_work):
+    page = (charades_work / "reports" / "videos" / "S0006.html").read_text()  # every frame no_fit
+    assert "No frame of this video has a body fit" in page and "<svg" not in page
+    assert "Keypoints only: no fit for this frame." in page
+    [shown] = (charades_work / "reports" / "videos" / "S0006").glob("frame-*.png")
+    image = cv2.imread(str(shown))
+    colours = {tuple(int(v) for v in p) for p in image.reshape(-1, 3)}
+    assert overlay.OBSERVED in colours and overlay.PROJECTED not in colours
+    assert "<svg" in (charades_work / "reports" / "videos" / "S0001.html").read_text()  # a fitted video has its timeline
+
+
+def test_an_empty_video_is_not_shown_as_ok(charades_work):
+    assert {r["video"]: r["status"] for r in read(charades_work / "filter" / "videos.csv")}["S0006"] == "empty"
+    index = (charades_work / "reports" / "index.html").read_text()
+    row = re.search(r'<tr data-split="\w+" data-status="([\w-]+)"[^>]*>\n<td><a href="videos/S0006.html">.*?</tr>',
+                    index, re.S)
+    assert row[1] == "not-ok" and '<td class="bad">empty</td>' in row[0]
+    assert '<td>S0006</td><td class="bad">empty: read, but no frame was kept</td>' in index  # among the videos not ok
+    assert "empty: read, but no frame was kept" in (charades_work / "reports" / "videos" / "S0006.html").read_text()
+
+
+def test_reason_definitions_on_the_pages_and_in_inspect(charades_work):
+    rule = quality.FilterParams.from_params(manifest.read_manifest(charades_work / "filter")["parameters"])
+    definitions = reasons.definitions(rule)
+    assert "τ = 1 head sizes" in definitions["deviation"] and "30 frames" in definitions["short_segment"]
+    index = (charades_work / "reports" / "index.html").read_text()
+    pages = list((charades_work / "reports" / "videos").glob("*.html"))
+    for code, text in definitions.items():
+        assert str(escape(text)) in index, code
+        for page in pages:
+            assert str(escape(text)) in page.read_text(), (page.name, code)
+    runner = CliRunner()
+    output = runner.invoke(cli.main, ["inspect", str(charades_work)], catch_exceptions=False).output
+    assert all(f"{code:<14}  {text}" in output for code, text in definitions.items())
+    output = runner.invoke(cli.main, ["inspect", str(charades_work), "S0001"], catch_exceptions=False).output
+    assert f"deviation      {definitions['deviation']}" in output and definitions["no_fit"] not in output
+    assert "frames 200–235 (36 frames)  deviation (low confidence)" in output
+
+
+def test_paths_are_shown_relative_to_raw(edited_work):
+    index = (edited_work / "reports" / "index.html").read_text()
+    raw = manifest.read_manifest(edited_work / "index")["raw"]
+    assert raw not in index and "<td>Charades_v1_480/S0005.mp4: OpenCV cannot open it</td>" in index
+
+
+def test_the_header_and_the_values_are_for_people(charades_work, charades_raw):
+    index = (charades_work / "reports" / "index.html").read_text()
+    fingerprint = manifest.read_manifest(charades_work / "reports")["fingerprint"]
+    header = re.search(r'<p class="header">(.*?)</p>', index, re.S)[1]
+    assert re.search(r"Made \d{4}-\d\d-\d\d \d\d:\d\d UTC by <code>", header)
+    assert f"prepare {__version__}" in header and fingerprint in header
+    assert "<td>excluded_joints</td><td>Neck, RHip, LHip</td>" in index and "[&#39;Neck" not in index
+    assert "<td>c144 Fixing their hair</td>" in index  # the class name beside its code
+    assert str(charades_raw) not in index and "Charades_v1_480/S0005.mp4: OpenCV cannot open" in index
+    assert "c149 Someone is laughing: frames 2–56" in (charades_work / "reports" / "videos" / "S0001.html").read_text()
+
+
+def test_a_forced_rerun_writes_the_same_pages_but_the_header(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work)
+    run(make_context(work, force=True), "report")
+    strip = lambda text: re.sub(r'<p class="header">.*?</p>', "", text, flags=re.S)  # noqa: E731
+    for page in (charades_work / "reports").rglob("*"):
+        again = work / "reports" / page.relative_to(charades_work / "reports")
+        if page.suffix == ".html":
+            assert strip(page.read_text()) == strip(again.read_text()), page.name
+        elif page.suffix == ".png" and page.parent.name != "reports":
+            assert page.read_bytes() == again.read_bytes(), page.name
+
+
+def test_runs_are_read_from_frames_csv_with_or_without_the_new_columns():
+    rows = [{"video": "A", "frame": str(f), "reason": "deviation", "rule": rule, "median_deviation": m, "detail": d}
+            for f, rule, m, d in [(3, "deviation", "1.5", "x"), (4, "deviation", "2.5", "y"), (5, "deviation", "2", "x"),
+                                  (6, "confidence", "0.5", "z"), (9, "deviation", "3", "w")]]
+    rows += [{"video": "A", "frame": str(f), "reason": "no_fit", "median_deviation": ""} for f in (10, 11, 12, 13)]
+    rows += [{"video": "B", "frame": "14", "reason": "no_fit", "rule": "", "median_deviation": "", "detail": "gone"}]
+    found = [(r.video, r.reason, r.rule, r.start, r.end, r.shown, r.detail, r.varies) for r in reasons.runs(rows)]
+    assert found == [("A", "deviation", "deviation", 3, 6, 4, "y", True), ("A", "deviation", "confidence", 6, 7, 6, "z", False),
+                     ("A", "deviation", "deviation", 9, 10, 9, "w", False), ("A", "no_fit", "", 10, 14, 11, "", False),
+                     ("B", "no_fit", "", 14, 15, 14, "gone", False)]
+
+
+def test_overlays_go_to_every_reason_in_turn_the_longest_runs_first():
+    make = lambda reason, start, length: reasons.Run("A", reason, "", start, start + length)  # noqa: E731
+    runs = [make("deviation", 0, 5), make("deviation", 10, 40), make("no_fit", 60, 3), make("deviation", 70, 20),
+            make("short_segment", 100, 8)]
+    assert [(r.reason, r.start) for r in report.pick_runs(runs, 3)] == [("deviation", 10), ("no_fit", 60),
+                                                                       ("short_segment", 100)]
+    assert [r.start for r in report.pick_runs(runs, 2)] == [10, 100]  # the longest runs of their reasons
+    assert [r.start for r in report.pick_runs(runs, 4)] == [10, 60, 70, 100]
+    assert report.pick_runs(runs, 0) == []
+
+
+def test_parameters_and_paths_read_as_values():
+    assert [report.value_text(v) for v in (1.0, 0.25, True, ["Neck", "RHip"], [], None, 30, {"a": 1.5})] == \
+        ["1", "0.25", "true", "Neck, RHip", "(none)", "(none)", "30", "a = 1.5"]
+    assert report.relative("/data/raw/v/S1.mp4: bad; /w/extract/S1.h5: old", "/data/raw/", "/w") == \
+        "v/S1.mp4: bad; extract/S1.h5: old"
+    nav = report.neighbours(["a", "b", "c"], {"a": {"no_fit"}, "b": set(), "c": {"no_fit", "deviation"}})
+    assert nav["a"] == {"previous": None, "next": "b", "next_with": {"no_fit": "c", "deviation": "c"}}
+    assert nav["c"] == {"previous": "b", "next": None, "next_with": {}}

@@ -115,6 +115,8 @@ def read_calibration(path: str | os.PathLike) -> Calibration:
                            else f"not a calibration ({type(exc).__name__}: {exc})") from None
     if f.shape != (2,) or c.shape != (2,) or k.size not in (4, 5, 8):
         raise PrepareError(path, "expected f [fx, fy], c [cx, cy] and k with 5 distortion coefficients")
+    if not (np.isfinite(f).all() and np.isfinite(c).all() and np.isfinite(k).all()) or (f <= 0).any():
+        raise PrepareError(path, "the calibration holds values that are not finite, or a focal length <= 0")
     matrix = np.array([[f[0], 0, c[0]], [0, f[1], c[1]], [0, 0, 1]])
     return Calibration(matrix, np.pad(k, (0, max(0, 5 - k.size)))[: max(5, k.size)])
 

@@ -49,9 +49,9 @@ STAGES = (Stage("index", "index", "index", None), Stage("extract", "extract", "e
 BY_NAME = {s.name: s for s in STAGES}
 
 
-def parameters(overrides: tuple[str, ...] | list[str] = ()) -> dict[str, dict]:
-    """Every stage's resolved parameters, checked before any stage runs."""
-    return settings.load(tuple(BY_NAME), overrides)
+def parameters(overrides: tuple[str, ...] | list[str] = (), config=None) -> dict[str, dict]:
+    """Every stage's resolved parameters (stage files, a run's config file, --set), checked before any stage runs."""
+    return settings.load(tuple(BY_NAME), overrides, config)
 
 
 @dataclass
@@ -189,11 +189,11 @@ def _notes(module, ctx: Context, found: dict) -> list[str]:
     return module.notes(ctx, found) if hasattr(module, "notes") else []
 
 
-def out_of_date(work: str | os.PathLike) -> str | None:
-    """One line when a stage's outputs no longer follow its upstream stage's (an earlier stage was run alone
-    since), naming the first such stage and the command that brings WORK up to date; else None."""
+def out_of_date(work: str | os.PathLike, until: str = STAGES[-1].name) -> str | None:
+    """One line when a stage's outputs (up to ``until``) no longer follow its upstream stage's (an earlier
+    stage was run alone since), naming the first such stage and the command that brings WORK up to date."""
     work = Path(work)
-    for stage in STAGES[1:]:
+    for stage in STAGES[1:[s.name for s in STAGES].index(until) + 1]:
         mine = manifest.read_manifest(work / stage.folder)
         before = manifest.read_manifest(work / BY_NAME[stage.upstream].folder)
         if mine is not None and (before is None or mine.get("upstream") != before["fingerprint"]):

@@ -27,9 +27,10 @@ from .. import camera, executor, manifest, quality
 from ..errors import PrepareError, WorkError
 from ..formats import fits, openpose, prox
 from ..joints import NUM_BODY_25, POSE_SIZE
+from ..layout import within
 from . import Plan, Step, index, plural
 
-VERSION = 1
+VERSION = 2
 HEAD = [0, 15, 16, 17, 18]  # nose, eyes, ears: where the pinhole scale is taken
 
 
@@ -189,7 +190,7 @@ def _reusable(target: Path, fingerprint: str) -> dict | None:
 
 def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, body_models, row: dict) -> dict:
     """Extract one video into ``out/<id>.h5`` unless a sound file with the same fingerprint is there."""
-    target = out / f"{row['id']}.h5"
+    target = within(out, f"{row['id']}.h5")
     fingerprint = manifest.digest(VERSION, params, row["fingerprint"])[:20]
     if target.exists() and (done := _reusable(target, fingerprint)) is not None:
         return done
@@ -220,7 +221,7 @@ def read(extract_dir: Path, video: str, sha256: str | None) -> h5py.File:
     A file that is missing or differs is not the input's fault: it is removed with the extract stage's
     manifest, so that the next run makes it again, and the stage reading it stops (``WorkError``).
     """
-    path = extract_dir / f"{video}.h5"
+    path = within(extract_dir, f"{video}.h5")
     found = manifest.sha256_file(path) if path.exists() else None
     if sha256 is not None and found != sha256:
         path.unlink(missing_ok=True)

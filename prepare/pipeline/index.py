@@ -18,7 +18,7 @@ from ..formats import charades, openpose, prox, video
 from ..layout import Layout, load as load_layout, safe_id
 from . import Context, Plan, Step, plural, read_csv, write_csv
 
-VERSION = 1
+VERSION = 2
 COLUMNS = ["id", "split", "status", "message", "video", "keypoints", "fits", "has_video", "has_keypoints",
            "has_fits", "fps", "frames", "frames_from", "width", "height", "length", "actions", "fingerprint"]
 # length: the annotated duration in seconds ("" where the dataset has none); actions: segments.format_times,

@@ -1,14 +1,19 @@
-"""report: a static HTML report of what was kept and dropped, with plots, overlays and CSV tables.
+"""report: a static HTML report of what was kept and dropped, and why, with overlays and CSV tables.
 
-Writes ``WORK/reports/index.html`` (the dataset), ``videos/<video>.html`` with a timeline and
-overlays per video, and ``videos.csv``, ``frames.csv``, ``segments.csv`` for pandas.
+Writes ``WORK/reports/index.html`` (the dataset), ``videos/<video>.html`` with a timeline, the dropped
+runs and their overlays per video, and ``videos.csv``, ``frames.csv``, ``segments.csv`` for pandas.
+Everything but the header's date and command line is a function of the inputs and parameters.
 """
 
 from __future__ import annotations
 
+import csv
+import datetime
 import functools
 import os
+import shlex
 import shutil
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -16,14 +21,14 @@ import cv2
 import h5py
 import numpy as np
 
-from .. import executor, manifest, overlay, quality, report, segments
+from .. import __version__, executor, manifest, overlay, quality, reasons, report, segments
 from ..errors import PrepareError
 from ..layout import safe_id
 from ..formats import prox, video as videos
 from ..quality import REASONS, FilterParams
 from . import Step, index, read_csv
 
-VERSION = 1
+VERSION = 2
 
 
 def _frame_images(raw: Path, row: dict, kind: str, frames: list[int]) -> dict[int, np.ndarray | None]:
@@ -34,51 +39,125 @@ def _frame_images(raw: Path, row: dict, kind: str, frames: list[int]) -> dict[in
     return videos.grab_frames(raw / row["video"], frames)
 
 
-def video_report(work: Path, out: Path, raw: Path, kind: str, rule: quality.FilterParams, params: dict,
-                 job: tuple[dict, dict, list[dict]]) -> dict:
-    """The page, timeline and overlays of one video.
+def _run_caption(run: reasons.Run, verdict: quality.FrameVerdict, fitted: bool, seen: bool, joints: int) -> str:
+    median = verdict.median_deviation[run.shown]
+    about = [f"median {median:.2f} head sizes"] if np.isfinite(median) else []
+    if run.detail:
+        about.append(run.detail)
+    elif np.isfinite(median):
+        about.append(f"{verdict.bad_joints[run.shown]} of {joints} joints bad")
+    text = (f"{run.frames} dropped: {run.label}. Frame {run.shown}"
+            + (f": {'; '.join(about)}." if about else "."))
+    if not fitted:
+        text += " Keypoints only: no fit for this frame."
+    elif not seen:
+        text += " The projected fit only: no keypoints in this frame."
+    return text
+
+
+def _draw(folder: Path, raw: Path, kind: str, row: dict, rule: FilterParams, keypoints: np.ndarray,
+          projected: np.ndarray, chosen: list[tuple[int, str]], work: Path) -> list[dict]:
+    """The overlays of the chosen (frame, caption) pairs, written beside the page."""
+    try:
+        images = _frame_images(raw, row, kind, [f for f, _ in chosen])
+    except PrepareError as exc:  # an unreadable video still gets its overlays, on a blank frame
+        images, missing = {}, exc.problem
+    else:
+        missing = "the frame does not decode"
+    figures = []
+    for f, text in chosen:
+        image = images.get(f)
+        if image is None:
+            text += f" (No image: {missing}.)"
+            image = np.full((int(row["height"]), int(row["width"]), 3), 40, np.uint8)
+        drawn = overlay.draw(image, keypoints[f], projected[f], rule.min_confidence, rule.compared())
+        cv2.imwrite(os.fspath(folder / f"frame-{f:06d}.png"), drawn)
+        figures.append({"anchor": f"frame-{f:06d}", "src": f"{row['id']}/frame-{f:06d}.png",
+                        "caption": report.relative(text, raw, work)})
+    return figures
+
+
+def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams, params: dict,
+                 shared: dict, job: tuple) -> dict:
+    """The page and overlays of one video: its timeline, its dropped runs (one overlay each, up to a cap).
 
     The per-frame figures are recomputed from the extract file with the filter's own functions (cheap,
     vectorised): frames.csv holds only the dropped frames, and the timeline needs all of them.
     """
-    row, video, kept_segments = job
+    row, video, kept_segments, runs, nav = job
     folder = out / "videos" / row["id"]
     folder.mkdir(parents=True, exist_ok=True)
-    overlays, timeline_src = [], None
-    if video["status"] == "ok":
-        with h5py.File(work / "extract" / f"{row['id']}.h5", "r") as f:
-            keypoints, projected = f["keypoints"][:], f["projected"][:]
-            ppm, status = f["pixels_per_metre"][:], f["status"][:]
+    extracted = work / "extract" / f"{row['id']}.h5"
+    readable = video["status"] != "video_rejected" and extracted.exists()
+    cap = params["worst_frames"]
+    shown = report.pick_runs(runs, cap) if readable else []
+    figures, timeline, no_fit = [], None, False
+    if readable:
+        with h5py.File(extracted, "r") as f:
+            keypoints, projected, ppm = f["keypoints"][:], f["projected"][:], f["pixels_per_metre"][:]
         verdict = quality.judge(projected, keypoints, ppm, rule)
-        reason = quality.decide(status, verdict, rule.min_length)
-        report.timeline(verdict.median_deviation, verdict.bad_joints, reason, rule.tau, rule.max_bad_joints,
-                        folder / "timeline.png", f"{row['id']}: per-frame deviation")
-        timeline_src = f"{row['id']}/timeline.png"
-        median = np.nan_to_num(verdict.median_deviation, nan=-1)
-        dropped = np.flatnonzero((reason >= 0) & np.isfinite(projected).all(axis=(1, 2)) & (keypoints[..., 2].max(1) > 0))
-        worst = dropped[np.argsort(-median[dropped], kind="stable")][: params["worst_frames"]]
-        chosen = [(int(f), f"frame {f}: {REASONS[reason[f]]}, median {median[f]:.2f} head sizes, "
-                           f"{verdict.bad_joints[f]} bad joints") for f in sorted(worst)]
+        joints = len(rule.compared())
+        fitted = np.isfinite(projected).all(axis=2).any(axis=1)
+        seen = (keypoints[..., 2] >= rule.min_confidence).any(axis=1)
+        no_fit = not fitted.any()
+        if not no_fit:
+            timeline = report.timeline(verdict.median_deviation, verdict.bad_joints, runs, rule.tau,
+                                       rule.max_bad_joints, joints)
+        chosen = [(r.shown, _run_caption(r, verdict, fitted[r.shown], seen[r.shown], joints)) for r in shown]
         for s in kept_segments[: params["segment_overlays"]]:
             f = (int(s["start"]) + int(s["end"])) // 2
-            chosen.append((f, f"frame {f}: kept ({row['id']}_{s['segment']}), median {median[f]:.2f} head sizes"))
-        try:
-            images = _frame_images(raw, row, kind, [f for f, _ in chosen])
-        except PrepareError as exc:  # an unreadable video still gets its overlays, on a blank frame
-            images, missing = {}, exc.problem
-        else:
-            missing = "the frame does not decode"
-        for f, text in chosen:
-            image = images.get(f)
-            if image is None:
-                text += f" (no image: {missing})"
-                image = np.full((int(row["height"]), int(row["width"]), 3), 40, np.uint8)
-            drawn = overlay.draw(image, keypoints[f], projected[f], rule.min_confidence, rule.compared())
-            cv2.imwrite(os.fspath(folder / f"frame-{f:06d}.png"), drawn)
-            overlays.append((f"{row['id']}/frame-{f:06d}.png", text))
-    page = report.video_page(video, kept_segments, overlays, timeline_src, rule.tau)
+            chosen.append((f, f"frame {f}: kept ({row['id']}_{s['segment']}), "
+                              f"median {verdict.median_deviation[f]:.2f} head sizes."))
+        figures = _draw(folder, raw, kind, row, rule, keypoints, projected, chosen, work)
+    overlaid = {id(r) for r in shown}
+    run_rows = [{"start": r.start, "last": r.end - 1, "length": r.length, "reason": r.reason, "rule": r.rule,
+                 "shown": r.shown, "detail": report.relative(r.detail, raw, work), "varies": r.varies,
+                 "anchor": f"frame-{r.shown:06d}" if id(r) in overlaid else None,
+                 "left_out": "left out (see below)" if readable else "none: the video was not read"} for r in runs]
+    left_out = ""
+    if readable and len(shown) < len(runs):
+        left_out = (f"{len(runs) - len(shown)} of the {len(runs)} dropped runs have no overlay on this page: it shows "
+                    f"at most {cap} (report.worst_frames), the longest run of each reason first.")
+    present = dict.fromkeys((r.reason, r.rule) for r in sorted(runs, key=lambda r: REASONS.index(r.reason)))
+    legend = [(report.COLOURS["kept"], "kept")] + [(report.colour(r, p), reasons.label(r, p)) for r, p in present]
+    counts = [{"code": r, "frames": int(video[r]), "definition": shared["definitions"][r],
+               "next": nav["next_with"].get(r)} for r in REASONS if int(video[r])]
+    segments_rows = [{"name": f"{row['id']}_{s['segment']}", "start": int(s["start"]), "end": int(s["end"]) - 1,
+                      "length": int(s["length"]), "actions": report.actions_text(s["actions"], shared["classes"])}
+                     for s in kept_segments]
+    page = report.video_page(
+        head=shared["head"], video=row["id"], split=video["split"], frames=int(video["frames"]),
+        kept=int(video["kept"]), ok=video["status"] == "ok",
+        status_text=reasons.STATUS_TEXT.get(video["status"], video["status"]),
+        message=report.relative(video["message"], raw, work), nav=nav, counts=counts, readable=readable,
+        timeline=timeline, no_fit=no_fit, legend=legend, runs=run_rows, figures=figures, left_out=left_out,
+        segments=segments_rows, definitions=shared["definitions"], tau=f"{rule.tau:g}",
+        min_confidence=f"{rule.min_confidence:g}")
     (out / "videos" / f"{row['id']}.html").write_text(page, encoding="utf-8")
-    return {"overlays": [src for src, _ in overlays]}
+    return {"overlays": [f["src"] for f in figures]}
+
+
+def _dropped_runs(path: Path) -> tuple[dict[str, list[reasons.Run]], Counter]:
+    """frames.csv read once, as runs per video, and the deviation frames per part of the rule."""
+    by_video: dict[str, list[reasons.Run]] = {}
+    parts = Counter()
+    with open(path, newline="", encoding="utf-8") as f:
+        for run in reasons.runs(csv.DictReader(f)):
+            by_video.setdefault(run.video, []).append(run)
+            if run.reason == "deviation" and run.rule:
+                parts[run.rule] += run.length
+    return by_video, parts
+
+
+def _command() -> str:
+    program = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "python"
+    return shlex.join(["prepare" if program == "__main__.py" else program, *sys.argv[1:]])
+
+
+def _header(step: Step) -> dict:
+    """What the pages say about how they were made (the date and command line change from run to run)."""
+    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    return {"date": date, "command": _command(), "version": __version__, "fingerprint": step.fingerprint}
 
 
 def _coverage(rows: list[dict], selection: list[dict], classes: dict) -> tuple[Counter, Counter]:
@@ -98,7 +177,9 @@ def _coverage(rows: list[dict], selection: list[dict], classes: dict) -> tuple[C
 def work(step: Step) -> tuple[dict, dict]:
     ctx, out, params = step.ctx, step.out, step.params
     index_manifest = ctx.upstream("index")
+    raw = Path(index_manifest["raw"])
     rule = FilterParams.from_params(ctx.upstream("filter")["parameters"])
+    definitions = reasons.definitions(rule)
     contents = manifest.read_json(ctx.folder("shard") / "manifest.json")
     rows = index.videos(ctx)
     classes = index.classes(ctx)
@@ -107,14 +188,21 @@ def work(step: Step) -> tuple[dict, dict]:
     by_video: dict[str, list[dict]] = {}
     for s in selection:
         by_video.setdefault(s["video"], []).append(s)
+    runs, parts = _dropped_runs(ctx.folder("filter") / "frames.csv")
 
     partial = step.scratch()
     (partial / "videos").mkdir()
-    ranked = sorted(rows, key=lambda r: -(int(filtered[r["id"]]["frames"]) - int(filtered[r["id"]]["kept"])))
-    pages = {r["id"] for r in [r for r in ranked if safe_id(r["id"])][: params["max_video_pages"]]}
-    jobs = [(r, filtered[r["id"]], by_video.get(r["id"], [])) for r in rows if r["id"] in pages]
-    pages_of = functools.partial(video_report, ctx.work, partial, Path(index_manifest["raw"]),
-                                 index_manifest["layout"]["kind"], rule, params)
+    dropped = lambda v: int(v["frames"]) - int(v["kept"])  # noqa: E731
+    ranked = sorted((r for r in rows if safe_id(r["id"])), key=lambda r: -dropped(filtered[r["id"]]))
+    pages = {r["id"] for r in ranked[: params["max_video_pages"]]}
+    order = [r["id"] for r in rows if r["id"] in pages]
+    nav = report.neighbours(order, {v: {c for c in REASONS if int(filtered[v][c])} for v in order})
+    head = _header(step)
+    shared = {"head": head, "definitions": definitions, "classes": classes}
+    jobs = [(r, filtered[r["id"]], by_video.get(r["id"], []), runs.get(r["id"], []), nav[r["id"]])
+            for r in rows if r["id"] in pages]
+    pages_of = functools.partial(video_report, ctx.work, partial, raw, index_manifest["layout"]["kind"], rule,
+                                 params, shared)
     results = executor.run(pages_of, jobs, ctx.jobs, "report")
     failed = [(job[0]["id"], r.message) for job, r in zip(jobs, results) if isinstance(r, executor.Failure)]
     if failed:
@@ -134,10 +222,8 @@ def work(step: Step) -> tuple[dict, dict]:
     if before:
         report.coverage(before, after, classes, partial / "class_coverage.png")
         plots.append(("class_coverage.png", "frames per action class before and after filtering"))
-    dropped_actions = read_csv(ctx.folder("filter") / "actions_dropped.csv")
-    parameters = {s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter", "shard")}
-    page = report.index_page(contents["totals"], list(filtered.values()), dropped_actions, parameters,
-                             contents["dataset"], plots, pages)
+    page = report.index_page(**_index_values(contents, filtered, parts, pages, definitions, classes, head, plots,
+                                             raw, ctx, params))
     (partial / "index.html").write_text(page, encoding="utf-8")
     for name in ("videos.csv", "frames.csv"):
         shutil.copyfile(ctx.folder("filter") / name, partial / name)
@@ -145,3 +231,32 @@ def work(step: Step) -> tuple[dict, dict]:
     manifest.replace_folder(partial, out)
     counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
     return counts, {"index": str(out / "index.html")}
+
+
+def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pages: set[str], definitions: dict,
+                  classes: dict, head: dict, plots: list, raw: Path, ctx, own: dict) -> dict:
+    """What the index template shows, from the shard manifest and the filter's tables."""
+    t = contents["totals"]
+    share = (lambda n: f"{100 * n / t['frames_in']:.1f} %") if t["frames_in"] else (lambda n: "")
+    summary = [("videos", "videos", t["videos"], ""), ("videos rejected", "videos_rejected", t["videos_rejected"], ""),
+               ("frames in", "frames_in", t["frames_in"], ""),
+               ("frames kept", "frames_kept", t["frames_kept"], share(t["frames_kept"])),
+               ("sequences", "sequences", t["sequences"], ""), ("actions in sequences", "actions", t["actions"], "")]
+    dropped = [{"code": r, "definition": definitions[r], "frames": t["frames_dropped"][r],
+                "share": share(t["frames_dropped"][r]),
+                "parts": [{"rule": p, "text": reasons.RULE_DEFINITIONS[p], "frames": parts[p], "share": share(parts[p])}
+                          for p in reasons.RULE_PARTS if r == "deviation" and parts]} for r in REASONS]
+    videos = [{"video": v["video"], "page": f"videos/{v['video']}.html" if v["video"] in pages else None,
+               "split": v["split"], "status": v["status"], "ok": v["status"] == "ok",
+               "frames": int(v["frames"]), "kept": int(v["kept"]), "dropped": int(v["frames"]) - int(v["kept"]),
+               "counts": {r: int(v[r]) for r in REASONS}, "reasons": [r for r in REASONS if int(v[r])]}
+              for v in filtered.values()]
+    not_ok = [{"video": v["video"], "status_text": reasons.STATUS_TEXT.get(v["status"], v["status"]),
+               "message": report.relative(v["message"], raw, ctx.work)} for v in filtered.values() if v["status"] != "ok"]
+    dropped_actions = [{**a, "label": report.named(a["label"], classes)}
+                       for a in read_csv(ctx.folder("filter") / "actions_dropped.csv")]
+    stages = {**{s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter", "shard")}, "report": own}
+    parameters = {s: [(k, report.value_text(v)) for k, v in values.items()] for s, values in stages.items()}
+    return {"head": head, "dataset": contents["dataset"], "summary": summary, "dropped": dropped, "plots": plots,
+            "videos": videos, "pages": len(pages), "splits": sorted({v["split"] for v in videos}), "not_ok": not_ok,
+            "dropped_actions": dropped_actions, "parameters": parameters, "definitions": definitions}

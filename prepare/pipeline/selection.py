@@ -25,7 +25,7 @@ from .. import executor, manifest, quality, segments
 from ..quality import REASONS, FilterParams
 from . import Step, extract, index, plural
 
-VERSION = 1
+VERSION = 2
 SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions"]
 FRAME_COLUMNS = ["video", "frame", "reason", "rule", "bad_joints", "median_deviation", "scale", "detail"]
 VIDEO_COLUMNS = ["video", "split", "status", "frames", "kept", *REASONS, "message"]

@@ -20,7 +20,7 @@ from ..joints import POSE_SIZE
 from ..quality import REASONS
 from . import Step, extract, index, read_csv, write_csv
 
-VERSION = 1
+VERSION = 2
 SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "actions"]
 
 
@@ -102,6 +102,7 @@ def work(step: Step) -> tuple[dict, dict]:
     write_csv(partial / "sequences.csv", SEQUENCE_COLUMNS, ([r[c] for c in SEQUENCE_COLUMNS] for r in rows))
     counts = upstream["counts"]
     totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
+              "videos_empty": counts["videos_empty"],
               "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
               "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
               "actions": sum(len(segments.parse_actions(r["actions"])) for r in rows)}

@@ -1,0 +1,252 @@
+"""Recipes: what others need to rebuild a prepared dataset exactly, without a byte of the licensed data.
+
+A recipe (``prepare recipe WORK --out recipe.json``, schema ``manifests/schemas/recipe.schema.json``) holds
+the dataset and its raw layout, the resolved parameters of every stage, the project and shard schema
+versions, each video's accounting (its dropped frames as runs with their reason), every kept sequence with
+its source frame span and its actions (frames, and seconds at the source rate), each shard's sha256, and a
+fingerprint of every raw input that the outputs depend on. No pixel, keypoint or body parameter goes in.
+
+Input fingerprints: annotation and class files by size and sha256; per video, its keypoint folder and its
+fits (a file or a folder) as the count of files, a digest of their names and a 32-bit BLAKE2 digest of each
+file's content (in name order: a changed file is named on a rebuild, and 10,000 videos of a few hundred
+frames make a few tens of MB); the video by its size (only its rate and length are read).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+from pathlib import Path
+
+from . import __version__, executor, manifest, segments
+from .errors import PrepareError
+from .pipeline import BY_NAME, STAGES, out_of_date, read_csv
+
+SCHEMA = "prepare.recipe"
+SCHEMA_VERSION = 1
+SHORT = 4  # bytes of each file's digest
+
+
+def _file(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    return {"bytes": path.stat().st_size, "sha256": manifest.sha256_file(path)}
+
+
+def _files(folder: Path) -> list[str]:
+    """The regular files under a folder, as sorted relative paths (symbolic links are not followed)."""
+    found = []
+    for root, dirs, names in os.walk(folder):
+        dirs.sort()
+        found += [os.path.relpath(os.path.join(root, n), folder) for n in names
+                  if os.path.isfile(os.path.join(root, n)) and not os.path.islink(os.path.join(root, n))]
+    return sorted(found)
+
+
+def _short(path: str) -> str:
+    h = hashlib.blake2b(digest_size=SHORT)
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _input(path: Path, content: bool = True) -> dict | None:
+    """A raw input's fingerprint: a file's size and sha256 (or its size alone), a folder's files, names
+    and short digests (or its files and names alone)."""
+    if path.is_dir():
+        names = _files(path)
+        found = {"files": len(names), "names": hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]}
+        return {**found, "digests": "".join(_short(os.path.join(path, n)) for n in names)} if content else found
+    if not path.is_file():
+        return None
+    return _file(path) if content else {"bytes": path.stat().st_size}
+
+
+def _video_inputs(raw: Path, row: dict) -> dict:
+    """A video's inputs; of the video itself only what the pipeline reads: its size or its frames' names."""
+    if not row["video"]:
+        return {}
+    return {"video": _input(raw / row["video"], content=False), "keypoints": _input(raw / row["keypoints"]),
+            "fits": _input(raw / row["fits"])}
+
+
+def _dropped_runs(rows: list[dict]) -> list[list]:
+    """A video's dropped frames as [start, end, reason] runs (frames.csv rows are in frame order)."""
+    out: list[list] = []
+    for row in rows:
+        frame = int(row["frame"])
+        if out and out[-1][1] == frame and out[-1][2] == row["reason"]:
+            out[-1][1] = frame + 1
+        else:
+            out.append([frame, frame + 1, row["reason"]])
+    return out
+
+
+def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
+    """The recipe of a complete WORK folder (its raw inputs fingerprinted unless ``inputs`` is False)."""
+    work = Path(work)
+    if (stale := out_of_date(work, until="shard")) is not None:
+        raise PrepareError(None, stale)
+    found = {}
+    for stage in STAGES[:4]:
+        found[stage.name] = manifest.read_manifest(work / stage.folder)
+        if found[stage.name] is None:
+            raise PrepareError(work / stage.folder, f"the {stage.name} stage has not completed; run `prepare run` first")
+    index = found["index"]
+    raw = Path(index["raw"])
+    videos = read_csv(work / "index" / "videos.csv")
+    accounting = {r["video"]: r for r in read_csv(work / "filter" / "videos.csv")}
+    dropped: dict[str, list[dict]] = {}
+    for row in read_csv(work / "filter" / "frames.csv"):
+        dropped.setdefault(row["video"], []).append(row)
+    shard_set = manifest.read_json(work / "shards" / "manifest.json")
+    fps = {r["id"]: float(r["fps"]) for r in videos if r["fps"]}
+    split = {f"{r['video']}_{r['segment']}": r["split"] for r in read_csv(work / "filter" / "selection.csv")}
+    recipe = {
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "prepare_version": __version__,
+        "shard_schema_version": shard_set["schema_version"], "dataset": index["dataset"], "layout": index["layout"],
+        "parameters": {s.name: found[s.name]["parameters"] for s in STAGES[:4]},
+        "videos": [{"id": r["id"], "split": r["split"], "status": accounting[r["id"]]["status"],
+                    "frames": int(accounting[r["id"]]["frames"]), "kept": int(accounting[r["id"]]["kept"]),
+                    "message": accounting[r["id"]]["message"], "dropped": _dropped_runs(dropped.get(r["id"], []))}
+                   for r in videos],
+        "sequences": [{"name": s["name"], "video": s["video"], "split": split[s["name"]],
+                       "source_start": int(s["source_start"]), "source_end": int(s["source_end"]),
+                       "actions": [[a.label, a.start, a.end, *_seconds(a, int(s["source_start"]), fps[s["video"]])]
+                                   for a in segments.parse_actions(s["actions"])]}
+                      for s in read_csv(work / "shards" / "sequences.csv")],
+        "shards": [{k: shard[k] for k in ("file", "split", "sha256", "sequences", "frames")}
+                   for shard in shard_set["shards"]],
+        "totals": shard_set["totals"],
+    }
+    if inputs:
+        recipe["inputs"] = fingerprint(raw, index["layout"], videos, jobs)
+    return recipe
+
+
+def _seconds(action: segments.FrameRange, source_start: int, fps: float) -> list[float]:
+    """An action's start and end in seconds of its video, at the source rate."""
+    rate = segments.exact_fps(fps)
+    return [round(float((source_start + action.start) / rate), 6), round(float((source_start + action.end) / rate), 6)]
+
+
+def fingerprint(raw: Path, layout: dict, videos: list[dict], jobs: int = 1) -> dict:
+    """The fingerprints of the raw inputs the outputs depend on."""
+    names = [*layout.get("annotations", {}).values(), layout["classes"], layout.get("actions") or "",
+             layout.get("calibration") or ""]
+    files = {name: _file(raw / name) for name in names if name and (raw / name).is_file()}
+    per_video = executor.run(functools.partial(_video_inputs, raw), videos, jobs, "fingerprint")
+    return {"files": files, "videos": {row["id"]: found for row, found in zip(videos, per_video)}}
+
+
+def check(recipe: dict, raw: str | os.PathLike, jobs: int = 1) -> list[str]:
+    """Where the raw inputs differ from the recipe's fingerprints, one line each (video and file named)."""
+    raw = Path(raw)
+    expected = recipe["inputs"]
+    problems = [f"{raw / name}: {_differs(want, _file(raw / name))}" for name, want in expected["files"].items()
+                if _file(raw / name) != want]
+    rows = [{"id": v, **_paths(recipe["layout"], v)} for v in expected["videos"]]
+    found = executor.run(functools.partial(_video_inputs, raw), rows, jobs, "fingerprint")
+    for row, now in zip(rows, found):
+        want = expected["videos"][row["id"]]
+        for kind in ("video", "keypoints", "fits"):
+            if want.get(kind) != now.get(kind):
+                problems.append(f"{row['id']}: {_where(raw / row[kind], want.get(kind), now.get(kind))}")
+    return problems
+
+
+def _paths(layout: dict, video: str) -> dict:
+    from .layout import safe_id
+    if not safe_id(video):
+        return {"video": "", "keypoints": "", "fits": ""}
+    template = layout["color"] if layout["kind"] == "prox" else layout["videos"]
+    return {k: t.format(id=video) for k, t in (("video", template), ("keypoints", layout["keypoints"]),
+                                                ("fits", layout["fits"]))}
+
+
+def _differs(want, now) -> str:
+    if now is None:
+        return "missing"
+    if want is None:
+        return "present now, absent when the recipe was written"
+    return "content differs" if want.get("bytes") == now.get("bytes") else \
+        f"{now.get('bytes')} bytes, the recipe's had {want.get('bytes')}"
+
+
+def _where(path: Path, want, now) -> str:
+    """Which file of an input differs: for a folder, the first file whose digest changed."""
+    if not (isinstance(want, dict) and isinstance(now, dict) and "files" in want and "files" in now):
+        return f"{path}: {_differs(want, now)}"
+    if want["names"] != now["names"]:
+        return f"{path}: other files ({now['files']} now, {want['files']} in the recipe)"
+    names = _files(path)
+    width = 2 * SHORT
+    changed = [n for i, n in enumerate(names) if want["digests"][i * width:(i + 1) * width] !=
+               now["digests"][i * width:(i + 1) * width]]
+    more = f" and {len(changed) - 1} more" if len(changed) > 1 else ""
+    return f"{path / changed[0]}: content differs{more}"
+
+
+def parameters(recipe: dict) -> dict[str, dict]:
+    """A recipe's stage settings as a config table set (without the stage files' versions)."""
+    return {stage: {k: v for k, v in values.items() if k != "version"} for stage, values in recipe["parameters"].items()
+            if stage in BY_NAME}
+
+
+def read(path: str | os.PathLike) -> dict:
+    recipe = manifest.read_json(path)
+    if not isinstance(recipe, dict) or recipe.get("schema") != SCHEMA:
+        raise PrepareError(path, f"not a {SCHEMA} file")
+    if recipe.get("schema_version") != SCHEMA_VERSION:
+        raise PrepareError(path, f"recipe schema version {recipe.get('schema_version')}; this version reads "
+                                 f"{SCHEMA_VERSION}")
+    return recipe
+
+
+def compare_shards(recipe: dict, work: str | os.PathLike) -> list[str]:
+    """Shards of a rebuild whose bytes differ from the recipe's, one line each."""
+    built = {s["file"]: s["sha256"] for s in manifest.read_json(Path(work) / "shards" / "manifest.json")["shards"]}
+    wanted = {s["file"]: s["sha256"] for s in recipe["shards"]}
+    return [f"{name}: {'missing' if name not in built else 'not in the recipe' if name not in wanted else 'bytes differ'}"
+            for name in sorted(set(built) | set(wanted)) if built.get(name) != wanted.get(name)]
+
+
+def diff(a: dict, b: dict) -> list[str]:
+    """Where two builds (recipes, or recipes of WORK folders) differ: parameters, videos, frames kept per
+    reason, sequences, actions and shard bytes; one line each, none when they are the same."""
+    lines = []
+    for stage in sorted(set(a["parameters"]) | set(b["parameters"])):
+        pa, pb = a["parameters"].get(stage, {}), b["parameters"].get(stage, {})
+        lines += [f"parameter {stage}.{k}: {pa.get(k)!r} -> {pb.get(k)!r}" for k in sorted(set(pa) | set(pb))
+                  if pa.get(k) != pb.get(k)]
+    va, vb = {v["id"]: v for v in a["videos"]}, {v["id"]: v for v in b["videos"]}
+    lines += [f"video {v}: only in the first" for v in sorted(set(va) - set(vb))]
+    lines += [f"video {v}: only in the second" for v in sorted(set(vb) - set(va))]
+    for v in sorted(set(va) & set(vb)):
+        x, y = va[v], vb[v]
+        if (x["status"], x["kept"]) != (y["status"], y["kept"]):
+            lines.append(f"video {v}: {x['status']}, {x['kept']} kept -> {y['status']}, {y['kept']} kept")
+    ta, tb = a["totals"], b["totals"]
+    lines += [f"frames kept: {ta['frames_kept']} -> {tb['frames_kept']}"] if ta["frames_kept"] != tb["frames_kept"] else []
+    lines += [f"frames dropped as {r}: {ta['frames_dropped'].get(r, 0)} -> {tb['frames_dropped'].get(r, 0)}"
+              for r in sorted(set(ta["frames_dropped"]) | set(tb["frames_dropped"]))
+              if ta["frames_dropped"].get(r, 0) != tb["frames_dropped"].get(r, 0)]
+    sa = {(s["video"], s["source_start"], s["source_end"]): s for s in a["sequences"]}
+    sb = {(s["video"], s["source_start"], s["source_end"]): s for s in b["sequences"]}
+    lines += [f"sequence {k[0]} frames {k[1]}-{k[2]}: only in the first" for k in sorted(set(sa) - set(sb))]
+    lines += [f"sequence {k[0]} frames {k[1]}-{k[2]}: only in the second" for k in sorted(set(sb) - set(sa))]
+    lines += [f"sequence {k[0]} frames {k[1]}-{k[2]}: actions differ" for k in sorted(set(sa) & set(sb))
+              if sa[k]["actions"] != sb[k]["actions"]]
+    ha, hb = {s["file"]: s["sha256"] for s in a["shards"]}, {s["file"]: s["sha256"] for s in b["shards"]}
+    lines += [f"shard {f}: bytes differ" if f in ha and f in hb else
+              f"shard {f}: only in the {'first' if f in ha else 'second'}"
+              for f in sorted(set(ha) | set(hb)) if ha.get(f) != hb.get(f)]
+    return lines
+
+
+def load(path: str | os.PathLike) -> dict:
+    """A recipe file, or the recipe of a WORK folder (without its inputs' fingerprints), for ``diff``."""
+    return build(path, inputs=False) if Path(path).is_dir() else read(path)
+

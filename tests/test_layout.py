@@ -1,0 +1,24 @@
+from pathlib import Path
+
+import pytest
+
+from prepare import layout
+
+
+@pytest.mark.parametrize("name", ["S0001", "N3Office_00150_01", "a.b-c_d", "7"])
+def test_plain_ids_are_safe(name):
+    assert layout.safe_id(name) and layout.within("/work/extract", f"{name}.h5") == Path(f"/work/extract/{name}.h5")
+
+
+@pytest.mark.parametrize("name", ["../X/S0000", "/abs/evil", "a/b", "..", ".hidden", "", "a\\b", "x\0y", "é", "a" * 201])
+def test_names_that_could_leave_their_folder_are_refused(name):
+    assert not layout.safe_id(name)
+    with pytest.raises(ValueError, match="not a plain file name"):
+        layout.within("/work/extract", name)
+
+
+def test_every_shipped_layout_loads_and_names_its_inputs():
+    for name in layout.DATASETS:
+        found = layout.load(name)
+        assert found.kind in ("charades", "prox") and found.body_model in ("smpl", "smplx")
+        assert "{id}" in found.keypoints and not any(".." in Path(t).parts for t in (found.keypoints, found.fits))

@@ -1,0 +1,64 @@
+import json
+import shutil
+from pathlib import Path
+
+import jsonschema
+from click.testing import CliRunner
+
+from prepare import cli, recipe
+
+SCHEMA = Path(__file__).resolve().parent.parent / "manifests" / "schemas" / "recipe.schema.json"
+
+
+def prepare(*args):
+    return CliRunner().invoke(cli.main, [str(a) for a in args], catch_exceptions=False)
+
+
+def test_a_recipe_rebuilds_byte_identical_shards_and_names_a_changed_input(charades_raw, charades_work, tmp_path):
+    written = tmp_path / "recipe.json"
+    assert prepare("recipe", "--work", charades_work, "--out", written).exit_code == 0
+    made = json.loads(written.read_text())
+    jsonschema.validate(made, json.loads(SCHEMA.read_text()))
+    text = written.read_text()
+    assert '"pose"' not in text and '"keypoints": [' not in text  # no body parameter, no keypoint values
+    assert [v["dropped"] for v in made["videos"] if v["id"] == "S0002"][0][:1] == [[40, 50, "no_keypoints"]]
+    first = next(s for s in made["sequences"] if s["name"] == "S0002_1")
+    assert (first["source_start"], first["source_end"]) == (50, 80) and first["split"] == "train"
+
+    result = prepare("run", "--recipe", written, "--raw", charades_raw, "--work", tmp_path / "again", "--jobs", "1")
+    assert result.exit_code == 0 and "the shards are byte-identical to the recipe's (2 shards)" in result.output
+    assert prepare("diff", charades_work, tmp_path / "again").exit_code == 0
+
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    changed = raw / "openpose" / "S0001" / "S0001_000000000033_keypoints.json"
+    changed.write_text(changed.read_text().replace("0.9", "0.8", 1))
+    result = prepare("run", "--recipe", written, "--raw", raw, "--work", tmp_path / "other")
+    assert result.exit_code == 1 and f"S0001: {changed}: content differs" in result.output
+    assert "nothing was run" in result.output and not (tmp_path / "other").exists()
+
+
+def test_diff_says_where_two_builds_differ(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    assert prepare("run", "--dataset", "charades", "--raw", json.loads((work / "index" / "_manifest.json").read_text())
+                   ["raw"], "--work", work, "--no-report", "--set", "filter.tau=2").exit_code == 0
+    result = prepare("diff", charades_work, work)
+    assert result.exit_code == 1
+    lines = result.output.splitlines()
+    assert "parameter filter.tau: 1.0 -> 2.0" in lines and "shard train-00000.h5: bytes differ" in lines
+    assert any(line.startswith("frames dropped as deviation: 111 -> ") for line in lines)
+    assert "sequence S0001 frames 0-122: only in the first" in lines
+
+
+def test_a_recipe_of_an_out_of_date_work_folder_is_refused(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    assert prepare("filter", "--work", work, "--set", "filter.tau=2").exit_code == 0
+    result = prepare("recipe", "--work", work, "--out", tmp_path / "r.json")
+    assert result.exit_code == 1 and "is out of date" in result.output and not (tmp_path / "r.json").exists()
+
+
+def test_actions_carry_their_seconds_at_the_source_rate():
+    action = recipe.segments.FrameRange("c001", 3, 126)
+    assert recipe._seconds(action, 100, 29.97002997) == [round(103 * 1001 / 30000, 6), round(226 * 1001 / 30000, 6)]
