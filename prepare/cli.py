@@ -371,9 +371,7 @@ def generate(checkpoint, actions, frames, chunk, out, fmt, preview, seed, device
     fmt = export.format_for(out, fmt)
     targets = [out] if fmt != "mesh" or out.suffix.lower() == ".zip" else []
     if preview is not None:
-        if preview.suffix.lower() not in export.PREVIEWS:
-            raise PrepareError(preview, f"unknown preview suffix {preview.suffix or '(none)'!r}: use "
-                                        f"{', '.join(export.PREVIEWS)}")
+        export.check_preview(preview)
         targets.append(preview)
     for target in targets:
         if not target.parent.is_dir():

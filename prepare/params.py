@@ -71,6 +71,7 @@ RULES: dict[str, Rule] = {
     "report.max_video_pages": at_least(0),
     "shard.shard_size_mb": POSITIVE,
     "shard.compression": one_of(*COMPRESSION),
+    "shard.fps": at_least(0),
     "model.model": one_of("rtvae", "rtvae-single", "actor-multi", "actor"),
     "model.d_model": at_least(1),
     "model.heads": at_least(1),

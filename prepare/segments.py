@@ -37,6 +37,7 @@ class FrameRange:
     label: str
     start: int  # first frame
     end: int  # one past the last frame
+    seconds: tuple[float, float] | None = None  # the annotation's own times, in the video, when known
 
 
 def action_frames(start: float, end: float, fps: float, frames: int) -> tuple[int, int] | None:
@@ -58,7 +59,7 @@ def remap(actions: list[FrameRange], start: int, end: int) -> list[FrameRange]:
     for action in actions:
         a, b = max(action.start, start), min(action.end, end)
         if a < b:
-            out.append(FrameRange(action.label, a - start, b - start))
+            out.append(FrameRange(action.label, a - start, b - start, action.seconds))
     return sorted(out, key=lambda r: (r.start, r.label))
 
 
@@ -75,7 +76,7 @@ def annotated_actions(times: str, fps: float, frames: int, classes) -> tuple[lis
         if reason:
             dropped.append((label, start, end, reason))
         else:
-            kept.append(FrameRange(label, *span))
+            kept.append(FrameRange(label, *span, (start, end)))
     return kept, dropped
 
 
@@ -83,6 +84,11 @@ def annotated_actions(times: str, fps: float, frames: int, classes) -> tuple[lis
 def format_times(actions) -> str:
     """(code, start s, end s) -> ``code start end;...``, each time as written (repr round-trips the decimal)."""
     return ";".join(f"{label} {start!r} {end!r}" for label, start, end in actions)
+
+
+def format_seconds(actions: list[FrameRange]) -> str:
+    """The annotated times of frame ranges (``format_times``), in the same order."""
+    return format_times((a.label, *a.seconds) for a in actions)
 
 
 def parse_times(text: str) -> list[tuple[str, float, float]]:
@@ -100,3 +106,16 @@ def parse_actions(text: str) -> list[FrameRange]:
 
 def _parts(text: str):
     return (part.split() for part in text.split(";") if part)
+
+
+def resampled_actions(times: list[tuple[str, float, float]], start_time: Fraction, rate: Fraction,
+                      frames: int) -> list[FrameRange]:
+    """Actions (code, start s, end s in the video) on a sequence resampled to ``rate``: its frame k is at
+    ``start_time + k / rate``, and an action covers the frames with start <= time < end, as in the remap."""
+    out = []
+    for label, start, end in times:
+        first = min(frames, max(0, math.ceil((exact(start) - start_time) * rate)))
+        last = min(frames, max(0, math.ceil((exact(end) - start_time) * rate)))
+        if first < last:
+            out.append(FrameRange(label, first, last, (start, end)))
+    return sorted(out, key=lambda r: (r.start, r.label))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import io
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import PrepareError
 from .joints import BODY_25
+from .segments import exact_fps
 
 SCHEMA = "prepare.motion-shard"
 SCHEMA_VERSION = 2
@@ -38,18 +39,25 @@ CONVENTIONS = {
     "joint_order": "BODY_25",
     "joint_names": ", ".join(BODY_25),
     "action_ranges": "half-open [start, end) frames of the sequence",
+    "time_base": "frame k of a sequence is at source_frame[0] / source_rate + k / rate seconds of its video; "
+                 "actions/start_seconds, end_seconds are the annotation's own times in the video",
 }
 FRAME_FIELDS = {"pose": np.float32, "transl": np.float32, "joints": np.float32, "keypoints": np.float32,
                 "source_frame": np.int64}
 SEQUENCE_FIELDS = {"name": str, "video": str, "start": np.int64, "length": np.int64, "fps": np.float32,
-                   "betas": np.float32}
+                   "betas": np.float32, "rate": str, "source_rate": str}  # rates as rationals: "30000/1001"
 ACTION_FIELDS = {"sequence": np.int64, "label": np.int64, "start": np.int64, "end": np.int64}
+ACTION_SECONDS = ("start_seconds", "end_seconds")  # float64, NaN where the annotation's times are unknown
 COMPRESSION = ("none", "blosc-lz4", "zstd", "gzip")
 
 
 @dataclass(repr=False)
 class Sequence:
-    """One sequence: frames (N, ...) and its ordered actions [(code, start, end)]: half-open frame ranges."""
+    """One sequence: frames (N, ...) and its ordered actions [(code, start, end)]: half-open frame ranges.
+
+    ``rate`` is the sequence's frame rate and ``source_rate`` its video's, as rationals ("30000/1001"; equal
+    unless the shards were resampled); ``action_seconds`` the annotated [(start, end)] of each action.
+    """
 
     name: str
     video: str
@@ -61,6 +69,9 @@ class Sequence:
     keypoints: np.ndarray
     source_frame: np.ndarray
     actions: list[tuple[str, int, int]]
+    rate: str = ""
+    source_rate: str = ""
+    action_seconds: list[tuple[float, float]] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.source_frame)
@@ -68,6 +79,10 @@ class Sequence:
     def __repr__(self) -> str:
         return (f"Sequence(name={self.name!r}, video={self.video!r}, frames={len(self)}, fps={self.fps:g}, "
                 f"actions={len(self.actions)})")
+
+
+def _rational(fps: float) -> str:
+    return str(exact_fps(fps))
 
 
 def clip_actions(actions: list[tuple[str, int, int]], start: int, stop: int) -> list[tuple[str, int, int]]:
@@ -135,23 +150,28 @@ class ShardWriter:
         rows = slice(self._rows, self._rows + len(sequence))
         for name, dataset in self._frames.items():
             dataset[rows] = getattr(sequence, name)
-        self._actions += [(len(self._table_rows), self._codes[c], a, b) for c, a, b in sequence.actions]
+        seconds = sequence.action_seconds or [(np.nan, np.nan)] * len(sequence.actions)
+        self._actions += [(len(self._table_rows), self._codes[c], a, b, *t)
+                          for (c, a, b), t in zip(sequence.actions, seconds)]
+        rate = sequence.rate or _rational(sequence.fps)
         self._table_rows.append((sequence.name, sequence.video, rows.start, len(sequence), sequence.fps,
-                                 sequence.betas))
+                                 sequence.betas, rate, sequence.source_rate or rate))
         self._rows = rows.stop
 
     def close(self) -> None:
         total = self._frames["pose"].shape[0]
         if self._rows != total:
             raise ValueError(f"{self.path}: {self._rows} frames added, {total} declared")
-        columns = list(zip(*self._table_rows)) or [[]] * 6
-        for (field, dtype), values in zip(SEQUENCE_FIELDS.items(), columns):
-            if field == "betas":
+        columns = list(zip(*self._table_rows)) or [[]] * len(SEQUENCE_FIELDS)
+        for (name, dtype), values in zip(SEQUENCE_FIELDS.items(), columns):
+            if name == "betas":
                 values = np.stack(values) if values else np.zeros((0, 10))
-            self._table(f"sequences/{field}", list(values) if dtype is str else values, dtype)
-        table = np.array(self._actions, np.int64).reshape(-1, 4)
-        for j, field in enumerate(ACTION_FIELDS):
-            self._table(f"actions/{field}", table[:, j], np.int64)
+            self._table(f"sequences/{name}", list(values) if dtype is str else values, dtype)
+        table = np.array(self._actions, np.float64).reshape(-1, 6)
+        for j, name in enumerate(ACTION_FIELDS):
+            self._table(f"actions/{name}", table[:, j], np.int64)
+        for j, name in enumerate(ACTION_SECONDS, len(ACTION_FIELDS)):
+            self._table(f"actions/{name}", table[:, j], np.float64)
         self._table("classes/code", [c for c, _ in self.classes], str)
         self._table("classes/name", [n for _, n in self.classes], str)
         self._file.close()
@@ -204,12 +224,20 @@ class ShardReader:
             self.lengths = f["sequences/length"][:]
             self.fps = f["sequences/fps"][:]
             self.betas = f["sequences/betas"][:]
+            self.rates = (list(f["sequences/rate"].asstr()[:]) if "sequences/rate" in f
+                          else [_rational(v) for v in self.fps])
+            self.source_rates = list(f["sequences/source_rate"].asstr()[:]) if "sequences/source_rate" in f \
+                else list(self.rates)
+            seconds = (np.stack([f[f"actions/{k}"][:] for k in ACTION_SECONDS], axis=1)
+                       if "actions/start_seconds" in f else np.full((len(f["actions/sequence"]), 2), np.nan))
             self.classes = list(zip(f["classes/code"].asstr()[:], f["classes/name"].asstr()[:]))
             table = np.stack([f[f"actions/{k}"][:] for k in ACTION_FIELDS], axis=1) if len(f["actions/sequence"]) \
                 else np.zeros((0, 4), np.int64)
         self.actions: list[list[tuple[str, int, int]]] = [[] for _ in self.names]
-        for seq, label, a, b in table:
+        self.action_seconds: list[list[tuple[float, float]]] = [[] for _ in self.names]
+        for (seq, label, a, b), (start, end) in zip(table, seconds):
             self.actions[seq].append((self.classes[label][0], int(a), int(b)))
+            self.action_seconds[seq].append((float(start), float(end)))
         self._index = {name: i for i, name in enumerate(self.names)}
 
     def _open(self) -> h5py.File:
@@ -262,8 +290,11 @@ class ShardReader:
         first = int(self.starts[i])
         f = self._frames()
         frames = {k: f[f"frames/{k}"][first + start:first + stop] for k in FRAME_FIELDS}
-        actions = list(self.actions[i]) if (start, stop) == (0, length) else clip_actions(self.actions[i], start, stop)
-        return Sequence(self.names[i], self.videos[i], float(self.fps[i]), self.betas[i], actions=actions, **frames)
+        whole = (start, stop) == (0, length)
+        actions = list(self.actions[i]) if whole else clip_actions(self.actions[i], start, stop)
+        return Sequence(self.names[i], self.videos[i], float(self.fps[i]), self.betas[i], actions=actions,
+                        rate=self.rates[i], source_rate=self.source_rates[i],
+                        action_seconds=list(self.action_seconds[i]) if whole else [], **frames)
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))

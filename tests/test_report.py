@@ -370,3 +370,20 @@ def test_parameters_and_paths_read_as_values():
     nav = report.neighbours(["a", "b", "c"], {"a": {"no_fit"}, "b": set(), "c": {"no_fit", "deviation"}})
     assert nav["a"] == {"previous": None, "next": "b", "next_with": {"no_fit": "c", "deviation": "c"}}
     assert nav["c"] == {"previous": "b", "next": None, "next_with": {}}
+
+
+def test_a_sequence_flagged_by_the_rate_check_is_listed_with_its_figures(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    table = work / "shards" / "sequences.csv"
+    with open(table, newline="") as f:
+        rows = list(csv.DictReader(f))
+    rows[2]["rate_check"] = "median joint speed 0.09 m/s, 0.33x the dataset's 0.28"
+    with open(table, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    assert "none flagged" in (charades_work / "reports" / "index.html").read_text()
+    run(make_context(work, force=True), "report")
+    page = (work / "reports" / "index.html").read_text()
+    assert "none flagged" not in page and f"<td>{rows[2]['name']}</td>" in page and "0.33x the dataset" in page

@@ -55,7 +55,16 @@ def test_annotated_actions_keep_the_good_and_say_why_the_others_go():
                                    ("c004", 9.5, 40.0)])
     assert segments.parse_times(times)[0] == ("c001", 0.0, 4.2) and "c001 0.0 4.2;" in times
     kept, dropped = segments.annotated_actions(times, 30.0, 300, {"c001", "c002", "c003", "c004"})
-    assert kept == [FrameRange("c001", 0, 126), FrameRange("c004", 285, 300)]
+    assert kept == [FrameRange("c001", 0, 126, (0.0, 4.2)), FrameRange("c004", 285, 300, (9.5, 40.0))]
     assert [d[0] for d in dropped] == ["c999", "c002", "c003"]
     assert [d[3] for d in dropped] == ["unknown_label", "start_after_end", "outside_video"]
     assert segments.annotated_actions("", 30.0, 300, {"c001"}) == ([], [])
+
+
+def test_actions_resampled_from_their_seconds_by_the_remaps_rule():
+    from fractions import Fraction
+    # a segment starting at source frame 30 of a 30 fps video (1 s), resampled to 20 fps, 40 frames long
+    found = segments.resampled_actions([("c001", 0.5, 1.52), ("c002", 1.52, 2.5), ("c003", 3.1, 4.0)],
+                                       Fraction(1), Fraction(20), 40)
+    # frame k is at 1 + k / 20 s: c001 covers k with 1 + k/20 < 1.52 (k <= 10); c002 from k = 11 to 29
+    assert found == [FrameRange("c001", 0, 11, (0.5, 1.52)), FrameRange("c002", 11, 30, (1.52, 2.5))]

@@ -222,8 +222,8 @@ def work(step: Step) -> tuple[dict, dict]:
     if before:
         report.coverage(before, after, classes, partial / "class_coverage.png")
         plots.append(("class_coverage.png", "frames per action class before and after filtering"))
-    page = report.index_page(**_index_values(contents, filtered, parts, pages, definitions, classes, head, plots,
-                                             raw, ctx, params))
+    values = _index_values(contents, filtered, parts, pages, definitions, classes, head, plots, raw, ctx, params)
+    page = report.index_page(**values, rate_flags=[s for s in sequences if s.get("rate_check")])
     (partial / "index.html").write_text(page, encoding="utf-8")
     for name in ("videos.csv", "frames.csv"):
         shutil.copyfile(ctx.folder("filter") / name, partial / name)

@@ -2,7 +2,8 @@
 
 Writes a selection, not copies, so retuning tau never reruns extract:
     selection.csv        kept segments: video, segment, split, start, end (source frames, end exclusive),
-                         length, fps, actions ("code start end;..." frames relative to the segment)
+                         length, fps, actions ("code start end;..." frames relative to the segment) and
+                         seconds (the same actions' annotated times in the video, in the same order)
     frames.csv           one row per dropped frame: video, frame, reason, rule (for ``deviation``: which part of
                          the rule, quality.PARTS), bad_joints, median_deviation, scale, detail (why, in words)
     videos.csv           per video: status (ok, empty: read but no frame kept, video_rejected), frames, kept
@@ -26,7 +27,7 @@ from ..quality import REASONS, FilterParams
 from . import Step, extract, index, plural
 
 VERSION = 2
-SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions"]
+SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions", "seconds"]
 FRAME_COLUMNS = ["video", "frame", "reason", "rule", "bad_joints", "median_deviation", "scale", "detail"]
 VIDEO_COLUMNS = ["video", "split", "status", "frames", "kept", *REASONS, "message"]
 ACTION_COLUMNS = ["video", "label", "start", "end", "reason"]
@@ -55,8 +56,7 @@ def filter_video(extract_dir: Path, params: FilterParams, classes: dict, row: di
     reason = quality.decide(status, verdict, params.min_length)
     part = np.where(reason == REASONS.index("deviation"), verdict.part(), 0)
     actions, dropped_actions = segments.annotated_actions(row["actions"], fps, frames, classes)
-    kept = [(k, a, b, segments.format_actions(segments.remap(actions, a, b)))
-            for k, (a, b) in enumerate(segments.runs(reason < 0))]
+    kept = [(k, a, b, segments.remap(actions, a, b)) for k, (a, b) in enumerate(segments.runs(reason < 0))]
     dropped = np.flatnonzero(reason >= 0)
     return {"fps": fps, "frames": frames, "segments": kept, "dropped": dropped, "reason": reason[dropped],
             "part": part[dropped], "bad_joints": verdict.bad_joints[dropped],
@@ -94,8 +94,8 @@ def _video_rows(row: dict, result, message: str) -> VideoRows:
         video = [row["id"], row["split"], "video_rejected", frames, 0, *counts, message]
         return VideoRows("video_rejected", frames, 0, counts, video, [], dropped, [])
     frames, counts = result["frames"], result["counts"]
-    selection = [[row["id"], k, row["split"], a, b, b - a, repr(result["fps"]), acts]
-                 for k, a, b, acts in result["segments"]]
+    selection = [[row["id"], k, row["split"], a, b, b - a, repr(result["fps"]), segments.format_actions(acts),
+                  segments.format_seconds(acts)] for k, a, b, acts in result["segments"]]
     dropped = ([row["id"], int(f), REASONS[r], quality.PARTS[p], int(n), _number(m), _number(s), d]
                for f, r, p, n, m, s, d in zip(result["dropped"], result["reason"], result["part"],
                                               result["bad_joints"], result["median"], result["scale"],

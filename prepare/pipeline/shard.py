@@ -1,4 +1,7 @@
-"""shard: the kept segments as HDF5 shards (schema v1), with ``manifest.json`` and ``sequences.csv``.
+"""shard: the kept segments as HDF5 shards (schema v2), with ``manifest.json`` and ``sequences.csv``.
+
+With ``shard.fps`` set, every segment is resampled to that rate (``prepare.resample``) and its actions'
+frames are derived again from their annotated seconds, by the remap's rule; 0 keeps each video's rate.
 
 Segments go to shards in a fixed order (split, video, segment), about ``shard_size_mb`` each. They are
 written into a temporary folder which, once complete, becomes the generation that the link ``WORK/shards``
@@ -14,14 +17,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import executor, manifest, segments, shards
+from fractions import Fraction
+
+from .. import executor, manifest, resample, scores, segments, shards
 from ..errors import PrepareError
 from ..joints import POSE_SIZE
 from ..quality import REASONS
 from . import Step, extract, index, read_csv, write_csv
 
 VERSION = 2
-SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "actions"]
+SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "fps", "actions",
+                    "seconds", "speed_m_s", "acceleration_m_s2", "rate_check"]
+# speed, acceleration: the median of the joints' at the sequence's rate; rate_check: why its motion
+# contradicts its rate (against the whole dataset: prepare.scores), or empty.
 
 
 def _frame_bytes(pose_size: int) -> int:
@@ -50,26 +58,70 @@ def plan_shards(selection: list[dict], shard_size_mb: float, pose_size: int) -> 
     return groups
 
 
+def target_rate(fps: float) -> Fraction | None:
+    """``shard.fps`` as a rational rate; None (0) keeps each video's own rate."""
+    return segments.exact_fps(fps) if fps else None
+
+
+def frames_out(row: dict, target: Fraction | None) -> int:
+    """How many frames a kept segment has in the shards."""
+    at = _positions(row, target)
+    return int(row["length"]) if at is None else len(at)
+
+
+def _positions(row: dict, target: Fraction | None) -> np.ndarray | None:
+    """Where a segment's frames in the shards lie in its source frames; None when it keeps its own rate."""
+    source = segments.exact_fps(float(row["fps"]))
+    return None if target is None or target == source else resample.positions(int(row["length"]), source, target)
+
+
+def segment_actions(row: dict, target: Fraction | None) -> list[segments.FrameRange]:
+    """A kept segment's actions in its frames in the shards, with their annotated seconds."""
+    actions = [segments.FrameRange(x.label, x.start, x.end, (t[1], t[2])) for x, t in
+               zip(segments.parse_actions(row["actions"]), segments.parse_times(row["seconds"]))]
+    at = _positions(row, target)
+    if at is None:
+        return actions
+    start = Fraction(int(row["start"])) / segments.exact_fps(float(row["fps"]))
+    return segments.resampled_actions([(x.label, *x.seconds) for x in actions], start, target, len(at))
+
+
+def _sequence(f, row: dict, target: Fraction | None) -> shards.Sequence:
+    """One kept segment of an open extract file, at its own rate or resampled to ``target``."""
+    a, b = int(row["start"]), int(row["end"])
+    data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
+    source = segments.exact_fps(float(row["fps"]))
+    at = _positions(row, target)
+    if at is not None:
+        data = {"pose": resample.rotations(data["pose"], at), "betas": data["betas"],
+                **{k: resample.linear(data[k], at) for k in ("transl", "joints", "keypoints")}}
+    frames = segment_actions(row, target)
+    rate = source if at is None else target
+    return shards.Sequence(
+        name=f"{row['video']}_{row['segment']}", video=row["video"], fps=float(rate), betas=data["betas"].mean(axis=0),
+        pose=data["pose"], transl=data["transl"], joints=data["joints"], keypoints=data["keypoints"],
+        source_frame=np.arange(a, b, dtype=np.int64) if at is None else a + np.rint(at).astype(np.int64),
+        actions=[(x.label, x.start, x.end) for x in frames], rate=str(rate), source_rate=str(source),
+        action_seconds=[x.seconds for x in frames])
+
+
 def write_shard(extract_dir: Path, checksums: dict, out: Path, classes: list, dataset: str, compression: str,
-                pose_size: int, body_model: str, job: tuple[str, list[dict]]) -> dict:
+                pose_size: int, body_model: str, target: Fraction | None, job: tuple[str, list[dict]]) -> dict:
     """Write one planned shard, reading each segment's rows from its video's extract file (checked)."""
     name, rows = job
     path = out / name
-    with shards.ShardWriter(path, sum(int(r["length"]) for r in rows), pose_size, classes, dataset=dataset,
-                            split=rows[0]["split"], body_model=body_model, compression=compression) as writer:
+    frames = sum(frames_out(r, target) for r in rows)
+    motion = []
+    with shards.ShardWriter(path, frames, pose_size, classes, dataset=dataset, split=rows[0]["split"],
+                            body_model=body_model, compression=compression) as writer:
         for video, pieces in itertools.groupby(rows, key=lambda r: r["video"]):
             with extract.read(extract_dir, video, checksums.get(video)) as f:
                 for row in pieces:
-                    a, b = int(row["start"]), int(row["end"])
-                    data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
-                    writer.add(shards.Sequence(
-                        name=f"{video}_{row['segment']}", video=video, fps=float(row["fps"]),
-                        betas=data["betas"].mean(axis=0), pose=data["pose"], transl=data["transl"],
-                        joints=data["joints"], keypoints=data["keypoints"],
-                        source_frame=np.arange(a, b, dtype=np.int64),
-                        actions=[(a.label, a.start, a.end) for a in segments.parse_actions(row["actions"])]))
+                    sequence = _sequence(f, row, target)
+                    writer.add(sequence)
+                    motion.append(scores.motion(sequence.joints, sequence.fps))
     return {"file": name, "split": rows[0]["split"], "sha256": manifest.sha256_file(path),
-            "bytes": path.stat().st_size, "sequences": len(rows), "frames": sum(int(r["length"]) for r in rows)}
+            "bytes": path.stat().st_size, "sequences": len(rows), "frames": frames, "motion": motion}
 
 
 def work(step: Step) -> tuple[dict, dict]:
@@ -84,27 +136,37 @@ def work(step: Step) -> tuple[dict, dict]:
 
     partial = step.scratch()
     checksums = {v: found.get("sha256") for v, found in ctx.upstream("extract")["videos"].items()}
+    target = target_rate(params["fps"])
     write = functools.partial(write_shard, ctx.folder("extract"), checksums, partial, classes, dataset,
-                              params["compression"], pose_size, body_model)
+                              params["compression"], pose_size, body_model, target)
     written = executor.run(write, jobs, ctx.jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
         raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
 
+    motion = [m for info in written for m in info.pop("motion")]
+    checks = scores.rate_check([m[0] for m in motion], [m[1] for m in motion])
     rows = []
     for (file, group), info in zip(jobs, written):
         start = 0
         for row in group:
+            length, actions = frames_out(row, target), segment_actions(row, target)
+            rate = target or segments.exact_fps(float(row["fps"]))
             rows.append({"name": f"{row['video']}_{row['segment']}", "video": row["video"], "shard": file,
-                         "start": start, "length": row["length"], "source_start": row["start"],
-                         "source_end": row["end"], "actions": row["actions"]})
-            start += int(row["length"])
+                         "start": start, "length": length, "source_start": row["start"],
+                         "source_end": row["end"], "fps": str(rate), "actions": segments.format_actions(actions),
+                         "seconds": segments.format_seconds(actions)})
+            speed, acceleration = motion[len(rows) - 1]
+            rows[-1].update(speed_m_s=f"{speed:.4g}", acceleration_m_s2=f"{acceleration:.4g}",
+                            rate_check=checks[len(rows) - 1])
+            start += length
     write_csv(partial / "sequences.csv", SEQUENCE_COLUMNS, ([r[c] for c in SEQUENCE_COLUMNS] for r in rows))
     counts = upstream["counts"]
     totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
               "videos_empty": counts["videos_empty"],
               "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
               "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
+              "frames_written": sum(w["frames"] for w in written),
               "actions": sum(len(segments.parse_actions(r["actions"])) for r in rows)}
     contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
                 "body_model": body_model, "compression": params["compression"],
@@ -113,7 +175,14 @@ def work(step: Step) -> tuple[dict, dict]:
                 "fingerprint": fingerprint}
     manifest.write_json(partial / "manifest.json", contents)
     manifest.publish(partial, out)
-    return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_kept"]}, {}
+    return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_written"],
+            "rate_flags": sum(bool(c) for c in checks)}, {}
+
+
+def notes(ctx, found: dict) -> list[str]:
+    flagged = found["counts"].get("rate_flags", 0)
+    return [f"{flagged} sequences move unlike the rest at their frame rate (a wrong rate?): the rate_check column "
+            f"of {ctx.folder('shard') / 'sequences.csv'} says why; nothing was dropped for it"] if flagged else []
 
 
 def verify(folder: str | Path) -> list[str]:
@@ -157,7 +226,8 @@ def verify(folder: str | Path) -> list[str]:
     if totals["frames_kept"] + dropped != totals["frames_in"]:
         problems.append(f"{folder / 'manifest.json'}: kept {totals['frames_kept']} + dropped {dropped} "
                         f"!= frames in {totals['frames_in']}")
-    if not problems and (frames != totals["frames_kept"] or sequences != totals["sequences"]):
+    written = totals.get("frames_written", totals["frames_kept"])  # they differ when resampled (shard.fps)
+    if not problems and (frames != written or sequences != totals["sequences"]):
         problems.append(f"{folder / 'manifest.json'}: shards hold {frames} frames / {sequences} sequences, "
-                        f"totals say {totals['frames_kept']} / {totals['sequences']}")
+                        f"totals say {written} / {totals['sequences']}")
     return problems

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 from collections import Counter
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,14 @@ def features(pose: np.ndarray, transl: np.ndarray) -> torch.Tensor:
     """(T, P) axis-angle and (T, 3) metres -> (T, P/3*6 + 3): 6D rotations, translation from frame 0."""
     transl = torch.as_tensor(transl, dtype=torch.float32)
     return torch.cat([pose_6d(pose), transl - transl[:1]], dim=1)
+
+
+def one_rate(rates: list[str]) -> tuple[float, list[str]]:
+    """The frame rate a model of these sequences works at: their rate, or, when the shards mix rates
+    (not resampled: ``shard.fps``), the most common one; and the rates found when they are mixed."""
+    counts = Counter(rates)
+    common = max(counts, key=lambda r: (counts[r], Fraction(r)))
+    return float(Fraction(common)), sorted(counts, key=Fraction) if len(counts) > 1 else []
 
 
 class MotionDataset(Dataset):
@@ -59,7 +68,7 @@ class MotionDataset(Dataset):
         if not self.index:
             raise PrepareError(self.root, f"no {split} sequence with an action (of the kept classes) in these shards")
         self.pose_dim = self.readers[0][0].pose.shape[1]
-        self.fps = float(np.median([self.readers[r].fps[i] for r, i in self.index]))
+        self.fps, self.mixed_rates = one_rate([self.readers[r].rates[i] for r, i in self.index])
         self.labels = [[self.classes.index(a[0]) for a in actions] for actions in self.actions]
         self.occurrences: dict[int, list[tuple[int, int]]] = {}  # class -> its (sequence, action) instances
         for i, labels in enumerate(self.labels):

@@ -1,27 +1,27 @@
-"""Generate motion for any ordered list of actions and any number of frames, and write it out.
+"""Generate motion for any ordered list of actions and any number of frames.
 
-Outputs: ``npz`` (pose (N, P) axis-angle, transl (N, 3), actions, fps, and BODY_25 joints (N, 25, 3)
-when a body model is available), ``bvh`` (a skeleton a 3D tool can open), ``mesh`` (the posed body
-per frame as .ply, through trimesh, when a body model is available).
+Actions are named by code (``c097``) or by name: a class whose name is the given text, or the one
+class the checkpoint was trained on whose name contains it (case-insensitive, e.g. ``walk``). The
+motion is in camera coordinates, as the shards; ``prepare.export`` writes it out (npz, AMASS npz,
+BVH, joint positions, meshes, previews).
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
 
 from ..errors import PrepareError
-from ..joints import BODY_POSE_SIZE, SMPL_JOINTS, SMPL_PARENTS, SMPL_REST
+from ..export import even_ends, write_bvh, write_meshes, write_npz  # noqa: F401  (the writers' old home)
 from .rotation import six_d_to_axis_angle
 from .train import load, torch_threads
 
 
 def parse_actions(text: str, frames: int | None) -> tuple[list[str], list[int] | None, int]:
-    """``c097:60,c151:90,c083`` -> (codes, ends, frames): each action's code with an optional frame count.
+    """``c097:60,c151:90,c083`` -> (actions, ends, frames): each action's code (or name, see
+    ``resolve_actions``) with an optional frame count.
 
     Only the last may omit its count, and takes the rest of ``frames``; when every count is given they
     must sum to ``frames``, which may then be left out (None). Without any count, ends is None: only the
@@ -29,7 +29,8 @@ def parse_actions(text: str, frames: int | None) -> tuple[list[str], list[int] |
     """
     parts = [p.strip() for p in text.split(",")]
     if not parts or not all(p.partition(":")[0].strip() for p in parts):
-        raise PrepareError(None, f"--actions {text!r}: expected CODE[:FRAMES],... e.g. c097:60,c151:90,c083")
+        raise PrepareError(None, f"--actions {text!r}: expected CODE[:FRAMES],... e.g. c097:60,c151:90,c083 "
+                                 f"(a class name instead of a code works too)")
     codes = [p.partition(":")[0].strip() for p in parts]
     counts = [p.partition(":")[2].strip() if ":" in p else None for p in parts]
     if all(c is None for c in counts):
@@ -53,14 +54,37 @@ def parse_actions(text: str, frames: int | None) -> tuple[list[str], list[int] |
     return codes, ends + [frames], frames
 
 
-def labels_for(codes: list[str], classes: list[str], trained: list[str]) -> list[int]:
-    """Class indices of action codes; the checkpoint knows the classes it was trained on."""
-    unknown = [c for c in codes if c not in trained]
-    if unknown:
-        raise PrepareError(None, f"unknown action {', '.join(unknown)}; this checkpoint knows {', '.join(trained)}")
-    if not codes:
+def resolve_actions(actions: list[str], classes: list[str], names: list[str] | None,
+                    trained: list[str]) -> list[str]:
+    """The codes of ``actions``, each a code or a class name (or a unique part of one), case-insensitive.
+
+    A name is looked for among the classes the checkpoint was trained on; a class of the dataset the
+    checkpoint never saw, an unknown action and a part of several names are each a one-line error.
+    """
+    if not actions:
         raise PrepareError(None, "no actions given")
-    return [classes.index(c) for c in codes]
+    names = list(names) if names else list(classes)
+    name_of = dict(zip(classes, names))
+    return [_resolve(action, classes, name_of, trained) for action in actions]
+
+
+def _resolve(action: str, classes, name_of: dict, trained: list[str]) -> str:
+    wanted = " ".join(action.split()).lower()
+    exact = [c for c in classes if wanted in (c.lower(), " ".join(name_of[c].split()).lower())]
+    found = exact or [c for c in trained if wanted in name_of[c].lower()]
+    if len(found) > 1:
+        raise PrepareError(None, f"action {action!r} matches several classes: "
+                                 f"{', '.join(f'{c} ({name_of[c]})' for c in found)}; give its code")
+    if found and found[0] in trained:
+        return found[0]
+    unseen = found or [c for c in classes if wanted in name_of[c].lower()]
+    knows = ", ".join(trained)
+    if unseen:
+        which = ", ".join(f"{c} ({name_of[c]})" for c in unseen)
+        raise PrepareError(None, f"action {which}: in the dataset, but this checkpoint was never trained on it; "
+                                 f"it knows {knows}")
+    raise PrepareError(None, f"unknown action {action}; this checkpoint knows {knows} "
+                             f"({'; '.join(name_of[c] for c in trained)})")
 
 
 def to_pose(features: torch.Tensor, pose_dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -73,8 +97,12 @@ def to_pose(features: torch.Tensor, pose_dim: int) -> tuple[np.ndarray, np.ndarr
 
 def generate(checkpoint: str | Path, actions: list[str], frames: int, seed: int = 0, device: str = "cpu",
              chunk: int = 64, ends: list[int] | None = None) -> dict:
-    """Pose and translation for ``frames`` frames of ``actions`` (codes) from a trained checkpoint;
-    ``ends``: the cumulative end frame of each action (``parse_actions``), or None."""
+    """Pose and translation for ``frames`` frames of ``actions`` (codes or names, ``resolve_actions``)
+    from a trained checkpoint; ``ends``: the cumulative end frame of each action (``parse_actions``), or
+    None (the model decides the timing; the motion then records the even split it was conditioned on).
+
+    Returns pose (N, P), transl (N, 3) in camera coordinates, actions (codes), names, ends, timing
+    ("given" or "even"), fps and body_model."""
     if frames < 1:
         raise PrepareError(None, "--frames must be at least 1")
     with torch_threads(0):
@@ -83,7 +111,10 @@ def generate(checkpoint: str | Path, actions: list[str], frames: int, seed: int 
 
 def _generate(checkpoint, actions, frames, seed, device, chunk, ends) -> dict:
     net, state = load(checkpoint, device)
-    labels = torch.tensor(labels_for(actions, state["classes"], state["trained_classes"]), device=device)
+    classes = state["classes"]
+    names = state.get("class_names") or classes
+    codes = resolve_actions(actions, classes, names, state["trained_classes"])
+    labels = torch.tensor([classes.index(c) for c in codes], device=device)
     generator = torch.Generator(device=device).manual_seed(seed)
     pose_dim = state["model_config"]["pose_dim"]
     pose = np.empty((frames, pose_dim), np.float32)
@@ -95,76 +126,8 @@ def _generate(checkpoint, actions, frames, seed, device, chunk, ends) -> dict:
             at += len(block)
     except ValueError as exc:
         raise PrepareError(checkpoint, str(exc)) from None
-    return {"pose": pose, "transl": transl, "actions": np.array(actions), "fps": np.float32(state["fps"]),
+    return {"pose": pose, "transl": transl, "actions": np.array(codes),
+            "names": np.array([names[classes.index(c)] for c in codes]),
+            "ends": np.array(ends if ends is not None else even_ends(len(codes), frames), np.int64),
+            "timing": "given" if ends is not None else "even", "fps": np.float32(state["fps"]),
             "body_model": state["body_model"]}
-
-
-def _model_params(pose: np.ndarray, transl: np.ndarray, body_model: str) -> dict:
-    return {"global_orient": pose[:, :3], "body_pose": pose[:, 3:3 + BODY_POSE_SIZE[body_model]], "transl": transl}
-
-
-def body_joints(motion: dict, models: str | os.PathLike | None):
-    """BODY_25 joints (N, 25, 3) through the body model, or None when no model is available."""
-    from ..body import BodyModel, model_dir
-    try:
-        model = BodyModel(model_dir(models), motion["body_model"])
-    except PrepareError:
-        return None
-    return model.joints(_model_params(motion["pose"], motion["transl"], motion["body_model"]))
-
-
-def write_npz(path: Path, motion: dict, models=None) -> None:
-    joints = body_joints(motion, models)
-    arrays = {k: motion[k] for k in ("pose", "transl", "actions", "fps")}
-    if joints is not None:
-        arrays["joints"] = joints.astype(np.float32)
-    with open(path, "wb") as f:
-        np.savez(f, **arrays)
-
-
-def write_bvh(path: Path, motion: dict) -> None:
-    """A BVH file: the SMPL joint tree (the first P/3 joints) with ZYX Euler channels, root translated."""
-    pose, transl, fps = motion["pose"], motion["transl"], float(motion["fps"])
-    count = pose.shape[1] // 3
-    rest = np.array(SMPL_REST)[:count] * 100  # centimetres
-    children = {j: [c for c in range(count) if SMPL_PARENTS[c] == j] for j in range(count)}
-    lines = ["HIERARCHY"]
-
-    def joint(j: int, depth: int) -> None:
-        pad = "  " * depth
-        offset = rest[j] - (rest[SMPL_PARENTS[j]] if j else 0)
-        lines.append(f"{pad}{'ROOT' if j == 0 else 'JOINT'} {SMPL_JOINTS[j]}")
-        lines.append(f"{pad}{{")
-        lines.append(f"{pad}  OFFSET {offset[0]:.4f} {offset[1]:.4f} {offset[2]:.4f}")
-        channels = "6 Xposition Yposition Zposition Zrotation Yrotation Xrotation" if j == 0 else \
-            "3 Zrotation Yrotation Xrotation"
-        lines.append(f"{pad}  CHANNELS {channels}")
-        for c in children[j]:
-            joint(c, depth + 1)
-        if not children[j]:
-            lines.extend([f"{pad}  End Site", f"{pad}  {{", f"{pad}    OFFSET 0.0000 5.0000 0.0000", f"{pad}  }}"])
-        lines.append(f"{pad}}}")
-
-    joint(0, 0)
-    euler = Rotation.from_rotvec(pose.reshape(-1, 3)).as_euler("ZYX", degrees=True).reshape(len(pose), count, 3)
-    lines += ["MOTION", f"Frames: {len(pose)}", f"Frame Time: {1 / fps:.6f}"]
-    root = transl * 100 + rest[0]
-    for f in range(len(pose)):
-        values = list(root[f]) + list(euler[f].ravel())
-        lines.append(" ".join(f"{v:.4f}" for v in values))
-    path.write_text("\n".join(lines) + "\n")
-
-
-def write_meshes(folder: Path, motion: dict, models=None) -> int:
-    """One .ply per frame of the posed body mesh."""
-    import trimesh
-
-    from ..body import BodyModel, model_dir
-    model = BodyModel(model_dir(models), motion["body_model"])
-    folder.mkdir(parents=True, exist_ok=True)
-    params = _model_params(motion["pose"], motion["transl"], motion["body_model"])
-    for start in range(0, len(motion["pose"]), 256):
-        vertices, faces = model.vertices({k: v[start:start + 256] for k, v in params.items()})
-        for i, v in enumerate(vertices):
-            trimesh.Trimesh(v, faces, process=False).export(folder / f"frame_{start + i:06d}.ply")
-    return len(motion["pose"])

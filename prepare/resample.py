@@ -1,0 +1,45 @@
+"""Resampling a kept run of frames to another frame rate, exactly in time.
+
+The run's source frame i is at time i / source (from the run's first frame), and its resampled frame k
+at k / target, for every k whose time lies within the run (never past its last frame: nothing is
+extrapolated). Rotations are interpolated by SLERP (scipy's ``Slerp``) per joint, everything else
+linearly. Rates are rationals (30000/1001), so 30 -> 60 -> 30 lands on the original frames.
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+
+def positions(frames: int, source: Fraction, target: Fraction) -> np.ndarray:
+    """(K,) where each resampled frame lies in the run, in source frames from its first (K >= 1)."""
+    count = math.floor((frames - 1) * Fraction(target) / Fraction(source)) + 1 if frames else 0
+    step = Fraction(source) / Fraction(target)
+    return np.arange(count) * step.numerator / step.denominator
+
+
+def linear(values: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Values (N, ...) interpolated linearly at positions ``at`` in [0, N - 1]."""
+    values = np.asarray(values)
+    if len(values) == 1:
+        return np.repeat(values, len(at), axis=0)
+    left = np.clip(np.floor(at).astype(np.int64), 0, len(values) - 2)
+    weight = (at - left).reshape(-1, *([1] * (values.ndim - 1)))
+    mixed = (1 - weight) * values[left].astype(np.float64) + weight * values[left + 1].astype(np.float64)
+    return mixed.astype(values.dtype)
+
+
+def rotations(pose: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Axis-angle poses (N, 3J) interpolated by SLERP, joint by joint, at positions ``at`` in [0, N - 1]."""
+    pose = np.asarray(pose)
+    if len(pose) == 1:
+        return np.repeat(pose, len(at), axis=0)
+    frames = np.arange(len(pose))
+    joints = pose.reshape(len(pose), -1, 3)
+    out = np.stack([Slerp(frames, Rotation.from_rotvec(joints[:, j].astype(np.float64)))(at).as_rotvec()
+                    for j in range(joints.shape[1])], axis=1)
+    return out.reshape(len(at), -1).astype(pose.dtype)
