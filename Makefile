@@ -34,11 +34,11 @@ prepare: $(VENV)/.installed $(if $(filter build/sample-raw,$(RAW)),build/sample-
 	$(PREPARE) run --dataset $(DATASET) --raw $(RAW) --work $(WORK) $(JOBS_FLAG)
 
 demo: prepare ## Prepare the embedded sample and print a summary
-	$(PREPARE) inspect $(WORK)
+	$(PREPARE) inspect --work $(WORK)
 
 RUN ?= build/runs/sample
-train: prepare ## Train RTVAE-Multi briefly on WORK's shards and generate one sequence [RUN=]
-	$(PREPARE) train --shards $(WORK)/shards --out $(RUN) --steps 300
+train: prepare ## Train RTVAE-Multi briefly on WORK's shards and generate one sequence [RUN= DEVICE=]
+	$(PREPARE) train --shards $(WORK)/shards --out $(RUN) --steps 300 $(if $(DEVICE),--device $(DEVICE))
 	$(PREPARE) evaluate --checkpoint $(RUN)/checkpoint.pt --shards $(WORK)/shards
 	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097:100,c151:100,c083 --frames 300 --out $(RUN)/walk-sit-reach.npz
 	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.bvh

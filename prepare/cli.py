@@ -62,6 +62,18 @@ raw_option = click.option("--raw", required=True, type=click.Path(exists=True, f
                           help="The raw dataset folder.")
 
 
+def _device(ctx, param, value):
+    from .rtvae.train import pick_device
+    try:
+        return pick_device(value)
+    except PrepareError as exc:
+        raise click.BadParameter(exc.problem.removeprefix("--device "), param_hint="--device") from None
+
+
+device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+                             callback=_device, help="auto: cuda when a CUDA device is available, else cpu.")
+shards_option = click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+                              help="A shards folder (with manifest.json), e.g. WORK/shards.")
 config_option = click.option("--config", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
                               help="A TOML file of stage settings, one table per stage ([filter] tau = 1.5); "
                                    "--set wins over it. `prepare params` shows what is resolved.")
@@ -74,20 +86,50 @@ def stage_options(fn):
     return fn
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+SECTIONS = (("Prepare a dataset (in pipeline order)", ("sample", "index", "extract", "filter", "shard", "report", "run")),
+            ("Look at and share what was prepared", ("inspect", "verify", "params", "recipe", "diff")),
+            ("Train and evaluate", ("train", "generate", "train-recognizer", "evaluate", "paper")))
+
+
+class Commands(click.Group):
+    """The commands in pipeline order, in sections, each with its whole first line of help."""
+
+    def list_commands(self, ctx):
+        listed = [name for _, names in SECTIONS for name in names if name in self.commands]
+        return listed + sorted(set(self.commands) - set(listed))
+
+    def format_commands(self, ctx, formatter):
+        listed = self.list_commands(ctx)
+        sections = [*SECTIONS, ("Other", tuple(n for n in listed if not any(n in names for _, names in SECTIONS)))]
+        for title, names in sections:
+            rows = [(n, self.commands[n].get_short_help_str(limit=200)) for n in names if n in self.commands]
+            if rows:
+                with formatter.section(title):
+                    formatter.write_dl(rows)
+
+
+HELP_VERBOSE = "Say why each stage is redone, and log warnings about individual files."
+
+
+def _verbosity(verbose: bool) -> None:
+    logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(message)s", stream=sys.stderr)
+    if verbose:
+        logging.getLogger().setLevel(logging.INFO)
+    else:  # FFmpeg's own complaints about a damaged video; the rejection message says it in one line
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
+
+@click.group(cls=Commands, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 120})
 @click.version_option(__version__, prog_name="prepare")
-@click.option("-v", "--verbose", is_flag=True,
-              help="Say why each stage is redone, and log warnings about individual files.")
+@click.option("-v", "--verbose", is_flag=True, help=HELP_VERBOSE)
 def main(verbose):
     """Turn action-recognition recordings into clean multi-action motion shards.
 
-    Stages: index -> extract -> filter -> shard (run them all with `prepare run`).
+    Stages: index -> extract -> filter -> shard -> report (run them all with `prepare run`).
+    Every command takes -v, before or after its name.
     Example: prepare run --dataset charades --raw RAW --work WORK
     """
-    logging.basicConfig(level=logging.INFO if verbose else logging.ERROR, format="%(levelname)s %(message)s",
-                        stream=sys.stderr)
-    if not verbose:  # FFmpeg's own complaints about a damaged video; the rejection message says it in one line
-        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    _verbosity(verbose)
 
 
 def _report(result, work):
@@ -115,7 +157,8 @@ def _warn_out_of_date(work) -> None:
               help="default: a few videos, each planting the problems the pipeline handles; eval: 560 mostly clean "
                    "videos of 32 varied action classes (100+ instances each, 4-8 actions per video) for "
                    "evaluating motion models.")
-@jobs_option
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Worker processes writing the videos.")
 @_domain_errors
 def sample(dataset, out, videos, seconds, seed, profile, jobs):
     """Write the embedded sample raw dataset (deterministic; a few MB, or 0.6 GB with --profile eval).
@@ -126,7 +169,7 @@ def sample(dataset, out, videos, seconds, seed, profile, jobs):
     if seconds is not None and profile == "eval":
         raise click.BadParameter("the eval profile draws each video's length itself", param_hint="--seconds")
     name = "charades" if dataset == "sample" else dataset
-    samples.write(name, out, videos, seed, seconds, jobs or 1, profile=profile)
+    samples.write(name, out, videos, seed, seconds, jobs, profile=profile)
     click.echo(f"wrote the {name} sample to {out}", err=True)
 
 
@@ -281,12 +324,12 @@ def _toml(value) -> str:
 
 
 @main.command()
-@click.argument("shards", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@shards_option
 @_domain_errors
 def verify(shards):
     """Re-hash every shard against its manifest and check the schema and frame accounting.
 
-    Exits 1 naming the file on any mismatch. Example: prepare verify WORK/shards
+    Exits 1 naming the file on any mismatch. Example: prepare verify --shards WORK/shards
     """
     from .pipeline.shard import verify as check
     _warn_out_of_date(Path(shards).parent)
@@ -312,8 +355,7 @@ def verify(shards):
 @click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override a model or training setting, e.g. --set model.latent_stats=average --set train.lr=1e-4 "
                    "(repeatable). On --resume: the settings to change on purpose.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
-              help="auto: cuda when a CUDA device is available, else cpu.")
+@device_option
 @click.option("--resume", is_flag=True,
               help="Continue from OUT/checkpoint.pt exactly where it stopped, with the run's own settings.")
 @_domain_errors
@@ -357,7 +399,7 @@ def train(shards, out, model, steps, overrides, device, resume):
 @click.option("--preview", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write a skeleton animation, FILE.mp4 or FILE.gif, with each frame's action written on it.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@device_option
 @body_option
 @_domain_errors
 def generate(checkpoint, actions, frames, chunk, out, fmt, preview, seed, device, body_models):
@@ -398,7 +440,7 @@ def generate(checkpoint, actions, frames, chunk, out, fmt, preview, seed, device
 @click.option("--frames", type=click.IntRange(min=2), default=60, show_default=True,
               help="Window length: the recogniser sees at most this many frames of one action.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@device_option
 @_domain_errors
 def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
     """Train the action recogniser that scores generated motion (an ST-GCN on real single-action windows).
@@ -419,7 +461,8 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
 @click.option("--recognizer", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="RUN/recognizer.pt from `prepare train-recognizer`: run the paper's metrics (accuracy, FID, "
                    "diversity, multimodality, semantic consistency). Without it: the reconstruction error.")
-@click.option("--split", default="test", show_default=True, help="Without --recognizer: which split to evaluate on.")
+@click.option("--split", type=click.Choice(["train", "test"]), default="test", show_default=True,
+              help="Without --recognizer: which split to evaluate on.")
 @click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True,
               help="With --recognizer: the length of the generated sequences (the conditioning windows').")
 @click.option("--repetitions", type=click.IntRange(min=1), default=20, show_default=True,
@@ -430,7 +473,7 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
               help="With --recognizer: the seed of the generations and of the metrics' random pairs.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the results to this JSON file.")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@device_option
 @_domain_errors
 def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, seed, json_path, device):
     """Score a trained generator: the paper's metrics with --recognizer, else its reconstruction error
@@ -466,7 +509,7 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
 @click.option("--jobs", type=click.IntRange(min=1), default=None,
               help="Trainings and evaluations run at a time, each in its own process [default: the number of cores; "
                    "1 with --device cuda].")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@device_option
 @_domain_errors
 def paper(shards, out, subset_shards, overrides, jobs, device):
     """Regenerate the paper's tables 2-6 and figure 5: train every model and ablation with several seeds and
@@ -481,17 +524,28 @@ def paper(shards, out, subset_shards, overrides, jobs, device):
 
 
 @main.command()
-@click.argument("work", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--work", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A prepared work folder.")
 @click.argument("video_id", required=False)
 @_domain_errors
 def inspect(work, video_id):
     """Summarise a prepared work folder, or tell one video's filtering story (its dropped runs and why),
     with what each reason code shown means.
 
-    Example: prepare inspect build/sample S0002
+    Example: prepare inspect --work build/sample S0002
     """
     from . import summary
     click.echo(summary.video(work, video_id) if video_id else summary.dataset(work))
+
+
+def _verbose_after_the_command(ctx, param, value):
+    if value:
+        _verbosity(True)
+
+
+for _command in main.commands.values():  # -v after the subcommand too: prepare filter --work W -v
+    _command.params.append(click.Option(["-v", "--verbose"], is_flag=True, expose_value=False, is_eager=True,
+                                        callback=_verbose_after_the_command, help=HELP_VERBOSE))
 
 
 if __name__ == "__main__":

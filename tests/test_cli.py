@@ -36,10 +36,10 @@ def test_sample_index_and_run_through_the_cli(tmp_path):
                                       "--jobs", "1", "--set", "filter.min_length=20"], catch_exceptions=False)
     assert result.exit_code == 0, result.output
     assert json.loads((work / "filter" / "_manifest.json").read_text())["parameters"]["min_length"] == 20
-    assert runner.invoke(cli.main, ["verify", str(work / "shards")], catch_exceptions=False).exit_code == 0
-    result = runner.invoke(cli.main, ["inspect", str(work)], catch_exceptions=False)
+    assert runner.invoke(cli.main, ["verify", "--shards", str(work / "shards")], catch_exceptions=False).exit_code == 0
+    result = runner.invoke(cli.main, ["inspect", "--work", str(work)], catch_exceptions=False)
     assert result.exit_code == 0 and "frames in" in result.output
-    result = runner.invoke(cli.main, ["inspect", str(work), "S0002"], catch_exceptions=False)
+    result = runner.invoke(cli.main, ["inspect", "--work", str(work), "S0002"], catch_exceptions=False)
     assert result.exit_code == 0 and "S0002_1  frames 50-80 (30)" in result.output
 
 
@@ -83,7 +83,7 @@ def test_bad_usage_exits_2_and_domain_errors_exit_1(tmp_path):
     result = runner.invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(tmp_path / "raw"),
                                       "--work", str(tmp_path / "w")], catch_exceptions=False)
     assert result.exit_code == 1 and "no annotation file found" in result.output
-    result = runner.invoke(cli.main, ["verify", str(tmp_path)], catch_exceptions=False)
+    result = runner.invoke(cli.main, ["verify", "--shards", str(tmp_path)], catch_exceptions=False)
     assert result.exit_code == 1 and "manifest.json: not found" in result.output
 
 
@@ -98,7 +98,7 @@ def test_the_environment_gets_one_line(charades_work, tmp_path):
     work = tmp_path / "work"
     shutil.copytree(charades_work, work)
     (work / "shards" / "manifest.json").write_text('{"shards": [')  # damaged
-    for args in (["verify", str(work / "shards")], ["inspect", str(work)]):
+    for args in (["verify", "--shards", str(work / "shards")], ["inspect", "--work", str(work)]):
         result = CliRunner().invoke(cli.main, args, catch_exceptions=False)
         assert result.exit_code == 1 and "manifest.json: damaged: not valid JSON" in result.output, result.output
         assert result.output.strip().count("\n") == 0
@@ -127,8 +127,8 @@ def test_a_stage_run_alone_says_what_is_now_out_of_date_and_an_empty_result_warn
     assert "warning: no frame kept; most (1305 of 1690) were dropped as deviation: is filter.tau" in result.output
     stale = f"warning: {work / 'shards'} is out of date: `prepare filter` ran after it"
     assert stale in result.output
-    assert stale in runner.invoke(cli.main, ["verify", str(work / "shards")], catch_exceptions=False).output
-    assert stale in runner.invoke(cli.main, ["inspect", str(work)], catch_exceptions=False).output
+    assert stale in runner.invoke(cli.main, ["verify", "--shards", str(work / "shards")], catch_exceptions=False).output
+    assert stale in runner.invoke(cli.main, ["inspect", "--work", str(work)], catch_exceptions=False).output
     result = runner.invoke(cli.main, ["shard", "--work", str(work), "--set", "filter.tau=0.01"], catch_exceptions=False)
     assert result.exit_code == 0 and "out of date" in result.output  # the report is now behind the shards
     assert "out of date" not in runner.invoke(cli.main, ["report", "--work", str(work), "--set", "filter.tau=0.01"],
@@ -172,3 +172,37 @@ def test_a_run_takes_its_settings_from_one_file_and_params_shows_their_sources(c
     assert result.exit_code == 1 and result.output.strip() == \
         f"Error: {config}: filter.min_lenth: unknown parameter (known: filter.tau, filter.min_confidence, " \
         "filter.max_bad_joints, filter.min_length, filter.head_size_m, filter.excluded_joints)"
+
+
+def test_help_lists_the_commands_in_pipeline_order_and_in_full():
+    output = CliRunner().invoke(cli.main, ["--help"], catch_exceptions=False).output
+    listed = output[output.index("Prepare a dataset"):].splitlines()
+    order = [line.split()[0] for line in listed if line[:2] == "  " and line[2:3] != " " and
+             line.split()[0] in cli.main.commands]
+    assert order[:7] == ["sample", "index", "extract", "filter", "shard", "report", "run"]
+    assert order.index("inspect") < order.index("train") and not any(line.rstrip().endswith("...") for line in listed)
+    flat = " ".join(output.split())
+    for name, command in cli.main.commands.items():
+        assert " ".join(command.help.split("\n")[0].split()) in flat, name  # the whole first line, not cut
+
+
+def test_verbose_works_after_the_command_too(charades_work, tmp_path, caplog):
+    import logging
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    caplog.handler.setLevel(logging.INFO)
+    logging.getLogger().setLevel(logging.ERROR)  # as without -v: INFO records are not even made
+    result = CliRunner().invoke(cli.main, ["filter", "--work", str(work), "--set", "filter.tau=2", "-v"],
+                                catch_exceptions=False)
+    assert result.exit_code == 0
+    assert "filter: parameters changed: tau 1.0 -> 2.0" in caplog.text
+
+
+@pytest.mark.parametrize("args, wrong", [(["sample", "--help"], "the number of cores"),
+                                         (["evaluate", "--split", "val", "--checkpoint", "x", "--shards", "."], None)])
+def test_defaults_in_help_are_true_and_choices_are_checked(args, wrong):
+    result = CliRunner().invoke(cli.main, args, catch_exceptions=False)
+    if wrong:
+        assert wrong not in result.output and "[default: 1;" in " ".join(result.output.split())
+    else:
+        assert result.exit_code == 2 and "'val' is not one of 'train', 'test'" in result.output

@@ -100,8 +100,8 @@ def test_a_read_only_work_folder_is_one_line_and_its_outputs_stay_good(charades_
         subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
         line = one_line_error(prepare(*args, "--force"))
         assert "Read-only file system" in line and str(work) in line
-        assert prepare("verify", str(work / "shards")).exit_code == 0 and outputs(work) == outputs(charades_work)
-        assert prepare("inspect", str(work)).exit_code == 0  # reading needs no write
+        assert prepare("verify", "--shards", str(work / "shards")).exit_code == 0 and outputs(work) == outputs(charades_work)
+        assert prepare("inspect", "--work", str(work)).exit_code == 0  # reading needs no write
 
 
 def test_an_annotation_file_this_user_may_not_read_is_one_line(charades_raw, tmp_path, monkeypatch):

@@ -24,7 +24,7 @@ def test_make_prepare_twice_is_a_no_op_with_identical_shards(tmp_path):
     assert second.returncode == 0, second.stderr
     assert second.stderr.count("up to date") == 5 and " done " not in second.stderr
     assert {p.name: p.read_bytes() for p in (work / "shards").iterdir()} == shards
-    assert subprocess.run([str(ROOT / ".venv" / "bin" / "prepare"), "verify", str(work / "shards")]).returncode == 0
+    assert subprocess.run([str(ROOT / ".venv" / "bin" / "prepare"), "verify", "--shards", str(work / "shards")]).returncode == 0
 
 
 def test_make_demo_ends_with_the_report(tmp_path):
@@ -64,4 +64,4 @@ def test_the_installed_wheel_runs_the_sample_outside_the_checkout(tmp_path):
     assert subprocess.run([*tool, "sample", "--dataset", "charades", "--out", "raw", "--videos", "3"], **run).returncode == 0
     done = subprocess.run([*tool, "run", "--dataset", "charades", "--raw", "raw", "--work", "work", "--jobs", "1"], **run)
     assert done.returncode == 0, done.stderr
-    assert subprocess.run([*tool, "verify", "work/shards"], **run).returncode == 0
+    assert subprocess.run([*tool, "verify", "--shards", "work/shards"], **run).returncode == 0

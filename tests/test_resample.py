@@ -138,3 +138,15 @@ def test_sequences_carry_their_motion_figures(charades_work):
     with open(charades_work / "shards" / "sequences.csv") as f:
         rows = list(csv.DictReader(f))
     assert all(0.05 < float(r["speed_m_s"]) < 2 and r["rate_check"] == "" for r in rows)
+
+
+def test_training_on_mixed_rates_says_so_and_on_resampled_shards_does_not(charades_work, resampled, tmp_path):
+    from prepare.rtvae.train import train
+    said = []
+    tiny = ["model.d_model=16", "model.ff=16", "model.layers=1", "model.heads=2", "train.batch_size=2"]
+    train(charades_work / "shards", tmp_path / "a", "rtvae", 1, tiny, say=said.append)
+    assert any("warning: the shards mix frame rates (24, 25, 2997/100, 30 fps); the model works at the most common, "
+               "29.97 fps" in line for line in said)
+    said.clear()
+    train(resampled / "shards", tmp_path / "b", "rtvae", 1, tiny, say=said.append)
+    assert not any("mix frame rates" in line for line in said)

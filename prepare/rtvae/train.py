@@ -2,6 +2,11 @@
 
 The loop is written out in full. Each step's batch and random numbers are a function of (seed, step)
 alone, so a run resumed from a checkpoint continues exactly as the uninterrupted run would.
+
+A run folder holds config.json (the settings, and any changed on resume), checkpoint.pt (written every
+``checkpoint_every`` steps, at the end and on Ctrl-C, atomically), log.csv (the losses, the learning
+rate, steps per second and the test split's reconstruction loss), loss.png, and TensorBoard event
+files under tensorboard/ when ``torch.utils.tensorboard`` can be imported.
 """
 
 from __future__ import annotations
@@ -10,6 +15,9 @@ import contextlib
 import csv
 import dataclasses
 import os
+import signal
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from .. import manifest
 from .. import params as settings
@@ -25,6 +34,10 @@ from .data import MotionDataset, collate
 from .model import ModelConfig, build
 
 CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.json"
+LOG = "log.csv"
+PLOT = "loss.png"
+COLUMNS = ["step", "loss", "rc", "kl", "lr", "steps_per_s", "val_rc", "seconds"]
 
 
 @dataclass
@@ -36,7 +49,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     seed: int = 0
     log_every: int = 50
-    checkpoint_every: int = 500
+    checkpoint_every: int = 500  # and at the end, and on Ctrl-C
+    validate_every: int = 250  # the test split's reconstruction loss, and at the end (0: never)
     balanced: bool = True  # class-balanced windows: a class drawn uniformly, then a window around one of its actions
     span_dropout: float = 0.5  # the fraction of items whose decoder is not told the frames of each action
     classes: list = field(default_factory=list)  # train on these action codes only (empty: all) ...
@@ -48,12 +62,62 @@ class TrainingError(PrepareError):
     pass
 
 
-def configs(model: str, overrides: list[str] = (), steps: int | None = None) -> tuple[dict, TrainConfig]:
-    """Model settings and the training config: stages/train.toml, then ``key=value`` overrides, checked."""
-    values = {"model": model, **({} if steps is None else {"steps": steps})}
-    tables = settings.load_trainer(overrides, values)
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C stopped the training; ``step`` is where its checkpoint is (None: no checkpoint was written)."""
+
+    def __init__(self, checkpoint: Path, step: int | None, steps: int):
+        super().__init__(checkpoint, step, steps)  # the arguments, so that it pickles (from a worker process)
+        self.checkpoint, self.step, self.steps = checkpoint, step, steps
+
+    def __str__(self) -> str:
+        if self.step is None:
+            return f"{self.checkpoint}: interrupted in the middle of a weight update, which no checkpoint can keep"
+        return f"{self.checkpoint}: interrupted at step {self.step} of {self.steps}; continue with --resume"
+
+
+def configs(model: str | None = None, overrides: list[str] = (), steps: int | None = None,
+            run: dict | None = None) -> tuple[dict, TrainConfig]:
+    """Model settings and the training config: stages/train.toml (or a run's own tables), then
+    ``section.key=value`` overrides, then ``model`` and ``steps`` where given; all checked."""
+    values = {k: v for k, v in (("model", model), ("steps", steps)) if v is not None}
+    tables = settings.load_trainer(overrides, values, run)
     ModelConfig(**tables["model"])  # the checks across settings (d_model by heads), before any work
     return tables["model"], TrainConfig(**tables["train"])
+
+
+def resumed_configs(checkpoint: Path, state: dict, model: str | None = None, overrides: list[str] = (),
+                    steps: int | None = None) -> tuple[dict, TrainConfig, dict]:
+    """A run's own settings (from its checkpoint), with the changes asked for on purpose: ``--set``, and
+    ``steps`` (how far to go). Returns them with the changes, {"train.lr": (old, new)}; any other
+    difference (``model`` not as the run's) is one line naming each setting, old and new."""
+    run = {"model": state["model_config"], "train": state.get("train_config", {})}
+    try:
+        own = configs(run=run)
+    except settings.SettingError as exc:
+        raise PrepareError(checkpoint, f"the checkpoint's settings do not check: {exc}") from None
+    asked = configs(model, list(overrides), steps, run)
+    on_purpose = configs(None, list(overrides), steps, run)
+    changes, wanted = _differences(own, asked), _differences(own, on_purpose)
+    refused = {name: change for name, change in changes.items() if change != wanted.get(name)}
+    if refused:
+        listed = ", ".join(f"{name} {old!r} -> {new!r}" for name, (old, new) in refused.items())
+        raise PrepareError(checkpoint, f"the run was trained with other settings: {listed} "
+                                       f"(to change them on purpose: --set NAME=VALUE)")
+    return asked[0], asked[1], changes
+
+
+def _differences(a: tuple[dict, TrainConfig], b: tuple[dict, TrainConfig]) -> dict:
+    tables = [("model", a[0], b[0]), ("train", dataclasses.asdict(a[1]), dataclasses.asdict(b[1]))]
+    return {f"{table}.{k}": (old[k], new[k]) for table, old, new in tables for k in old if old[k] != new[k]}
+
+
+def pick_device(device: str = "auto") -> str:
+    """``auto``: cuda when a CUDA device is available, else cpu; ``cuda`` without one is an error."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise PrepareError(None, "--device cuda: no CUDA device is available")
+    return device
 
 
 @contextlib.contextmanager
@@ -83,6 +147,21 @@ def _batch(dataset: MotionDataset, cfg: TrainConfig, step: int, device) -> dict:
     return {k: v.to(device) for k, v in batch.items()}
 
 
+def _gradients(net, optimizer, batch: dict, cfg: TrainConfig, step: int, run: Path) -> dict:
+    """The losses of a step (step 0 is the first) and their clipped gradients; the weights are not
+    changed yet. A loss that is not finite stops the run."""
+    torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout and the latent noise of this step
+    _, losses = net(batch)
+    loss = losses["loss"]
+    if not torch.isfinite(loss):
+        raise TrainingError(run, f"step {step + 1}: the loss is {loss.item()} (rc {losses['rc'].item()}, "
+                                 f"kl {losses['kl'].item()}); lower lr or kl_weight")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+    return {k: float(v.detach()) for k, v in losses.items()}
+
+
 def _save(path: Path, model, optimizer, step, model_cfg, train_cfg, dataset) -> None:
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
              "model_config": model_cfg.as_dict(), "train_config": dataclasses.asdict(train_cfg),
@@ -93,76 +172,267 @@ def _save(path: Path, model, optimizer, step, model_cfg, train_cfg, dataset) -> 
         torch.save(state, tmp)
 
 
-def train(shards: str | Path, out: str | Path, model: str = "rtvae", steps: int | None = None,
+@contextlib.contextmanager
+def _stop_between_steps():
+    """Yields a function that says whether Ctrl-C was pressed: the step under way finishes first, so that
+    its checkpoint is whole; a second Ctrl-C interrupts at once. In the main thread, and only where
+    Python's own handler is in place (elsewhere Ctrl-C interrupts as usual)."""
+    asked = threading.Event()
+
+    def handler(signum, frame):
+        asked.set()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    ours = threading.current_thread() is threading.main_thread() and \
+        signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if ours:
+        signal.signal(signal.SIGINT, handler)
+    try:
+        yield asked.is_set
+    finally:
+        if ours:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def train(shards: str | Path, out: str | Path, model: str | None = None, steps: int | None = None,
           overrides: list[str] = (), device: str = "cpu", resume: bool = False,
-          say: Callable[[str], None] = print) -> list[dict]:
-    """Train and return the logged history [{step, loss, rc, kl}]; RUN holds config, log and checkpoint."""
-    model_values, cfg = configs(model, list(overrides), steps)  # a bad setting fails before any work
+          say: Callable[[str], None] = print, progress: bool = False) -> list[dict]:
+    """Train and return this call's log rows (step, loss, rc, kl, lr, steps_per_s, val_rc, seconds).
+
+    ``model`` and ``steps`` default to stages/train.toml's, or on ``resume`` to the run's own settings,
+    which ``overrides`` (``--set``) change on purpose. ``progress``: a progress bar on stderr when it is
+    a terminal. Ctrl-C saves a checkpoint and raises ``Interrupted``.
+    """
+    out = Path(out)
+    device = pick_device(device)
+    state, changes = None, {}
+    if resume:
+        if not (out / CHECKPOINT).exists():
+            raise PrepareError(out / CHECKPOINT, "no checkpoint to resume from")
+        state = read_checkpoint(out / CHECKPOINT)
+        model_values, cfg, changes = resumed_configs(out / CHECKPOINT, state, model, list(overrides), steps)
+    else:
+        model_values, cfg = configs(model, list(overrides), steps)  # a bad setting fails before any work
     with torch_threads(cfg.threads):
-        return _train(shards, Path(out), model_values, cfg, device, resume, say)
+        return _train(shards, out, model_values, cfg, device, state, changes, say, progress)
 
 
-def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str, resume: bool, say) -> list[dict]:
-    out.mkdir(parents=True, exist_ok=True)
-    if device == "cuda" and not torch.cuda.is_available():
-        raise PrepareError(None, "--device cuda: no CUDA device is available")
+def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str, state: dict | None,
+           changes: dict, say, progress: bool) -> list[dict]:
     dataset = dataset_for(shards, "train", ModelConfig(**{**model_values, "num_classes": 1}), dataclasses.asdict(cfg))
     model_cfg = ModelConfig(**{**model_values, "pose_dim": dataset.pose_dim, "num_classes": len(dataset.classes)})
+    validation, note = _validation_set(shards, dataset, model_cfg, cfg)
+    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)  # the initial weights
     net = build(model_cfg)
     net.scale.fit(*dataset.feature_stats())  # the networks read and write standardised features
     net = net.to(device)
     optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start = 0
     checkpoint_path = out / CHECKPOINT
-    if resume:
-        if not checkpoint_path.exists():
-            raise PrepareError(checkpoint_path, "no checkpoint to resume from")
-        state = read_checkpoint(checkpoint_path, device)
-        if state["model_config"] != model_cfg.as_dict():
-            raise PrepareError(checkpoint_path, "the checkpoint's model config differs from this run's")
-        if state["data_fingerprint"] != dataset.manifest["fingerprint"]:
-            raise PrepareError(checkpoint_path, "the checkpoint was trained on other shards")
-        net.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        start = state["step"]
-    manifest.write_json(out / "config.json", {"model": model_cfg.as_dict(), "train": dataclasses.asdict(cfg),
-                                              "shards": str(Path(shards).resolve()), "device": device})
+    start = 0
+    if state is not None:
+        start = _restore(checkpoint_path, state, net, optimizer, cfg, dataset, changes)
+    _write_config(out, model_cfg, cfg, shards, device, start, changes)
     say(f"training {model_cfg.model} ({sum(p.numel() for p in net.parameters()):,} parameters) on "
         f"{len(dataset)} sequences, {len(dataset.present)} classes, steps {start}-{cfg.steps}, {device}")
+    if changes:
+        say("changed on resuming: " + ", ".join(f"{name} {old!r} -> {new!r}" for name, (old, new) in changes.items()))
+    if dataset.mixed_rates:
+        say(f"warning: the shards mix frame rates ({', '.join(dataset.mixed_rates)} fps); the model works at the "
+            f"most common, {dataset.fps:g} fps; `prepare shard --set shard.fps={dataset.fps:g}` resamples them all")
+    say(note)
 
     history = []
-    log_path = out / "log.csv"
-    new_log = not (resume and log_path.exists())
-    with open(log_path, "w" if new_log else "a", newline="") as log_file:
-        log = csv.writer(log_file)
-        if new_log:
-            log.writerow(["step", "loss", "rc", "kl", "seconds"])
-        started = time.perf_counter()
-        net.train()
-        for step in range(start, cfg.steps):
-            batch = _batch(dataset, cfg, step, device)
-            torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout and the latent noise of this step
-            _, losses = net(batch)
-            loss = losses["loss"]
-            if not torch.isfinite(loss):
-                raise TrainingError(out, f"step {step + 1}: the loss is {loss.item()} (rc {losses['rc'].item()}, "
-                                         f"kl {losses['kl'].item()}); lower lr or kl_weight")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-            optimizer.step()
-            done = step + 1
-            if done % cfg.log_every == 0 or done == cfg.steps:
-                record = {"step": done, **{k: float(v.detach()) for k, v in losses.items()}}
-                history.append(record)
-                log.writerow([done, f"{record['loss']:.6g}", f"{record['rc']:.6g}", f"{record['kl']:.6g}",
-                              f"{time.perf_counter() - started:.1f}"])
-                log_file.flush()
-                say(f"step {done:>6}  loss {record['loss']:.5f}  rc {record['rc']:.5f}  kl {record['kl']:.1f}")
-            if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-                _save(checkpoint_path, net, optimizer, done, model_cfg, cfg, dataset)
+    log = RunLog(out, start)
+    bar = tqdm(total=cfg.steps, initial=start, unit="step", file=sys.stderr, dynamic_ncols=True,
+               disable=None if progress else True)
+
+    def tell(message: str) -> None:
+        with tqdm.external_write_mode():  # a line above the bar
+            say(message)
+
+    done, mark = start, (time.perf_counter(), start)
+    try:
+        with _stop_between_steps() as stop_asked:
+            net.train()
+            for step in range(start, cfg.steps):
+                losses = _gradients(net, optimizer, _batch(dataset, cfg, step, device), cfg, step, out)
+                done = None  # the weights are changing: no whole checkpoint until the update is over
+                optimizer.step()
+                done = step + 1
+                bar.update()
+                validate = validation is not None and (done % cfg.validate_every == 0 or done == cfg.steps)
+                if done % cfg.log_every == 0 or done == cfg.steps or validate:
+                    now = time.perf_counter()
+                    record = {"step": done, **losses, "lr": optimizer.param_groups[0]["lr"],
+                              "steps_per_s": (done - mark[1]) / max(now - mark[0], 1e-9),
+                              "val_rc": evaluate(net, validation, device) if validate else None}
+                    history.append(log.write(record))
+                    bar.set_postfix(loss=f"{losses['loss']:.4f}", refresh=False)
+                    tell(_line(record, cfg.steps))
+                    mark = (time.perf_counter(), done)
+                if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+                    _save(checkpoint_path, net, optimizer, done, model_cfg, cfg, dataset)
+                if (done % cfg.checkpoint_every == 0 or validate) and done < cfg.steps:
+                    log.plot()  # and at the end, on closing
+                if stop_asked():
+                    raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        if done is not None:
+            _save(checkpoint_path, net, optimizer, done, model_cfg, cfg, dataset)
+        raise Interrupted(checkpoint_path, done, cfg.steps) from None
+    finally:
+        bar.close()
+        log.close()
     return history
+
+
+def _validation_set(shards, dataset: MotionDataset, model_cfg: ModelConfig, cfg: TrainConfig):
+    """The test split's fixed windows to validate on, or None; and a line saying which."""
+    if not cfg.validate_every:
+        return None, "no validation (validate_every = 0)"
+    if not any(s["split"] == "test" for s in dataset.manifest["shards"]):
+        return None, "no validation: these shards have no test split"
+    try:
+        validation = dataset_for(shards, "test", model_cfg, dataclasses.asdict(cfg))
+    except PrepareError as exc:  # a test split without a sequence of the kept classes
+        return None, f"no validation: {exc}"
+    return validation, f"validation: {len(validation)} test sequences every {cfg.validate_every} steps"
+
+
+def _restore(path: Path, state: dict, net, optimizer, cfg: TrainConfig, dataset: MotionDataset,
+             changes: dict) -> int:
+    """Load a checkpoint into the model and optimiser (at this run's learning rate); its step."""
+    if state["data_fingerprint"] != dataset.manifest["fingerprint"]:
+        raise PrepareError(path, "the checkpoint was trained on other shards")
+    if state["step"] > cfg.steps:
+        raise PrepareError(path, f"the checkpoint is at step {state['step']}, past steps={cfg.steps}")
+    try:
+        net.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as exc:
+        changed = ", ".join(f"{name} {old!r} -> {new!r}" for name, (old, new) in changes.items()
+                            if name.startswith("model."))
+        first = (str(exc).strip().splitlines() or [""])[0]
+        hint = "train into a new --out" if changed else first
+        raise PrepareError(path, f"the checkpoint's weights do not fit {changed or 'this model'} ({hint})") from None
+    for group in optimizer.param_groups:  # a --set of these on resuming holds from here on
+        group["lr"], group["weight_decay"] = cfg.lr, cfg.weight_decay
+    return state["step"]
+
+
+def _write_config(out: Path, model_cfg: ModelConfig, cfg: TrainConfig, shards, device: str, start: int,
+                  changes: dict) -> None:
+    """config.json: the run's settings, and every change made on resuming it, with its step."""
+    earlier = []
+    if start and (out / CONFIG).exists():
+        earlier = manifest.read_json(out / CONFIG).get("changes", [])
+    if changes:
+        earlier.append({"step": start, **{name: list(change) for name, change in changes.items()}})
+    manifest.write_json(out / CONFIG, {"model": model_cfg.as_dict(), "train": dataclasses.asdict(cfg),
+                                       "shards": str(Path(shards).resolve()), "device": device, "changes": earlier})
+
+
+def _line(record: dict, steps: int) -> str:
+    rate = record["steps_per_s"]
+    eta = tqdm.format_interval((steps - record["step"]) / rate) if rate > 0 else "?"
+    line = (f"step {record['step']:>6}/{steps}  loss {record['loss']:.5f}  rc {record['rc']:.5f}  "
+            f"kl {record['kl']:.1f}  lr {record['lr']:.3g}  {rate:.2f} steps/s  eta {eta}")
+    return line + (f"  val_rc {record['val_rc']:.5f}" if record["val_rc"] is not None else "")
+
+
+class RunLog:
+    """What a run keeps of its progress: log.csv, TensorBoard events (when importable), loss.png.
+
+    Resumed at ``start``, the rows after it (written after the checkpoint) are dropped and the rest kept.
+    """
+
+    def __init__(self, out: Path, start: int):
+        self.path, self.png = out / LOG, out / PLOT
+        rows = [r for r in read_log(self.path) if int(r["step"]) <= start] if start else []
+        self.offset = float(rows[-1].get("seconds") or 0) if rows else 0.0  # seconds of the earlier parts
+        self.started = time.perf_counter()
+        with manifest.atomic_path(self.path) as tmp, open(tmp, "w", newline="") as file:
+            writer = csv.DictWriter(file, COLUMNS, restval="", extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        self.events = _tensorboard(out / "tensorboard", start)
+
+    def write(self, record: dict) -> dict:
+        record = {**record, "seconds": self.offset + time.perf_counter() - self.started}
+        with open(self.path, "a", newline="") as file:
+            csv.DictWriter(file, COLUMNS).writerow({k: _cell(v) for k, v in record.items()})
+        if self.events is not None:
+            for name in COLUMNS[1:-1]:
+                if record[name] is not None:
+                    self.events.add_scalar(name, record[name], record["step"])
+            self.events.flush()
+        return record
+
+    def plot(self) -> None:
+        plot_log(self.path, self.png)
+
+    def close(self) -> None:
+        if self.events is not None:
+            self.events.close()
+        self.plot()
+
+
+def _cell(value) -> str:
+    """A log.csv cell: the step as it is, a number to 6 significant digits, nothing for no value."""
+    return "" if value is None else str(value) if isinstance(value, int) else f"{value:.6g}"
+
+
+def _tensorboard(folder: Path, start: int):
+    """A TensorBoard writer when ``torch.utils.tensorboard`` imports (events after ``start`` from an
+    earlier part of the run are discarded); else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(log_dir=str(folder), purge_step=start)
+
+
+def read_log(path: Path) -> list[dict]:
+    """The rows of a run's log.csv (none if there is no log)."""
+    try:
+        with open(path, newline="") as file:
+            return list(csv.DictReader(file))
+    except FileNotFoundError:
+        return []
+
+
+def plot_log(log: Path, png: Path) -> None:
+    """The losses of a run's log against the step: loss, rc and the validation rc; and the KL apart."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_log(log)
+
+    def column(name):
+        points = [(int(r["step"]), float(r[name])) for r in rows if r.get(name)]
+        return [p[0] for p in points], [p[1] for p in points]
+
+    fig, (losses, kl) = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    for name, label, style in (("loss", "loss", "-"), ("rc", "reconstruction (train)", "-"),
+                               ("val_rc", "reconstruction (test split)", "o-")):
+        steps, values = column(name)
+        if steps:
+            losses.plot(steps, values, style, label=label, markersize=3)
+    kl.plot(*column("kl"), color="tab:red")
+    if any(v > 0 for v in column("loss")[1]):
+        losses.set_yscale("log")
+    losses.set(xlabel="step", ylabel="standardised MSE", title="losses")
+    kl.set(xlabel="step", title="KL (summed)")
+    for ax in (losses, kl):
+        ax.grid(alpha=0.3)
+    if rows:
+        losses.legend(fontsize=8)
+    with manifest.atomic_path(png) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
 
 
 def evaluate(net, dataset: MotionDataset, device="cpu", batch_size: int = 16) -> float:

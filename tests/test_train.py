@@ -1,0 +1,209 @@
+"""The trainer's run folder: checkpoints at the end and on Ctrl-C, resuming with the run's own settings,
+the CSV log with its validation column, the loss plot, TensorBoard events, the device choice."""
+
+import csv
+import io
+import json
+import os
+import pickle
+import shutil
+import signal
+import sys
+import types
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from prepare import cli
+from prepare.errors import PrepareError
+from prepare.rtvae import train as trainer
+from prepare.rtvae.train import train
+
+TINY = ["model.d_model=32", "model.heads=2", "model.ff=64", "model.layers=1", "model.min_frames=20",
+        "model.num_frames=40", "train.batch_size=8", "train.lr=3e-3", "train.log_every=1",
+        "train.checkpoint_every=1000"]
+
+
+def quiet(_):
+    pass
+
+
+def rows(run):
+    with open(run / "log.csv", newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli.main, [str(a) for a in args], catch_exceptions=False)
+
+
+def sets(settings):
+    return [part for setting in settings for part in ("--set", setting)]
+
+
+def test_a_short_run_keeps_a_checkpoint_a_log_with_validation_and_a_plot(shards, tmp_path):
+    run = tmp_path / "run"
+    result = invoke("train", "--shards", shards, "--out", run, "--steps", 5, *sets(TINY),
+                    "--set", "train.log_every=2", "--set", "train.validate_every=2", "--set", "model.d_model=48")
+    assert result.exit_code == 0, result.output
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 5 and state["model_config"]["d_model"] == 48  # at the end, though checkpoint_every=1000
+    log = rows(run)
+    assert list(log[0]) == trainer.COLUMNS and [int(r["step"]) for r in log] == [2, 4, 5]
+    assert all(r["val_rc"] for r in log) and all(float(r["lr"]) == 3e-3 for r in log)
+    scored = trainer.evaluate_checkpoint(run / "checkpoint.pt", shards, "test")
+    assert float(log[-1]["val_rc"]) == pytest.approx(scored["rc"], rel=1e-5)  # the test split, at the last step
+    assert (run / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    lines = result.output.splitlines()  # not a terminal: no bar, but a line at every log step
+    assert [line.split()[1] for line in lines if line.startswith("step")] == ["2/5", "4/5", "5/5"]
+    assert "val_rc" in lines[-3] and "steps/s" in lines[-3] and "step/s" not in result.output.replace("steps/s", "")
+
+
+def test_validation_only_where_asked_and_the_plot_at_intervals(shards, tmp_path, monkeypatch):
+    plotted = []
+    monkeypatch.setattr(trainer, "plot_log", lambda log, png: plotted.append(len(rows(log.parent))))
+    train(shards, tmp_path, "rtvae", 7, TINY + ["train.validate_every=3"], say=quiet)
+    log = rows(tmp_path)
+    assert [r["step"] for r in log if r["val_rc"]] == ["3", "6", "7"]  # every 3 steps and at the end
+    assert plotted == [3, 6, 7]  # redrawn at each validation, and at the end with every row
+
+
+def test_shards_without_a_test_split_train_without_validation(shards, tmp_path):
+    copy = tmp_path / "shards"
+    shutil.copytree(shards, copy)
+    index = json.loads((copy / "manifest.json").read_text())
+    index["shards"] = [s for s in index["shards"] if s["split"] != "test"]
+    (copy / "manifest.json").write_text(json.dumps(index))
+    said = []
+    train(copy, tmp_path / "run", "rtvae", 2, TINY, say=said.append)
+    assert "no validation: these shards have no test split" in said
+    assert [r["val_rc"] for r in rows(tmp_path / "run")] == ["", ""]
+
+
+def _interrupt_at(monkeypatch, at, how):
+    real = trainer._gradients
+
+    def step(net, optimizer, batch, cfg, n, run):
+        if n == at:
+            how()
+        return real(net, optimizer, batch, cfg, n, run)
+
+    monkeypatch.setattr(trainer, "_gradients", step)
+
+
+def _raise():
+    raise KeyboardInterrupt
+
+
+def test_ctrl_c_saves_a_checkpoint_and_the_resumed_run_matches_an_uninterrupted_one(shards, tmp_path, monkeypatch):
+    straight = train(shards, tmp_path / "a", "rtvae", 10, TINY, say=quiet)
+    _interrupt_at(monkeypatch, 6, _raise)  # in step 7, before it changes anything
+    with pytest.raises(trainer.Interrupted, match=r"interrupted at step 6 of 10; continue with --resume") as stopped:
+        train(shards, tmp_path / "b", "rtvae", 10, TINY, say=quiet)
+    assert stopped.value.step == 6 and torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["step"] == 6
+    assert str(pickle.loads(pickle.dumps(stopped.value))) == str(stopped.value)  # as from a worker process
+    monkeypatch.undo()
+    resumed = train(shards, tmp_path / "b", resume=True, say=quiet)  # the run's own model, steps and settings
+    assert [h["step"] for h in resumed] == list(range(7, 11))
+    assert [h["loss"] for h in resumed] == [h["loss"] for h in straight[6:]]
+    assert [r["step"] for r in rows(tmp_path / "b")] == [str(n) for n in range(1, 11)]
+    a, b = (torch.load(tmp_path / p / "checkpoint.pt", weights_only=True) for p in "ab")
+    assert a["step"] == b["step"] == 10 and all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+
+
+def test_a_run_that_broke_resumes_from_its_last_checkpoint_and_drops_the_later_log_rows(shards, tmp_path, monkeypatch):
+    def broken():
+        raise MemoryError
+
+    _interrupt_at(monkeypatch, 6, broken)
+    with pytest.raises(MemoryError):
+        train(shards, tmp_path, "rtvae", 8, TINY + ["train.checkpoint_every=4"], say=quiet)
+    assert len(rows(tmp_path)) == 6 and torch.load(tmp_path / "checkpoint.pt", weights_only=True)["step"] == 4
+    monkeypatch.undo()
+    resumed = train(shards, tmp_path, resume=True, say=quiet)
+    assert [r["step"] for r in rows(tmp_path)] == [str(n) for n in range(1, 9)]
+    assert [float(r["loss"]) for r in rows(tmp_path)[4:]] == pytest.approx([h["loss"] for h in resumed], rel=1e-5)
+
+
+def test_ctrl_c_lets_the_step_finish_and_the_command_exits_130(shards, tmp_path, monkeypatch):
+    _interrupt_at(monkeypatch, 3, lambda: os.kill(os.getpid(), signal.SIGINT))  # a real Ctrl-C in step 4
+    result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 10, *sets(TINY))
+    assert result.exit_code == 130, result.output
+    assert result.output.strip().splitlines()[-1] == f"{tmp_path / 'checkpoint.pt'}: interrupted at step 4 of 10; " \
+                                                     "continue with --resume"
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["step"] == 4
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Ctrl-C is Python's own again
+
+
+def test_resume_refuses_a_changed_setting_by_name_unless_it_is_set(shards, tmp_path):
+    train(shards, tmp_path, "rtvae", 3, TINY, say=quiet)
+    result = invoke("train", "--shards", shards, "--out", tmp_path, "--resume", "--model", "actor")
+    assert result.exit_code == 1 and result.output.strip().count("\n") == 0, result.output
+    assert "model.model 'rtvae' -> 'actor'" in result.output and "--set" in result.output
+    result = invoke("train", "--shards", shards, "--out", tmp_path, "--resume", "--steps", 5,
+                    "--set", "train.lr=1e-3", "--set", "model.dropout=0.2")
+    assert result.exit_code == 0, result.output
+    assert [r["lr"] for r in rows(tmp_path)] == ["0.003"] * 3 + ["0.001"] * 2  # an explicit --set wins ...
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert state["train_config"]["lr"] == 1e-3 and state["model_config"]["dropout"] == 0.2
+    assert state["optimizer"]["param_groups"][0]["lr"] == 1e-3
+    changes = json.loads((tmp_path / "config.json").read_text())["changes"]  # ... and is recorded
+    assert changes == [{"step": 3, "model.dropout": [0.1, 0.2], "train.steps": [3, 5], "train.lr": [3e-3, 1e-3]}]
+    with pytest.raises(PrepareError, match=r"do not fit model.d_model 32 -> 64"):
+        train(shards, tmp_path, steps=6, overrides=["model.d_model=64"], resume=True, say=quiet)
+
+
+def test_tensorboard_events_when_it_is_importable(shards, tmp_path, monkeypatch):
+    written = []
+
+    class Writer:
+        def __init__(self, log_dir, purge_step):
+            written.append(("open", log_dir, purge_step))
+
+        def add_scalar(self, name, value, step):
+            written.append((name, step))
+
+        def flush(self):
+            pass
+
+        def close(self):
+            written.append(("close",))
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=Writer))
+    train(shards, tmp_path, "rtvae", 2, TINY + ["train.validate_every=2"], say=quiet)
+    train(shards, tmp_path, "rtvae", 3, TINY, resume=True, say=quiet)
+    assert written[0] == ("open", str(tmp_path / "tensorboard"), 0)
+    assert ("val_rc", 2) in written and ("val_rc", 1) not in written and ("steps_per_s", 1) in written
+    assert ("open", str(tmp_path / "tensorboard"), 2) in written and written[-1] == ("close",)  # resumed at 2
+    assert ("loss", 3) in written
+
+
+def test_a_progress_bar_on_a_terminal(shards, tmp_path, monkeypatch):
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    screen = Terminal()
+    monkeypatch.setattr(sys, "stderr", screen)
+    train(shards, tmp_path, "rtvae", 4, TINY, say=quiet, progress=True)
+    bar = screen.getvalue()
+    assert "4/4 [" in bar and ("step/s" in bar or "s/step" in bar)  # the rate, whichever way round tqdm shows it
+    quiet_screen = Terminal()
+    monkeypatch.setattr(sys, "stderr", quiet_screen)
+    train(shards, tmp_path / "b", "rtvae", 2, TINY, say=quiet)  # the library is quiet unless asked
+    assert quiet_screen.getvalue() == ""
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present")
+def test_device_auto_is_the_cpu_here_and_cuda_is_one_line(shards, tmp_path):
+    assert trainer.pick_device("auto") == "cpu"
+    for command in (["train", "--shards", shards, "--out", tmp_path / "run", *sets(TINY)],
+                    ["generate", "--checkpoint", tmp_path / "none.pt", "--actions", "c097", "--frames", 9, "--out",
+                     tmp_path / "run" / "m.npz"]):
+        result = invoke(*command, "--device", "cuda")
+        assert result.exit_code == 2 and "Error: Invalid value for --device: cuda: no CUDA device is available" in \
+            result.output
+    assert not (tmp_path / "run").exists()
+    result = invoke("train", "--shards", shards, "--out", tmp_path / "run", "--steps", 1, *sets(TINY))
+    assert result.exit_code == 0 and json.loads((tmp_path / "run" / "config.json").read_text())["device"] == "cpu"
