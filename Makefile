@@ -15,12 +15,12 @@ JOBS_FLAG := $(if $(JOBS),--jobs $(JOBS))
 help: ## List the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
 
-setup: $(VENV)/.installed ## Create .venv and install the package with its test extras (once)
+setup: $(VENV)/.installed ## Create .venv and install the package with its test extras (once) [TORCH_INDEX=]
 
 $(VENV)/.installed: setup.cfg pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
+	$(BIN)/pip install --quiet -c constraints.txt $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX)) -e '.[test]'
 	touch $@
 
 build/sample-raw/.complete: $(VENV)/.installed $(wildcard prepare/sample/*.py)
