@@ -367,6 +367,7 @@ def train(shards, out, model, steps, overrides, device, resume):
     Example: prepare train --shards build/sample/shards --out build/runs/sample --steps 300
     """
     from .rtvae import train as trainer
+    _warn_out_of_date(Path(shards).parent)
     try:
         trainer.train(shards, out, model, steps, list(overrides), device, resume,
                       say=lambda message: click.echo(message, err=True), progress=True)

@@ -129,6 +129,10 @@ def test_a_stage_run_alone_says_what_is_now_out_of_date_and_an_empty_result_warn
     assert stale in result.output
     assert stale in runner.invoke(cli.main, ["verify", "--shards", str(work / "shards")], catch_exceptions=False).output
     assert stale in runner.invoke(cli.main, ["inspect", "--work", str(work)], catch_exceptions=False).output
+    trained = runner.invoke(cli.main, ["train", "--shards", str(work / "shards"), "--out", str(tmp_path / "run"),
+                                       "--steps", "1", "--set", "model.d_model=16", "--set", "model.ff=16",
+                                       "--set", "model.layers=1", "--set", "model.heads=2"], catch_exceptions=False)
+    assert trained.exit_code == 0 and stale in trained.output
     result = runner.invoke(cli.main, ["shard", "--work", str(work), "--set", "filter.tau=0.01"], catch_exceptions=False)
     assert result.exit_code == 0 and "out of date" in result.output  # the report is now behind the shards
     assert "out of date" not in runner.invoke(cli.main, ["report", "--work", str(work), "--set", "filter.tau=0.01"],
