@@ -61,10 +61,13 @@ test: $(VENV)/.installed ## Run the tests
 bench: $(VENV)/.installed ## Measure the pipeline's speed on a larger generated sample
 	$(BIN)/python bench/bench_prepare.py
 
+bench-scale: $(VENV)/.installed ## Prepare a synthetic dataset of up to 1,000,000 frames (as the disk allows): rate, memory, 8M-frame estimate
+	$(BIN)/python bench/bench_scale.py
+
 bench-train: prepare ## Time generation (100 to 100,000 frames) and training of RTVAE-Multi beside ACTOR-Multi
 	$(BIN)/python bench/bench_train.py --shards $(WORK)/shards $(if $(DEVICE),--device $(DEVICE))
 
 clean: ## Remove build outputs (not .venv)
 	rm -rf build
 
-.PHONY: help setup prepare demo train paper test bench bench-train clean
+.PHONY: help setup prepare demo train paper test bench bench-scale bench-train clean

@@ -1,8 +1,10 @@
 """Benchmark of the preparation pipeline on a larger generated sample (``make bench``).
 
-Prints frames per second for extract, filter, shard and the whole run at --jobs 1 and 2, beside the
-floor of merely reading and parsing the same keypoint files, the time of a no-op rerun, and peak
-memory at two dataset sizes (it should not grow with the dataset).
+Prints frames per second for each stage and the whole run at --jobs 1 and 2 and on a LocalCluster of
+2 Dask workers, beside the floor of merely reading and parsing the same keypoint files; warm (medians
+of runs in alternation) and cold (after dropping the page cache, as root); the report's rate beside the
+pipeline's; the time of a no-op rerun; and peak memory at two dataset sizes (it should not grow with
+the dataset).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import json
 import os
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -36,7 +39,7 @@ def raw_dataset(videos: int) -> Path:
 
 
 def parse_floor(raw: Path) -> tuple[int, float]:
-    """Frames per second of reading and parsing every keypoint file, nothing else (one core)."""
+    """Frames per second of reading and parsing every keypoint file, nothing else (one core, one file at a time)."""
     import numpy as np
     import simdjson
 
@@ -59,84 +62,145 @@ def parse_floor(raw: Path) -> tuple[int, float]:
     return frames, time.perf_counter() - started
 
 
-def child(raw: str, work: str, jobs: int) -> None:
+def cannot_drop_caches() -> str | None:
+    """Why the page cache cannot be dropped here (cold runs are then skipped), or None."""
+    if os.geteuid() != 0:
+        return "dropping the page cache needs root"
+    if not os.access("/proc/sys/vm/drop_caches", os.W_OK):
+        return "/proc/sys/vm/drop_caches is not writable here"
+    return None
+
+
+def drop_caches() -> None:
+    """Empty the page cache, so that the next reads come from the disk (root only; the whole machine's)."""
+    os.sync()
+    Path("/proc/sys/vm/drop_caches").write_text("3\n")
+
+
+def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
     """Run the pipeline in this process and print stage timings and peak memory as JSON."""
+    from prepare import executor
     from prepare.pipeline import STAGES, Context, parameters, run
 
+    for stage in STAGES:  # imports are not the stages' work
+        stage.load()
     ctx = Context(Path(work), parameters(), jobs)
     timings = {}
-    for stage in STAGES:
-        t = time.perf_counter()
-        run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
-        timings[stage.name] = time.perf_counter() - t
+    with executor.backend(scheduler or None, jobs, [work, raw]) as cluster:
+        if cluster is not None:
+            started = time.perf_counter()
+            executor.run(abs, [-1], jobs, "start")  # start the cluster and check the shared folders
+            timings["cluster_start"] = time.perf_counter() - started
+        if cold:
+            drop_caches()
+        for stage in STAGES:
+            t = time.perf_counter()
+            run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
+            timings[stage.name] = time.perf_counter() - t
     timings["run"] = sum(timings[s] for s in PREPARATION)
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
     print(json.dumps({"timings": timings, "frames": frames, "peak_mb": peak / 1024}))
 
 
-def measure(raw: Path, jobs: int) -> dict:
-    work = BUILD / f"work-{raw.name}-j{jobs}"
+def measure(raw: Path, jobs: int, scheduler: str = "", cold: bool = False) -> dict:
+    work = BUILD / f"work-{raw.name}-j{jobs}{'-' + scheduler if scheduler else ''}"
     shutil.rmtree(work, ignore_errors=True)
     subprocess.run(["sync"], check=False)
     started = time.perf_counter()
-    done = subprocess.run([sys.executable, __file__, "--child", str(raw), str(work), str(jobs)],
-                          capture_output=True, text=True, check=True)
+    done = subprocess.run([sys.executable, __file__, "--child", str(raw), str(work), str(jobs), scheduler or "-",
+                           "cold" if cold else "warm"], capture_output=True, text=True, check=True)
     result = json.loads(done.stdout.strip().splitlines()[-1])
     result["process"] = time.perf_counter() - started
     started = time.perf_counter()
     subprocess.run([str(ROOT / ".venv" / "bin" / "prepare"), "run", "--dataset", "charades", "--raw", str(raw),
-                    "--work", str(work), "--jobs", str(jobs)], capture_output=True, check=True)
+                    "--work", str(work), "--jobs", str(jobs), *(["--scheduler", scheduler] if scheduler else [])],
+                   capture_output=True, check=True)
     result["noop"] = time.perf_counter() - started
     return result
 
 
-def best(trials: list[dict]) -> dict:
-    """Per stage the fastest of the trials (peak memory: the largest)."""
+def median(values: list[float]) -> float:
+    return statistics.median(values)
+
+
+def typical(trials: list[dict]) -> dict:
+    """Per stage the median of the trials (peak memory: the largest)."""
     out = dict(trials[0])
-    out["timings"] = {k: min(t["timings"][k] for t in trials) for k in trials[0]["timings"]}
+    out["timings"] = {k: median([t["timings"][k] for t in trials]) for k in trials[0]["timings"]}
     for key in ("process", "noop"):
-        out[key] = min(t[key] for t in trials)
+        out[key] = median([t[key] for t in trials])
     out["peak_mb"] = max(t["peak_mb"] for t in trials)
     return out
+
+
+CONFIGS = {"jobs 1": (1, ""), "jobs 2": (2, ""), "dask 2": (2, "local")}  # dask 2: a LocalCluster of 2 workers
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--videos", type=int, default=126, help="videos in the large sample (30 s each)")
-    parser.add_argument("--child", nargs=3, metavar=("RAW", "WORK", "JOBS"), help=argparse.SUPPRESS)
+    parser.add_argument("--repeats", type=int, default=REPEATS, help="warm runs of each configuration")
+    parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        child(args.child[0], args.child[1], int(args.child[2]))
+        raw, work, jobs, scheduler, cold = args.child
+        child(raw, work, int(jobs), "" if scheduler == "-" else scheduler, cold == "cold")
         return
     large, small = raw_dataset(args.videos), raw_dataset(max(7, args.videos // 4))
-    # The machine is noisy: every figure is the best of REPEATS runs, taken in alternation.
-    floors, trials = [], {1: [], 2: []}
-    for _ in range(REPEATS):
+    load_before = os.getloadavg()
+    # The machine may be shared: the configurations run in alternation, and each figure is a median.
+    floors, trials = [], {name: [] for name in CONFIGS}
+    for _ in range(args.repeats):
         frames_read, seconds = parse_floor(large)
         floors.append(frames_read / seconds)
-        for jobs in (1, 2):
-            trials[jobs].append(measure(large, jobs))
-    floor = max(floors)
-    runs = {jobs: best(trials[jobs]) for jobs in (1, 2)}
+        for name, (jobs, scheduler) in CONFIGS.items():
+            trials[name].append(measure(large, jobs, scheduler))
+    runs = {name: typical(found) for name, found in trials.items()}
+    no_cold = cannot_drop_caches()
+    cold, cold_floor = {}, None
+    if no_cold is None:
+        drop_caches()
+        frames_read, seconds = parse_floor(large)
+        cold_floor = frames_read / seconds
+        cold = {name: measure(large, jobs, scheduler, cold=True) for name, (jobs, scheduler) in CONFIGS.items()}
     small_run = measure(small, 1)
+    load_after = os.getloadavg()
+    floor = median(floors)
+    frames = runs["jobs 1"]["frames"]
 
-    frames = runs[1]["frames"]
-    print(f"\nprepare benchmark: {frames:,} frames in {args.videos} videos of {SECONDS:.0f} s "
-          f"({os.cpu_count()} cores)")
-    print(f"best of {REPEATS} runs; read + parse floor (one core): {floor:,.0f} frames/s "
-          f"(runs: {', '.join(f'{f:,.0f}' for f in floors)})\n")
-    print(f"{'stage':<10}{'jobs 1 frames/s':>18}{'jobs 2 frames/s':>18}{'speed-up':>10}")
+    print(f"\nprepare benchmark: {frames:,} frames in {args.videos} videos of {SECONDS:.0f} s ({os.cpu_count()} cores; "
+          f"load average {load_before[0]:.1f} before, {load_after[0]:.1f} after)")
+    print(f"warm: median of {args.repeats} runs of each, in alternation; read + parse floor (one core): "
+          f"{floor:,.0f} frames/s (runs: {', '.join(f'{f:,.0f}' for f in floors)})")
+    print(f"cold: one run each after dropping the page cache; floor {cold_floor:,.0f} frames/s" if cold_floor
+          else f"cold: skipped ({no_cold})")
+    names = list(CONFIGS)
+    header = "".join(f"{n + ' warm':>14}" for n in names) + "".join(f"{n + ' cold':>14}" for n in names if cold)
+    print(f"\n{'frames/s':<10}{header}{'2/1 warm':>10}")
+    print(f"{'floor':<10}{floor:>14,.0f}{'':>28}" + (f"{cold_floor:>14,.0f}" if cold else ""))
     for stage in (*PREPARATION, "run", "report"):
-        one, two = (frames / runs[j]["timings"][stage] for j in (1, 2))
-        print(f"{stage:<10}{one:>18,.0f}{two:>18,.0f}{two / one:>9.2f}x")
-    whole = frames / runs[1]["timings"]["run"]
-    print(f"\nwhole run (index to shard), one core: {whole:,.0f} frames/s = {whole / floor:.2f} x the read + parse floor")
-    print(f"whole process (startup and report included): jobs 1 {runs[1]['process']:.2f} s, "
-          f"jobs 2 {runs[2]['process']:.2f} s")
-    print(f"no-op rerun (whole process): jobs 1 {runs[1]['noop']:.2f} s, jobs 2 {runs[2]['noop']:.2f} s")
+        warm = [frames / runs[n]["timings"][stage] for n in names]
+        chilled = [frames / cold[n]["timings"][stage] for n in names] if cold else []
+        pairs = median([a["timings"][stage] / b["timings"][stage] for a, b in zip(trials["jobs 1"], trials["jobs 2"])])
+        print(f"{stage:<10}" + "".join(f"{v:>14,.0f}" for v in [*warm, *chilled]) + f"{pairs:>9.2f}x")
+    whole = frames / runs["jobs 1"]["timings"]["run"]
+    print(f"\nwhole run (index to shard), jobs 1: {whole:,.0f} frames/s = {whole / floor:.2f} x the read + parse floor")
+    if cold:
+        extract_cold = frames / cold["jobs 1"]["timings"]["extract"]
+        print(f"cold extract, jobs 1: {extract_cold:,.0f} frames/s = {extract_cold / cold_floor:.2f} x the cold floor "
+              f"(which reads one file at a time)")
+    for n in names:
+        report = frames / runs[n]["timings"]["report"]
+        print(f"report, {n}: {report:,.0f} frames/s = {report / (frames / runs[n]['timings']['run']):.2f} x the "
+              f"whole run's")
+    print(f"LocalCluster of 2 workers: {runs['dask 2']['timings']['cluster_start']:.2f} s to start (not in the stages)")
+    print("whole process (startup and report included): " +
+          ", ".join(f"{n} {runs[n]['process']:.2f} s" for n in names))
+    print("no-op rerun (whole process): " + ", ".join(f"{n} {runs[n]['noop']:.2f} s" for n in names))
     print(f"peak memory, jobs 1: {small_run['peak_mb']:.0f} MB at {small_run['frames']:,} frames, "
-          f"{runs[1]['peak_mb']:.0f} MB at {frames:,} frames (jobs 2: {runs[2]['peak_mb']:.0f} MB per process)")
+          f"{runs['jobs 1']['peak_mb']:.0f} MB at {frames:,} frames (jobs 2: {runs['jobs 2']['peak_mb']:.0f} MB per "
+          "process)")
 
 
 if __name__ == "__main__":

@@ -40,11 +40,16 @@ def _domain_errors(fn):
     return wrapper
 
 
-def _context(work, overrides, jobs=None, force=False, body_models=None, config=None):
-    from .executor import default_jobs
+def _context(work, overrides, jobs=None, force=False, body_models=None, config=None, scheduler=None, raw=None):
+    from .executor import backend, default_jobs
     from .pipeline import Context, parameters
-    return Context(Path(work), parameters(overrides, config), jobs or default_jobs(), force, body_models,
-                   say=lambda message: click.echo(message, err=True))
+    if scheduler:  # workers elsewhere resolve paths against their own folder: give them absolute ones
+        work, body_models = Path(work).resolve(), body_models and os.path.abspath(body_models)
+    ctx = Context(Path(work), parameters(overrides, config), jobs or default_jobs(), force, body_models,
+                  say=lambda message: click.echo(message, err=True), scheduler=scheduler)
+    if scheduler:  # the command's per-video work runs on Dask until it ends
+        click.get_current_context().with_resource(backend(scheduler, ctx.jobs, ctx.shared_folders(raw)))
+    return ctx
 
 
 work_option = click.option("--work", required=True, type=click.Path(file_okay=False, path_type=Path),
@@ -53,6 +58,12 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="STAGE.KE
                           help="Override a stage parameter, e.g. --set filter.tau=1.5 (repeatable).")
 jobs_option = click.option("--jobs", type=click.IntRange(min=1), default=None,
                            help="Worker processes for per-video work [default: the number of cores].")
+scheduler_option = click.option(
+    "--scheduler", default=None, metavar="local|ADDRESS",
+    help="Run per-video work on Dask distributed: `local` starts a cluster of --jobs worker processes here, "
+         "tcp://HOST:8786 uses a running cluster's scheduler (its workers need this package installed). WORK and "
+         "RAW must be on a file system every worker mounts at the same paths; that is checked at start. Needs "
+         "`pip install 'prepare[dask]'` [default: a process pool on this machine].")
 force_option = click.option("--force", is_flag=True, help="Redo the work even if its fingerprint matches.")
 body_option = click.option("--body-models", type=click.Path(file_okay=False), default=None,
                            help="Folder of SMPL/SMPL-X model files (or set PREPARE_BODY_MODELS).")
@@ -81,7 +92,7 @@ config_option = click.option("--config", type=click.Path(exists=True, dir_okay=F
 
 def stage_options(fn):
     """The options every stage command shares."""
-    for option in (force_option, jobs_option, set_option, config_option, work_option):
+    for option in (force_option, scheduler_option, jobs_option, set_option, config_option, work_option):
         fn = option(fn)
     return fn
 
@@ -178,26 +189,37 @@ def sample(dataset, out, videos, seconds, seed, profile, jobs):
 @raw_option
 @stage_options
 @_domain_errors
-def index(dataset, raw, work, config, overrides, jobs, force):
+def index(dataset, raw, work, config, overrides, jobs, scheduler, force):
     """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
     from .pipeline import run as run_stage
-    _report(run_stage(_context(work, overrides, jobs, force, config=config), "index", dataset, raw), work)
+    _report(run_stage(_context(work, overrides, jobs, force, config=config, scheduler=scheduler, raw=raw), "index",
+                      dataset, raw), work)
 
 
-def _stage_command(name, doc):
+dry_run_option = click.option("--dry-run", is_flag=True,
+                              help="Print what these settings would keep and drop, per reason, and write nothing.")
+
+
+def _stage_command(name, doc, dry_run=False):
     @main.command(name=name, help=doc)
     @stage_options
     @body_option
     @_domain_errors
-    def command(work, config, overrides, jobs, force, body_models):
+    def command(work, config, overrides, jobs, scheduler, force, body_models, dry_run=False):
         from .pipeline import run as run_stage
-        _report(run_stage(_context(work, overrides, jobs, force, body_models, config), name), work)
-    return command
+        ctx = _context(work, overrides, jobs, force, body_models, config, scheduler)
+        if dry_run:
+            from . import summary
+            from .pipeline.selection import dry_run as judge
+            click.echo(summary.dry_run(*judge(ctx, ctx.params[name])))
+            return
+        _report(run_stage(ctx, name), work)
+    return dry_run_option(command) if dry_run else command
 
 
 _stage_command("extract", "Per video: the subject's fit, projected joints and matching keypoints (WORK/extract/).")
 _stage_command("filter", "Flag bad frames, split at them and remap actions (WORK/filter/selection.csv, frames.csv).\n\n"
-               "Example: prepare filter --work WORK --set filter.tau=1.5")
+               "Example: prepare filter --work WORK --set filter.tau=1.5 --dry-run", dry_run=True)
 _stage_command("shard", "Write the kept segments as HDF5 shards with a manifest (WORK/shards/).")
 _stage_command("report", "Write the filtered-frame report: WORK/reports/index.html, plots, overlays, CSV tables.")
 
@@ -215,7 +237,7 @@ _stage_command("report", "Write the filtered-frame report: WORK/reports/index.ht
               help="Rebuild the dataset a recipe describes (`prepare recipe`): its layout and settings, after "
                    "checking RAW against its fingerprints; the shards are then compared with its sha256s.")
 @_domain_errors
-def run(dataset, raw, work, config, overrides, jobs, force, body_models, until, no_report, recipe):
+def run(dataset, raw, work, config, overrides, jobs, scheduler, force, body_models, until, no_report, recipe):
     """Run every stage: index, extract, filter, shard, report.
 
     Each stage does no work when its inputs and settings are unchanged.
@@ -240,7 +262,7 @@ def run(dataset, raw, work, config, overrides, jobs, force, body_models, until, 
         config = recipes.parameters(wanted)
     elif dataset is None:
         raise click.UsageError("Missing option '--dataset' (or give --recipe).")
-    results = run_all(_context(work, overrides, jobs, force, body_models, config), dataset, raw,
+    results = run_all(_context(work, overrides, jobs, force, body_models, config, scheduler, raw), dataset, raw,
                       "shard" if no_report else until)
     if results[-1].stage == "report":
         click.echo(f"report: {results[-1].manifest['index']}", err=True)

@@ -1,18 +1,29 @@
-"""Run per-video work on a local process pool, with progress.
+"""Run per-item work on a local process pool or on Dask distributed, with progress.
 
 Bad input never stops a dataset: a worker's ``PrepareError`` becomes a ``Failure``, which the stage
-records as that video's rejection. Anything else (a bug, a full disk, no memory) is not the input's
-fault: it stops the stage with a ``WorkError`` naming the item, so that nothing is cached as rejected.
+records as that video's rejection. Anything else (a bug, a full disk, no memory, a worker that died) is
+not the input's fault: it stops the stage with a ``WorkError`` naming the item, so that nothing is cached
+as rejected. Both backends keep this rule, and both give the results in the order of the items.
+
+The process pool is the default. Within ``backend(scheduler, ...)``, ``imap`` and ``run`` send the
+work to Dask distributed instead: ``"local"`` starts a ``LocalCluster`` of ``jobs`` worker processes on
+this machine, an address (``tcp://HOST:8786``) uses a running cluster. Dask is imported only then.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import functools
+import logging
+import math
 import multiprocessing
 import os
 import signal
+import socket
 import sys
 import traceback
+import uuid
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, TypeVar
@@ -21,6 +32,10 @@ from .errors import PrepareError, WorkError
 
 T = TypeVar("T")
 PR_SET_PDEATHSIG = 1
+INSTALL_DASK = "pip install 'prepare[dask]'"
+CONNECT_TIMEOUT_S = 30  # reaching a running scheduler
+WORKERS_TIMEOUT_S = 600  # a cluster whose workers are still being started (a batch queue) may take minutes
+TASKS_PER_WORKER = 8  # Dask tasks per worker thread: enough to balance the load, few enough to keep overhead low
 
 
 def _die_with_parent() -> None:
@@ -52,6 +67,13 @@ class _Broken:
 
     def __init__(self, message: str, details: str):
         self.message, self.details = message, details
+
+
+class _Unseen:
+    """A Dask worker that does not see a shared folder as the parent does: no item of its batch was run."""
+
+    def __init__(self, message: str):
+        self.message = message
 
 
 def _name(item) -> str:
@@ -91,15 +113,21 @@ def progress(iterable, total: int, label: str, show: bool | None = None):
     return tqdm(iterable, total=total, desc=label, unit="video", disable=disable, leave=False)
 
 
-def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork"):
-    """Yield ``fn(item)`` for each item, in order, computed in ``jobs`` processes.
+def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
+         here: bool = False):
+    """Yield ``fn(item)`` for each item, in order, computed in ``jobs`` processes (or on the active ``backend``,
+    unless ``here``: work so small, such as reading file sizes, that starting a cluster would cost more).
 
     Workers are forked, or started afresh with ``start="spawn"`` (for work that uses torch's threads:
-    ``fn`` and the items must then be picklable). A ``PrepareError`` becomes a ``Failure``; any other
-    exception raises ``WorkError``. Results are yielded as they are ready, so a caller that
-    writes them out as they come holds one at a time, however long the list.
+    ``fn`` and the items must then be picklable; on Dask they always must). A ``PrepareError`` becomes a
+    ``Failure``; any other exception raises ``WorkError``. Results are yielded as they are ready, so a
+    caller that writes them out as they come holds few at a time, however long the list.
     """
     items = list(items)
+    cluster = _ACTIVE[-1] if _ACTIVE and not here else None
+    if cluster is not None and items:
+        yield from _checked(progress(cluster.imap(fn, items, label), len(items), label), label)
+        return
     if jobs <= 1 or len(items) <= 1:
         yield from _checked((_guarded(fn, item) for item in progress(items, len(items), label)), label)
         return
@@ -116,6 +144,145 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
         pool.shutdown(wait=True, cancel_futures=True)  # a stopped stage does not wait for the rest
 
 
-def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork") -> list:
+def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
+        here: bool = False) -> list:
     """``[fn(item) ...]`` in order, in ``jobs`` processes; bad input becomes a ``Failure`` (see ``imap``)."""
-    return list(imap(fn, items, jobs, label, start))
+    return list(imap(fn, items, jobs, label, start, here))
+
+
+# --- Dask distributed ------------------------------------------------------------------------------------
+
+_ACTIVE: list[_Dask | None] = []
+
+
+@contextlib.contextmanager
+def backend(scheduler: str | None, jobs: int = 1, shared: Iterable[str | os.PathLike] = ()):
+    """Within the block, ``imap`` and ``run`` send their work to Dask distributed (``scheduler`` None: to the
+    process pool, as outside any block).
+
+    ``scheduler`` is ``"local"``, for a ``LocalCluster`` of ``jobs`` single-threaded worker processes, or
+    the address of a running cluster's scheduler. The cluster is started or reached on first use, and
+    closed (a local one) or left (a running one) when the block ends. Every worker must see the
+    ``shared`` folders at the same paths, as this process does (WORK and RAW): that is checked before the
+    first task and again by every task, and a worker that does not is one ``PrepareError``.
+    """
+    cluster = None if scheduler is None else _Dask(scheduler, jobs, shared)
+    _ACTIVE.append(cluster)
+    try:
+        yield cluster
+    finally:
+        _ACTIVE.pop()
+        if cluster is not None:
+            cluster.close()
+
+
+def _dask():
+    """The ``distributed`` module, or one line saying how to install it."""
+    try:
+        import distributed
+    except ImportError:
+        raise PrepareError(None, f"--scheduler needs Dask distributed, which is not installed: {INSTALL_DASK}") from None
+    return distributed
+
+
+def _identities(folders: Iterable[str | os.PathLike]) -> dict[str, int]:
+    """{absolute path: inode} of the shared folders as this process sees them (the inode is the same on every
+    machine that mounts the same file system)."""
+    found = {}
+    for folder in folders:
+        path = os.path.abspath(folder)
+        with contextlib.suppress(OSError):
+            found[path] = os.stat(path).st_ino
+    return found
+
+
+def _unseen(shared: dict[str, int]) -> str | None:
+    """In a worker: the first shared folder this process does not see as the parent does, in words; else None."""
+    for path, inode in shared.items():
+        try:
+            found = os.stat(path).st_ino
+        except OSError as exc:
+            problem = f"{path}: {exc.strerror.lower()}"
+        else:
+            if found == inode:
+                continue
+            problem = f"{path}: another folder than the one the command sees"
+        return (f"{problem} on the Dask worker on {socket.gethostname()}; WORK and RAW must be on a file system that "
+                "every worker mounts at the same path")
+    return None
+
+
+def _batch(fn: Callable, shared: dict[str, int], items: list) -> list | _Unseen:
+    """In a Dask worker: ``_guarded(fn, item)`` for each item, once the shared folders are seen to be there."""
+    problem = _unseen(shared)
+    return _Unseen(problem) if problem else [_guarded(fn, item) for item in items]
+
+
+class _Dask:
+    """A Dask distributed client, made on first use: to a ``LocalCluster`` of ``jobs`` processes, or to a scheduler."""
+
+    def __init__(self, scheduler: str, jobs: int, shared: Iterable[str | os.PathLike]):
+        _dask()  # a missing Dask is said before any work starts
+        self.scheduler, self.jobs, self.folders = scheduler, jobs, list(shared)
+        self.client = self.cluster = None
+        self.shared: dict[str, int] = {}
+
+    def _connect(self):
+        if self.client is not None:
+            return self.client
+        distributed = _dask()
+        logging.getLogger("distributed").setLevel(logging.ERROR)  # its own comings and goings are not the user's
+        try:
+            if self.scheduler == "local":
+                # One try per task: on one machine a task that killed its worker would kill the next one too.
+                self.cluster = distributed.LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True,
+                                                        dashboard_address=":0", silence_logs=logging.ERROR,
+                                                        scheduler_kwargs={"allowed_failures": 0})
+                self.client = distributed.Client(self.cluster)
+            else:
+                self.client = distributed.Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
+            self.client.wait_for_workers(1, timeout=WORKERS_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as exc:
+            self.close()
+            raise PrepareError(None, f"cannot reach the Dask scheduler at {self.scheduler} ({exc})") from None
+        self.shared = _identities(self.folders)
+        for problem in self.client.run(_unseen, self.shared).values():
+            if problem:
+                self.close()
+                raise PrepareError(None, problem)
+        return self.client
+
+    def imap(self, fn: Callable, items: list, label: str):
+        """Each item's ``_guarded(fn, item)``, in order, computed in batches on the cluster's workers."""
+        client = self._connect()
+        threads = max(1, sum(client.nthreads().values()))
+        size = max(1, min(64, math.ceil(len(items) / (threads * TASKS_PER_WORKER))))
+        batches = [items[i:i + size] for i in range(0, len(items), size)]
+        token = uuid.uuid4().hex[:8]
+        futures = client.map(functools.partial(_batch, fn, self.shared), batches, pure=False,
+                             key=[f"{label or 'work'}-{token}-{i}" for i in range(len(batches))])
+        done = 0
+        try:
+            for n, future in enumerate(futures):
+                try:
+                    results = future.result()
+                except Exception as exc:  # the tasks catch their own errors: this is the cluster's
+                    first = (str(exc).strip().splitlines() or [""])[0]
+                    why = "a Dask worker died running" if type(exc).__name__ == "KilledWorker" else "the Dask cluster lost"
+                    raise WorkError(f"{label} stopped: {why} {_name(batches[n][0])} ({type(exc).__name__}: {first})",
+                                    traceback.format_exc()) from None
+                future.release()
+                done = n + 1
+                if isinstance(results, _Unseen):
+                    raise PrepareError(None, results.message)
+                yield from results
+        finally:
+            client.cancel(futures[done:])  # a stopped stage does not wait for the rest
+
+    def close(self) -> None:
+        for part in (self.client, self.cluster):
+            if part is not None:
+                with contextlib.suppress(Exception):
+                    part.close()
+        self.client = self.cluster = None
+

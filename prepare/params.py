@@ -18,6 +18,7 @@ from typing import Callable
 from .errors import PrepareError
 from .joints import BODY_25
 from .layout import read_toml
+from .scores import SCORES, is_threshold
 from .shards import COMPRESSION
 
 STAGE_FILES = resources.files("prepare._stages")
@@ -51,6 +52,7 @@ def names_from(choices: tuple[str, ...]) -> Rule:
 
 
 POSITIVE = Rule("a number > 0", lambda v: v > 0)
+THRESHOLD = Rule('"" (off), a number >= 0, or a dataset percentile such as p99', is_threshold)
 PROBABILITY = Rule("a number >= 0 and < 1", lambda v: 0 <= v < 1)
 
 # Checks beyond the type, by "table.name". A number must be finite wherever it appears.
@@ -66,6 +68,7 @@ RULES: dict[str, Rule] = {
     "filter.min_length": at_least(1),
     "filter.head_size_m": POSITIVE,
     "filter.excluded_joints": names_from(BODY_25),
+    **{f"filter.max_{name}": THRESHOLD for name in SCORES},
     "report.worst_frames": at_least(0),
     "report.segment_overlays": at_least(0),
     "report.max_video_pages": at_least(0),
@@ -138,6 +141,8 @@ def _as(expected: type, value):
     """``value`` as ``expected`` where that loses nothing (3 -> 3.0, "60" -> 60 in a list); else unchanged."""
     if expected is float and type(value) is int:
         return float(value)
+    if expected is str and type(value) in (int, float):  # a number for a setting that also takes words
+        return repr(value)
     if expected in (int, float) and isinstance(value, str):
         parsed = parse_value(value)
         return _as(expected, parsed) if type(parsed) in (int, float) else value
@@ -162,7 +167,7 @@ def coerce(name: str, value, default) -> object:
         if type(value) is not list or any(type(v) is not _element(default) for v in items):
             raise SettingError(f"{shown}: must be {_kind(default)}")
     else:
-        value = _as(expected, value) if expected is float else value
+        value = _as(expected, value) if expected in (float, str) else value
         if type(value) is not expected:
             raise SettingError(f"{shown}: must be {_kind(default)}")
         items = [value]

@@ -16,7 +16,7 @@ from .joints import BODY_25
 from .segments import runs
 
 # Reason codes (contract): exactly one per dropped frame.
-REASONS = ("no_keypoints", "no_fit", "bad_fit", "deviation", "short_segment", "video_rejected")
+REASONS = ("no_keypoints", "no_fit", "bad_fit", "deviation", "implausible", "short_segment", "video_rejected")
 # Per-frame status written by extract: the problems known before any threshold is applied.
 OK, NO_KEYPOINTS, NO_FIT, BAD_FIT = 0, 1, 2, 3
 STATUS_REASON = {NO_KEYPOINTS: "no_keypoints", NO_FIT: "no_fit", BAD_FIT: "bad_fit"}
@@ -33,8 +33,9 @@ class FilterParams:
 
     @classmethod
     def from_params(cls, params: dict) -> FilterParams:
-        """The rule from the filter stage's resolved parameters (checked by ``params``)."""
-        values = {k: v for k, v in params.items() if k != "version"}
+        """The rule from the filter stage's resolved parameters (checked by ``params``; the thresholds on
+        the motion scores, ``max_<score>``, are ``scores.Limits``)."""
+        values = {k: v for k, v in params.items() if k in cls.__dataclass_fields__}
         return cls(**{**values, "excluded_joints": tuple(values["excluded_joints"])})
 
     def compared(self) -> np.ndarray:
@@ -91,16 +92,19 @@ def judge(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np.nda
     return FrameVerdict(bad_joints, unsure, median, bad_joints > params.max_bad_joints, params.max_bad_joints)
 
 
-def decide(status: np.ndarray, verdict: FrameVerdict, min_length: int) -> np.ndarray:
+def decide(status: np.ndarray, verdict: FrameVerdict, min_length: int, implausible: np.ndarray | None = None) -> np.ndarray:
     """(F,) reason index into REASONS per frame, or -1 for a kept frame.
 
     Problems known before any threshold (extract's status) come first, then the rule's verdict, then
-    good runs shorter than ``min_length`` frames.
+    motion beyond the thresholds on its scores (``implausible``, (F,) bool), then good runs shorter
+    than ``min_length`` frames.
     """
     reason = np.full(len(status), -1, np.int8)
     for code, name in STATUS_REASON.items():
         reason[status == code] = REASONS.index(name)
     reason[(reason < 0) & verdict.bad] = REASONS.index("deviation")
+    if implausible is not None:
+        reason[(reason < 0) & implausible] = REASONS.index("implausible")
     for a, b in runs(reason < 0):
         if b - a < min_length:
             reason[a:b] = REASONS.index("short_segment")

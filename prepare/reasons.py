@@ -19,6 +19,8 @@ DEFINITIONS = {
     "bad_fit": "The fit's values for the frame are unusable (not finite, or the head is not in front of the camera).",
     "deviation": "More than {max_bad_joints} of the compared joints are bad: projected farther than "
                  "τ = {tau} head sizes from their keypoints, or keypoints less confident than {min_confidence}.",
+    "implausible": "The fit's motion is beyond a threshold set on its scores (filter.max_jerk and the like: "
+                   "jerk, acceleration, foot skating, joint limits, shape); the rule column names which.",
     "short_segment": "A good run shorter than {min_length} frames between dropped frames.",
     "video_rejected": "The whole video could not be used (unreadable video or annotations); every frame is dropped.",
 }

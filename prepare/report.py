@@ -20,7 +20,7 @@ from . import reasons, segments
 from .quality import REASONS
 
 COLOURS = {"kept": "#b7e4b0", "no_keypoints": "#9e9e9e", "no_fit": "#8e6cc9", "bad_fit": "#333333",
-           "deviation": "#e45756", "short_segment": "#f2a541", "video_rejected": "#5b5b5b"}
+           "deviation": "#e45756", "implausible": "#c96ca8", "short_segment": "#f2a541", "video_rejected": "#5b5b5b"}
 # A deviation run by the part of the rule that fired (frames.csv's rule column).
 RULE_COLOURS = {"deviation": "#e45756", "confidence": "#4c9be8", "both": "#9d1d20"}
 

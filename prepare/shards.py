@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import PrepareError
 from .joints import BODY_25
+from .scores import SCORES
 from .segments import exact_fps
 
 SCHEMA = "prepare.motion-shard"
@@ -49,6 +50,7 @@ SEQUENCE_FIELDS = {"name": str, "video": str, "start": np.int64, "length": np.in
 ACTION_FIELDS = {"sequence": np.int64, "label": np.int64, "start": np.int64, "end": np.int64}
 ACTION_SECONDS = ("start_seconds", "end_seconds")  # float64, NaN where the annotation's times are unknown
 COMPRESSION = ("none", "blosc-lz4", "zstd", "gzip")
+# Per-frame motion scores (prepare.scores), float32 at /frames/scores/<name>; NaN where unknown.
 
 
 @dataclass(repr=False)
@@ -72,6 +74,7 @@ class Sequence:
     rate: str = ""
     source_rate: str = ""
     action_seconds: list[tuple[float, float]] = field(default_factory=list)
+    scores: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (N,), of scores.SCORES
 
     def __len__(self) -> int:
         return len(self.source_frame)
@@ -128,6 +131,7 @@ class ShardWriter:
         shapes = {"pose": (pose_size,), "transl": (3,), "joints": (25, 3), "keypoints": (25, 3), "source_frame": ()}
         self._frames = {name: self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name])
                         for name in FRAME_FIELDS}
+        self._scores = {name: self._create(f"frames/scores/{name}", (frames,), np.float32) for name in SCORES}
         self._rows = 0
         self._table_rows: list[tuple[str, str, int, int, float, np.ndarray]] = []  # one per sequence
         self._actions: list[tuple[int, int, int, int]] = []
@@ -150,6 +154,8 @@ class ShardWriter:
         rows = slice(self._rows, self._rows + len(sequence))
         for name, dataset in self._frames.items():
             dataset[rows] = getattr(sequence, name)
+        for name, dataset in self._scores.items():
+            dataset[rows] = sequence.scores.get(name, np.nan)
         seconds = sequence.action_seconds or [(np.nan, np.nan)] * len(sequence.actions)
         self._actions += [(len(self._table_rows), self._codes[c], a, b, *t)
                           for (c, a, b), t in zip(sequence.actions, seconds)]
@@ -290,11 +296,13 @@ class ShardReader:
         first = int(self.starts[i])
         f = self._frames()
         frames = {k: f[f"frames/{k}"][first + start:first + stop] for k in FRAME_FIELDS}
+        scores = {k: f[f"frames/scores/{k}"][first + start:first + stop] for k in SCORES
+                  if f"frames/scores/{k}" in f}
         whole = (start, stop) == (0, length)
         actions = list(self.actions[i]) if whole else clip_actions(self.actions[i], start, stop)
         return Sequence(self.names[i], self.videos[i], float(self.fps[i]), self.betas[i], actions=actions,
                         rate=self.rates[i], source_rate=self.source_rates[i],
-                        action_seconds=list(self.action_seconds[i]) if whole else [], **frames)
+                        action_seconds=list(self.action_seconds[i]) if whole else [], scores=scores, **frames)
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))

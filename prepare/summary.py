@@ -49,6 +49,18 @@ def dataset(work: str | Path) -> str:
     return "\n".join(lines)
 
 
+def dry_run(counts: dict, limits: dict) -> str:
+    """What a filter setting would keep and drop (``selection.dry_run``), as a table."""
+    total = counts["frames_in"]
+    share = (lambda n: f"{n:>9,d}  {100 * n / total:5.1f} %") if total else (lambda n: f"{n:>9,d}")
+    lines = [f"would keep {counts['segments']} segments of {counts['videos']} videos "
+             f"({counts['videos_empty']} kept no frame); nothing was written",
+             f"  frames in  {total:>9,d}", f"  kept       {share(counts['frames_kept'])}"]
+    lines += [f"  {reason:<13}{share(n)}" for reason, n in counts["frames_dropped"].items() if n]
+    lines += [f"  threshold {name}: {value:.4g}" for name, value in limits.items()]
+    return "\n".join(lines)
+
+
 def _frames_of(path: Path, video_id: str) -> list[dict]:
     """frames.csv's rows of one video (the file lists a video's frames together)."""
     with open(path, newline="", encoding="utf-8") as f:

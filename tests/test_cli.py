@@ -173,9 +173,9 @@ def test_a_run_takes_its_settings_from_one_file_and_params_shows_their_sources(c
     config.write_text("[filter]\nmin_lenth = 20\n")
     result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work",
                                            str(work), "--config", str(config)], catch_exceptions=False)
-    assert result.exit_code == 1 and result.output.strip() == \
-        f"Error: {config}: filter.min_lenth: unknown parameter (known: filter.tau, filter.min_confidence, " \
-        "filter.max_bad_joints, filter.min_length, filter.head_size_m, filter.excluded_joints)"
+    assert result.exit_code == 1 and result.output.startswith(
+        f"Error: {config}: filter.min_lenth: unknown parameter (known: filter.tau, filter.min_confidence, "
+        "filter.max_bad_joints, filter.min_length, ") and len(result.output.strip().splitlines()) == 1
 
 
 def test_help_lists_the_commands_in_pipeline_order_and_in_full():

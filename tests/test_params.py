@@ -8,7 +8,9 @@ from prepare.pipeline import parameters
 def test_defaults_from_the_stage_files():
     resolved = parameters()
     assert resolved["filter"] == {"version": 1, "tau": 1.0, "min_confidence": 0.1, "max_bad_joints": 10,
-                                  "min_length": 30, "head_size_m": 0.2, "excluded_joints": ["Neck", "RHip", "LHip"]}
+                                  "min_length": 30, "head_size_m": 0.2, "excluded_joints": ["Neck", "RHip", "LHip"],
+                                  "max_acceleration": "", "max_jerk": "", "max_foot_skate": "", "max_joint_limits": "",
+                                  "max_shape": ""}
     assert resolved["shard"]["compression"] == "none"
     assert set(resolved) == {"index", "extract", "filter", "shard", "report"}
 
@@ -61,3 +63,11 @@ def test_a_bad_value_in_a_stage_file_names_the_file(monkeypatch, tmp_path):
         params.load(("filter",))
     with pytest.raises(PrepareError, match=r"shard.toml: the stage's settings file is missing"):
         params.load(("shard",))
+
+
+def test_motion_score_thresholds_take_numbers_percentiles_or_nothing():
+    resolved = parameters(["filter.max_jerk=600", "filter.max_foot_skate=p99.5", "filter.max_shape=2.5"])["filter"]
+    assert (resolved["max_jerk"], resolved["max_foot_skate"], resolved["max_shape"]) == ("600", "p99.5", "2.5")
+    for bad in ("filter.max_jerk=abc", "filter.max_jerk=-3", "filter.max_jerk=p101"):
+        with pytest.raises(params.SettingError, match="a dataset percentile such as p99"):
+            parameters([bad])

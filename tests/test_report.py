@@ -302,7 +302,8 @@ def test_reason_definitions_on_the_pages_and_in_inspect(charades_work):
             assert str(escape(text)) in page.read_text(), (page.name, code)
     runner = CliRunner()
     output = runner.invoke(cli.main, ["inspect", "--work", str(charades_work)], catch_exceptions=False).output
-    assert all(f"{code:<14}  {text}" in output for code, text in definitions.items())
+    dropped = manifest.read_json(charades_work / "shards" / "manifest.json")["totals"]["frames_dropped"]
+    assert all((f"{code:<14}  {text}" in output) == bool(dropped[code]) for code, text in definitions.items())
     output = runner.invoke(cli.main, ["inspect", "--work", str(charades_work), "S0001"], catch_exceptions=False).output
     assert f"deviation      {definitions['deviation']}" in output and definitions["no_fit"] not in output
     assert "frames 200–235 (36 frames)  deviation (low confidence)" in output

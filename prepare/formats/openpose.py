@@ -11,6 +11,8 @@ import errno
 import logging
 import os
 import stat
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -156,15 +158,21 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
     count = np.zeros(num_frames, np.int32)
     problems: dict[int, str] = {}
     rows, columns, buffers = [], [], []  # gathered, then copied into the array in one go
+    wanted = []
+    for index, name in sorted(names.items()):
+        if index < num_frames:
+            wanted.append((index, name))
+        else:
+            log.warning("%s: frame %d is past the video's %d frames; ignored", os.path.join(folder, name), index,
+                        num_frames)
     directory = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    contents = _contents([name for _, name in wanted], directory, max_file_bytes)
     try:
-        for index, name in sorted(names.items()):
-            if index >= num_frames:
-                log.warning("%s: frame %d is past the video's %d frames; ignored",
-                            os.path.join(folder, name), index, num_frames)
-                continue
+        for (index, name), data in zip(wanted, contents):
             try:
-                found = parse_buffers(_read(name, directory, max_file_bytes), name, parser)
+                if isinstance(data, Exception):
+                    raise data
+                found = parse_buffers(data, name, parser)
             except OSError as exc:
                 if not is_input_error(exc):
                     raise
@@ -180,6 +188,7 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
                 continue
             log.warning("%s; frame dropped as no_keypoints", problems[index])
     finally:
+        contents.close()  # its readers are done before the folder they read is closed
         os.close(directory)
     people = np.zeros((num_frames, max(1, int(count.max(initial=0))), NUM_BODY_25, 3), np.float32)
     if buffers:
@@ -187,6 +196,41 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
     present = np.zeros(num_frames, bool)
     present[[i for i in names if i < num_frames and i not in problems]] = True
     return VideoKeypoints(people, count, present, problems)
+
+
+READERS = 8  # keypoint files read at a time once they come from the disk: a cold disk or a network file
+BATCH = 32  # system serves several at once; each reader reads this many files in one go
+WAITED_S = 0.0005  # a read this slow waited for the disk (one from memory takes a few microseconds)
+
+
+def _contents(names: list[str], directory: int, max_bytes: int):
+    """Each file's bytes, or the exception reading it raised, in order.
+
+    Files are read one after the other while they come from memory (threads would only contend for the
+    GIL); once reads have to wait for the disk, the rest are read ahead by ``READERS`` threads (a read
+    releases the GIL) while the caller parses.
+    """
+    def read(name: str):
+        try:
+            return _read(name, directory, max_bytes)
+        except (OSError, PrepareError) as exc:
+            return exc
+
+    done = waits = 0
+    while done < len(names) and waits < 2:  # two slow reads in a row: the disk's, not a busy machine's
+        started = time.perf_counter()
+        found = read(names[done])
+        done += 1
+        waits = waits + 1 if time.perf_counter() - started > WAITED_S else 0
+        yield found
+    parts = [names[i:i + BATCH] for i in range(done, len(names), BATCH)]
+    if parts:
+        pool = ThreadPoolExecutor(min(READERS, len(parts)))
+        try:
+            for found in pool.map(lambda part: [read(name) for name in part], parts):
+                yield from found
+        finally:  # also when the caller stops early: no read outlives the call
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _read(name: str, directory: int, max_bytes: int, block: int = 1 << 16) -> bytes:

@@ -27,7 +27,7 @@ MAX_BYTES = 4 << 30  # 4 GiB: a VIBE file of a long video with vertices is a few
 ALLOWED = frozenset({
     ("builtins", "dict"), ("builtins", "list"), ("builtins", "tuple"), ("builtins", "set"),
     ("builtins", "frozenset"), ("builtins", "bytearray"), ("builtins", "complex"),
-    ("collections", "OrderedDict"),
+    ("collections", "OrderedDict"), ("collections", "defaultdict"),  # WHAM writes a defaultdict of tracks
     ("_codecs", "encode"),  # how protocol-2 pickles store bytes
     ("numpy", "ndarray"), ("numpy", "dtype"),
     ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),

@@ -64,6 +64,13 @@ class Context:
     force: bool = False
     body_models: str | None = None
     say: Callable[[str], None] = field(default=lambda message: log.info(message))
+    scheduler: str | None = None  # where per-video work runs: None (a process pool), "local" or a Dask address
+
+    def shared_folders(self, raw: str | os.PathLike | None = None) -> list[Path]:
+        """The folders every worker must see: WORK, and RAW (given, or the one the index stage recorded)."""
+        found = manifest.read_manifest(self.folder("index")) if raw is None else None
+        raw = raw if raw is not None else (found or {}).get("raw")
+        return [Path(self.work).resolve(), *([Path(raw).resolve()] if raw else [])]
 
     def folder(self, stage: str) -> Path:
         """The folder a stage writes, by the stage's name."""

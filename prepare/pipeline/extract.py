@@ -5,6 +5,7 @@ Writes ``WORK/extract/<video>.h5`` per video (uncompressed; read back by filter 
     projected (F, 25, 2) f4   the fit's BODY_25 joints projected into the image (pixels; NaN without a fit)
     pixels_per_metre (F,) f4  at the head: sx W / 2 (weak perspective) or f / Z (pinhole)
     status (F,) u1            quality.OK, NO_KEYPOINTS, NO_FIT or BAD_FIT
+    score_<name> (F,) f4      the fit's motion scores (prepare.scores.SCORES; NaN without a usable fit)
     why_start (R,) i8, why (R,) str   why each frame has its status, in runs: frames why_start[r] up to the
                               next run's start share why[r] ("" for OK frames; paths relative to RAW)
     pose (F, P) f4, transl (F, 3) f4, joints (F, 25, 3) f4, betas (F, 10) f4   the fit
@@ -23,7 +24,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .. import camera, executor, manifest, quality
+from .. import camera, executor, manifest, quality, scores
 from ..errors import PrepareError, WorkError
 from ..formats import fits, openpose, prox
 from ..joints import NUM_BODY_25, POSE_SIZE
@@ -195,6 +196,9 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
     if target.exists() and (done := _reusable(target, fingerprint)) is not None:
         return done
     data = _prox(raw, row, params, layout, body_models) if kind == "prox" else _charades(raw, row, params)
+    usable = ~np.isin(data["status"], (quality.NO_FIT, quality.BAD_FIT))
+    motion = scores.frame_scores(data["joints"], data["transl"], data["pose"], data["betas"], float(row["fps"]), usable)
+    data.update({f"score_{name}": values for name, values in motion.items()})
     problems = data.pop("problems")
     body_model = data.pop("body_model")
     with manifest.hdf5_file(target, track_order=False) as f:

@@ -144,7 +144,8 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
         raise PrepareError(raw, "raw dataset folder not found")
     layout = load_layout(dataset)
     rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
-    stamps = executor.run(functools.partial(_stamp, raw), rows, ctx.jobs, "fingerprint")
+    # Here, not on a cluster: reading sizes and mtimes is cheap, and a rerun with nothing to do starts none.
+    stamps = executor.run(functools.partial(_stamp, raw), rows, ctx.jobs, "fingerprint", here=True)
     failed = next((s for s in stamps if isinstance(s, executor.Failure)), None)
     if failed:
         raise PrepareError(raw, f"cannot fingerprint the inputs: {failed.message}")

@@ -21,7 +21,7 @@ import cv2
 import h5py
 import numpy as np
 
-from .. import __version__, executor, manifest, overlay, quality, reasons, report, segments
+from .. import __version__, executor, manifest, overlay, quality, reasons, report, scores, segments
 from ..errors import PrepareError
 from ..layout import safe_id
 from ..formats import prox, video as videos
@@ -223,7 +223,9 @@ def work(step: Step) -> tuple[dict, dict]:
         report.coverage(before, after, classes, partial / "class_coverage.png")
         plots.append(("class_coverage.png", "frames per action class before and after filtering"))
     values = _index_values(contents, filtered, parts, pages, definitions, classes, head, plots, raw, ctx, params)
-    page = report.index_page(**values, rate_flags=[s for s in sequences if s.get("rate_check")])
+    page = report.index_page(**values, rate_flags=[s for s in sequences if s.get("rate_check")],
+                             scores=[(name, scores.UNITS[name], contents.get("scores", {}).get(name, {}))
+                                     for name in scores.SCORES])
     (partial / "index.html").write_text(page, encoding="utf-8")
     for name in ("videos.csv", "frames.csv"):
         shutil.copyfile(ctx.folder("filter") / name, partial / name)

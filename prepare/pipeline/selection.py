@@ -22,7 +22,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .. import executor, manifest, quality, segments
+from .. import executor, manifest, quality, scores, segments
 from ..quality import REASONS, FilterParams
 from . import Step, extract, index, plural
 
@@ -47,28 +47,37 @@ class VideoRows:
     actions: list[tuple]
 
 
-def filter_video(extract_dir: Path, params: FilterParams, classes: dict, row: dict) -> dict:
+def filter_video(extract_dir: Path, params: FilterParams, limits: scores.Limits, classes: dict, row: dict) -> dict:
     with extract.read(extract_dir, row["id"], row.get("sha256")) as f:
         keypoints, projected = f["keypoints"][:], f["projected"][:]
         ppm, status, why = f["pixels_per_metre"][:], f["status"][:], extract.read_why(f)
         fps, frames = float(f.attrs["fps"]), int(f.attrs["frames"])
+        motion = {name: f[f"score_{name}"][:] for name in limits.values}
     verdict = quality.judge(projected, keypoints, ppm, params)
-    reason = quality.decide(status, verdict, params.min_length)
-    part = np.where(reason == REASONS.index("deviation"), verdict.part(), 0)
+    beyond = limits.beyond(motion)
+    implausible = np.logical_or.reduce(list(beyond.values())) if beyond else None
+    reason = quality.decide(status, verdict, params.min_length, implausible)
+    rule = np.array(quality.PARTS, dtype=object)[np.where(reason == REASONS.index("deviation"), verdict.part(), 0)]
+    for f in np.flatnonzero(reason == REASONS.index("implausible")):
+        rule[f] = "+".join(name for name, over in beyond.items() if over[f])
     actions, dropped_actions = segments.annotated_actions(row["actions"], fps, frames, classes)
     kept = [(k, a, b, segments.remap(actions, a, b)) for k, (a, b) in enumerate(segments.runs(reason < 0))]
     dropped = np.flatnonzero(reason >= 0)
     return {"fps": fps, "frames": frames, "segments": kept, "dropped": dropped, "reason": reason[dropped],
-            "part": part[dropped], "bad_joints": verdict.bad_joints[dropped],
+            "rule": rule[dropped], "bad_joints": verdict.bad_joints[dropped],
             "median": verdict.median_deviation[dropped], "scale": ppm[dropped] * params.head_size_m,
-            "detail": _details(reason, why, verdict, params)[dropped],
+            "detail": _details(reason, why, verdict, params, limits, motion)[dropped],
             "actions_dropped": [(row["id"], *action) for action in dropped_actions],
             "counts": np.bincount(reason[dropped], minlength=len(REASONS)).tolist()}
 
 
-def _details(reason: np.ndarray, why: np.ndarray, verdict: quality.FrameVerdict, params: FilterParams) -> np.ndarray:
-    """(F,) why each frame is dropped, in words: extract's reason, the rule's counts or the run's length."""
+def _details(reason: np.ndarray, why: np.ndarray, verdict: quality.FrameVerdict, params: FilterParams,
+             limits: scores.Limits, motion: dict) -> np.ndarray:
+    """(F,) why each frame is dropped, in words: extract's reason, the rule's counts, the scores beyond
+    their thresholds or the run's length."""
     detail = why.copy()
+    for f in np.flatnonzero(reason == REASONS.index("implausible")):
+        detail[f] = limits.detail(motion, f)
     compared = len(params.compared())
     for f in np.flatnonzero(reason == REASONS.index("deviation")):
         bad, unsure = int(verdict.bad_joints[f]), int(verdict.unsure[f])
@@ -96,8 +105,8 @@ def _video_rows(row: dict, result, message: str) -> VideoRows:
     frames, counts = result["frames"], result["counts"]
     selection = [[row["id"], k, row["split"], a, b, b - a, repr(result["fps"]), segments.format_actions(acts),
                   segments.format_seconds(acts)] for k, a, b, acts in result["segments"]]
-    dropped = ([row["id"], int(f), REASONS[r], quality.PARTS[p], int(n), _number(m), _number(s), d]
-               for f, r, p, n, m, s, d in zip(result["dropped"], result["reason"], result["part"],
+    dropped = ([row["id"], int(f), REASONS[r], p, int(n), _number(m), _number(s), d]
+               for f, r, p, n, m, s, d in zip(result["dropped"], result["reason"], result["rule"],
                                               result["bad_joints"], result["median"], result["scale"],
                                               result["detail"]))
     kept = frames - sum(counts)
@@ -106,54 +115,96 @@ def _video_rows(row: dict, result, message: str) -> VideoRows:
     return VideoRows(status, frames, kept, counts, video, selection, dropped, result["actions_dropped"])
 
 
-def work(step: Step) -> tuple[dict, dict]:
-    ctx, upstream, out = step.ctx, step.upstream, step.out
-    rule = FilterParams.from_params(step.params)
+def _videos(ctx, params: dict):
+    """Each video's rows, in the index's order, judged by the filter's ``params`` (one video in memory at a
+    time); first the thresholds on the motion scores, resolved (percentiles over the dataset's frames)."""
+    rule = FilterParams.from_params(params)
     rows = index.videos(ctx)
     classes = index.classes(ctx)
-    extracted = upstream["videos"]
+    extracted = ctx.upstream("extract")["videos"]
     todo = [{**r, "sha256": extracted[r["id"]].get("sha256")} for r in rows
             if extracted.get(r["id"], {}).get("status") == "ok"]
     todo_ids = {r["id"] for r in todo}
-    results = executor.imap(functools.partial(filter_video, ctx.folder("extract"), rule, classes), todo,
+    limits = scores.Limits.resolve(scores.Limits.settings(params), lambda: _samples(ctx.folder("extract"), todo))
+    yield limits
+    results = executor.imap(functools.partial(filter_video, ctx.folder("extract"), rule, limits, classes), todo,
                             ctx.jobs, "filter")
-    totals = dict.fromkeys(REASONS, 0)
-    frames_in = kept = segments_kept = actions_dropped = rejected = empty = 0
+    for row in rows:
+        result = next(results) if row["id"] in todo_ids else None
+        yield _video_rows(row, result, row["message"] or extracted.get(row["id"], {}).get("message", ""))
+
+
+def _samples(extract_dir: Path, todo: list[dict]) -> dict[str, np.ndarray]:
+    """Every usable frame's motion scores, over the dataset (for thresholds given as percentiles)."""
+    found = {name: [] for name in scores.SCORES}
+    for row in todo:
+        with extract.read(extract_dir, row["id"], row["sha256"]) as f:
+            for name in scores.SCORES:
+                found[name].append(f[f"score_{name}"][:])
+    return {name: np.concatenate(parts) if parts else np.zeros(0) for name, parts in found.items()}
+
+
+class Totals:
+    """The counts of a filter run, summed video by video."""
+
+    def __init__(self):
+        self.dropped = dict.fromkeys(REASONS, 0)
+        self.videos = self.rejected = self.empty = self.frames_in = self.kept = self.segments = self.actions = 0
+
+    def add(self, video: VideoRows) -> None:
+        self.videos += 1
+        self.rejected += video.status == "video_rejected"
+        self.empty += video.status == "empty"
+        self.frames_in += video.frames
+        self.kept += video.kept
+        self.segments += len(video.selection)
+        self.actions += len(video.actions)
+        for name, n in zip(REASONS, video.dropped):
+            self.dropped[name] += n
+
+    def counts(self) -> dict:
+        return {"videos": self.videos, "videos_rejected": self.rejected, "videos_empty": self.empty,
+                "frames_in": self.frames_in, "frames_kept": self.kept, "frames_dropped": self.dropped,
+                "segments": self.segments, "actions_dropped": self.actions}
+
+
+def work(step: Step) -> tuple[dict, dict]:
+    videos = _videos(step.ctx, step.params)
+    limits = next(videos)
+    totals = Totals()
     tables = {"selection": SELECTION_COLUMNS, "frames": FRAME_COLUMNS, "videos": VIDEO_COLUMNS,
               "actions_dropped": ACTION_COLUMNS}
     with contextlib.ExitStack() as stack:  # written as results arrive: one video in memory at a time
         writers = {}
         for name, header in tables.items():
-            tmp = stack.enter_context(manifest.atomic_path(out / f"{name}.csv"))
+            tmp = stack.enter_context(manifest.atomic_path(step.out / f"{name}.csv"))
             writers[name] = csv.writer(stack.enter_context(open(tmp, "w", newline="", encoding="utf-8")),
                                        lineterminator="\n")
             writers[name].writerow(header)
-        for row in rows:
-            result = next(results) if row["id"] in todo_ids else None
-            message = row["message"] or extracted.get(row["id"], {}).get("message", "")
-            video = _video_rows(row, result, message)
+        for video in videos:
             writers["videos"].writerow(video.video)
             writers["selection"].writerows(video.selection)
             writers["frames"].writerows(video.frame_rows)
             writers["actions_dropped"].writerows(video.actions)
-            rejected += video.status == "video_rejected"
-            empty += video.status == "empty"
-            frames_in += video.frames
-            kept += video.kept
-            segments_kept += len(video.selection)
-            actions_dropped += len(video.actions)
-            for name, n in zip(REASONS, video.dropped):
-                totals[name] += n
-    counts = {"videos": len(rows), "videos_rejected": rejected, "videos_empty": empty, "frames_in": frames_in,
-              "frames_kept": kept,
-              "frames_dropped": totals, "segments": segments_kept, "actions_dropped": actions_dropped}
-    return counts, {}
+            totals.add(video)
+    return totals.counts(), {"limits": limits.values}
+
+
+def dry_run(ctx, params: dict) -> tuple[dict, dict]:
+    """What the filter would keep and drop with ``params`` (counts, and the thresholds resolved), writing nothing."""
+    videos = _videos(ctx, params)
+    limits = next(videos)
+    totals = Totals()
+    for video in videos:
+        totals.add(video)
+    return totals.counts(), limits.values
 
 
 HINTS = {"no_keypoints": "are the OpenPose files where the layout expects them?",
          "no_fit": "are the fit files where the layout expects them?",
          "bad_fit": "the fits hold values that are not finite",
          "deviation": "is filter.tau or filter.min_confidence too strict for this data?",
+         "implausible": "are the thresholds on the motion scores (filter.max_jerk and the like) too strict?",
          "short_segment": "is filter.min_length longer than the good runs?",
          "video_rejected": "see each video's message in index/videos.csv"}
 

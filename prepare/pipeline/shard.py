@@ -90,11 +90,13 @@ def _sequence(f, row: dict, target: Fraction | None) -> shards.Sequence:
     """One kept segment of an open extract file, at its own rate or resampled to ``target``."""
     a, b = int(row["start"]), int(row["end"])
     data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
+    motion = {name: f[f"score_{name}"][a:b] for name in scores.SCORES}
     source = segments.exact_fps(float(row["fps"]))
     at = _positions(row, target)
     if at is not None:
         data = {"pose": resample.rotations(data["pose"], at), "betas": data["betas"],
                 **{k: resample.linear(data[k], at) for k in ("transl", "joints", "keypoints")}}
+        motion = {name: resample.linear(values, at) for name, values in motion.items()}
     frames = segment_actions(row, target)
     rate = source if at is None else target
     return shards.Sequence(
@@ -102,7 +104,7 @@ def _sequence(f, row: dict, target: Fraction | None) -> shards.Sequence:
         pose=data["pose"], transl=data["transl"], joints=data["joints"], keypoints=data["keypoints"],
         source_frame=np.arange(a, b, dtype=np.int64) if at is None else a + np.rint(at).astype(np.int64),
         actions=[(x.label, x.start, x.end) for x in frames], rate=str(rate), source_rate=str(source),
-        action_seconds=[x.seconds for x in frames])
+        action_seconds=[x.seconds for x in frames], scores=motion)
 
 
 def write_shard(extract_dir: Path, checksums: dict, out: Path, classes: list, dataset: str, compression: str,
@@ -111,7 +113,7 @@ def write_shard(extract_dir: Path, checksums: dict, out: Path, classes: list, da
     name, rows = job
     path = out / name
     frames = sum(frames_out(r, target) for r in rows)
-    motion = []
+    motion, sample = [], []
     with shards.ShardWriter(path, frames, pose_size, classes, dataset=dataset, split=rows[0]["split"],
                             body_model=body_model, compression=compression) as writer:
         for video, pieces in itertools.groupby(rows, key=lambda r: r["video"]):
@@ -120,8 +122,10 @@ def write_shard(extract_dir: Path, checksums: dict, out: Path, classes: list, da
                     sequence = _sequence(f, row, target)
                     writer.add(sequence)
                     motion.append(scores.motion(sequence.joints, sequence.fps))
+                    sample.append({k: v[::SAMPLE_EVERY] for k, v in sequence.scores.items()})
     return {"file": name, "split": rows[0]["split"], "sha256": manifest.sha256_file(path),
-            "bytes": path.stat().st_size, "sequences": len(rows), "frames": frames, "motion": motion}
+            "bytes": path.stat().st_size, "sequences": len(rows), "frames": frames, "motion": motion,
+            "sample": {k: np.concatenate([s[k] for s in sample]) for k in scores.SCORES} if sample else {}}
 
 
 def work(step: Step) -> tuple[dict, dict]:
@@ -145,6 +149,7 @@ def work(step: Step) -> tuple[dict, dict]:
         raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
 
     motion = [m for info in written for m in info.pop("motion")]
+    samples = [info.pop("sample") for info in written]
     checks = scores.rate_check([m[0] for m in motion], [m[1] for m in motion])
     rows = []
     for (file, group), info in zip(jobs, written):
@@ -171,12 +176,27 @@ def work(step: Step) -> tuple[dict, dict]:
     contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
                 "body_model": body_model, "compression": params["compression"],
                 "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
+                "scores": _percentiles(samples),
                 "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
                 "fingerprint": fingerprint}
     manifest.write_json(partial / "manifest.json", contents)
     manifest.publish(partial, out)
     return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_written"],
             "rate_flags": sum(bool(c) for c in checks)}, {}
+
+
+SAMPLE_EVERY = 8  # the score percentiles in the manifest are of every 8th frame of each sequence
+
+
+def _percentiles(samples: list[dict]) -> dict:
+    """The kept frames' motion scores: their 50th, 95th and 99th percentiles and largest value."""
+    out = {}
+    for name in scores.SCORES:
+        values = np.concatenate([s[name] for s in samples if s] or [np.zeros(0)])
+        values = values[np.isfinite(values)]
+        out[name] = ({f"p{q}": round(float(np.percentile(values, q)), 4) for q in (50, 95, 99)}
+                     | {"max": round(float(values.max()), 4)}) if len(values) else {}
+    return out
 
 
 def notes(ctx, found: dict) -> list[str]:

@@ -1,0 +1,135 @@
+"""Scale benchmark (``make bench-scale``): prepare a synthetic raw dataset of up to 1,000,000 frames.
+
+The dataset is the bench's sample of 126 thirty-second videos, repeated under new video ids as hard
+links, so that the disk holds one copy of the raw files whatever the size (the runs are warm). As many
+frames as the disk allows, up to ``--frames``: the work folder needs about 2 kB a frame. It is prepared
+(index to shard) at --jobs 1 and 2 and, for the memory, at half the size; printed: frames/s, the peak
+memory of the main process and of the largest worker at both sizes (it should not grow with the dataset),
+and the time 8M frames would take at 1, 2 and 16 workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_prepare import BUILD, PREPARATION, raw_dataset  # noqa: E402
+
+WORK_BYTES_PER_FRAME = 2000  # extract files, shards, filter tables
+TARGET = 8_000_000
+
+
+def _ids(csv_path: Path) -> list[dict]:
+    with open(csv_path, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def scaled_raw(base: Path, copies: int) -> Path:
+    """``copies`` of ``base``'s videos under new ids, as hard links (annotations rewritten)."""
+    raw = BUILD / f"scale-{copies}"
+    if (raw / ".complete").exists():
+        return raw
+    shutil.rmtree(raw, ignore_errors=True)
+    print(f"linking {copies} copies of {base} into {raw} ...", file=sys.stderr)
+    for name in ("Charades_v1_classes.txt",):
+        (raw / name).parent.mkdir(parents=True, exist_ok=True)
+        os.link(base / name, raw / name)
+    for folder in ("Charades_v1_480", "openpose", "vibe"):
+        (raw / folder).mkdir(parents=True, exist_ok=True)
+    for split in ("train", "test"):
+        rows = _ids(base / f"Charades_v1_{split}.csv")
+        out = []
+        for copy in range(copies):
+            for row in rows:
+                video = row["id"]
+                new = f"{video}R{copy:05d}"
+                out.append({**row, "id": new})
+                if (base / "Charades_v1_480" / f"{video}.mp4").exists():
+                    os.link(base / "Charades_v1_480" / f"{video}.mp4", raw / "Charades_v1_480" / f"{new}.mp4")
+                if (base / "vibe" / video).is_dir():
+                    (raw / "vibe" / new).mkdir()
+                    for name in os.listdir(base / "vibe" / video):
+                        os.link(base / "vibe" / video / name, raw / "vibe" / new / name)
+                if (base / "openpose" / video).is_dir():
+                    (raw / "openpose" / new).mkdir()
+                    for name in os.listdir(base / "openpose" / video):
+                        os.link(base / "openpose" / video / name, raw / "openpose" / new / name)
+        with open(raw / f"Charades_v1_{split}.csv", "w", newline="", encoding="utf-8") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(out)
+    (raw / ".complete").touch()
+    return raw
+
+
+def child(raw: str, work: str, jobs: int) -> None:
+    """Prepare RAW into WORK (index to shard) in this process; print timings and peak memory as JSON."""
+    from prepare.pipeline import STAGES, Context, parameters, run
+
+    ctx = Context(Path(work), parameters(), jobs)
+    started = time.perf_counter()
+    for stage in STAGES[: len(PREPARATION)]:
+        run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
+    seconds = time.perf_counter() - started
+    frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
+    print(json.dumps({"seconds": seconds, "frames": frames,
+                      "main_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
+
+
+def measure(raw: Path, jobs: int) -> dict:
+    work = BUILD / f"work-{raw.name}-j{jobs}"
+    shutil.rmtree(work, ignore_errors=True)
+    done = subprocess.run([sys.executable, __file__, "--child", str(raw), str(work), str(jobs)],
+                          capture_output=True, text=True, check=True)
+    shutil.rmtree(work, ignore_errors=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--frames", type=int, default=1_000_000, help="frames wanted (at most; the disk decides)")
+    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        child(args.child[0], args.child[1], int(args.child[2]))
+        return
+    base = raw_dataset(126)
+    base_frames = sum(len(os.listdir(base / "openpose" / v)) for v in os.listdir(base / "openpose"))
+    BUILD.mkdir(parents=True, exist_ok=True)
+    free = shutil.disk_usage(BUILD).free
+    allowed = int(free / 4 / WORK_BYTES_PER_FRAME)  # one work folder at a time, and three quarters left free
+    frames = min(args.frames, allowed)
+    copies = max(2, math.ceil(frames / base_frames))
+    copies -= copies % 2  # the half size is half the copies
+    print(f"{free / 1e9:.0f} GB free in {BUILD}: at most {allowed:,} frames there; preparing "
+          f"{copies * base_frames:,} frames ({copies} copies of {base_frames:,})", file=sys.stderr)
+    full, half = scaled_raw(base, copies), scaled_raw(base, copies // 2)
+    one, two, small = measure(full, 1), measure(full, 2), measure(half, 1)
+
+    rate = {1: one["frames"] / one["seconds"], 2: two["frames"] / two["seconds"]}
+    serial = max(0.0, min(1.0, 2 * two["seconds"] / one["seconds"] - 1))  # t2 / t1 = s + (1 - s) / 2
+    at16 = TARGET / rate[1] * (serial + (1 - serial) / 16)
+    print(f"\nprepare at scale: {one['frames']:,} frames ({copies} copies of the bench sample, hard links; "
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f})")
+    print(f"jobs 1: {rate[1]:,.0f} frames/s ({one['seconds']:.1f} s); jobs 2: {rate[2]:,.0f} frames/s "
+          f"({two['seconds']:.1f} s), {rate[2] / rate[1]:.2f}x")
+    print(f"peak memory at {small['frames']:,} frames: main {small['main_mb']:.0f} MB; at {one['frames']:,} frames: "
+          f"main {one['main_mb']:.0f} MB (jobs 2: main {two['main_mb']:.0f} MB, largest worker "
+          f"{two['worker_mb']:.0f} MB)")
+    print(f"8M frames: jobs 1 {TARGET / rate[1] / 60:.0f} min, jobs 2 {TARGET / rate[2] / 60:.0f} min, 16 workers "
+          f"about {at16 / 60:.0f} min (Amdahl's law with the serial share {serial:.2f} that jobs 1 and 2 imply)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""The Dask backend: the same bytes as the process pool, and the same rule for errors (bad input is a
+rejection, anything else stops the stage), a worker that cannot see WORK or RAW, and Dask kept optional."""
+
+from __future__ import annotations
+
+import io
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from prepare import cli, executor
+from prepare.errors import PrepareError, WorkError
+
+pytest.importorskip("distributed")
+
+
+def prepare(*args: str):
+    return CliRunner().invoke(cli.main, list(args), catch_exceptions=False)
+
+
+def outputs(work: Path) -> dict[str, bytes]:
+    """What a user reads: the shards, the filter tables and the index (all deterministic for one RAW)."""
+    found = {f"shards/{p.name}": p.read_bytes() for p in sorted((work / "shards").glob("*"))
+             if p.suffix in (".h5", ".csv")}
+    found |= {f"filter/{p.name}": p.read_bytes() for p in sorted((work / "filter").glob("*.csv"))}
+    return found | {"index/videos.csv": (work / "index" / "videos.csv").read_bytes()}
+
+
+def _judge(n: int) -> int:
+    if n == 2:
+        raise PrepareError(f"video-{n}.mp4", "unreadable")
+    if n == 3:
+        raise ValueError("a bug")
+    return n * n
+
+
+def _square_or_die(n: int) -> int:
+    if n == 3:
+        os._exit(1)  # as the kernel's OOM killer would end it
+    return n * n
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with executor.backend("local", 2) as running:
+        yield running
+
+
+def test_a_local_dask_cluster_writes_the_same_bytes_as_the_process_pool(charades_raw, charades_work, tmp_path):
+    done = prepare("run", "--dataset", "charades", "--raw", str(charades_raw), "--work", str(tmp_path / "work"),
+                   "--jobs", "2", "--scheduler", "local", "--no-report")
+    assert done.exit_code == 0, done.output
+    expected, found = outputs(charades_work), outputs(tmp_path / "work")
+    assert sorted(found) == sorted(expected) and any(name.endswith(".h5") for name in found)
+    assert [name for name in expected if found[name] != expected[name]] == []
+
+
+def test_on_dask_bad_input_is_a_rejection_and_a_bug_stops_the_stage(cluster):
+    assert [r if isinstance(r, int) else r.message for r in executor.run(_judge, [0, 1, 2], 2, "t")] == \
+        [0, 1, "video-2.mp4: unreadable"]
+    with pytest.raises(WorkError, match=r"extract stopped at 3: ValueError: a bug \(at test_executor.py:"):
+        executor.run(_judge, range(6), 2, "extract")
+
+
+def test_on_dask_results_come_in_order_and_the_progress_bar_follows_them(cluster, monkeypatch):
+    from tqdm import tqdm
+
+    bar = io.StringIO()
+    monkeypatch.setattr(executor, "progress", lambda items, total, label: tqdm(items, total=total, desc=label,
+                                                                              file=bar, mininterval=0))
+    assert executor.run(abs, range(-40, 0), 1, "many") == list(range(40, 0, -1))
+    assert "many: 100%" in bar.getvalue() and "40/40" in bar.getvalue()
+
+
+def test_a_worker_that_does_not_see_a_shared_folder_is_one_error_before_any_work(tmp_path, monkeypatch):
+    identities = executor._identities
+    monkeypatch.setattr(executor, "_identities", lambda folders: {p: i + 1 for p, i in identities(folders).items()})
+    with executor.backend("local", 1, [tmp_path]):
+        with pytest.raises(PrepareError, match=rf"^{tmp_path}: another folder than the one the command sees on the "
+                                               "Dask worker on .*; WORK and RAW must be on a file system"):
+            executor.run(_judge, range(3), 1, "extract")
+    assert executor._unseen({str(tmp_path / "absent"): 1}).startswith(f"{tmp_path / 'absent'}: no such file")
+    assert executor._unseen(identities([tmp_path])) is None
+    # every task checks too (a worker may join the cluster later): it runs none of its items then
+    unseen = executor._batch(_judge, {str(tmp_path / "absent"): 1}, [2, 3])
+    assert isinstance(unseen, executor._Unseen) and "absent: no such file" in unseen.message
+
+
+def test_a_dask_worker_that_dies_stops_the_stage(tmp_path):
+    with executor.backend("local", 2):
+        with pytest.raises(WorkError, match="extract stopped: a Dask worker died running 3 "):
+            executor.run(_square_or_die, range(6), 2, "extract")
+
+
+def test_without_dask_the_scheduler_option_is_one_line_telling_how_to_install_it(charades_raw, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed now raises ImportError
+    done = prepare("run", "--dataset", "charades", "--raw", str(charades_raw), "--work", str(tmp_path / "work"),
+                   "--scheduler", "local", "--no-report")
+    assert done.exit_code == 1
+    assert done.output.strip().splitlines() == [
+        "Error: --scheduler needs Dask distributed, which is not installed: pip install 'prepare[dask]'"]
+
+
+def test_the_core_install_does_not_import_dask_without_the_scheduler_option(charades_raw, tmp_path):
+    script = ("import sys\nfrom click.testing import CliRunner\nfrom prepare import cli\n"
+              f"done = CliRunner().invoke(cli.main, ['index', '--dataset', 'charades', '--raw', {str(charades_raw)!r}, "
+              f"'--work', {str(tmp_path / 'work')!r}, '--jobs', '1'], catch_exceptions=False)\n"
+              "assert done.exit_code == 0, done.output\n"
+              "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"

@@ -1,0 +1,109 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
+
+from prepare import cli, scores
+from prepare.joints import BODY_25, SMPL_JOINTS
+from prepare.pipeline import run
+from prepare.pipeline.selection import dry_run
+
+from conftest import make_context
+
+FPS = 30.0
+
+
+def still(frames=300):
+    joints = np.zeros((frames, 25, 3))
+    joints[:, :, 1] = np.linspace(-0.9, 0.9, 25)  # a body 1.8 m tall, y down
+    return joints
+
+
+def run_scores(joints, pose=None, betas=None, transl=None):
+    frames = len(joints)
+    return scores.frame_scores(joints, np.zeros((frames, 3)) if transl is None else transl,
+                               np.zeros((frames, 72)) if pose is None else pose,
+                               np.zeros((frames, 10)) if betas is None else betas, FPS, np.ones(frames, bool))
+
+
+def test_jitter_of_known_size_gives_the_acceleration_and_jerk_it_should():
+    sigma = 0.001  # 1 mm of noise on every coordinate of a body standing still
+    noisy = still() + np.random.default_rng(0).normal(0, sigma, (300, 25, 3))
+    found = run_scores(noisy)
+    chi3 = 1.5958  # the mean length of a 3D standard normal vector
+    # second differences of white noise have variance 6 sigma², third differences 20 sigma²
+    assert np.nanmean(found["acceleration"]) == pytest.approx(np.sqrt(6) * sigma * FPS ** 2 * chi3, rel=0.05)
+    assert np.nanmean(found["jerk"]) == pytest.approx(np.sqrt(20) * sigma * FPS ** 3 * chi3, rel=0.05)
+    assert np.nanmax(run_scores(still())["jerk"]) < 1e-9
+    assert np.isnan(found["acceleration"][[0, -1]]).all() and np.isnan(found["jerk"][[0, -2, -1]]).all()
+
+
+def test_a_foot_sliding_on_the_ground_skates_and_a_lifted_one_does_not():
+    joints = still(120)
+    feet = list(scores.FEET)
+    joints[:, feet, 1] = 1.0  # on the ground (the lowest, y down)
+    joints[60:, feet, 1] = 0.7  # lifted 30 cm for the second half
+    joints[:, feet, 0] = np.arange(120)[:, None] * 0.5 / FPS  # moving forward at 0.5 m/s all along
+    found = run_scores(joints)["foot_skate"]
+    assert found[1:59] == pytest.approx(0.5, rel=1e-4) and (found[61:119] == 0).all()
+
+
+def test_joint_limits_and_a_shape_outlier():
+    pose = np.zeros((10, 72))
+    knee = SMPL_JOINTS.index("left_knee")
+    pose[3, 3 * knee:3 * knee + 3] = Rotation.from_euler("x", 170, degrees=True).as_rotvec()
+    pose[4, 3 * knee:3 * knee + 3] = Rotation.from_euler("x", 120, degrees=True).as_rotvec()
+    betas = np.random.default_rng(1).normal(0, 0.01, (10, 10))
+    betas[7] += 2.0
+    found = run_scores(still(10), pose=pose, betas=betas)
+    assert found["joint_limits"].tolist() == [0, 0, 0, 1, 0, 0, 0, 0, 0, 0]
+    assert found["shape"][7] > 10 and np.abs(np.delete(found["shape"], 7)).max() < 5
+
+
+def test_thresholds_as_numbers_or_dataset_percentiles():
+    values = {"jerk": np.arange(101, dtype=float), "foot_skate": np.array([0.1, np.nan, 0.2])}
+    asked = []
+    limits = scores.Limits.resolve({"jerk": "p90", "foot_skate": "0.15", "shape": ""},
+                                   lambda: asked.append(1) or values)
+    assert limits.values == {"jerk": 90.0, "foot_skate": 0.15} and asked == [1]
+    beyond = limits.beyond({"jerk": np.array([89.0, 91.0, np.nan]), "foot_skate": np.array([0.2, 0.1, 0.3])})
+    assert beyond["jerk"].tolist() == [False, True, False] and beyond["foot_skate"].tolist() == [True, False, True]
+    assert limits.detail({"jerk": np.array([91.0]), "foot_skate": np.array([0.1])}, 0) == \
+        "jerk 91 m/s³ beyond 90 (p90)"
+    assert scores.Limits.resolve({"jerk": "12"}, lambda: pytest.fail("no percentile: no samples")).values == \
+        {"jerk": 12.0}
+    assert [scores.is_threshold(t) for t in ("", "p99", "p99.5", "p100", "3", "-1", "q9", "p101")] == \
+        [True, True, True, True, True, False, False, False]
+
+
+def test_the_dry_run_counts_what_the_real_run_keeps_and_drops(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    settings = ("filter.max_jerk=p99", "filter.max_foot_skate=4")
+    ctx = make_context(work, settings)
+    before = (work / "filter" / "frames.csv").read_bytes()
+    predicted, limits = dry_run(ctx, ctx.params["filter"])
+    assert (work / "filter" / "frames.csv").read_bytes() == before  # nothing was written
+    assert predicted["frames_dropped"]["implausible"] > 0 and set(limits) == {"jerk", "foot_skate"}
+    done = run(ctx, "filter").manifest
+    assert done["counts"] == predicted and done["limits"] == limits
+    result = CliRunner().invoke(cli.main, ["filter", "--work", str(work), "--dry-run",
+                                           *[a for s in settings for a in ("--set", s)]], catch_exceptions=False)
+    assert result.exit_code == 0 and f"implausible  {predicted['frames_dropped']['implausible']:>9,d}" in result.output
+    rows = [line.split(",") for line in (work / "filter" / "frames.csv").read_text().splitlines()[1:]]
+    implausible = [r for r in rows if r[2] == "implausible"]
+    assert implausible and all(r[3] in ("jerk", "foot_skate", "jerk+foot_skate") for r in implausible)
+    assert all(" beyond " in r[-1] for r in implausible)
+
+
+def test_motion_scores_reach_the_shards(charades_work):
+    from prepare.shards import ShardReader
+    with ShardReader(next((charades_work / "shards").glob("train-*.h5"))) as reader:
+        seq = reader[0]
+        assert set(seq.scores) == set(scores.SCORES) and len(seq.scores["jerk"]) == len(seq)
+        assert np.nanmedian(seq.scores["jerk"]) > 0
+    summary = json.loads((charades_work / "shards" / "manifest.json").read_text())["scores"]
+    assert summary["jerk"]["p50"] <= summary["jerk"]["p99"] <= summary["jerk"]["max"]
