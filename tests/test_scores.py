@@ -107,3 +107,33 @@ def test_motion_scores_reach_the_shards(charades_work):
         assert np.nanmedian(seq.scores["jerk"]) > 0
     summary = json.loads((charades_work / "shards" / "manifest.json").read_text())["scores"]
     assert summary["jerk"]["p50"] <= summary["jerk"]["p99"] <= summary["jerk"]["max"]
+
+
+def test_smoothing_keeps_rotations_valid_and_takes_the_jitter_out():
+    from prepare import smooth
+    rng = np.random.default_rng(5)
+    t = np.arange(90) / FPS
+    clean = Rotation.from_euler("x", 0.8 * np.sin(2 * np.pi * 0.5 * t)[:, None]).as_rotvec()  # a swinging joint
+    noisy = (Rotation.from_rotvec(rng.normal(0, 0.02, (90, 3))) * Rotation.from_rotvec(clean)).as_rotvec()
+    joints = still(90) + rng.normal(0, 0.005, (90, 25, 3))
+    pose, transl, smoothed = smooth.savgol(noisy.reshape(90, 3), np.zeros((90, 3)), joints, 9, 2)
+    error = lambda p: (Rotation.from_rotvec(p) * Rotation.from_rotvec(clean).inv()).magnitude().mean()  # noqa: E731
+    assert error(pose) < 0.7 * error(noisy) and pose.shape == (90, 3) and pose.dtype == noisy.dtype
+    assert np.nanmean(run_scores(smoothed)["jerk"]) < 0.2 * np.nanmean(run_scores(joints)["jerk"])
+    assert np.allclose(smooth.from_6d(smooth.to_6d(clean)), clean, atol=1e-9)  # the 6D round trip
+    short = np.zeros((2, 3))
+    assert smooth.savgol(short, short, np.zeros((2, 25, 3)), 9, 2)[0] is short  # too short: left as it is
+
+
+def test_a_smoothed_build_reports_jitter_and_reprojection_before_and_after(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    ctx = make_context(work, ["shard.smooth=savgol"])
+    run(ctx, "shard")
+    found = json.loads((work / "shards" / "manifest.json").read_text())["smoothing"]
+    assert found["method"] == "savgol" and found["jerk_smoothed"] < 0.5 * found["jerk"]
+    assert found["reprojection_smoothed"] <= found["reprojection"] * 1.05  # no worse against the keypoints
+    run(ctx, "report")
+    page = (work / "reports" / "index.html").read_text()
+    assert "<h2>Smoothing</h2>" in page and f"{found['jerk_smoothed']}" in page
+    assert "<h2>Smoothing</h2>" not in (charades_work / "reports" / "index.html").read_text()

@@ -4,6 +4,8 @@ Writes ``WORK/extract/<video>.h5`` per video (uncompressed; read back by filter 
     keypoints (F, 25, 3) f4   the OpenPose person that best matches the projection (x, y, confidence)
     projected (F, 25, 2) f4   the fit's BODY_25 joints projected into the image (pixels; NaN without a fit)
     pixels_per_metre (F,) f4  at the head: sx W / 2 (weak perspective) or f / Z (pinhole)
+    camera (F, 4) f4          weak perspective (sx, sy, tx, ty) per frame (Charades; the ``projection`` attribute
+                              holds a pinhole camera instead: matrix, distortion, mirroring)
     status (F,) u1            quality.OK, NO_KEYPOINTS, NO_FIT or BAD_FIT
     score_<name> (F,) f4      the fit's motion scores (prepare.scores.SCORES; NaN without a usable fit)
     why_start (R,) i8, why (R,) str   why each frame has its status, in runs: frames why_start[r] up to the
@@ -84,7 +86,8 @@ def _charades(raw: Path, row: dict, params: dict) -> dict:
     ppm = camera.weak_pixels_per_metre(cam, width).astype(np.float32)
     keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
     return _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
-                     pose=pose, betas=betas, joints=joints, transl=np.zeros((frames, 3), np.float32), body_model="smpl")
+                     pose=pose, betas=betas, joints=joints, transl=np.zeros((frames, 3), np.float32), body_model="smpl",
+                     camera=cam, projection={"kind": "weak"})
 
 
 def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | None) -> dict:
@@ -134,7 +137,9 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
     return _assemble(raw, people, keypoints_missing, projected.astype(np.float32), ppm, has_fit, usable, fit_why,
                      params, problems, pose=pose, betas=inputs["betas"], joints=joints, transl=inputs["transl"],
-                     body_model="smplx")
+                     body_model="smplx", projection={"kind": "pinhole", "camera_matrix": calibration.camera_matrix.tolist(),
+                                                     "dist": calibration.dist.tolist(),
+                                                     "mirror_width": 0 if layout["keypoints_mirrored"] else width})
 
 
 def _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
@@ -157,6 +162,16 @@ def _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, f
     return {"keypoints": keypoints, "projected": projected, "pixels_per_metre": ppm, "status": status,
             "person": person.astype(np.int16), "why_start": starts.astype(np.int64), "why": texts,
             "problems": problems, **fit}
+
+
+def reproject(f: h5py.File, joints: np.ndarray, start: int) -> np.ndarray:
+    """Joints (n, 25, 3) of frames ``start``.. of an extract file projected as extract projected its fit's."""
+    projection = json.loads(f.attrs["projection"])
+    if projection["kind"] == "weak":
+        cam = f["camera"][start:start + len(joints)]
+        return camera.weak_perspective(joints, cam, int(f.attrs["width"]), int(f.attrs["height"])).astype(np.float32)
+    uv = camera.pinhole(joints, np.array(projection["camera_matrix"]), np.array(projection["dist"]))
+    return (camera.mirror(uv, projection["mirror_width"]) if projection["mirror_width"] else uv).astype(np.float32)
 
 
 def read_why(f: h5py.File) -> np.ndarray:
@@ -201,13 +216,15 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
     data.update({f"score_{name}": values for name, values in motion.items()})
     problems = data.pop("problems")
     body_model = data.pop("body_model")
+    projection = data.pop("projection")
     with manifest.hdf5_file(target, track_order=False) as f:
         for key, value in data.items():
             dtype = h5py.string_dtype() if value.dtype == object else None
             f.create_dataset(key, data=value, dtype=dtype, track_times=False)
         f.attrs.update(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]),
                        width=int(row["width"]), height=int(row["height"]), body_model=body_model,
-                       fingerprint=fingerprint, problems=json.dumps(problems), content=_content(data))
+                       fingerprint=fingerprint, problems=json.dumps(problems), content=_content(data),
+                       projection=json.dumps(projection))
         attrs = dict(f.attrs)
     return _summary(attrs, data["status"], target)
 

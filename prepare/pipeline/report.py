@@ -224,6 +224,7 @@ def work(step: Step) -> tuple[dict, dict]:
         plots.append(("class_coverage.png", "frames per action class before and after filtering"))
     values = _index_values(contents, filtered, parts, pages, definitions, classes, head, plots, raw, ctx, params)
     page = report.index_page(**values, rate_flags=[s for s in sequences if s.get("rate_check")],
+                             smoothing=contents.get("smoothing"),
                              scores=[(name, scores.UNITS[name], contents.get("scores", {}).get(name, {}))
                                      for name in scores.SCORES])
     (partial / "index.html").write_text(page, encoding="utf-8")

@@ -13,16 +13,16 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from fractions import Fraction
-
-from .. import executor, manifest, resample, scores, segments, shards
+from .. import executor, manifest, quality, resample, scores, segments, shards, smooth
 from ..errors import PrepareError
 from ..joints import POSE_SIZE
-from ..quality import REASONS
+from ..quality import REASONS, FilterParams
 from . import Step, extract, index, read_csv, write_csv
 
 VERSION = 2
@@ -86,10 +86,52 @@ def segment_actions(row: dict, target: Fraction | None) -> list[segments.FrameRa
     return segments.resampled_actions([(x.label, *x.seconds) for x in actions], start, target, len(at))
 
 
-def _sequence(f, row: dict, target: Fraction | None) -> shards.Sequence:
-    """One kept segment of an open extract file, at its own rate or resampled to ``target``."""
+@dataclass(frozen=True)
+class Writing:
+    """How every shard of a run is written."""
+
+    extract_dir: Path
+    checksums: dict  # video -> the sha256 extract recorded for its file
+    out: Path
+    classes: list
+    dataset: str
+    compression: str
+    pose_size: int
+    body_model: str
+    target: Fraction | None  # shard.fps as a rate; None keeps each video's
+    smoothing: tuple[int, int] | None  # Savitzky–Golay (window, order), or none
+    rule: FilterParams  # to measure the reprojection error before and after smoothing
+
+
+def _smoothed(f, row: dict, data: dict, how: Writing) -> tuple[dict, dict]:
+    """A segment's fit smoothed in time, and what that did: its jerk and reprojection error before and after."""
+    a = int(row["start"])
+    fps = float(row["fps"])
+    pose, transl, joints = smooth.savgol(data["pose"], data["transl"], data["joints"], *how.smoothing)
+    ppm = f["pixels_per_metre"][a:a + len(joints)]
+
+    def effect(p, t, j, projected):
+        jerk = scores.frame_scores(j, t, p, data["betas"], fps, np.ones(len(j), bool))["jerk"]
+        deviation = quality.judge(projected, data["keypoints"], ppm, how.rule).median_deviation
+        return float(np.nanmean(jerk)) if np.isfinite(jerk).any() else np.nan, \
+            float(np.nanmedian(deviation)) if np.isfinite(deviation).any() else np.nan
+
+    before = effect(data["pose"], data["transl"], data["joints"], f["projected"][a:a + len(joints)])
+    after = effect(pose, transl, joints, extract.reproject(f, joints, a))
+    return {**data, "pose": pose, "transl": transl, "joints": joints}, \
+        {"frames": len(joints), "jerk": before[0], "jerk_smoothed": after[0], "reprojection": before[1],
+         "reprojection_smoothed": after[1]}
+
+
+def _sequence(f, row: dict, how: Writing) -> tuple[shards.Sequence, dict | None]:
+    """One kept segment of an open extract file, smoothed when asked, at its own rate or resampled to the
+    target; and what smoothing did to it."""
     a, b = int(row["start"]), int(row["end"])
+    target = how.target
     data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
+    effect = None
+    if how.smoothing is not None:
+        data, effect = _smoothed(f, row, data, how)
     motion = {name: f[f"score_{name}"][a:b] for name in scores.SCORES}
     source = segments.exact_fps(float(row["fps"]))
     at = _positions(row, target)
@@ -104,28 +146,29 @@ def _sequence(f, row: dict, target: Fraction | None) -> shards.Sequence:
         pose=data["pose"], transl=data["transl"], joints=data["joints"], keypoints=data["keypoints"],
         source_frame=np.arange(a, b, dtype=np.int64) if at is None else a + np.rint(at).astype(np.int64),
         actions=[(x.label, x.start, x.end) for x in frames], rate=str(rate), source_rate=str(source),
-        action_seconds=[x.seconds for x in frames], scores=motion)
+        action_seconds=[x.seconds for x in frames], scores=motion), effect
 
 
-def write_shard(extract_dir: Path, checksums: dict, out: Path, classes: list, dataset: str, compression: str,
-                pose_size: int, body_model: str, target: Fraction | None, job: tuple[str, list[dict]]) -> dict:
+def write_shard(how: Writing, job: tuple[str, list[dict]]) -> dict:
     """Write one planned shard, reading each segment's rows from its video's extract file (checked)."""
     name, rows = job
-    path = out / name
-    frames = sum(frames_out(r, target) for r in rows)
-    motion, sample = [], []
-    with shards.ShardWriter(path, frames, pose_size, classes, dataset=dataset, split=rows[0]["split"],
-                            body_model=body_model, compression=compression) as writer:
+    path = how.out / name
+    frames = sum(frames_out(r, how.target) for r in rows)
+    motion, sample, effects = [], [], []
+    with shards.ShardWriter(path, frames, how.pose_size, how.classes, dataset=how.dataset, split=rows[0]["split"],
+                            body_model=how.body_model, compression=how.compression) as writer:
         for video, pieces in itertools.groupby(rows, key=lambda r: r["video"]):
-            with extract.read(extract_dir, video, checksums.get(video)) as f:
+            with extract.read(how.extract_dir, video, how.checksums.get(video)) as f:
                 for row in pieces:
-                    sequence = _sequence(f, row, target)
+                    sequence, effect = _sequence(f, row, how)
                     writer.add(sequence)
                     motion.append(scores.motion(sequence.joints, sequence.fps))
                     sample.append({k: v[::SAMPLE_EVERY] for k, v in sequence.scores.items()})
+                    effects += [effect] if effect else []
     return {"file": name, "split": rows[0]["split"], "sha256": manifest.sha256_file(path),
             "bytes": path.stat().st_size, "sequences": len(rows), "frames": frames, "motion": motion,
-            "sample": {k: np.concatenate([s[k] for s in sample]) for k in scores.SCORES} if sample else {}}
+            "sample": {k: np.concatenate([s[k] for s in sample]) for k in scores.SCORES} if sample else {},
+            "effects": effects}
 
 
 def work(step: Step) -> tuple[dict, dict]:
@@ -141,8 +184,11 @@ def work(step: Step) -> tuple[dict, dict]:
     partial = step.scratch()
     checksums = {v: found.get("sha256") for v, found in ctx.upstream("extract")["videos"].items()}
     target = target_rate(params["fps"])
-    write = functools.partial(write_shard, ctx.folder("extract"), checksums, partial, classes, dataset,
-                              params["compression"], pose_size, body_model, target)
+    how = Writing(ctx.folder("extract"), checksums, partial, classes, dataset, params["compression"], pose_size,
+                  body_model, target, None if params["smooth"] == "none" else (params["smooth_window"],
+                                                                                params["smooth_order"]),
+                  FilterParams.from_params(ctx.params["filter"]))
+    write = functools.partial(write_shard, how)
     written = executor.run(write, jobs, ctx.jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
@@ -150,6 +196,7 @@ def work(step: Step) -> tuple[dict, dict]:
 
     motion = [m for info in written for m in info.pop("motion")]
     samples = [info.pop("sample") for info in written]
+    effects = [e for info in written for e in info.pop("effects")]
     checks = scores.rate_check([m[0] for m in motion], [m[1] for m in motion])
     rows = []
     for (file, group), info in zip(jobs, written):
@@ -176,7 +223,7 @@ def work(step: Step) -> tuple[dict, dict]:
     contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
                 "body_model": body_model, "compression": params["compression"],
                 "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
-                "scores": _percentiles(samples),
+                "scores": _percentiles(samples), "smoothing": _smoothing(params, effects),
                 "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
                 "fingerprint": fingerprint}
     manifest.write_json(partial / "manifest.json", contents)
@@ -186,6 +233,18 @@ def work(step: Step) -> tuple[dict, dict]:
 
 
 SAMPLE_EVERY = 8  # the score percentiles in the manifest are of every 8th frame of each sequence
+
+
+def _smoothing(params: dict, effects: list[dict]) -> dict | None:
+    """What smoothing did, over the kept frames: mean jerk (m/s³) and median reprojection error (head sizes),
+    before and after (frame-weighted over sequences)."""
+    if params["smooth"] == "none":
+        return None
+    out = {"method": params["smooth"], "window": params["smooth_window"], "order": params["smooth_order"]}
+    for key in ("jerk", "jerk_smoothed", "reprojection", "reprojection_smoothed"):
+        pairs = [(e[key], e["frames"]) for e in effects if np.isfinite(e[key])]
+        out[key] = round(sum(v * n for v, n in pairs) / sum(n for _, n in pairs), 4) if pairs else None
+    return out
 
 
 def _percentiles(samples: list[dict]) -> dict:

@@ -1,0 +1,45 @@
+"""Smoothing a kept segment's fit in time: Savitzky–Golay (scipy), rotations on a continuous representation.
+
+Rotations are filtered as their 6D representation (the first two columns of the rotation matrix,
+continuous where axis-angle jumps) and turned back into rotations by Gram–Schmidt; translation and joints
+are filtered as they are. A window longer than the segment shrinks to the longest odd one it holds; a
+segment too short for the polynomial is left as it is.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import savgol_filter
+from scipy.spatial.transform import Rotation
+
+
+def _window(frames: int, window: int, order: int) -> int | None:
+    fit = min(window, frames if frames % 2 else frames - 1)
+    return fit if fit > order else None
+
+
+def to_6d(pose: np.ndarray) -> np.ndarray:
+    """Axis-angle (N, 3J) -> (N, J, 6): the first two columns of each rotation matrix."""
+    matrices = Rotation.from_rotvec(pose.reshape(-1, 3).astype(np.float64)).as_matrix()
+    return matrices[:, :, :2].transpose(0, 2, 1).reshape(len(pose), -1, 6)
+
+
+def from_6d(six: np.ndarray) -> np.ndarray:
+    """(N, J, 6) -> axis-angle (N, 3J), through Gram–Schmidt."""
+    a, b = six[..., :3], six[..., 3:]
+    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b - (x * b).sum(-1, keepdims=True) * x
+    y = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    matrices = np.stack([x, y, np.cross(x, y)], axis=-1)
+    return Rotation.from_matrix(matrices.reshape(-1, 3, 3)).as_rotvec().reshape(len(six), -1)
+
+
+def savgol(pose: np.ndarray, transl: np.ndarray, joints: np.ndarray, window: int,
+           order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A segment's pose (N, 3J), translation (N, 3) and joints (N, 25, 3), smoothed (same shapes and types)."""
+    size = _window(len(pose), window, order)
+    if size is None:
+        return pose, transl, joints
+    smooth = lambda values: savgol_filter(values.astype(np.float64), size, order, axis=0, mode="interp")  # noqa: E731
+    return (from_6d(smooth(to_6d(pose))).astype(pose.dtype), smooth(transl).astype(transl.dtype),
+            smooth(joints).astype(joints.dtype))
