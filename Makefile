@@ -58,11 +58,11 @@ paper: $(EVAL_RAW)/.complete ## Regenerate the paper's tables 2-6 and figure 5 o
 test: $(VENV)/.installed ## Run the tests
 	$(BIN)/pytest -q
 
-bench: $(VENV)/.installed ## Measure the pipeline's speed on a larger generated sample
+bench: $(VENV)/.installed ## Each stage's frames/s at 1 and 2 jobs and on a LocalCluster, warm and cold, beside the floor
 	$(BIN)/python bench/bench_prepare.py
 
-bench-scale: $(VENV)/.installed ## Prepare a synthetic dataset of up to 1,000,000 frames (as the disk allows): rate, memory, 8M-frame estimate
-	$(BIN)/python bench/bench_scale.py
+bench-scale: $(VENV)/.installed ## Prepare a synthetic dataset of up to 1,000,000 frames (as the disk allows): rate, memory, 8M-frame estimate [FRAMES=]
+	$(BIN)/python bench/bench_scale.py $(if $(FRAMES),--frames $(FRAMES))
 
 bench-train: prepare ## Time generation (100 to 100,000 frames) and training of RTVAE-Multi beside ACTOR-Multi
 	$(BIN)/python bench/bench_train.py --shards $(WORK)/shards $(if $(DEVICE),--device $(DEVICE))

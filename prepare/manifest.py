@@ -41,16 +41,17 @@ def file_stamp(path: str | os.PathLike) -> list | None:
 def folder_stamp(path: str | os.PathLike) -> str | None:
     """A digest of the names, sizes and mtimes of the files in a folder (not recursive)."""
     try:
-        with os.scandir(path) as entries:
-            items = sorted((e.name, *_entry_stamp(e)) for e in entries)
-    except FileNotFoundError:
+        folder = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    except (FileNotFoundError, NotADirectoryError):
         return None
-    return hashlib.sha1(repr(items).encode()).hexdigest()
-
-
-def _entry_stamp(entry: os.DirEntry) -> tuple[int, int]:
-    st = entry.stat()
-    return st.st_size, st.st_mtime_ns
+    try:
+        stamps = []
+        for name in sorted(os.listdir(folder)):
+            st = os.stat(name, dir_fd=folder, follow_symlinks=False)
+            stamps.append(f"{name}\0{st.st_size}\0{st.st_mtime_ns}")
+    finally:
+        os.close(folder)
+    return hashlib.sha1("\n".join(stamps).encode()).hexdigest()
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:

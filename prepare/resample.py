@@ -12,7 +12,6 @@ import math
 from fractions import Fraction
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 
 def positions(frames: int, source: Fraction, target: Fraction) -> np.ndarray:
@@ -35,6 +34,8 @@ def linear(values: np.ndarray, at: np.ndarray) -> np.ndarray:
 
 def rotations(pose: np.ndarray, at: np.ndarray) -> np.ndarray:
     """Axis-angle poses (N, 3J) interpolated by SLERP, joint by joint, at positions ``at`` in [0, N - 1]."""
+    from scipy.spatial.transform import Rotation, Slerp  # imported when used: it is slow to import
+
     pose = np.asarray(pose)
     if len(pose) == 1:
         return np.repeat(pose, len(at), axis=0)

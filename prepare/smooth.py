@@ -9,8 +9,6 @@ segment too short for the polynomial is left as it is.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_filter
-from scipy.spatial.transform import Rotation
 
 
 def _window(frames: int, window: int, order: int) -> int | None:
@@ -20,12 +18,14 @@ def _window(frames: int, window: int, order: int) -> int | None:
 
 def to_6d(pose: np.ndarray) -> np.ndarray:
     """Axis-angle (N, 3J) -> (N, J, 6): the first two columns of each rotation matrix."""
+    from scipy.spatial.transform import Rotation  # imported when used: a second off every command's start
     matrices = Rotation.from_rotvec(pose.reshape(-1, 3).astype(np.float64)).as_matrix()
     return matrices[:, :, :2].transpose(0, 2, 1).reshape(len(pose), -1, 6)
 
 
 def from_6d(six: np.ndarray) -> np.ndarray:
     """(N, J, 6) -> axis-angle (N, 3J), through Gram–Schmidt."""
+    from scipy.spatial.transform import Rotation
     a, b = six[..., :3], six[..., 3:]
     x = a / np.linalg.norm(a, axis=-1, keepdims=True)
     b = b - (x * b).sum(-1, keepdims=True) * x
@@ -40,6 +40,7 @@ def savgol(pose: np.ndarray, transl: np.ndarray, joints: np.ndarray, window: int
     size = _window(len(pose), window, order)
     if size is None:
         return pose, transl, joints
+    from scipy.signal import savgol_filter
     smooth = lambda values: savgol_filter(values.astype(np.float64), size, order, axis=0, mode="interp")  # noqa: E731
     return (from_6d(smooth(to_6d(pose))).astype(pose.dtype), smooth(transl).astype(transl.dtype),
             smooth(joints).astype(joints.dtype))
