@@ -32,7 +32,7 @@ from torch.utils.data import Dataset
 
 from .errors import PrepareError
 from .manifest import read_json
-from .rtvae.rotation import axis_angle_to_6d
+from .rotation import axis_angle_to_6d
 from .shards import SCHEMA, ShardReader, clip_actions
 
 MANIFEST = "manifest.json"

@@ -140,9 +140,10 @@ def publish(new: Path, link: Path) -> Path:
     Generations are ``.<link name>.<n>`` beside the link. A reader that resolved the link once keeps reading
     its generation whole: the previous one stays until the next switch; older ones are removed.
     """
+    link = Path(link).absolute()  # generations and the link's target compared as absolute paths
     generations = {int(p.name.rsplit(".", 1)[1]): p for p in link.parent.glob(f".{link.name}.*")
                    if p.name.rsplit(".", 1)[1].isdigit()}
-    previous = link.resolve() if link.is_symlink() else None
+    previous = link.parent / os.readlink(link) if link.is_symlink() else None
     if link.is_dir() and not link.is_symlink():  # a plain folder, as versions before generations wrote it
         number = max(generations, default=0) + 1
         previous = generations[number] = link.parent / f".{link.name}.{number}"

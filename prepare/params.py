@@ -69,7 +69,7 @@ RULES: dict[str, Rule] = {
     "filter.head_size_m": POSITIVE,
     "filter.excluded_joints": names_from(BODY_25),
     **{f"filter.max_{name}": THRESHOLD for name in SCORES},
-    "report.worst_frames": at_least(0),
+    "report.overlays": at_least(0),
     "report.segment_overlays": at_least(0),
     "report.max_video_pages": at_least(0),
     "shard.shard_size_mb": POSITIVE,
@@ -229,6 +229,10 @@ def resolve(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = ()
         stage, _, name = key.partition(".")
         _put(params, stage, name, parse_value(value), stages)
         sources[stage][name] = "--set"
+    shard = params.get("shard", {})
+    if shard.get("smooth", "none") != "none" and shard["smooth_order"] >= shard["smooth_window"]:
+        raise SettingError(f"shard.smooth_order={shard['smooth_order']}: must be smaller than shard.smooth_window "
+                           f"({shard['smooth_window']})")
     return params, sources
 
 

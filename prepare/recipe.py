@@ -3,7 +3,7 @@
 A recipe (``prepare recipe WORK --out recipe.json``, schema ``manifests/schemas/recipe.schema.json``) holds
 the dataset and its raw layout, the resolved parameters of every stage, the project and shard schema
 versions, each video's accounting (its dropped frames as runs with their reason), every kept sequence with
-its source frame span and its actions (frames, and seconds at the source rate), each shard's sha256, and a
+its source frame span and its actions (frames of the sequence, and the annotation's seconds), each shard's sha256, and a
 fingerprint of every raw input that the outputs depend on. No pixel, keypoint or body parameter goes in.
 
 Input fingerprints: annotation and class files by size and sha256; per video, its keypoint folder and its
@@ -19,7 +19,7 @@ import hashlib
 import os
 from pathlib import Path
 
-from . import __version__, executor, manifest, segments
+from . import __version__, executor, manifest, reasons, segments
 from .errors import PrepareError
 from .pipeline import BY_NAME, STAGES, out_of_date, read_csv
 
@@ -72,18 +72,6 @@ def _video_inputs(raw: Path, row: dict) -> dict:
             "fits": _input(raw / row["fits"])}
 
 
-def _dropped_runs(rows: list[dict]) -> list[list]:
-    """A video's dropped frames as [start, end, reason] runs (frames.csv rows are in frame order)."""
-    out: list[list] = []
-    for row in rows:
-        frame = int(row["frame"])
-        if out and out[-1][1] == frame and out[-1][2] == row["reason"]:
-            out[-1][1] = frame + 1
-        else:
-            out.append([frame, frame + 1, row["reason"]])
-    return out
-
-
 def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
     """The recipe of a complete WORK folder (its raw inputs fingerprinted unless ``inputs`` is False)."""
     work = Path(work)
@@ -102,7 +90,6 @@ def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
     for row in read_csv(work / "filter" / "frames.csv"):
         dropped.setdefault(row["video"], []).append(row)
     shard_set = manifest.read_json(work / "shards" / "manifest.json")
-    fps = {r["id"]: float(r["fps"]) for r in videos if r["fps"]}
     split = {f"{r['video']}_{r['segment']}": r["split"] for r in read_csv(work / "filter" / "selection.csv")}
     recipe = {
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "prepare_version": __version__,
@@ -110,12 +97,12 @@ def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
         "parameters": {s.name: found[s.name]["parameters"] for s in STAGES[:4]},
         "videos": [{"id": r["id"], "split": r["split"], "status": accounting[r["id"]]["status"],
                     "frames": int(accounting[r["id"]]["frames"]), "kept": int(accounting[r["id"]]["kept"]),
-                    "message": accounting[r["id"]]["message"], "dropped": _dropped_runs(dropped.get(r["id"], []))}
+                    "message": accounting[r["id"]]["message"], "dropped": [[run.start, run.end, run.reason, run.rule] for run in reasons.runs(dropped.get(r["id"], []))]}
                    for r in videos],
         "sequences": [{"name": s["name"], "video": s["video"], "split": split[s["name"]],
                        "source_start": int(s["source_start"]), "source_end": int(s["source_end"]),
-                       "actions": [[a.label, a.start, a.end, *_seconds(a, int(s["source_start"]), fps[s["video"]])]
-                                   for a in segments.parse_actions(s["actions"])]}
+                       "actions": [[a.label, a.start, a.end, start, end] for a, (_, start, end) in
+                                   zip(segments.parse_actions(s["actions"]), segments.parse_times(s["seconds"]))]}
                       for s in read_csv(work / "shards" / "sequences.csv")],
         "shards": [{k: shard[k] for k in ("file", "split", "sha256", "sequences", "frames")}
                    for shard in shard_set["shards"]],
@@ -124,12 +111,6 @@ def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
     if inputs:
         recipe["inputs"] = fingerprint(raw, index["layout"], videos, jobs)
     return recipe
-
-
-def _seconds(action: segments.FrameRange, source_start: int, fps: float) -> list[float]:
-    """An action's start and end in seconds of its video, at the source rate."""
-    rate = segments.exact_fps(fps)
-    return [round(float((source_start + action.start) / rate), 6), round(float((source_start + action.end) / rate), 6)]
 
 
 def fingerprint(raw: Path, layout: dict, videos: list[dict], jobs: int = 1) -> dict:

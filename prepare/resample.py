@@ -15,7 +15,8 @@ import numpy as np
 
 
 def positions(frames: int, source: Fraction, target: Fraction) -> np.ndarray:
-    """(K,) where each resampled frame lies in the run, in source frames from its first (K >= 1)."""
+    """(K,) where each resampled frame lies in the run, in source frames from its first (K >= 1 for a run of
+    at least one frame)."""
     count = math.floor((frames - 1) * Fraction(target) / Fraction(source)) + 1 if frames else 0
     step = Fraction(source) / Fraction(target)
     return np.arange(count) * step.numerator / step.denominator

@@ -1,6 +1,7 @@
 """Motion scores: how plausible each frame of a fit is, and the rate check that compares sequences.
 
-Per frame (``frame_scores``), from the fit's joints (plus its translation) at the video's rate:
+Per frame (``frame_scores``), from the fit's joints as extract placed them (PROX: translated; VIBE:
+around the body) at the video's rate:
     acceleration  m/s²  mean over joints of the central second difference
     jerk          m/s³  mean over joints of the third difference
     foot_skate    m/s   the fastest horizontal speed of a foot joint in contact with the ground (a foot
@@ -38,7 +39,7 @@ JOINT_LIMITS_DEG = {"left_hip": 130, "right_hip": 130, "spine1": 70, "left_knee"
                     "left_wrist": 100, "right_wrist": 100, "left_hand": 70, "right_hand": 70}
 
 
-def _windowed(values: np.ndarray, usable: np.ndarray, offsets: range) -> np.ndarray:
+def _windowed(usable: np.ndarray, offsets: range) -> np.ndarray:
     """(F,) mask: every frame t + k for k in offsets exists and is usable."""
     ok = np.zeros(len(usable), bool)
     lo, hi = -min(offsets), max(offsets)
@@ -47,14 +48,14 @@ def _windowed(values: np.ndarray, usable: np.ndarray, offsets: range) -> np.ndar
     return ok
 
 
-def frame_scores(joints: np.ndarray, transl: np.ndarray, pose: np.ndarray, betas: np.ndarray, fps: float,
+def frame_scores(joints: np.ndarray, pose: np.ndarray, betas: np.ndarray, fps: float,
                  usable: np.ndarray) -> dict[str, np.ndarray]:
-    """Per frame (F,) float32 scores of a fit (joints (F, 25, 3), transl (F, 3), pose (F, P), betas (F, B))."""
+    """Per frame (F,) float32 scores of a fit (joints (F, 25, 3), pose (F, P), betas (F, B))."""
     frames = len(usable)
-    place = np.asarray(joints, np.float64) + np.asarray(transl, np.float64)[:, None]
+    place = np.asarray(joints, np.float64)
     out = {name: np.full(frames, np.nan) for name in SCORES}
     if frames >= 3:
-        ok = _windowed(place, usable, range(-1, 2))
+        ok = _windowed(usable, range(-1, 2))
         second = (place[2:] - 2 * place[1:-1] + place[:-2]) * fps ** 2
         out["acceleration"][1:-1] = np.where(ok[1:-1], np.linalg.norm(second, axis=-1).mean(axis=1), np.nan)
         horizontal = np.linalg.norm((place[2:] - place[:-2])[:, FEET][..., [0, 2]], axis=-1) * fps / 2
@@ -65,7 +66,7 @@ def frame_scores(joints: np.ndarray, transl: np.ndarray, pose: np.ndarray, betas
             skate = np.where(contact, horizontal, 0).max(axis=1)
             out["foot_skate"][1:-1] = np.where(ok[1:-1], skate, np.nan)
     if frames >= 4:
-        ok = _windowed(place, usable, range(-1, 3))
+        ok = _windowed(usable, range(-1, 3))
         third = (place[3:] - 3 * place[2:-1] + 3 * place[1:-2] - place[:-3]) * fps ** 3
         out["jerk"][1:-2] = np.where(ok[1:-2], np.linalg.norm(third, axis=-1).mean(axis=1), np.nan)
     body = np.asarray(pose, np.float64)[:, 3:].reshape(frames, -1, 3)

@@ -11,7 +11,7 @@ from torch.utils.data import DataLoader
 
 from prepare.dataset import ShardDataset, ShardFolder, membership, pose_6d, window_starts
 from prepare.errors import PrepareError
-from prepare.rtvae import rotation
+from prepare import rotation
 from prepare.rtvae.data import MotionDataset, collate
 from prepare.shards import ShardReader
 

@@ -63,3 +63,18 @@ def test_publish_switches_generations_atomically_and_keeps_the_one_being_read(tm
         assert link.is_symlink() and link.resolve() == made[-1] and not new.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == [".shards.3", ".shards.4", "shards"]
     assert (tmp_path / ".shards.3" / "manifest.json").read_text() == "third"
+
+
+def test_publish_keeps_the_generation_being_read_when_work_is_a_relative_path(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    link = Path("work") / "shards"  # as `make prepare WORK=build/sample` gives it
+    link.parent.mkdir()
+    made = []
+    for text in ("first", "second", "third"):
+        new = link.parent / f".shards.{text}.partial"
+        new.mkdir()
+        (new / "manifest.json").write_text(text)
+        reading = link.resolve() if link.exists() else None
+        made.append(manifest.publish(new, link))
+        assert reading is None or (reading / "manifest.json").exists()  # the generation being read stays
+    assert sorted(p.name for p in link.parent.iterdir()) == [".shards.2", ".shards.3", "shards"]

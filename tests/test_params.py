@@ -33,7 +33,7 @@ def test_overrides_are_typed():
     ("filter.min_length=0", "must be a number >= 1"), ("filter.excluded_joints=Nek", "names from Nose, Neck"),
     ("filter.min_confidence=1.5", "from 0 to 1"), ("extract.max_people=0", "extract.max_people=0: must be a number >= 1"),
     ("shard.shard_size_mb=-4", "must be a number > 0"), ("shard.compression=lzma", "one of none, blosc-lz4"),
-    ("report.worst_frames=true", "must be an integer"), ("filter.max_bad_joints=[1]", "must be an integer")])
+    ("report.overlays=true", "must be an integer"), ("filter.max_bad_joints=[1]", "must be an integer")])
 def test_bad_overrides_name_the_setting_and_what_is_allowed(text, problem):
     with pytest.raises(params.SettingError, match=problem.replace("[", r"\[")):
         parameters([text])
@@ -63,6 +63,12 @@ def test_a_bad_value_in_a_stage_file_names_the_file(monkeypatch, tmp_path):
         params.load(("filter",))
     with pytest.raises(PrepareError, match=r"shard.toml: the stage's settings file is missing"):
         params.load(("shard",))
+
+
+def test_a_smoothing_window_must_hold_its_polynomial():
+    assert parameters(["shard.smooth_order=8"])["shard"]["smooth_order"] == 8  # no smoothing: nothing to check
+    with pytest.raises(params.SettingError, match="shard.smooth_order=9: must be smaller than shard.smooth_window"):
+        parameters(["shard.smooth=savgol", "shard.smooth_order=9"])
 
 
 def test_motion_score_thresholds_take_numbers_percentiles_or_nothing():

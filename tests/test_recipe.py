@@ -21,7 +21,7 @@ def test_a_recipe_rebuilds_byte_identical_shards_and_names_a_changed_input(chara
     jsonschema.validate(made, json.loads(SCHEMA.read_text()))
     text = written.read_text()
     assert '"pose"' not in text and '"keypoints": [' not in text  # no body parameter, no keypoint values
-    assert [v["dropped"] for v in made["videos"] if v["id"] == "S0002"][0][:1] == [[40, 50, "no_keypoints"]]
+    assert [v["dropped"] for v in made["videos"] if v["id"] == "S0002"][0][:1] == [[40, 50, "no_keypoints", ""]]
     first = next(s for s in made["sequences"] if s["name"] == "S0002_1")
     assert (first["source_start"], first["source_end"]) == (50, 80) and first["split"] == "train"
 
@@ -59,6 +59,10 @@ def test_a_recipe_of_an_out_of_date_work_folder_is_refused(charades_work, tmp_pa
     assert result.exit_code == 1 and "is out of date" in result.output and not (tmp_path / "r.json").exists()
 
 
-def test_actions_carry_their_seconds_at_the_source_rate():
-    action = recipe.segments.FrameRange("c001", 3, 126)
-    assert recipe._seconds(action, 100, 29.97002997) == [round(103 * 1001 / 30000, 6), round(226 * 1001 / 30000, 6)]
+def test_actions_carry_the_annotations_seconds_whatever_the_rate(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    assert prepare("shard", "--work", work, "--set", "shard.fps=20").exit_code == 0
+    made = recipe.build(work, inputs=False)
+    first = next(s for s in made["sequences"] if s["name"] == "S0004_0")
+    assert first["actions"][0] == ["c149", 8, 60, 0.36, 2.98]  # frames at 20 fps, seconds as annotated

@@ -123,7 +123,7 @@ def test_report_reruns_only_when_upstream_changes(charades_work, tmp_path):
     work = tmp_path / "work"
     shutil.copytree(charades_work, work)
     assert run(make_context(work), "report").skipped
-    assert not run(make_context(work, ["report.worst_frames=1"]), "report").skipped
+    assert not run(make_context(work, ["report.overlays=1"]), "report").skipped
     assert len(list((work / "reports" / "videos" / "S0001").glob("frame-*.png"))) == 1 + 2
 
 
@@ -239,7 +239,7 @@ def test_every_dropped_run_has_an_overlay_or_is_counted_as_left_out(charades_wor
         for (a, b, *_), anchor in zip(rows, anchors):
             assert anchor is None or a <= int(anchor[1][6:]) <= b  # the overlay shows a frame of its own run
     assert left > 0  # the sample has more runs than the default cap on some page
-    run(make_context(work, ["report.worst_frames=100"]), "report")
+    run(make_context(work, ["report.overlays=100"]), "report")
     for page, rows, figures, text in _runs_and_overlays(work):
         if "the video was not read" not in text:
             assert all("href=" in cell for *_, cell in rows), page.name

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from prepare import cli
 from prepare.errors import PrepareError
 from prepare.rtvae import generate as gen
-from prepare.rtvae import rotation
+from prepare import rotation
 from prepare.rtvae import train as trainer
 from prepare.rtvae.data import MotionDataset, collate
 from prepare.rtvae.model import CausalLinearAttention, ModelConfig, build

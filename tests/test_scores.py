@@ -22,10 +22,9 @@ def still(frames=300):
     return joints
 
 
-def run_scores(joints, pose=None, betas=None, transl=None):
+def run_scores(joints, pose=None, betas=None):
     frames = len(joints)
-    return scores.frame_scores(joints, np.zeros((frames, 3)) if transl is None else transl,
-                               np.zeros((frames, 72)) if pose is None else pose,
+    return scores.frame_scores(joints, np.zeros((frames, 72)) if pose is None else pose,
                                np.zeros((frames, 10)) if betas is None else betas, FPS, np.ones(frames, bool))
 
 

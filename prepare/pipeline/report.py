@@ -18,15 +18,14 @@ from collections import Counter
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 
 from .. import __version__, executor, manifest, overlay, quality, reasons, report, scores, segments
 from ..errors import PrepareError
-from ..layout import safe_id
+from ..layout import safe_id, within
 from ..formats import prox, video as videos
 from ..quality import REASONS, FilterParams
-from . import Step, index, read_csv
+from . import Step, extract, index, read_csv
 
 VERSION = 2
 
@@ -87,13 +86,13 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     row, video, kept_segments, runs, nav = job
     folder = out / "videos" / row["id"]
     folder.mkdir(parents=True, exist_ok=True)
-    extracted = work / "extract" / f"{row['id']}.h5"
+    extracted = within(work / "extract", f"{row['id']}.h5")
     readable = video["status"] != "video_rejected" and extracted.exists()
-    cap = params["worst_frames"]
+    cap = params["overlays"]
     shown = report.pick_runs(runs, cap) if readable else []
     figures, timeline, no_fit = [], None, False
     if readable:
-        with h5py.File(extracted, "r") as f:
+        with extract.read(work / "extract", row["id"], row.get("sha256")) as f:
             keypoints, projected, ppm = f["keypoints"][:], f["projected"][:], f["pixels_per_metre"][:]
         verdict = quality.judge(projected, keypoints, ppm, rule)
         joints = len(rule.compared())
@@ -108,7 +107,8 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
             f = (int(s["start"]) + int(s["end"])) // 2
             chosen.append((f, f"frame {f}: kept ({row['id']}_{s['segment']}), "
                               f"median {verdict.median_deviation[f]:.2f} head sizes."))
-        figures = _draw(folder, raw, kind, row, rule, keypoints, projected, chosen, work)
+        if int(row["width"]):  # mocap has no image to draw on
+            figures = _draw(folder, raw, kind, row, rule, keypoints, projected, chosen, work)
     overlaid = {id(r) for r in shown}
     run_rows = [{"start": r.start, "last": r.end - 1, "length": r.length, "reason": r.reason, "rule": r.rule,
                  "shown": r.shown, "detail": report.relative(r.detail, raw, work), "varies": r.varies,
@@ -117,7 +117,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     left_out = ""
     if readable and len(shown) < len(runs):
         left_out = (f"{len(runs) - len(shown)} of the {len(runs)} dropped runs have no overlay on this page: it shows "
-                    f"at most {cap} (report.worst_frames), the longest run of each reason first.")
+                    f"at most {cap} (report.overlays), the longest run of each reason first.")
     present = dict.fromkeys((r.reason, r.rule) for r in sorted(runs, key=lambda r: REASONS.index(r.reason)))
     legend = [(report.COLOURS["kept"], "kept")] + [(report.colour(r, p), reasons.label(r, p)) for r, p in present]
     counts = [{"code": r, "frames": int(video[r]), "definition": shared["definitions"][r],
@@ -137,7 +137,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     return {"overlays": [f["src"] for f in figures]}
 
 
-def _dropped_runs(path: Path) -> tuple[dict[str, list[reasons.Run]], Counter]:
+def _runs_by_video(path: Path) -> tuple[dict[str, list[reasons.Run]], Counter]:
     """frames.csv read once, as runs per video, and the deviation frames per part of the rule."""
     by_video: dict[str, list[reasons.Run]] = {}
     parts = Counter()
@@ -181,14 +181,15 @@ def work(step: Step) -> tuple[dict, dict]:
     rule = FilterParams.from_params(ctx.upstream("filter")["parameters"])
     definitions = reasons.definitions(rule)
     contents = manifest.read_json(ctx.folder("shard") / "manifest.json")
-    rows = index.videos(ctx)
+    checksums = {v: found.get("sha256") for v, found in ctx.upstream("extract")["videos"].items()}
+    rows = [{**r, "sha256": checksums.get(r["id"])} for r in index.videos(ctx)]
     classes = index.classes(ctx)
     filtered = {r["video"]: r for r in read_csv(ctx.folder("filter") / "videos.csv")}
     selection = read_csv(ctx.folder("filter") / "selection.csv")
     by_video: dict[str, list[dict]] = {}
     for s in selection:
         by_video.setdefault(s["video"], []).append(s)
-    runs, parts = _dropped_runs(ctx.folder("filter") / "frames.csv")
+    runs, parts = _runs_by_video(ctx.folder("filter") / "frames.csv")
 
     partial = step.scratch()
     (partial / "videos").mkdir()

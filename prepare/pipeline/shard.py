@@ -23,7 +23,7 @@ from .. import executor, manifest, quality, resample, scores, segments, shards, 
 from ..errors import PrepareError
 from ..joints import POSE_SIZE
 from ..quality import REASONS, FilterParams
-from . import Step, extract, index, read_csv, write_csv
+from . import Step, extract, index, plural, read_csv, write_csv
 
 VERSION = 2
 SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "fps", "actions",
@@ -110,14 +110,14 @@ def _smoothed(f, row: dict, data: dict, how: Writing) -> tuple[dict, dict]:
     pose, transl, joints = smooth.savgol(data["pose"], data["transl"], data["joints"], *how.smoothing)
     ppm = f["pixels_per_metre"][a:a + len(joints)]
 
-    def effect(p, t, j, projected):
-        jerk = scores.frame_scores(j, t, p, data["betas"], fps, np.ones(len(j), bool))["jerk"]
+    def effect(p, j, projected):
+        jerk = scores.frame_scores(j, p, data["betas"], fps, np.ones(len(j), bool))["jerk"]
         deviation = quality.judge(projected, data["keypoints"], ppm, how.rule).median_deviation
         return float(np.nanmean(jerk)) if np.isfinite(jerk).any() else np.nan, \
             float(np.nanmedian(deviation)) if np.isfinite(deviation).any() else np.nan
 
-    before = effect(data["pose"], data["transl"], data["joints"], f["projected"][a:a + len(joints)])
-    after = effect(pose, transl, joints, extract.reproject(f, joints, a))
+    before = effect(data["pose"], data["joints"], f["projected"][a:a + len(joints)])
+    after = effect(pose, joints, extract.reproject(f, joints, a))
     return {**data, "pose": pose, "transl": transl, "joints": joints}, \
         {"frames": len(joints), "jerk": before[0], "jerk_smoothed": after[0], "reprojection": before[1],
          "reprojection_smoothed": after[1]}
@@ -260,7 +260,7 @@ def _percentiles(samples: list[dict]) -> dict:
 
 def notes(ctx, found: dict) -> list[str]:
     flagged = found["counts"].get("rate_flags", 0)
-    return [f"{flagged} sequences move unlike the rest at their frame rate (a wrong rate?): the rate_check column "
+    return [f"{plural(flagged, 'sequence')} move unlike the rest at their frame rate (a wrong rate?): the rate_check column "
             f"of {ctx.folder('shard') / 'sequences.csv'} says why; nothing was dropped for it"] if flagged else []
 
 

@@ -15,7 +15,7 @@ import torch
 
 from ..errors import PrepareError
 from ..export import even_ends, write_bvh, write_meshes, write_npz  # noqa: F401  (the writers' old home)
-from .rotation import six_d_to_axis_angle
+from ..rotation import six_d_to_axis_angle
 from .train import load, torch_threads
 
 
