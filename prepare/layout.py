@@ -12,7 +12,9 @@ from pathlib import Path
 from .errors import PrepareError
 
 MANIFESTS = resources.files("prepare._manifests")  # the checkout's manifests/, shipped in the package
-DATASETS = ("charades", "charades-ego", "prox", "sample")
+DATASETS = ("charades", "charades-ego", "prox", "sample", "phalp", "pare", "wham", "amass")
+KINDS = ("charades", "prox", "amass")
+FITS_FORMATS = ("vibe", "phalp", "pare", "wham")  # the readers of prepare/formats a Charades layout's fits may be in
 
 
 SAFE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,199}")
@@ -39,7 +41,7 @@ class Layout:
     """Path templates relative to RAW ({id}: video or recording, {scene}: PROX scene)."""
 
     name: str
-    kind: str  # "charades" or "prox"
+    kind: str  # one of KINDS
     body_model: str
     classes: str
     keypoints: str
@@ -54,12 +56,21 @@ class Layout:
     body_models: str = ""
     keypoints_mirrored: bool = False
     test_scenes: tuple[str, ...] = ()
+    fits_format: str = "vibe"  # Charades kind: which reader the fit files are in (FITS_FORMATS)
+    motion: str = ""  # AMASS kind: the AMASS root (BABEL's feat_p is relative to it)
 
     def path(self, raw: str | os.PathLike, template: str, **names) -> Path:
         return Path(raw) / template.format(**names)
 
     def as_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        """The fields as plain data. ``LATER`` fields are left out while they hold their default, so a
+        layout that does not use them keeps the form recorded in manifests and recipes before they existed
+        (readers of the dict take the default: ``layout.get("fits_format", "vibe")``)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()
+                if k not in LATER or v != LATER[k]}
+
+
+LATER = {"fits_format": "vibe", "motion": ""}  # fields added after the first layouts, with their defaults
 
 
 def read_toml(path, missing: str) -> dict:
@@ -83,6 +94,11 @@ def load(name: str, directory=MANIFESTS) -> Layout:
     if "test_scenes" in data:
         data["test_scenes"] = tuple(data["test_scenes"])
     try:
-        return Layout(**data)
+        found = Layout(**data)
     except TypeError as exc:
         raise PrepareError(path, f"bad layout ({exc})") from None
+    if found.kind not in KINDS:
+        raise PrepareError(path, f"bad layout (kind {found.kind!r} is not one of {', '.join(KINDS)})")
+    if found.fits_format not in FITS_FORMATS:
+        raise PrepareError(path, f"bad layout (fits_format {found.fits_format!r} is not one of {', '.join(FITS_FORMATS)})")
+    return found

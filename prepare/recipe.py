@@ -64,12 +64,19 @@ def _input(path: Path, content: bool = True) -> dict | None:
     return _file(path) if content else {"bytes": path.stat().st_size}
 
 
+INPUTS = ("video", "keypoints", "fits")
+
+
+def _inside(path: str) -> bool:
+    """A path relative to RAW that stays inside it (recipes are read from others)."""
+    return bool(path) and not Path(path).is_absolute() and ".." not in Path(path).parts
+
+
 def _video_inputs(raw: Path, row: dict) -> dict:
-    """A video's inputs; of the video itself only what the pipeline reads: its size or its frames' names."""
-    if not row["video"]:
-        return {}
-    return {"video": _input(raw / row["video"], content=False), "keypoints": _input(raw / row["keypoints"]),
-            "fits": _input(raw / row["fits"])}
+    """A video's inputs, where index found them (paths relative to RAW); of the video itself only what the
+    pipeline reads: its size or its frames' names."""
+    paths = {kind: row[kind] for kind in INPUTS if _inside(row[kind])}
+    return {"paths": paths, **{kind: _input(raw / rel, content=kind != "video") for kind, rel in paths.items()}}
 
 
 def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
@@ -128,23 +135,14 @@ def check(recipe: dict, raw: str | os.PathLike, jobs: int = 1) -> list[str]:
     expected = recipe["inputs"]
     problems = [f"{raw / name}: {_differs(want, _file(raw / name))}" for name, want in expected["files"].items()
                 if _file(raw / name) != want]
-    rows = [{"id": v, **_paths(recipe["layout"], v)} for v in expected["videos"]]
+    rows = [{"id": v, **dict.fromkeys(INPUTS, ""), **want.get("paths", {})} for v, want in expected["videos"].items()]
     found = executor.run(functools.partial(_video_inputs, raw), rows, jobs, "fingerprint")
     for row, now in zip(rows, found):
         want = expected["videos"][row["id"]]
-        for kind in ("video", "keypoints", "fits"):
+        for kind in INPUTS:
             if want.get(kind) != now.get(kind):
                 problems.append(f"{row['id']}: {_where(raw / row[kind], want.get(kind), now.get(kind))}")
     return problems
-
-
-def _paths(layout: dict, video: str) -> dict:
-    from .layout import safe_id
-    if not safe_id(video):
-        return {"video": "", "keypoints": "", "fits": ""}
-    template = layout["color"] if layout["kind"] == "prox" else layout["videos"]
-    return {k: t.format(id=video) for k, t in (("video", template), ("keypoints", layout["keypoints"]),
-                                                ("fits", layout["fits"]))}
 
 
 def _differs(want, now) -> str:

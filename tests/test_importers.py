@@ -190,34 +190,31 @@ def _amass_damage(change):
     return write
 
 
-def _nan_at(key, index=(0, 0)):
-    def change(arrays):
-        arrays[key] = arrays[key].copy()
-        arrays[key][index] = np.nan
-    return change
 
 
 DAMAGE = [
     ("phalp", _phalp_damage(lambda f: f.pop("camera_bbox")), "frame '.*000003.jpg': lacks camera_bbox"),
     ("phalp", _phalp_damage(lambda f: f["smpl"][0].update(body_pose=np.zeros((21, 3, 3)))),
      r"track 1: smpl body_pose has shape \(21, 3, 3\), expected \(23, 3, 3\)"),
-    ("phalp", _phalp_damage(lambda f: f["camera"][1].__setitem__(2, np.nan)), "track 4: camera holds 1 non-finite"),
+    ("phalp", _phalp_damage(lambda f: f.update(time=np.nan)), "frame '.*000003.jpg': time holds 1 non-finite"),
     ("phalp", _phalp_damage(lambda f: f["smpl"][0].update(global_orient=2 * np.eye(3)[None])),
      "smpl global_orient holds matrices that are not rotations"),
     ("phalp", _phalp_damage(lambda f: f["center"].pop()), "must be lists of 2 entries, one per tid"),
     ("pare", _track_damage(importers.write_pare, "pare", lambda t: t.pop("orig_cam")), "track 1: lacks orig_cam"),
     ("pare", _track_damage(importers.write_pare, "pare", lambda t: t.update(pose=np.zeros((10, 69)))),
      r"track 1: pose has shape \(10, 69\), expected \(10, 72\) or \(10, 24, 3, 3\)"),
-    ("pare", _track_damage(importers.write_pare, "pare", _nan_at("betas")), "track 1: betas holds 1 non-finite"),
+    ("pare", _track_damage(importers.write_pare, "pare", lambda t: t.update(frame_ids=np.r_[np.nan, t["frame_ids"][1:]])),
+     "track 1: frame_ids holds 1 non-finite"),
     ("wham", _track_damage(lambda p, r: importers.write_wham(p, r, container=dict), "wham",
                            lambda t: t.pop("trans")), "track 1: lacks trans"),
     ("wham", _track_damage(lambda p, r: importers.write_wham(p, r, container=dict), "wham",
                            lambda t: t.update(betas=np.zeros((10, 11)))), r"betas has shape \(10, 11\)"),
-    ("wham", _track_damage(lambda p, r: importers.write_wham(p, r, container=dict), "wham", _nan_at("trans_world")),
-     "track 1: trans_world holds 1 non-finite"),
+    ("wham", _track_damage(lambda p, r: importers.write_wham(p, r, container=dict), "wham",
+                           lambda t: t.update(frame_ids=np.r_[np.nan, t["frame_ids"][1:]])),
+     "track 1: frame_ids holds 1 non-finite"),
     ("amass", _amass_damage(lambda a: a.pop("mocap_framerate")), "lacks mocap_framerate or mocap_frame_rate"),
     ("amass", _amass_damage(lambda a: a.update(poses=a["poses"][:, :72])), r"poses has shape \(40, 72\)"),
-    ("amass", _amass_damage(_nan_at("trans")), "trans holds 1 non-finite"),
+    ("amass", _amass_damage(lambda a: a.update(mocap_framerate=np.array(np.nan))), "mocap_framerate holds 1 non-finite"),
     ("amass", _amass_damage(lambda a: a.update(gender=np.array("robot"))), "gender 'robot' is not one of"),
 ]
 READERS = {"phalp": lambda p: phalp.read(p, 30.0), "pare": lambda p: pare.read(p, 30.0),

@@ -20,5 +20,7 @@ def test_names_that_could_leave_their_folder_are_refused(name):
 def test_every_shipped_layout_loads_and_names_its_inputs():
     for name in layout.DATASETS:
         found = layout.load(name)
-        assert found.kind in ("charades", "prox") and found.body_model in ("smpl", "smplx")
-        assert "{id}" in found.keypoints and not any(".." in Path(t).parts for t in (found.keypoints, found.fits))
+        assert found.kind in layout.KINDS and found.body_model in ("smpl", "smplx")
+        assert not any(".." in Path(t).parts for t in (found.keypoints, found.fits, found.motion))
+        if found.kind != "amass":  # mocap has no keypoints, and one motion file per BABEL sequence
+            assert "{id}" in found.keypoints and found.fits_format in layout.FITS_FORMATS

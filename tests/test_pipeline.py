@@ -310,10 +310,10 @@ def test_a_bug_in_a_stage_stops_it_and_is_never_cached_as_a_rejection(jobs, char
     run(ctx, "index", "charades", charades_raw)
     real = extract._charades
 
-    def broken(raw, row, params):
+    def broken(raw, row, *args):
         if row["id"] == "S0003":
             raise AttributeError("'NoneType' object has no attribute 'frame_ids'")
-        return real(raw, row, params)
+        return real(raw, row, *args)
 
     monkeypatch.setattr(extract, "_charades", broken)
     with pytest.raises(WorkError, match=r"extract stopped at S0003: AttributeError: 'NoneType' object"):

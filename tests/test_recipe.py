@@ -66,3 +66,19 @@ def test_actions_carry_the_annotations_seconds_whatever_the_rate(charades_work, 
     made = recipe.build(work, inputs=False)
     first = next(s for s in made["sequences"] if s["name"] == "S0004_0")
     assert first["actions"][0] == ["c149", 8, 60, 0.36, 2.98]  # frames at 20 fps, seconds as annotated
+
+
+def test_a_recipe_cannot_make_the_check_read_outside_raw(charades_raw, charades_work, tmp_path):
+    made = recipe.build(charades_work)
+    made["inputs"]["videos"]["S0001"]["paths"]["keypoints"] = "../../../etc"
+    problems = recipe.check(made, charades_raw)
+    assert problems == [f"S0001: {charades_raw / '../../../etc'}: missing"]  # named, never read
+
+
+def test_a_mocap_dataset_rebuilds_from_its_recipe(tmp_path):
+    raw, work = tmp_path / "raw", tmp_path / "work"
+    assert prepare("sample", "--dataset", "amass", "--out", raw).exit_code == 0
+    assert prepare("run", "--dataset", "amass", "--raw", raw, "--work", work, "--no-report").exit_code == 0
+    assert prepare("recipe", "--work", work, "--out", tmp_path / "r.json").exit_code == 0
+    result = prepare("run", "--recipe", tmp_path / "r.json", "--raw", raw, "--work", tmp_path / "again", "--no-report")
+    assert result.exit_code == 0 and "byte-identical to the recipe's" in result.output

@@ -6,7 +6,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from prepare import cli
+from prepare import cli, export
 from prepare.errors import PrepareError
 from prepare.rtvae import generate as gen
 from prepare import rotation
@@ -301,11 +301,11 @@ def test_outputs_with_a_body_model(prox_work, prox_raw, tmp_path):
     classes = torch.load(checkpoint, weights_only=True)["trained_classes"]
     motion = gen.generate(checkpoint, classes[:2], 20)
     assert motion["pose"].shape == (20, 66)
-    gen.write_npz(tmp_path / "m.npz", motion, prox_raw / "body_models")
+    export.write_npz(tmp_path / "m.npz", motion, prox_raw / "body_models")
     assert np.load(tmp_path / "m.npz")["joints"].shape == (20, 25, 3)
-    gen.write_npz(tmp_path / "n.npz", motion, tmp_path / "nowhere")
+    export.write_npz(tmp_path / "n.npz", motion, tmp_path / "nowhere")
     assert "joints" not in np.load(tmp_path / "n.npz")
-    assert gen.write_meshes(tmp_path / "mesh", motion, prox_raw / "body_models") == 20
+    assert export.write_meshes(tmp_path / "mesh", motion, prox_raw / "body_models") == 20
     import trimesh
     mesh = trimesh.load(tmp_path / "mesh" / "frame_000019.ply", process=False)
     assert len(mesh.vertices) == 10475
@@ -313,7 +313,7 @@ def test_outputs_with_a_body_model(prox_work, prox_raw, tmp_path):
 
 def test_bvh_export(trained, tmp_path):
     motion = gen.generate(trained, ["c097", "c151"], 30)
-    gen.write_bvh(tmp_path / "m.bvh", motion)
+    export.write_bvh(tmp_path / "m.bvh", motion)
     text = (tmp_path / "m.bvh").read_text().splitlines()
     assert text[0] == "HIERARCHY" and text[1] == "ROOT pelvis" and "Frames: 30" in text
     frame_lines = text[text.index("Frames: 30") + 2:]

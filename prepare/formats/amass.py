@@ -2,7 +2,8 @@
 
 AMASS (SMPL+H G, ``*_poses.npz``): ``poses`` (N, 156) axis-angle, SMPL-H order (root, 21 body joints,
 2 x 15 hand joints), ``trans`` (N, 3) metres, ``betas`` (16,), ``gender`` (a 0-d string), and
-``mocap_framerate`` (0-d); SMPL-X G (``*_stageii.npz``) files have ``poses`` (N, 165), SMPL-X order,
+``mocap_framerate`` (0-d); frames whose values are not finite are kept as read (extract marks them
+``bad_fit``). SMPL-X G (``*_stageii.npz``) files have ``poses`` (N, 165), SMPL-X order,
 ``mocap_frame_rate`` and ``surface_model_type`` ("smplx"). The world is z up.
 
 BABEL (``train.json`` ...): ``{babel_sid: {feat_p, dur, seq_ann, frame_ann, ...}}``. ``feat_p`` is the
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PrepareError
+from ..errors import PrepareError, is_input_error
 from .record import GENDERS, MODEL_JOINTS, MotionRecord, checked
 
 RATE_KEYS = ("mocap_framerate", "mocap_frame_rate")
@@ -65,7 +66,7 @@ def read_amass(path: str | os.PathLike) -> MotionRecord:
         " or ".join(RATE_KEYS)])
     if missing:
         raise PrepareError(path, f"lacks {', '.join(missing)}")
-    poses = checked(path, "", "poses", data["poses"], ((None, None),))
+    poses = checked(path, "", "poses", data["poses"], ((None, None),), finite=False)
     n = len(poses)
     model = _text(path, "surface_model_type", data["surface_model_type"]) if "surface_model_type" in data else (
         MODEL_BY_WIDTH.get(poses.shape[1]))
@@ -78,9 +79,9 @@ def read_amass(path: str | os.PathLike) -> MotionRecord:
     fps = float(checked(path, "", rate_key, data[rate_key], ((), (1,)), np.float64).ravel()[0])
     if not fps > 0:
         raise PrepareError(path, f"{rate_key} {fps} is not positive")
-    betas = checked(path, "", "betas", data["betas"], ((None,),))
+    betas = checked(path, "", "betas", data["betas"], ((None,),), finite=False)
     return MotionRecord(body_model=model, pose=poses, betas=np.tile(betas, (n, 1)),
-                        trans=checked(path, "", "trans", data["trans"], ((n, 3),)),
+                        trans=checked(path, "", "trans", data["trans"], ((n, 3),), finite=False),
                         frame_ids=np.arange(n, dtype=np.int64), fps=fps, frame="world-z-up", gender=gender)
 
 
@@ -92,14 +93,22 @@ def _text(path, name: str, value: np.ndarray) -> str:
     return (item.decode("latin1") if isinstance(item, bytes) else str(item)).strip().lower()
 
 
-def read_babel(path: str | os.PathLike) -> list[BabelSequence]:
-    """Every labelled sequence of a BABEL file, with its ordered actions (labels without text are skipped)."""
+def _read_json(path: str | os.PathLike):
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        return json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except OSError as exc:
+        if not is_input_error(exc):
+            raise
+        raise PrepareError(path, f"cannot read ({exc.strerror})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise PrepareError(path, f"not readable JSON ({exc})") from None
+
+
+def read_babel(path: str | os.PathLike) -> list[BabelSequence]:
+    """Every labelled sequence of a BABEL file, with its ordered actions (labels without text are skipped)."""
+    data = _read_json(path)
     if not isinstance(data, dict):
         raise PrepareError(path, f"expected an object of sequences keyed by babel_sid, found {type(data).__name__}")
     return [_sequence(path, str(sid), ann) for sid, ann in data.items()]
@@ -166,3 +175,28 @@ def amass_path(root: str | os.PathLike, feat_p: str) -> Path:
 def read_labelled(root: str | os.PathLike, sequence: BabelSequence) -> tuple[MotionRecord, tuple[Action, ...]]:
     """A BABEL sequence's AMASS motion and its ordered actions (seconds)."""
     return read_amass(amass_path(root, sequence.feat_p)), sequence.actions
+
+
+def read_categories(path: str | os.PathLike) -> dict[str, str]:
+    """BABEL's action categories (``action_label_2_idx.json``: ``{"walk": 0, ...}``) as {code: category},
+    in index order; the code is ``a`` and the index in three digits (``a000``): plain, as the tables need."""
+    data = _read_json(path)
+    if not isinstance(data, dict) or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
+                                             for i in data.values()):
+        raise PrepareError(path, "expected an object of action categories and their indices ({\"walk\": 0, ...})")
+    if len(set(data.values())) != len(data):
+        raise PrepareError(path, "two categories share an index")
+    return {category_code(i): str(name) for name, i in sorted(data.items(), key=lambda item: item[1])}
+
+
+def category_code(index: int) -> str:
+    return f"a{index:03d}"
+
+
+def probe(path: str | os.PathLike):
+    """A motion file's rate and frame count, as ``video.probe`` gives a video's (no image: size 0 x 0)."""
+    from .video import VideoInfo
+    motion = read_amass(path)
+    if not len(motion):
+        raise PrepareError(path, "holds no frames")
+    return VideoInfo(float(motion.fps), len(motion), 0, 0)

@@ -10,7 +10,8 @@ side max(``scale``) around ``center`` (original-image pixels); ``camera`` is the
 (tx, ty, tz) in a virtual pinhole camera of focal length 5000 px on the padded square image resized to
 256 px. ``size`` is [height, width] of the image. ``3d_joints`` (45, 3) begin with BODY_25.
 
-A person whose ``tracked_time`` is not 0 was not detected in that frame: its entries repeat the track's
+Fit values that are not finite, and a crop camera whose scale is not positive, are kept as read: the
+frame's fit is unusable (extract marks it ``bad_fit``). A person whose ``tracked_time`` is not 0 was not detected in that frame: its entries repeat the track's
 last detection, so they are skipped. docs/formats.md gives the sources.
 """
 
@@ -73,15 +74,13 @@ def _person(path, where: str, frame: dict, i: int) -> dict[str, np.ndarray]:
     missing = [k for k in SMPL_KEYS if k not in smpl]
     if missing:
         raise PrepareError(path, f"{where}smpl lacks {', '.join(missing)}")
-    orient = checked(path, where, "smpl global_orient", smpl["global_orient"], ((1, 3, 3), (3, 3)))
-    body = checked(path, where, "smpl body_pose", smpl["body_pose"], ((23, 3, 3),))
+    orient = checked(path, where, "smpl global_orient", smpl["global_orient"], ((1, 3, 3), (3, 3)), finite=False)
+    body = checked(path, where, "smpl body_pose", smpl["body_pose"], ((23, 3, 3),), finite=False)
     for name, matrices in (("global_orient", orient), ("body_pose", body)):
         if rotation_error(matrices) > ROTATION_TOLERANCE:
             raise PrepareError(path, f"{where}smpl {name} holds matrices that are not rotations")
-    camera_bbox = checked(path, where, "camera_bbox", frame["camera_bbox"][i], ((3,),), np.float64)
-    if not camera_bbox[0] > 0:
-        raise PrepareError(path, f"{where}camera_bbox scale {camera_bbox[0]} is not positive")
-    joints = checked(path, where, "3d_joints", frame["3d_joints"][i], ((None, 3),))
+    camera_bbox = checked(path, where, "camera_bbox", frame["camera_bbox"][i], ((3,),), np.float64, finite=False)
+    joints = checked(path, where, "3d_joints", frame["3d_joints"][i], ((None, 3),), finite=False)
     if len(joints) < NUM_BODY_25:
         raise PrepareError(path, f"{where}3d_joints has {len(joints)} joints, expected 45 (BODY_25 first)")
     height, width = checked(path, where, "size", frame["size"][i], ((2,),), np.float64)
@@ -89,11 +88,11 @@ def _person(path, where: str, frame: dict, i: int) -> dict[str, np.ndarray]:
         raise PrepareError(path, f"{where}size {[height, width]} is not a positive [height, width]")
     return {
         "rotations": np.concatenate([orient.reshape(1, 3, 3), body]),
-        "betas": checked(path, where, "smpl betas", smpl["betas"], ((10,),)),
-        "camera": checked(path, where, "camera", frame["camera"][i], ((3,),)),
+        "betas": checked(path, where, "smpl betas", smpl["betas"], ((10,),), finite=False),
+        "camera": checked(path, where, "camera", frame["camera"][i], ((3,),), finite=False),
         "camera_bbox": camera_bbox,
-        "center": checked(path, where, "center", frame["center"][i], ((2,),), np.float64),
-        "crop": checked(path, where, "scale", frame["scale"][i], ((), (1,), (2,)), np.float64).max(),
+        "center": checked(path, where, "center", frame["center"][i], ((2,),), np.float64, finite=False),
+        "crop": checked(path, where, "scale", frame["scale"][i], ((), (1,), (2,)), np.float64, finite=False).max(),
         "size": np.array([width, height]),
         "joints": joints[:NUM_BODY_25],
     }

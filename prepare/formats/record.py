@@ -4,7 +4,9 @@ A ``MotionRecord`` is one person's body-model parameters over N frames of one re
 pose in the body model's own joint order (global orientation first), betas per frame, translation,
 the frame ids it covers and the coordinate frame it is in. Where a source gives them, it also holds
 BODY_25 joints and a weak-perspective camera in original-image pixels (VIBE's ``orig_cam``), so that
-``camera.weak_perspective(record.joints, record.cam, W, H)`` projects it as the VIBE path does.
+``camera.weak_perspective(record.joints, record.cam, W, H)`` projects it as the VIBE path does. A frame's
+values may be non-finite (a fit that failed there): the readers keep them, and extract marks the frame
+``bad_fit``, as it does for VIBE.
 
 Coordinate frames (``FRAMES``):
   camera      x right, y down, z forward (OpenCV; the shards' frame): VIBE, PARE, PHALP, WHAM's camera output
@@ -87,10 +89,15 @@ class MotionRecord:
 
 
 def matrix_to_axis_angle(matrices: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3), float32 (angles in [0, pi])."""
+    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3), float32 (angles in [0, pi]); NaN where a
+    matrix holds values that are not finite."""
     matrices = np.asarray(matrices, np.float64)
-    flat = Rotation.from_matrix(matrices.reshape(-1, 3, 3)).as_rotvec()
-    return flat.reshape(matrices.shape[:-2] + (3,)).astype(np.float32)
+    flat = matrices.reshape(-1, 3, 3)
+    finite = np.isfinite(flat).all(axis=(1, 2))
+    out = np.full((len(flat), 3), np.nan)
+    if finite.any():
+        out[finite] = Rotation.from_matrix(flat[finite]).as_rotvec()
+    return out.reshape(matrices.shape[:-2] + (3,)).astype(np.float32)
 
 
 def axis_angle_to_matrix(axis_angle: np.ndarray) -> np.ndarray:
@@ -101,8 +108,10 @@ def axis_angle_to_matrix(axis_angle: np.ndarray) -> np.ndarray:
 
 
 def rotation_error(matrices: np.ndarray) -> float:
-    """How far (..., 3, 3) matrices are from rotations: the largest |R^T R - I| entry, or |det R - 1|."""
+    """How far (..., 3, 3) matrices are from rotations: the largest |R^T R - I| entry, or |det R - 1| (of the
+    matrices whose values are all finite: the others are a frame's missing fit, not a wrong format)."""
     matrices = np.asarray(matrices, np.float64).reshape(-1, 3, 3)
+    matrices = matrices[np.isfinite(matrices).all(axis=(1, 2))]
     if not len(matrices):
         return 0.0
     gram = np.einsum("nji,njk->nik", matrices, matrices) - np.eye(3)
@@ -136,10 +145,12 @@ def key_text(key) -> str:
 
 
 def checked(path, where: str, name: str, value, shapes: tuple[tuple[int | None, ...], ...],
-            dtype=np.float32) -> np.ndarray:
-    """``value`` as a finite ``dtype`` array of one of ``shapes`` (None: any length), or a one-line PrepareError.
+            dtype=np.float32, finite: bool = True) -> np.ndarray:
+    """``value`` as a ``dtype`` array of one of ``shapes`` (None: any length), or a one-line PrepareError.
 
-    ``where`` names the part of the file (``"track 3: "``, ``""``) the message points at.
+    ``where`` names the part of the file (``"track 3: "``, ``""``) the message points at. With ``finite``
+    (ids, counts, rates: what the file's structure rests on) a value that is not finite is refused;
+    without it (a frame's fit values) it is read as it is, and the frame's fit is unusable downstream.
     """
     try:
         array = np.asarray(value)
@@ -150,7 +161,7 @@ def checked(path, where: str, name: str, value, shapes: tuple[tuple[int | None, 
         raise PrepareError(path, f"{where}{name} has shape {array.shape}, expected {wanted}")
     if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool):
         raise PrepareError(path, f"{where}{name} holds {array.dtype} values, expected numbers")
-    if not np.isfinite(array).all():
+    if finite and not np.isfinite(array).all():
         raise PrepareError(path, f"{where}{name} holds {int((~np.isfinite(array)).sum())} non-finite values")
     if np.issubdtype(dtype, np.integer) and np.any(array != np.round(array)):
         raise PrepareError(path, f"{where}{name} holds values that are not whole numbers")

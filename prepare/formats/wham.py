@@ -6,8 +6,8 @@ are SMPL axis-angle and the smplx ``transl`` in the camera frame (x right, y dow
 pinhole camera WHAM assumes (``intrinsics``). ``pose_world`` differs in its global orientation, in a
 gravity-aligned world with y up; ``trans_world`` places WHAM's hip centre there (not the smplx
 ``transl``: turning it into one needs the body model). The record is the camera-frame motion, which is
-what the 2D check projects; the world-frame arrays ride along in ``extra``. docs/formats.md gives the
-sources.
+what the 2D check projects; the world-frame arrays ride along in ``extra``. Fit values that are not finite
+are kept (extract marks those frames ``bad_fit``). docs/formats.md gives the sources.
 """
 
 from __future__ import annotations
@@ -41,7 +41,8 @@ def _track(path, track_id, track, fps) -> MotionRecord:
     frame_ids = checked(path, where, "frame_ids", track["frame_ids"], ((None,),), np.int64)
     n = len(frame_ids)
     shapes = {"pose": (n, 72), "trans": (n, 3), "betas": (n, 10), "pose_world": (n, 72), "trans_world": (n, 3)}
-    arrays = {k: checked(path, where, k, track[k], (shapes[k],)) for k in KEYS[:3] + WORLD_KEYS if k in track}
+    arrays = {k: checked(path, where, k, track[k], (shapes[k],), finite=False) for k in KEYS[:3] + WORLD_KEYS
+              if k in track}
     return MotionRecord(
         body_model="smpl", pose=arrays["pose"], betas=arrays["betas"], trans=arrays["trans"], frame_ids=frame_ids,
         fps=fps, frame="camera", track_id=int(checked(path, "", "track id", track_id, ((),), np.int64)),

@@ -4,8 +4,9 @@ Writes ``WORK/extract/<video>.h5`` per video (uncompressed; read back by filter 
     keypoints (F, 25, 3) f4   the OpenPose person that best matches the projection (x, y, confidence)
     projected (F, 25, 2) f4   the fit's BODY_25 joints projected into the image (pixels; NaN without a fit)
     pixels_per_metre (F,) f4  at the head: sx W / 2 (weak perspective) or f / Z (pinhole)
-    camera (F, 4) f4          weak perspective (sx, sy, tx, ty) per frame (Charades; the ``projection`` attribute
-                              holds a pinhole camera instead: matrix, distortion, mirroring)
+    camera (F, 4) f4          weak perspective (sx, sy, tx, ty) per frame (Charades with VIBE, PHALP or PARE fits;
+                              for PROX and WHAM the ``projection`` attribute holds a pinhole camera instead: matrix,
+                              distortion, mirroring; for AMASS its kind is "none": nothing is projected)
     status (F,) u1            quality.OK, NO_KEYPOINTS, NO_FIT or BAD_FIT
     score_<name> (F,) f4      the fit's motion scores (prepare.scores.SCORES; NaN without a usable fit)
     why_start (R,) i8, why (R,) str   why each frame has its status, in runs: frames why_start[r] up to the
@@ -25,10 +26,11 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .. import camera, executor, manifest, quality, scores
 from ..errors import PrepareError, WorkError
-from ..formats import fits, openpose, prox
+from ..formats import amass, fits, openpose, pare, phalp, prox, record, wham
 from ..joints import NUM_BODY_25, POSE_SIZE
 from ..layout import within
 from . import Plan, Step, index, plural
@@ -56,7 +58,32 @@ def _fit_why(has_fit: np.ndarray, missing, checks: dict[str, np.ndarray]) -> tup
     return has_fit & sound, why
 
 
-def _charades(raw: Path, row: dict, params: dict) -> dict:
+FIT_READERS = {"phalp": phalp.read, "pare": pare.read, "wham": wham.read}  # layout fits_format -> reader
+
+
+def _subject(fit_path: Path, fits_format: str, fps: float, max_bytes: int) -> record.MotionRecord | None:
+    """The subject's record in a fit file of ``fits_format`` (the person covering most frames), or None."""
+    if fits_format == "vibe":
+        track = fits.subject_track(fits.read_vibe(fit_path, max_bytes))
+        return None if track is None else record.from_vibe(track, fps)
+    return record.subject(FIT_READERS[fits_format](fit_path, fps, max_bytes))
+
+
+def _body_model(raw: Path, layout: dict, body_models: str | None, kind: str, gender: str = "neutral"):
+    """The layout's body model: the option, else $PREPARE_BODY_MODELS, else the layout's ``body_models``; a
+    gendered model where that file is there, else the neutral one."""
+    from ..body import FILES, load_model, model_dir
+    directory = model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None)
+    if not (directory / FILES[kind].format(gender=gender.upper())).exists():
+        gender = "neutral"
+    return load_model(directory, kind, gender)
+
+
+def _charades(raw: Path, row: dict, params: dict, layout: dict, body_models: str | None) -> dict:
+    """A Charades-layout video, its fits in the layout's ``fits_format``: weak perspective (VIBE, PHALP,
+    PARE: the record's joints and camera) or camera-frame SMPL (WHAM: joints through the SMPL model,
+    projected with WHAM's pinhole camera)."""
+    fits_format = layout.get("fits_format", "vibe")
     frames, width, height = int(row["frames"]), int(row["width"]), int(row["height"])
     kp_dir, fit_path = raw / row["keypoints"], raw / row["fits"]
     people = (openpose.read_video(kp_dir, frames, params["max_people"], _bytes(params["max_keypoint_file_mb"]))
@@ -66,19 +93,28 @@ def _charades(raw: Path, row: dict, params: dict) -> dict:
     cam = np.full((frames, 4), np.nan, np.float32)
     pose = np.zeros((frames, POSE_SIZE["smpl"]), np.float32)
     betas = np.zeros((frames, 10), np.float32)
+    transl = np.zeros((frames, 3), np.float32)
     has_fit = np.zeros(frames, bool)
     problems = list(people.problems.values())
     missing = f"no fit file {row['fits']}"
+    subject = None
     if fit_path.exists():
-        track = fits.subject_track(fits.read_vibe(fit_path, _bytes(params["max_fit_mb"])))
-        missing = f"{row['fits']} holds no track" if track is None else "the fit's subject track misses this frame"
-    if fit_path.exists() and track is not None:
-        inside = (track.frame_ids >= 0) & (track.frame_ids < frames)
+        subject = _subject(fit_path, fits_format, float(row["fps"]), _bytes(params["max_fit_mb"]))
+        missing = f"{row['fits']} holds no track" if subject is None else "the fit's subject track misses this frame"
+    if subject is not None:
+        inside = (subject.frame_ids >= 0) & (subject.frame_ids < frames)
         if not inside.all():
             problems.append(f"{fit_path}: {int((~inside).sum())} fitted frames lie outside the video; ignored")
-        ids = track.frame_ids[inside]
-        joints[ids], cam[ids], pose[ids], betas[ids] = (a[inside] for a in (track.joints, track.cam, track.pose, track.betas))
+        ids = subject.frame_ids[inside]
+        pose[ids], betas[ids] = subject.pose[inside], subject.betas[inside]
+        if fits_format == "wham":
+            transl[ids] = subject.trans[inside]
+        else:  # weak perspective: no translation (PHALP's is for its own virtual camera)
+            joints[ids], cam[ids] = subject.joints[inside], subject.cam[inside]
         has_fit[ids] = True
+    if fits_format == "wham":
+        return _pinhole_smpl(raw, row, params, layout, body_models, people, problems, has_fit, missing,
+                             pose, betas, transl, (width, height))
     usable, fit_why = _fit_why(has_fit, missing, {
         "joints not finite": _finite(joints), "camera not finite": _finite(cam), "pose not finite": _finite(pose),
         "betas not finite": _finite(betas), "camera scale not positive": np.nan_to_num(cam[:, 0]) > 0})
@@ -86,8 +122,75 @@ def _charades(raw: Path, row: dict, params: dict) -> dict:
     ppm = camera.weak_pixels_per_metre(cam, width).astype(np.float32)
     keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
     return _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
-                     pose=pose, betas=betas, joints=joints, transl=np.zeros((frames, 3), np.float32), body_model="smpl",
+                     pose=pose, betas=betas, joints=joints, transl=transl, body_model="smpl",
                      camera=cam, projection={"kind": "weak"})
+
+
+def _pinhole_smpl(raw, row, params, layout, body_models, people, problems, has_fit, missing, pose, betas, transl,
+                  size) -> dict:
+    """Camera-frame SMPL fits (WHAM): BODY_25 joints through the SMPL model, projected with the pinhole
+    camera WHAM assumes (``wham.intrinsics``)."""
+    frames = len(has_fit)
+    finite = {"pose not finite": _finite(pose), "betas not finite": _finite(betas),
+              "translation not finite": _finite(transl)}
+    usable = has_fit & np.logical_and.reduce(list(finite.values()))
+    joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
+    if usable.any():
+        model = _body_model(raw, layout, body_models, "smpl")
+        joints[usable] = model.joints({"global_orient": pose[usable, :3], "body_pose": pose[usable, 3:],
+                                       "betas": betas[usable], "transl": transl[usable]})
+    matrix = wham.intrinsics(*size)
+    projected = camera.pinhole(joints, matrix).astype(np.float32)
+    depth = np.full(frames, np.nan, np.float32)
+    depth[usable] = joints[usable][:, HEAD, 2].mean(axis=1)
+    usable, fit_why = _fit_why(has_fit, missing, {**finite, "head not in front of the camera": ~usable | (depth > 0)})
+    ppm = camera.pinhole_pixels_per_metre(depth, float(matrix[0, 0])).astype(np.float32)
+    kp_dir = raw / row["keypoints"]
+    keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
+    return _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
+                     pose=pose, betas=betas, joints=joints, transl=transl, body_model="smpl",
+                     projection={"kind": "pinhole", "camera_matrix": matrix.tolist(), "dist": [0.0] * 5,
+                                 "mirror_width": 0})
+
+
+# AMASS's world (z up, y away from the camera) in the shards' camera frame (x right, y down, z forward).
+WORLD_TO_CAMERA = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+
+
+def _amass(raw: Path, row: dict, params: dict, layout: dict, body_models: str | None) -> dict:
+    """An AMASS sequence (no video, no keypoints): stored as SMPL, the 22 body joints every model shares
+    (SMPL's two hand joints at rest) and the first 10 betas, turned into the camera frame; BODY_25 joints
+    through the SMPL model. The 2D check does not apply (``projection`` kind "none")."""
+    motion = amass.read_amass(raw / row["fits"])
+    frames = len(motion)
+    pose = np.zeros((frames, POSE_SIZE["smpl"]), np.float32)
+    pose[:, :3 * record.BODY_JOINTS] = motion.body_pose
+    betas = np.zeros((frames, 10), np.float32)
+    betas[:, :min(10, motion.betas.shape[1])] = motion.betas[:, :10]
+    finite = {"pose not finite": _finite(pose), "betas not finite": _finite(betas),
+              "translation not finite": _finite(motion.trans)}
+    usable = np.logical_and.reduce(list(finite.values()))
+    joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
+    transl = np.zeros((frames, 3), np.float32)
+    if usable.any():
+        model = _body_model(raw, layout, body_models, "smpl", motion.gender)
+        world = model.joints({"global_orient": pose[usable, :3], "body_pose": pose[usable, 3:],
+                              "betas": betas[usable], "transl": motion.trans[usable]})
+        joints[usable] = world @ WORLD_TO_CAMERA.T
+        # The root turns about the rest pelvis: the translation that places the turned body where it was.
+        pelvis = model.joints({"global_orient": np.zeros((int(usable.sum()), 3)), "betas": betas[usable]})[:, 8]
+        transl[usable] = (motion.trans[usable] + pelvis) @ WORLD_TO_CAMERA.T - pelvis
+        turned = Rotation.from_matrix(WORLD_TO_CAMERA) * Rotation.from_rotvec(pose[usable, :3].astype(np.float64))
+        pose[usable, :3] = turned.as_rotvec()
+    usable, fit_why = _fit_why(np.ones(frames, bool), "", finite)
+    status = np.where(usable, quality.OK, quality.BAD_FIT).astype(np.uint8)
+    starts, texts = _why_runs(raw, fit_why)
+    return {"keypoints": np.zeros((frames, NUM_BODY_25, 3), np.float32),
+            "projected": np.full((frames, NUM_BODY_25, 2), np.nan, np.float32),
+            "pixels_per_metre": np.full(frames, np.nan, np.float32), "status": status,
+            "person": np.zeros(frames, np.int16), "why_start": starts, "why": texts, "problems": [],
+            "pose": pose, "betas": betas, "joints": joints, "transl": transl, "body_model": "smpl",
+            "projection": {"kind": "none"}}
 
 
 def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | None) -> dict:
@@ -156,17 +259,23 @@ def _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, f
         why[frame] = problem
     why = np.where(status == quality.NO_KEYPOINTS, why, fit_why)
     why[status == quality.OK] = ""
-    starts = np.flatnonzero(np.r_[True, why[1:] != why[:-1]]) if frames else np.zeros(0, np.int64)
-    prefix = f"{raw}{os.sep}"
-    texts = np.array([str(w).replace(prefix, "") for w in why[starts]], dtype=object)
+    starts, texts = _why_runs(raw, why)
     return {"keypoints": keypoints, "projected": projected, "pixels_per_metre": ppm, "status": status,
-            "person": person.astype(np.int16), "why_start": starts.astype(np.int64), "why": texts,
-            "problems": problems, **fit}
+            "person": person.astype(np.int16), "why_start": starts, "why": texts, "problems": problems, **fit}
+
+
+def _why_runs(raw, why: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(F,) why texts as runs: each run's first frame and its text (paths relative to RAW)."""
+    starts = np.flatnonzero(np.r_[True, why[1:] != why[:-1]]) if len(why) else np.zeros(0, np.int64)
+    prefix = f"{raw}{os.sep}"
+    return starts.astype(np.int64), np.array([str(w).replace(prefix, "") for w in why[starts]], dtype=object)
 
 
 def reproject(f: h5py.File, joints: np.ndarray, start: int) -> np.ndarray:
     """Joints (n, 25, 3) of frames ``start``.. of an extract file projected as extract projected its fit's."""
     projection = json.loads(f.attrs["projection"])
+    if projection["kind"] == "none":  # mocap: nothing to project into
+        return np.full(joints.shape[:-1] + (2,), np.nan, np.float32)
     if projection["kind"] == "weak":
         cam = f["camera"][start:start + len(joints)]
         return camera.weak_perspective(joints, cam, int(f.attrs["width"]), int(f.attrs["height"])).astype(np.float32)
@@ -210,9 +319,9 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
     fingerprint = manifest.digest(VERSION, params, row["fingerprint"])[:20]
     if target.exists() and (done := _reusable(target, fingerprint)) is not None:
         return done
-    data = _prox(raw, row, params, layout, body_models) if kind == "prox" else _charades(raw, row, params)
+    data = {"prox": _prox, "amass": _amass, "charades": _charades}[kind](raw, row, params, layout, body_models)
     usable = ~np.isin(data["status"], (quality.NO_FIT, quality.BAD_FIT))
-    motion = scores.frame_scores(data["joints"], data["transl"], data["pose"], data["betas"], float(row["fps"]), usable)
+    motion = scores.frame_scores(data["joints"], data["pose"], data["betas"], float(row["fps"]), usable)
     data.update({f"score_{name}": values for name, values in motion.items()})
     problems = data.pop("problems")
     body_model = data.pop("body_model")
@@ -255,7 +364,7 @@ def read(extract_dir: Path, video: str, sha256: str | None) -> h5py.File:
 def plan(step: Step) -> Plan:
     layout = step.upstream["layout"]
     body_stamp = None
-    if layout["kind"] == "prox":
+    if layout["kind"] in ("prox", "amass") or layout.get("fits_format") == "wham":  # fits through a body model
         from ..body import ENV
         body_stamp = [step.ctx.body_models or os.environ.get(ENV)]
     return Plan([body_stamp], functools.partial(_extract_all, step))

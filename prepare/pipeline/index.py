@@ -4,6 +4,10 @@ A rejected video's frames are accounted for all the same, counted from the best 
 (``frames_from``): its container, else its keypoint files (highest frame number + 1), else its annotated
 length at the dataset's median frame rate; a container whose duration disagrees with the annotated
 length by more than ``max_length_mismatch_s`` rejects the video. Messages name files relative to RAW.
+
+AMASS + BABEL (kind "amass"): one row per BABEL sequence whose AMASS file is under RAW (the sequences of
+AMASS parts not downloaded are counted, not listed); its frames and rate from the npz, its actions BABEL's
+seconds, one per action category (coded as ``amass.read_categories``).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from pathlib import Path
 
 from .. import executor, manifest, segments
 from ..errors import PrepareError
-from ..formats import charades, openpose, prox, video
+from ..formats import amass, charades, openpose, prox, video
 from ..layout import Layout, load as load_layout, safe_id
 from . import Context, Plan, Step, plural, read_csv, write_csv
 
@@ -70,6 +74,31 @@ def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
     return _once(rows)
 
 
+def _amass_videos(layout: Layout, raw: Path) -> tuple[list[dict], int]:
+    """The BABEL sequences whose AMASS file is there, and how many name a file that is not."""
+    codes = {name: code for code, name in amass.read_categories(raw / layout.classes).items()}
+    rows, absent, found = [], 0, False
+    for split, name in layout.annotations.items():
+        if not (raw / name).exists():
+            continue  # a dataset may ship one split only
+        found = True
+        for seq in amass.read_babel(raw / name):
+            try:
+                motion = amass.amass_path(raw / layout.motion, seq.feat_p)
+            except PrepareError:
+                absent += 1
+                continue
+            actions = [(codes.get(c, c.replace(" ", "_")), a.start, a.end) for a in seq.actions for c in a.categories]
+            where = _rel(motion, raw) if safe_id(seq.sid) else ""
+            rows.append({"id": seq.sid, "split": split, "video": where, "keypoints": "", "fits": where,
+                         "length": repr(seq.duration), "actions": segments.format_times(actions),
+                         "problem": None if where else f"BABEL sequence id {seq.sid!r} is not a plain name; no file "
+                                                       "is read or written for it"})
+    if not found:
+        raise PrepareError(raw, f"no annotation file found ({', '.join(layout.annotations.values())})")
+    return _once(rows), absent
+
+
 def _prox_videos(layout: Layout, raw: Path) -> list[dict]:
     recordings = raw / layout.recordings
     if not recordings.is_dir():
@@ -92,6 +121,8 @@ def _stamp(raw: Path, row: dict) -> str:
     """A per-video fingerprint of its raw inputs (sizes and mtimes)."""
     if not row["video"]:
         return manifest.digest(row["split"], row["problem"])[:20]
+    if not row["keypoints"]:  # mocap: one motion file
+        return manifest.digest(row["split"], row["actions"], manifest.file_stamp(raw / row["video"]))[:20]
     video, keypoints, fits = (raw / row[k] for k in ("video", "keypoints", "fits"))
     stamp = manifest.folder_stamp if video.is_dir() else manifest.file_stamp
     fit_stamp = manifest.folder_stamp(fits) if fits.is_dir() else manifest.file_stamp(fits)
@@ -104,12 +135,13 @@ def _probe(raw: Path, kind: str, tolerance: float, row: dict) -> dict:
     if not row["video"]:
         return {**row, "has_video": False, "has_keypoints": False, "has_fits": False, "status": "video_rejected",
                 "message": row["problem"], "fps": "", "frames": "", "frames_from": "", "width": "", "height": ""}
-    row = {**row, "has_video": video_path.exists(), "has_keypoints": keypoints.is_dir(), "has_fits": fits.exists(),
+    row = {**row, "has_video": video_path.exists(), "has_keypoints": bool(row["keypoints"]) and keypoints.is_dir(),
+           "has_fits": fits.exists(),
            "status": "ok", "message": "", "fps": "", "frames": "", "frames_from": "", "width": "", "height": ""}
     try:
         if row["problem"]:
             raise PrepareError(None, row["problem"])
-        info = prox.probe(video_path) if kind == "prox" else video.probe(video_path)
+        info = {"prox": prox.probe, "amass": amass.probe}.get(kind, video.probe)(video_path)
         row.update(fps=repr(info.fps), frames=info.frames, frames_from="container", width=info.width,
                    height=info.height)
         lasts = info.frames / info.fps
@@ -118,7 +150,7 @@ def _probe(raw: Path, kind: str, tolerance: float, row: dict) -> dict:
                                            f"is annotated as {float(row['length']):g} s")
     except PrepareError as exc:
         row.update(status="video_rejected", message=str(exc).replace(f"{raw}{os.sep}", ""))
-        if not row["frames_from"] and keypoints.is_dir():
+        if not row["frames_from"] and row["has_keypoints"]:
             names = [n for n in os.listdir(keypoints) if n.endswith(openpose.SUFFIX)]
             numbers = [i for i in map(openpose.frame_index, names) if i is not None]
             if names:
@@ -143,7 +175,11 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
     if not raw.is_dir():
         raise PrepareError(raw, "raw dataset folder not found")
     layout = load_layout(dataset)
-    rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
+    absent = None
+    if layout.kind == "amass":
+        rows, absent = _amass_videos(layout, raw)
+    else:
+        rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
     # Here, not on a cluster: reading sizes and mtimes is cheap, and a rerun with nothing to do starts none.
     stamps = executor.run(functools.partial(_stamp, raw), rows, ctx.jobs, "fingerprint", here=True)
     failed = next((s for s in stamps if isinstance(s, executor.Failure)), None)
@@ -152,7 +188,7 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
     classes_path = raw / layout.classes
 
     def work():
-        classes = charades.read_code_file(classes_path)
+        classes = amass.read_categories(classes_path) if layout.kind == "amass" else charades.read_code_file(classes_path)
         probe = functools.partial(_probe, raw, layout.kind, step.params["max_length_mismatch_s"])
         found = [{**p, "fingerprint": s} for p, s in zip(executor.run(probe, rows, ctx.jobs, "index"), stamps)]
         _count_the_rest(found)
@@ -161,6 +197,8 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
         counts = {"videos": len(found), "videos_rejected": sum(r["status"] != "ok" for r in found),
                   "frames": sum(int(r["frames"] or 0) for r in found),
                   "missing": {k: sum(not r[f"has_{k}"] for r in found) for k in ("video", "keypoints", "fits")}}
+        if absent is not None:
+            counts["sequences_without_motion"] = absent
         return counts, {"dataset": dataset, "raw": str(raw), "layout": layout.as_dict()}
 
     inputs = [dataset, layout.as_dict(), str(raw), stamps, manifest.file_stamp(classes_path),
@@ -169,9 +207,13 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
 
 
 def notes(ctx: Context, found: dict) -> list[str]:
-    rejected = found["counts"]["videos_rejected"]
-    return [f"{plural(rejected, 'video')} rejected, each with its reason in {ctx.folder('index') / 'videos.csv'} (message)"] \
+    rejected, absent = found["counts"]["videos_rejected"], found["counts"].get("sequences_without_motion")
+    said = [f"{plural(rejected, 'video')} rejected, each with its reason in {ctx.folder('index') / 'videos.csv'} (message)"] \
         if rejected else []
+    if absent:
+        said.append(f"{plural(absent, 'BABEL sequence')} without its AMASS file under RAW, not listed (AMASS parts "
+                    "not downloaded?)")
+    return said
 
 
 def videos(ctx: Context) -> list[dict]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import functools
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
@@ -53,7 +54,8 @@ def filter_video(extract_dir: Path, params: FilterParams, limits: scores.Limits,
         ppm, status, why = f["pixels_per_metre"][:], f["status"][:], extract.read_why(f)
         fps, frames = float(f.attrs["fps"]), int(f.attrs["frames"])
         motion = {name: f[f"score_{name}"][:] for name in limits.values}
-    verdict = quality.judge(projected, keypoints, ppm, params)
+        projects = json.loads(f.attrs["projection"])["kind"] != "none"
+    verdict = quality.judge(projected, keypoints, ppm, params) if projects else _unjudged(frames, params)
     beyond = limits.beyond(motion)
     implausible = np.logical_or.reduce(list(beyond.values())) if beyond else None
     reason = quality.decide(status, verdict, params.min_length, implausible)
@@ -69,6 +71,12 @@ def filter_video(extract_dir: Path, params: FilterParams, limits: scores.Limits,
             "detail": _details(reason, why, verdict, params, limits, motion)[dropped],
             "actions_dropped": [(row["id"], *action) for action in dropped_actions],
             "counts": np.bincount(reason[dropped], minlength=len(REASONS)).tolist()}
+
+
+def _unjudged(frames: int, params: FilterParams) -> quality.FrameVerdict:
+    """The verdict on frames with nothing to compare (mocap: no image, no keypoints): none is bad."""
+    zeros = np.zeros(frames, np.int64)
+    return quality.FrameVerdict(zeros, zeros, np.full(frames, np.nan), np.zeros(frames, bool), params.max_bad_joints)
 
 
 def _details(reason: np.ndarray, why: np.ndarray, verdict: quality.FrameVerdict, params: FilterParams,
@@ -202,7 +210,7 @@ def dry_run(ctx, params: dict) -> tuple[dict, dict]:
 
 HINTS = {"no_keypoints": "are the OpenPose files where the layout expects them?",
          "no_fit": "are the fit files where the layout expects them?",
-         "bad_fit": "the fits hold values that are not finite",
+         "bad_fit": "the fits hold values that are not finite, a camera scale or head depth that is not positive",
          "deviation": "is filter.tau or filter.min_confidence too strict for this data?",
          "implausible": "are the thresholds on the motion scores (filter.max_jerk and the like) too strict?",
          "short_segment": "is filter.min_length longer than the good runs?",

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..errors import PrepareError
-from ..export import even_ends, write_bvh, write_meshes, write_npz  # noqa: F401  (the writers' old home)
+from ..export import even_ends
 from ..rotation import six_d_to_axis_angle
 from .train import load, torch_threads
 

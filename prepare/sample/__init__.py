@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import os
 import pickle
 import shutil
@@ -36,10 +37,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .. import camera, executor, layout as layouts
-from ..formats import charades, openpose, prox, video
+from ..formats import charades, openpose, prox, video, wham
+from ..formats.record import MODEL_JOINTS, MotionRecord
 from ..joints import BODY_25_LIMBS
 from . import actions as eval_actions
-from . import bodymodel, motion, skeleton
+from . import bodymodel, importers, motion, skeleton
 
 CHARADES_SIZE = (320, 240)
 WEAK_SCALE = 0.6  # VIBE's sx: 96 pixels per metre on a 320-pixel-wide frame, a head is ~19 px
@@ -72,6 +74,7 @@ class Template:
     truncated_video: bool = False
     bad_actions: bool = False  # one past the end, one with start > end
     openpose_version: float = 1.3
+    mocap_model: str = "smplh"  # AMASS: the file's model (smplh: SMPL+H G, smplx: SMPL-X G)
 
 
 TEMPLATES = (
@@ -94,6 +97,18 @@ PROX_TEMPLATES = (
 )
 
 
+# AMASS + BABEL: a plain SMPL+H G sequence; a test one (BABEL's val) at 120 fps whose fit fails for 10 frames;
+# an SMPL-X G one; one BABEL names whose file is not there (skipped); one whose file is truncated (rejected).
+AMASS_TEMPLATES = (
+    Template(60.0, 8.0),
+    Template(120.0, 6.0, split="test", nan_fits=(200, 210)),
+    Template(30.0, 8.0, mocap_model="smplx"),
+    Template(60.0, 6.0, no_fit_file=True),
+    Template(60.0, 6.0, truncated_video=True),
+)
+SMPL_UP_TO_Z_UP = Rotation.from_rotvec([np.pi / 2, 0, 0])  # the skeleton's y-up frame into AMASS's z-up world
+
+
 PROFILES = ("default", "eval")
 EVAL_VIDEOS = 560  # the eval profile's default size: >= 100 instances of each of its 32 classes
 EVAL_FPS = 30.0
@@ -104,7 +119,11 @@ EVAL_DRIFT = 0.5  # the share of 8-action videos whose fit drifts for 15-25 fram
 
 def write(dataset: str, out: str | os.PathLike, videos: int | None = None, seed: int = 0,
           seconds: float | None = None, jobs: int = 1, profile: str = "default") -> Path:
-    """Write the sample raw dataset ``dataset`` (charades, charades-ego, prox) into ``out``.
+    """Write the sample raw dataset ``dataset`` (one of ``layout.DATASETS``) into ``out``.
+
+    phalp, pare and wham are the Charades sample with each video's fits in that format (wham with a
+    synthetic SMPL model); amass writes AMASS files, BABEL labels and a synthetic SMPL model (default
+    profile only).
 
     ``profile="default"``: ``videos`` cycles through the templates and ``seconds`` makes every video
     that long. ``profile="eval"``: ``videos`` sequences (default ``EVAL_VIDEOS``) planned by
@@ -121,13 +140,19 @@ def write(dataset: str, out: str | os.PathLike, videos: int | None = None, seed:
             raise ValueError("seconds does not apply to the eval profile: its videos last as long as their actions")
         source: _Default | _Eval = _Eval(videos or EVAL_VIDEOS, seed)
     else:
-        templates = PROX_TEMPLATES if layout.kind == "prox" else TEMPLATES
+        templates = {"prox": PROX_TEMPLATES, "amass": AMASS_TEMPLATES}.get(layout.kind, TEMPLATES)
         if seconds:
             templates = tuple(dataclasses.replace(t, seconds=seconds) for t in templates)
         source = _Default(templates, videos or len(templates))
     if layout.kind == "prox":
         _write_prox(layout, out, source, seed, jobs)
+    elif layout.kind == "amass":
+        if profile == "eval":
+            raise ValueError("the amass sample has the default profile only")
+        _write_amass(layout, out, source, seed)
     else:
+        if layout.fits_format == "wham":
+            bodymodel.write_smpl(out / layout.body_models)
         _write_charades(layout, out, source, seed, dataset == "charades-ego", jobs)
     return out
 
@@ -334,7 +359,7 @@ def _write_charades_video(layout: layouts.Layout, out: Path, source, seed: int, 
     if not template.no_fit_file:
         fit_path = out / layout.fits.format(id=video_id)
         fit_path.parent.mkdir(parents=True, exist_ok=True)
-        joblib.dump(tracks, fit_path)
+        _write_fits(layout.fits_format, fit_path, tracks, video_id, template.fps)
 
     video_path = out / layout.videos.format(id=video_id)
     video_path.parent.mkdir(parents=True, exist_ok=True)
@@ -366,6 +391,39 @@ def _write_charades_video(layout: layouts.Layout, out: Path, source, seed: int, 
         descriptions=[f"A person moves through {len(actions)} actions."],
         egocentric=video_id.endswith("EGO") if ego else None,
         charades_video=video_id.removesuffix("EGO") if ego else None)
+
+
+def _write_fits(fits_format: str, path: Path, tracks: dict, video_id: str, fps: float) -> None:
+    """The sample's VIBE tracks in ``fits_format``, as that project's code writes its file."""
+    if fits_format == "vibe":
+        joblib.dump(tracks, path)
+        return
+    width, height = CHARADES_SIZE
+    records = [MotionRecord("smpl", t["pose"], t["betas"], t["frame_ids"], fps, "camera", joints=t["joints3d"][:, :25],
+                            cam=t["orig_cam"], track_id=track_id) for track_id, t in sorted(tracks.items())]
+    if fits_format == "phalp":
+        for record in records:
+            record.trans = importers.phalp_cameras(record, width, height)[1]
+        importers.write_phalp(path, records, width, height, video=video_id)
+    elif fits_format == "pare":
+        importers.write_pare(path, records, width, height)
+    else:
+        importers.write_wham(path, [_wham_record(r, width) for r in records])
+
+
+def _wham_record(weak: MotionRecord, width: int) -> MotionRecord:
+    """The camera-frame SMPL motion WHAM would give for a weak-perspective fit: the translation that its
+    pinhole camera (focal length the image diagonal) projects like the weak camera at the body's origin;
+    NaN where the fit is."""
+    sx, tx, ty = (weak.cam[:, i].astype(np.float64) for i in (0, 2, 3))
+    focal = wham.intrinsics(*CHARADES_SIZE)[0, 0]
+    trans = np.stack([tx, ty, 2 * focal / (sx * width)], axis=1)
+    trans[~np.isfinite(weak.joints).all(axis=(1, 2))] = np.nan
+    world_root = (TURN_TO_CAMERA.inv() * Rotation.from_rotvec(weak.pose[:, :3].astype(np.float64))).as_rotvec()
+    return MotionRecord("smpl", weak.pose, weak.betas, weak.frame_ids, weak.fps, "camera",
+                        trans=trans.astype(np.float32), track_id=weak.track_id,
+                        extra={"pose_world": np.concatenate([world_root, weak.pose[:, 3:]], axis=1).astype(np.float32),
+                               "trans_world": (trans * [1, -1, -1]).astype(np.float32)})
 
 
 def _vibe_track(frame_ids, pose, betas, joints, cam, true_2d, rng, template: Template) -> dict:
@@ -486,3 +544,43 @@ def _write_prox_recording(layout: layouts.Layout, out: Path, source, seed: int, 
 
 def _json_matrix(matrix: np.ndarray) -> str:
     return "[\n" + ",\n".join("  [" + ", ".join(f"{v:.6f}" for v in row) + "]" for row in matrix) + "\n]\n"
+
+
+# --- AMASS + BABEL ----------------------------------------------------------------------------
+
+def _write_amass(layout: layouts.Layout, out: Path, source, seed: int) -> None:
+    """AMASS files (SMPL+H G or SMPL-X G, z up) of the sample's motion, BABEL labels over them in seconds
+    (each action its own category; a "transition" BABEL's class list lacks), the class list and a synthetic
+    SMPL model."""
+    categories = [name.lower() for name in source.classes.values()]
+    (out / layout.classes).write_text(json.dumps({c: i for i, c in enumerate(categories)}, indent=2), encoding="utf-8")
+    bodymodel.write_smpl(out / layout.body_models)
+    splits: dict[str, list] = {"train": [], "test": []}
+    for i in range(source.count):
+        template = source.template(i)
+        rng = np.random.default_rng([seed, 2000 + i])
+        frames = int(round(template.seconds * template.fps))
+        actions, pose, shift, betas, scale = source.motion(i, rng, frames, template.fps)
+        model = template.mocap_model
+        poses = np.zeros((frames, 3 * MODEL_JOINTS[model]))
+        poses[:, :66] = pose[:, :66]
+        poses[:, :3] = (SMPL_UP_TO_Z_UP * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
+        trans = SMPL_UP_TO_Z_UP.apply(shift) + [0.0, 0.0, 0.95 * scale]
+        if template.nan_fits:
+            trans[slice(*template.nan_fits)] = np.nan
+        record = MotionRecord(model, poses.astype(np.float32), np.tile(np.r_[betas, np.zeros(6)], (frames, 1)),
+                              np.arange(frames), template.fps, "world-z-up", trans=trans.astype(np.float32),
+                              gender=("male", "female")[i % 2])
+        feat_p = f"CMU/CMU/{i + 1:02d}/{i + 1:02d}_01_{'stageii' if model == 'smplx' else 'poses'}.npz"
+        if not template.no_fit_file:
+            path = importers.write_amass(out / layout.motion / Path(feat_p).relative_to("CMU"), record)
+            if template.truncated_video:
+                path.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 5])
+        labels = [(categories[list(source.classes).index(code)], categories[list(source.classes).index(code)], start,
+                   end) for code, start, end in actions]
+        if i == 0:
+            labels.append(("transition", "transition", round(actions[0][2] - 0.2, 2), round(actions[1][1] + 0.2, 2)))
+        splits[template.split].append(importers.babel_sequence(1000 + i, feat_p, round(frames / template.fps, 2),
+                                                               labels))
+    for split, path in layout.annotations.items():
+        importers.write_babel(out / path, splits[split])
