@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 
 from prepare.errors import PrepareError
-from prepare.formats import fits
+from prepare.formats import fits, record
 
 
 def test_sample_vibe_file(charades_raw):
     tracks = fits.read_vibe(charades_raw / "vibe" / "S0000" / "vibe_output.pkl")
     assert sorted(t.track_id for t in tracks) == [0, 1]
-    subject = fits.subject_track(tracks)
+    subject = record.subject([record.from_vibe(t, 30.0) for t in tracks])
     assert subject.track_id == 1 and len(subject.frame_ids) == 300
     assert subject.joints.shape == (300, 25, 3) and subject.cam.shape == (300, 4) and subject.pose.shape == (300, 72)
 
@@ -21,7 +21,8 @@ def test_subject_is_the_track_covering_most_frames(tmp_path):
         return {"pose": np.zeros((n, 72)), "betas": np.zeros((n, 10)), "joints3d": np.zeros((n, 49, 3)),
                 "orig_cam": np.ones((n, 4)), "frame_ids": np.arange(start, start + n)}
     joblib.dump({3: track(10), 7: track(40, 5), 9: track(40, 50)}, tmp_path / "v.pkl")
-    assert fits.subject_track(fits.read_vibe(tmp_path / "v.pkl")).track_id == 7  # ties go to the lower id
+    tracks = fits.read_vibe(tmp_path / "v.pkl")
+    assert record.subject([record.from_vibe(t, 30.0) for t in tracks]).track_id == 7  # ties go to the lower id
 
 
 @pytest.mark.parametrize("change, problem", [

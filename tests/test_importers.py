@@ -71,8 +71,8 @@ def test_vibe_track_becomes_a_record(tmp_path):
     tracks = fits.read_vibe(tmp_path / "vibe_output.pkl")
     records = [from_vibe(t, 25.0) for t in tracks]
     chosen = subject(records)
-    assert chosen.track_id == fits.subject_track(tracks).track_id == 6
-    vibe = fits.subject_track(tracks)
+    vibe = next(t for t in tracks if t.track_id == 6)  # covers the most frames
+    assert chosen.track_id == 6
     assert chosen.body_model == "smpl" and chosen.frame == "camera" and chosen.trans is None and chosen.fps == 25.0
     for got, want in ((chosen.pose, vibe.pose), (chosen.joints, vibe.joints), (chosen.cam, vibe.cam),
                       (chosen.frame_ids, vibe.frame_ids)):

@@ -71,13 +71,6 @@ def read_vibe(path: str | os.PathLike, max_bytes: int = pickles.MAX_BYTES) -> li
     return tracks
 
 
-def subject_track(tracks: list[VibeTrack]) -> VibeTrack | None:
-    """The subject: the track covering most frames (ties: the lowest track id)."""
-    if not tracks:
-        return None
-    return max(tracks, key=lambda t: (len(np.unique(t.frame_ids)), -t.track_id))
-
-
 def read_proxd(path: str | os.PathLike, max_bytes: int = pickles.MAX_BYTES) -> dict[str, np.ndarray]:
     """Read one PROXD frame fit into flat float32 vectors keyed like smplx's SMPL-X inputs."""
     data = pickles.load(path, max_bytes)

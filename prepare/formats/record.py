@@ -175,7 +175,7 @@ def from_vibe(track, fps: float | Fraction) -> MotionRecord:
 
 
 def subject(records: list[MotionRecord]) -> MotionRecord | None:
-    """The subject: the record covering most frames (ties: the lowest track id), as ``fits.subject_track``."""
+    """The subject: the record covering most frames (ties: the lowest track id)."""
     if not records:
         return None
     return max(records, key=lambda r: (len(np.unique(r.frame_ids)), -(r.track_id or 0)))

@@ -58,14 +58,15 @@ def _fit_why(has_fit: np.ndarray, missing, checks: dict[str, np.ndarray]) -> tup
     return has_fit & sound, why
 
 
-FIT_READERS = {"phalp": phalp.read, "pare": pare.read, "wham": wham.read}  # layout fits_format -> reader
+def _vibe(path: Path, fps: float, max_bytes: int) -> list[record.MotionRecord]:
+    return [record.from_vibe(track, fps) for track in fits.read_vibe(path, max_bytes)]
+
+
+FIT_READERS = {"vibe": _vibe, "phalp": phalp.read, "pare": pare.read, "wham": wham.read}  # layout fits_format
 
 
 def _subject(fit_path: Path, fits_format: str, fps: float, max_bytes: int) -> record.MotionRecord | None:
     """The subject's record in a fit file of ``fits_format`` (the person covering most frames), or None."""
-    if fits_format == "vibe":
-        track = fits.subject_track(fits.read_vibe(fit_path, max_bytes))
-        return None if track is None else record.from_vibe(track, fps)
     return record.subject(FIT_READERS[fits_format](fit_path, fps, max_bytes))
 
 
