@@ -198,6 +198,9 @@ def index(dataset, raw, work, config, overrides, jobs, scheduler, force):
 
 dry_run_option = click.option("--dry-run", is_flag=True,
                               help="Print what these settings would keep and drop, per reason, and write nothing.")
+plot_option = click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                           help="With --dry-run: also draw the frames kept and dropped per reason, as the filter ran "
+                                "and as proposed, into this PNG file.")
 
 
 def _stage_command(name, doc, dry_run=False):
@@ -205,16 +208,23 @@ def _stage_command(name, doc, dry_run=False):
     @stage_options
     @body_option
     @_domain_errors
-    def command(work, config, overrides, jobs, scheduler, force, body_models, dry_run=False):
+    def command(work, config, overrides, jobs, scheduler, force, body_models, dry_run=False, plot=None):
         from .pipeline import run as run_stage
         ctx = _context(work, overrides, jobs, force, body_models, config, scheduler)
+        if plot is not None and not dry_run:
+            raise click.UsageError("--plot goes with --dry-run")
         if dry_run:
             from . import summary
             from .pipeline.selection import dry_run as judge
-            click.echo(summary.dry_run(*judge(ctx, ctx.params[name])))
+            counts, limits = judge(ctx, ctx.params[name])
+            click.echo(summary.dry_run(counts, limits))
+            if plot is not None:
+                from . import report
+                report.dry_run(ctx.upstream(name)["counts"], counts, plot, " ".join(overrides) or "the same settings")
+                click.echo(f"plot: {plot}", err=True)
             return
         _report(run_stage(ctx, name), work)
-    return dry_run_option(command) if dry_run else command
+    return plot_option(dry_run_option(command)) if dry_run else command
 
 
 _stage_command("extract", "Per video: the subject's fit, projected joints and matching keypoints (WORK/extract/).")

@@ -175,6 +175,22 @@ def histogram(values, path: Path, title: str, xlabel: str, bins=20) -> None:
     _save(fig, path)
 
 
+def dry_run(now: dict, proposed: dict, path: Path, title: str) -> None:
+    """Frames kept and dropped per reason by the filter as it ran (``now``) and with a proposed setting
+    (``proposed``): the counts of two filter runs, side by side."""
+    labels = ["kept", *REASONS]
+    values = [[counts["frames_kept"], *(counts["frames_dropped"].get(r, 0) for r in REASONS)] for counts in (now, proposed)]
+    fig, ax = _pyplot().subplots(figsize=(7, 3.2), layout="constrained")
+    y = np.arange(len(labels))
+    ax.barh(y - 0.2, values[0], height=0.4, color="#c9d6e8", label="as it ran")
+    ax.barh(y + 0.2, values[1], height=0.4, color=[COLOURS[name] for name in labels], label="proposed")
+    ax.set_yticks(y, labels, fontsize=8)
+    ax.invert_yaxis()
+    ax.set(xlabel="frames", title=title)
+    ax.legend(loc="lower right", fontsize=8)
+    _save(fig, path)
+
+
 def coverage(before: dict[str, int], after: dict[str, int], names: dict[str, str], path: Path, top: int = 30) -> None:
     """Frames per class annotated in the input, and kept in the shards (the classes with most frames)."""
     codes = sorted(before, key=lambda c: -before[c])[:top]

@@ -136,3 +136,19 @@ def test_a_smoothed_build_reports_jitter_and_reprojection_before_and_after(chara
     page = (work / "reports" / "index.html").read_text()
     assert "<h2>Smoothing</h2>" in page and f"{found['jerk_smoothed']}" in page
     assert "<h2>Smoothing</h2>" not in (charades_work / "reports" / "index.html").read_text()
+
+
+def test_the_dry_run_draws_the_proposal_beside_the_run(charades_work, tmp_path):
+    import cv2
+    plots = {}
+    for setting in ("filter.max_jerk=p95", "filter.max_jerk=p50"):
+        plots[setting] = tmp_path / f"{setting[-3:]}.png"
+        result = CliRunner().invoke(cli.main, ["filter", "--work", str(charades_work), "--dry-run", "--set", setting,
+                                               "--plot", str(plots[setting])], catch_exceptions=False)
+        assert result.exit_code == 0
+    images = [cv2.imread(str(p)) for p in plots.values()]
+    assert all(i is not None and i.shape[1] > 400 for i in images)
+    assert images[0].shape != images[1].shape or (images[0] != images[1]).any()  # other proposals, other bars
+    result = CliRunner().invoke(cli.main, ["filter", "--work", str(tmp_path), "--plot", str(tmp_path / "x.png")],
+                                catch_exceptions=False)
+    assert result.exit_code == 2 and "--plot goes with --dry-run" in result.output
