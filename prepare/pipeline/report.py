@@ -243,6 +243,7 @@ def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pag
     t = contents["totals"]
     share = (lambda n: f"{100 * n / t['frames_in']:.1f} %") if t["frames_in"] else (lambda n: "")
     summary = [("videos", "videos", t["videos"], ""), ("videos rejected", "videos_rejected", t["videos_rejected"], ""),
+               ("videos that kept no frame", "videos_empty", t.get("videos_empty", 0), ""),
                ("frames in", "frames_in", t["frames_in"], ""),
                ("frames kept", "frames_kept", t["frames_kept"], share(t["frames_kept"])),
                ("sequences", "sequences", t["sequences"], ""), ("actions in sequences", "actions", t["actions"], "")]
