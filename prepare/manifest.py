@@ -158,15 +158,3 @@ def publish(new: Path, link: Path) -> Path:
         if old != previous:
             shutil.rmtree(old, ignore_errors=True)
     return current
-
-
-def replace_folder(new: Path, target: Path) -> None:
-    """Swap a completely written folder into place."""
-    old = target.with_name(f".{target.name}.old")
-    if old.exists():
-        shutil.rmtree(old)
-    if target.exists():
-        os.replace(target, old)
-    os.replace(new, target)
-    if old.exists():
-        shutil.rmtree(old)

@@ -2,7 +2,8 @@
 
 Writes ``WORK/reports/index.html`` (the dataset), ``videos/<video>.html`` with a timeline, the dropped
 runs and their overlays per video, and ``videos.csv``, ``frames.csv``, ``segments.csv`` for pandas.
-Everything but the header's date and command line is a function of the inputs and parameters.
+Everything but the header's date and command line is a function of the inputs and parameters. The
+folder is written whole, then made the generation that the link ``WORK/reports`` points to.
 """
 
 from __future__ import annotations
@@ -232,7 +233,7 @@ def work(step: Step) -> tuple[dict, dict]:
     for name in ("videos.csv", "frames.csv"):
         shutil.copyfile(ctx.folder("filter") / name, partial / name)
     shutil.copyfile(ctx.folder("shard") / "sequences.csv", partial / "segments.csv")
-    manifest.replace_folder(partial, out)
+    manifest.publish(partial, out)
     counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
     return counts, {"index": str(out / "index.html")}
 
