@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import functools
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +45,7 @@ class VideoRows:
     dropped: list[int]  # frames per reason, in REASONS order
     video: list
     selection: list[list]
-    frame_rows: Iterable[list]
+    frame_rows: str  # frames.csv's rows of the video, as CSV text (made where the video was judged)
     actions: list[tuple]
 
 
@@ -100,6 +101,17 @@ def _number(value: float) -> str:
     return "" if not np.isfinite(value) else f"{value:.4g}"
 
 
+def _csv(rows: Iterable[list]) -> str:
+    text = io.StringIO()
+    csv.writer(text, lineterminator="\n").writerows(rows)
+    return text.getvalue()
+
+
+def judge_video(extract_dir: Path, params: FilterParams, limits: scores.Limits, classes: dict, row: dict) -> VideoRows:
+    """One video's rows (``filter_video`` in a worker: the rows are made where the video is judged)."""
+    return _video_rows(row, filter_video(extract_dir, params, limits, classes, row), row["message"])
+
+
 def _video_rows(row: dict, result, message: str) -> VideoRows:
     """One video's rows from its result (None or a Failure: the video is rejected, every frame with it)."""
     if result is None or isinstance(result, executor.Failure):
@@ -109,7 +121,7 @@ def _video_rows(row: dict, result, message: str) -> VideoRows:
         counts[REASONS.index("video_rejected")] = frames
         dropped = ([row["id"], f, "video_rejected", "", "", "", "", message] for f in range(frames))
         video = [row["id"], row["split"], "video_rejected", frames, 0, *counts, message]
-        return VideoRows("video_rejected", frames, 0, counts, video, [], dropped, [])
+        return VideoRows("video_rejected", frames, 0, counts, video, [], _csv(dropped), [])
     frames, counts = result["frames"], result["counts"]
     selection = [[row["id"], k, row["split"], a, b, b - a, repr(result["fps"]), segments.format_actions(acts),
                   segments.format_seconds(acts)] for k, a, b, acts in result["segments"]]
@@ -120,7 +132,7 @@ def _video_rows(row: dict, result, message: str) -> VideoRows:
     kept = frames - sum(counts)
     status = "ok" if kept else "empty"
     video = [row["id"], row["split"], status, frames, kept, *counts, message]
-    return VideoRows(status, frames, kept, counts, video, selection, dropped, result["actions_dropped"])
+    return VideoRows(status, frames, kept, counts, video, selection, _csv(dropped), result["actions_dropped"])
 
 
 def _videos(ctx, params: dict):
@@ -130,16 +142,19 @@ def _videos(ctx, params: dict):
     rows = index.videos(ctx)
     classes = index.classes(ctx)
     extracted = ctx.upstream("extract")["videos"]
-    todo = [{**r, "sha256": extracted[r["id"]].get("sha256")} for r in rows
-            if extracted.get(r["id"], {}).get("status") == "ok"]
+    todo = [{**r, "sha256": extracted[r["id"]].get("sha256"), "message": r["message"] or extracted[r["id"]].get("message", "")}
+            for r in rows if extracted.get(r["id"], {}).get("status") == "ok"]
     todo_ids = {r["id"] for r in todo}
     limits = scores.Limits.resolve(scores.Limits.settings(params), lambda: _samples(ctx.folder("extract"), todo))
     yield limits
-    results = executor.imap(functools.partial(filter_video, ctx.folder("extract"), rule, limits, classes), todo,
+    results = executor.imap(functools.partial(judge_video, ctx.folder("extract"), rule, limits, classes), todo,
                             ctx.jobs, "filter")
     for row in rows:
         result = next(results) if row["id"] in todo_ids else None
-        yield _video_rows(row, result, row["message"] or extracted.get(row["id"], {}).get("message", ""))
+        if isinstance(result, VideoRows):
+            yield result
+        else:  # not judged, or rejected while it was (a Failure)
+            yield _video_rows(row, result, row["message"] or extracted.get(row["id"], {}).get("message", ""))
 
 
 def _samples(extract_dir: Path, todo: list[dict]) -> dict[str, np.ndarray]:
@@ -183,16 +198,16 @@ def work(step: Step) -> tuple[dict, dict]:
     tables = {"selection": SELECTION_COLUMNS, "frames": FRAME_COLUMNS, "videos": VIDEO_COLUMNS,
               "actions_dropped": ACTION_COLUMNS}
     with contextlib.ExitStack() as stack:  # written as results arrive: one video in memory at a time
-        writers = {}
+        files, writers = {}, {}
         for name, header in tables.items():
             tmp = stack.enter_context(manifest.atomic_path(step.out / f"{name}.csv"))
-            writers[name] = csv.writer(stack.enter_context(open(tmp, "w", newline="", encoding="utf-8")),
-                                       lineterminator="\n")
+            files[name] = stack.enter_context(open(tmp, "w", newline="", encoding="utf-8"))
+            writers[name] = csv.writer(files[name], lineterminator="\n")
             writers[name].writerow(header)
         for video in videos:
             writers["videos"].writerow(video.video)
             writers["selection"].writerows(video.selection)
-            writers["frames"].writerows(video.frame_rows)
+            files["frames"].write(video.frame_rows)
             writers["actions_dropped"].writerows(video.actions)
             totals.add(video)
     return totals.counts(), {"limits": limits.values}
