@@ -92,7 +92,8 @@ def test_a_worker_that_does_not_see_a_shared_folder_is_one_error_before_any_work
 
 def test_a_dask_worker_that_dies_stops_the_stage(tmp_path):
     with executor.backend("local", 2):
-        with pytest.raises(WorkError, match="extract stopped: a Dask worker died running 3 "):
+        # the item named is the first of the batch the dead worker held, which depends on the scheduling
+        with pytest.raises(WorkError, match=r"extract stopped: a Dask worker died running [0-5] \(KilledWorker"):
             executor.run(_square_or_die, range(6), 2, "extract")
 
 
