@@ -7,7 +7,7 @@ from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
 from prepare import cli, scores
-from prepare.joints import BODY_25, SMPL_JOINTS
+from prepare.joints import SMPL_JOINTS
 from prepare.pipeline import run
 from prepare.pipeline.selection import dry_run
 

@@ -121,8 +121,7 @@ def _charades(raw: Path, row: dict, params: dict, layout: dict, body_models: str
         "betas not finite": _finite(betas), "camera scale not positive": np.nan_to_num(cam[:, 0]) > 0})
     projected = camera.weak_perspective(joints, cam, width, height).astype(np.float32)
     ppm = camera.weak_pixels_per_metre(cam, width).astype(np.float32)
-    keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
-    return _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
+    return _assemble(raw, row, people, projected, ppm, has_fit, usable, fit_why, params, problems,
                      pose=pose, betas=betas, joints=joints, transl=transl, body_model="smpl",
                      camera=cam, projection={"kind": "weak"})
 
@@ -146,9 +145,7 @@ def _pinhole_smpl(raw, row, params, layout, body_models, people, problems, has_f
     depth[usable] = joints[usable][:, HEAD, 2].mean(axis=1)
     usable, fit_why = _fit_why(has_fit, missing, {**finite, "head not in front of the camera": ~usable | (depth > 0)})
     ppm = camera.pinhole_pixels_per_metre(depth, float(matrix[0, 0])).astype(np.float32)
-    kp_dir = raw / row["keypoints"]
-    keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
-    return _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
+    return _assemble(raw, row, people, projected, ppm, has_fit, usable, fit_why, params, problems,
                      pose=pose, betas=betas, joints=joints, transl=transl, body_model="smpl",
                      projection={"kind": "pinhole", "camera_matrix": matrix.tolist(), "dist": [0.0] * 5,
                                  "mirror_width": 0})
@@ -195,8 +192,6 @@ def _amass(raw: Path, row: dict, params: dict, layout: dict, body_models: str | 
 
 
 def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | None) -> dict:
-    from ..body import load_model, model_dir
-
     color = raw / row["video"]
     names = prox.list_frames(color)
     frames, width = len(names), int(row["width"])
@@ -227,7 +222,7 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     usable = has_fit & np.logical_and.reduce(list(finite.values()))
     joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
     if usable.any():
-        model = load_model(model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None), "smplx")
+        model = _body_model(raw, layout, body_models, "smplx")
         joints[usable] = model.joints({k: v[usable] for k, v in inputs.items()})
     calibration = prox.read_calibration(raw / layout["calibration"])
     projected = camera.pinhole(joints, calibration.camera_matrix, calibration.dist)
@@ -238,16 +233,17 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     usable, fit_why = _fit_why(has_fit, missing, {**finite, "head not in front of the camera": ~usable | (depth > 0)})
     ppm = camera.pinhole_pixels_per_metre(depth, calibration.focal).astype(np.float32)
     pose = np.concatenate([inputs["global_orient"], inputs["body_pose"]], axis=1)
-    keypoints_missing = "no keypoint file for this frame" if kp_dir.is_dir() else f"no keypoint folder {row['keypoints']}"
-    return _assemble(raw, people, keypoints_missing, projected.astype(np.float32), ppm, has_fit, usable, fit_why,
+    return _assemble(raw, row, people, projected.astype(np.float32), ppm, has_fit, usable, fit_why,
                      params, problems, pose=pose, betas=inputs["betas"], joints=joints, transl=inputs["transl"],
                      body_model="smplx", projection={"kind": "pinhole", "camera_matrix": calibration.camera_matrix.tolist(),
                                                      "dist": calibration.dist.tolist(),
                                                      "mirror_width": 0 if layout["keypoints_mirrored"] else width})
 
 
-def _assemble(raw, people, keypoints_missing, projected, ppm, has_fit, usable, fit_why, params, problems,
+def _assemble(raw, row, people, projected, ppm, has_fit, usable, fit_why, params, problems,
               **fit) -> dict:
+    keypoints_missing = ("no keypoint file for this frame" if (raw / row["keypoints"]).is_dir()
+                         else f"no keypoint folder {row['keypoints']}")
     frames = len(has_fit)
     person = quality.best_person(projected, people.people, people.count, ppm, params["match_min_confidence"])
     keypoints = people.people[np.arange(frames), person]

@@ -142,7 +142,8 @@ def _videos(ctx, params: dict):
     rows = index.videos(ctx)
     classes = index.classes(ctx)
     extracted = ctx.upstream("extract")["videos"]
-    todo = [{**r, "sha256": extracted[r["id"]].get("sha256"), "message": r["message"] or extracted[r["id"]].get("message", "")}
+    message = {r["id"]: r["message"] or extracted.get(r["id"], {}).get("message", "") for r in rows}
+    todo = [{**r, "sha256": extracted[r["id"]].get("sha256"), "message": message[r["id"]]}
             for r in rows if extracted.get(r["id"], {}).get("status") == "ok"]
     todo_ids = {r["id"] for r in todo}
     limits = scores.Limits.resolve(scores.Limits.settings(params), lambda: _samples(ctx.folder("extract"), todo))
@@ -154,7 +155,7 @@ def _videos(ctx, params: dict):
         if isinstance(result, VideoRows):
             yield result
         else:  # not judged, or rejected while it was (a Failure)
-            yield _video_rows(row, result, row["message"] or extracted.get(row["id"], {}).get("message", ""))
+            yield _video_rows(row, result, message[row["id"]])
 
 
 def _samples(extract_dir: Path, todo: list[dict]) -> dict[str, np.ndarray]:
