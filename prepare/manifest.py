@@ -78,21 +78,36 @@ def atomic_path(path: str | os.PathLike):
             os.unlink(tmp)
 
 
-@contextlib.contextmanager
-def hdf5_file(path: str | os.PathLike, **options):
-    """An HDF5 file built in memory, written to ``path`` (atomically, in one plain write) when the block succeeds.
+class HDF5File:
+    """An HDF5 file built in memory, written to ``path`` (atomically, in one plain write) when the block succeeds;
+    then ``sha256`` is the written file's digest.
 
     The HDF5 library never writes to the disk itself: a full disk is an ordinary ``OSError``, not a failed
     write inside the library, after which h5py can crash the process when the file is closed.
     """
-    import h5py
 
-    buffer = io.BytesIO()
-    with h5py.File(buffer, "w", **options) as f:
-        yield f
+    def __init__(self, path: str | os.PathLike, **options):
+        self.path, self.options, self.sha256 = path, options, None
+
+    def __enter__(self):
+        import h5py
+
+        self._buffer = io.BytesIO()
+        self._file = h5py.File(self._buffer, "w", **self.options)
+        return self._file
+
+    def __exit__(self, kind, *exc) -> None:
+        self._file.close()
+        if kind is None:
+            self.sha256 = write_bytes(self.path, self._buffer.getbuffer())
+
+
+def write_bytes(path: str | os.PathLike, data) -> str:
+    """Write ``data`` to ``path`` atomically; its sha256."""
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as out:
-            out.write(buffer.getbuffer())
+            out.write(data)
+    return hashlib.sha256(data).hexdigest()
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

@@ -15,6 +15,7 @@ without it: it works in ``spawn`` and ``forkserver`` worker processes (PyTorch's
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 from dataclasses import dataclass, field
@@ -129,9 +130,12 @@ class ShardWriter:
         self._file.attrs.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, dataset=dataset, split=split,
                                 body_model=body_model, **CONVENTIONS)
         shapes = {"pose": (pose_size,), "transl": (3,), "joints": (25, 3), "keypoints": (25, 3), "source_frame": ()}
-        self._frames = {name: self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name])
-                        for name in FRAME_FIELDS}
-        self._scores = {name: self._create(f"frames/scores/{name}", (frames,), np.float32) for name in SCORES}
+        # Filled in memory sequence by sequence, each written to its dataset in one go on close.
+        self._frames = {f"frames/{name}": (self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name]),
+                                           np.zeros((frames,) + shapes[name], FRAME_FIELDS[name])) for name in FRAME_FIELDS}
+        self._frames.update({f"frames/scores/{name}": (self._create(f"frames/scores/{name}", (frames,), np.float32),
+                                                       np.full(frames, np.nan, np.float32)) for name in SCORES})
+        self.sha256: str | None = None  # the written file's, once closed
         self._rows = 0
         self._table_rows: list[tuple[str, str, int, int, float, np.ndarray]] = []  # one per sequence
         self._actions: list[tuple[int, int, int, int]] = []
@@ -152,10 +156,11 @@ class ShardWriter:
 
     def add(self, sequence: Sequence) -> None:
         rows = slice(self._rows, self._rows + len(sequence))
-        for name, dataset in self._frames.items():
-            dataset[rows] = getattr(sequence, name)
-        for name, dataset in self._scores.items():
-            dataset[rows] = sequence.scores.get(name, np.nan)
+        for name in FRAME_FIELDS:
+            self._frames[f"frames/{name}"][1][rows] = getattr(sequence, name)
+        for name in SCORES:
+            if name in sequence.scores:
+                self._frames[f"frames/scores/{name}"][1][rows] = sequence.scores[name]
         seconds = sequence.action_seconds or [(np.nan, np.nan)] * len(sequence.actions)
         self._actions += [(len(self._table_rows), self._codes[c], a, b, *t)
                           for (c, a, b), t in zip(sequence.actions, seconds)]
@@ -165,9 +170,12 @@ class ShardWriter:
         self._rows = rows.stop
 
     def close(self) -> None:
-        total = self._frames["pose"].shape[0]
+        total = len(self._frames["frames/pose"][1])
         if self._rows != total:
             raise ValueError(f"{self.path}: {self._rows} frames added, {total} declared")
+        for dataset, values in self._frames.values():
+            if len(values):
+                dataset[...] = values
         columns = list(zip(*self._table_rows)) or [[]] * len(SEQUENCE_FIELDS)
         for (name, dtype), values in zip(SEQUENCE_FIELDS.items(), columns):
             if name == "betas":
@@ -181,8 +189,10 @@ class ShardWriter:
         self._table("classes/code", [c for c, _ in self.classes], str)
         self._table("classes/name", [n for _, n in self.classes], str)
         self._file.close()
+        data = self._buffer.getbuffer()
         with open(self.path, "wb") as out:
-            out.write(self._buffer.getbuffer())
+            out.write(data)
+        self.sha256 = hashlib.sha256(data).hexdigest()
 
     def __enter__(self):
         return self

@@ -2,7 +2,7 @@
 
 Restructuring must not change a byte of what users read. What legitimately differs between two
 runs is left out: the fingerprints (they cover raw files' mtimes), the RAW and WORK paths, and the
-sha256 of each extract file in extract's manifest (the file holds its fingerprint). Regenerate after a
+sha256 and stamp (size, mtime) of each extract file in extract's manifest (the file holds its fingerprint). Regenerate after a
 deliberate change with ``python tests/test_golden.py RAW_CHARADES WORK_CHARADES RAW_PROX WORK_PROX``.
 """
 
@@ -37,6 +37,7 @@ def _text(path: Path, raw: Path, work: Path) -> bytes:
         data = _scrub(json.loads(text))
         for video in data.get("videos", {}).values() if path.parent.name == "extract" else ():
             video.pop("sha256", None)
+            video.pop("stamp", None)
         text = json.dumps(data, sort_keys=True)
     return text.encode()
 

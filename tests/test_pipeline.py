@@ -14,7 +14,7 @@ import joblib
 import numpy as np
 import pytest
 
-from prepare import manifest, quality
+from prepare import manifest, quality, shards
 from prepare.errors import PrepareError
 from prepare.pipeline import run, run_all, shard
 from prepare.shards import ShardReader
@@ -401,9 +401,9 @@ def test_leftovers_of_a_killed_run_are_swept_and_a_failed_stage_leaves_none(char
     def full_disk(*args):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(shard, "write_shard", full_disk)
     from prepare.errors import WorkError
 
+    monkeypatch.setattr(shards.ShardWriter, "close", full_disk)
     with pytest.raises(WorkError, match="No space left on device"):
         run(make_context(work, ["filter.tau=2.0"], jobs=1), "shard")
     assert not list(work.glob(".*.partial"))  # neither the old leftover nor this run's scratch folder

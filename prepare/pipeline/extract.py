@@ -323,7 +323,8 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
     problems = data.pop("problems")
     body_model = data.pop("body_model")
     projection = data.pop("projection")
-    with manifest.hdf5_file(target, track_order=False) as f:
+    written = manifest.HDF5File(target, track_order=False)
+    with written as f:
         for key, value in data.items():
             dtype = h5py.string_dtype() if value.dtype == object else None
             f.create_dataset(key, data=value, dtype=dtype, track_times=False)
@@ -332,25 +333,30 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
                        fingerprint=fingerprint, problems=json.dumps(problems), content=_content(data),
                        projection=json.dumps(projection))
         attrs = dict(f.attrs)
-    return _summary(attrs, data["status"], target)
+    return _summary(attrs, data["status"], target, written.sha256)
 
 
-def _summary(attrs, status: np.ndarray, path: Path) -> dict:
+def _summary(attrs, status: np.ndarray, path: Path, sha256: str | None = None) -> dict:
+    """What the manifest records of a video's extract file: its counts, and its identity (``read`` checks it)."""
     counts = np.bincount(status, minlength=4)
     return {"frames": int(attrs["frames"]), "problems": len(json.loads(attrs["problems"])),
             **{quality.STATUS_REASON[s]: int(counts[s]) for s in quality.STATUS_REASON},
-            "sha256": manifest.sha256_file(path)}
+            "sha256": sha256 or manifest.sha256_file(path), "stamp": manifest.file_stamp(path)}
 
 
-def read(extract_dir: Path, video: str, sha256: str | None) -> h5py.File:
-    """A video's extract file, opened for reading once its checksum is the one extract recorded.
+def read(extract_dir: Path, video: str, recorded: dict | None) -> h5py.File:
+    """A video's extract file, opened for reading once it is the one extract wrote: ``recorded`` is its entry
+    in extract's manifest (None, or no checksum: not checked). A file with the recorded size and mtime is taken to be it;
+    else it must have the recorded checksum.
 
     A file that is missing or differs is not the input's fault: it is removed with the extract stage's
     manifest, so that the next run makes it again, and the stage reading it stops (``WorkError``).
     """
     path = within(extract_dir, f"{video}.h5")
+    if not (recorded or {}).get("sha256") or manifest.file_stamp(path) == recorded.get("stamp"):
+        return h5py.File(path, "r")
     found = manifest.sha256_file(path) if path.exists() else None
-    if sha256 is not None and found != sha256:
+    if found != recorded["sha256"]:
         path.unlink(missing_ok=True)
         manifest.invalidate(extract_dir)
         raise WorkError(f"{path}: {'missing' if found is None else 'changed since extract wrote it'}; it is "

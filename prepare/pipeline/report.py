@@ -87,13 +87,13 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     row, video, kept_segments, runs, nav = job
     folder = out / "videos" / row["id"]
     folder.mkdir(parents=True, exist_ok=True)
-    extracted = within(work / "extract", f"{row['id']}.h5")
-    readable = video["status"] != "video_rejected" and extracted.exists()
+    extract_file = within(work / "extract", f"{row['id']}.h5")
+    readable = video["status"] != "video_rejected" and extract_file.exists()
     cap = params["overlays"]
     shown = report.pick_runs(runs, cap) if readable else []
     figures, timeline, no_fit = [], None, False
     if readable:
-        with extract.read(work / "extract", row["id"], row.get("sha256")) as f:
+        with extract.read(work / "extract", row["id"], row.get("extracted")) as f:
             keypoints, projected, ppm = f["keypoints"][:], f["projected"][:], f["pixels_per_metre"][:]
         verdict = quality.judge(projected, keypoints, ppm, rule)
         joints = len(rule.compared())
@@ -182,8 +182,8 @@ def work(step: Step) -> tuple[dict, dict]:
     rule = FilterParams.from_params(ctx.upstream("filter")["parameters"])
     definitions = reasons.definitions(rule)
     contents = manifest.read_json(ctx.folder("shard") / "manifest.json")
-    checksums = {v: found.get("sha256") for v, found in ctx.upstream("extract")["videos"].items()}
-    rows = [{**r, "sha256": checksums.get(r["id"])} for r in index.videos(ctx)]
+    extracted = ctx.upstream("extract")["videos"]
+    rows = [{**r, "extracted": extracted.get(r["id"])} for r in index.videos(ctx)]
     classes = index.classes(ctx)
     filtered = {r["video"]: r for r in read_csv(ctx.folder("filter") / "videos.csv")}
     selection = read_csv(ctx.folder("filter") / "selection.csv")

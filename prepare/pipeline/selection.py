@@ -50,7 +50,7 @@ class VideoRows:
 
 
 def filter_video(extract_dir: Path, params: FilterParams, limits: scores.Limits, classes: dict, row: dict) -> dict:
-    with extract.read(extract_dir, row["id"], row.get("sha256")) as f:
+    with extract.read(extract_dir, row["id"], row.get("extracted")) as f:
         keypoints, projected = f["keypoints"][:], f["projected"][:]
         ppm, status, why = f["pixels_per_metre"][:], f["status"][:], extract.read_why(f)
         fps, frames = float(f.attrs["fps"]), int(f.attrs["frames"])
@@ -143,7 +143,7 @@ def _videos(ctx, params: dict):
     classes = index.classes(ctx)
     extracted = ctx.upstream("extract")["videos"]
     message = {r["id"]: r["message"] or extracted.get(r["id"], {}).get("message", "") for r in rows}
-    todo = [{**r, "sha256": extracted[r["id"]].get("sha256"), "message": message[r["id"]]}
+    todo = [{**r, "extracted": extracted[r["id"]], "message": message[r["id"]]}
             for r in rows if extracted.get(r["id"], {}).get("status") == "ok"]
     todo_ids = {r["id"] for r in todo}
     limits = scores.Limits.resolve(scores.Limits.settings(params), lambda: _samples(ctx.folder("extract"), todo))
@@ -162,7 +162,7 @@ def _samples(extract_dir: Path, todo: list[dict]) -> dict[str, np.ndarray]:
     """Every usable frame's motion scores, over the dataset (for thresholds given as percentiles)."""
     found = {name: [] for name in scores.SCORES}
     for row in todo:
-        with extract.read(extract_dir, row["id"], row["sha256"]) as f:
+        with extract.read(extract_dir, row["id"], row["extracted"]) as f:
             for name in scores.SCORES:
                 found[name].append(f[f"score_{name}"][:])
     return {name: np.concatenate(parts) if parts else np.zeros(0) for name, parts in found.items()}

@@ -91,7 +91,6 @@ class Writing:
     """How every shard of a run is written."""
 
     extract_dir: Path
-    checksums: dict  # video -> the sha256 extract recorded for its file
     out: Path
     classes: list
     dataset: str
@@ -149,24 +148,25 @@ def _sequence(f, row: dict, how: Writing) -> tuple[shards.Sequence, dict | None]
         action_seconds=[x.seconds for x in frames], scores=motion), effect
 
 
-def write_shard(how: Writing, job: tuple[str, list[dict]]) -> dict:
-    """Write one planned shard, reading each segment's rows from its video's extract file (checked)."""
-    name, rows = job
+def write_shard(how: Writing, job: tuple[str, list[dict], dict]) -> dict:
+    """Write one planned shard, reading each segment's rows from its video's extract file (checked against
+    its entry in extract's manifest: ``job`` holds those of its videos)."""
+    name, rows, extracted = job
     path = how.out / name
     frames = sum(frames_out(r, how.target) for r in rows)
     motion, sample, effects = [], [], []
     with shards.ShardWriter(path, frames, how.pose_size, how.classes, dataset=how.dataset, split=rows[0]["split"],
                             body_model=how.body_model, compression=how.compression) as writer:
         for video, pieces in itertools.groupby(rows, key=lambda r: r["video"]):
-            with extract.read(how.extract_dir, video, how.checksums.get(video)) as f:
+            with extract.read(how.extract_dir, video, extracted.get(video)) as f:
                 for row in pieces:
                     sequence, effect = _sequence(f, row, how)
                     writer.add(sequence)
                     motion.append(scores.motion(sequence.joints, sequence.fps))
                     sample.append({k: v[::SAMPLE_EVERY] for k, v in sequence.scores.items()})
                     effects += [effect] if effect else []
-    return {"file": name, "split": rows[0]["split"], "sha256": manifest.sha256_file(path),
-            "bytes": path.stat().st_size, "sequences": len(rows), "frames": frames, "motion": motion,
+    return {"file": name, "split": rows[0]["split"], "sha256": writer.sha256, "bytes": path.stat().st_size,
+            "sequences": len(rows), "frames": frames, "motion": motion,
             "sample": {k: np.concatenate([s[k] for s in sample]) for k in scores.SCORES} if sample else {},
             "effects": effects}
 
@@ -179,17 +179,17 @@ def work(step: Step) -> tuple[dict, dict]:
     selection = read_csv(ctx.folder("filter") / "selection.csv")
     body_model = index_manifest["layout"]["body_model"]
     pose_size = POSE_SIZE[body_model]
-    jobs = plan_shards(selection, params["shard_size_mb"], pose_size)
+    planned = plan_shards(selection, params["shard_size_mb"], pose_size)
 
     partial = step.scratch()
-    checksums = {v: found.get("sha256") for v, found in ctx.upstream("extract")["videos"].items()}
     target = target_rate(params["fps"])
-    how = Writing(ctx.folder("extract"), checksums, partial, classes, dataset, params["compression"], pose_size,
-                  body_model, target, None if params["smooth"] == "none" else (params["smooth_window"],
-                                                                                params["smooth_order"]),
+    how = Writing(ctx.folder("extract"), partial, classes, dataset, params["compression"], pose_size, body_model,
+                  target, None if params["smooth"] == "none" else (params["smooth_window"], params["smooth_order"]),
                   FilterParams.from_params(ctx.params["filter"]))
-    write = functools.partial(write_shard, how)
-    written = executor.run(write, jobs, ctx.jobs, "shard")
+    extracted = ctx.upstream("extract")["videos"]
+    written = executor.run(functools.partial(write_shard, how),
+                           [(name, rows, {r["video"]: extracted.get(r["video"]) for r in rows}) for name, rows in planned],
+                           ctx.jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
         raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
@@ -199,7 +199,7 @@ def work(step: Step) -> tuple[dict, dict]:
     effects = [e for info in written for e in info.pop("effects")]
     checks = scores.rate_check([m[0] for m in motion], [m[1] for m in motion])
     rows = []
-    for (file, group), info in zip(jobs, written):
+    for (file, group), info in zip(planned, written):
         start = 0
         for row in group:
             length, actions = frames_out(row, target), segment_actions(row, target)
