@@ -18,3 +18,20 @@ def test_missing_empty_and_truncated(tmp_path, charades_raw):
         video.probe(tmp_path / "empty.mp4")
     with pytest.raises(PrepareError, match="S0005.mp4: OpenCV cannot open"):
         video.probe(charades_raw / "Charades_v1_480" / "S0005.mp4")  # the sample's truncated video
+
+
+def test_a_video_with_a_damaged_tail_is_probed_from_its_container_and_its_lost_frames_say_so(tmp_path):
+    import cv2
+    import numpy as np
+
+    made = tmp_path / "whole.avi"  # AVI lists its frame count up front, as a fast-start MP4 does
+    writer = cv2.VideoWriter(str(made), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
+    for _ in range(30):
+        writer.write(np.random.default_rng(0).integers(0, 255, (48, 64, 3), np.uint8))
+    writer.release()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(made.read_bytes()[: int(made.stat().st_size * 0.6)])
+    assert video.probe(cut) == video.VideoInfo(30.0, 30, 64, 48)  # keypoints and fits of all 30 stay usable
+    assert video.grab(cut, 0).shape == (48, 64, 3)
+    with pytest.raises(PrepareError, match="cut.avi: frame 29 does not decode"):
+        video.grab(cut, 29)

@@ -31,7 +31,13 @@ def _open(path) -> cv2.VideoCapture:
 
 
 def probe(path: str | os.PathLike) -> VideoInfo:
-    """Read a video's rate, frame count and size from its container, checking the last frame decodes."""
+    """Read a video's rate, frame count and size from its container.
+
+    No frame is decoded: the pipeline reads keypoints and fits, never pixels (the report's overlays grab
+    a few frames and say where one does not decode), so a video whose container opens and lists its
+    frames is usable even when its last frames are damaged; seeking to the last frame to check would
+    cost a decode of up to a whole group of pictures per video.
+    """
     capture = _open(path)
     try:
         fps = capture.get(cv2.CAP_PROP_FPS)
@@ -40,10 +46,6 @@ def probe(path: str | os.PathLike) -> VideoInfo:
         height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
         if not fps or fps <= 0 or frames <= 0 or width <= 0:
             raise PrepareError(path, f"no usable stream (fps {fps}, {frames} frames, {width}x{height})")
-        capture.set(cv2.CAP_PROP_POS_FRAMES, frames - 1)
-        ok, _ = capture.read()
-        if not ok:
-            raise PrepareError(path, f"the container lists {frames} frames but the last one does not decode (truncated?)")
     finally:
         capture.release()
     return VideoInfo(float(fps), frames, width, height)
