@@ -112,11 +112,12 @@ def _filters(compression: str) -> dict:
 class ShardWriter:
     """Write one shard sequence by sequence.
 
-    The frame datasets are created at their final size (``frames`` rows) and filled in order; the
-    sequence, action and class tables are written on ``close``. Labels index into ``classes``. The shard
-    is built in memory and written to ``path`` in one plain write on ``close``: HDF5 never writes to the
-    disk itself, so a full disk is an ordinary ``OSError`` (h5py can crash the process when a file whose
-    write failed is closed).
+    The frame datasets are created at their final size (``frames`` rows); their rows are gathered in
+    memory, in order, and each dataset is written in one go on ``close``, with the sequence, action and
+    class tables. Labels index into ``classes``. The shard is built in memory and written to ``path`` in
+    one plain write on ``close`` (then ``sha256`` is its digest): HDF5 never writes to the disk itself, so
+    a full disk is an ordinary ``OSError`` (h5py can crash the process when a file whose write failed is
+    closed). A writer holds its shard twice at most: the rows and the file's image.
     """
 
     def __init__(self, path: str | os.PathLike, frames: int, pose_size: int, classes: list[tuple[str, str]], *,

@@ -463,13 +463,20 @@ def _die(item):
     return item
 
 
-def test_a_damaged_extract_file_is_never_used_and_the_next_run_makes_it_again(charades_work, charades_raw, tmp_path):
+def test_a_damaged_extract_file_is_never_used_and_the_next_run_makes_it_again(charades_work, charades_raw, tmp_path,
+                                                                              monkeypatch):
     from prepare.errors import WorkError
 
     work = tmp_path / "work"
-    shutil.copytree(charades_work, work)
+    shutil.copytree(charades_work, work)  # sizes and mtimes kept: the files are taken as written, not re-hashed
     shards_before = {p.name: p.read_bytes() for p in (work / "shards").glob("*.h5")}
+    with monkeypatch.context() as patched:
+        patched.setattr(manifest, "sha256_file", lambda path: pytest.fail(f"{path} was hashed"))
+        assert not run(make_context(work, ["filter.tau=2.2"]), "filter").skipped
     path = work / "extract" / "S0001.h5"
+    touched = work / "extract" / "S0003.h5"  # a new mtime, but the bytes extract wrote: hashed, and still good
+    os.utime(touched, ns=(touched.stat().st_atime_ns, touched.stat().st_mtime_ns + 10**9))
+    assert not run(make_context(work, ["filter.tau=2.5"]), "filter").skipped and touched.exists()
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0xFF  # inside the arrays: h5py reads it without complaint
     path.write_bytes(bytes(data))

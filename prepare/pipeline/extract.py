@@ -346,8 +346,8 @@ def _summary(attrs, status: np.ndarray, path: Path, sha256: str | None = None) -
 
 def read(extract_dir: Path, video: str, recorded: dict | None) -> h5py.File:
     """A video's extract file, opened for reading once it is the one extract wrote: ``recorded`` is its entry
-    in extract's manifest (None, or no checksum: not checked). A file with the recorded size and mtime is taken to be it;
-    else it must have the recorded checksum.
+    in extract's manifest (None, or no checksum: not checked). A file with the recorded size and mtime is
+    taken to be it; any other must have the recorded checksum.
 
     A file that is missing or differs is not the input's fault: it is removed with the extract stage's
     manifest, so that the next run makes it again, and the stage reading it stops (``WorkError``).
