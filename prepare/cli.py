@@ -47,8 +47,9 @@ def _context(work, overrides, jobs=None, force=False, body_models=None, config=N
         work, body_models = Path(work).resolve(), body_models and os.path.abspath(body_models)
     ctx = Context(Path(work), parameters(overrides, config), jobs or default_jobs(), force, body_models,
                   say=lambda message: click.echo(message, err=True), scheduler=scheduler)
-    if scheduler:  # the command's per-video work runs on Dask until it ends
-        click.get_current_context().with_resource(backend(scheduler, ctx.jobs, ctx.shared_folders(raw)))
+    # the command's per-video work runs on Dask, or on one process pool, until it ends
+    shared = ctx.shared_folders(raw) if scheduler else ()
+    click.get_current_context().with_resource(backend(scheduler, ctx.jobs, shared))
     return ctx
 
 

@@ -5,9 +5,11 @@ records as that video's rejection. Anything else (a bug, a full disk, no memory,
 not the input's fault: it stops the stage with a ``WorkError`` naming the item, so that nothing is cached
 as rejected. Both backends keep this rule, and both give the results in the order of the items.
 
-The process pool is the default. Within ``backend(scheduler, ...)``, ``imap`` and ``run`` send the
-work to Dask distributed instead: ``"local"`` starts a ``LocalCluster`` of ``jobs`` worker processes on
-this machine, an address (``tcp://HOST:8786``) uses a running cluster. Dask is imported only then.
+The process pool is the default: within ``backend(None, jobs)`` one pool serves every call (a command's
+stages), outside it each call starts its own. Within ``backend(scheduler, ...)``, ``imap`` and ``run``
+send the work to Dask distributed instead: ``"local"`` starts a ``LocalCluster`` of ``jobs`` worker
+processes on this machine, an address (``tcp://HOST:8786``) uses a running cluster. Dask is imported
+only then.
 """
 
 from __future__ import annotations
@@ -124,24 +126,30 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     caller that writes them out as they come holds few at a time, however long the list.
     """
     items = list(items)
-    cluster = _ACTIVE[-1] if _ACTIVE and not here else None
-    if cluster is not None and items:
-        yield from _checked(progress(cluster.imap(fn, items, label), len(items), label), label)
+    active = _ACTIVE[-1] if _ACTIVE else None
+    if isinstance(active, _Dask) and not here and items:
+        yield from _checked(progress(active.imap(fn, items, label), len(items), label), label)
         return
     if jobs <= 1 or len(items) <= 1:
         yield from _checked((_guarded(fn, item) for item in progress(items, len(items), label)), label)
         return
-    context = multiprocessing.get_context(start)
-    pool = ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=context, initializer=_die_with_parent)
+    kept = isinstance(active, _Pool) and active.jobs == jobs and start == "fork"
+    pool = active.get() if kept else ProcessPoolExecutor(max_workers=min(jobs, len(items)),
+                                                         mp_context=multiprocessing.get_context(start),
+                                                         initializer=_die_with_parent)
     try:
         # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
+        # A caller that stops early cancels what has not started (``map``'s own rule).
         chunk = max(1, min(16, len(items) // (jobs * 32)))
         yield from _checked(progress(pool.map(_guarded, [fn] * len(items), items, chunksize=chunk), len(items),
                                      label), label)
     except BrokenProcessPool as exc:  # a worker was killed (out of memory, a signal): not the input's fault
+        if kept:
+            active.close()  # the next stage gets fresh workers
         raise WorkError(f"{label} stopped: a worker process died ({exc})", traceback.format_exc()) from None
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)  # a stopped stage does not wait for the rest
+        if not kept:
+            pool.shutdown(wait=True, cancel_futures=True)  # a stopped stage does not wait for the rest
 
 
 def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
@@ -152,13 +160,38 @@ def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str
 
 # --- Dask distributed ------------------------------------------------------------------------------------
 
-_ACTIVE: list[_Dask | None] = []
+_ACTIVE: list[_Pool | _Dask] = []
+
+
+class _Pool:
+    """The process pool of a ``backend(None, jobs)`` block: ``jobs`` workers, forked on first use, that serve
+    every stage of the block (a pass over a stage's items then starts no process)."""
+
+    def __init__(self, jobs: int):
+        self.jobs, self.pool = jobs, None
+
+    def get(self) -> ProcessPoolExecutor:
+        if self.pool is None:
+            self.pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("fork"),
+                                            initializer=_die_with_parent)
+        return self.pool
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+
+
+def in_backend() -> bool:
+    """Whether a ``backend`` block is open."""
+    return bool(_ACTIVE)
 
 
 @contextlib.contextmanager
 def backend(scheduler: str | None, jobs: int = 1, shared: Iterable[str | os.PathLike] = ()):
-    """Within the block, ``imap`` and ``run`` send their work to Dask distributed (``scheduler`` None: to the
-    process pool, as outside any block).
+    """Within the block, ``imap`` and ``run`` send their work to Dask distributed, or with ``scheduler`` None
+    to a process pool of ``jobs`` workers kept for the whole block (outside any block, each call starts its
+    own pool). The block yields the Dask client's holder, or None for the pool.
 
     ``scheduler`` is ``"local"``, for a ``LocalCluster`` of ``jobs`` single-threaded worker processes, or
     the address of a running cluster's scheduler. The cluster is started or reached on first use, and
@@ -166,14 +199,13 @@ def backend(scheduler: str | None, jobs: int = 1, shared: Iterable[str | os.Path
     ``shared`` folders at the same paths, as this process does (WORK and RAW): that is checked before the
     first task and again by every task, and a worker that does not is one ``PrepareError``.
     """
-    cluster = None if scheduler is None else _Dask(scheduler, jobs, shared)
+    cluster = _Pool(jobs) if scheduler is None else _Dask(scheduler, jobs, shared)
     _ACTIVE.append(cluster)
     try:
-        yield cluster
+        yield cluster if scheduler is not None else None
     finally:
         _ACTIVE.pop()
-        if cluster is not None:
-            cluster.close()
+        cluster.close()
 
 
 def _dask():

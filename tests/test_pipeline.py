@@ -410,6 +410,21 @@ def test_leftovers_of_a_killed_run_are_swept_and_a_failed_stage_leaves_none(char
     assert manifest.read_manifest(work / "shards") is None
 
 
+def _pid(_item) -> int:
+    time.sleep(0.01)  # long enough that both workers take items
+    return os.getpid()
+
+
+def test_one_pool_serves_every_call_of_a_backend_block_and_each_call_outside_starts_its_own():
+    from prepare import executor
+
+    with executor.backend(None, 2):
+        first, second = (set(executor.run(_pid, range(8), 2, "t")) for _ in range(2))
+    assert len(first) == 2 and first == second and os.getpid() not in first
+    outside = [set(executor.run(_pid, range(8), 2, "t")) for _ in range(2)]
+    assert not outside[0] & outside[1] and not first & outside[0]
+
+
 def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
     script = ("import os, time\nfrom prepare import executor\n"
               f"def work(i):\n    open({str(tmp_path)!r} + f'/{{os.getpid()}}', 'w').close(); time.sleep(60)\n"
@@ -455,6 +470,10 @@ def test_a_worker_killed_by_the_system_stops_the_stage_with_one_line():
     with pytest.raises(WorkError, match=r"^extract stopped: a worker process died") as error:
         list(executor.imap(_die, range(4), jobs=2, label="extract"))
     assert "\n" not in str(error.value)
+    with executor.backend(None, 2):  # a pool kept for a block: the same, and the next call gets fresh workers
+        with pytest.raises(WorkError, match=r"^filter stopped: a worker process died"):
+            executor.run(_die, range(4), 2, "filter")
+        assert executor.run(abs, [-1, -2, -3], 2, "shard") == [1, 2, 3]
 
 
 def _die(item):
