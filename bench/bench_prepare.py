@@ -187,9 +187,10 @@ def main() -> None:
     whole = frames / runs["jobs 1"]["timings"]["run"]
     print(f"\nwhole run (index to shard), jobs 1: {whole:,.0f} frames/s = {whole / floor:.2f} x the read + parse floor")
     if cold:
-        extract_cold = frames / cold["jobs 1"]["timings"]["extract"]
-        print(f"cold extract, jobs 1: {extract_cold:,.0f} frames/s = {extract_cold / cold_floor:.2f} x the cold floor "
-              f"(which reads one file at a time)")
+        for stage in ("extract", "run"):
+            rate = frames / cold["jobs 1"]["timings"][stage]
+            print(f"cold {'whole run' if stage == 'run' else stage}, jobs 1: {rate:,.0f} frames/s = {rate / cold_floor:.2f} x "
+                  f"the cold floor (which reads one file at a time): {cold_floor / rate:.2f} x its time")
     for n in names:
         report = frames / runs[n]["timings"]["report"]
         print(f"report, {n}: {report:,.0f} frames/s = {report / (frames / runs[n]['timings']['run']):.2f} x the "

@@ -74,15 +74,19 @@ def scaled_raw(base: Path, copies: int) -> Path:
 
 def child(raw: str, work: str, jobs: int) -> None:
     """Prepare RAW into WORK (index to shard) in this process; print timings and peak memory as JSON."""
+    from prepare import executor
     from prepare.pipeline import STAGES, Context, parameters, run
 
     ctx = Context(Path(work), parameters(), jobs)
-    started = time.perf_counter()
-    for stage in STAGES[: len(PREPARATION)]:
-        run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
-    seconds = time.perf_counter() - started
+    stages = {}
+    with executor.backend(None, jobs):  # one pool for every stage, as a command has
+        for stage in STAGES[: len(PREPARATION)]:
+            started = time.perf_counter()
+            run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
+            stages[stage.name] = time.perf_counter() - started
+    seconds = sum(stages.values())
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
-    print(json.dumps({"seconds": seconds, "frames": frames,
+    print(json.dumps({"seconds": seconds, "stages": stages, "frames": frames,
                       "main_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                       "worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
 
@@ -124,6 +128,9 @@ def main() -> None:
           f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f})")
     print(f"jobs 1: {rate[1]:,.0f} frames/s ({one['seconds']:.1f} s); jobs 2: {rate[2]:,.0f} frames/s "
           f"({two['seconds']:.1f} s), {rate[2] / rate[1]:.2f}x")
+    print("per stage, frames/s at jobs 1 and 2: " + "; ".join(
+        f"{name} {one['frames'] / one['stages'][name]:,.0f} and {two['frames'] / two['stages'][name]:,.0f} "
+        f"({one['stages'][name] / two['stages'][name]:.2f}x)" for name in PREPARATION))
     print(f"peak memory at {small['frames']:,} frames: main {small['main_mb']:.0f} MB; at {one['frames']:,} frames: "
           f"main {one['main_mb']:.0f} MB (jobs 2: main {two['main_mb']:.0f} MB, largest worker "
           f"{two['worker_mb']:.0f} MB)")

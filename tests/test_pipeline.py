@@ -425,6 +425,15 @@ def test_one_pool_serves_every_call_of_a_backend_block_and_each_call_outside_sta
     assert not outside[0] & outside[1] and not first & outside[0]
 
 
+def test_stages_run_one_by_one_on_a_kept_pool_each_take_the_work_folder_again(charades_raw, tmp_path):
+    from prepare import executor
+
+    ctx = make_context(tmp_path / "work", jobs=2)
+    with executor.backend(None, 2):  # the workers forked while index held WORK do not keep it locked
+        for stage in ("index", "extract", "filter"):
+            assert not (run(ctx, stage, "charades", charades_raw) if stage == "index" else run(ctx, stage)).skipped
+
+
 def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
     script = ("import os, time\nfrom prepare import executor\n"
               f"def work(i):\n    open({str(tmp_path)!r} + f'/{{os.getpid()}}', 'w').close(); time.sleep(60)\n"

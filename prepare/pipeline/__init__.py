@@ -123,6 +123,20 @@ class StageResult:
 
 
 _HELD: dict[Path, int] = {}
+_LOCKS: set[int] = set()  # the descriptors that hold them
+
+
+def _not_inherited() -> None:
+    """In a forked worker: close its copies of the parent's lock descriptors. A worker that outlives the
+    block holding a lock (a pool kept for a command) must not keep WORK locked; closing a copy leaves the
+    parent's lock in place."""
+    for fd in _LOCKS:
+        os.close(fd)
+    _LOCKS.clear()
+    _HELD.clear()
+
+
+os.register_at_fork(after_in_child=_not_inherited)
 
 
 @contextlib.contextmanager
@@ -144,10 +158,12 @@ def locked(work: Path):
         except BlockingIOError:
             raise PrepareError(work, "another prepare command is working in this folder; wait for it to end") from None
         _HELD[work] = 1
+        _LOCKS.add(fd)
         try:
             yield
         finally:
             del _HELD[work]
+            _LOCKS.discard(fd)
     finally:
         os.close(fd)
 
