@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_prepare import BUILD, PREPARATION, raw_dataset  # noqa: E402
+from bench_prepare import BUILD, PREPARATION, parse_floor, raw_dataset  # noqa: E402
 
 WORK_BYTES_PER_FRAME = 2000  # extract files, shards, filter tables
 TARGET = 8_000_000
@@ -119,6 +119,8 @@ def main() -> None:
     print(f"{free / 1e9:.0f} GB free in {BUILD}: at most {allowed:,} frames there; preparing "
           f"{copies * base_frames:,} frames ({copies} copies of {base_frames:,})", file=sys.stderr)
     full, half = scaled_raw(base, copies), scaled_raw(base, copies // 2)
+    print("reading the raw dataset once, so that every run finds it in the page cache ...", file=sys.stderr)
+    parse_floor(full)
     one, two, small = measure(full, 1), measure(full, 2), measure(half, 1)
 
     rate = {1: one["frames"] / one["seconds"], 2: two["frames"] / two["seconds"]}
@@ -134,8 +136,8 @@ def main() -> None:
     print(f"peak memory at {small['frames']:,} frames: main {small['main_mb']:.0f} MB; at {one['frames']:,} frames: "
           f"main {one['main_mb']:.0f} MB (jobs 2: main {two['main_mb']:.0f} MB, largest worker "
           f"{two['worker_mb']:.0f} MB)")
-    print(f"8M frames: jobs 1 {TARGET / rate[1] / 60:.0f} min, jobs 2 {TARGET / rate[2] / 60:.0f} min, 16 workers "
-          f"about {at16 / 60:.0f} min (Amdahl's law with the serial share {serial:.2f} that jobs 1 and 2 imply)")
+    print(f"8M frames: jobs 1 {TARGET / rate[1] / 60:.1f} min, jobs 2 {TARGET / rate[2] / 60:.1f} min, 16 workers "
+          f"about {at16 / 60:.1f} min (Amdahl's law with the serial share {serial:.2f} that jobs 1 and 2 imply)")
 
 
 if __name__ == "__main__":
