@@ -328,11 +328,10 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
         for key, value in data.items():
             dtype = h5py.string_dtype() if value.dtype == object else None
             f.create_dataset(key, data=value, dtype=dtype, track_times=False)
-        f.attrs.update(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]),
-                       width=int(row["width"]), height=int(row["height"]), body_model=body_model,
-                       fingerprint=fingerprint, problems=json.dumps(problems), content=_content(data),
-                       projection=json.dumps(projection))
-        attrs = dict(f.attrs)
+        attrs = dict(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]), width=int(row["width"]),
+                     height=int(row["height"]), body_model=body_model, fingerprint=fingerprint,
+                     problems=json.dumps(problems), content=_content(data), projection=json.dumps(projection))
+        f.attrs.update(attrs)
     return _summary(attrs, data["status"], target, written.sha256)
 
 
