@@ -109,15 +109,17 @@ def _filters(compression: str) -> dict:
     raise ValueError(f"unknown compression {compression!r} (one of {', '.join(COMPRESSION)})")
 
 
+GATHER_ROWS = 1 << 14  # frames a writer gathers before writing them (about 10 MB): few writes, little memory
+
+
 class ShardWriter:
     """Write one shard sequence by sequence.
 
-    The frame datasets are created at their final size (``frames`` rows); their rows are gathered in
-    memory, in order, and each dataset is written in one go on ``close``, with the sequence, action and
-    class tables. Labels index into ``classes``. The shard is built in memory and written to ``path`` in
-    one plain write on ``close`` (then ``sha256`` is its digest): HDF5 never writes to the disk itself, so
-    a full disk is an ordinary ``OSError`` (h5py can crash the process when a file whose write failed is
-    closed). A writer holds its shard twice at most: the rows and the file's image.
+    The frame datasets are created at their final size (``frames`` rows) and filled in order, some
+    ``GATHER_ROWS`` rows at a time; the sequence, action and class tables are written on ``close``.
+    Labels index into ``classes``. The shard is built in memory and written to ``path`` in one plain write
+    on ``close`` (then ``sha256`` is its digest): HDF5 never writes to the disk itself, so a full disk is
+    an ordinary ``OSError`` (h5py can crash the process when a file whose write failed is closed).
     """
 
     def __init__(self, path: str | os.PathLike, frames: int, pose_size: int, classes: list[tuple[str, str]], *,
@@ -131,13 +133,13 @@ class ShardWriter:
         self._file.attrs.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, dataset=dataset, split=split,
                                 body_model=body_model, **CONVENTIONS)
         shapes = {"pose": (pose_size,), "transl": (3,), "joints": (25, 3), "keypoints": (25, 3), "source_frame": ()}
-        # Filled in memory sequence by sequence, each written to its dataset in one go on close.
-        self._frames = {f"frames/{name}": (self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name]),
-                                           np.zeros((frames,) + shapes[name], FRAME_FIELDS[name])) for name in FRAME_FIELDS}
-        self._frames.update({f"frames/scores/{name}": (self._create(f"frames/scores/{name}", (frames,), np.float32),
-                                                       np.full(frames, np.nan, np.float32)) for name in SCORES})
+        self._frames = {f"frames/{name}": self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name])
+                        for name in FRAME_FIELDS}
+        self._frames.update({f"frames/scores/{name}": self._create(f"frames/scores/{name}", (frames,), np.float32)
+                             for name in SCORES})
+        self._pending: dict[str, list[np.ndarray]] = {name: [] for name in self._frames}  # rows not yet written
         self.sha256: str | None = None  # the written file's, once closed
-        self._rows = 0
+        self._rows = self._written = 0
         self._table_rows: list[tuple[str, str, int, int, float, np.ndarray]] = []  # one per sequence
         self._actions: list[tuple[int, int, int, int]] = []
 
@@ -158,10 +160,9 @@ class ShardWriter:
     def add(self, sequence: Sequence) -> None:
         rows = slice(self._rows, self._rows + len(sequence))
         for name in FRAME_FIELDS:
-            self._frames[f"frames/{name}"][1][rows] = getattr(sequence, name)
+            self._pending[f"frames/{name}"].append(getattr(sequence, name))
         for name in SCORES:
-            if name in sequence.scores:
-                self._frames[f"frames/scores/{name}"][1][rows] = sequence.scores[name]
+            self._pending[f"frames/scores/{name}"].append(sequence.scores.get(name, np.full(len(sequence), np.nan)))
         seconds = sequence.action_seconds or [(np.nan, np.nan)] * len(sequence.actions)
         self._actions += [(len(self._table_rows), self._codes[c], a, b, *t)
                           for (c, a, b), t in zip(sequence.actions, seconds)]
@@ -169,14 +170,23 @@ class ShardWriter:
         self._table_rows.append((sequence.name, sequence.video, rows.start, len(sequence), sequence.fps,
                                  sequence.betas, rate, sequence.source_rate or rate))
         self._rows = rows.stop
+        if self._rows - self._written >= GATHER_ROWS:
+            self._write_pending()
+
+    def _write_pending(self) -> None:
+        """The rows added since the last time, written to each dataset in one go."""
+        rows = slice(self._written, self._rows)
+        if rows.stop > rows.start:
+            for name, parts in self._pending.items():
+                self._frames[name][rows] = np.concatenate(parts) if len(parts) > 1 else parts[0]
+                parts.clear()
+        self._written = self._rows
 
     def close(self) -> None:
-        total = len(self._frames["frames/pose"][1])
+        total = self._frames["frames/pose"].shape[0]
         if self._rows != total:
             raise ValueError(f"{self.path}: {self._rows} frames added, {total} declared")
-        for dataset, values in self._frames.values():
-            if len(values):
-                dataset[...] = values
+        self._write_pending()
         columns = list(zip(*self._table_rows)) or [[]] * len(SEQUENCE_FIELDS)
         for (name, dtype), values in zip(SEQUENCE_FIELDS.items(), columns):
             if name == "betas":

@@ -34,6 +34,21 @@ def test_write_and_random_access(tmp_path, compression):
             reader[3]
 
 
+def test_rows_written_a_few_at_a_time_land_where_they_belong_in_the_same_bytes(tmp_path, monkeypatch):
+    written = sequences(np.random.default_rng(3), [40, 7, 100, 3])
+    for name, rows in (("once.h5", shards.GATHER_ROWS), ("parts.h5", 8)):
+        monkeypatch.setattr(shards, "GATHER_ROWS", rows)
+        written[1].scores = {"jerk": np.arange(7.0)}  # the other scores: NaN
+        shards.write(tmp_path / name, written, [("c000", "zero"), ("c001", "one")], dataset="d", split="train",
+                     body_model="smpl")
+    assert (tmp_path / "once.h5").read_bytes() == (tmp_path / "parts.h5").read_bytes()
+    with shards.ShardReader(tmp_path / "parts.h5") as reader:
+        for i, sequence in enumerate(written):
+            assert np.array_equal(reader[i].pose, sequence.pose) and np.array_equal(reader[i].transl,
+                                                                                   sequence.transl.astype(np.float32))
+        assert np.array_equal(reader[1].scores["jerk"], np.arange(7.0)) and np.isnan(reader[2].scores["jerk"]).all()
+
+
 def test_plain_h5py_reads_the_schema(tmp_path):
     path = tmp_path / "s.h5"
     shards.write(path, sequences(np.random.default_rng(1), [5, 6]), [("c000", "zero"), ("c001", "one")],
