@@ -119,7 +119,7 @@ def main() -> None:
     print(f"{free / 1e9:.0f} GB free in {BUILD}: at most {allowed:,} frames there; preparing "
           f"{copies * base_frames:,} frames ({copies} copies of {base_frames:,})", file=sys.stderr)
     full, half = scaled_raw(base, copies), scaled_raw(base, copies // 2)
-    print("reading the raw dataset once, so that every run finds it in the page cache ...", file=sys.stderr)
+    print("reading the keypoint files once, so that every run finds them in the page cache ...", file=sys.stderr)
     parse_floor(full)
     one, two, small = measure(full, 1), measure(full, 2), measure(half, 1)
 

@@ -5,8 +5,8 @@ records as that video's rejection. Anything else (a bug, a full disk, no memory,
 not the input's fault: it stops the stage with a ``WorkError`` naming the item, so that nothing is cached
 as rejected. Both backends keep this rule, and both give the results in the order of the items.
 
-The process pool is the default: within ``backend(None, jobs)`` one pool serves every call (a command's
-stages), outside it each call starts its own. Within ``backend(scheduler, ...)``, ``imap`` and ``run``
+The process pool is the default: within ``backend(None, jobs)`` one pool of forked workers serves every
+call with those ``jobs`` (a command's stages), outside it each call starts its own. Within ``backend(scheduler, ...)``, ``imap`` and ``run``
 send the work to Dask distributed instead: ``"local"`` starts a ``LocalCluster`` of ``jobs`` worker
 processes on this machine, an address (``tcp://HOST:8786``) uses a running cluster. Dask is imported
 only then.
@@ -26,6 +26,7 @@ import socket
 import sys
 import traceback
 import uuid
+import concurrent.futures
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, TypeVar
@@ -137,19 +138,26 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     pool = active.get() if kept else ProcessPoolExecutor(max_workers=min(jobs, len(items)),
                                                          mp_context=multiprocessing.get_context(start),
                                                          initializer=_die_with_parent)
+    # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
+    size = max(1, min(16, len(items) // (jobs * 32)))
+    futures = [pool.submit(_guarded_all, fn, items[i:i + size]) for i in range(0, len(items), size)]
     try:
-        # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
-        # A caller that stops early cancels what has not started (``map``'s own rule).
-        chunk = max(1, min(16, len(items) // (jobs * 32)))
-        yield from _checked(progress(pool.map(_guarded, [fn] * len(items), items, chunksize=chunk), len(items),
-                                     label), label)
+        yield from _checked(progress((r for future in futures for r in future.result()), len(items), label), label)
     except BrokenProcessPool as exc:  # a worker was killed (out of memory, a signal): not the input's fault
         if kept:
             active.close()  # the next stage gets fresh workers
         raise WorkError(f"{label} stopped: a worker process died ({exc})", traceback.format_exc()) from None
-    finally:
-        if not kept:
-            pool.shutdown(wait=True, cancel_futures=True)  # a stopped stage does not wait for the rest
+    finally:  # a stopped stage does not wait for the rest, and no item of it runs on after it
+        for future in futures:
+            future.cancel()
+        if kept:
+            concurrent.futures.wait(futures)
+        else:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _guarded_all(fn: Callable, items: list) -> list:
+    return [_guarded(fn, item) for item in items]
 
 
 def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
@@ -158,9 +166,8 @@ def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str
     return list(imap(fn, items, jobs, label, start, here))
 
 
-# --- Dask distributed ------------------------------------------------------------------------------------
-
 _ACTIVE: list[_Pool | _Dask] = []
+os.register_at_fork(after_in_child=_ACTIVE.clear)  # a forked worker runs its items itself, on no backend
 
 
 class _Pool:
@@ -207,6 +214,8 @@ def backend(scheduler: str | None, jobs: int = 1, shared: Iterable[str | os.Path
         _ACTIVE.pop()
         cluster.close()
 
+
+# --- Dask distributed ------------------------------------------------------------------------------------
 
 def _dask():
     """The ``distributed`` module, or one line saying how to install it."""

@@ -109,7 +109,7 @@ def _filters(compression: str) -> dict:
     raise ValueError(f"unknown compression {compression!r} (one of {', '.join(COMPRESSION)})")
 
 
-GATHER_ROWS = 1 << 14  # frames a writer gathers before writing them (about 10 MB): few writes, little memory
+GATHER_ROWS = 1 << 14  # frames a writer gathers before writing them (about 15 MB): few writes, little memory
 
 
 class ShardWriter:
@@ -159,10 +159,15 @@ class ShardWriter:
 
     def add(self, sequence: Sequence) -> None:
         rows = slice(self._rows, self._rows + len(sequence))
-        for name in FRAME_FIELDS:
-            self._pending[f"frames/{name}"].append(getattr(sequence, name))
-        for name in SCORES:
-            self._pending[f"frames/scores/{name}"].append(sequence.scores.get(name, np.full(len(sequence), np.nan)))
+        fields = {f"frames/{name}": getattr(sequence, name) for name in FRAME_FIELDS}
+        fields.update({f"frames/scores/{name}": sequence.scores[name] if name in sequence.scores
+                       else np.full(len(sequence), np.nan) for name in SCORES})
+        uneven = [name for name, values in fields.items() if len(values) != len(sequence)]
+        if uneven:
+            raise ValueError(f"{self.path}: sequence {sequence.name} has {len(sequence)} frames but {uneven[0]} has "
+                             f"{len(fields[uneven[0]])}")
+        for name, values in fields.items():
+            self._pending[name].append(values)
         seconds = sequence.action_seconds or [(np.nan, np.nan)] * len(sequence.actions)
         self._actions += [(len(self._table_rows), self._codes[c], a, b, *t)
                           for (c, a, b), t in zip(sequence.actions, seconds)]

@@ -419,10 +419,10 @@ def test_one_pool_serves_every_call_of_a_backend_block_and_each_call_outside_sta
     from prepare import executor
 
     with executor.backend(None, 2):
-        first, second = (set(executor.run(_pid, range(8), 2, "t")) for _ in range(2))
-    assert len(first) == 2 and first == second and os.getpid() not in first
-    outside = [set(executor.run(_pid, range(8), 2, "t")) for _ in range(2)]
-    assert not outside[0] & outside[1] and not first & outside[0]
+        inside = set().union(*(executor.run(_pid, range(8), 2, "t") for _ in range(4)))
+    outside = set().union(*(executor.run(_pid, range(8), 2, "t") for _ in range(4)))
+    assert 1 <= len(inside) <= 2 and os.getpid() not in inside  # the same two workers throughout
+    assert len(outside) >= 4 and not inside & outside  # at least one new worker for each call
 
 
 def test_stages_run_one_by_one_on_a_kept_pool_each_take_the_work_folder_again(charades_raw, tmp_path):
@@ -432,6 +432,28 @@ def test_stages_run_one_by_one_on_a_kept_pool_each_take_the_work_folder_again(ch
     with executor.backend(None, 2):  # the workers forked while index held WORK do not keep it locked
         for stage in ("index", "extract", "filter"):
             assert not (run(ctx, stage, "charades", charades_raw) if stage == "index" else run(ctx, stage)).skipped
+
+
+def _bug_or_mark(job):
+    folder, item = job
+    if item == 0:
+        raise ValueError("a bug")
+    time.sleep(0.02)
+    (folder / str(item)).touch()
+    return item
+
+
+def test_a_stage_stopped_on_a_kept_pool_leaves_no_item_running_and_starts_no_more(tmp_path):
+    from prepare import executor
+    from prepare.errors import WorkError
+
+    with executor.backend(None, 2):
+        with pytest.raises(WorkError, match="a bug"):
+            executor.run(_bug_or_mark, [(tmp_path, i) for i in range(40)], 2, "extract")
+        done = len(list(tmp_path.iterdir()))
+        time.sleep(0.3)
+        assert len(list(tmp_path.iterdir())) == done < 39  # the rest was cancelled; the started ones had ended
+        assert executor.run(abs, [-4, -5], 2, "filter") == [4, 5]
 
 
 def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
@@ -489,6 +511,18 @@ def _die(item):
     if item == 2:
         os.kill(os.getpid(), 9)  # as the out-of-memory killer would
     return item
+
+
+def test_an_extract_file_recorded_without_its_stamp_is_checked_by_its_checksum(tmp_path):
+    from prepare.errors import WorkError
+    from prepare.pipeline import extract
+
+    (tmp_path / "S0001.h5").write_bytes(b"not what was written")
+    older = {"sha256": "0" * 64}  # a manifest from before stamps were recorded
+    for video, problem in (("S0001", "changed since extract wrote it"), ("S0002", "missing")):
+        with pytest.raises(WorkError, match=f"{video}.h5: {problem}; it is removed"):
+            extract.read(tmp_path, video, older)
+    assert not (tmp_path / "S0001.h5").exists()
 
 
 def test_a_damaged_extract_file_is_never_used_and_the_next_run_makes_it_again(charades_work, charades_raw, tmp_path,

@@ -49,6 +49,14 @@ def test_rows_written_a_few_at_a_time_land_where_they_belong_in_the_same_bytes(t
         assert np.array_equal(reader[1].scores["jerk"], np.arange(7.0)) and np.isnan(reader[2].scores["jerk"]).all()
 
 
+def test_a_sequence_whose_fields_differ_in_length_is_refused_by_name(tmp_path):
+    uneven = sequences(np.random.default_rng(4), [6])[0]
+    uneven.scores = {"jerk": np.zeros(5)}
+    with pytest.raises(ValueError, match="sequence V0_0 has 6 frames but frames/scores/jerk has 5"):
+        shards.write(tmp_path / "u.h5", [uneven], [("c000", "zero"), ("c001", "one")], dataset="d", split="train",
+                     body_model="smpl")
+
+
 def test_plain_h5py_reads_the_schema(tmp_path):
     path = tmp_path / "s.h5"
     shards.write(path, sequences(np.random.default_rng(1), [5, 6]), [("c000", "zero"), ("c001", "one")],

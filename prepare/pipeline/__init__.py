@@ -241,9 +241,9 @@ def stale_because(found: dict | None, version: int, params: dict) -> str:
 def run_all(ctx: Context, dataset: str, raw: str | os.PathLike, until: str = STAGES[-1].name) -> list[StageResult]:
     """Every stage in order up to ``until``, each saying what it did, on one backend for all (``ctx.scheduler``,
     unless one is already open)."""
-    kept = contextlib.nullcontext() if executor.in_backend() else \
+    on_one = contextlib.nullcontext() if executor.in_backend() else \
         executor.backend(ctx.scheduler, ctx.jobs, ctx.shared_folders(raw) if ctx.scheduler else ())
-    with locked(ctx.work), kept:
+    with locked(ctx.work), on_one:
         return _run_all(ctx, dataset, raw, until)
 
 

@@ -177,7 +177,7 @@ def write_shard(how: Writing, job: tuple[str, list[dict], dict]) -> dict:
                     sequence, effect = _sequence(whole, row, how)
                     writer.add(sequence)
                     motion.append(scores.motion(sequence.joints, sequence.fps))
-                    sample.append({k: v[::SAMPLE_EVERY] for k, v in sequence.scores.items()})
+                    sample.append({k: v[::SAMPLE_EVERY].copy() for k, v in sequence.scores.items()})
                     effects += [effect] if effect else []
     return {"file": name, "split": rows[0]["split"], "sha256": writer.sha256, "bytes": path.stat().st_size,
             "sequences": len(rows), "frames": frames, "motion": motion,
