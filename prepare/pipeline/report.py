@@ -205,25 +205,16 @@ def work(step: Step) -> tuple[dict, dict]:
             for r in rows if r["id"] in pages]
     pages_of = functools.partial(video_report, ctx.work, partial, raw, index_manifest["layout"]["kind"], rule,
                                  params, shared)
-    results = executor.run(pages_of, jobs, ctx.jobs, "report")
-    failed = [(job[0]["id"], r.message) for job, r in zip(jobs, results) if isinstance(r, executor.Failure)]
-    if failed:
-        raise PrepareError(partial, f"the report of video {failed[0][0]} failed: {failed[0][1]}")
-
     sequences = read_csv(ctx.folder("shard") / "sequences.csv")
-    lengths = [int(s["length"]) for s in sequences]
-    per_sequence = [len(segments.parse_actions(s["actions"])) for s in sequences]
-    plots = []
-    if sequences:
-        report.histogram(lengths, partial / "sequence_lengths.png", "Sequence length", "frames")
-        report.histogram(per_sequence, partial / "actions_per_sequence.png", "Actions per sequence", "actions",
-                         bins=np.arange(max(per_sequence) + 2) - 0.5)
-        plots += [("sequence_lengths.png", "sequence length histogram"),
-                  ("actions_per_sequence.png", "actions per sequence histogram")]
-    before, after = _coverage(rows, selection, classes)
-    if before:
-        report.coverage(before, after, classes, partial / "class_coverage.png")
-        plots.append(("class_coverage.png", "frames per action class before and after filtering"))
+    plots_of = functools.partial(_summary_plots, partial, sequences, _coverage(rows, selection, classes), classes)
+    # The summary plots are drawn by a worker too, first, beside the video pages.
+    plots, *results = executor.run(functools.partial(_report_item, pages_of, plots_of),
+                                   [{"name": "the summary plots"}, *jobs], ctx.jobs, "report")
+    failed = [(f"video {job[0]['id']}", r.message) for job, r in zip(jobs, results) if isinstance(r, executor.Failure)]
+    if isinstance(plots, executor.Failure):
+        failed.insert(0, ("the summary plots", plots.message))
+    if failed:
+        raise PrepareError(partial, f"the report of {failed[0][0]} failed: {failed[0][1]}")
     values = _index_values(contents, filtered, parts, pages, definitions, classes, head, plots, raw, ctx, params)
     page = report.index_page(**values, rate_flags=[s for s in sequences if s.get("rate_check")],
                              smoothing=contents.get("smoothing"),
@@ -236,6 +227,30 @@ def work(step: Step) -> tuple[dict, dict]:
     manifest.publish(partial, out)
     counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
     return counts, {"index": str(out / "index.html")}
+
+
+def _report_item(pages_of, plots_of, item):
+    """A video's page (``item``: its job), or the summary plots (``item``: a dict naming them)."""
+    return pages_of(item) if isinstance(item, tuple) else plots_of()
+
+
+def _summary_plots(out: Path, sequences: list[dict], coverage: tuple[Counter, Counter],
+                   classes: dict) -> list[tuple[str, str]]:
+    """The index page's plots, drawn into ``out``: [(file, what it shows)]."""
+    plots = []
+    if sequences:
+        lengths = [int(s["length"]) for s in sequences]
+        per_sequence = [len(segments.parse_actions(s["actions"])) for s in sequences]
+        report.histogram(lengths, out / "sequence_lengths.png", "Sequence length", "frames")
+        report.histogram(per_sequence, out / "actions_per_sequence.png", "Actions per sequence", "actions",
+                         bins=np.arange(max(per_sequence) + 2) - 0.5)
+        plots += [("sequence_lengths.png", "sequence length histogram"),
+                  ("actions_per_sequence.png", "actions per sequence histogram")]
+    before, after = coverage
+    if before:
+        report.coverage(before, after, classes, out / "class_coverage.png")
+        plots.append(("class_coverage.png", "frames per action class before and after filtering"))
+    return plots
 
 
 def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pages: set[str], definitions: dict,
