@@ -149,6 +149,7 @@ def main() -> None:
         return
     large, small = raw_dataset(args.videos), raw_dataset(max(7, args.videos // 4))
     load_before = os.getloadavg()
+    parse_floor(large)  # not counted: the warm runs should find the keypoint files in the page cache
     # The machine may be shared: the configurations run in alternation, and each figure is a median.
     floors, trials = [], {name: [] for name in CONFIGS}
     for _ in range(args.repeats):
