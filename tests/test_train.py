@@ -10,6 +10,7 @@ import shutil
 import signal
 import sys
 import types
+import time
 
 import pytest
 import torch
@@ -127,7 +128,11 @@ def test_a_run_that_broke_resumes_from_its_last_checkpoint_and_drops_the_later_l
 
 
 def test_ctrl_c_lets_the_step_finish_and_the_command_exits_130(shards, tmp_path, monkeypatch):
-    _interrupt_at(monkeypatch, 3, lambda: os.kill(os.getpid(), signal.SIGINT))  # a real Ctrl-C in step 4
+    def ctrl_c():  # a real Ctrl-C in step 4; the sleep gives its handler the time to run, however busy the machine
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)
+
+    _interrupt_at(monkeypatch, 3, ctrl_c)
     result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 10, *sets(TINY))
     assert result.exit_code == 130, result.output
     assert result.output.strip().splitlines()[-1] == f"{tmp_path / 'checkpoint.pt'}: interrupted at step 4 of 10; " \
