@@ -9,8 +9,8 @@ import pickle
 import shutil
 import signal
 import sys
-import types
 import time
+import types
 
 import pytest
 import torch
