@@ -9,7 +9,6 @@ import pickle
 import shutil
 import signal
 import sys
-import time
 import types
 
 import pytest
@@ -128,17 +127,18 @@ def test_a_run_that_broke_resumes_from_its_last_checkpoint_and_drops_the_later_l
 
 
 def test_ctrl_c_lets_the_step_finish_and_the_command_exits_130(shards, tmp_path, monkeypatch):
-    def ctrl_c():  # a real Ctrl-C in step 4; the sleep gives its handler the time to run, however busy the machine
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.2)
-
-    _interrupt_at(monkeypatch, 3, ctrl_c)
-    result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 10, *sets(TINY))
+    # Python's own handler, as in a terminal: a suite started in the background inherits SIGINT ignored
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _interrupt_at(monkeypatch, 3, lambda: os.kill(os.getpid(), signal.SIGINT))  # a real Ctrl-C in step 4
+        result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 10, *sets(TINY))
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Ctrl-C is Python's own again
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert result.exit_code == 130, result.output
     assert result.output.strip().splitlines()[-1] == f"{tmp_path / 'checkpoint.pt'}: interrupted at step 4 of 10; " \
                                                      "continue with --resume"
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["step"] == 4
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Ctrl-C is Python's own again
 
 
 def test_resume_refuses_a_changed_setting_by_name_unless_it_is_set(shards, tmp_path):
