@@ -190,8 +190,9 @@ def main() -> None:
     if cold:
         for stage in ("extract", "run"):
             rate = frames / cold["jobs 1"]["timings"][stage]
-            print(f"cold {'whole run' if stage == 'run' else stage}, jobs 1: {rate:,.0f} frames/s = {rate / cold_floor:.2f} x "
-                  f"the cold floor (which reads one file at a time): {cold_floor / rate:.2f} x its time")
+            what = "whole run" if stage == "run" else stage
+            print(f"cold {what}, jobs 1: {rate:,.0f} frames/s = {rate / cold_floor:.2f} x the cold floor (which reads "
+                  f"one file at a time): {cold_floor / rate:.2f} x its time")
     for n in names:
         report = frames / runs[n]["timings"]["report"]
         print(f"report, {n}: {report:,.0f} frames/s = {report / (frames / runs[n]['timings']['run']):.2f} x the "

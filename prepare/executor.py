@@ -6,14 +6,15 @@ not the input's fault: it stops the stage with a ``WorkError`` naming the item, 
 as rejected. Both backends keep this rule, and both give the results in the order of the items.
 
 The process pool is the default: within ``backend(None, jobs)`` one pool of forked workers serves every
-call with those ``jobs`` (a command's stages), outside it each call starts its own. Within ``backend(scheduler, ...)``, ``imap`` and ``run``
-send the work to Dask distributed instead: ``"local"`` starts a ``LocalCluster`` of ``jobs`` worker
-processes on this machine, an address (``tcp://HOST:8786``) uses a running cluster. Dask is imported
-only then.
+call with those ``jobs`` (a command's stages), outside it each call starts its own. Within
+``backend(scheduler, ...)``, ``imap`` and ``run`` send the work to Dask distributed instead: ``"local"``
+starts a ``LocalCluster`` of ``jobs`` worker processes on this machine, an address
+(``tcp://HOST:8786``) uses a running cluster. Dask is imported only then.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import ctypes
 import functools
@@ -26,7 +27,6 @@ import socket
 import sys
 import traceback
 import uuid
-import concurrent.futures
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, TypeVar

@@ -201,9 +201,8 @@ def work(step: Step) -> tuple[dict, dict]:
                   target, None if params["smooth"] == "none" else (params["smooth_window"], params["smooth_order"]),
                   FilterParams.from_params(ctx.params["filter"]))
     extracted = ctx.upstream("extract")["videos"]
-    written = executor.run(functools.partial(write_shard, how),
-                           [(name, rows, {r["video"]: extracted.get(r["video"]) for r in rows}) for name, rows in planned],
-                           ctx.jobs, "shard")
+    jobs = [(name, rows, {r["video"]: extracted.get(r["video"]) for r in rows}) for name, rows in planned]
+    written = executor.run(functools.partial(write_shard, how), jobs, ctx.jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
         raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
