@@ -352,8 +352,9 @@ def read(extract_dir: Path, video: str, recorded: dict | None) -> h5py.File:
     manifest, so that the next run makes it again, and the stage reading it stops (``WorkError``).
     """
     path = within(extract_dir, f"{video}.h5")
-    stamp = (recorded or {}).get("stamp")  # absent from manifests written before it was recorded
-    if not (recorded or {}).get("sha256") or (stamp is not None and manifest.file_stamp(path) == stamp):
+    recorded = recorded or {}
+    stamp = recorded.get("stamp")  # absent from manifests written before it was recorded
+    if not recorded.get("sha256") or (stamp is not None and manifest.file_stamp(path) == stamp):
         return h5py.File(path, "r")
     found = manifest.sha256_file(path) if path.exists() else None
     if found != recorded["sha256"]:
