@@ -138,9 +138,7 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     pool = active.get() if kept else ProcessPoolExecutor(max_workers=min(jobs, len(items)),
                                                          mp_context=multiprocessing.get_context(start),
                                                          initializer=_die_with_parent)
-    # Small chunks keep the load balanced; chunks of a few items save IPC on long lists of small tasks.
-    size = max(1, min(16, len(items) // (jobs * 32)))
-    futures = [pool.submit(_guarded_all, fn, items[i:i + size]) for i in range(0, len(items), size)]
+    futures = [pool.submit(_guarded_all, fn, items[a:b]) for a, b in chunks(len(items), jobs)]
     try:
         yield from _checked(progress((r for future in futures for r in future.result()), len(items), label), label)
     except BrokenProcessPool as exc:  # a worker was killed (out of memory, a signal): not the input's fault
@@ -156,8 +154,32 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
             pool.shutdown(wait=True, cancel_futures=True)
 
 
+CHUNK_ITEMS = 16  # the most items sent to a worker at once: a stopped stage waits for no more than that
+
+
+def chunks(count: int, jobs: int) -> list[tuple[int, int]]:
+    """[start, stop) of the chunks of ``count`` items sent to ``jobs`` workers, in order ("guided" scheduling).
+
+    Each chunk is a quarter of an even share of the items still to send, so that chunks shrink towards the
+    end: a pass of many cheap items (a probe, a stat of a folder) costs few round trips to the workers, and
+    the last chunks are single items, which keeps the workers busy until the end.
+    """
+    out, start = [], 0
+    while start < count:
+        size = min(CHUNK_ITEMS, max(1, math.ceil((count - start) / (4 * jobs))))
+        out.append((start, start + size))
+        start += size
+    return out
+
+
 def _guarded_all(fn: Callable, items: list) -> list:
-    return [_guarded(fn, item) for item in items]
+    """A chunk's results; a bug ends the chunk there (it stops the stage)."""
+    results = []
+    for item in items:
+        results.append(_guarded(fn, item))
+        if isinstance(results[-1], _Broken):
+            break
+    return results
 
 
 def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",

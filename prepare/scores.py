@@ -141,11 +141,22 @@ def motion(joints: np.ndarray, fps: float) -> tuple[float, float]:
     joints = np.asarray(joints, np.float64)
     if len(joints) < 3:
         return float("nan"), float("nan")
-    velocity = np.diff(joints, axis=0) * fps
-    acceleration = np.diff(velocity, axis=0) * fps
-    with np.errstate(invalid="ignore"):
-        return (float(np.nanmedian(np.linalg.norm(velocity, axis=-1))),
-                float(np.nanmedian(np.linalg.norm(acceleration, axis=-1))))
+    velocity = np.diff(joints, axis=0)
+    velocity *= fps
+    acceleration = np.diff(velocity, axis=0)
+    acceleration *= fps
+    return _median_norm(velocity), _median_norm(acceleration)
+
+
+def _median_norm(vectors: np.ndarray) -> float:
+    """The median length of (..., 3) vectors, over those that are known (NaN where none is)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        squares = vectors * vectors
+        lengths = squares[..., 0] + squares[..., 1]
+        lengths += squares[..., 2]
+        np.sqrt(lengths, out=lengths)
+    known = lengths[~np.isnan(lengths)]
+    return float(np.median(known)) if len(known) else float("nan")
 
 
 def rate_check(speeds: list[float], accelerations: list[float], limit: float = RATE_CHECK_LIMIT) -> list[str]:

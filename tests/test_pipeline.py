@@ -453,7 +453,22 @@ def test_a_stage_stopped_on_a_kept_pool_leaves_no_item_running_and_starts_no_mor
         done = len(list(tmp_path.iterdir()))
         time.sleep(0.3)
         assert len(list(tmp_path.iterdir())) == done < 39  # the rest was cancelled; the started ones had ended
+        _, stop = executor.chunks(40, 2)[0]
+        assert stop > 1 and not any((tmp_path / str(i)).exists() for i in range(1, stop))  # the bug ended its chunk
         assert executor.run(abs, [-4, -5], 2, "filter") == [4, 5]
+
+
+@pytest.mark.parametrize("count, jobs", [(0, 2), (1, 2), (7, 2), (126, 2), (9848, 16), (5, 8)])
+def test_items_go_to_the_workers_in_chunks_that_shrink_to_single_items(count, jobs):
+    from prepare import executor
+
+    chunks = executor.chunks(count, jobs)
+    sizes = [b - a for a, b in chunks]
+    assert [i for a, b in chunks for i in range(a, b)] == list(range(count))  # every item once, in order
+    assert all(1 <= n <= executor.CHUNK_ITEMS for n in sizes) and sizes == sorted(sizes, reverse=True)
+    assert not count or sizes[-jobs:] == [1] * min(jobs, len(sizes))  # no worker waits on a big last chunk
+    if count >= 100:
+        assert len(chunks) < count / 3  # cheap items cost few round trips
 
 
 def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
