@@ -14,6 +14,7 @@ starts a ``LocalCluster`` of ``jobs`` worker processes on this machine, an addre
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import contextlib
 import ctypes
@@ -25,6 +26,7 @@ import os
 import signal
 import socket
 import sys
+import time
 import traceback
 import uuid
 from concurrent.futures import ProcessPoolExecutor
@@ -138,9 +140,9 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     pool = active.get() if kept else ProcessPoolExecutor(max_workers=min(jobs, len(items)),
                                                          mp_context=multiprocessing.get_context(start),
                                                          initializer=_die_with_parent)
-    futures = [pool.submit(_guarded_all, fn, items[a:b]) for a, b in chunks(len(items), jobs)]
+    futures: collections.deque = collections.deque()
     try:
-        yield from _checked(progress((r for future in futures for r in future.result()), len(items), label), label)
+        yield from _checked(progress(_pooled(pool, fn, items, jobs, futures), len(items), label), label)
     except BrokenProcessPool as exc:  # a worker was killed (out of memory, a signal): not the input's fault
         if kept:
             active.close()  # the next stage gets fresh workers
@@ -154,32 +156,53 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-CHUNK_ITEMS = 16  # the most items sent to a worker at once: a stopped stage waits for no more than that
+def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, futures: collections.deque):
+    """Each item's result, in order, from chunks of items sent to the pool (``futures``: those not yet read).
 
-
-def chunks(count: int, jobs: int) -> list[tuple[int, int]]:
-    """[start, stop) of the chunks of ``count`` items sent to ``jobs`` workers, in order ("guided" scheduling).
-
-    Each chunk is a quarter of an even share of the items still to send, so that chunks shrink towards the
-    end: a pass of many cheap items (a probe, a stat of a folder) costs few round trips to the workers, and
-    the last chunks are single items, which keeps the workers busy until the end.
+    The first items go one by one; how long the first took sizes the chunks of the rest (``chunks``).
     """
-    out, start = [], 0
+    futures.extend(pool.submit(_chunk, fn, items[i:i + 1]) for i in range(min(len(items), 2 * jobs)))
+    sent = len(futures)
+    while futures:
+        results, seconds = futures[0].result()
+        futures.popleft()
+        if sent < len(items) and not isinstance(results[-1], _Broken):  # a bug stops the stage: send no more
+            futures.extend(pool.submit(_chunk, fn, items[a:b])
+                           for a, b in chunks(sent, len(items), jobs, seconds / len(results)))
+            sent = len(items)
+        yield from results
+
+
+CHUNK_ITEMS = 16  # the most items sent to a worker at once
+CHUNK_SECONDS = 0.05  # about how long a chunk takes: longer saves round trips, shorter keeps a stop quick
+
+
+def chunks(start: int, count: int, jobs: int, item_seconds: float) -> list[tuple[int, int]]:
+    """[a, b) of the chunks that items ``start`` to ``count`` go to ``jobs`` workers in, in order, for items
+    that take about ``item_seconds`` each.
+
+    A chunk takes about ``CHUNK_SECONDS`` and is at most a quarter of an even share of the items still to
+    send, so chunks shrink to single items towards the end ("guided" scheduling): a pass over many cheap
+    items (a probe, a stat of a folder) costs few round trips to the workers and keeps them busy to the end,
+    while costly items go one by one, and a stage that stops waits only for the chunks already started.
+    """
+    most = CHUNK_ITEMS if item_seconds * CHUNK_ITEMS <= CHUNK_SECONDS else max(1, int(CHUNK_SECONDS / item_seconds))
+    out = []
     while start < count:
-        size = min(CHUNK_ITEMS, max(1, math.ceil((count - start) / (4 * jobs))))
+        size = min(most, -(-(count - start) // (4 * max(1, jobs))))
         out.append((start, start + size))
         start += size
     return out
 
 
-def _guarded_all(fn: Callable, items: list) -> list:
-    """A chunk's results; a bug ends the chunk there (it stops the stage)."""
-    results = []
+def _chunk(fn: Callable, items: list) -> tuple[list, float]:
+    """A chunk's results and the seconds they took; a bug ends the chunk there (it stops the stage)."""
+    started, results = time.perf_counter(), []
     for item in items:
         results.append(_guarded(fn, item))
         if isinstance(results[-1], _Broken):
             break
-    return results
+    return results, time.perf_counter() - started
 
 
 def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
@@ -278,7 +301,7 @@ def _unseen(shared: dict[str, int]) -> str | None:
 def _batch(fn: Callable, shared: dict[str, int], items: list) -> list | _Unseen:
     """In a Dask worker: ``_guarded(fn, item)`` for each item, once the shared folders are seen to be there."""
     problem = _unseen(shared)
-    return _Unseen(problem) if problem else [_guarded(fn, item) for item in items]
+    return _Unseen(problem) if problem else _chunk(fn, items)[0]
 
 
 class _Dask:

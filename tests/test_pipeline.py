@@ -453,22 +453,31 @@ def test_a_stage_stopped_on_a_kept_pool_leaves_no_item_running_and_starts_no_mor
         done = len(list(tmp_path.iterdir()))
         time.sleep(0.3)
         assert len(list(tmp_path.iterdir())) == done < 39  # the rest was cancelled; the started ones had ended
-        _, stop = executor.chunks(40, 2)[0]
-        assert stop > 1 and not any((tmp_path / str(i)).exists() for i in range(1, stop))  # the bug ended its chunk
         assert executor.run(abs, [-4, -5], 2, "filter") == [4, 5]
 
 
-@pytest.mark.parametrize("count, jobs", [(0, 2), (1, 2), (7, 2), (126, 2), (9848, 16), (5, 8)])
-def test_items_go_to_the_workers_in_chunks_that_shrink_to_single_items(count, jobs):
+def test_a_bug_ends_its_chunk_and_the_items_after_it_do_not_run(tmp_path):
     from prepare import executor
 
-    chunks = executor.chunks(count, jobs)
+    results, _ = executor._chunk(_bug_or_mark, [(tmp_path, 1), (tmp_path, 0), (tmp_path, 2)])
+    assert results[0] == 1 and isinstance(results[1], executor._Broken) and len(results) == 2
+    assert not (tmp_path / "2").exists()
+
+
+@pytest.mark.parametrize("start, count, jobs, seconds", [(0, 0, 2, 0.001), (0, 1, 2, 0.001), (4, 7, 2, 0.001),
+                                                         (4, 126, 2, 0.0005), (32, 9848, 16, 0.002), (0, 5, 8, 0.1),
+                                                         (4, 126, 2, 0.02), (4, 126, 2, 3.0)])
+def test_items_go_to_the_workers_in_chunks_sized_by_their_cost_that_shrink_to_single_items(start, count, jobs, seconds):
+    from prepare import executor
+
+    chunks = executor.chunks(start, count, jobs, seconds)
     sizes = [b - a for a, b in chunks]
-    assert [i for a, b in chunks for i in range(a, b)] == list(range(count))  # every item once, in order
+    assert [i for a, b in chunks for i in range(a, b)] == list(range(start, count))  # every item once, in order
     assert all(1 <= n <= executor.CHUNK_ITEMS for n in sizes) and sizes == sorted(sizes, reverse=True)
-    assert not count or sizes[-jobs:] == [1] * min(jobs, len(sizes))  # no worker waits on a big last chunk
-    if count >= 100:
-        assert len(chunks) < count / 3  # cheap items cost few round trips
+    assert sizes[-jobs:] == [1] * min(jobs, len(sizes))  # no worker waits on another's big last chunk
+    assert max(sizes, default=1) * seconds <= max(seconds, executor.CHUNK_SECONDS)  # a stop waits for little
+    if count - start >= 100 and seconds * 4 <= executor.CHUNK_SECONDS:
+        assert len(chunks) < (count - start) / 3  # cheap items cost few round trips
 
 
 def test_pool_workers_end_when_their_parent_is_killed(tmp_path):

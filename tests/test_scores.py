@@ -152,3 +152,16 @@ def test_the_dry_run_draws_the_proposal_beside_the_run(charades_work, tmp_path):
     result = CliRunner().invoke(cli.main, ["filter", "--work", str(tmp_path), "--plot", str(tmp_path / "x.png")],
                                 catch_exceptions=False)
     assert result.exit_code == 2 and "--plot goes with --dry-run" in result.output
+
+
+def test_a_sequences_motion_figures_are_the_median_over_its_known_joints_and_frames():
+    fps, speed = 30.0, 1.5
+    frames = np.arange(40, dtype=np.float64)[:, None, None]
+    direction = np.array([0.6, 0.0, 0.8])  # a unit vector
+    joints = np.broadcast_to(frames * speed / fps * direction, (40, 25, 3)).astype(np.float32).copy()
+    joints[10, 3] = np.nan  # a joint lost in one frame, a whole frame lost in another
+    joints[20] = np.nan
+    moving, accelerating = scores.motion(joints, fps)
+    assert moving == pytest.approx(speed, rel=1e-5) and accelerating == pytest.approx(0.0, abs=1e-3)
+    assert all(np.isnan(scores.motion(np.full((40, 25, 3), np.nan), fps)))  # nothing known
+    assert all(np.isnan(scores.motion(joints[:2], fps)))  # too short for an acceleration
