@@ -159,16 +159,19 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
 def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, futures: collections.deque):
     """Each item's result, in order, from chunks of items sent to the pool (``futures``: those not yet read).
 
-    The first items go one by one; how long the first took sizes the chunks of the rest (``chunks``).
+    The first items go one by one; the slowest of the first ``jobs`` sizes the chunks of the rest (``chunks``),
+    sent while the workers still have single items to do.
     """
     futures.extend(pool.submit(_chunk, fn, items[i:i + 1]) for i in range(min(len(items), 2 * jobs)))
-    sent = len(futures)
+    sent, read, slowest = len(futures), 0, 0.0
     while futures:
         results, seconds = futures[0].result()
         futures.popleft()
-        if sent < len(items) and not isinstance(results[-1], _Broken):  # a bug stops the stage: send no more
-            futures.extend(pool.submit(_chunk, fn, items[a:b])
-                           for a, b in chunks(sent, len(items), jobs, seconds / len(results)))
+        read, slowest = read + 1, max(slowest, seconds / len(results))
+        if isinstance(results[-1], _Broken):
+            sent = len(items)  # a bug stops the stage: send no more
+        if sent < len(items) and read >= jobs:
+            futures.extend(pool.submit(_chunk, fn, items[a:b]) for a, b in chunks(sent, len(items), jobs, slowest))
             sent = len(items)
         yield from results
 

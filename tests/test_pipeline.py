@@ -456,6 +456,21 @@ def test_a_stage_stopped_on_a_kept_pool_leaves_no_item_running_and_starts_no_mor
         assert executor.run(abs, [-4, -5], 2, "filter") == [4, 5]
 
 
+def _every_seventh_rejected(n: int) -> int:
+    if n % 7 == 3:
+        raise PrepareError(f"video-{n}.mp4", "unreadable")
+    return n
+
+
+def test_the_pool_gives_every_result_in_order_whatever_the_chunks():
+    from prepare import executor
+
+    with executor.backend(None, 2):
+        found = executor.run(_every_seventh_rejected, range(300), 2, "t")
+    assert [r.message if isinstance(r, executor.Failure) else r for r in found] == \
+        [f"video-{n}.mp4: unreadable" if n % 7 == 3 else n for n in range(300)]
+
+
 def test_a_bug_ends_its_chunk_and_the_items_after_it_do_not_run(tmp_path):
     from prepare import executor
 
