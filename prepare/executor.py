@@ -163,16 +163,16 @@ def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, fut
     sent while the workers still have single items to do.
     """
     futures.extend(pool.submit(_chunk, fn, items[i:i + 1]) for i in range(min(len(items), 2 * jobs)))
-    sent, read, slowest = len(futures), 0, 0.0
+    unsent, read, slowest = len(futures), 0, 0.0  # unsent: the first item not sent yet
     while futures:
         results, seconds = futures[0].result()
         futures.popleft()
         read, slowest = read + 1, max(slowest, seconds / len(results))
         if isinstance(results[-1], _Broken):
-            sent = len(items)  # a bug stops the stage: send no more
-        if sent < len(items) and read >= jobs:
-            futures.extend(pool.submit(_chunk, fn, items[a:b]) for a, b in chunks(sent, len(items), jobs, slowest))
-            sent = len(items)
+            unsent = len(items)  # a bug stops the stage: send no more
+        elif unsent < len(items) and read >= jobs:
+            futures.extend(pool.submit(_chunk, fn, items[a:b]) for a, b in chunks(unsent, len(items), jobs, slowest))
+            unsent = len(items)
         yield from results
 
 
@@ -302,7 +302,7 @@ def _unseen(shared: dict[str, int]) -> str | None:
 
 
 def _batch(fn: Callable, shared: dict[str, int], items: list) -> list | _Unseen:
-    """In a Dask worker: ``_guarded(fn, item)`` for each item, once the shared folders are seen to be there."""
+    """In a Dask worker: the items' results (``_chunk``), once the shared folders are seen to be there."""
     problem = _unseen(shared)
     return _Unseen(problem) if problem else _chunk(fn, items)[0]
 
