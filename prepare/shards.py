@@ -15,7 +15,6 @@ without it: it works in ``spawn`` and ``forkserver`` worker processes (PyTorch's
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ import numpy as np
 
 from .errors import PrepareError
 from .joints import BODY_25
+from .manifest import write_bytes
 from .scores import SCORES
 from .segments import exact_fps
 
@@ -117,9 +117,9 @@ class ShardWriter:
 
     The frame datasets are created at their final size (``frames`` rows) and filled in order, some
     ``GATHER_ROWS`` rows at a time; the sequence, action and class tables are written on ``close``.
-    Labels index into ``classes``. The shard is built in memory and written to ``path`` in one plain write
-    on ``close`` (then ``sha256`` is its digest): HDF5 never writes to the disk itself, so a full disk is
-    an ordinary ``OSError`` (h5py can crash the process when a file whose write failed is closed).
+    Labels index into ``classes``. The shard is built in memory and written to ``path`` atomically, in one
+    plain write on ``close`` (then ``sha256`` is its digest): HDF5 never writes to the disk itself, so a full
+    disk is an ordinary ``OSError`` (h5py can crash the process when a file whose write failed is closed).
     """
 
     def __init__(self, path: str | os.PathLike, frames: int, pose_size: int, classes: list[tuple[str, str]], *,
@@ -205,10 +205,7 @@ class ShardWriter:
         self._table("classes/code", [c for c, _ in self.classes], str)
         self._table("classes/name", [n for _, n in self.classes], str)
         self._file.close()
-        data = self._buffer.getbuffer()
-        with open(self.path, "wb") as out:
-            out.write(data)
-        self.sha256 = hashlib.sha256(data).hexdigest()
+        self.sha256 = write_bytes(self.path, self._buffer.getbuffer())
 
     def __enter__(self):
         return self
