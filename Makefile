@@ -40,7 +40,7 @@ RUN ?= build/runs/sample
 train: prepare ## Train RTVAE-Multi briefly on WORK's shards and generate one sequence [RUN= DEVICE=]
 	$(PREPARE) train --shards $(WORK)/shards --out $(RUN) --steps 300 $(if $(DEVICE),--device $(DEVICE))
 	$(PREPARE) evaluate --checkpoint $(RUN)/checkpoint.pt --shards $(WORK)/shards
-	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097:100,c151:100,c083 --frames 300 --out $(RUN)/walk-sit-reach.npz
+	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.npz
 	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.bvh
 
 EVAL_RAW ?= build/eval-raw
@@ -51,9 +51,11 @@ $(EVAL_RAW)/.complete: $(VENV)/.installed $(wildcard prepare/sample/*.py)
 	$(PREPARE) sample --dataset charades --profile eval --out $(EVAL_RAW) $(JOBS_FLAG)
 	touch $@
 
-paper: $(EVAL_RAW)/.complete ## Regenerate the paper's tables 2-6 and figure 5 on the evaluation sample (~1 h on 2 cores) [PAPER= DEVICE=]
-	$(PREPARE) run --dataset charades --raw $(EVAL_RAW) --work $(EVAL) $(JOBS_FLAG)
-	$(PREPARE) paper --shards $(EVAL)/shards --subset-shards $(EVAL)/shards --out $(PAPER) $(if $(DEVICE),--device $(DEVICE))
+PROFILE ?= cpu
+SUBSET ?=
+paper: $(EVAL_RAW)/.complete ## The paper's tables 2-6 and figure 5 on the evaluation sample (cpu: < 100 min on 2 cores; PROFILE=gpu DEVICE=cuda: ~10 min on one H100) [PAPER= PROFILE= DEVICE= SUBSET=]
+	$(PREPARE) run --dataset charades --raw $(EVAL_RAW) --work $(EVAL) --no-report $(JOBS_FLAG)
+	$(PREPARE) paper --shards $(EVAL)/shards --out $(PAPER) --profile $(PROFILE) $(if $(SUBSET),--subset-shards $(SUBSET)) $(if $(DEVICE),--device $(DEVICE))
 
 test: $(VENV)/.installed ## Run the tests
 	$(BIN)/pytest -q

@@ -539,22 +539,25 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
 @click.option("--subset-shards", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="A second shard set for table 6 (the paper's 30 most frequent Charades classes).")
 @click.option("--set", "overrides", multiple=True, metavar="paper.KEY=VALUE",
-              help="Override stages/paper.toml, e.g. --set paper.seeds=5 --set paper.steps=20000.")
+              help="Override the profile's settings, e.g. --set paper.seeds=5 --set paper.steps=20000.")
+@click.option("--profile", type=click.Choice(["cpu", "gpu"]), default="cpu", show_default=True,
+              help="cpu: stages/paper.toml, sized for 2 cores; gpu: stages/paper-gpu.toml over it, sized for one GPU "
+                   "(all models training side by side; use with --device cuda).")
 @click.option("--jobs", type=click.IntRange(min=1), default=None,
               help="Trainings and evaluations run at a time, each in its own process [default: the number of cores; "
-                   "1 with --device cuda].")
+                   "with --device cuda the profile's paper.jobs].")
 @device_option
 @_domain_errors
-def paper(shards, out, subset_shards, overrides, jobs, device):
+def paper(shards, out, subset_shards, overrides, profile, jobs, device):
     """Regenerate the paper's tables 2-6 and figure 5: train every model and ablation with several seeds and
-    score them with a recogniser trained on the real data.
+    score them with a recogniser trained on the real data, untimed (the paper's setting: no model is told
+    each action's frames) and timed.
 
-    Example: prepare paper --shards build/eval-prox/shards --subset-shards build/eval-charades/shards
-    --out build/paper
+    Example: prepare paper --shards build/eval/shards --out build/paper
     """
     from .rtvae.paper import run as regenerate
     regenerate(shards, out, list(overrides), subset_shards, device, jobs,
-               say=lambda message: click.echo(message, err=True))
+               say=lambda message: click.echo(message, err=True), profile=profile)
 
 
 @main.command()

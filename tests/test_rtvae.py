@@ -17,7 +17,7 @@ from prepare.rtvae.train import TrainingError, dataset_for, evaluate, load, trai
 
 TINY = ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=20", "num_frames=40", "batch_size=8", "lr=3e-3",
         "log_every=1", "checkpoint_every=1000"]
-VARIANTS = [("rtvae", []), ("rtvae", ["latent_stats=average"]), ("rtvae", ["latent_per=frame"]),
+VARIANTS = [("rtvae", []), ("rtvae", ["timing=spans"]), ("rtvae", ["latent_stats=average"]), ("rtvae", ["latent_per=frame"]),
             ("rtvae", ["latent_per=sequence"]), ("rtvae", ["look_back_ahead=false"]), ("rtvae-single", []),
             ("actor-multi", []), ("actor", [])]
 SMALL = {"pose_dim": 72, "num_classes": 10, "d_model": 32, "heads": 2, "ff": 64, "layers": 1, "dropout": 0.0}
@@ -79,7 +79,7 @@ def test_batches_of_unequal_length(shards):
     for config in (ModelConfig(pose_dim=72, num_classes=157, d_model=32, heads=2, ff=64, layers=1),
                    ModelConfig(model="actor-multi", pose_dim=72, num_classes=157, d_model=32, heads=2, ff=64, layers=1)):
         out, losses = build(config)(batch)
-        assert out.shape == batch["x"].shape and torch.isfinite(losses["loss"])
+        assert out.shape == batch["x"].shape and torch.isfinite(losses["rc"] + losses["kl"])
 
 
 def test_features_are_6d_rotations_of_the_poses(shards):
@@ -160,24 +160,46 @@ def test_generation_of_any_length_and_action_count(trained, frames, count):
     assert np.array_equal(again["pose"], motion["pose"])  # seeded
 
 
+@pytest.fixture(scope="module")
+def trained_with_spans(shards, tmp_path_factory):
+    run = tmp_path_factory.mktemp("spans")
+    train(shards, run, "rtvae", 30, TINY + ["timing=spans"], say=lambda _: None)
+    return run / "checkpoint.pt"
+
+
 @pytest.mark.parametrize("ends", [None, [20, 45, 90]])
-def test_recurrent_generation_matches_one_shot_decoding(trained, ends):
-    net, state = load(trained)
+def test_recurrent_generation_matches_one_shot_decoding(trained, trained_with_spans, ends):
+    net, state = load(trained if ends is None else trained_with_spans)
     labels = torch.tensor([state["classes"].index(c) for c in state["trained_classes"][:3]])
     one, shot = (torch.cat(list(net.generate(labels, 90, chunk=chunk, generator=torch.Generator().manual_seed(0),
                                              ends=ends))) for chunk in (1, 90))
     assert one.shape == (90, 147) and torch.allclose(one, shot, atol=1e-4)
+    batched = net.sample(labels[None], torch.ones(1, 3, dtype=torch.bool), torch.tensor([90]),
+                         torch.Generator().manual_seed(0), None if ends is None else torch.tensor([ends]))
+    assert torch.allclose(batched[0], one, atol=1e-4)  # the batched, parallel decoding is the same model
+
+
+def test_batched_sampling_pads_without_changing_an_item():
+    torch.manual_seed(0)
+    net = build(ModelConfig(**SMALL)).eval()
+    labels, mask = torch.tensor([[1, 2, 3], [4, 5, 0]]), torch.tensor([[True, True, True], [True, True, False]])
+    both = net.sample(labels, mask, torch.tensor([50, 30]), torch.Generator().manual_seed(1))
+    alone = net.sample(labels[1:, :2], mask[1:, :2], torch.tensor([30]))
+    z = net._prior_latents(labels, None, torch.Generator().manual_seed(1), "cpu")
+    assert both.shape == (2, 50, 147)
+    decoded = _decode(net, labels[1, :2], z[1:, :2], frames=30)  # item 1 from its own latents, unpadded
+    assert torch.allclose(both[1, :30], net.scale.real(decoded), atol=1e-4)
+    assert not torch.allclose(alone[0], both[1, :30], atol=1e-3)  # other latents, other motion
 
 
 def _decode(net, labels, z, ends=None, frames=60):
-    """Decode given latents (1, K, d) for ``labels``, one shot."""
+    """Decode given latents (1, K, d) for ``labels``, one shot, in standardised features."""
     k = len(labels)
-    owner = torch.arange(frames) * k // frames if ends is None else torch.searchsorted(torch.tensor(ends),
-                                                                                       torch.arange(frames), right=True)
     batch = {"labels": labels[None], "label_mask": torch.ones(1, k, dtype=torch.bool), "lengths": torch.tensor([frames]),
-             "spans": torch.tensor([ends is not None]), "membership": torch.nn.functional.one_hot(owner, k).bool()[None]}
-    memory, allowed = net._memory_from(z, batch)
-    return net.decode(memory, allowed, net.queries(batch, 0, frames))[0][0]
+             "spans": torch.tensor([ends is not None])}
+    membership = net._membership(torch.arange(frames), batch, None if ends is None else torch.tensor([ends]))
+    memory, allowed = net._memory_from(z, batch, 0, membership)
+    return net.decode(memory, allowed, batch, 0, membership)[0][0]
 
 
 @pytest.mark.parametrize("extra", [{}, {"latent_per": "sequence"}])
@@ -189,58 +211,126 @@ def test_the_decoder_knows_the_order_of_the_actions(extra):
     assert (forward - backward).abs().mean() > 1e-2  # used to be equal to 1e-6
 
 
-def test_the_frames_of_each_action_change_the_output():
+def test_only_a_model_trained_with_spans_is_told_the_frames_of_each_action(shards):
     torch.manual_seed(0)
-    net = build(ModelConfig(**SMALL)).eval()
     labels, z = torch.tensor([1, 2, 3]), torch.randn(1, 3, 32)
-    unknown, even, late = (_decode(net, labels, z, ends) for ends in (None, [20, 40, 60], [5, 10, 60]))
+    timed = build(ModelConfig(**SMALL, timing="spans")).eval()
+    unknown, even, late = (_decode(timed, labels, z, ends) for ends in (None, [20, 40, 60], [5, 10, 60]))
     assert (unknown - even).abs().mean() > 1e-2 and (even - late).abs().mean() > 1e-2
-    one = torch.cat(list(net.generate(labels, 60, chunk=7, generator=torch.Generator().manual_seed(0), ends=[5, 10, 60])))
-    two = torch.cat(list(net.generate(labels, 60, chunk=7, generator=torch.Generator().manual_seed(0))))
+    one = torch.cat(list(timed.generate(labels, 60, chunk=7, generator=torch.Generator().manual_seed(0), ends=[5, 10, 60])))
+    two = torch.cat(list(timed.generate(labels, 60, chunk=7, generator=torch.Generator().manual_seed(0))))
     assert (one - two).abs().mean() > 1e-2
     with pytest.raises(ValueError, match="strictly increasing"):
-        next(net.generate(labels, 60, ends=[30, 20, 60]))
+        next(timed.generate(labels, 60, ends=[30, 20, 60]))
     with pytest.raises(ValueError, match="the last 60"):
-        next(net.generate(labels, 60, ends=[10, 20, 50]))
-
-
-def test_the_ablation_switches_do_what_they_say(shards):
+        next(timed.generate(labels, 60, ends=[10, 20, 50]))
+    # The paper's decoder (timing "none") never sees the spans: the real membership of a training batch
+    # does not change its output, and asking it for given spans is refused.
     data = MotionDataset(shards, "train", num_frames=80, min_frames=60)
-    rng = np.random.default_rng(0)
-    batch = collate([data.draw(rng) for _ in range(6)])
+    batch = collate([data.draw(np.random.default_rng(0)) for _ in range(4)])
+    for cfg in (ModelConfig(**{**SMALL, "num_classes": 157}),
+                ModelConfig(**{**SMALL, "num_classes": 157, "look_back_ahead": False})):
+        net = build(cfg).eval()
+        memory, allowed, _ = net.memory(batch, sample=False)
+        moved = {**batch, "membership": batch["membership"].roll(7, dims=1)}  # other spans, same latents
+        out, moved_out = (net.decode(memory, allowed, b, 0, b["membership"], mask=b["mask"])[0] for b in (batch, moved))
+        assert torch.equal(out, moved_out)
+    paper = build(ModelConfig(**SMALL)).eval()
+    assert not paper.takes_spans and timed.takes_spans
+    with pytest.raises(ValueError, match="trained without action spans"):
+        next(paper.generate(labels, 60, ends=[20, 40, 60]))
+
+
+def test_each_ablation_changes_one_thing(shards):
+    """Every ablation is RTVAE-Multi's network with one switch: loaded with RTVAE-Multi's weights it differs
+    only where the switch says."""
+    data = MotionDataset(shards, "train", num_frames=80, min_frames=60)
+    batch = collate([data.draw(np.random.default_rng(0)) for _ in range(6)])
     membership, label_mask = batch["membership"], batch["label_mask"]
+    torch.manual_seed(0)
+    base = build(ModelConfig(**{**SMALL, "num_classes": 157})).eval()
 
     def make(**switch):
-        return build(ModelConfig(**{**SMALL, "num_classes": 157, **switch})).eval()
+        net = build(ModelConfig(**{**SMALL, "num_classes": 157, **switch})).eval()
+        missing, unexpected = net.load_state_dict(base.state_dict(), strict=False)
+        assert not missing and unexpected == (["prior.table.weight"] if switch.get("latent_per") == "sequence" else [])
+        return net
 
+    with torch.no_grad():
+        ours = float(base.latents(batch).kl())
     for stats in ("last", "average"):  # the latent of an action: mu at its last frame, or averaged over its frames
         net = make(latent_stats=stats)
-        mu, logvar = net.encode(batch)
-        got, _ = net._action_stats(mu, logvar, batch)
+        mu, _ = net.encode(batch)
+        got = net.latents(batch).mu
         for n in range(len(mu)):
             for k in range(int(label_mask[n].sum())):
                 frames = membership[n, :, k].nonzero()[:, 0]
                 want = mu[n, frames[-1]] if stats == "last" else mu[n, frames].mean(0)
                 assert torch.allclose(got[n, k], want, atol=1e-5)
-    net = make(latent_per="frame")  # a latent per frame, which only its frame sees
-    memory, allowed, _ = net.memory(batch, sample=False)
-    assert memory.shape[1] == batch["x"].shape[1] and torch.equal(allowed[0], torch.eye(len(allowed[0]), dtype=torch.bool))
+    net = make(latent_per="frame")  # each frame draws its own sample of each action's latent, seeing them all
+    assert torch.equal(net(batch, sample=False)[0], base(batch, sample=False)[0])  # at the means: RTVAE-Multi
+    torch.manual_seed(1)
+    with torch.no_grad():
+        memory, allowed, kl = net.memory(batch)
+    assert memory.shape[:3] == (*membership.shape[:2], membership.shape[2]) and torch.equal(
+        allowed, base.memory(batch)[1])
+    assert (memory[:, 0] - memory[:, 1]).abs().amax() > 0.1  # frames 0 and 1: different draws
+    assert float(kl) == pytest.approx(ours, rel=1e-5)  # the KL of a draw is the action latent's
     net = make(latent_per="sequence")  # one latent, plus each of the k actions' embeddings
     memory, allowed, _ = net.memory(batch, sample=False)
     z = memory - net.actions(batch["labels"])
     assert memory.shape[1] == batch["labels"].shape[1] and torch.allclose(z, z[:, :1].expand_as(z), atol=1e-5)
     for look in (True, False):  # look-back-ahead: a frame sees every latent, else only its own action's
         net = make(look_back_ahead=look)
-        _, allowed, _ = net.memory(batch, sample=False)
-        inside = membership.any(-1) & batch["mask"]
-        want = label_mask[:, None].expand_as(allowed) if look else membership
+        memory, allowed, _ = net.memory(batch, sample=False)
+        assert torch.equal(memory, base.memory(batch, sample=False)[0])
+        inside = batch["mask"]
+        even = net.owners(batch, 0, membership)  # the only timing the untimed decoder has: an even split
+        want = label_mask[:, None].expand_as(allowed) if look else even
         assert torch.equal(allowed[inside], want[inside])
         labels, z = torch.tensor([1, 2]), torch.randn(1, 2, 32)
         changed = z.clone()
         changed[:, 1] += 3  # the second action's latent: frames of the first see it only with look-back-ahead
         first = slice(0, 30)
-        differs = (_decode(net, labels, z, [30, 60]) - _decode(net, labels, changed, [30, 60]))[first].abs().max()
+        differs = (_decode(net, labels, z) - _decode(net, labels, changed))[first].abs().max()
         assert (differs > 1e-3) == look
+
+
+def test_the_prior_is_learned_per_class_and_generation_draws_from_it():
+    torch.manual_seed(0)
+    net = build(ModelConfig(**SMALL)).eval()
+    with torch.no_grad():
+        net.prior.table.weight[3, :32] = 5.0  # class 3: mean 5 in every unit, log-variance 0
+    z = net._prior_latents(torch.tensor([[3, 1]] * 400), None, torch.Generator().manual_seed(0), "cpu")
+    assert z[:, 0].mean().item() == pytest.approx(5.0, abs=0.05) and z[:, 1].mean().item() == pytest.approx(0, abs=0.05)
+    assert z[:, 0].std().item() == pytest.approx(1.0, abs=0.05)
+    standard = build(ModelConfig(**SMALL, prior="standard"))
+    assert standard.prior.table is None
+    from prepare.rtvae.model import gaussian_kl
+    mu, logvar = torch.randn(5, 8), torch.randn(5, 8)
+    pm, plv = torch.randn(5, 8), torch.randn(5, 8)
+    p = torch.distributions.Normal(mu, (0.5 * logvar).exp())
+    q = torch.distributions.Normal(pm, (0.5 * plv).exp())
+    assert torch.allclose(gaussian_kl(mu, logvar, pm, plv), torch.distributions.kl_divergence(p, q).sum(-1), atol=1e-5)
+
+
+def test_the_decoder_finds_each_actions_frames_itself(tmp_path):
+    """With spans withheld, RTVAE-Multi trained briefly on a toy set of three classes generates each asked
+    action, in the asked order, in most of 20 draws from its prior (classes told apart by their pose)."""
+    from prepare.rtvae.generate import to_pose
+    import toy
+
+    folder = toy.write(tmp_path / "toy")
+    train(folder, tmp_path / "run", "rtvae", 500, ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=60",
+          "num_frames=120", "batch_size=16", "lr=3e-3", "warmup=50", "kl_warmup=100", "validate_every=0", "dropout=0",
+          "checkpoint_every=1000", "log_every=100"], say=lambda _: None)
+    net, _ = load(tmp_path / "run" / "checkpoint.pt")
+    for order in [(2, 0, 1), (1, 2, 0)]:
+        found = []
+        for seed in range(20):
+            x = torch.cat(list(net.generate(torch.tensor(order), 100, generator=torch.Generator().manual_seed(seed))))
+            found.append(toy.found(to_pose(x, 72)[0]))
+        assert sum(f == list(order) for f in found) >= 14, (order, found)
 
 
 def test_parse_actions():
@@ -259,14 +349,17 @@ def test_parse_actions():
         assert error.value.path is None and "\n" not in str(error.value)
 
 
-def test_generation_with_spans(trained):
-    classes = torch.load(trained, weights_only=True)["trained_classes"]
+def test_generation_with_spans(trained, trained_with_spans):
+    classes = torch.load(trained_with_spans, weights_only=True)["trained_classes"]
     codes, ends, _ = gen.parse_actions(f"{classes[0]}:10,{classes[1]}", 40)
-    motion = gen.generate(trained, codes, 40, seed=1, ends=ends)
-    assert motion["pose"].shape == (40, 72)
-    assert not np.array_equal(motion["pose"], gen.generate(trained, codes, 40, seed=1)["pose"])
+    motion = gen.generate(trained_with_spans, codes, 40, seed=1, ends=ends)
+    assert motion["pose"].shape == (40, 72) and motion["timing"] == "given"
+    assert not np.array_equal(motion["pose"], gen.generate(trained_with_spans, codes, 40, seed=1)["pose"])
     with pytest.raises(PrepareError, match="strictly increasing"):
-        gen.generate(trained, codes, 40, ends=[10, 30])
+        gen.generate(trained_with_spans, codes, 40, ends=[10, 30])
+    with pytest.raises(PrepareError, match=r"trained without action spans \(model.timing = none\)") as error:
+        gen.generate(trained, codes, 40, ends=ends)
+    assert "\n" not in str(error.value)
 
 
 def test_class_subset_and_variable_windows(shards, tmp_path):
@@ -333,7 +426,7 @@ def test_train_generate_and_evaluate_commands(shards, tmp_path):
     assert result.exit_code == 0, result.output
     assert np.load(tmp_path / "g.npz")["pose"].shape == (40, 72)
     result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097:25,c151:15", "--out", tmp_path / "s.npz")
-    assert result.exit_code == 0 and np.load(tmp_path / "s.npz")["pose"].shape == (40, 72), result.output
+    assert result.exit_code == 1 and "give no frame counts" in result.output and not (tmp_path / "s.npz").exists()
     result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097,c151", "--out", tmp_path / "x.npz")
     assert result.exit_code == 1 and "give --frames" in result.output and not (tmp_path / "x.npz").exists()
     result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097", "--frames", "9", "--out",

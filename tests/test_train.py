@@ -22,7 +22,7 @@ from prepare.rtvae.train import train
 
 TINY = ["model.d_model=32", "model.heads=2", "model.ff=64", "model.layers=1", "model.min_frames=20",
         "model.num_frames=40", "train.batch_size=8", "train.lr=3e-3", "train.log_every=1",
-        "train.checkpoint_every=1000"]
+        "train.checkpoint_every=1000", "train.schedule=constant", "train.warmup=0"]
 
 
 def quiet(_):
@@ -42,6 +42,18 @@ def sets(settings):
     return [part for setting in settings for part in ("--set", setting)]
 
 
+def test_the_learning_rate_warms_up_then_decays_and_the_kl_weight_rises():
+    cfg = trainer.TrainConfig(steps=1000, lr=1e-3, warmup=100, schedule="cosine", min_lr=0.1, kl_warmup=200)
+    rates = [trainer.learning_rate(cfg, step) for step in range(1000)]
+    assert rates[0] == pytest.approx(1e-5) and rates[99] == pytest.approx(1e-3)  # linear warmup to lr
+    assert rates[549] == pytest.approx(0.55e-3, rel=1e-2)  # halfway down the cosine: (1 + 0.1) / 2
+    assert rates[-1] == pytest.approx(1e-4) and all(a >= b for a, b in zip(rates[99:], rates[100:]))
+    flat = trainer.TrainConfig(steps=1000, lr=1e-3, warmup=0, schedule="constant")
+    assert {trainer.learning_rate(flat, step) for step in (0, 500, 999)} == {1e-3}
+    model = trainer.ModelConfig(kl_weight=1e-2)
+    assert [trainer.kl_weight(model, cfg, s) for s in (0, 99, 199, 900)] == pytest.approx([5e-5, 5e-3, 1e-2, 1e-2])
+
+
 def test_a_short_run_keeps_a_checkpoint_a_log_with_validation_and_a_plot(shards, tmp_path):
     run = tmp_path / "run"
     result = invoke("train", "--shards", shards, "--out", run, "--steps", 5, *sets(TINY),
@@ -51,7 +63,8 @@ def test_a_short_run_keeps_a_checkpoint_a_log_with_validation_and_a_plot(shards,
     assert state["step"] == 5 and state["model_config"]["d_model"] == 48  # at the end, though checkpoint_every=1000
     log = rows(run)
     assert list(log[0]) == trainer.COLUMNS and [int(r["step"]) for r in log] == [2, 4, 5]
-    assert all(r["val_rc"] for r in log) and all(float(r["lr"]) == 3e-3 for r in log)
+    assert all(r["val_rc"] and r["val_kl"] and r["active"] for r in log) and all(float(r["lr"]) == 3e-3 for r in log)
+    assert all(0 <= float(r["active"]) <= 1 and float(r["val_kl"]) >= 0 for r in log)
     scored = trainer.evaluate_checkpoint(run / "checkpoint.pt", shards, "test")
     assert float(log[-1]["val_rc"]) == pytest.approx(scored["rc"], rel=1e-5)  # the test split, at the last step
     assert (run / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -2,24 +2,38 @@
 
 RTVAE-Multi: a recurrent linear-attention transformer VAE. The encoder reads, frame by frame, the pose
 plus the embeddings of the actions active at that frame plus a positional embedding, and gives mu and
-sigma per frame; the statistics at the last frame of each action give one latent per action, to which
-the action's embedding is added. The decoder's queries are positional embeddings of the timestamps;
-they attend causally to the frames before (linear attention, so it runs as a recurrence with a state
-of constant size) and to the stack of all k latents ("look-back-ahead").
+sigma per frame; the statistics at the last frame of each action give one latent per action. The decoder
+sees the stack of all k latents, each plus its action's embedding ("look-back-ahead"), through
+cross-attention, and attends causally to the frames before it (linear attention, so it runs as a
+recurrence with a state of constant size).
 
-Order and timing. Softmax cross-attention over a set of latents cannot tell [A, B, C] from [C, B, A],
-so every action embedding (encoder input and decoder memory item) carries its place k in the list:
-``place(k)``, a learned projection of a sinusoid of k, defined for any number of actions. Each decoder
-query also carries ``place`` of its progress in action units, (t + 1/2) K / T - 1/2 (the index of its
-action were the T frames split evenly; T, the total length, is always known), and, when the spans are
-known (always in training except for a ``span_dropout`` fraction of items; at generation when the caller
-gives ``ends``), the embeddings of its own action(s); otherwise a learned "unknown" vector. So the model
-is trained both ways: with the spans, and weakly supervised with only the total length (the paper's).
+Timing. As in the paper, the decoder is not told which frames belong to which action (``timing =
+"none"``, the default): each query is the frame's timestamp plus its progress through the sequence in
+action units, (t + 1/2) K / T - 1/2, which needs only the total length T and the number of actions K,
+and the decoder learns from the latents where each action's frames are. ``timing = "spans"`` is the
+option for fixed durations: each query also carries the embedding of its own action where the spans are
+given (in training for all but a ``span_dropout`` share of the items; at generation when the caller gives
+``ends``), else a learned "unknown" vector.
+
+Order. Softmax cross-attention over a set of latents cannot tell [A, B, C] from [C, B, A], so every
+action embedding (encoder input and decoder memory item) carries its place k in the list: ``place(k)``,
+a learned projection of a sinusoid of k, defined for any number of actions.
+
+Prior. Each action latent has a learned prior of its class, p(z | a) = N(m_a, s_a^2) (``prior =
+"class"``), fitted by the KL term itself: the class identity of the posteriors goes into m_a instead
+of costing KL, and z ~ p(z | a) lands where the decoder was trained. ``prior = "standard"`` is N(0, I).
+The KL is averaged per latent (nats per latent) and weighted by ``kl_weight``.
+
+Ablations, each one change: ``latent_stats = "average"`` (statistics averaged over the action's frames),
+``latent_per = "frame"`` (every frame draws its own sample of each action's latent), ``latent_per =
+"sequence"`` (one latent for the sequence, plus each action's embedding; prior N(0, I)),
+``look_back_ahead = false`` (a frame sees only its own action's latent: with timing "none" the action of
+an even split of the frames, the only timing the decoder has).
 
 ``rtvae-single`` is the same network trained on single-action windows (the paper's RTVAE-Single).
 Baselines: ``actor`` (ACTOR: softmax transformer VAE, one action, one-shot over the window) and
 ``actor-multi`` (at most M = ``max_actions`` actions, the latent split into M sub-vectors of size d/M;
-the paper uses at most 8 actions per sequence).
+the paper uses at most 8 actions per sequence). Neither takes spans.
 
 Batches (``data.collate``): x (B, T, F) features, mask (B, T) valid frames, lengths (B,), labels (B, K)
 action classes in order, label_mask (B, K), membership (B, T, K) frame t inside action k, spans (B,).
@@ -37,6 +51,7 @@ from torch import nn
 from .. import params as settings
 
 EPS = 1e-6
+TIMINGS = ("none", "spans")
 
 
 @dataclass
@@ -49,13 +64,15 @@ class ModelConfig:
     layers: int = 2
     ff: int = 256
     dropout: float = 0.1
+    timing: str = "none"  # rtvae: the decoder finds each action's frames itself, or "spans": it can be told them
+    prior: str = "class"  # the latents' prior: learned per class N(m_a, s_a), or "standard" N(0, I)
     latent_stats: str = "last"  # rtvae: mu/sigma of an action from its last frame, or the average over it
-    latent_per: str = "action"  # rtvae: a latent per action, per frame, or one per sequence (z + each action's embedding)
+    latent_per: str = "action"  # rtvae: a latent per action, a draw per frame, or one per sequence
     look_back_ahead: bool = True  # rtvae: every frame sees all k latents (else only its own action's)
     max_actions: int = 8  # at most this many actions per training window; actor-multi: M
     min_frames: int = 60  # training windows: min(min_frames, num_frames)..num_frames frames, drawn per item
     num_frames: int = 240
-    kl_weight: float = 1e-5  # ACTOR's weight of the summed KL
+    kl_weight: float = 1e-3  # the weight of the KL per latent (nats), against the standardised MSE
 
     def __post_init__(self):
         for name, value in self.as_dict().items():  # the same checks as the settings files and --set
@@ -68,6 +85,11 @@ class ModelConfig:
     def single(self) -> bool:
         """Trained on single-action windows."""
         return self.model in ("actor", "rtvae-single")
+
+    @property
+    def takes_spans(self) -> bool:
+        """Whether the model follows given action spans (only RTVAE trained with timing "spans")."""
+        return self.model.startswith("rtvae") and self.timing == "spans"
 
     @property
     def features(self) -> int:
@@ -92,11 +114,20 @@ def check_ends(ends, k: int, frames: int) -> None:
         raise ValueError(f"ends {list(ends)}: must be {k} strictly increasing end frames, the last {frames}")
 
 
-def owners(t: torch.Tensor, k: int, frames: int, ends=None) -> torch.Tensor:
-    """The action of each frame t: from ``ends``, else from an even split of the frames."""
-    if ends is None:
-        return t * k // frames
-    return torch.searchsorted(torch.as_tensor(ends, device=t.device), t, right=True)
+def even_membership(t: torch.Tensor, label_mask: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """(B, len(t), K) membership of the frames t in an even split of each item's frames into its actions."""
+    count = label_mask.sum(1, keepdim=True)
+    owner = torch.minimum(t[None] * count // lengths[:, None].clamp_min(1), (count - 1).clamp_min(0))
+    inside = t[None] < lengths[:, None]
+    return F.one_hot(owner, label_mask.shape[1]).bool() & inside[..., None]
+
+
+def spans_membership(t: torch.Tensor, ends: torch.Tensor, label_mask: torch.Tensor) -> torch.Tensor:
+    """(B, len(t), K) membership of the frames t in the actions of cumulative ``ends`` (B, K)."""
+    ends = torch.where(label_mask, ends, ends.new_tensor(torch.iinfo(torch.long).max))
+    owner = torch.searchsorted(ends.contiguous(), t[None].expand(len(ends), -1).contiguous(), right=True)
+    return F.one_hot(owner.clamp_max(ends.shape[1] - 1), ends.shape[1]).bool() & label_mask[:, None, :] & \
+        (owner < label_mask.sum(1, keepdim=True))[..., None]
 
 
 def feature_map(x: torch.Tensor) -> torch.Tensor:
@@ -139,16 +170,30 @@ class CausalLinearAttention(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Softmax attention from frames to a small memory (the latents), with a per-frame mask."""
+    """Softmax attention from each frame to a small memory of K items, with a per-frame mask.
+
+    The memory is shared by the frames (B, K, d) or is each frame's own (B, T, K, d). ``distance``
+    (B, T, K), when given, lowers each head's score of an item by a learned multiple of it: a soft
+    preference for nearby items that the content of the scores can overrule."""
 
     def __init__(self, d: int, heads: int):
         super().__init__()
-        self.attn = nn.MultiheadAttention(d, heads, batch_first=True)
+        self.heads, self.dim = heads, d // heads
+        self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
+        self.locality = nn.Parameter(torch.zeros(heads))  # softplus: the weight of the distance, per head
 
-    def forward(self, x, memory, allowed):
-        """x (B, T, d), memory (B, M, d), allowed (B, T, M) bool."""
-        mask = (~allowed).repeat_interleave(self.attn.num_heads, dim=0)
-        return self.attn(x, memory, memory, attn_mask=mask, need_weights=False)[0]
+    def forward(self, x, memory, allowed, distance=None):
+        """x (B, T, d), memory (B, K, d) or (B, T, K, d), allowed (B, T, K) bool."""
+        b, t, d = x.shape
+        if memory.dim() == 3:
+            memory = memory[:, None]
+        q = self.q(x).view(b, t, 1, self.heads, self.dim)
+        k, v = self.kv(memory).view(*memory.shape[:3], 2, self.heads, self.dim).unbind(3)  # (B, T|1, K, H, D)
+        scores = (q * k).sum(-1) / math.sqrt(self.dim)  # (B, T, K, H)
+        if distance is not None:
+            scores = scores - F.softplus(self.locality) * distance[..., None]
+        weights = scores.masked_fill(~allowed[..., None], float("-inf")).softmax(2)
+        return self.out((weights[..., None] * v).sum(2).reshape(b, t, d))
 
 
 class FeedForward(nn.Sequential):
@@ -168,18 +213,49 @@ class RecurrentLayer(nn.Module):
         self.norm3, self.ff = nn.LayerNorm(d), FeedForward(d, cfg.ff, cfg.dropout)
         self.drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x, mask=None, state=None, memory=None, allowed=None):
+    def forward(self, x, mask=None, state=None, memory=None, allowed=None, distance=None):
         h, state = self.self_attn(self.norm1(x), mask, state)
         x = x + self.drop(h)
         if self.cross is not None:
-            x = x + self.drop(self.cross(self.norm2(x), memory, allowed))
+            x = x + self.drop(self.cross(self.norm2(x), memory, allowed, distance))
         return x + self.drop(self.ff(self.norm3(x))), state
 
 
-def kl_divergence(mu, logvar, mask):
-    """ACTOR's KL to N(0, I): summed over latent dimensions and over the valid items of the batch."""
-    kl = -0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)
-    return (kl * mask).sum()
+def gaussian_kl(mu, logvar, prior_mu, prior_logvar) -> torch.Tensor:
+    """KL(N(mu, e^logvar) || N(prior_mu, e^prior_logvar)) of diagonal Gaussians, summed over the last axis."""
+    return 0.5 * (prior_logvar - logvar + (logvar.exp() + (mu - prior_mu) ** 2) / prior_logvar.exp() - 1).sum(-1)
+
+
+class Prior(nn.Module):
+    """The latents' prior: N(m_a, s_a^2) learned per class (``class``), or N(0, I) (``standard``)."""
+
+    def __init__(self, num_classes: int, size: int, kind: str):
+        super().__init__()
+        self.size = size
+        self.table = nn.Embedding(num_classes, 2 * size) if kind == "class" else None
+        if self.table is not None:
+            nn.init.zeros_(self.table.weight)  # starts as N(0, I)
+
+    def forward(self, labels: torch.Tensor | None, shape) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mu, logvar) of shape (*shape, size): per class when ``labels`` (shape) are given and learned."""
+        if self.table is None or labels is None:
+            zeros = torch.zeros(*shape, self.size, device=self._device())
+            return zeros, zeros
+        return self.table(labels).chunk(2, -1)
+
+    def _device(self):
+        return next(self.parameters()).device if self.table is not None else torch.device("cpu")
+
+    def sample(self, labels: torch.Tensor | None, shape, generator=None, device=None) -> torch.Tensor:
+        mu, logvar = self.forward(labels, shape)
+        noise = torch.randn((*shape, self.size), generator=generator, device=device or mu.device)
+        return mu.to(noise.device) + noise * (0.5 * logvar.to(noise.device)).exp()
+
+
+def per_latent(kl: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The mean KL (nats) over the valid latents of a batch."""
+    valid = valid.float()
+    return (kl * valid).sum() / valid.sum().clamp_min(1)
 
 
 class FeatureScale(nn.Module):
@@ -212,6 +288,20 @@ def reconstruction(out, x, mask):
     return ((out - x) ** 2 * weights).sum() / (weights.sum() * x.shape[-1]).clamp_min(1)
 
 
+class Latents:
+    """A batch's latent statistics: mu and logvar (B, N, d), their prior's, which are valid (B, N)."""
+
+    def __init__(self, mu, logvar, prior_mu, prior_logvar, valid):
+        self.mu, self.logvar, self.prior_mu, self.prior_logvar, self.valid = mu, logvar, prior_mu, prior_logvar, valid
+
+    def kl(self) -> torch.Tensor:
+        """The mean KL per valid latent (nats)."""
+        return per_latent(gaussian_kl(self.mu, self.logvar, self.prior_mu, self.prior_logvar), self.valid)
+
+    def draw(self, sample: bool) -> torch.Tensor:
+        return self.mu + (torch.randn_like(self.mu) * (0.5 * self.logvar).exp() if sample else 0)
+
+
 class RTVAE(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -221,13 +311,19 @@ class RTVAE(nn.Module):
         self.pose_in = nn.Linear(cfg.features, d)
         self.action = nn.Embedding(cfg.num_classes, d)
         self.order = nn.Linear(d, d)  # place(k) = order(sinusoid(k)): an action's index in the list
-        self.unknown = nn.Parameter(torch.randn(d) * 0.02)  # a frame whose action is not given
+        if cfg.timing == "spans":
+            self.unknown = nn.Parameter(torch.randn(d) * 0.02)  # a frame whose action is not given
         self.encoder = nn.ModuleList(RecurrentLayer(cfg, cross=False) for _ in range(cfg.layers))
         self.encoder_norm = nn.LayerNorm(d)
         self.mu, self.logvar = nn.Linear(d, d), nn.Linear(d, d)
+        self.prior = Prior(cfg.num_classes, d, "standard" if cfg.latent_per == "sequence" else cfg.prior)
         self.decoder = nn.ModuleList(RecurrentLayer(cfg, cross=True) for _ in range(cfg.layers))
         self.decoder_norm = nn.LayerNorm(d)
         self.pose_out = nn.Linear(d, cfg.features)
+
+    @property
+    def takes_spans(self) -> bool:
+        return self.cfg.takes_spans
 
     def place(self, index: torch.Tensor) -> torch.Tensor:
         """(...) integer or fractional action indices -> (..., d)."""
@@ -247,108 +343,164 @@ class RTVAE(nn.Module):
         h = self.encoder_norm(h)
         return self.mu(h), self.logvar(h)
 
-    def _action_stats(self, mu, logvar, batch):
-        """Per-action statistics (B, K, d): at the action's last frame, or averaged over its frames."""
+    def latents(self, batch) -> Latents:
+        """The posterior of each latent (per action, or one per sequence) and its prior."""
+        mu, logvar = self.encode(batch)
+        if self.cfg.latent_per == "sequence":
+            mask = batch["mask"].float()
+            if self.cfg.latent_stats == "average":
+                weights = (mask / mask.sum(1, keepdim=True).clamp_min(1))[:, None]
+                mu, logvar = weights @ mu, weights @ logvar
+            else:
+                last = (batch["lengths"] - 1).clamp_min(0)[:, None, None].expand(-1, 1, mu.shape[-1])
+                mu, logvar = mu.gather(1, last), logvar.gather(1, last)
+            return Latents(mu, logvar, *self.prior(None, mu.shape[:2]), torch.ones(mu.shape[:2], device=mu.device))
         membership = batch["membership"].float()
         if self.cfg.latent_stats == "average":
             weights = membership / membership.sum(1, keepdim=True).clamp_min(1)
-            return weights.transpose(1, 2) @ mu, weights.transpose(1, 2) @ logvar
-        last = batch["action_end"].clamp_min(1) - 1  # (B, K)
-        index = last[..., None].expand(-1, -1, mu.shape[-1])
-        return mu.gather(1, index), logvar.gather(1, index)
-
-    def _sequence_stats(self, mu, logvar, batch):
-        mask = batch["mask"].float()
-        if self.cfg.latent_stats == "average":
-            weights = (mask / mask.sum(1, keepdim=True).clamp_min(1))[:, None]
-            return weights @ mu, weights @ logvar
-        last = (batch["lengths"] - 1).clamp_min(0)[:, None, None].expand(-1, 1, mu.shape[-1])
-        return mu.gather(1, last), logvar.gather(1, last)
+            mu, logvar = weights.transpose(1, 2) @ mu, weights.transpose(1, 2) @ logvar
+        else:
+            last = (batch["action_end"].clamp_min(1) - 1)[..., None].expand(-1, -1, mu.shape[-1])  # (B, K, d)
+            mu, logvar = mu.gather(1, last), logvar.gather(1, last)
+        return Latents(mu, logvar, *self.prior(batch["labels"], batch["labels"].shape), batch["label_mask"])
 
     # -- latents -> memory -----------------------------------------------------------------------
     def memory(self, batch, sample: bool = True):
-        """Encode a batch: the decoder's memory (B, M, d), which frame sees which item (B, T, M), and the KL."""
-        mu, logvar = self.encode(batch)
-        per = self.cfg.latent_per
-        if per == "action":
-            mu, logvar = self._action_stats(mu, logvar, batch)
-            valid = batch["label_mask"].float()
-        elif per == "sequence":
-            mu, logvar = self._sequence_stats(mu, logvar, batch)
-            valid = torch.ones(mu.shape[:2], device=mu.device)
-        else:
-            valid = batch["mask"].float()
-        z = mu + (torch.randn_like(mu) * (0.5 * logvar).exp() if sample else 0)
-        kl = kl_divergence(mu, logvar, valid)
-        return self._memory_from(z, batch) + (kl,)
+        """Encode a batch: the decoder's memory, which frame sees which item (B, T, K), and the KL per latent."""
+        latents = self.latents(batch)
+        z = latents.draw(sample)
+        if self.cfg.latent_per == "frame" and sample:  # a draw per frame of each action's posterior
+            t = batch["x"].shape[1]
+            noise = torch.randn(z.shape[0], t, *z.shape[1:], device=z.device)
+            z = latents.mu[:, None] + noise * (0.5 * latents.logvar[:, None]).exp()
+        memory, allowed = self._memory_from(z, batch, 0, batch["membership"])
+        return memory, allowed, latents.kl()
 
-    def _memory_from(self, z, batch):
-        """The memory: each latent plus its action's embedding and place (per sequence: the one latent plus
-        each of the k); and which frames see which memory items."""
-        labels, label_mask, membership = batch["labels"], batch["label_mask"], batch["membership"]
-        b, t = membership.shape[:2]
+    def owners(self, batch, start: int, membership: torch.Tensor) -> torch.Tensor:
+        """(B, n, K) the action of each frame [start, start + n) as far as the decoder knows it: its
+        ``membership`` rows where the spans are given (timing "spans"), else an even split of the frames."""
+        t = torch.arange(start, start + membership.shape[1], device=membership.device)
+        even = even_membership(t, batch["label_mask"], batch["lengths"])
+        if not self.takes_spans:
+            return even
+        return torch.where(batch["spans"][:, None, None], membership, even)
+
+    def _memory_from(self, z, batch, start: int, membership: torch.Tensor):
+        """The memory, each latent plus its action's embedding and place (one latent per sequence: it plus
+        each of the k), and which of the frames [start, start + n) of ``membership`` (B, n, K) sees which item."""
+        labels, label_mask = batch["labels"], batch["label_mask"]
         actions = self.actions(labels)
-        if self.cfg.latent_per == "frame":  # a latent per frame, with the embeddings of the actions active there
-            memory = z + membership.float() @ actions
-            allowed = torch.eye(t, dtype=torch.bool, device=z.device).expand(b, t, t)
-        else:
-            memory = z + actions
-            allowed = label_mask[:, None, :].expand(b, t, -1)
-            if not self.cfg.look_back_ahead:  # each frame sees only its own action's latent
-                own = membership & label_mask[:, None, :]
-                allowed = torch.where(own.any(-1, keepdim=True), own, allowed)
+        memory = z + (actions[:, None] if z.dim() == 4 else actions)
+        allowed = label_mask[:, None, :].expand(len(labels), membership.shape[1], -1)
+        if not self.cfg.look_back_ahead:  # each frame sees only its own action's latent
+            own = self.owners(batch, start, membership) & label_mask[:, None, :]
+            allowed = torch.where(own.any(-1, keepdim=True), own, allowed)
         return memory, allowed | ~allowed.any(-1, keepdim=True)  # a frame that may see nothing sees all
 
     # -- decoder ---------------------------------------------------------------------------------
-    def queries(self, batch, start: int, length: int) -> torch.Tensor:
-        """Queries (B, length, d) of frames [start, start + length) of sequences of ``lengths`` frames: the
-        timestamp, the progress in action units and, where ``spans``, the frame's own actions (else "unknown")."""
-        labels, membership = batch["labels"], batch["membership"].float()
-        t = torch.arange(start, start + length, device=labels.device)
+    @staticmethod
+    def progress(batch, t: torch.Tensor) -> torch.Tensor:
+        """(B, len(t)) each frame's progress in action units, (t + 1/2) K / T - 1/2: the index of its action
+        were the frames split evenly; it needs only each item's length and number of actions."""
         count, total = batch["label_mask"].sum(1, keepdim=True), batch["lengths"][:, None]
-        progress = (t + 0.5) * count / total - 0.5  # the index of the frame's action, were the frames split evenly
-        own = (membership / membership.sum(-1, keepdim=True).clamp_min(1)) @ self.actions(labels)
-        span = torch.where(batch["spans"][:, None, None], own, self.unknown)
-        return positional(t, self.cfg.d_model) + self.place(progress) + span
+        return (t + 0.5) * count / total - 0.5
 
-    def decode(self, memory, allowed, queries, state=None, mask=None):
-        """Decode the frames of ``queries``, carrying the recurrent ``state`` from the frames before."""
-        h, new_state = queries, []
+    def queries(self, batch, start: int, membership: torch.Tensor) -> torch.Tensor:
+        """Queries (B, n, d) of the frames [start, start + n) of ``membership`` (B, n, K), of sequences of
+        ``lengths`` frames: the timestamp and the progress in action units; with timing "spans", also the
+        frame's own actions where the item's spans are given (else "unknown")."""
+        labels = batch["labels"]
+        t = torch.arange(start, start + membership.shape[1], device=labels.device)
+        q = positional(t, self.cfg.d_model) + self.place(self.progress(batch, t))
+        if not self.takes_spans:
+            return q
+        membership = membership.float()
+        own = (membership / membership.sum(-1, keepdim=True).clamp_min(1)) @ self.actions(labels)
+        return q + torch.where(batch["spans"][:, None, None], own, self.unknown)
+
+    def decode(self, memory, allowed, batch, start: int, membership, state=None, mask=None):
+        """Decode the frames [start, start + n) of ``membership`` (B, n, K), carrying the recurrent ``state``
+        from the frames before. Cross-attention prefers the actions near each frame's progress."""
+        t = torch.arange(start, start + membership.shape[1], device=membership.device)
+        places = torch.arange(batch["labels"].shape[1], device=membership.device)
+        distance = (self.progress(batch, t)[..., None] - places) ** 2
+        h, new_state = self.queries(batch, start, membership), []
         for layer, s in zip(self.decoder, state or [None] * len(self.decoder)):
-            h, s = layer(h, mask, s, memory, allowed)
+            h, s = layer(h, mask, s, memory, allowed, distance)
             new_state.append(s)
         return self.pose_out(self.decoder_norm(h)), new_state
 
     def forward(self, batch, sample: bool = True):
+        """Reconstruct a batch: the output in real units and the losses, rc (standardised MSE) and kl (per latent)."""
         memory, allowed, kl = self.memory(batch, sample)
-        out, _ = self.decode(memory, allowed, self.queries(batch, 0, batch["x"].shape[1]), mask=batch["mask"])
-        rc = reconstruction(out, self.scale.unit(batch["x"]), batch["mask"])  # in standardised features
-        return self.scale.real(out), {"rc": rc, "kl": kl, "loss": rc + self.cfg.kl_weight * kl}
+        out, _ = self.decode(memory, allowed, batch, 0, batch["membership"], mask=batch["mask"])
+        rc = reconstruction(out, self.scale.unit(batch["x"]), batch["mask"])
+        return self.scale.real(out), {"rc": rc, "kl": kl}
+
+    @torch.no_grad()
+    def reconstruct(self, batch, spans: bool = False) -> torch.Tensor:
+        """(B, T, F) the decoding of each item's posterior mean; the decoder is told the spans only if ``spans``."""
+        batch = {**batch, "spans": torch.full_like(batch["spans"], spans and self.takes_spans)}
+        return self.forward(batch, sample=False)[0]
+
+    def _conditions(self, labels, label_mask, lengths, ends):
+        """The decoder's part of a batch for generation (no frames): the labels, lengths and any spans."""
+        if ends is not None and not self.takes_spans:
+            raise ValueError(f"this {self.cfg.model} model was trained without action spans (model.timing = "
+                             f"{self.cfg.timing}): it decides each action's frames itself; give no frame counts")
+        return {"labels": labels, "label_mask": label_mask, "lengths": lengths,
+                "spans": torch.full((len(labels),), ends is not None, device=labels.device)}
+
+    @staticmethod
+    def _membership(t, batch, ends) -> torch.Tensor:
+        """(B, len(t), K): the frames t in the given spans, or in an even split when there are none."""
+        return (spans_membership(t, ends, batch["label_mask"]) if ends is not None
+                else even_membership(t, batch["label_mask"], batch["lengths"]))
+
+    def _prior_latents(self, labels, length: int | None, generator, device):
+        """Latents drawn from the prior: (B, K, d) per action, (B, 1, d) per sequence, or per frame of a chunk
+        of ``length`` frames (B, length, K, d)."""
+        if self.cfg.latent_per == "sequence":
+            return self.prior.sample(None, (len(labels), 1), generator, device)
+        if self.cfg.latent_per == "frame":
+            return self.prior.sample(labels[:, None].expand(-1, length, -1), (len(labels), length, labels.shape[1]),
+                                     generator, device)
+        return self.prior.sample(labels, labels.shape, generator, device)
+
+    @torch.no_grad()
+    def sample(self, labels, label_mask, lengths, generator=None, ends=None) -> torch.Tensor:
+        """(B, T, F) motion from the prior, in real units, decoded in parallel: ``labels`` (B, K) padded,
+        ``label_mask`` (B, K), ``lengths`` (B,), ``ends`` (B, K) cumulative end frames (timing "spans") or None.
+        Frames past an item's length are padding."""
+        batch = self._conditions(labels, label_mask, lengths, ends)
+        t = int(lengths.max())
+        batch["membership"] = self._membership(torch.arange(t, device=labels.device), batch, ends)
+        z = self._prior_latents(labels, t, generator, labels.device)
+        memory, allowed = self._memory_from(z, batch, 0, batch["membership"])
+        mask = torch.arange(t, device=labels.device)[None] < lengths[:, None]
+        out, _ = self.decode(memory, allowed, batch, 0, batch["membership"], mask=mask)
+        return self.scale.real(out)
 
     @torch.no_grad()
     def generate(self, labels: torch.Tensor, frames: int, chunk: int = 64, generator=None, ends=None):
         """Yield (n, F) feature blocks, ``chunk`` frames at a time, of ``frames`` frames of the ordered actions
-        ``labels`` (K,). ``ends``: the K cumulative end frames of the actions, or None (only the total length
-        is known; the latents per frame and the no-look-back-ahead masks then split the frames evenly).
+        ``labels`` (K,). ``ends``: the K cumulative end frames of the actions (timing "spans" only), or None.
 
         The decoder runs as a recurrence: its state has a fixed size, so memory does not grow with frames.
         """
         check_ends(ends, len(labels), frames)
         device = labels.device
-        k, d = len(labels), self.cfg.d_model
-        batch = {"labels": labels[None], "label_mask": torch.ones(1, k, dtype=torch.bool, device=device),
-                 "lengths": torch.tensor([frames], device=device),
-                 "spans": torch.tensor([ends is not None], device=device)}
-        shape = (1, 1 if self.cfg.latent_per == "sequence" else k, d)
-        z = torch.randn(shape, generator=generator, device=device) if self.cfg.latent_per != "frame" else None
+        ends = None if ends is None else torch.as_tensor(ends, device=device)[None]
+        batch = self._conditions(labels[None], torch.ones(1, len(labels), dtype=torch.bool, device=device),
+                                 torch.tensor([frames], device=device), ends)
+        z = None if self.cfg.latent_per == "frame" else self._prior_latents(batch["labels"], None, generator, device)
         state = None
         for start in range(0, frames, chunk):
             length = min(chunk, frames - start)
-            owner = owners(torch.arange(start, start + length, device=device), k, frames, ends)
-            batch["membership"] = F.one_hot(owner, k).bool()[None]
-            latents = z if z is not None else torch.randn((1, length, d), generator=generator, device=device)
-            memory, allowed = self._memory_from(latents, batch)
-            out, state = self.decode(memory, allowed, self.queries(batch, start, length), state)
+            membership = self._membership(torch.arange(start, start + length, device=device), batch, ends)
+            latents = z if z is not None else self._prior_latents(batch["labels"], length, generator, device)
+            memory, allowed = self._memory_from(latents, batch, start, membership)
+            out, state = self.decode(memory, allowed, batch, start, membership, state)
             yield self.scale.real(out[0])
 
 
@@ -357,8 +509,11 @@ class ActorVAE(nn.Module):
 
     Softmax transformers over a fixed-length window. ``actor``: per-class mu and sigma query tokens,
     one latent plus a per-class bias as the decoder's memory. ``actor-multi``: M pairs of query tokens
-    (one per action slot) give M sub-latents of size d / M, concatenated into one latent.
+    (one per action slot) give M sub-latents of size d / M, concatenated into one latent. The prior of
+    each sub-latent is that of RTVAE-Multi (``prior``). Neither takes action spans.
     """
+
+    takes_spans = False
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -372,6 +527,7 @@ class ActorVAE(nn.Module):
         self.sigma_query = nn.Embedding(cfg.num_classes, d)
         self.slot = nn.Embedding(self.slots, d)
         self.bias = nn.Embedding(cfg.num_classes, self.sub)
+        self.prior = Prior(cfg.num_classes, self.sub, cfg.prior)
         layer = dict(d_model=d, nhead=cfg.heads, dim_feedforward=cfg.ff, dropout=cfg.dropout, activation="gelu",
                      batch_first=True, norm_first=True)
         self.encoder = nn.TransformerEncoder(nn.TransformerEncoderLayer(**layer), cfg.layers, enable_nested_tensor=False)
@@ -379,17 +535,17 @@ class ActorVAE(nn.Module):
         self.mu, self.logvar = nn.Linear(d, self.sub), nn.Linear(d, self.sub)
         self.pose_out = nn.Linear(d, cfg.features)
 
-    def _slots(self, batch):
-        labels, valid = batch["labels"][:, : self.slots], batch["label_mask"][:, : self.slots]
+    def _slots(self, labels, label_mask):
+        labels, valid = labels[:, : self.slots], label_mask[:, : self.slots]
         pad = self.slots - labels.shape[1]
         if pad > 0:
             labels = F.pad(labels, (0, pad))
             valid = F.pad(valid, (0, pad))
         return labels, valid
 
-    def memory(self, batch, sample: bool = True):
+    def latents(self, batch) -> Latents:
         x, mask = batch["x"], batch["mask"]
-        labels, valid = self._slots(batch)
+        labels, valid = self._slots(batch["labels"], batch["label_mask"])
         slot = self.slot.weight[None]
         queries = torch.cat([self.mu_query(labels) + slot, self.sigma_query(labels) + slot], dim=1)
         t = torch.arange(x.shape[1], device=x.device)
@@ -397,9 +553,7 @@ class ActorVAE(nn.Module):
         padding = torch.cat([~valid, ~valid, ~mask], dim=1)
         h = self.encoder(h, src_key_padding_mask=padding)
         mu, logvar = self.mu(h[:, : self.slots]), self.logvar(h[:, self.slots: 2 * self.slots])
-        z = mu + (torch.randn_like(mu) * (0.5 * logvar).exp() if sample else 0)
-        kl = kl_divergence(mu, logvar, valid.float())
-        return self._memory_from(z, labels, valid), None, kl
+        return Latents(mu, logvar, *self.prior(labels, labels.shape), valid)
 
     def _memory_from(self, z, labels, valid):
         """One memory token: the sub-latents, each plus its action's bias; empty slots are zero."""
@@ -412,23 +566,38 @@ class ActorVAE(nn.Module):
         return self.pose_out(h)
 
     def forward(self, batch, sample: bool = True):
-        memory, _, kl = self.memory(batch, sample)
-        out = self.decode(memory, batch["x"].shape[1], batch["mask"])
-        rc = reconstruction(out, self.scale.unit(batch["x"]), batch["mask"])  # in standardised features
-        return self.scale.real(out), {"rc": rc, "kl": kl, "loss": rc + self.cfg.kl_weight * kl}
+        latents = self.latents(batch)
+        labels, valid = self._slots(batch["labels"], batch["label_mask"])
+        out = self.decode(self._memory_from(latents.draw(sample), labels, valid), batch["x"].shape[1], batch["mask"])
+        rc = reconstruction(out, self.scale.unit(batch["x"]), batch["mask"])
+        return self.scale.real(out), {"rc": rc, "kl": latents.kl()}
+
+    @torch.no_grad()
+    def reconstruct(self, batch, spans: bool = False) -> torch.Tensor:
+        return self.forward(batch, sample=False)[0]
+
+    @torch.no_grad()
+    def sample(self, labels, label_mask, lengths, generator=None, ends=None) -> torch.Tensor:
+        """(B, T, F) motion from the prior for padded ``labels`` (B, K); see ``RTVAE.sample``."""
+        if ends is not None:
+            raise ValueError(f"{self.cfg.model} takes no action spans")
+        if labels.shape[1] > self.slots and label_mask[:, self.slots:].any():
+            raise ValueError(f"{self.cfg.model} takes at most {self.slots} action(s), got {labels.shape[1]}")
+        labels, valid = self._slots(labels, label_mask)
+        z = self.prior.sample(labels, labels.shape, generator, labels.device)
+        t = int(lengths.max())
+        mask = torch.arange(t, device=labels.device)[None] < lengths[:, None]
+        return self.scale.real(self.decode(self._memory_from(z, labels, valid), t, mask))
 
     @torch.no_grad()
     def generate(self, labels: torch.Tensor, frames: int, chunk: int = 0, generator=None, ends=None):
-        """All ``frames`` frames in one shot (attention over all of them: time and memory grow as frames^2).
-        ``ends`` is checked but not used: the baseline, as the paper defines it, has no timing input."""
+        """All ``frames`` frames in one shot (attention over all of them: time and memory grow as frames^2)."""
         check_ends(ends, len(labels), frames)
-        if len(labels) > self.slots:
-            raise ValueError(f"{self.cfg.model} takes at most {self.slots} action(s), got {len(labels)}")
         device = labels.device
-        padded = F.pad(labels, (0, self.slots - len(labels)))[None]
-        valid = (torch.arange(self.slots, device=device) < len(labels))[None]
-        z = torch.randn((1, self.slots, self.sub), generator=generator, device=device)
-        yield self.scale.real(self.decode(self._memory_from(z, padded, valid), frames)[0])
+        if ends is not None:
+            raise ValueError(f"{self.cfg.model} takes no action spans: give no frame counts")
+        yield self.sample(labels[None], torch.ones(1, len(labels), dtype=torch.bool, device=device),
+                          torch.tensor([frames], device=device), generator)[0]
 
 
 def build(cfg: ModelConfig) -> nn.Module:

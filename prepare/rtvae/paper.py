@@ -7,16 +7,24 @@ definitions). The report folder gets one Markdown and one CSV file per table, ``
 the settings and data it was made from: an interrupted ``prepare paper`` resumes where it stopped, a
 rerun does no work, and a run or evaluation whose settings or data changed is made again.
 
+Every model is scored in the paper's setting, untimed: it is given the ordered action labels and the
+length, never the frames of each action (``evaluate.py``). The multi-action tables are also given
+timed: each action's frames are given to the models that can take them (RTVAE-Multi trained with
+``timing = "spans"``); the others are marked, not scored against spans they never saw.
+
 Tables (as in the paper):
   2  RTVAE-Multi against ACTOR-Multi on the same multi-action windows of each length (at most 8
-     actions, ACTOR-Multi's M);
+     actions, ACTOR-Multi's M), untimed and timed; and RTVAE-Multi generating from its prior against
+     decoding the posterior mean of the real windows;
   3  RTVAE-Single against ACTOR on single-action windows of each length;
   4  the ablations at ``ablation_length`` frames: accuracy and FID;
   5  the ablations: semantic consistency (the share of correctly matched sequences);
   6  RTVAE-Multi against ACTOR-Multi trained on the ``subset_classes`` most frequent classes of a
-     second shard set (the paper's 30-class Charades comparison), when one is given.
+     second shard set (the paper's 30-class Charades comparison), when one is given, untimed and timed.
 Figure 5: semantic consistency against the length for one action (a) and four actions (b), and
-against the number of actions at ``curve_length`` frames (c).
+against the number of actions at ``curve_length`` frames (c). The report also gives each model's KL per
+latent and share of active latent units, and whether the paper's orderings hold, computed from the
+numbers.
 
 A figure is the mean over the seeds of each seed's mean over ``repetitions`` generations, with
 1.96 sigma / sqrt(seeds) over the seeds' means (the spread that training adds); ``results.json`` keeps
@@ -41,10 +49,11 @@ from ..errors import PrepareError
 from ..executor import default_jobs
 from .train import configs
 
-# name: (model, settings beside the paper's trainer settings)
+# name: (model, settings beside the paper's trainer settings); each ablation changes one setting
 VARIANTS = {
     "RTVAE-Multi": ("rtvae", []),
     "ACTOR-Multi": ("actor-multi", []),
+    "RTVAE-Multi, timed": ("rtvae", ["timing=spans"]),
     "RTVAE-Single": ("rtvae-single", []),
     "ACTOR": ("actor", []),
     "Average stats": ("rtvae", ["latent_stats=average"]),
@@ -53,10 +62,13 @@ VARIANTS = {
     "W/o look-b.-a.": ("rtvae", ["look_back_ahead=false"]),
 }
 MULTI, SINGLE = ("ACTOR-Multi", "RTVAE-Multi"), ("ACTOR", "RTVAE-Single")
+TIMED = ("ACTOR-Multi", "RTVAE-Multi", "RTVAE-Multi, timed")  # the rows of the timed tables
+TAKES_SPANS = {"RTVAE-Multi, timed"}
 MAX_ACTIONS = 8  # the paper's "at most 8 actions per sequence": ACTOR-Multi's M, and every multi-action window
 ABLATIONS = ("RTVAE-Multi", "Average stats", "All diff-latent", "Single latent", "W/o look-b.-a.")
-STANDARD = ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gen", "fid_tr_gen", "diversity_tr_gt",
-            "multimodality_tr_gt", "diversity_tr_gen", "multimodality_tr_gen")
+STANDARD = ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
+            "diversity_tr_gt", "multimodality_tr_gt", "diversity_tr_gen", "multimodality_tr_gen")
+UNTIMED = ("frames_tr_gen", "order_tr_gt", "order_tr_gen")  # untimed only: each action's share, all in order
 PERCENT = re.compile(r"accuracy|semantic")
 
 
@@ -72,32 +84,51 @@ class Evaluation:
     standard: bool = True
     semantic: bool = False
     repetitions: int | None = None  # else the paper settings' repetitions
+    timing: str = "untimed"  # or "timed": each action's frames given (only to a model that takes them)
+    latents: str = "prior"  # or "posterior": decode the posterior mean of each real window
 
     @property
     def key(self) -> str:
         """A readable name for the evaluation's file (which also carries a digest of what it depends on)."""
         parts = [f"{self.frames}f", f"a{self.actions}" if self.actions else "", "std" if self.standard else "",
-                 "sem" if self.semantic else ""]
+                 "sem" if self.semantic else "", "timed" if self.timing == "timed" else "",
+                 "posterior" if self.latents == "posterior" else ""]
         return "-".join(p for p in parts if p)
+
+    @property
+    def scored(self) -> bool:
+        """Whether the evaluation is run: a timed one only for a model that takes spans."""
+        return self.timing == "untimed" or self.variant in TAKES_SPANS
+
+
+def _both(variants, lengths, subset: bool = False) -> tuple[list[Evaluation], list[Evaluation]]:
+    """The untimed and the timed evaluations of a multi-action table."""
+    untimed = [Evaluation(v, n, subset, max_actions=MAX_ACTIONS) for n in lengths for v in variants]
+    timed = [Evaluation(v, n, subset, max_actions=MAX_ACTIONS, timing="timed") for n in lengths for v in TIMED]
+    return untimed, timed
 
 
 def plan(p: dict, subset: bool) -> dict[str, list[Evaluation]]:
     """The evaluations behind each table and figure panel."""
+    table2, table2_timed = _both(MULTI, p["lengths"])
     out = {
-        "table2": [Evaluation(v, n, max_actions=MAX_ACTIONS) for n in p["lengths"] for v in MULTI],
+        "table2": table2,
+        "table2_timed": table2_timed,
+        "table2_posterior": [Evaluation("RTVAE-Multi", n, max_actions=MAX_ACTIONS, latents=latents)
+                             for n in p["lengths"] for latents in ("prior", "posterior")],
         "table3": [Evaluation(v, n) for n in p["lengths"] for v in SINGLE],
         "table4": [Evaluation(v, p["ablation_length"], max_actions=MAX_ACTIONS) for v in ABLATIONS],
-        "table5": [Evaluation(v, p["ablation_length"], max_actions=MAX_ACTIONS, standard=False, semantic=True)
-                   for v in ABLATIONS],
-        "figure5a": [Evaluation(v, n, standard=False, semantic=True, repetitions=p["curve_repetitions"])
+        "table5": [Evaluation(v, p["ablation_length"], max_actions=MAX_ACTIONS, standard=False, semantic=True,
+                              repetitions=p["semantic_repetitions"]) for v in ABLATIONS],
+        "figure5a": [Evaluation(v, n, standard=False, semantic=True, repetitions=p["semantic_repetitions"])
                      for n in p["curve_lengths"] for v in SINGLE],
         "figure5b": [Evaluation(v, n, actions=4, max_actions=4, standard=False, semantic=True,
-                                repetitions=p["curve_repetitions"]) for n in p["curve_lengths"] for v in MULTI],
+                                repetitions=p["semantic_repetitions"]) for n in p["curve_lengths"] for v in MULTI],
         "figure5c": [Evaluation(v, p["curve_length"], actions=k, max_actions=k, standard=False, semantic=True,
-                                repetitions=p["curve_repetitions"]) for k in p["curve_actions"] for v in MULTI],
+                                repetitions=p["semantic_repetitions"]) for k in p["curve_actions"] for v in MULTI],
     }
     if subset:
-        out["table6"] = [Evaluation(v, n, subset=True, max_actions=MAX_ACTIONS) for n in p["lengths"] for v in MULTI]
+        out["table6"], out["table6_timed"] = _both(MULTI, p["lengths"], subset=True)
     return out
 
 
@@ -216,9 +247,10 @@ class Paper:
             self._pool(_train, jobs, "trained")
 
     def _options(self, e: Evaluation) -> dict:
-        return {"repetitions": e.repetitions or self.p["repetitions"], "limit": self.p["windows"],
-                "references": self.p["references"], "actions": e.actions, "max_actions": e.max_actions,
-                "standard": e.standard, "semantic": e.semantic,
+        repetitions = 1 if e.latents == "posterior" else e.repetitions or self.p["repetitions"]  # deterministic
+        return {"repetitions": repetitions, "limit": self.p["windows"], "references": self.p["references"] or None,
+                "actions": e.actions, "max_actions": e.max_actions, "standard": e.standard, "semantic": e.semantic,
+                "timing": e.timing, "latents": e.latents, "min_segment": self.p["min_segment"],
                 "labels_from": ["train", "test"] if e.standard else ["train"]}  # the curves use tr_gen alone
 
     def _path(self, e: Evaluation, seed: int) -> Path:
@@ -227,7 +259,9 @@ class Paper:
         return _run_folder(self.out, e.variant, seed, e.subset) / "eval" / f"{e.key}-{manifest.digest(made_from)[:10]}.json"
 
     def evaluate(self, evaluations: list[Evaluation]) -> dict[Evaluation, list[dict]]:
-        """Each evaluation's result for every seed (computed where not kept from an earlier run)."""
+        """Each evaluation's result for every seed (computed where not kept from an earlier run); an
+        evaluation that is not scored (a timed one of a model without spans) has none."""
+        evaluations = [e for e in evaluations if e.scored]
         jobs = []
         for e in evaluations:
             for seed in range(self.p["seeds"]):
@@ -243,44 +277,142 @@ class Paper:
             self._pool(_score, jobs, "evaluated")
         return {e: [manifest.read_json(self._path(e, seed)) for seed in range(self.p["seeds"])] for e in evaluations}
 
+    def latents(self, variants) -> dict[str, list[dict]]:
+        """Each variant's last validation row of every seed: val_kl (KL per latent), active, val_rc."""
+        from .train import LOG, read_log
 
-def combine(results: list[dict], name: str) -> tuple[float, float] | None:
+        out = {}
+        for variant, subset in variants:
+            rows = []
+            for seed in range(self.p["seeds"]):
+                logged = [r for r in read_log(_run_folder(self.out, variant, seed, subset) / LOG) if r.get("val_kl")]
+                if logged:
+                    rows.append({name: float(logged[-1][name]) for name in ("val_kl", "active", "val_rc")})
+            out[f"{variant}{' (class subset)' if subset else ''}"] = rows
+        return out
+
+
+def spread(values) -> tuple[float, float]:
+    """The mean of per-seed values and 1.96 sigma / sqrt(seeds)."""
+    values = np.asarray(values, float)
+    return float(values.mean()), float(1.96 * values.std() / np.sqrt(len(values))) if len(values) > 1 else 0.0
+
+
+def combine(results: list[dict] | None, name: str) -> tuple[float, float] | None:
     """The mean over seeds of a metric, and 1.96 sigma / sqrt(seeds) of the seeds' means."""
-    values = [r["metrics"][name]["mean"] for r in results if name in r.get("metrics", {})]
+    values = [r["metrics"][name]["mean"] for r in results or [] if name in r.get("metrics", {})]
     if not values:
         return None
     scale = 100.0 if PERCENT.search(name) else 1.0
-    spread = 1.96 * np.std(values) / np.sqrt(len(values)) if len(values) > 1 else 0.0
-    return float(np.mean(values)) * scale, float(spread) * scale
+    mean, interval = spread(values)
+    return mean * scale, interval * scale
 
 
-def _cell(value: tuple[float, float] | None) -> str:
+def _cell(value: tuple[float, float] | None, digits: int | None = None) -> str:
     if value is None:
         return "–"
-    mean, spread = value
-    digits = 1 if abs(mean) < 1000 else 0
-    return f"{mean:.{digits}f} ± {spread:.{digits}f}"
+    mean, interval = value
+    digits = digits if digits is not None else 1 if abs(mean) < 1000 else 0
+    return f"{mean:.{digits}f} ± {interval:.{digits}f}"
 
 
+UNTIMED_NOTE = "untimed: no model is told the frames of each action"
 TITLES = {
-    "table2": "Table 2: multi-action windows (at most 8 actions), against the sequence length",
+    "table2": f"Table 2: multi-action windows (at most 8 actions), against the sequence length; {UNTIMED_NOTE}",
+    "table2_timed": "Table 2, timed: each action's frames given to the models that take them",
+    "table2_posterior": "Table 2, RTVAE-Multi: generating from the prior against decoding the posterior mean of the "
+                        f"real windows; {UNTIMED_NOTE}",
     "table3": "Table 3: single-action windows, against the sequence length",
-    "table4": "Table 4: ablations, standard metrics",
-    "table5": "Table 5: ablations, semantic consistency (correctly matched sequences, %)",
-    "table6": "Table 6: the most frequent classes of the second shard set, multi-action windows",
+    "table4": f"Table 4: ablations, standard metrics; {UNTIMED_NOTE}",
+    "table5": f"Table 5: ablations, semantic consistency (correctly matched sequences, %); {UNTIMED_NOTE}",
+    "table6": f"Table 6: the most frequent classes of the second shard set, multi-action windows; {UNTIMED_NOTE}",
+    "table6_timed": "Table 6, timed: each action's frames given to the models that take them",
 }
+NOT_TIMED = "†"  # a model trained without spans: it cannot take them, so it is not scored timed
+FOOTNOTE = f"{NOT_TIMED} trained without action spans: it cannot take them, so it is not scored timed.\n"
+
+
+def title(name: str, p: dict) -> str:
+    """A table's title with the segment rule of its scores."""
+    return f"{TITLES[name]}; action segments of at least {p['min_segment']} frames; accuracies in %"
 
 
 def table(name: str, evaluations: list[Evaluation], results: dict[Evaluation, list[dict]]) -> tuple[list, list]:
     """(header, rows) of a table."""
-    columns = ("semantic_tr_gen",) if name == "table5" else (
-        ("accuracy_tr_gen", "accuracy_test_gen", "fid_tr_gen") if name == "table4" else STANDARD)
+    columns = {"table5": ("semantic_tr_gen",),
+               "table4": ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
+                          *UNTIMED),
+               "table2_posterior": ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen",
+                                    "fid_tr_gen", *UNTIMED)}.get(name)
+    columns = columns or (STANDARD if name.endswith("_timed") or name == "table3" else STANDARD + UNTIMED)
     lead = ["method"] if name in ("table4", "table5") else ["seq. length", "method"]
     rows = []
     for e in evaluations:
-        cells = [e.variant] if len(lead) == 1 else [e.frames, e.variant]
-        rows.append(cells + [_cell(combine(results[e], c)) for c in columns])
+        method = e.variant + ("" if e.scored else f" {NOT_TIMED}")
+        if name == "table2_posterior":
+            method = f"{e.variant}, {'posterior mean' if e.latents == 'posterior' else 'prior'}"
+        cells = [method] if len(lead) == 1 else [e.frames, method]
+        rows.append(cells + [_cell(combine(results.get(e), c)) for c in columns])
     return lead + list(columns), rows
+
+
+def latent_table(latents: dict[str, list[dict]]) -> tuple[list, list]:
+    """(header, rows): each model's KL per latent (nats), share of active units and reconstruction loss,
+    on the test split at the end of training, mean ± 1.96 sigma / sqrt(seeds)."""
+    rows = []
+    for variant, seeds in latents.items():
+        if seeds:
+            rows.append([variant, *(_cell(spread([s[k] for s in seeds]), 2) for k in ("val_kl", "active", "val_rc"))])
+    return ["method", "KL per latent (nats)", "active units (share)", "reconstruction (test)"], rows
+
+
+def _better(a, b, margin: float = 0.0) -> bool | None:
+    """Whether a's mean is above b's beyond both intervals (and ``margin``); None if either is missing."""
+    if a is None or b is None:
+        return None
+    return a[0] - a[1] > b[0] + b[1] + margin
+
+
+def ordering(p: dict, evaluations: dict[str, list[Evaluation]], results) -> list[str]:
+    """Whether the paper's orderings hold here, each a line computed from the tables' numbers."""
+    def value(variant, frames, metric, **fields):
+        """The figure of the main (not subset, not curve) evaluation of a variant that gives ``metric``."""
+        fields = {"actions": None, "timing": "untimed", "latents": "prior", "subset": False,
+                  "semantic" if metric.startswith("semantic") else "standard": True, **fields}
+        matches = [e for e in results if e.variant == variant and e.frames == frames
+                   and all(getattr(e, k) == v for k, v in fields.items())]
+        return combine(results[matches[0]], metric) if matches else None
+
+    def verdict(holds: bool | None) -> str:
+        return "holds" if holds else ("cannot be told (a figure is missing)" if holds is None else "does not hold")
+
+    def show(v) -> str:
+        return "–" if v is None else f"{v[0]:.1f} ± {v[1]:.1f}"
+
+    lines = []
+    for n in p["lengths"]:
+        rtvae, actor = value("RTVAE-Multi", n, "accuracy_tr_gen"), value("ACTOR-Multi", n, "accuracy_tr_gen")
+        lines.append(f"- {n} frames, untimed: RTVAE-Multi above ACTOR-Multi beyond both intervals (accuracy_tr_gen "
+                     f"{show(rtvae)} against {show(actor)}): {verdict(_better(rtvae, actor))}")
+        prior = rtvae
+        posterior = value("RTVAE-Multi", n, "accuracy_tr_gen", latents="posterior")
+        close = None if prior is None or posterior is None else abs(prior[0] - posterior[0]) <= 3
+        lines.append(f"- {n} frames: RTVAE-Multi generating from its prior within 3 points of decoding the posterior "
+                     f"mean ({show(prior)} against {show(posterior)}): {verdict(close)}")
+    for n in p["lengths"]:
+        single, actor = value("RTVAE-Single", n, "accuracy_tr_gen"), value("ACTOR", n, "accuracy_tr_gen")
+        on_par = None if single is None or actor is None else not (_better(actor, single) or _better(single, actor))
+        lines.append(f"- {n} frames, one action: RTVAE-Single on par with ACTOR (no difference beyond both intervals; "
+                     f"{show(single)} against {show(actor)}): {verdict(on_par)}")
+    n = p["ablation_length"]
+    ours = {m: value("RTVAE-Multi", n, m) for m in ("accuracy_tr_gen", "semantic_tr_gen")}
+    for variant in ABLATIONS[1:]:
+        for metric in ("accuracy_tr_gen", "semantic_tr_gen"):
+            theirs = value(variant, n, metric)
+            holds = None if ours[metric] is None or theirs is None else ours[metric][0] >= theirs[0]
+            lines.append(f"- {n} frames: RTVAE-Multi at or above {variant} in {metric} ({show(ours[metric])} against "
+                         f"{show(theirs)}): {verdict(holds)}")
+    return lines
 
 
 def curves(evaluations: dict[str, list[Evaluation]], results) -> dict[str, dict[str, list[tuple]]]:
@@ -332,31 +464,54 @@ def plot(panels: dict, path: Path) -> None:
     plt.close(fig)
 
 
+PROFILES = ("cpu", "gpu")  # gpu: stages/paper-gpu.toml over stages/paper.toml
+
+
+def profile_settings(profile: str, overrides: list[str] = ()) -> dict:
+    """The paper's settings of a profile (``cpu``: stages/paper.toml; ``gpu``: with stages/paper-gpu.toml's
+    values over it), then ``--set`` overrides; all checked before any work."""
+    if profile not in PROFILES:
+        raise settings.SettingError(f"--profile {profile}: one of {', '.join(PROFILES)}")
+    config = None
+    if profile == "gpu":
+        config = settings.read_toml(Path(str(settings.STAGE_FILES / "paper-gpu.toml")), "profile file not found")
+        config.pop("version", None)
+    return settings.load(("paper",), list(overrides), config)["paper"]
+
+
 def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_shards: str | Path | None = None,
-        device: str = "cpu", jobs: int | None = None, say: Callable[[str], None] = print) -> dict:
-    """Train, evaluate and write the report; returns {table: (header, rows)} and the curves.
+        device: str = "cpu", jobs: int | None = None, say: Callable[[str], None] = print,
+        profile: str = "cpu") -> dict:
+    """Train, evaluate and write the report; returns {table: (header, rows)}, the curves and the orderings.
 
     ``jobs`` runs (trainings, then evaluations) go at a time, each in its own process with
-    cores / jobs torch threads [default: one per core, the fastest on a small CPU].
+    cores / jobs torch threads [default: one per core, the fastest on a small CPU; on cuda the
+    profile's ``jobs``, side by side on the device].
     """
-    p = settings.load(("paper",), list(overrides))["paper"]  # a bad setting fails before any work
+    p = profile_settings(profile, list(overrides))  # a bad setting fails before any work
     out = Path(out)
-    jobs = jobs or (1 if device == "cuda" else default_jobs())
+    jobs = jobs or (p["jobs"] if device == "cuda" else default_jobs())
     paper = Paper(Path(shards), out, p, Path(subset_shards) if subset_shards else None, device, jobs, say)
     evaluations = plan(p, subset_shards is not None)
     everything = list(dict.fromkeys(e for group in evaluations.values() for e in group))
-    paper.train(everything)
+    paper.train([e for e in everything if e.scored])
     results = paper.evaluate(everything)
 
     tables = {name: table(name, evaluations[name], results) for name in TITLES if name in evaluations}
+    latents = latent_table(paper.latents(dict.fromkeys((e.variant, e.subset) for e in everything if e.scored)))
+    orderings = ordering(p, evaluations, results)
     panels = curves(evaluations, results)
-    page = [f"# The paper's tables on {shards}\n", f"Settings: `{json.dumps(p)}`\n",
+    page = [f"# The paper's tables on {shards}\n", f"Settings ({profile} profile): `{json.dumps(p)}`\n",
             "Each figure: mean over the seeds ± 1.96 σ/√seeds of the seeds' means; accuracies and semantic "
-            "consistency in %.\n"]
+            "consistency in %. The columns are defined in the README (evaluation).\n",
+            "## Does the paper's ordering hold here?\n", "\n".join(orderings) + "\n"]
     for name, (header, rows) in tables.items():
-        manifest.write_text(out / f"{name}.md", f"## {TITLES[name]}\n\n" + _markdown(header, rows))
+        text = _markdown(header, rows) + (f"\n{FOOTNOTE}" if name.endswith("_timed") else "")
+        manifest.write_text(out / f"{name}.md", f"## {title(name, p)}\n\n" + text)
         manifest.write_text(out / f"{name}.csv", _csv(header, rows))
-        page += [f"## {TITLES[name]}\n", _markdown(header, rows)]
+        page += [f"## {title(name, p)}\n", text]
+    manifest.write_text(out / "latents.csv", _csv(*latents))
+    page += ["## The latents: KL per latent and active units (test split, end of training)\n", _markdown(*latents)]
     curve_rows = [[panel, variant, x, f"{mean:.1f}", f"{spread:.1f}"]
                   for panel, lines in panels.items() for variant, points in lines.items() for x, mean, spread in points]
     manifest.write_text(out / "figure5.csv", _csv(["panel", "method", "x", "matched %", "spread"], curve_rows))
@@ -366,4 +521,4 @@ def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_s
     manifest.write_text(out / "report.md", "\n".join(page))
     manifest.write_json(out / "results.json", [{"evaluation": e.__dict__, "seeds": r} for e, r in results.items()])
     say(f"report: {out / 'report.md'}")
-    return {"tables": tables, "curves": panels}
+    return {"tables": tables, "curves": panels, "latents": latents, "ordering": orderings}

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import math
 import os
 import signal
 import sys
@@ -37,7 +38,7 @@ CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
 LOG = "log.csv"
 PLOT = "loss.png"
-COLUMNS = ["step", "loss", "rc", "kl", "lr", "steps_per_s", "val_rc", "seconds"]
+COLUMNS = ["step", "loss", "rc", "kl", "kl_weight", "lr", "steps_per_s", "val_rc", "val_kl", "active", "seconds"]
 
 
 @dataclass
@@ -52,7 +53,11 @@ class TrainConfig:
     checkpoint_every: int = 500  # and at the end, and on Ctrl-C
     validate_every: int = 250  # the test split's reconstruction loss, and at the end (0: never)
     balanced: bool = True  # class-balanced windows: a class drawn uniformly, then a window around one of its actions
-    span_dropout: float = 0.5  # the fraction of items whose decoder is not told the frames of each action
+    span_dropout: float = 0.5  # model.timing "spans": the fraction of items whose decoder is not told the spans
+    warmup: int = 200  # steps of linear learning-rate warmup
+    schedule: str = "cosine"  # then cosine decay to min_lr x lr at the last step, or "constant"
+    min_lr: float = 0.05
+    kl_warmup: int = 500  # steps over which the KL weight rises linearly from 0 to model.kl_weight
     classes: list = field(default_factory=list)  # train on these action codes only (empty: all) ...
     top_classes: int = 0  # ... and/or the N most frequent classes of the training split (0: all)
     threads: int = 0  # torch CPU threads; 0: 1 on machines with <= 2 cores, else torch's default
@@ -147,19 +152,35 @@ def _batch(dataset: MotionDataset, cfg: TrainConfig, step: int, device) -> dict:
     return {k: v.to(device) for k, v in batch.items()}
 
 
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """The learning rate of a step (0 is the first): linear warmup, then cosine decay to min_lr x lr."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    if cfg.schedule == "constant":
+        return cfg.lr
+    done = (step - cfg.warmup) / max(1, cfg.steps - 1 - cfg.warmup)
+    return cfg.lr * (cfg.min_lr + (1 - cfg.min_lr) * 0.5 * (1 + math.cos(math.pi * min(done, 1.0))))
+
+
+def kl_weight(model_cfg: ModelConfig, cfg: TrainConfig, step: int) -> float:
+    """The KL's weight at a step: rising linearly over ``kl_warmup`` steps to ``model.kl_weight``."""
+    return model_cfg.kl_weight * min(1.0, (step + 1) / cfg.kl_warmup) if cfg.kl_warmup else model_cfg.kl_weight
+
+
 def _gradients(net, optimizer, batch: dict, cfg: TrainConfig, step: int, run: Path) -> dict:
     """The losses of a step (step 0 is the first) and their clipped gradients; the weights are not
     changed yet. A loss that is not finite stops the run."""
     torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout and the latent noise of this step
     _, losses = net(batch)
-    loss = losses["loss"]
+    weight = kl_weight(net.cfg, cfg, step)
+    loss = losses["rc"] + weight * losses["kl"]
     if not torch.isfinite(loss):
         raise TrainingError(run, f"step {step + 1}: the loss is {loss.item()} (rc {losses['rc'].item()}, "
                                  f"kl {losses['kl'].item()}); lower lr or kl_weight")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-    return {k: float(v.detach()) for k, v in losses.items()}
+    return {"loss": float(loss.detach()), "rc": float(losses["rc"].detach()), "kl": float(losses["kl"].detach()), "kl_weight": weight}
 
 
 def _save(path: Path, model, optimizer, step, model_cfg, train_cfg, dataset) -> None:
@@ -256,6 +277,8 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
         with _stop_between_steps() as stop_asked:
             net.train()
             for step in range(start, cfg.steps):
+                for group in optimizer.param_groups:
+                    group["lr"] = learning_rate(cfg, step)
                 losses = _gradients(net, optimizer, _batch(dataset, cfg, step, device), cfg, step, out)
                 done = None  # the weights are changing: no whole checkpoint until the update is over
                 optimizer.step()
@@ -266,7 +289,7 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
                     now = time.perf_counter()
                     record = {"step": done, **losses, "lr": optimizer.param_groups[0]["lr"],
                               "steps_per_s": (done - mark[1]) / max(now - mark[0], 1e-9),
-                              "val_rc": evaluate(net, validation, device) if validate else None}
+                              **(validation_losses(net, validation, device) if validate else {})}
                     history.append(log.write(record))
                     bar.set_postfix(loss=f"{losses['loss']:.4f}", refresh=False)
                     tell(_line(record, cfg.steps))
@@ -317,7 +340,7 @@ def _restore(path: Path, state: dict, net, optimizer, cfg: TrainConfig, dataset:
         hint = "train into a new --out" if changed else first
         raise PrepareError(path, f"the checkpoint's weights do not fit {changed or 'this model'} ({hint})") from None
     for group in optimizer.param_groups:  # a --set of these on resuming holds from here on
-        group["lr"], group["weight_decay"] = cfg.lr, cfg.weight_decay
+        group["weight_decay"] = cfg.weight_decay
     return state["step"]
 
 
@@ -337,8 +360,10 @@ def _line(record: dict, steps: int) -> str:
     rate = record["steps_per_s"]
     eta = tqdm.format_interval((steps - record["step"]) / rate) if rate > 0 else "?"
     line = (f"step {record['step']:>6}/{steps}  loss {record['loss']:.5f}  rc {record['rc']:.5f}  "
-            f"kl {record['kl']:.1f}  lr {record['lr']:.3g}  {rate:.2f} steps/s  eta {eta}")
-    return line + (f"  val_rc {record['val_rc']:.5f}" if record["val_rc"] is not None else "")
+            f"kl {record['kl']:.2f}  lr {record['lr']:.3g}  {rate:.2f} steps/s  eta {eta}")
+    if record.get("val_rc") is None:
+        return line
+    return line + f"  val_rc {record['val_rc']:.5f}  val_kl {record['val_kl']:.2f}  active {record['active']:.2f}"
 
 
 class RunLog:
@@ -364,7 +389,7 @@ class RunLog:
             csv.DictWriter(file, COLUMNS).writerow({k: _cell(v) for k, v in record.items()})
         if self.events is not None:
             for name in COLUMNS[1:-1]:
-                if record[name] is not None:
+                if record.get(name) is not None:
                     self.events.add_scalar(name, record[name], record["step"])
             self.events.flush()
         return record
@@ -425,7 +450,8 @@ def plot_log(log: Path, png: Path) -> None:
     if any(v > 0 for v in column("loss")[1]):
         losses.set_yscale("log")
     losses.set(xlabel="step", ylabel="standardised MSE", title="losses")
-    kl.set(xlabel="step", title="KL (summed)")
+    kl.plot(*column("val_kl"), "o-", color="tab:purple", markersize=3)
+    kl.set(xlabel="step", title="KL per latent (nats; test split: dots)")
     for ax in (losses, kl):
         ax.grid(alpha=0.3)
     if rows:
@@ -435,17 +461,37 @@ def plot_log(log: Path, png: Path) -> None:
     plt.close(fig)
 
 
-def evaluate(net, dataset: MotionDataset, device="cpu", batch_size: int = 16) -> float:
-    """Mean reconstruction loss over the dataset's fixed windows, with the latents at their means."""
+ACTIVE = 0.01  # a latent unit is active when its posterior mean varies by more than this, in prior units
+
+
+def validation_losses(net, dataset: MotionDataset, device="cpu", batch_size: int = 16) -> dict:
+    """Over the dataset's fixed windows, with the latents at their means: the reconstruction loss
+    (val_rc), the KL per latent (val_kl, nats) and the share of active latent units (active: units whose
+    posterior mean, in units of its prior's scale about its prior's mean, varies over the windows by more
+    than ``ACTIVE``; Burda et al. 2016)."""
+    was_training = net.training
     net.eval()
-    total = 0.0
+    rc = kl = 0.0
+    offsets = []
     with torch.no_grad():
         for start in range(0, len(dataset), batch_size):
             items = [dataset[i] for i in range(start, min(len(dataset), start + batch_size))]
             batch = {k: v.to(device) for k, v in collate(items).items()}
-            total += float(net(batch, sample=False)[1]["rc"]) * len(items)
-    net.train()
-    return total / len(dataset)
+            losses = net(batch, sample=False)[1]
+            latents = net.latents(batch)
+            rc += float(losses["rc"]) * len(items)
+            kl += float(losses["kl"]) * len(items)
+            offset = (latents.mu - latents.prior_mu) * (-0.5 * latents.prior_logvar).exp()
+            offsets.append(offset[latents.valid.bool()].double().cpu())
+    net.train(was_training)
+    offsets = torch.cat(offsets)
+    active = float((offsets.var(0) > ACTIVE).double().mean()) if len(offsets) > 1 else 0.0
+    return {"val_rc": rc / len(dataset), "val_kl": kl / len(dataset), "active": active}
+
+
+def evaluate(net, dataset: MotionDataset, device="cpu", batch_size: int = 16) -> float:
+    """Mean reconstruction loss over the dataset's fixed windows, with the latents at their means."""
+    return validation_losses(net, dataset, device, batch_size)["val_rc"]
 
 
 def evaluate_checkpoint(checkpoint: str | Path, shards: str | Path, split: str = "test", device: str = "cpu") -> dict:
