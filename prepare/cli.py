@@ -505,11 +505,21 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
               help="With --recognizer: semantic consistency wants the label lists equal in order, or as sets.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="With --recognizer: the seed of the generations and of the metrics' random pairs.")
+@click.option("--timing", type=click.Choice(["untimed", "timed"]), default="untimed", show_default=True,
+              help="With --recognizer: untimed, the paper's setting (the generator gets the labels and the length; "
+                   "segments are found by aligning the recogniser's per-frame scores), or timed (each action's "
+                   "frames given; only for a model trained with model.timing=spans).")
+@click.option("--latents", type=click.Choice(["prior", "posterior"]), default="prior", show_default=True,
+              help="With --recognizer: generate from the prior, or decode the posterior mean of each real window "
+                   "(the reference that generation is compared against).")
+@click.option("--min-segment", type=click.IntRange(min=1), default=15, show_default=True,
+              help="With --recognizer: the shortest action segment, in frames, that is scored.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the results to this JSON file.")
 @device_option
 @_domain_errors
-def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, seed, json_path, device):
+def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, seed, timing, latents, min_segment,
+             json_path, device):
     """Score a trained generator: the paper's metrics with --recognizer, else its reconstruction error
     (the MSE of standardised features, as the loss).
 
@@ -524,7 +534,8 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
     else:
         from .rtvae import evaluate as protocol
         result = protocol.evaluate(checkpoint, recognizer, shards, frames, device, repetitions=repetitions, seed=seed,
-                                   match=match, say=lambda message: click.echo(message, err=True))
+                                   match=match, timing=timing, latents=latents, min_segment=min_segment,
+                                   say=lambda message: click.echo(message, err=True))
         click.echo(protocol.format_results(result))
     if json_path is not None:
         from .manifest import write_json

@@ -100,6 +100,7 @@ RULES: dict[str, Rule] = {
     "paper.windows": at_least(2),
     "paper.references": at_least(0),
     "paper.semantic_repetitions": at_least(1),
+    "paper.curve_windows": at_least(2),
     "paper.min_segment": at_least(1),
     "paper.jobs": at_least(1),
     "paper.lengths": at_least(2),

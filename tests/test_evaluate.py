@@ -1,45 +1,90 @@
 """The evaluation protocol on stub generators (the real models are tested in test_rtvae.py)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from prepare.rtvae import evaluate as ev
+from prepare.rtvae import recognition as rec
 from prepare.rtvae.data import MotionDataset
-from prepare.rtvae.recognition import Recognizer, RecognizerConfig
 
 torch.set_num_threads(1)
 FRAMES = 60
+QUIET = dict(device="cpu", say=lambda _: None)
+STANDARD = {"accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
+            "diversity_tr_gt", "diversity_tr_gen", "multimodality_tr_gt", "multimodality_tr_gen",
+            "semantic_tr_gen", "semantic_test_gen"}
+UNTIMED = {f"{name}_{split}_{kind}" for name in ("frames", "order") for split in ("tr", "test")
+           for kind in ("gt", "gen")}
 
 
 @pytest.fixture(scope="module")
 def recognizer(shards):
     torch.manual_seed(0)  # untrained: the protocol, not the recogniser, is under test here
-    model = Recognizer(RecognizerConfig(pose_dim=72, num_classes=157))
+    model = rec.Recognizer(rec.RecognizerConfig(pose_dim=72, num_classes=157))
     model.scale.fit(*MotionDataset(shards, "train", FRAMES, "single").feature_stats())
     return model.eval()
 
 
+@pytest.fixture(scope="module")
+def trained(shards, tmp_path_factory):
+    """A recogniser that tells the sample's actions apart (most of them)."""
+    out = tmp_path_factory.mktemp("recognizer")
+    rec.train_recognizer(shards, out, steps=100, seed=0, say=lambda _: None)
+    return rec.load_recognizer(out / rec.RECOGNIZER)[0]
+
+
 class Stub:
-    """net.generate(labels, frames, chunk, generator, ends) in blocks of ``chunk`` frames."""
+    """The generator interface: sample(labels, label_mask, lengths, generator, ends), reconstruct(batch, spans)
+    and takes_spans; ``make(labels, frames, ends, generator)`` gives one sequence (frames, F)."""
 
-    def __init__(self, make):
-        self.make, self.calls = make, []
+    def __init__(self, make, takes_spans: bool = False):
+        self.make, self.takes_spans = make, takes_spans
+        self.calls, self.reconstructed = [], []
 
-    def generate(self, labels, frames, chunk=64, generator=None, ends=None):
-        assert len(ends) == len(labels) and ends[-1] == frames and all(b > a for a, b in zip([0] + ends, ends))
-        self.calls.append((labels.tolist(), list(ends)))
-        x = self.make(labels.tolist(), frames, list(ends), generator)
-        for start in range(0, frames, chunk):
-            yield x[start:start + chunk]
+    def sample(self, labels, label_mask, lengths, generator=None, ends=None):
+        if ends is not None and not self.takes_spans:
+            raise ValueError("this generator was trained without spans")
+        assert labels.shape == label_mask.shape == (len(lengths), label_mask.sum(1).max())
+        out = torch.full((len(labels), int(lengths.max()), 24 * 6 + 3), float("nan"))  # padding must not count
+        for n, frames in enumerate(lengths.tolist()):
+            k = int(label_mask[n].sum())
+            asked, spans = labels[n, :k].tolist(), None if ends is None else ends[n, :k].tolist()
+            self.calls.append((asked, frames, spans))
+            out[n, :frames] = self.make(asked, frames, spans, generator)
+        return out
+
+    def reconstruct(self, batch, spans=False):
+        self.reconstructed.append((len(batch["x"]), spans))
+        return batch["x"].clone()
 
 
-def real_data_stub(shards):
+def windows(shards):
+    """The evaluated windows of both splits by (labels, frames): no two share them in the sample."""
     known = {}
     for split in ("train", "test"):
         for w in ev.conditioning_windows(shards, split, FRAMES)[0]:
-            known[(tuple(w["labels"]), tuple(w["ends"]))] = w["x"]
-    return Stub(lambda labels, frames, ends, generator: known[(tuple(labels), tuple(ends))])
+            known[(tuple(w["labels"]), len(w["x"]))] = w
+    return known
+
+
+def real_data_stub(shards, takes_spans: bool = False) -> Stub:
+    known = windows(shards)
+    return Stub(lambda labels, frames, ends, generator: known[(tuple(labels), frames)]["x"], takes_spans)
+
+
+def first_action_stub(shards) -> Stub:
+    """The real motion of the first asked action only, looped over the whole sequence."""
+    known = windows(shards)
+
+    def make(labels, frames, ends, generator):
+        w = known[(tuple(labels), frames)]
+        first = w["x"][:w["ends"][0]]
+        return first.repeat(-(-frames // len(first)), 1)[:frames]
+
+    return Stub(make)
 
 
 def test_partition_and_cut():
@@ -56,47 +101,133 @@ def test_partition_and_cut():
     assert [k for k, _ in ev.cut(x, [1, 10], joints=1, min_frames=2)] == [1]
 
 
-def test_a_stub_emitting_real_data_scores_perfectly(shards, recognizer):
-    stub = real_data_stub(shards)
-    result = ev.evaluate_model(stub, recognizer, shards, FRAMES, repetitions=2, say=lambda _: None)
+def test_frame_logits_are_a_class_activation_map():
+    torch.manual_seed(0)
+    model = rec.Recognizer(rec.RecognizerConfig(pose_dim=72, num_classes=7)).eval()
+    x, mask = torch.randn(2, 37, 147), torch.ones(2, 37, dtype=torch.bool)
+    mask[1, 21:] = False
+    frames = model.frame_logits(x, mask)
+    assert frames.shape == (2, 37, 7)
+    assert torch.equal(frames[:, 0], frames[:, 3]) and not torch.equal(frames[:, 3], frames[:, 4])  # stride 4
+    logits, _ = model(x, mask)
+    steps = [10, 6]  # ceil(37 / 4), ceil(21 / 4)
+    for n, count in enumerate(steps):  # averaged over the strided steps: the window's logits
+        assert torch.allclose(frames[n, ::4][:count].mean(0), logits[n], atol=1e-5)
+    alone = rec.frame_log_probs(model, [x[1, :21]])[0]
+    batched = rec.frame_log_probs(model, [x[0], x[1, :21]])[1]
+    assert alone.shape == (21, 7) and np.allclose(alone, batched, atol=1e-5)  # padding does not matter
+    assert np.allclose(np.exp(alone).sum(1), 1.0)
+
+
+@pytest.mark.parametrize("timing", ["untimed", "timed"])
+def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, timing, monkeypatch):
+    aligned = []
+    align = ev.metrics.align
+    monkeypatch.setattr(ev.metrics, "align", lambda *args: aligned.append(args[1]) or align(*args))
+    stub = real_data_stub(shards, takes_spans=True)
+    options = ev.EvalOptions(repetitions=2, timing=timing, min_segment=20)  # above T // K of the 30-frame windows
+    result = ev.evaluate_model(stub, recognizer, shards, options, **QUIET)
     m = result["metrics"]
-    assert result["sequences"] == {"train": 10, "test": 1} and result["segments"]["train"] >= 10
-    assert len(stub.calls) == 2 * 11
-    assert set(m) == {"accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
-                      "diversity_tr_gt", "diversity_tr_gen", "multimodality_tr_gt", "multimodality_tr_gen",
-                      "semantic_tr_gen", "semantic_test_gen"}
+    assert result["timing"] == timing and result["latents"] == "prior" and result["min_segment"] == 20
+    assert result["sequences"] == {"train": 10, "test": 1} and len(stub.calls) == 2 * 11
+    assert len(aligned) == (11 + 2 * 11 if timing == "untimed" else 0)  # the real windows once, the generated ones
+    known = windows(shards)
+    assert all(ends == (None if timing == "untimed" else known[(tuple(labels), frames)]["ends"])
+               for labels, frames, ends in stub.calls)
+    assert set(m) == STANDARD | (UNTIMED if timing == "untimed" else set())
     assert all(set(v) == {"mean", "interval"} for v in m.values())
-    assert m["accuracy_tr_gen"] == m["accuracy_tr_gt"] and m["accuracy_test_gen"] == m["accuracy_test_gt"]
+    for name in m:
+        if name.endswith("_gen") and name.replace("_gen", "_gt") in m:
+            assert m[name] == m[name.replace("_gen", "_gt")], name
     assert abs(m["fid_tr_gen"]["mean"]) < 1e-3
-    assert m["diversity_tr_gen"] == pytest.approx(m["diversity_tr_gt"])
-    assert m["multimodality_tr_gen"] == pytest.approx(m["multimodality_tr_gt"])
     assert m["semantic_tr_gen"] == {"mean": 1.0, "interval": 0.0}
-    assert "repetitions" in ev.format_results(result)
+    actions = sum(len(labels) for labels, _ in known)
+    if timing == "untimed":  # every asked action is scored
+        assert result["segments"]["train"] + result["segments"]["test"] == actions
+    else:  # segments under min_segment frames are skipped
+        assert result["segments"]["train"] + result["segments"]["test"] < actions
+    assert timing in ev.format_results(result)
 
 
-def test_a_stub_with_class_constant_features(shards, recognizer):
+def test_a_generator_that_leaves_actions_out_cannot_hide_them_untimed(shards, trained):
+    options = ev.EvalOptions(repetitions=1, recognizer_frames=FRAMES, semantic=False)
+    honest = ev.evaluate_model(real_data_stub(shards), trained, shards, options, **QUIET)["metrics"]
+    lazy = ev.evaluate_model(first_action_stub(shards), trained, shards, options, **QUIET)["metrics"]
+    for name in ("accuracy_tr_gen", "frames_tr_gen", "order_tr_gen"):
+        assert lazy[name]["mean"] < honest[name]["mean"], name
+    assert honest["accuracy_tr_gen"]["mean"] >= 0.6 and lazy["accuracy_tr_gt"] == honest["accuracy_tr_gt"]
+
+
+def test_timed_evaluation_needs_a_model_trained_with_spans(shards, recognizer):
+    stub = real_data_stub(shards)
+    with pytest.raises(ev.Untimed, match="trained without action spans"):
+        ev.evaluate_model(stub, recognizer, shards, ev.EvalOptions(repetitions=1, timing="timed"), **QUIET)
+    with pytest.raises(ev.Untimed):
+        ev.evaluate_model(stub, recognizer, shards, ev.EvalOptions(timing="timed", latents="posterior"), **QUIET)
+    assert not stub.calls and not stub.reconstructed
+
+
+@pytest.mark.parametrize("timing", ["untimed", "timed"])
+def test_posterior_latents_decode_the_real_windows_once(shards, recognizer, timing):
+    stub = Stub(None, takes_spans=True)
+    options = ev.EvalOptions(repetitions=5, latents="posterior", timing=timing, batch_size=4)
+    result = ev.evaluate_model(stub, recognizer, shards, options, **QUIET)
+    m = result["metrics"]
+    assert result["repetitions"] == 1 and result["latents"] == "posterior" and not stub.calls
+    assert stub.reconstructed == [(4, timing == "timed"), (4, timing == "timed"), (2, timing == "timed"),
+                                  (1, timing == "timed")]  # train in batches of 4, then test
+    assert m["accuracy_tr_gen"] == m["accuracy_tr_gt"] and m["semantic_tr_gen"]["mean"] == 1.0
+
+
+def test_generation_is_batched_seeded_and_repeatable(shards, recognizer):
     def constant(labels, frames, ends, generator):
         x = torch.zeros(frames, 24 * 6 + 3)
-        for k, (a, b) in enumerate(zip([0] + ends, ends)):
+        for k, (a, b) in enumerate(zip([0, *ends], ends)):
             x[a:b, :144] = labels[k] / 157 + torch.randn(1, generator=generator)
         return x
 
-    result = ev.evaluate_model(Stub(constant), recognizer, shards, FRAMES, repetitions=3, labels_from=("train",),
-                               match="set", say=lambda _: None)
-    m = result["metrics"]
-    assert result["labels_from"] == ["train"] and "accuracy_test_gen" not in m
+    def untimed(labels, frames, ends, generator):
+        return constant(labels, frames, [frames * (k + 1) // len(labels) for k in range(len(labels))], generator)
+
+    options = ev.EvalOptions(repetitions=3, labels_from=("train",), match="set", batch_size=4)
+    first = ev.evaluate_model(Stub(untimed), recognizer, shards, options, **QUIET)
+    m = first["metrics"]
+    assert first["labels_from"] == ["train"] and "accuracy_test_gen" not in m
     assert m["fid_tr_gen"]["mean"] > 1e-2 and m["fid_tr_gen"]["interval"] > 0
     assert m["semantic_tr_gen"]["mean"] < 1.0
-    again = ev.evaluate_model(Stub(constant), recognizer, shards, FRAMES, repetitions=3, labels_from=("train",),
-                              match="set", say=lambda _: None)
-    assert again["metrics"] == m  # repeatable
+    again = ev.evaluate_model(Stub(untimed), recognizer, shards, options, **QUIET)
+    assert again["metrics"] == m and again["values"] == first["values"]  # repeatable
+    timed = dataclasses.replace(options, timing="timed")
+    assert ev.evaluate_model(Stub(constant, True), recognizer, shards, timed, **QUIET)["metrics"] == \
+        ev.evaluate_model(Stub(constant, True), recognizer, shards, timed, **QUIET)["metrics"]
+
+    draws = []
+    stub = Stub(lambda labels, frames, ends, generator: torch.zeros(frames, 147))
+    stub.sample = lambda labels, label_mask, lengths, generator=None, ends=None: (
+        draws.append(torch.rand(1, generator=generator).item()) or torch.zeros(len(labels), int(lengths.max()), 147))
+    ev.evaluate_model(stub, recognizer, shards, dataclasses.replace(options, repetitions=2, semantic=False), **QUIET)
+    assert len(draws) == 2 * 3 and len(set(draws)) == 6  # 10 windows in batches of 4; a seed per batch and repetition
+
+
+def test_options_are_checked_before_any_work(shards):
+    assert ev.EvalOptions().min_segment == 15 and ev.EvalOptions().timing == "untimed"
+    assert ev.EvalOptions(labels_from=["train"], trained=["c001"]).labels_from == ("train",)
+    for bad in [{"timing": "sometimes"}, {"latents": "mean"}, {"min_segment": 0}, {"batch_size": 0},
+                {"labels_from": ("test",)}, {"match": "bag"}, {"mode": "both"}, {"frames": 0}, {"seed": -1}]:
+        with pytest.raises(ValueError) as info:
+            ev.EvalOptions(**bad)
+        assert "\n" not in str(info.value)
+    with pytest.raises(ValueError, match="timing"):  # before the missing checkpoint is looked for
+        ev.evaluate("missing.pt", "missing.pt", shards, frames=40, timing="sometimes")
+    with pytest.raises(ValueError, match="frames"):
+        ev.evaluate("missing.pt", "missing.pt", shards, 0, "cpu")
 
 
 def test_conditioning_follows_the_windows(shards):
-    windows, dataset = ev.conditioning_windows(shards, "train", FRAMES)
-    for i, w in enumerate(windows):
+    found, dataset = ev.conditioning_windows(shards, "train", FRAMES)
+    for i, w in enumerate(found):
         item = dataset[i]
         assert w["labels"] == item["labels"].tolist() and w["ends"][-1] == len(item["x"]) <= FRAMES
-        assert np.all(np.diff([0] + w["ends"]) > 0)
+        assert np.all(np.diff([0] + w["ends"]) > 0) and torch.equal(w["membership"], item["membership"])
     single, _ = ev.conditioning_windows(shards, "train", FRAMES, mode="single")
     assert all(len(w["labels"]) == 1 for w in single)

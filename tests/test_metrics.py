@@ -69,40 +69,83 @@ def test_repeat_gives_the_mean_and_the_95_percent_interval():
     assert metrics.repeat(lambda rng: rng.normal(), 5, seed=1) == metrics.repeat(lambda rng: rng.normal(), 5, seed=1)
 
 
-def test_hungarian_matching_recovers_a_planted_permutation():
+def naive_dtw(d: np.ndarray) -> float:
+    """The symmetric step pattern, cell by cell, from D(-1, -1) = 0, normalised by T1 + T2."""
+    t1, t2 = d.shape
+    cost = np.full((t1 + 1, t2 + 1), np.inf)
+    cost[0, 0] = 0.0
+    for i in range(1, t1 + 1):
+        for j in range(1, t2 + 1):
+            here = d[i - 1, j - 1]
+            cost[i, j] = min(cost[i - 1, j - 1] + 2 * here, cost[i - 1, j] + here, cost[i, j - 1] + here)
+    return cost[t1, t2] / (t1 + t2)
+
+
+def test_dtw_equals_a_naive_double_loop():
     rng = np.random.default_rng(0)
-    a = rng.normal(size=(40, 12))
-    order = rng.permutation(40)
-    cost, pairs = metrics.matching_cost(a[order], a)
-    assert cost == pytest.approx(0.0, abs=1e-9)
-    assert np.array_equal(pairs[:, 1], order[pairs[:, 0]])
-    # rectangular: the 25 frames of a subset each find their own frame among the 40
-    subset = rng.choice(40, 25, replace=False)
-    cost, pairs = metrics.matching_cost(a[subset] + 1e-3, a)
-    assert len(pairs) == 25 and np.array_equal(pairs[:, 1], subset[pairs[:, 0]])
-    assert cost == pytest.approx(1e-3 * np.sqrt(12), rel=1e-6)  # normalised by the matched pairs
+    for _ in range(60):
+        t1, t2 = rng.integers(1, 14, 2)
+        d = rng.random((t1, t2)) * rng.integers(1, 5, (t1, t2))
+        assert metrics.dtw_costs(d[None])[0] == pytest.approx(naive_dtw(d), rel=1e-12)
+    d = rng.random((6, 9, 11))  # references padded to a common length: each uses its own columns
+    lengths = [11, 1, 4, 7, 11, 2]
+    d[1, :, 1:] = -1e9  # what lies past a reference's end is never read
+    assert np.allclose(metrics.dtw_costs(d, lengths), [naive_dtw(d[r, :, :n]) for r, n in enumerate(lengths)])
+    assert metrics.dtw_costs(np.zeros((1, 5, 3)))[0] == 0.0
+    # one step kind at a time: a single row is entered once and crosses every column with weight 1
+    assert metrics.dtw_costs(np.array([[[1.0, 2.0, 3.0]]]))[0] == pytest.approx((2 * 1 + 2 + 3) / 4)
+    with pytest.raises(ValueError):
+        metrics.dtw_costs(d, [12] * 6)
+
+
+def test_dtw_keeps_the_order_that_hungarian_matching_ignores():
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(1)
+    walk = np.cumsum(rng.normal(size=(40, 12)), axis=0)  # a motion: each pose near the one before
+    sequence = walk + rng.normal(scale=0.05, size=walk.shape)
+    reversal = walk[::-1]
+    hungarian = [metrics.pose_distances(sequence, r)[linear_sum_assignment(metrics.pose_distances(sequence, r))].sum()
+                 for r in (reversal, walk)]
+    assert hungarian[0] == pytest.approx(hungarian[1], rel=1e-12)  # a permutation of frames: no difference
+    nearest, costs = metrics.nearest_references([sequence], [reversal, walk])  # the reversal first: ties go to it
+    assert nearest[0] == 1 and costs[0] < 0.1 * metrics.dtw_costs(metrics.pose_distances(sequence, reversal)[None])[0]
+    halves = [walk[:20], walk[20:]]  # [A, B] finds [A, B], not [B, A]
+    labels = [[1, 0], [0, 1]]
+    ab, ba = np.concatenate(halves), np.concatenate(halves[::-1])
+    assert metrics.semantic_consistency([ab + 0.01], [[0, 1]], [ba, ab], labels) == 1.0
 
 
 def _references(rng, count=12):
     lengths = rng.integers(20, 40, count)
-    return [rng.normal(size=(n, 9)) + rng.normal(size=9) for n in lengths]
+    return [np.cumsum(rng.normal(size=(n, 9)), axis=0) + rng.normal(size=9) for n in lengths]
+
+
+def _warped(rng, sequence, noise=0.05):
+    """The sequence at another pace (frames dropped and repeated), with noise."""
+    frames = np.sort(rng.choice(len(sequence), int(len(sequence) * rng.uniform(0.7, 1.3))))
+    return sequence[frames] + rng.normal(scale=noise, size=(len(frames), sequence.shape[1]))
 
 
 def test_nearest_references_are_exact():
     rng = np.random.default_rng(1)
-    reference = _references(rng)
-    generated = [rng.normal(size=(int(n), 9)) for n in rng.integers(10, 50, 8)]
-    nearest, costs = metrics.nearest_references(generated, reference)
-    for g, sequence in enumerate(generated):
-        brute = [metrics.matching_cost(sequence, r)[0] for r in reference]
-        assert nearest[g] == int(np.argmin(brute)) and costs[g] == pytest.approx(min(brute))
+    reference = _references(rng, 40)
+    generated = [rng.normal(size=(int(n), 9)) for n in rng.integers(10, 50, 6)]
+    generated += [_warped(rng, reference[i], noise=2.0) for i in (3, 17, 30)]
+    for batch in (1, 7, 64):
+        nearest, costs = metrics.nearest_references(generated, reference, batch=batch)
+        for g, sequence in enumerate(generated):
+            brute = [naive_dtw(metrics.pose_distances(sequence, r)) for r in reference]
+            assert nearest[g] == int(np.argmin(brute)) and costs[g] == pytest.approx(min(brute), rel=1e-9)
+    twice = reference[:5] + reference[:5]  # equal costs: the lowest index
+    assert metrics.nearest_references([reference[2] + 0.1], twice)[0][0] == 2
 
 
 def test_semantic_consistency():
     rng = np.random.default_rng(2)
     reference = _references(rng)
     labels = [[i, i + 20, i % 3 + 40] for i in range(len(reference))]  # no list reads the same reversed
-    copies = [r[rng.permutation(len(r))] + rng.normal(scale=0.05, size=r.shape) for r in reference]
+    copies = [_warped(rng, r) for r in reference]
     assert metrics.semantic_consistency(copies, labels, reference, labels) == 1.0
     swapped = labels[1:] + labels[:1]  # every copy conditioned on another sequence's labels
     assert metrics.semantic_consistency(copies, swapped, reference, labels) == 0.0
@@ -119,9 +162,73 @@ def test_semantic_consistency():
 def test_semantic_consistency_is_fast_on_a_few_hundred_references():
     import time
     rng = np.random.default_rng(3)
-    reference = [rng.normal(size=(100, 75)) + rng.normal(size=75) for _ in range(300)]
+    reference = [np.cumsum(rng.normal(size=(100, 75)), axis=0) * 0.1 + rng.normal(size=75) for _ in range(300)]
     labels = [[i % 7] for i in range(300)]
-    generated = [reference[i][rng.permutation(100)] + rng.normal(scale=0.1, size=(100, 75)) for i in range(0, 300, 30)]
+    generated = [_warped(rng, reference[i], noise=0.1) for i in range(0, 300, 30)]
     started = time.perf_counter()
     assert metrics.semantic_consistency(generated, labels[::30], reference, labels) == 1.0
     assert time.perf_counter() - started < 5.0
+
+
+def _log_probs(rng, owners, classes=6, sharp=3.0):
+    """(T, C) log-probabilities with each frame's class (``owners``) the likeliest, plus noise."""
+    logits = rng.normal(size=(len(owners), classes))
+    logits[np.arange(len(owners)), owners] += sharp
+    return logits - np.log(np.exp(logits).sum(1, keepdims=True))
+
+
+def test_the_alignment_recovers_planted_boundaries():
+    rng = np.random.default_rng(4)
+    owners = np.repeat([3, 1, 4, 1], [20, 25, 10, 15])  # a repeated class, not next to itself
+    log_probs = _log_probs(rng, owners)
+    assert metrics.align(log_probs, [3, 1, 4, 1], 5) == [20, 45, 55, 70]
+    ends = metrics.align(log_probs, [3, 1, 4, 1], 12)  # the 10-frame action gets its 12, around its own frames
+    assert ends[0] == 20 and ends[2] - ends[1] == 12 and ends[1] <= 45 and ends[2] >= 55 and ends[3] == 70
+    ends = metrics.align(log_probs, [3, 5, 1, 4, 1], 6)  # an asked action the frames never show: still 6 frames
+    assert ends[1] - ends[0] == 6 and 14 <= ends[1] <= 26 and ends[2:] == [45, 55, 70]
+    ends = metrics.align(log_probs, [4, 3], 7)  # asked in the other order: monotone all the same
+    assert ends[-1] == 70 and 7 <= ends[0] <= 63
+    assert metrics.align(log_probs, [2], 1) == [70]
+    assert metrics.least_frames(70, 4, 15) == 15 and metrics.least_frames(40, 4, 15) == 10
+    assert metrics.least_frames(3, 4, 15) == 1
+    with pytest.raises(ValueError):
+        metrics.align(log_probs, [1, 2, 3], 24)  # 72 frames asked of 70
+
+
+def test_the_alignment_is_the_best_segmentation():
+    import itertools
+
+    rng = np.random.default_rng(5)
+    for _ in range(150):
+        frames = int(rng.integers(1, 12))
+        count = int(rng.integers(1, min(frames, 4) + 1))
+        least = int(rng.integers(1, frames // count + 1))
+        log_probs = np.log(rng.dirichlet(np.ones(5), frames))
+        labels = rng.integers(0, 5, count).tolist()
+
+        def score(ends):
+            return sum(log_probs[a:b, label].sum() for label, a, b in zip(labels, [0, *ends[:-1]], ends))
+
+        every = [[*cuts, frames] for cuts in itertools.combinations(range(1, frames), count - 1)
+                 if all(b - a >= least for a, b in zip([0, *cuts], [*cuts, frames]))]
+        ends = metrics.align(log_probs, labels, least)
+        assert ends in every and score(ends) == pytest.approx(max(score(e) for e in every), abs=1e-9)
+
+
+def test_frame_share_and_order():
+    predicted = np.array([3] * 10 + [7] * 5 + [3] * 5 + [9] * 10)  # 30 frames, asked [3, 7, 9] with ends
+    assert metrics.frame_share(predicted, [3, 7, 9], [10, 20, 30]) == pytest.approx(np.mean([10, 5, 10]) / 10)
+    assert metrics.frame_share(predicted, [3, 8, 9], [10, 20, 30]) == pytest.approx(np.mean([10, 0, 10]) / 10)
+    assert metrics.frame_share(np.full(30, 3), [3], [30]) == 1.0
+    assert metrics.frame_share(np.full(30, 3), [3, 7], [25, 30]) == pytest.approx((25 + 0) / 2 / 15)  # of T / K
+    scores = np.full((30, 12), -5.0)
+    scores[np.arange(30), predicted] = 0.0
+    assert metrics.in_order(scores, [3, 7, 3, 9], 3)
+    assert not metrics.in_order(scores, [3, 7, 9], 3)  # 3 comes back after 7
+    assert metrics.in_order(scores, [3, 9], 6) and not metrics.in_order(scores, [3, 7, 9], 6)  # 7 and 3 dropped
+    blip = np.full((30, 12), -5.0)
+    blip[np.arange(30), [3] * 10 + [9] * 2 + [7] * 8 + [9] * 10] = 0.0
+    assert metrics.in_order(blip, [3, 7, 9], 3) and not metrics.in_order(blip, [3, 7, 9], 1)  # a 2-frame blip
+    assert not metrics.in_order(scores, [7, 3, 9], 1)
+    scores[:, 11] = 1.0  # an unasked class is not a frame's argmax
+    assert metrics.in_order(scores, [3, 3, 7, 3, 9], 1)  # consecutive repeats asked merge

@@ -7,9 +7,10 @@ from click.testing import CliRunner
 from prepare import cli
 from prepare.rtvae import paper
 
-TOY = ["paper.seeds=1", "paper.steps=3", "paper.recognizer_steps=3", "paper.repetitions=1", "paper.windows=3",
-       "paper.curve_repetitions=1", "paper.lengths=60", "paper.curve_lengths=60,120", "paper.curve_actions=1,2",
-       "paper.subset_classes=5", "paper.trainer=d_model=16,ff=32,heads=2,min_frames=30,num_frames=60"]
+TOY = ["paper.seeds=2", "paper.steps=3", "paper.recognizer_steps=3", "paper.repetitions=1", "paper.windows=3",
+       "paper.semantic_repetitions=1", "paper.lengths=60", "paper.curve_lengths=60,120", "paper.curve_actions=1,2",
+       "paper.references=8", "paper.subset_classes=5",
+       "paper.trainer=d_model=16,ff=32,heads=2,min_frames=30,num_frames=60,validate_every=3"]
 
 
 def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work, tmp_path):
@@ -17,14 +18,29 @@ def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work
     said = []
     result = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append)
     assert any(m.startswith("trained") and m.endswith("RTVAE-Multi, seed 0") for m in said)
-    for name, variants in {"table2": paper.MULTI, "table3": paper.SINGLE, "table4": paper.ABLATIONS,
-                           "table5": paper.ABLATIONS, "table6": paper.MULTI}.items():
+    timed = [f"{v}{'' if v in paper.TAKES_SPANS else ' ' + paper.NOT_TIMED}" for v in paper.TIMED]
+    for name, variants in {"table2": paper.MULTI, "table2_timed": timed, "table3": paper.SINGLE,
+                           "table4": paper.ABLATIONS, "table5": paper.ABLATIONS, "table6": paper.MULTI,
+                           "table6_timed": timed}.items():
         with open(out / f"{name}.csv", newline="") as f:
             rows = list(csv.DictReader(f))
         assert [r["method"] for r in rows] == list(variants), name
-        assert (out / f"{name}.md").read_text().startswith(f"## {paper.TITLES[name]}")
-    accuracy = result["tables"]["table2"][1][0][3]  # accuracy_tr_gen of the first row: "mean ± spread" in %
-    assert 0 <= float(accuracy.split(" ± ")[0]) <= 100
+        text = (out / f"{name}.md").read_text()
+        assert text.startswith(f"## {paper.TITLES[name]}") and "segments of at least 15 frames" in text.splitlines()[0]
+        assert ("untimed" in text.splitlines()[0]) == (not name.endswith("timed") and name != "table3")
+    header, rows = result["tables"]["table2_timed"]
+    for row in rows:  # a model trained without spans is marked, not scored against spans it never saw
+        scored = row[1] in paper.TAKES_SPANS
+        assert all((cell != "–") == scored for cell in row[2:]), row
+    header, rows = result["tables"]["table2"]
+    assert "accuracy_tr_gt" in header and "frames_tr_gen" in header and all(r[2] != "–" for r in rows)
+    header, rows = result["tables"]["table2_posterior"]
+    assert [r[1] for r in rows] == ["RTVAE-Multi, prior", "RTVAE-Multi, posterior mean"]
+    header, rows = result["latents"]
+    assert {r[0] for r in rows} >= set(paper.VARIANTS) and all(float(r[1].split(" ± ")[0]) >= 0 for r in rows)
+    assert len(result["ordering"]) == 3 + 8 and all(line.endswith(("holds", "does not hold", "missing)")) for line in result["ordering"])
+    report = (out / "report.md").read_text()
+    assert "## Does the paper's ordering hold here?" in report and result["ordering"][0] in report
     assert set(result["curves"]) == {"figure5a", "figure5b", "figure5c"}
     assert (out / "figure5.png").stat().st_size > 10_000 and "figure5.png" in (out / "report.md").read_text()
 
@@ -35,8 +51,14 @@ def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work
     said.clear()
     paper.run(shards, out, [*TOY, "paper.steps=4"], subset_shards=shards, jobs=2, say=said.append)
     retrained = [m for m in said if m.startswith("trained")]
-    assert len(retrained) == len(paper.VARIANTS) + len(paper.MULTI) and not any("recogniser" in m for m in retrained)
+    assert len(retrained) == 2 * (len(paper.VARIANTS) + len(paper.TIMED)) and not any("recogniser" in m for m in retrained)
     assert any(m.startswith("running") for m in said)  # and their evaluations
+
+
+def test_the_gpu_profile_sizes_the_run_for_one_device():
+    cpu, gpu = paper.profile_settings("cpu"), paper.profile_settings("gpu", ["paper.seeds=4"])
+    assert gpu["jobs"] > 1 and gpu["steps"] > cpu["steps"] and gpu["seeds"] == 4
+    assert cpu["steps"] >= 3000 and cpu["windows"] >= 200 and cpu["min_segment"] == 15 and cpu["references"] == 0
 
 
 def test_a_bad_paper_setting_is_one_line_before_any_work(charades_work, tmp_path):

@@ -185,7 +185,8 @@ def test_batched_sampling_pads_without_changing_an_item():
     labels, mask = torch.tensor([[1, 2, 3], [4, 5, 0]]), torch.tensor([[True, True, True], [True, True, False]])
     both = net.sample(labels, mask, torch.tensor([50, 30]), torch.Generator().manual_seed(1))
     alone = net.sample(labels[1:, :2], mask[1:, :2], torch.tensor([30]))
-    z = net._prior_latents(labels, None, torch.Generator().manual_seed(1), "cpu")
+    z = net._prior_latents({"labels": labels, "label_mask": mask, "lengths": torch.tensor([50, 30])}, None,
+                           torch.Generator().manual_seed(1), "cpu")
     assert both.shape == (2, 50, 147)
     decoded = _decode(net, labels[1, :2], z[1:, :2], frames=30)  # item 1 from its own latents, unpadded
     assert torch.allclose(both[1, :30], net.scale.real(decoded), atol=1e-4)
@@ -253,7 +254,8 @@ def test_each_ablation_changes_one_thing(shards):
     def make(**switch):
         net = build(ModelConfig(**{**SMALL, "num_classes": 157, **switch})).eval()
         missing, unexpected = net.load_state_dict(base.state_dict(), strict=False)
-        assert not missing and unexpected == (["prior.table.weight"] if switch.get("latent_per") == "sequence" else [])
+        prior = ["prior.table.weight", "prior.context.weight", "prior.context.bias"]
+        assert not missing and unexpected == (prior if switch.get("latent_per") == "sequence" else [])
         return net
 
     with torch.no_grad():
@@ -301,7 +303,9 @@ def test_the_prior_is_learned_per_class_and_generation_draws_from_it():
     net = build(ModelConfig(**SMALL)).eval()
     with torch.no_grad():
         net.prior.table.weight[3, :32] = 5.0  # class 3: mean 5 in every unit, log-variance 0
-    z = net._prior_latents(torch.tensor([[3, 1]] * 400), None, torch.Generator().manual_seed(0), "cpu")
+    batch = {"labels": torch.tensor([[3, 1]] * 400), "label_mask": torch.ones(400, 2, dtype=torch.bool),
+             "lengths": torch.full((400,), 60)}
+    z = net._prior_latents(batch, None, torch.Generator().manual_seed(0), "cpu")
     assert z[:, 0].mean().item() == pytest.approx(5.0, abs=0.05) and z[:, 1].mean().item() == pytest.approx(0, abs=0.05)
     assert z[:, 0].std().item() == pytest.approx(1.0, abs=0.05)
     standard = build(ModelConfig(**SMALL, prior="standard"))

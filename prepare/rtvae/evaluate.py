@@ -1,40 +1,64 @@
 """The evaluation protocol of RTVAE-Multi (section 4), after Action2Motion and ACTOR.
 
 A trained recogniser (``recognition.py``) scores real and generated motion; ``metrics.py`` holds the
-definitions. The protocol, and the choices the paper leaves open:
+definitions. The protocol, and the choices the paper leaves open (``EvalOptions`` holds the options):
 
 * Conditioning windows. Each sequence of a split gives one fixed window of at most ``frames`` frames
   (``MotionDataset(shards, split, frames, mode, max_actions)[i]``: multi-action windows for RTVAE-Multi
   and ACTOR-Multi, at most ``max_actions`` actions for ACTOR-Multi, one action for ACTOR). The generator
-  is asked for the window's ordered action list and as many frames as the window has. Which splits give
-  the label lists is ``labels_from`` (default train and test: accuracy_tr_gen, accuracy_test_gen).
-* Action spans. Generation takes ``ends`` (a partition of the frames into the K actions, cumulative,
+  is asked for the window's ordered action list and as many frames as the window has, ``batch_size``
+  windows at a time (``net.sample(labels, label_mask, lengths, generator, ends)``). Which splits give the
+  label lists is ``labels_from`` (default train and test: accuracy_tr_gen, accuracy_test_gen).
+* Timing: what the generator is told besides the labels and the length.
+  ``untimed`` (the default, the paper's setting: "we let the decoder reason about the number of frames"):
+  nothing more, ``ends=None``.
+  ``timed``: the action spans, ``ends``, a partition of the frames into the K actions (cumulative,
   ``ends[-1] == frames``). Real actions may overlap or leave gaps, so the partition is derived from the
-  window's actions (in their order): the boundary between action k and k+1 is the midpoint of action
-  k's end and action k+1's start, kept strictly increasing so that every action has at least one frame;
-  the first action starts at frame 0 and the last one ends at the window's end.
-* Scoring per action segment. A multi-action sequence is scored per action: both the real window and
-  the generated sequence are cut at the same partition, and each segment is classified (and gives a
-  feature vector) against the label of its action. Cutting both sides the same way makes the real and
-  generated segment sets comparable (FID). Segments shorter than ``min_segment`` frames are skipped;
-  segments longer than the recogniser's training window are centre-cropped to it; a segment's root
-  translation is re-based to its first frame, as in the recogniser's training windows.
+  window's actions (in their order): the boundary between action k and k+1 is the midpoint of action k's
+  end and action k+1's start, kept strictly increasing so that every action has at least one frame; the
+  first action starts at frame 0 and the last one ends at the window's end. Only a generator trained to
+  follow spans (``net.takes_spans``) is scored timed; asking it of another raises ``Untimed``, so that a
+  caller can mark the model rather than score it in a setting it never learnt.
+* Latents. ``prior`` (the default): the generator samples. ``posterior``: the decoded posterior mean of
+  each real window instead (``net.reconstruct``, told the spans only when timed), the reference that
+  generation from the prior is compared against; deterministic, so one repetition.
+* Scoring per action segment. A multi-action sequence is cut into one segment per action, and each
+  segment is classified on its own (argmax over all classes) against the label of its action and gives
+  a feature vector. Untimed, a sequence, generated or real, is segmented by the monotone alignment of its
+  frames to its asked actions (``metrics.align``) on the recogniser's per-frame log-probabilities
+  (``Recognizer.frame_logits``): contiguous segments in the asked order, covering every frame, each of at
+  least L = max(1, min(min_segment, T // K)) frames. Every asked action gets a segment and is scored, so a
+  generator that leaves an action out cannot hide it: the action's segment is scored as whatever fills
+  it. The real windows are aligned the same way, not cut at their annotations, so accuracy_<split>_gt is
+  measured as the generated figure beside it is. Timed, both sides are cut at the window's partition and
+  segments shorter than ``min_segment`` frames (15) are skipped, on both sides alike. Cutting both sides
+  the same way makes the real and generated segment sets comparable (FID). Segments longer than the
+  recogniser's training window are centre-cropped to it; a segment's root translation is re-based to its
+  first frame, as in the recogniser's training windows.
 * Metrics, each over ``repetitions`` (20) generations with different seeds, reported as mean and
   1.96 σ / √repetitions: accuracy_<split>_gt (the recogniser on the real segments; deterministic),
   accuracy_<split>_gen, FID_tr_gen (generated train-conditioned segments against the real train
   segments), diversity and multimodality of tr_gt and tr_gen (pairs drawn with the same generator on
   both sides in a repetition, 200 pairs and 20 per class), and semantic_<split>_gen: the whole generated
   sequences against the real windows of ``reference_split`` (train, the paper's "GT training set") with
-  their label lists, matched ``ordered`` or as a ``set``. The reference windows are the split's first
-  ``references`` windows of any number of actions, also when the generated ones are chosen to have
-  exactly k: a k-action sequence must find its own labels among all of them.
-* Randomness: repetition r draws the latent noise of window i of split s from a torch generator seeded
-  by SeedSequence([seed, r, s, i]) and the metric pairs from numpy's default_rng([seed, r]), so an
-  evaluation is repeatable.
+  their label lists, matched ``ordered`` or as a ``set`` (by dynamic time warping, ``metrics.py``). The
+  reference windows are the split's first ``references`` windows of any number of actions, also when the
+  generated ones are chosen to have exactly k: a k-action sequence must find its own labels among all of
+  them. Untimed also, for generated (gen) and real (gt) sequences: frames_<split>_* (``metrics.frame_share``:
+  per asked action, the frames of its aligned segment that the recogniser's per-frame argmax gives its
+  class, over an even share T / K; the mean over the actions, then over the sequences: 0 when none of an
+  action is seen, about 1 for an even, recognised share) and order_<split>_* (the share of sequences
+  whose asked actions are all found in order, ``metrics.in_order`` with runs under L // 2 frames dropped;
+  a sequence of one distinct action meets it trivially).
+* Randomness: repetition r draws the latent noise of the b-th batch of windows of split s from a torch
+  generator seeded by SeedSequence([seed, r, s, b]) (batches of a fixed ``batch_size``) and the metric
+  pairs from numpy's default_rng([seed, r]), so an evaluation is repeatable.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -43,10 +67,13 @@ import torch
 
 from ..errors import PrepareError
 from . import metrics
-from .data import MotionDataset
-from .recognition import Recognizer, features_and_predictions, load_recognizer
+from .data import MotionDataset, collate
+from .recognition import Recognizer, features_and_predictions, frame_log_probs, load_recognizer
 
 SPLIT_NAMES = {"train": "tr", "test": "test"}
+TIMINGS = ("untimed", "timed")
+LATENTS = ("prior", "posterior")
+MODES = ("multi", "single")
 
 
 def spans(membership: torch.Tensor) -> list[tuple[int, int]]:
@@ -98,7 +125,7 @@ def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str 
                          max_actions: int | None = None, *, actions: int | None = None,
                          classes: Sequence[str] | None = None,
                          limit: int | None = None) -> tuple[list[dict], MotionDataset]:
-    """The fixed windows of a split: {x (T, F), labels [K], ends [K]} and the dataset.
+    """The fixed windows of a split: {x (T, F), labels [K], membership (T, K), ends [K]} and the dataset.
 
     ``actions``: only windows with exactly that many actions; ``classes``: only windows whose actions
     are all of these codes (a generator trained on a class subset); ``limit``: the first so many.
@@ -114,7 +141,8 @@ def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str 
         if (actions is not None and len(labels) != actions) or (allowed is not None and not set(labels) <= allowed) \
                 or len(labels) > len(item["x"]):  # every action needs a frame of its own
             continue
-        windows.append({"x": item["x"], "labels": labels, "ends": partition(spans(item["membership"]), len(item["x"]))})
+        windows.append({"x": item["x"], "labels": labels, "membership": item["membership"],
+                        "ends": partition(spans(item["membership"]), len(item["x"]))})
     if not windows:
         raise NoWindows(shards, f"no {split} window of {frames} frames"
                            + (f" with exactly {actions} actions" if actions is not None else "")
@@ -122,85 +150,168 @@ def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str 
     return windows, dataset
 
 
-def generate_sequence(net, labels: Sequence[int], ends: Sequence[int], frames: int,
-                      generator: torch.Generator | None = None, chunk: int = 64, device="cpu") -> torch.Tensor:
-    """(frames, F) features of the ordered actions ``labels`` with the given action ends."""
-    blocks = list(net.generate(torch.tensor(list(labels), dtype=torch.long, device=device), frames, chunk=chunk,
-                               generator=generator, ends=list(ends)))
-    x = torch.cat(blocks).float().cpu()
-    if len(x) != frames:
-        raise PrepareError(None, f"the generator gave {len(x)} frames, {frames} were asked for")
-    return x
+class Untimed(PrepareError):
+    """A timed evaluation asked of a generator trained without action spans."""
 
 
-def _segments(sequences: list[torch.Tensor], windows: list[dict], joints: int, max_frames: int, min_frames: int):
-    segs, labels = [], []
-    for x, window in zip(sequences, windows):
-        for k, segment in cut(x, window["ends"], joints, max_frames, min_frames):
-            segs.append(segment)
-            labels.append(window["labels"][k])
-    return segs, np.array(labels, dtype=np.int64)
+@dataclass(frozen=True)
+class EvalOptions:
+    """What an evaluation scores and how (see the module docstring).
+
+    ``classes``: the generator's class list (it must be the shards'); ``trained``: the classes it was
+    trained on (windows of other classes are left out); ``actions``: only windows with exactly this many
+    actions; ``limit``: at most this many windows per split; ``references``: how many real windows semantic
+    consistency matches against [default: all]; ``standard`` / ``semantic``: compute the recogniser's
+    metrics / semantic consistency; ``recognizer_frames``: the recogniser's training window.
+    """
+
+    frames: int = 60
+    repetitions: int = 20
+    seed: int = 0
+    labels_from: tuple[str, ...] = ("train", "test")
+    reference_split: str = "train"
+    match: str = "ordered"
+    timing: str = "untimed"
+    latents: str = "prior"
+    min_segment: int = 15
+    recognizer_frames: int | None = None
+    classes: tuple[str, ...] | None = None
+    trained: tuple[str, ...] | None = None
+    actions: int | None = None
+    limit: int | None = None
+    references: int | None = None
+    semantic: bool = True
+    standard: bool = True
+    max_actions: int | None = None
+    mode: str | None = None
+    batch_size: int = 64
+
+    def __post_init__(self):
+        for name in ("labels_from", "classes", "trained"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, (value,) if isinstance(value, str) else tuple(value))
+        for name in ("frames", "repetitions", "min_segment", "batch_size", "recognizer_frames", "actions", "limit",
+                     "references", "max_actions"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name}={value!r}: must be an integer of at least 1")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed={self.seed!r}: must be an integer of at least 0")
+        for name, allowed in (("timing", TIMINGS), ("latents", LATENTS), ("mode", (None, *MODES))):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(a for a in allowed if a)}, got {value!r}")
+        metrics.labels_match([], [], self.match)
+        if "train" not in self.labels_from:
+            raise ValueError("labels_from must include train (FID, diversity and multimodality use it)")
 
 
 def _seed(*values: int) -> int:
     return int(np.random.SeedSequence(list(values)).generate_state(1, np.uint64)[0] % (2 ** 63))
 
 
-def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int = 60, *, repetitions: int = 20,
-                   seed: int = 0, labels_from: Sequence[str] = ("train", "test"), reference_split: str = "train",
-                   match: str = "ordered", mode: str | None = None, max_actions: int | None = None,
-                   min_segment: int = 1, recognizer_frames: int | None = None, chunk: int = 64,
-                   classes: Sequence[str] | None = None, trained: Sequence[str] | None = None,
-                   actions: int | None = None, limit: int | None = None, references: int | None = None,
-                   semantic: bool = True,
-                   standard: bool = True, device: str = "cpu", say: Callable[[str], None] = print) -> dict:
-    """The metrics of a generator ``net`` (anything with the ``generate(labels, frames, chunk, generator,
-    ends)`` method) on a shard set, scored by ``recognizer``; see the module docstring.
+@torch.no_grad()
+def _generate(net, windows: list[dict], options: EvalOptions, repetition: int, split: int,
+              device: str) -> list[torch.Tensor]:
+    """A sequence (T, F) for each window: sampled from the prior, or its decoded posterior mean."""
+    sequences = []
+    for b, first in enumerate(range(0, len(windows), options.batch_size)):
+        chunk = windows[first:first + options.batch_size]
+        batch = {name: value.to(device) for name, value in collate(
+            [{"x": w["x"], "labels": torch.tensor(w["labels"]), "membership": w["membership"]} for w in chunk]).items()}
+        timed = options.timing == "timed"
+        if options.latents == "posterior":
+            x = net.reconstruct(batch, spans=timed)
+        else:
+            ends = torch.zeros_like(batch["labels"]) + batch["lengths"][:, None]
+            for n, w in enumerate(chunk):
+                ends[n, :len(w["ends"])] = torch.tensor(w["ends"])
+            generator = torch.Generator(device=device).manual_seed(_seed(options.seed, repetition, split, b))
+            x = net.sample(batch["labels"], batch["label_mask"], batch["lengths"], generator=generator,
+                           ends=ends if timed else None)
+        if tuple(x.shape[:2]) != tuple(batch["x"].shape[:2]) or x.shape[2] != chunk[0]["x"].shape[1]:
+            raise PrepareError(None, f"the generator gave a batch of shape {tuple(x.shape)}, "
+                                     f"{tuple(batch['x'].shape)} was asked for")
+        sequences.extend(x[n, :len(w["x"])].float().cpu() for n, w in enumerate(chunk))
+    return sequences
 
-    ``trained``: the classes the generator was trained on (windows of other classes are left out);
-    ``actions``: only windows with exactly this many actions; ``limit``: at most this many windows per
-    split; ``references``: how many real windows semantic consistency matches against [default: all];
-    ``standard`` / ``semantic``: compute the recogniser's metrics / semantic consistency.
+
+def _score(recognizer: Recognizer, sequences: list[torch.Tensor], windows: list[dict], options: EvalOptions,
+           device: str) -> dict:
+    """The action segments of sequences conditioned on these windows, classified: their features, labels and
+    accuracy; untimed, also the frame share and the in-order share of the sequences."""
+    scored = {}
+    if options.timing == "timed":
+        ends, shortest = [w["ends"] for w in windows], options.min_segment
+    else:
+        scores = frame_log_probs(recognizer, sequences, options.batch_size, device)
+        least = [metrics.least_frames(len(x), len(w["labels"]), options.min_segment)
+                 for x, w in zip(sequences, windows)]
+        ends = [metrics.align(s, w["labels"], n) for s, w, n in zip(scores, windows, least)]
+        scored["frames"] = float(np.mean([metrics.frame_share(s.argmax(1), w["labels"], e)
+                                          for s, w, e in zip(scores, windows, ends)]))
+        scored["order"] = float(np.mean([metrics.in_order(s, w["labels"], n // 2)
+                                         for s, w, n in zip(scores, windows, least)]))
+        shortest = 1  # the alignment gave every action its least frames: none is left out
+    segments, labels = [], []
+    for x, window, cuts in zip(sequences, windows, ends):
+        for k, segment in cut(x, cuts, recognizer.cfg.joints, options.recognizer_frames, shortest):
+            segments.append(segment)
+            labels.append(window["labels"][k])
+    feats, predicted = features_and_predictions(recognizer, segments, options.batch_size, device)
+    labels = np.array(labels, dtype=np.int64)
+    scored.update(features=feats, labels=labels, accuracy=metrics.accuracy(predicted, labels) if len(labels) else None)
+    return scored
+
+
+def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: EvalOptions | None = None,
+                   device: str = "cpu", say: Callable[[str], None] = print) -> dict:
+    """The metrics of a generator ``net`` on a shard set, scored by ``recognizer``; see the module docstring.
+
+    ``net`` has ``sample(labels, label_mask, lengths, generator, ends)`` (prior latents),
+    ``reconstruct(batch, spans)`` (posterior latents) and ``takes_spans`` (whether it may be scored timed).
     """
-    metrics.labels_match([], [], match)
-    if "train" not in labels_from:
-        raise ValueError("labels_from must include train (FID, diversity and multimodality use it)")
+    options = options or EvalOptions()
     cfg = getattr(net, "cfg", None)
     model = getattr(cfg, "model", "rtvae")
-    mode = mode or ("single" if getattr(cfg, "single", model == "actor") else "multi")
+    if options.timing == "timed" and not getattr(net, "takes_spans", False):
+        raise Untimed(None, f"{getattr(cfg, 'model', type(net).__name__)} was trained without action spans: "
+                            "it cannot be scored timed")
+    mode = options.mode or ("single" if getattr(cfg, "single", model == "actor") else "multi")
+    max_actions = options.max_actions
     if max_actions is None and model == "actor-multi":
         max_actions = cfg.max_actions
-    joints = recognizer.cfg.joints
-    max_frames = recognizer_frames
+    repetitions = 1 if options.latents == "posterior" else options.repetitions
+    frames, seed, match = options.frames, options.seed, options.match
 
     windows, datasets = {}, {}
-    for split in dict.fromkeys([*labels_from, reference_split]):
+    for split in dict.fromkeys([*options.labels_from, options.reference_split]):
         try:
             windows[split], datasets[split] = conditioning_windows(shards, split, frames, mode, max_actions,
-                                                                   actions=actions, classes=trained, limit=limit)
+                                                                   actions=options.actions, classes=options.trained,
+                                                                   limit=options.limit)
         except NoWindows:
-            if split == "train" or split == reference_split:
+            if split == "train" or split == options.reference_split:
                 raise
             say(f"no {split} window fits: its metrics are left out")
     shard_classes = datasets["train"].classes
-    if classes is not None and list(classes) != list(shard_classes):
+    if options.classes is not None and list(options.classes) != list(shard_classes):
         raise PrepareError(shards, "these shards have other classes than the generator was trained on")
     if recognizer.cfg.num_classes != len(shard_classes) or datasets["train"].pose_dim != recognizer.cfg.pose_dim:
         raise PrepareError(shards, "these shards have other classes or poses than the recogniser was trained on")
-    splits = [s for s in labels_from if s in windows]
+    splits = [s for s in options.labels_from if s in windows]
 
     real = {}
     for split in splits:
-        segs, labels = _segments([w["x"] for w in windows[split]], windows[split], joints, max_frames, min_segment)
-        if not len(labels):
-            raise NoWindows(shards, f"no {split} action segment of at least {min_segment} frames")
-        feats, predicted = features_and_predictions(recognizer, segs, device=device)
-        real[split] = {"features": feats, "labels": labels, "accuracy": metrics.accuracy(predicted, labels)}
+        real[split] = _score(recognizer, [w["x"] for w in windows[split]], windows[split], options, device)
+        if not len(real[split]["labels"]):
+            raise NoWindows(shards, f"no {split} action segment of at least {options.min_segment} frames")
     # The real sequences a generated one is matched against: windows of every action count (a generated
     # k-action sequence must find its labels among all of them), the first ``references`` of the split.
-    if semantic:
-        found, _ = conditioning_windows(shards, reference_split, frames, mode, max_actions, classes=trained,
-                                        limit=references)
+    if options.semantic:
+        found, _ = conditioning_windows(shards, options.reference_split, frames, mode, max_actions,
+                                        classes=options.trained, limit=options.references)
         reference = [w["x"].numpy() for w in found]
         reference_labels = [w["labels"] for w in found]
 
@@ -213,54 +324,70 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, frames: int 
     for r in range(repetitions):
         for s, split in enumerate(splits):
             tag = SPLIT_NAMES.get(split, split)
-            sequences = [generate_sequence(net, w["labels"], w["ends"], len(w["x"]),
-                                           torch.Generator(device=device).manual_seed(_seed(seed, r, s, i)), chunk,
-                                           device) for i, w in enumerate(windows[split])]
-            if semantic:
+            sequences = _generate(net, windows[split], options, r, s, device)
+            if options.semantic:
                 record(f"semantic_{tag}_gen", metrics.semantic_consistency(
                     [x.numpy() for x in sequences], [w["labels"] for w in windows[split]], reference,
                     reference_labels, match))
-            if not standard:
+            if not options.standard:
                 continue
-            segs, labels = _segments(sequences, windows[split], joints, max_frames, min_segment)
-            feats, predicted = features_and_predictions(recognizer, segs, device=device)
-            record(f"accuracy_{tag}_gt", real[split]["accuracy"])
-            record(f"accuracy_{tag}_gen", metrics.accuracy(predicted, labels))
+            gen = _score(recognizer, sequences, windows[split], options, device)
+            for kind, scored in (("gt", real[split]), ("gen", gen)):
+                for name in ("accuracy", "frames", "order"):
+                    record(f"{name}_{tag}_{kind}", scored.get(name))
             if split == "train":
                 gt = real["train"]
-                enough = len(feats) > 1 and len(gt["features"]) > 1
-                record("fid_tr_gen", metrics.fid(feats, gt["features"]) if enough else None)
-                for kind, (f, lab) in {"gt": (gt["features"], gt["labels"]), "gen": (feats, labels)}.items():
-                    record(f"diversity_tr_{kind}", metrics.diversity(f, np.random.default_rng([seed, r])))
-                    record(f"multimodality_tr_{kind}",
-                           metrics.multimodality(f, lab, np.random.default_rng([seed, r, 1])))
+                enough = len(gen["features"]) > 1 and len(gt["features"]) > 1
+                record("fid_tr_gen", metrics.fid(gen["features"], gt["features"]) if enough else None)
+                for kind, scored in (("gt", gt), ("gen", gen)):
+                    record(f"diversity_tr_{kind}",
+                           metrics.diversity(scored["features"], np.random.default_rng([seed, r])))
+                    record(f"multimodality_tr_{kind}", metrics.multimodality(
+                        scored["features"], scored["labels"], np.random.default_rng([seed, r, 1])))
         say(f"repetition {r + 1}/{repetitions}")
     summary = {name: dict(zip(("mean", "interval"), metrics.summarise(values))) for name, values in runs.items()}
     return {"frames": frames, "repetitions": repetitions, "seed": seed, "mode": mode, "max_actions": max_actions,
-            "match": match, "labels_from": splits, "reference_split": reference_split,
+            "match": match, "timing": options.timing, "latents": options.latents, "min_segment": options.min_segment,
+            "labels_from": splits, "reference_split": options.reference_split,
             "sequences": {s: len(windows[s]) for s in splits},
             "actions": {s: float(np.mean([len(w["labels"]) for w in windows[s]])) for s in splits},
             "segments": {s: len(real[s]["labels"]) for s in splits}, "metrics": summary, "values": runs}
 
 
-def evaluate(checkpoint: str | Path, recognizer: str | Path, shards: str | Path, frames: int = 60,
-             device: str = "cpu", **options) -> dict:
-    """``evaluate_model`` for a generator checkpoint (``train.load``) and a recogniser file."""
+def evaluate(checkpoint: str | Path, recognizer: str | Path, shards: str | Path, frames: int | None = None,
+             device: str = "cpu", say: Callable[[str], None] = print, options: EvalOptions | None = None,
+             **fields) -> dict:
+    """``evaluate_model`` for a generator checkpoint (``train.load``) and a recogniser file, with ``options``
+    (default ``EvalOptions()``) and any of its fields, ``frames`` among them, given by name.
+
+    The recogniser's window and the generator's trained classes fill ``recognizer_frames`` and ``trained``
+    where they are not given.
+    """
     from .train import load
 
+    if frames is not None:
+        fields["frames"] = frames
+    options = dataclasses.replace(options or EvalOptions(), **fields)  # bad values fail before any loading
     net, state = load(checkpoint, device)
     model, meta = load_recognizer(recognizer, device)
     if list(meta["classes"]) != list(state["classes"]):
         raise PrepareError(recognizer, "the recogniser and the generator were trained on other class lists")
-    options.setdefault("recognizer_frames", meta.get("num_frames"))
-    options.setdefault("trained", state.get("trained_classes"))
-    result = evaluate_model(net, model, shards, frames, classes=state["classes"], device=device, **options)
+    filled = {"classes": state["classes"]}
+    if options.recognizer_frames is None and "recognizer_frames" not in fields:
+        filled["recognizer_frames"] = meta.get("num_frames")
+    if options.trained is None and "trained" not in fields:
+        filled["trained"] = state.get("trained_classes")
+    try:
+        result = evaluate_model(net, model, shards, dataclasses.replace(options, **filled), device, say)
+    except Untimed as exc:
+        raise Untimed(checkpoint, exc.problem) from None
     return {"checkpoint": str(checkpoint), "recognizer": str(recognizer), "step": state.get("step"), **result}
 
 
 def format_results(result: dict) -> str:
     """One line per metric: name, mean ± interval."""
-    lines = [f"{result['frames']} frames, {result['repetitions']} repetitions, sequences "
+    lines = [f"{result['frames']} frames, {result.get('timing', 'timed')}, {result.get('latents', 'prior')} latents, "
+             f"{result['repetitions']} repetitions, sequences "
              + ", ".join(f"{s} {n} ({result['segments'][s]} segments)" for s, n in result["sequences"].items())]
     for name, value in result["metrics"].items():
         lines.append(f"{name:<24} {value['mean']:10.4f} ± {value['interval']:.4f}")

@@ -22,19 +22,38 @@ repeat(fn, times=20, seed=0) and summarise(values)
     (mean, 1.96 σ / √times) with σ = np.std (ddof 0), the 95 % interval the papers report.
 semantic_consistency(generated, generated_labels, reference, reference_labels, match="ordered")
     RTVAE-Multi, section 4: "the proportion of sequences whose conditioning labels match the labels of
-    the closest sequence in the GT training set", where sequences are compared by Hungarian matching of
-    pose-to-pose distances. The paper leaves open, and this module settles:
+    the closest sequence in the GT training set", from "cross-product distances between each 3D pose in
+    generated sequence and each 3D pose in GT sequence". The paper finds the sequence-to-sequence
+    matching with the Hungarian algorithm; this module uses dynamic time warping instead, because a
+    one-to-one matching of frames ignores their order: a sequence and its time reversal match equally
+    well, so [A, B] would find a [B, A] reference as close as an [A, B] one, and the ordered label
+    match would be decided by chance. What the paper leaves open, and this module settles:
       * a pose is the flattened per-frame vector given (the project passes its features: the 6D rotation of
-        every joint and the root translation from the first frame); the pose distance is Euclidean
+        every joint and the root translation from the first frame); the pose distance d is Euclidean
         ("cross-product distances" read as: every generated pose against every reference pose);
-      * sequences of different lengths are matched by a rectangular assignment (each frame of the shorter
-        sequence to a distinct frame of the longer one), and the distance is the assignment's total cost
-        divided by the number of matched pairs (the shorter length), so lengths are comparable;
-      * the nearest reference is exact (a branch-and-bound over the references: the mean of the shorter
-        side's row minima is a lower bound of the matching cost, so most assignments are never solved);
-        ties go to the lowest reference index;
+      * ``dtw_costs``: the symmetric step pattern D(i, j) = min(D(i-1, j-1) + 2 d(i, j), D(i-1, j) + d(i, j),
+        D(i, j-1) + d(i, j)) from D(-1, -1) = 0, whose weights along any path from (0, 0) to (T1-1, T2-1) sum
+        to T1 + T2; the cost is D(T1-1, T2-1) / (T1 + T2), a weighted mean of pose distances that compares
+        sequences of different lengths;
+      * the nearest reference is exact: a path enters every row and every column exactly once with weight
+        1 (a diagonal step enters one of each), so its cost is at least (Σ_i min_j d(i, j) + Σ_j min_i d(i, j))
+        / (T1 + T2). References are visited in increasing order of that bound, a batch at a time, and the
+        search stops once the next bound exceeds the best cost; ties go to the lowest reference index;
       * "match": ``ordered`` — the ordered label lists are equal; ``set`` — the sets of labels are equal
         (order and repeats ignored).
+least_frames(frames, actions, min_segment), align(log_probs, labels, min_frames)
+    The untimed segmentation of a sequence into its K asked actions: the monotone alignment of its frames
+    to the ordered actions (contiguous segments in order that cover every frame, each of at least
+    L = max(1, min(min_segment, T // K)) frames) that maximises the summed per-frame log-probability of
+    each frame's own action; a dynamic programme in O(K T) with prefix sums and a running maximum.
+frame_share(predicted, labels, ends)
+    How much of each asked action is visible: per action, the frames of its segment whose predicted class
+    is the action's, over an even share T / K; the mean over the actions (0: none of an action is seen;
+    about 1: an even, recognised share).
+in_order(log_probs, labels, min_run)
+    Whether every asked action is found in order: the per-frame argmax over the asked classes alone, with
+    runs under ``min_run`` frames dropped and equal neighbours merged, equals the asked list with
+    consecutive repeats merged.
 """
 
 from __future__ import annotations
@@ -44,8 +63,6 @@ from typing import Callable, Sequence
 
 import numpy as np
 from scipy import linalg
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import cdist
 
 Z_95 = 1.96
 MATCHES = ("ordered", "set")
@@ -124,43 +141,65 @@ def pose_distances(a, b) -> np.ndarray:
     return np.sqrt(np.maximum(squared, 0.0))
 
 
-def matching_cost(a, b) -> tuple[float, np.ndarray]:
-    """Hungarian matching of the frames of two sequences (T1, D) and (T2, D).
+def dtw_costs(distances, lengths: Sequence[int] | None = None) -> np.ndarray:
+    """Normalised DTW costs (R,) of R distance matrices (R, T1, T2), the r-th using its first lengths[r] columns.
 
-    Returns the mean distance over the min(T1, T2) matched pairs and the pairs (m, 2) of frame indices
-    (row i of ``a`` matched to frame j of ``b``).
+    Row by row over i, vectorised over the references and the columns: with A(j) = min(D(i-1, j-1) + 2 d(i, j),
+    D(i-1, j) + d(i, j)) and C the running sum of the row's distances, D(i, j) = min(A(j), D(i, j-1) + d(i, j))
+    unrolls to C(j) + min_{k <= j} (A(k) - C(k)).
     """
-    distances = cdist(_matrix(a), _matrix(b))
-    rows, cols = linear_sum_assignment(distances)
-    return float(distances[rows, cols].mean()), np.stack([rows, cols], 1)
+    d = np.asarray(distances, dtype=np.float64)
+    if d.ndim != 3 or not d.shape[1] or not d.shape[2]:
+        raise ValueError(f"expected (R, T1, T2) distances, got shape {d.shape}")
+    count, rows, columns = d.shape
+    lengths = np.full(count, columns) if lengths is None else np.asarray(lengths, dtype=np.int64)
+    if lengths.shape != (count,) or lengths.min(initial=1) < 1 or lengths.max(initial=1) > columns:
+        raise ValueError(f"lengths must be {count} column counts in 1..{columns}")
+    previous = np.full((count, columns + 1), np.inf)  # D(i-1, j-1) for j = 0..T2
+    previous[:, 0] = 0.0
+    for i in range(rows):
+        row = d[:, i]
+        entered = np.minimum(previous[:, :-1] + 2 * row, previous[:, 1:] + row)
+        total = np.cumsum(row, axis=1)
+        previous[:, 1:] = total + np.minimum.accumulate(entered - total, axis=1)
+        previous[:, 0] = np.inf
+    return previous[np.arange(count), lengths] / (rows + lengths)
 
 
-def nearest_references(generated: Sequence, reference: Sequence) -> tuple[np.ndarray, np.ndarray]:
-    """For each generated sequence, the index of the nearest reference sequence and its matching cost.
+def nearest_references(generated: Sequence, reference: Sequence, batch: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """For each generated sequence, the index of the nearest reference sequence and its DTW cost.
 
-    Exact: references are visited in increasing order of a lower bound of the matching cost (the mean of
-    the shorter side's minimum distances), and the search stops once the bound exceeds the best cost.
+    Exact: references are visited ``batch`` at a time in increasing order of a lower bound of the cost
+    (every row's and every column's smallest distance), until the next bound exceeds the best cost.
+    The squared distances to every reference frame come from one matrix product of the poses extended by
+    their squared norm and a one, [a, |a|², 1] · [-2 b, 1, |b|²] = |a - b|², as in ``pose_distances``.
     """
     reference = [_matrix(r) for r in reference]
     lengths = np.array([len(r) for r in reference])
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     frames = np.concatenate(reference)
+    extended = np.ascontiguousarray(np.concatenate([-2 * frames, np.ones((len(frames), 1)),
+                                                    (frames * frames).sum(1, keepdims=True)], 1).T)
+    columns = offsets[:-1, None] + np.minimum(np.arange(lengths.max()), lengths[:, None] - 1)  # (R, longest)
     nearest, costs = np.empty(len(generated), dtype=np.int64), np.empty(len(generated))
     for g, sequence in enumerate(generated):
         sequence = _matrix(sequence)
-        distances = pose_distances(sequence, frames)  # (T, every reference frame)
-        row_bound = np.minimum.reduceat(distances, offsets[:-1], axis=1).mean(0)  # this sequence is shorter
-        col_bound = np.add.reduceat(distances.min(0), offsets[:-1]) / lengths  # the reference is shorter
-        bounds = np.where(len(sequence) <= lengths, row_bound, col_bound)
-        blocks = [distances[:, offsets[r]:offsets[r + 1]] for r in range(len(reference))]
+        squared = np.concatenate([sequence, (sequence * sequence).sum(1, keepdims=True),
+                                  np.ones((len(sequence), 1))], 1) @ extended  # (T, every reference frame)
+        rows = np.sqrt(np.maximum(np.minimum.reduceat(squared, offsets[:-1], axis=1), 0)).sum(0)
+        cols = np.add.reduceat(np.sqrt(np.maximum(squared.min(0), 0)), offsets[:-1])
+        bounds = (rows + cols) / (len(sequence) + lengths)
+        order = np.argsort(bounds, kind="stable")
         best, best_cost = -1, np.inf
-        for r in np.argsort(bounds, kind="stable"):
-            if bounds[r] > best_cost:
+        for start in range(0, len(order), batch):
+            visit = order[start:start + batch]
+            visit = visit[bounds[visit] <= best_cost]
+            if not len(visit):
                 break
-            rows, cols = linear_sum_assignment(blocks[r])
-            cost = blocks[r][rows, cols].mean()
-            if cost < best_cost or (cost == best_cost and r < best):
-                best, best_cost = int(r), float(cost)
+            distances = np.sqrt(np.maximum(squared[:, columns[visit]], 0)).transpose(1, 0, 2)
+            for r, cost in zip(visit.tolist(), dtw_costs(distances, lengths[visit]).tolist()):
+                if cost < best_cost or (cost == best_cost and r < best):
+                    best, best_cost = r, cost
         nearest[g], costs[g] = best, best_cost
     return nearest, costs
 
@@ -183,3 +222,61 @@ def semantic_consistency(generated: Sequence, generated_labels: Sequence[Sequenc
     return float(np.mean([labels_match([int(x) for x in generated_labels[g]],
                                        [int(x) for x in reference_labels[r]], match)
                           for g, r in enumerate(nearest)]))
+
+
+def least_frames(frames: int, actions: int, min_segment: int) -> int:
+    """The fewest frames the alignment gives each of ``actions`` actions in ``frames`` frames."""
+    return max(1, min(min_segment, frames // max(actions, 1)))
+
+
+def align(log_probs, labels: Sequence[int], min_frames: int = 1) -> list[int]:
+    """Cumulative ends (K,) of the best monotone alignment of the frames of ``log_probs`` (T, C) to the
+    ordered actions ``labels``: K contiguous segments in order, covering all T frames, each of at least
+    ``min_frames``, maximising the sum over the frames of their own action's log-probability."""
+    scores = _matrix(log_probs)
+    labels = [int(label) for label in labels]
+    frames, count = len(scores), len(labels)
+    if min_frames < 1 or not 0 < count * min_frames <= frames:
+        raise ValueError(f"cannot give {count} actions {min_frames} frames each in {frames} frames")
+    own = scores[:, labels]
+    if not np.isfinite(own).all():
+        raise ValueError("the log-probabilities of the asked classes must be finite")
+    prefix = np.concatenate([np.zeros((1, count)), np.cumsum(own, axis=0)])  # (T + 1, K)
+    best = np.full(frames + 1, -np.inf)  # best[t]: the first k actions over frames [0, t)
+    best[0] = 0.0
+    starts = []
+    for k in range(count):
+        start = best - prefix[:, k]  # the value of action k starting at frame s
+        starts.append(start)
+        best = np.full(frames + 1, -np.inf)
+        best[min_frames:] = prefix[min_frames:, k] + np.maximum.accumulate(start)[:frames + 1 - min_frames]
+    ends, end = [], frames
+    for k in reversed(range(count)):
+        ends.append(end)
+        end = int(np.argmax(starts[k][:end - min_frames + 1]))
+    return ends[::-1]
+
+
+def frame_share(predicted, labels: Sequence[int], ends: Sequence[int]) -> float:
+    """Mean over the actions of the frames of each action's segment whose predicted class (T,) is the
+    action's, divided by an even share T / K."""
+    predicted = np.asarray(predicted)
+    if len(labels) != len(ends) or not len(labels) or ends[-1] != len(predicted):
+        raise ValueError(f"{len(labels)} labels need as many ends, the last {len(predicted)}")
+    hits = [np.count_nonzero(predicted[a:b] == label) for label, a, b in zip(labels, [0, *ends[:-1]], ends)]
+    return float(np.mean(hits) * len(labels) / len(predicted))
+
+
+def _merged(values) -> list[int]:
+    return [int(v) for i, v in enumerate(values) if i == 0 or v != values[i - 1]]
+
+
+def in_order(log_probs, labels: Sequence[int], min_run: int = 1) -> bool:
+    """Whether the per-frame argmax of ``log_probs`` (T, C) over the asked classes, with runs under
+    ``min_run`` frames dropped and equal neighbours merged, reads the asked actions in order."""
+    scores = _matrix(log_probs)
+    asked = np.unique(np.asarray(labels, dtype=np.int64))
+    frame = asked[scores[:, asked].argmax(1)]
+    starts = np.flatnonzero(np.diff(frame, prepend=-1))
+    runs = np.diff(np.append(starts, len(frame)))
+    return _merged(frame[starts][runs >= min_run]) == _merged(list(labels))

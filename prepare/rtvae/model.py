@@ -72,7 +72,7 @@ class ModelConfig:
     max_actions: int = 8  # at most this many actions per training window; actor-multi: M
     min_frames: int = 60  # training windows: min(min_frames, num_frames)..num_frames frames, drawn per item
     num_frames: int = 240
-    kl_weight: float = 1e-3  # the weight of the KL per latent (nats), against the standardised MSE
+    kl_weight: float = 3e-3  # the weight of the KL per latent (nats), against the standardised MSE
 
     def __post_init__(self):
         for name, value in self.as_dict().items():  # the same checks as the settings files and --set
@@ -227,29 +227,47 @@ def gaussian_kl(mu, logvar, prior_mu, prior_logvar) -> torch.Tensor:
 
 
 class Prior(nn.Module):
-    """The latents' prior: N(m_a, s_a^2) learned per class (``class``), or N(0, I) (``standard``)."""
+    """The latents' prior: learned per class (``class``), or N(0, I) (``standard``).
+
+    ``class``: p(z | a) = N(m_a, s_a^2), shifted by a learned linear function of what generation is also
+    given: the latent's place k in the list and the frames per action, T / K (both as sinusoids), so that
+    a latent's share of the timing is drawn as the encoder gives it. Both parts start at zero: N(0, I).
+    """
 
     def __init__(self, num_classes: int, size: int, kind: str):
         super().__init__()
         self.size = size
         self.table = nn.Embedding(num_classes, 2 * size) if kind == "class" else None
+        self.context = nn.Linear(2 * size, 2 * size) if kind == "class" else None
         if self.table is not None:
-            nn.init.zeros_(self.table.weight)  # starts as N(0, I)
+            for weight in (self.table.weight, self.context.weight, self.context.bias):
+                nn.init.zeros_(weight)
 
-    def forward(self, labels: torch.Tensor | None, shape) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mu, logvar) of shape (*shape, size): per class when ``labels`` (shape) are given and learned."""
+    def forward(self, labels: torch.Tensor | None, shape, span: torch.Tensor | None = None):
+        """(mu, logvar) of shape (*shape, size): per class and place when ``labels`` (shape; places on the
+        last axis) are given and the prior is learned; ``span`` (B,): each item's frames per action."""
         if self.table is None or labels is None:
             zeros = torch.zeros(*shape, self.size, device=self._device())
             return zeros, zeros
-        return self.table(labels).chunk(2, -1)
+        out = self.table(labels)
+        if span is not None:
+            place = positional(torch.arange(labels.shape[-1], device=labels.device), self.size)
+            length = positional(span, self.size).view(len(span), *[1] * (labels.dim() - 1), self.size)
+            out = out + self.context(torch.cat([place.expand(*labels.shape, -1), length.expand(*labels.shape, -1)], -1))
+        return out.chunk(2, -1)
 
     def _device(self):
         return next(self.parameters()).device if self.table is not None else torch.device("cpu")
 
-    def sample(self, labels: torch.Tensor | None, shape, generator=None, device=None) -> torch.Tensor:
-        mu, logvar = self.forward(labels, shape)
+    def sample(self, labels: torch.Tensor | None, shape, generator=None, device=None, span=None) -> torch.Tensor:
+        mu, logvar = self.forward(labels, shape, span)
         noise = torch.randn((*shape, self.size), generator=generator, device=device or mu.device)
         return mu.to(noise.device) + noise * (0.5 * logvar.to(noise.device)).exp()
+
+
+def frames_per_action(lengths: torch.Tensor, label_mask: torch.Tensor) -> torch.Tensor:
+    """(B,) each item's frames per action, T / K."""
+    return lengths.float() / label_mask.sum(1).clamp_min(1)
 
 
 def per_latent(kl: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -362,7 +380,8 @@ class RTVAE(nn.Module):
         else:
             last = (batch["action_end"].clamp_min(1) - 1)[..., None].expand(-1, -1, mu.shape[-1])  # (B, K, d)
             mu, logvar = mu.gather(1, last), logvar.gather(1, last)
-        return Latents(mu, logvar, *self.prior(batch["labels"], batch["labels"].shape), batch["label_mask"])
+        span = frames_per_action(batch["lengths"], batch["label_mask"])
+        return Latents(mu, logvar, *self.prior(batch["labels"], batch["labels"].shape, span), batch["label_mask"])
 
     # -- latents -> memory -----------------------------------------------------------------------
     def memory(self, batch, sample: bool = True):
@@ -457,15 +476,16 @@ class RTVAE(nn.Module):
         return (spans_membership(t, ends, batch["label_mask"]) if ends is not None
                 else even_membership(t, batch["label_mask"], batch["lengths"]))
 
-    def _prior_latents(self, labels, length: int | None, generator, device):
-        """Latents drawn from the prior: (B, K, d) per action, (B, 1, d) per sequence, or per frame of a chunk
-        of ``length`` frames (B, length, K, d)."""
+    def _prior_latents(self, batch, length: int | None, generator, device):
+        """Latents drawn from the prior for a batch's labels and lengths: (B, K, d) per action, (B, 1, d) per
+        sequence, or per frame of a chunk of ``length`` frames (B, length, K, d)."""
+        labels, span = batch["labels"], frames_per_action(batch["lengths"], batch["label_mask"])
         if self.cfg.latent_per == "sequence":
             return self.prior.sample(None, (len(labels), 1), generator, device)
         if self.cfg.latent_per == "frame":
             return self.prior.sample(labels[:, None].expand(-1, length, -1), (len(labels), length, labels.shape[1]),
-                                     generator, device)
-        return self.prior.sample(labels, labels.shape, generator, device)
+                                     generator, device, span)
+        return self.prior.sample(labels, labels.shape, generator, device, span)
 
     @torch.no_grad()
     def sample(self, labels, label_mask, lengths, generator=None, ends=None) -> torch.Tensor:
@@ -475,7 +495,7 @@ class RTVAE(nn.Module):
         batch = self._conditions(labels, label_mask, lengths, ends)
         t = int(lengths.max())
         batch["membership"] = self._membership(torch.arange(t, device=labels.device), batch, ends)
-        z = self._prior_latents(labels, t, generator, labels.device)
+        z = self._prior_latents(batch, t, generator, labels.device)
         memory, allowed = self._memory_from(z, batch, 0, batch["membership"])
         mask = torch.arange(t, device=labels.device)[None] < lengths[:, None]
         out, _ = self.decode(memory, allowed, batch, 0, batch["membership"], mask=mask)
@@ -493,12 +513,12 @@ class RTVAE(nn.Module):
         ends = None if ends is None else torch.as_tensor(ends, device=device)[None]
         batch = self._conditions(labels[None], torch.ones(1, len(labels), dtype=torch.bool, device=device),
                                  torch.tensor([frames], device=device), ends)
-        z = None if self.cfg.latent_per == "frame" else self._prior_latents(batch["labels"], None, generator, device)
+        z = None if self.cfg.latent_per == "frame" else self._prior_latents(batch, None, generator, device)
         state = None
         for start in range(0, frames, chunk):
             length = min(chunk, frames - start)
             membership = self._membership(torch.arange(start, start + length, device=device), batch, ends)
-            latents = z if z is not None else self._prior_latents(batch["labels"], length, generator, device)
+            latents = z if z is not None else self._prior_latents(batch, length, generator, device)
             memory, allowed = self._memory_from(latents, batch, start, membership)
             out, state = self.decode(memory, allowed, batch, start, membership, state)
             yield self.scale.real(out[0])
@@ -553,7 +573,8 @@ class ActorVAE(nn.Module):
         padding = torch.cat([~valid, ~valid, ~mask], dim=1)
         h = self.encoder(h, src_key_padding_mask=padding)
         mu, logvar = self.mu(h[:, : self.slots]), self.logvar(h[:, self.slots: 2 * self.slots])
-        return Latents(mu, logvar, *self.prior(labels, labels.shape), valid)
+        span = frames_per_action(batch["lengths"], batch["label_mask"])
+        return Latents(mu, logvar, *self.prior(labels, labels.shape, span), valid)
 
     def _memory_from(self, z, labels, valid):
         """One memory token: the sub-latents, each plus its action's bias; empty slots are zero."""
@@ -583,8 +604,9 @@ class ActorVAE(nn.Module):
             raise ValueError(f"{self.cfg.model} takes no action spans")
         if labels.shape[1] > self.slots and label_mask[:, self.slots:].any():
             raise ValueError(f"{self.cfg.model} takes at most {self.slots} action(s), got {labels.shape[1]}")
+        span = frames_per_action(lengths, label_mask)
         labels, valid = self._slots(labels, label_mask)
-        z = self.prior.sample(labels, labels.shape, generator, labels.device)
+        z = self.prior.sample(labels, labels.shape, generator, labels.device, span)
         t = int(lengths.max())
         mask = torch.arange(t, device=labels.device)[None] < lengths[:, None]
         return self.scale.real(self.decode(self._memory_from(z, labels, valid), t, mask))

@@ -86,6 +86,7 @@ class Evaluation:
     repetitions: int | None = None  # else the paper settings' repetitions
     timing: str = "untimed"  # or "timed": each action's frames given (only to a model that takes them)
     latents: str = "prior"  # or "posterior": decode the posterior mean of each real window
+    windows: int | None = None  # conditioning windows per split, else the paper settings' windows
 
     @property
     def key(self) -> str:
@@ -111,6 +112,7 @@ def _both(variants, lengths, subset: bool = False) -> tuple[list[Evaluation], li
 def plan(p: dict, subset: bool) -> dict[str, list[Evaluation]]:
     """The evaluations behind each table and figure panel."""
     table2, table2_timed = _both(MULTI, p["lengths"])
+    curve = {"standard": False, "semantic": True, "repetitions": p["semantic_repetitions"], "windows": p["curve_windows"]}
     out = {
         "table2": table2,
         "table2_timed": table2_timed,
@@ -120,12 +122,10 @@ def plan(p: dict, subset: bool) -> dict[str, list[Evaluation]]:
         "table4": [Evaluation(v, p["ablation_length"], max_actions=MAX_ACTIONS) for v in ABLATIONS],
         "table5": [Evaluation(v, p["ablation_length"], max_actions=MAX_ACTIONS, standard=False, semantic=True,
                               repetitions=p["semantic_repetitions"]) for v in ABLATIONS],
-        "figure5a": [Evaluation(v, n, standard=False, semantic=True, repetitions=p["semantic_repetitions"])
-                     for n in p["curve_lengths"] for v in SINGLE],
-        "figure5b": [Evaluation(v, n, actions=4, max_actions=4, standard=False, semantic=True,
-                                repetitions=p["semantic_repetitions"]) for n in p["curve_lengths"] for v in MULTI],
-        "figure5c": [Evaluation(v, p["curve_length"], actions=k, max_actions=k, standard=False, semantic=True,
-                                repetitions=p["semantic_repetitions"]) for k in p["curve_actions"] for v in MULTI],
+        "figure5a": [Evaluation(v, n, **curve) for n in p["curve_lengths"] for v in SINGLE],
+        "figure5b": [Evaluation(v, n, actions=4, max_actions=4, **curve) for n in p["curve_lengths"] for v in MULTI],
+        "figure5c": [Evaluation(v, p["curve_length"], actions=k, max_actions=k, **curve)
+                     for k in p["curve_actions"] for v in MULTI],
     }
     if subset:
         out["table6"], out["table6_timed"] = _both(MULTI, p["lengths"], subset=True)
@@ -248,7 +248,8 @@ class Paper:
 
     def _options(self, e: Evaluation) -> dict:
         repetitions = 1 if e.latents == "posterior" else e.repetitions or self.p["repetitions"]  # deterministic
-        return {"repetitions": repetitions, "limit": self.p["windows"], "references": self.p["references"] or None,
+        return {"repetitions": repetitions, "limit": e.windows or self.p["windows"],
+                "references": self.p["references"] or None,
                 "actions": e.actions, "max_actions": e.max_actions, "standard": e.standard, "semantic": e.semantic,
                 "timing": e.timing, "latents": e.latents, "min_segment": self.p["min_segment"],
                 "labels_from": ["train", "test"] if e.standard else ["train"]}  # the curves use tr_gen alone
@@ -474,8 +475,8 @@ def profile_settings(profile: str, overrides: list[str] = ()) -> dict:
         raise settings.SettingError(f"--profile {profile}: one of {', '.join(PROFILES)}")
     config = None
     if profile == "gpu":
-        config = settings.read_toml(Path(str(settings.STAGE_FILES / "paper-gpu.toml")), "profile file not found")
-        config.pop("version", None)
+        table = settings.read_toml(Path(str(settings.STAGE_FILES / "paper-gpu.toml")), "profile file not found")
+        config = {"paper": {k: v for k, v in table.items() if k != "version"}}
     return settings.load(("paper",), list(overrides), config)["paper"]
 
 

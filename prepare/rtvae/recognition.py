@@ -14,6 +14,8 @@ as D^-½ A_k D^-½ with D the degrees of the tree with self loops) followed by a
 Padded frames are zeroed after every block and normalisation never mixes frames, so a sequence's output
 does not depend on how much padding its batch has. Masked global average pooling over frames and joints
 gives the feature vector (used for FID, diversity and multimodality); a linear layer gives the logits.
+``frame_logits`` pools over the joints only and keeps the time axis: per-frame class scores (a class-
+activation map), which the evaluation aligns to a sequence's asked actions.
 
 ``train_recognizer`` trains it on single-action windows of the train split (random crops of sequences
 drawn with weights inversely proportional to how often their labels occur) and reports accuracy on
@@ -146,18 +148,31 @@ class Recognizer(nn.Module):
         nodes = torch.zeros(b, t, j, 9, dtype=x.dtype, device=x.device)
         nodes[..., :6] = x[..., : j * 6].reshape(b, t, j, 6)
         nodes[:, :, 0, 6:] = x[..., j * 6:]
-        return nodes.permute(0, 3, 1, 2)
+        return nodes.permute(0, 3, 1, 2).contiguous()  # channels-last crashes torch 2.13's strided conv backward
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor):
-        """x (B, T, F), mask (B, T) -> logits (B, C), features (B, D)."""
+    def trunk(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, T, F), mask (B, T) -> the last block's output (B, D, T', J) and its frame mask (B, T')."""
         if x.shape[-1] != self.cfg.features:
             raise ValueError(f"expected {self.cfg.features} features per frame, got {x.shape[-1]}")
         mask = mask.to(x.dtype)
         h = self.graph(x) * mask[:, None, :, None]
         for block in self.blocks:
             h, mask = block(h, self.a, mask)
+        return h, mask
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor):
+        """x (B, T, F), mask (B, T) -> logits (B, C), features (B, D)."""
+        h, mask = self.trunk(x, mask)
         pooled = (h * mask[:, None, :, None]).sum((2, 3)) / (mask.sum(1, keepdim=True) * h.shape[3]).clamp_min(1)
         return self.classify(pooled), pooled
+
+    def frame_logits(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """x (B, T, F), mask (B, T) -> per-frame logits (B, T, C), a class-activation map: the last block's
+        features averaged over the joints only, through ``classify``; each strided step repeated back to
+        the frames it covers. Averaged over a window's strided steps, they are ``forward``'s logits."""
+        h, _ = self.trunk(x, mask)
+        stride = int(np.prod(self.cfg.strides))
+        return self.classify(h.mean(3).transpose(1, 2)).repeat_interleave(stride, 1)[:, : x.shape[1]]
 
 
 # -- data ------------------------------------------------------------------------------------------
@@ -209,6 +224,22 @@ def features_and_predictions(model: Recognizer, windows: Iterable, batch_size: i
     if not feats:
         return np.zeros((0, model.cfg.channels[-1])), np.zeros(0, dtype=np.int64)
     return np.concatenate(feats), np.concatenate(predictions)
+
+
+@torch.no_grad()
+def frame_log_probs(model: Recognizer, windows: list, batch_size: int = 64,
+                    device: str | torch.device | None = None) -> list[np.ndarray]:
+    """Per-frame log-probabilities (T, C) of the classes, log_softmax of ``frame_logits``, for each of the
+    (T, F) feature windows (tensors or arrays, of any lengths)."""
+    device = device or next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    out = []
+    for x, mask in batches(windows, batch_size):
+        scores = F.log_softmax(model.frame_logits(x.to(device), mask.to(device)).double(), -1).cpu().numpy()
+        out.extend(s[:n] for s, n in zip(scores, mask.sum(1).tolist()))
+    model.train(was_training)
+    return out
 
 
 def window_accuracy(model: Recognizer, windows: list[tuple[torch.Tensor, int]]) -> float | None:
