@@ -16,7 +16,7 @@ import click
 from . import __version__
 from .errors import PrepareError, WorkError
 from .layout import DATASETS
-from .params import SettingError
+from .params import SettingError, split as split_setting
 from .pipeline import BY_NAME as STAGE_BY_NAME
 
 
@@ -40,9 +40,17 @@ def _domain_errors(fn):
     return wrapper
 
 
-def _context(work, overrides, jobs=None, force=False, body_models=None, config=None, scheduler=None, raw=None):
+def _context(work, overrides, jobs=None, force=False, body_models=None, config=None, scheduler=None, raw=None,
+             stage=None):
+    """The run's context; ``stage``: a single-stage command, which refuses a --set of another stage (that
+    stage's outputs are read as they were made, so the setting would apply nowhere)."""
     from .executor import backend, default_jobs
     from .pipeline import Context, parameters
+    for text in overrides if stage else ():
+        other = split_setting(text)[0].partition(".")[0]
+        if other != stage:
+            raise SettingError(f"{text}: `prepare {stage}` runs the {stage} stage alone, on {other}'s outputs as they "
+                               f"were made; change it with `prepare {other} --set` or `prepare run --set`")
     if scheduler:  # workers elsewhere resolve paths against their own folder: give them absolute ones
         work, body_models = Path(work).resolve(), body_models and os.path.abspath(body_models)
     ctx = Context(Path(work), parameters(overrides, config), jobs or default_jobs(), force, body_models,
@@ -193,8 +201,8 @@ def sample(dataset, out, videos, seconds, seed, profile, jobs):
 def index(dataset, raw, work, config, overrides, jobs, scheduler, force):
     """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
     from .pipeline import run as run_stage
-    _report(run_stage(_context(work, overrides, jobs, force, config=config, scheduler=scheduler, raw=raw), "index",
-                      dataset, raw), work)
+    _report(run_stage(_context(work, overrides, jobs, force, config=config, scheduler=scheduler, raw=raw,
+                               stage="index"), "index", dataset, raw), work)
 
 
 dry_run_option = click.option("--dry-run", is_flag=True,
@@ -211,7 +219,7 @@ def _stage_command(name, doc, dry_run=False):
     @_domain_errors
     def command(work, config, overrides, jobs, scheduler, force, body_models, dry_run=False, plot=None):
         from .pipeline import run as run_stage
-        ctx = _context(work, overrides, jobs, force, body_models, config, scheduler)
+        ctx = _context(work, overrides, jobs, force, body_models, config, scheduler, stage=name)
         if plot is not None and not dry_run:
             raise click.UsageError("--plot goes with --dry-run")
         if dry_run:

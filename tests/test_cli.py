@@ -132,10 +132,27 @@ def test_a_stage_run_alone_says_what_is_now_out_of_date_and_an_empty_result_warn
                                        "--steps", "1", "--set", "model.d_model=16", "--set", "model.ff=16",
                                        "--set", "model.layers=1", "--set", "model.heads=2"], catch_exceptions=False)
     assert trained.exit_code == 0 and stale in trained.output
-    result = runner.invoke(cli.main, ["shard", "--work", str(work), "--set", "filter.tau=0.01"], catch_exceptions=False)
+    result = runner.invoke(cli.main, ["shard", "--work", str(work)], catch_exceptions=False)
     assert result.exit_code == 0 and "out of date" in result.output  # the report is now behind the shards
-    assert "out of date" not in runner.invoke(cli.main, ["report", "--work", str(work), "--set", "filter.tau=0.01"],
-                                              catch_exceptions=False).output
+    assert "out of date" not in runner.invoke(cli.main, ["report", "--work", str(work)], catch_exceptions=False).output
+
+
+def test_the_shards_record_the_settings_their_inputs_were_made_with(charades_work, tmp_path):
+    """A stage records the settings of the stages before it from their manifests, never from its own command
+    line; a single-stage command refuses a --set of another stage, which would apply nowhere."""
+    from prepare.pipeline import run as run_stage
+    from conftest import make_context
+
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    result = CliRunner().invoke(cli.main, ["shard", "--work", str(work), "--force", "--set", "filter.tau=9"],
+                                catch_exceptions=False)
+    assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
+    assert "filter.tau=9: `prepare shard` runs the shard stage alone, on filter's outputs" in result.output
+    run_stage(make_context(work, ["filter.tau=9", "shard.compression=gzip"], force=True), "shard")
+    recorded = json.loads((work / "shards" / "manifest.json").read_text())["parameters"]
+    assert recorded["filter"]["tau"] == 1.0 and recorded["shard"]["compression"] == "gzip"
+    assert recorded["filter"] == json.loads((work / "filter" / "_manifest.json").read_text())["parameters"]
 
 
 def test_run_until_a_stage_stops_there(charades_raw, tmp_path):

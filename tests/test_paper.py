@@ -16,7 +16,8 @@ TOY = ["paper.seeds=2", "paper.steps=3", "paper.recognizer_steps=3", "paper.repe
 def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work, tmp_path):
     shards, out = charades_work / "shards", tmp_path / "paper"
     said = []
-    result = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append)
+    # The gpu profile's plumbing, at a toy size on the CPU: its file goes under the settings, --set over it.
+    result = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append, profile="gpu")
     assert any(m.startswith("trained") and m.endswith("RTVAE-Multi, seed 0") for m in said)
     timed = [f"{v}{'' if v in paper.TAKES_SPANS else ' ' + paper.NOT_TIMED}" for v in paper.TIMED]
     for name, variants in {"table2": paper.MULTI, "table2_timed": timed, "table3": paper.SINGLE,
@@ -38,18 +39,20 @@ def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work
     assert [r[1] for r in rows] == ["RTVAE-Multi, prior", "RTVAE-Multi, posterior mean"]
     header, rows = result["latents"]
     assert {r[0] for r in rows} >= set(paper.VARIANTS) and all(float(r[1].split(" ± ")[0]) >= 0 for r in rows)
-    assert len(result["ordering"]) == 3 + 8 and all(line.endswith(("holds", "does not hold", "missing)")) for line in result["ordering"])
+    verdicts = ("holds", "does not hold", "missing)")
+    assert len(result["ordering"]) == 3 + 8 and all(line.endswith(verdicts) for line in result["ordering"])
     report = (out / "report.md").read_text()
+    assert "(gpu profile)" in report and '"curve_windows": 200' in report  # the gpu file's own value
     assert "## Does the paper's ordering hold here?" in report and result["ordering"][0] in report
     assert set(result["curves"]) == {"figure5a", "figure5b", "figure5c"}
     assert (out / "figure5.png").stat().st_size > 10_000 and "figure5.png" in (out / "report.md").read_text()
 
     said.clear()
-    again = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append)  # everything is kept: no work
+    again = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append, profile="gpu")  # kept: no work
     assert not any(m.startswith(("train", "evaluat", "running")) for m in said) and again["tables"] == result["tables"]
 
     said.clear()
-    paper.run(shards, out, [*TOY, "paper.steps=4"], subset_shards=shards, jobs=2, say=said.append)
+    paper.run(shards, out, [*TOY, "paper.steps=4"], subset_shards=shards, jobs=2, say=said.append, profile="gpu")
     retrained = [m for m in said if m.startswith("trained")]
     assert len(retrained) == 2 * (len(paper.VARIANTS) + len(paper.TIMED)) and not any("recogniser" in m for m in retrained)
     assert any(m.startswith("running") for m in said)  # and their evaluations

@@ -111,3 +111,28 @@ def test_an_io_error_is_raised_and_a_bad_gzip_is_the_files_fault(tmp_path, monke
     with pytest.raises(OSError, match="Input/output error") as info:
         pickles.load(path)
     assert not isinstance(info.value, PrepareError)
+
+
+def _wrapper_with_state(state, payload: bytes) -> bytes:
+    """A pickle of joblib's array wrapper built with ``state``, followed in the stream by ``payload`` (where
+    joblib reads the array's data), as a crafted fit file would be: PROTO 2, GLOBAL, EMPTY_TUPLE, NEWOBJ,
+    the state, BUILD, the payload, STOP."""
+    state_ops = pickle.dumps(state, protocol=2)[2:-1]  # without its PROTO and STOP
+    return (b"\x80\x02cjoblib.numpy_pickle\nNumpyArrayWrapper\n)\x81" + state_ops + pickle.BUILD + payload
+            + pickle.STOP)
+
+
+@pytest.mark.parametrize("form", ["slots", "dict and slots", "not a dict"])
+def test_an_array_wrapper_whose_state_is_not_a_plain_header_is_refused(tmp_path, form):
+    """The wrapper's state must be its plain header: given through pickle's slot-state path it would set an
+    object dtype unchecked, and joblib would then read the array with an unrestricted pickle.load."""
+    marker = tmp_path / "ran"
+    header = {"subclass": np.ndarray, "shape": (1,), "order": "C", "dtype": np.dtype(object), "allow_mmap": False,
+              "numpy_array_alignment_bytes": None}
+    state = {"slots": (None, header), "dict and slots": ({"shape": (1,)}, header), "not a dict": [header]}[form]
+    path = tmp_path / "vibe_output.pkl"
+    path.write_bytes(_wrapper_with_state(state, pickle.dumps(RunsACommand(marker), protocol=2)))
+    with pytest.raises(PrepareError, match="array header") as info:
+        pickles.load(path)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+    assert not marker.exists()

@@ -50,7 +50,8 @@ def write(folder: Path, per_order: int = 8, seed: int = 0) -> Path:
         entries.append({"file": f"{split}-00000.h5", "split": split, "sequences": len(sequences),
                         "frames": sum(len(s) for s in sequences)})
     manifest.write_json(folder / "manifest.json", {
-        "schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": "toy", "body_model": "smpl", "fingerprint": f"toy-{seed}",
+        "schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": "toy", "body_model": "smpl",
+        "fingerprint": f"toy-{seed}",
         "classes": [{"code": c, "name": n} for c, n in CLASSES], "shards": entries})
     return folder
 

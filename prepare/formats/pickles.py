@@ -37,6 +37,10 @@ ALLOWED = frozenset({
 })
 
 
+# What joblib's array wrapper holds (its __init__'s fields), the only state it may be built with.
+WRAPPER_FIELDS = frozenset({"subclass", "shape", "order", "dtype", "allow_mmap", "numpy_array_alignment_bytes"})
+
+
 class _Unpickler(numpy_pickle.NumpyUnpickler):
     """joblib's unpickler (it reads the arrays joblib stores beside the pickle stream), restricted."""
 
@@ -52,7 +56,10 @@ class _Unpickler(numpy_pickle.NumpyUnpickler):
     def load_build(self):
         """Refuse an array of Python objects, or one larger than the file may hold, before joblib reads it."""
         target, state = self.stack[-2], self.stack[-1]
-        if isinstance(target, numpy_pickle.NumpyArrayWrapper) and isinstance(state, dict):
+        if isinstance(target, numpy_pickle.NumpyArrayWrapper):
+            if type(state) is not dict or not set(state) <= WRAPPER_FIELDS:
+                # pickle's slot-state path, (dict, slots), would set any attribute unchecked, an object dtype too
+                raise pickle.UnpicklingError("a malformed array header (not a plain dict of the array's fields)")
             try:
                 dtype = np.dtype(state.get("dtype", np.float64))
                 size = int(np.prod([int(n) for n in state.get("shape", ())], dtype=object)) * dtype.itemsize

@@ -197,9 +197,10 @@ def work(step: Step) -> tuple[dict, dict]:
 
     partial = step.scratch()
     target = target_rate(params["fps"])
+    made_with = {s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter")}  # as the inputs were made
     how = Writing(ctx.folder("extract"), partial, classes, dataset, params["compression"], pose_size, body_model,
                   target, None if params["smooth"] == "none" else (params["smooth_window"], params["smooth_order"]),
-                  FilterParams.from_params(ctx.params["filter"]))
+                  FilterParams.from_params(made_with["filter"]))
     extracted = ctx.upstream("extract")["videos"]
     jobs = [(name, rows, {r["video"]: extracted.get(r["video"]) for r in rows}) for name, rows in planned]
     written = executor.run(functools.partial(write_shard, how), jobs, ctx.jobs, "shard")
@@ -237,7 +238,7 @@ def work(step: Step) -> tuple[dict, dict]:
                 "body_model": body_model, "compression": params["compression"],
                 "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
                 "scores": _percentiles(samples), "smoothing": _smoothing(params, effects),
-                "parameters": {s: ctx.params[s] for s in ("index", "extract", "filter", "shard")},
+                "parameters": {**made_with, "shard": params},
                 "fingerprint": fingerprint}
     manifest.write_json(partial / "manifest.json", contents)
     manifest.publish(partial, out)

@@ -9,7 +9,8 @@ recurrence with a state of constant size).
 
 Timing. As in the paper, the decoder is not told which frames belong to which action (``timing =
 "none"``, the default): each query is the frame's timestamp plus its progress through the sequence in
-action units, (t + 1/2) K / T - 1/2, which needs only the total length T and the number of actions K,
+action units, (t + 1/2) K / T - 1/2, which needs only the total length T and the number of actions K;
+its cross-attention prefers, by a learned amount per head, the latents whose place is near its progress,
 and the decoder learns from the latents where each action's frames are. ``timing = "spans"`` is the
 option for fixed durations: each query also carries the embedding of its own action where the spans are
 given (in training for all but a ``span_dropout`` share of the items; at generation when the caller gives
@@ -20,8 +21,9 @@ action embedding (encoder input and decoder memory item) carries its place k in 
 a learned projection of a sinusoid of k, defined for any number of actions.
 
 Prior. Each action latent has a learned prior of its class, p(z | a) = N(m_a, s_a^2) (``prior =
-"class"``), fitted by the KL term itself: the class identity of the posteriors goes into m_a instead
-of costing KL, and z ~ p(z | a) lands where the decoder was trained. ``prior = "standard"`` is N(0, I).
+"class"``), shifted by its place in the list and the frames per action (both known at generation),
+fitted by the KL term itself: the class identity of the posteriors goes into m_a instead of costing KL,
+and z ~ p(z | a) lands where the decoder was trained. ``prior = "standard"`` is N(0, I).
 The KL is averaged per latent (nats per latent) and weighted by ``kl_weight``.
 
 Ablations, each one change: ``latent_stats = "average"`` (statistics averaged over the action's frames),

@@ -180,7 +180,7 @@ def _gradients(net, optimizer, batch: dict, cfg: TrainConfig, step: int, run: Pa
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-    return {"loss": float(loss.detach()), "rc": float(losses["rc"].detach()), "kl": float(losses["kl"].detach()), "kl_weight": weight}
+    return {"loss": float(loss.detach()), **{k: float(losses[k].detach()) for k in ("rc", "kl")}, "kl_weight": weight}
 
 
 def _save(path: Path, model, optimizer, step, model_cfg, train_cfg, dataset) -> None:
