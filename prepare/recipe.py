@@ -21,6 +21,7 @@ from pathlib import Path
 
 from . import __version__, executor, manifest, reasons, segments
 from .errors import PrepareError
+from .layout import DATASETS, safe_id
 from .pipeline import BY_NAME, STAGES, out_of_date, read_csv
 
 SCHEMA = "prepare.recipe"
@@ -175,13 +176,46 @@ def parameters(recipe: dict) -> dict[str, dict]:
 
 
 def read(path: str | os.PathLike) -> dict:
-    recipe = manifest.read_json(path)
+    """A recipe file, checked before any of it is used: recipes come from others, so every name it gives
+    must be a known dataset, a path inside RAW or a plain video id, and every table must be of its type."""
+    try:
+        recipe = manifest.read_json(path)
+    except RecursionError:
+        raise PrepareError(path, "not a recipe: nested too deeply") from None
     if not isinstance(recipe, dict) or recipe.get("schema") != SCHEMA:
         raise PrepareError(path, f"not a {SCHEMA} file")
     if recipe.get("schema_version") != SCHEMA_VERSION:
         raise PrepareError(path, f"recipe schema version {recipe.get('schema_version')}; this version reads "
                                  f"{SCHEMA_VERSION}")
+    problem = _problem(recipe)
+    if problem:
+        raise PrepareError(path, f"not a usable recipe: {problem}")
     return recipe
+
+
+def _problem(recipe: dict) -> str | None:
+    """What makes a recipe unusable, or None."""
+    if recipe.get("dataset") not in DATASETS:
+        return f"dataset {str(recipe.get('dataset'))[:80]!r} is not one of {', '.join(DATASETS)}"
+    tables = {"parameters": dict, "inputs": dict, "shards": list}
+    for key, kind in tables.items():
+        if not isinstance(recipe.get(key), kind):
+            return f"{key} must be a {'table' if kind is dict else 'list'}"
+    if not all(isinstance(v, dict) for v in recipe["parameters"].values()):
+        return "parameters must hold a table per stage"
+    inputs = recipe["inputs"]
+    if not isinstance(inputs.get("files"), dict) or not isinstance(inputs.get("videos"), dict):
+        return "inputs must hold the tables files and videos"
+    outside = [name for name in inputs["files"] if not (isinstance(name, str) and _inside(name))]
+    if outside:
+        return f"inputs.files names {str(outside[0])[:80]!r}, which is not a path inside RAW"
+    for video, want in inputs["videos"].items():
+        if not safe_id(video) or not isinstance(want, dict) or not isinstance(want.get("paths", {}), dict):
+            return f"inputs.videos holds {str(video)[:80]!r}, which is not a plain video id with a table of inputs"
+        bad = [p for p in want.get("paths", {}).values() if not (isinstance(p, str) and _inside(p))]
+        if bad:
+            return f"inputs.videos.{video} names {str(bad[0])[:80]!r}, which is not a path inside RAW"
+    return None
 
 
 def compare_shards(recipe: dict, work: str | os.PathLike) -> list[str]:

@@ -86,12 +86,16 @@ def test_phalp_round_trip_skips_ghosts_and_agrees_with_phalps_camera(tmp_path):
     path = importers.write_phalp(tmp_path / "results" / "demo_video.pkl", records)
     raw = joblib.load(path)
     assert len(raw) == 12 and raw["outputs/_DEMO/video/img/000006.jpg"]["tracked_time"] == [1, 0]  # track 1 a ghost
+    width, height = importers.SIZE
+    for frame in raw.values():  # as PHALP's deep_sort Detection leaves it: the box's longer side / max(W, H)
+        assert all(isinstance(s, float) and 0 < s < 1 for s in frame["scale"])
+        for scale, box in zip(frame["scale"], frame["bbox"]):
+            assert scale == pytest.approx(max(box[2:]) / max(width, height), rel=1e-6)
     back = phalp.read(path, fps=importers.FPS)
     assert [r.track_id for r in back] == [1, 4]
     for got, want in zip(back, records):
         assert_same(got, want)
     # The weak-perspective camera made of camera_bbox projects as PHALP's own pinhole made of `camera`.
-    width, height = importers.SIZE
     for got in back:
         weak = camera.weak_perspective(got.joints, got.cam, width, height)
         pinhole = importers.phalp_pixels(got.joints.astype(np.float64), got.trans.astype(np.float64), width, height)
@@ -200,6 +204,8 @@ DAMAGE = [
     ("phalp", _phalp_damage(lambda f: f["smpl"][0].update(global_orient=2 * np.eye(3)[None])),
      "smpl global_orient holds matrices that are not rotations"),
     ("phalp", _phalp_damage(lambda f: f["center"].pop()), "must be lists of 2 entries, one per tid"),
+    ("phalp", _phalp_damage(lambda f: f.update(scale=[np.array([150.0, 200.0]) for _ in f["scale"]])),
+     r"track 1: scale has shape \(2,\), expected \(\)"),  # a box in pixels: PHALP never saves one
     ("pare", _track_damage(importers.write_pare, "pare", lambda t: t.pop("orig_cam")), "track 1: lacks orig_cam"),
     ("pare", _track_damage(importers.write_pare, "pare", lambda t: t.update(pose=np.zeros((10, 69)))),
      r"track 1: pose has shape \(10, 69\), expected \(10, 72\) or \(10, 24, 3, 3\)"),

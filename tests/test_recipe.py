@@ -82,3 +82,36 @@ def test_a_mocap_dataset_rebuilds_from_its_recipe(tmp_path):
     assert prepare("recipe", "--work", work, "--out", tmp_path / "r.json").exit_code == 0
     result = prepare("run", "--recipe", tmp_path / "r.json", "--raw", raw, "--work", tmp_path / "again", "--no-report")
     assert result.exit_code == 0 and "byte-identical to the recipe's" in result.output
+
+
+def test_a_hostile_recipe_is_refused_before_any_of_it_is_used(charades_raw, charades_work, tmp_path):
+    """Recipes come from others: a path outside RAW among the checked files, a dataset that is a path, a
+    video id that is a path, a table of the wrong type or JSON nested too deeply is one line, and nothing
+    outside RAW is read (a matching sha256 would otherwise say nothing: a content oracle)."""
+    made = recipe.build(charades_work)
+    passwd = "/etc/passwd"
+
+    def crafted(change):
+        hostile = json.loads(json.dumps(made))
+        change(hostile)
+        return hostile
+
+    cases = {
+        "outside": (crafted(lambda r: r["inputs"]["files"].update({passwd: {"bytes": 1, "sha256": "0"}})),
+                    "inputs.files names '/etc/passwd', which is not a path inside RAW"),
+        "dotdot": (crafted(lambda r: r["inputs"]["files"].update({"../../x": {"bytes": 1}})), "not a path inside RAW"),
+        "dataset": (crafted(lambda r: r.update(dataset="../../../../elsewhere/evil")), "is not one of charades"),
+        "video": (crafted(lambda r: r["inputs"]["videos"].update({"../S0001": {"paths": {}}})), "not a plain video id"),
+        "types": (crafted(lambda r: r.update(parameters=["filter"])), "parameters must be a table"),
+        "no inputs": (crafted(lambda r: r.pop("inputs")), "inputs must be a table"),
+    }
+    for name, (hostile, problem) in cases.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(hostile))
+        result = prepare("run", "--recipe", path, "--raw", charades_raw, "--work", tmp_path / name)
+        assert result.exit_code == 1 and problem in result.output and result.output.count("\n") == 1, result.output
+        assert "root:" not in result.output and not (tmp_path / name).exists()
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    result = prepare("run", "--recipe", deep, "--raw", charades_raw, "--work", tmp_path / "deep")
+    assert result.exit_code == 1 and result.output.count("\n") == 1, result.output

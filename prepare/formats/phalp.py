@@ -5,14 +5,18 @@
 per-person entry is a list with one item per tracked person, in the order of ``tid``. ``time`` is the
 frame's 0-based position in the tracked frame list. ``smpl`` holds ``global_orient`` (1, 3, 3),
 ``body_pose`` (23, 3, 3) rotation matrices and ``betas`` (10,), in the camera's orientation (x right,
-y down). ``camera_bbox`` is the network's weak-perspective camera (s, tx, ty) for the square crop of
-side max(``scale``) around ``center`` (original-image pixels); ``camera`` is the same body's translation
+y down). ``camera_bbox`` is the network's weak-perspective camera (s, tx, ty) for the square crop
+around ``center`` (original-image pixels) whose side is ``scale`` × max(W, H) pixels: PHALP stores
+``scale`` as one float, the padded box's longer side over the image's longer side (its deep_sort
+``Detection`` overwrites it before the track history keeps it). ``camera`` is the same body's translation
 (tx, ty, tz) in a virtual pinhole camera of focal length 5000 px on the padded square image resized to
-256 px. ``size`` is [height, width] of the image. ``3d_joints`` (45, 3) begin with BODY_25.
+256 px; ``2d_joints`` its projection, normalised by the padded square's side. ``size`` is [height, width]
+of the image. ``3d_joints`` (45, 3) begin with BODY_25.
 
 Fit values that are not finite, and a crop camera whose scale is not positive, are kept as read: the
-frame's fit is unusable (extract marks it ``bad_fit``). A person whose ``tracked_time`` is not 0 was not detected in that frame: its entries repeat the track's
-last detection, so they are skipped. docs/formats.md gives the sources.
+frame's fit is unusable (extract marks it ``bad_fit``). A person whose ``tracked_time`` is not 0 was not
+detected in that frame: its entries repeat the track's last detection, so they are skipped.
+docs/formats.md gives the sources.
 """
 
 from __future__ import annotations
@@ -38,11 +42,17 @@ def orig_cam(camera_bbox: np.ndarray, center: np.ndarray, crop: np.ndarray, widt
 
     camera_bbox (n, 3) = (s, tx, ty) for a square crop of side ``crop`` (n,) pixels centred on ``center``
     (n, 2): u = cx + crop/2 s (X + tx). ``width``, ``height``: (n,) or scalars, the image's size.
+    ``crop_side`` gives ``crop`` from PHALP's stored ``scale``.
     """
     s, tx, ty = camera_bbox[:, 0], camera_bbox[:, 1], camera_bbox[:, 2]
     sx, sy = s * crop / width, s * crop / height
     return np.stack([sx, sy, tx + (center[:, 0] - width / 2) / (sx * width / 2),
                      ty + (center[:, 1] - height / 2) / (sy * height / 2)], axis=1)
+
+
+def crop_side(scale, width, height):
+    """The crop's side in pixels from PHALP's normalised ``scale``: scale × max(W, H)."""
+    return scale * np.maximum(width, height)
 
 
 def read(path: str | os.PathLike, fps: float | Fraction, max_bytes: int = pickles.MAX_BYTES) -> list[MotionRecord]:
@@ -92,7 +102,7 @@ def _person(path, where: str, frame: dict, i: int) -> dict[str, np.ndarray]:
         "camera": checked(path, where, "camera", frame["camera"][i], ((3,),), finite=False),
         "camera_bbox": camera_bbox,
         "center": checked(path, where, "center", frame["center"][i], ((2,),), np.float64, finite=False),
-        "crop": checked(path, where, "scale", frame["scale"][i], ((), (1,), (2,)), np.float64, finite=False).max(),
+        "scale": checked(path, where, "scale", frame["scale"][i], ((),), np.float64, finite=False),
         "size": np.array([width, height]),
         "joints": joints[:NUM_BODY_25],
     }
@@ -101,7 +111,8 @@ def _person(path, where: str, frame: dict, i: int) -> dict[str, np.ndarray]:
 def _record(track_id: int, people: dict[int, dict], fps) -> MotionRecord:
     times = sorted(people)
     rows = {k: np.stack([people[t][k] for t in times]) for k in people[times[0]]}
-    cam = orig_cam(rows["camera_bbox"], rows["center"], rows["crop"], rows["size"][:, 0], rows["size"][:, 1])
+    width, height = rows["size"][:, 0], rows["size"][:, 1]
+    cam = orig_cam(rows["camera_bbox"], rows["center"], crop_side(rows["scale"], width, height), width, height)
     return MotionRecord(
         body_model="smpl", pose=matrix_to_axis_angle(rows["rotations"]).reshape(len(times), -1),
         betas=rows["betas"], trans=rows["camera"], frame_ids=np.array(times, np.int64), fps=fps, frame="camera",

@@ -175,6 +175,8 @@ PHALP_LIST_KEYS = ("tracked_ids", "tracked_bbox", "tid", "bbox", "tracked_time")
 
 
 def _phalp_person(record, i, bbox_cam, cam_t, centre, scale, name, width, height) -> dict:
+    """One detection's history entry; ``scale`` is the padded box's [w, h] pixels, stored as PHALP's
+    deep_sort ``Detection`` leaves it: one float, the longer side over the image's longer side."""
     rotations = axis_angle_to_matrix(record.pose[i].reshape(24, 3))
     joints = np.zeros((45, 3), np.float32)  # 25 BODY_25, 19 extra regressed joints, the origin
     joints[:25] = record.joints[i]
@@ -189,7 +191,7 @@ def _phalp_person(record, i, bbox_cam, cam_t, centre, scale, name, width, height
         "appe": np.zeros(4096, np.float32),
         "loca": np.concatenate([joints_2d.ravel(), cam_t, cam_t, cam_t]).astype(np.float32),
         "pose": np.concatenate([rotations.ravel(), record.betas[i], cam_t * [1, 1, 1 / 200]]).astype(np.float32),
-        "center": centre.astype(np.float32), "scale": scale.astype(np.float32), "size": [height, width],
+        "center": centre.astype(np.float64), "scale": float(max(scale)) / side, "size": [height, width],
         "img_path": name, "img_name": name.split("/")[-1], "class_name": 0, "conf": np.float32(0.98),
         "annotations": [], "smpl": smpl, "camera": record.trans[i].astype(np.float32),
         "camera_bbox": bbox_cam.astype(np.float32), "3d_joints": joints,
