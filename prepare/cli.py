@@ -399,8 +399,10 @@ def verify(shards):
 @device_option
 @click.option("--resume", is_flag=True,
               help="Continue from OUT/checkpoint.pt exactly where it stopped, with the run's own settings.")
+@click.option("--force", is_flag=True, help="Start again from scratch in an OUT that holds a run (its files are "
+                                            "overwritten); without it such an OUT is refused.")
 @_domain_errors
-def train(shards, out, model, steps, overrides, device, resume):
+def train(shards, out, model, steps, overrides, device, resume, force):
     """Train RTVAE-Multi (or an ACTOR baseline) on prepared shards.
 
     Shows a progress bar on a terminal and a log line every log_every steps; Ctrl-C saves a checkpoint.
@@ -411,7 +413,7 @@ def train(shards, out, model, steps, overrides, device, resume):
     _warn_out_of_date(Path(shards).parent)
     try:
         trainer.train(shards, out, model, steps, list(overrides), device, resume,
-                      say=lambda message: click.echo(message, err=True), progress=True)
+                      say=lambda message: click.echo(message, err=True), progress=True, force=force)
     except trainer.Interrupted as stopped:
         click.echo(str(stopped), err=True)
         raise click.exceptions.Exit(130) from None

@@ -225,3 +225,14 @@ def test_device_auto_is_the_cpu_here_and_cuda_is_one_line(shards, tmp_path):
     assert not (tmp_path / "run").exists()
     result = invoke("train", "--shards", shards, "--out", tmp_path / "run", "--steps", 1, *sets(TINY))
     assert result.exit_code == 0 and json.loads((tmp_path / "run" / "config.json").read_text())["device"] == "cpu"
+
+
+def test_an_out_that_holds_a_run_is_refused_unless_resumed_or_forced(shards, tmp_path):
+    train(shards, tmp_path, "rtvae", 2, TINY, say=quiet)
+    before = (tmp_path / "checkpoint.pt").read_bytes()
+    result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 3, *sets(TINY))
+    assert result.exit_code == 1 and result.output.count("\n") == 1, result.output
+    assert "already holds a run" in result.output and "--resume" in result.output and "--force" in result.output
+    assert (tmp_path / "checkpoint.pt").read_bytes() == before  # nothing was overwritten
+    result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 3, "--force", *sets(TINY))
+    assert result.exit_code == 0 and [int(r["step"]) for r in rows(tmp_path)] == [1, 2, 3], result.output

@@ -217,12 +217,13 @@ def _stop_between_steps():
 
 def train(shards: str | Path, out: str | Path, model: str | None = None, steps: int | None = None,
           overrides: list[str] = (), device: str = "cpu", resume: bool = False,
-          say: Callable[[str], None] = print, progress: bool = False) -> list[dict]:
+          say: Callable[[str], None] = print, progress: bool = False, force: bool = False) -> list[dict]:
     """Train and return this call's log rows (step, loss, rc, kl, lr, steps_per_s, val_rc, seconds).
 
     ``model`` and ``steps`` default to stages/train.toml's, or on ``resume`` to the run's own settings,
     which ``overrides`` (``--set``) change on purpose. ``progress``: a progress bar on stderr when it is
-    a terminal. Ctrl-C saves a checkpoint and raises ``Interrupted``.
+    a terminal. Ctrl-C saves a checkpoint and raises ``Interrupted``. A folder that holds a run is
+    trained into again only on ``resume`` (continue it) or ``force`` (start it again).
     """
     out = Path(out)
     device = pick_device(device)
@@ -234,6 +235,9 @@ def train(shards: str | Path, out: str | Path, model: str | None = None, steps: 
         model_values, cfg, changes = resumed_configs(out / CHECKPOINT, state, model, list(overrides), steps)
     else:
         model_values, cfg = configs(model, list(overrides), steps)  # a bad setting fails before any work
+        if (out / CHECKPOINT).exists() and not force:
+            raise PrepareError(out, "already holds a run (checkpoint.pt); --resume continues it, --force starts it "
+                                    "again from scratch (or give another --out)")
     with torch_threads(cfg.threads):
         return _train(shards, out, model_values, cfg, device, state, changes, say, progress)
 
