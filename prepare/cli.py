@@ -17,7 +17,7 @@ from . import __version__
 from .errors import PrepareError, WorkError
 from .layout import DATASETS
 from .params import SettingError, split as split_setting
-from .pipeline import BY_NAME as STAGE_BY_NAME
+from .pipeline import BY_NAME as STAGE_BY_NAME, StageInterrupted
 
 
 def _domain_errors(fn):
@@ -34,6 +34,9 @@ def _domain_errors(fn):
         except SettingError as exc:
             click.echo(f"Error: --set {exc}", err=True)
             raise click.exceptions.Exit(2) from None
+        except StageInterrupted as exc:  # Ctrl-C: as a shell reports SIGINT
+            click.echo(str(exc), err=True)
+            raise click.exceptions.Exit(130) from None
         except OSError as exc:  # a read-only or full WORK, a folder that cannot be read: the environment
             where = f"{exc.filename}: " if exc.filename else ""
             raise click.ClickException(f"{where}{exc.strerror or exc}") from None

@@ -226,3 +226,30 @@ def test_defaults_in_help_are_true_and_choices_are_checked(args, wrong):
         assert wrong not in result.output and "[default: 1;" in " ".join(result.output.split())
     else:
         assert result.exit_code == 2 and "'val' is not one of 'train', 'test'" in result.output
+
+
+def test_a_work_folder_made_for_another_dataset_is_refused(charades_raw, charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    before = (work / "index" / "_manifest.json").read_bytes()
+    result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades-ego", "--raw", str(charades_raw), "--work",
+                                           str(work)], catch_exceptions=False)
+    assert result.exit_code == 1 and result.output.count("\n") == 1, result.output
+    assert "holds the charades dataset, not charades-ego: give another --work" in result.output
+    assert (work / "index" / "_manifest.json").read_bytes() == before
+
+
+def test_ctrl_c_in_a_run_names_the_stage_and_exits_130(charades_raw, charades_work, tmp_path, monkeypatch):
+    from prepare.pipeline import selection
+
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+
+    def pressed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(selection, "work", pressed)
+    result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work",
+                                           str(work), "--set", "filter.tau=2"], catch_exceptions=False)
+    assert result.exit_code == 130 and "interrupted in filter; rerun to resume" in result.output, result.output
+    assert "Aborted" not in result.output

@@ -2,7 +2,9 @@
 
 Versions 1.0-1.3 (``pose_keypoints_2d``) and older builds (``pose_keypoints``); BODY_25 (75 values
 per person) and COCO-18 (54 values, mapped into BODY_25 order with the missing joints zero).
-Coordinates are pixels of the input image, confidence in [0, 1]; ``0,0,0`` is a missing joint.
+Coordinates are pixels of the input image (``--keypoint_scale 0``, the default), confidence in [0, 1];
+``0,0,0`` is a missing joint. Files written with ``--keypoint_scale 3`` ([0, 1]) or ``4`` ([-1, 1]) are
+told from the coordinates and rescaled to pixels (``to_pixels``).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import os
 import stat
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,12 +40,14 @@ class VideoKeypoints:
     count: (frames,) int, people found in each frame (0 for an empty or missing file).
     present: (frames,) bool, the frame had a readable file.
     problems: {frame: message} for files that were unreadable (their frames are not present).
+    note: what ``to_pixels`` did to the coordinates, in words ("" when they were pixels as read).
     """
 
     people: np.ndarray
     count: np.ndarray
     present: np.ndarray
     problems: dict[int, str]
+    note: str = ""
 
     @classmethod
     def empty(cls, frames: int) -> "VideoKeypoints":
@@ -261,6 +265,89 @@ def _read(name: str, directory: int, max_bytes: int, block: int = 1 << 16) -> by
         return data
     finally:
         os.close(fd)
+
+
+# OpenPose's --keypoint_scale: 0 pixels of the input image (the default), 1 of the net output, 2 of
+# --output_resolution, 3 the input image in [0, 1], 4 in [-1, 1] with (-1, -1) the top-left corner (later
+# builds add 5 and 6: the same with a fixed aspect ratio). src/openpose/core/keypointScaler.cpp writes
+# x / (W - 1) for 3 and 2 x / (W - 1) - 1 for 4 (y likewise with H), and utilities/keypoint.cpp's
+# scaleKeypoints2d moves every joint, the missing ones too: scale 4 writes a missing joint -1,-1,0 where 0 and 3
+# write 0,0,0. Only 3 and 4 are told from the numbers (1, 2, 5 and 6 need sizes the video does not give).
+PIXELS = 0
+MIN_IMAGE_SIDE = 64  # smaller videos are not checked: there a person in pixels could fit the normalised boxes
+MARGIN = 0.05  # how far past the boxes' edges normalised keypoints may lie (peaks at the image's border)
+PIXEL_EXTENT = 2.0  # a coordinate beyond this is a pixel: no person in a video of hundreds of pixels is this small
+_SCAN_FRAMES = 64  # frames looked at a time for a pixel coordinate, so that a pixel video is told at its start
+
+
+def keypoint_scale(kp: VideoKeypoints, width: int, height: int, min_confidence: float = 0.0,
+                   where: str | os.PathLike | None = None) -> int:
+    """The ``--keypoint_scale`` a video's keypoints were written with: ``PIXELS`` (0), 3 or 4.
+
+    Told from the keypoints of the people found that are more confident than ``min_confidence``, over
+    the whole video: all within [0, 1]² (give or take ``MARGIN``) is scale 3 or 4 (a scale-4 person who
+    stays in the image's lower-right quadrant looks the same), which the missing joints tell apart: 3
+    writes them 0,0,0, 4 writes -1,-1,0; within [-1, 1]² with some coordinate below -``MARGIN`` is 4;
+    anything beyond ``PIXEL_EXTENT`` is pixels, as is a video without a confident keypoint or smaller
+    than ``MIN_IMAGE_SIDE`` on a side. Raises ``PrepareError`` (naming ``where``) when the numbers fit
+    none of these or the missing joints cannot tell 3 from 4.
+    """
+    people = kp.people
+    if width < MIN_IMAGE_SIDE or height < MIN_IMAGE_SIDE or not people.size:
+        return PIXELS
+    threshold = max(min_confidence, 0.0)  # rows past a frame's count are zero: never above it
+    for start in range(0, len(people), _SCAN_FRAMES):  # pixels show in the first frames with a person
+        part = people[start:start + _SCAN_FRAMES]
+        if ((np.abs(part[..., :2]) > PIXEL_EXTENT).any(-1) & (part[..., 2] > threshold)).any():
+            return PIXELS
+    confidence, xy = people[..., 2], people[..., :2]
+    seen = (confidence > threshold)[..., None]
+    low = float(np.min(xy, where=seen, initial=np.inf))
+    high = float(np.max(xy, where=seen, initial=-np.inf))
+    if low > high:  # no confident keypoint: nothing to tell
+        return PIXELS
+    size = f"{width}×{height}"
+    if low >= -MARGIN and high <= 1 + MARGIN:
+        listed = (np.arange(people.shape[1])[None] < kp.count[:, None])[..., None]  # not the padding rows
+        missing = xy[listed & (confidence == 0)]
+        zeros, corners = bool((missing == 0).all(-1).any()), bool((missing == -1).all(-1).any())
+        if zeros != corners:
+            return 3 if zeros else 4
+        why = ("no joint is missing, and OpenPose writes a missing one 0,0,0 at scale 3 and -1,-1,0 at scale 4"
+               if not zeros else "the missing joints are written both 0,0,0 (scale 3) and -1,-1,0 (scale 4)")
+        raise PrepareError(where, f"every keypoint lies within [0, 1]: OpenPose --keypoint_scale 3, or "
+                                  f"--keypoint_scale 4 with every person in the image's lower-right quadrant, and "
+                                  f"{why}; rerun OpenPose with --keypoint_scale 0 (pixels) or convert the files to "
+                                  f"pixels of the {size} video")
+    if low >= -1 - MARGIN and high <= 1 + MARGIN:
+        return 4
+    raise PrepareError(where, f"keypoint coordinates span {low:.3g} to {high:.3g}: neither pixels of the {size} "
+                              "video nor OpenPose --keypoint_scale 3 ([0, 1]) or 4 ([-1, 1]); rerun OpenPose with "
+                              "--keypoint_scale 0 (pixels)")
+
+
+def rescale(people: np.ndarray, scale: int, width: int, height: int) -> np.ndarray:
+    """(..., 25, 3) keypoints written with ``--keypoint_scale`` 3 or 4 in pixels of a width×height image, as
+    OpenPose scaled them (x·(W − 1), or (x + 1)/2·(W − 1)); a joint of confidence 0 becomes 0,0,0 (missing)."""
+    out = np.array(people, copy=True)
+    xy = out[..., :2]
+    if scale == 4:
+        xy += 1
+        xy /= 2
+    xy *= np.array([width - 1, height - 1], out.dtype)
+    xy[out[..., 2] == 0] = 0
+    return out
+
+
+def to_pixels(kp: VideoKeypoints, width: int, height: int, min_confidence: float = 0.0,
+              where: str | os.PathLike | None = None) -> VideoKeypoints:
+    """A video's keypoints in pixels: as read, or rescaled (with a ``note`` saying so) when they were written
+    with ``--keypoint_scale`` 3 or 4 (``keypoint_scale``; its ``PrepareError`` when the form is unclear)."""
+    scale = keypoint_scale(kp, width, height, min_confidence, where)
+    if scale == PIXELS:
+        return kp
+    note = f"keypoints normalised by OpenPose --keypoint_scale {scale}: rescaled to {width}×{height} pixels"
+    return replace(kp, people=rescale(kp.people, scale, width, height), note=note)
 
 
 def format_file(people: np.ndarray, version: float = 1.3) -> str:

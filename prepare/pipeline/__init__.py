@@ -177,10 +177,26 @@ def _sweep(work: Path, out: Path) -> None:
             leftover.unlink(missing_ok=True)
 
 
+class StageInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a stage: nothing of its unfinished work was recorded, and a rerun resumes."""
+
+    def __init__(self, stage: str):
+        super().__init__(stage)
+        self.stage = stage
+
+    def __str__(self) -> str:
+        return f"interrupted in {self.stage}; rerun to resume"
+
+
 def run(ctx: Context, name: str, *args) -> StageResult:
-    """Run one stage unless it is up to date."""
+    """Run one stage unless it is up to date; Ctrl-C raises ``StageInterrupted`` naming it."""
     with locked(ctx.work):
-        return _run(ctx, name, *args)
+        try:
+            return _run(ctx, name, *args)
+        except StageInterrupted:
+            raise
+        except KeyboardInterrupt:
+            raise StageInterrupted(name) from None
 
 
 def _run(ctx: Context, name: str, *args) -> StageResult:
@@ -188,6 +204,10 @@ def _run(ctx: Context, name: str, *args) -> StageResult:
     module = stage.load()
     upstream = ctx.upstream(stage.upstream) if stage.upstream else None
     step = Step(ctx, ctx.params[name], ctx.folder(name), upstream)
+    held = manifest.read_manifest(step.out) if name == "index" and args else None
+    if held is not None and held.get("dataset") not in (None, args[0]):
+        raise PrepareError(ctx.work, f"holds the {held['dataset']} dataset, not {args[0]}: give another --work "
+                                     f"(one WORK folder per dataset run)")
     plan = module.plan(step, *args) if hasattr(module, "plan") else Plan([], functools.partial(module.work, step))
     step.fingerprint = manifest.digest(name, module.VERSION, step.params, upstream and upstream["fingerprint"],
                                        *plan.inputs)

@@ -13,7 +13,9 @@ Writes ``WORK/extract/<video>.h5`` per video (uncompressed; read back by filter 
                               next run's start share why[r] ("" for OK frames; paths relative to RAW)
     pose (F, P) f4, transl (F, 3) f4, joints (F, 25, 3) f4, betas (F, 10) f4   the fit
 attrs: video, fps, frames, width, height, body_model, fingerprint, problems (JSON list), content (the
-sha256 of the datasets: an interrupted run's file is reused only when its content is still what was written).
+sha256 of the datasets: an interrupted run's file is reused only when its content is still what was written),
+keypoints_note (only where the OpenPose files were normalised, ``--keypoint_scale`` 3 or 4, and ``keypoints``
+holds them rescaled to pixels; the manifest's ``message`` for the video, as filter's videos.csv shows it).
 """
 
 from __future__ import annotations
@@ -90,6 +92,7 @@ def _charades(raw: Path, row: dict, params: dict, layout: dict, body_models: str
     people = (openpose.read_video(kp_dir, frames, params["max_people"], _bytes(params["max_keypoint_file_mb"]))
               if kp_dir.is_dir()
               else openpose.VideoKeypoints.empty(frames))
+    people = openpose.to_pixels(people, width, height, params["match_min_confidence"], kp_dir)
     joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
     cam = np.full((frames, 4), np.nan, np.float32)
     pose = np.zeros((frames, POSE_SIZE["smpl"]), np.float32)
@@ -199,6 +202,7 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     present = set(os.listdir(kp_dir)) if kp_dir.is_dir() else set()
     files = {i: f"{n.stem}{openpose.SUFFIX}" for i, n in enumerate(names) if f"{n.stem}{openpose.SUFFIX}" in present}
     people = openpose.read_frames(kp_dir, files, frames, params["max_people"], _bytes(params["max_keypoint_file_mb"]))
+    people = openpose.to_pixels(people, width, int(row["height"]), params["match_min_confidence"], kp_dir)
     problems = list(people.problems.values())
 
     inputs = {k: np.zeros((frames, n), np.float32) for k, n in fits.PROXD_SIZES.items()}
@@ -258,7 +262,8 @@ def _assemble(raw, row, people, projected, ppm, has_fit, usable, fit_why, params
     why[status == quality.OK] = ""
     starts, texts = _why_runs(raw, why)
     return {"keypoints": keypoints, "projected": projected, "pixels_per_metre": ppm, "status": status,
-            "person": person.astype(np.int16), "why_start": starts, "why": texts, "problems": problems, **fit}
+            "person": person.astype(np.int16), "why_start": starts, "why": texts, "problems": problems,
+            "note": people.note, **fit}
 
 
 def _why_runs(raw, why: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -321,6 +326,7 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
     motion = scores.frame_scores(data["joints"], data["pose"], data["betas"], float(row["fps"]), usable)
     data.update({f"score_{name}": values for name, values in motion.items()})
     problems = data.pop("problems")
+    note = data.pop("note", "")
     body_model = data.pop("body_model")
     projection = data.pop("projection")
     written = manifest.HDF5File(target, track_order=False)
@@ -331,6 +337,8 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
         attrs = dict(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]), width=int(row["width"]),
                      height=int(row["height"]), body_model=body_model, fingerprint=fingerprint,
                      problems=json.dumps(problems), content=_content(data), projection=json.dumps(projection))
+        if note:  # only where there is one: the files of pixel keypoints are as before
+            attrs["keypoints_note"] = note
         f.attrs.update(attrs)
     return _summary(attrs, data["status"], target, written.sha256)
 
@@ -338,7 +346,8 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
 def _summary(attrs, status: np.ndarray, path: Path, sha256: str | None = None) -> dict:
     """What the manifest records of a video's extract file: its counts, and its identity (``read`` checks it)."""
     counts = np.bincount(status, minlength=4)
-    return {"frames": int(attrs["frames"]), "problems": len(json.loads(attrs["problems"])),
+    note = {"message": str(attrs["keypoints_note"])} if "keypoints_note" in attrs else {}  # filter's videos.csv
+    return {**note, "frames": int(attrs["frames"]), "problems": len(json.loads(attrs["problems"])),
             **{quality.STATUS_REASON[s]: int(counts[s]) for s in quality.STATUS_REASON},
             "sha256": sha256 or manifest.sha256_file(path), "stamp": manifest.file_stamp(path)}
 
