@@ -125,12 +125,15 @@ def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, t
     align = ev.metrics.align
     monkeypatch.setattr(ev.metrics, "align", lambda *args: aligned.append(args[1]) or align(*args))
     stub = real_data_stub(shards, takes_spans=True)
-    options = ev.EvalOptions(repetitions=2, timing=timing, min_segment=20)  # above T // K of the 30-frame windows
+    options = ev.EvalOptions(repetitions=2, timing=timing, min_segment=20)  # above T / K of some 30-frame windows
     result = ev.evaluate_model(stub, recognizer, shards, options, **QUIET)
     m = result["metrics"]
     assert result["timing"] == timing and result["latents"] == "prior" and result["min_segment"] == 20
-    assert result["sequences"] == {"train": 10, "test": 1} and len(stub.calls) == 2 * 11
-    assert len(aligned) == (11 + 2 * 11 if timing == "untimed" else 0)  # the real windows once, the generated ones
+    roomy = {s: len(ev.conditioning_windows(shards, s, FRAMES, segment=20)[0]) for s in ("train", "test")}
+    assert roomy["train"] < len(ev.conditioning_windows(shards, "train", FRAMES)[0])  # some windows left out
+    n = roomy["train"] + roomy["test"]
+    assert result["sequences"] == roomy and len(stub.calls) == 2 * n
+    assert len(aligned) == (n + 2 * n if timing == "untimed" else 0)  # the real windows once, the generated ones
     known = windows(shards)
     assert all(ends == (None if timing == "untimed" else known[(tuple(labels), frames)]["ends"])
                for labels, frames, ends in stub.calls)
@@ -141,7 +144,7 @@ def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, t
             assert m[name] == m[name.replace("_gen", "_gt")], name
     assert abs(m["fid_tr_gen"]["mean"]) < 1e-3
     assert m["semantic_tr_gen"] == {"mean": 1.0, "interval": 0.0}
-    actions = sum(len(labels) for labels, _ in known)
+    actions = sum(len(labels) for labels, frames in known if len(labels) * 20 <= frames)  # of the windows used
     if timing == "untimed":  # every asked action is scored
         assert result["segments"]["train"] + result["segments"]["test"] == actions
     else:  # segments under min_segment frames are skipped
@@ -231,3 +234,6 @@ def test_conditioning_follows_the_windows(shards):
         assert np.all(np.diff([0] + w["ends"]) > 0) and torch.equal(w["membership"], item["membership"])
     single, _ = ev.conditioning_windows(shards, "train", FRAMES, mode="single")
     assert all(len(w["labels"]) == 1 for w in single)
+    roomy, _ = ev.conditioning_windows(shards, "train", FRAMES, segment=20)  # K actions need 20 K frames
+    kept = [(w["labels"], len(w["x"])) for w in found if len(w["labels"]) * 20 <= len(w["x"])]
+    assert 0 < len(kept) < len(found) and kept == [(w["labels"], len(w["x"])) for w in roomy]

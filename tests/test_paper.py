@@ -27,7 +27,7 @@ def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work
             rows = list(csv.DictReader(f))
         assert [r["method"] for r in rows] == list(variants), name
         text = (out / f"{name}.md").read_text()
-        assert text.startswith(f"## {paper.TITLES[name]}") and "segments of at least 15 frames" in text.splitlines()[0]
+        assert text.startswith(f"## {paper.TITLES[name]}") and "action segments of at least 15" in text.splitlines()[0]
         assert ("untimed" in text.splitlines()[0]) == (not name.endswith("timed") and name != "table3")
     header, rows = result["tables"]["table2_timed"]
     for row in rows:  # a model trained without spans is marked, not scored against spans it never saw

@@ -8,7 +8,10 @@ definitions. The protocol, and the choices the paper leaves open (``EvalOptions`
   and ACTOR-Multi, at most ``max_actions`` actions for ACTOR-Multi, one action for ACTOR). The generator
   is asked for the window's ordered action list and as many frames as the window has, ``batch_size``
   windows at a time (``net.sample(labels, label_mask, lengths, generator, ends)``). Which splits give the
-  label lists is ``labels_from`` (default train and test: accuracy_tr_gen, accuracy_test_gen).
+  label lists is ``labels_from`` (default train and test: accuracy_tr_gen, accuracy_test_gen). Only
+  windows whose K actions can each have ``min_segment`` of its T frames (K min_segment <= T) are used:
+  the recogniser is trained on windows of at least that many frames, so a shorter segment could not be
+  told apart by it, real or generated (at 80 frames and a min_segment of 15: at most 5 actions).
 * Timing: what the generator is told besides the labels and the length.
   ``untimed`` (the default, the paper's setting: "we let the decoder reason about the number of frames"):
   nothing more, ``ends=None``.
@@ -27,7 +30,7 @@ definitions. The protocol, and the choices the paper leaves open (``EvalOptions`
   a feature vector. Untimed, a sequence, generated or real, is segmented by the monotone alignment of its
   frames to its asked actions (``metrics.align``) on the recogniser's per-frame log-probabilities
   (``Recognizer.frame_logits``): contiguous segments in the asked order, covering every frame, each of at
-  least L = max(1, min(min_segment, T // K)) frames. Every asked action gets a segment and is scored, so a
+  least L = min_segment frames (the windows leave room for it). Every asked action gets a segment and is scored, so a
   generator that leaves an action out cannot hide it: the action's segment is scored as whatever fills
   it. The real windows are aligned the same way, not cut at their annotations, so accuracy_<split>_gt is
   measured as the generated figure beside it is. Timed, both sides are cut at the window's partition and
@@ -123,12 +126,13 @@ class NoWindows(PrepareError):
 
 def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str = "multi",
                          max_actions: int | None = None, *, actions: int | None = None,
-                         classes: Sequence[str] | None = None,
-                         limit: int | None = None) -> tuple[list[dict], MotionDataset]:
+                         classes: Sequence[str] | None = None, limit: int | None = None,
+                         segment: int = 1) -> tuple[list[dict], MotionDataset]:
     """The fixed windows of a split: {x (T, F), labels [K], membership (T, K), ends [K]} and the dataset.
 
     ``actions``: only windows with exactly that many actions; ``classes``: only windows whose actions
-    are all of these codes (a generator trained on a class subset); ``limit``: the first so many.
+    are all of these codes (a generator trained on a class subset); ``limit``: the first so many;
+    ``segment``: only windows whose K actions can each have that many of the T frames (K segment <= T).
     """
     dataset = MotionDataset(shards, split, frames, mode, max_actions)
     allowed = None if classes is None else {dataset.classes.index(c) for c in classes if c in dataset.classes}
@@ -139,7 +143,7 @@ def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str 
         item = dataset[i]
         labels = item["labels"].tolist()
         if (actions is not None and len(labels) != actions) or (allowed is not None and not set(labels) <= allowed) \
-                or len(labels) > len(item["x"]):  # every action needs a frame of its own
+                or len(labels) * segment > len(item["x"]):  # every action needs its frames
             continue
         windows.append({"x": item["x"], "labels": labels, "membership": item["membership"],
                         "ends": partition(spans(item["membership"]), len(item["x"]))})
@@ -290,7 +294,7 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: Eva
         try:
             windows[split], datasets[split] = conditioning_windows(shards, split, frames, mode, max_actions,
                                                                    actions=options.actions, classes=options.trained,
-                                                                   limit=options.limit)
+                                                                   limit=options.limit, segment=options.min_segment)
         except NoWindows:
             if split == "train" or split == options.reference_split:
                 raise

@@ -335,7 +335,8 @@ FOOTNOTE = f"{NOT_TIMED} trained without action spans: it cannot take them, so i
 
 def title(name: str, p: dict) -> str:
     """A table's title with the segment rule of its scores."""
-    return f"{TITLES[name]}; action segments of at least {p['min_segment']} frames; accuracies in %"
+    return (f"{TITLES[name]}; windows whose actions can each have {p['min_segment']} frames, action segments of at "
+            f"least {p['min_segment']}; accuracies in %")
 
 
 def table(name: str, evaluations: list[Evaluation], results: dict[Evaluation, list[dict]]) -> tuple[list, list]:
