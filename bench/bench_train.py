@@ -79,7 +79,8 @@ def throughput(name: str, shards: Path, device: str, steps: int = 30) -> float:
             if device == "cuda":
                 torch.cuda.synchronize()
             started = time.perf_counter()
-        loss = net(batch)[1]["loss"]
+        losses = net(batch)[1]
+        loss = losses["rc"] + net.cfg.kl_weight * losses["kl"]
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -4,9 +4,10 @@ The loop is written out in full. Each step's batch and random numbers are a func
 alone, so a run resumed from a checkpoint continues exactly as the uninterrupted run would.
 
 A run folder holds config.json (the settings, and any changed on resume), checkpoint.pt (written every
-``checkpoint_every`` steps, at the end and on Ctrl-C, atomically), log.csv (the losses, the learning
-rate, steps per second and the test split's reconstruction loss), loss.png, and TensorBoard event
-files under tensorboard/ when ``torch.utils.tensorboard`` can be imported.
+``checkpoint_every`` steps, at the end and on Ctrl-C, atomically), log.csv (the losses, the KL per
+latent and its weight, the learning rate, steps per second, and on the test split the reconstruction
+loss, the KL per latent and the share of active latent units), loss.png, and TensorBoard event files
+under tensorboard/ when ``torch.utils.tensorboard`` can be imported.
 """
 
 from __future__ import annotations
