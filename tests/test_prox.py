@@ -76,3 +76,24 @@ def test_a_calibration_with_values_that_are_not_finite_is_refused(tmp_path, f):
     (tmp_path / "Color.json").write_text(json.dumps(data))  # Python's json writes NaN and Infinity
     with pytest.raises(PrepareError, match="not finite, or a focal length <= 0"):
         prox.read_calibration(tmp_path / "Color.json")
+
+
+def test_prox_without_its_body_model_stops_before_any_video_naming_the_fix(prox_raw, tmp_path, monkeypatch):
+    """Every PROXD fit needs the SMPL-X model: without it the run is one line naming the file, --body-models
+    and PREPARE_BODY_MODELS, before any video is extracted, and nothing is recorded as a rejection."""
+    import shutil
+    from click.testing import CliRunner
+    from prepare import cli
+
+    raw = tmp_path / "raw"
+    shutil.copytree(prox_raw, raw, symlinks=True)
+    shutil.rmtree(raw / "body_models")
+    monkeypatch.delenv("PREPARE_BODY_MODELS", raising=False)
+    work = tmp_path / "work"
+    result = CliRunner().invoke(cli.main, ["run", "--dataset", "prox", "--raw", str(raw), "--work", str(work)],
+                                catch_exceptions=False)
+    assert result.exit_code == 1, result.output
+    error = [line for line in result.output.splitlines() if line.startswith("Error")]
+    assert len(error) == 1 and "SMPLX_NEUTRAL.npz" in error[0], result.output
+    assert "--body-models" in error[0] and "PREPARE_BODY_MODELS" in error[0]
+    assert not (work / "extract" / "_manifest.json").exists()

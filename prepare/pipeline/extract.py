@@ -374,17 +374,39 @@ def read(extract_dir: Path, video: str, recorded: dict | None) -> h5py.File:
     return h5py.File(path, "r")
 
 
+def _needs_body_model(layout: dict) -> bool:
+    """Whether the layout's fits become joints through a body model (PROXD, AMASS, WHAM)."""
+    return layout["kind"] in ("prox", "amass") or layout.get("fits_format") == "wham"
+
+
 def plan(step: Step) -> Plan:
     layout = step.upstream["layout"]
     body_stamp = None
-    if layout["kind"] in ("prox", "amass") or layout.get("fits_format") == "wham":  # fits through a body model
+    if _needs_body_model(layout):
         from ..body import ENV
         body_stamp = [step.ctx.body_models or os.environ.get(ENV)]
     return Plan([body_stamp], functools.partial(_extract_all, step))
 
 
+def require_body_model(raw: Path, layout: dict, body_models: str | None) -> None:
+    """Before any video: the layout's body model must be there (else every video would be rejected for it),
+    or this is one line naming the file and how to give the folder."""
+    from ..body import ENV, FILES, model_dir
+    kind = layout["body_model"]
+    try:
+        directory = model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None)
+    except PrepareError:
+        directory = None
+    path = directory / FILES[kind].format(gender="NEUTRAL") if directory is not None else None
+    if path is None or not path.is_file():
+        raise PrepareError(path, f"the {kind.upper()} model file is needed for these fits and was not found: pass "
+                                 f"--body-models DIR or set {ENV} (DIR/{FILES[kind].format(gender='NEUTRAL')})")
+
+
 def _extract_all(step: Step) -> tuple[dict, dict]:
     ctx, layout = step.ctx, step.upstream["layout"]
+    if _needs_body_model(layout):
+        require_body_model(Path(step.upstream["raw"]), layout, ctx.body_models)
     step.out.mkdir(parents=True, exist_ok=True)
     rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
     run = functools.partial(extract_video, Path(step.upstream["raw"]), layout["kind"], layout, step.params, step.out,
