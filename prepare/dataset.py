@@ -33,7 +33,7 @@ from torch.utils.data import Dataset
 from .errors import PrepareError
 from .manifest import read_json
 from .rotation import axis_angle_to_6d
-from .shards import SCHEMA, ShardReader, clip_actions
+from .shards import SCHEMA, ShardReader, clip_actions, plain_shard_name
 
 MANIFEST = "manifest.json"
 ROTATIONS = ("axis-angle", "6d")
@@ -80,6 +80,9 @@ class ShardFolder:
             raise PrepareError(path, "no shard manifest; run `prepare shard` first") from None
         if not isinstance(self.manifest, dict) or self.manifest.get("schema") != SCHEMA:
             raise PrepareError(path, f"not a {SCHEMA} manifest")
+        strange = [s.get("file") for s in self.manifest.get("shards", []) if not plain_shard_name(s.get("file"))]
+        if strange:
+            raise PrepareError(path, f"names the shard {str(strange[0])[:80]!r}: not a plain file name in its folder")
         self.classes = [c["code"] for c in self.manifest["classes"]]
         self.class_names = [c["name"] for c in self.manifest["classes"]]
 

@@ -227,11 +227,37 @@ def write(path: str | os.PathLike, sequences: list[Sequence], classes: list[tupl
             writer.add(sequence)
 
 
+def plain_shard_name(name) -> bool:
+    """A shard's name in a manifest: a plain file name in the shard folder (``train-00000.h5``)."""
+    return isinstance(name, str) and name.endswith(".h5") and Path(name).name == name and name not in (".", "..") \
+        and not name.startswith(".")
+
+
+def foreign(f: h5py.File) -> str | None:
+    """What in a shard would make a reader read outside its bytes, or None: a soft or external link, an
+    object with external raw storage, a virtual dataset (shards are written with none of them)."""
+    pending = [("", f)]
+    while pending:
+        prefix, group = pending.pop()
+        for name in group:
+            path = f"{prefix}/{name}"
+            link = group.get(name, getlink=True)
+            if not isinstance(link, h5py.HardLink):
+                return f"{path} is a {type(link).__name__}"
+            item = group[name]
+            if isinstance(item, h5py.Group):
+                pending.append((path, item))
+            elif isinstance(item, h5py.Dataset) and (item.external or item.is_virtual):
+                return f"{path} {'is a virtual dataset' if item.is_virtual else 'keeps its data in another file'}"
+    return None
+
+
 class ShardReader:
     """Random access to the sequences of one shard, by index or name, without loading the shard.
 
     The small tables (names, lengths, actions, classes) are read on opening; the file is then closed
-    and reopened on the first frame read in each process. A pickled reader carries no file handle.
+    and reopened on the first frame read in each process. A pickled reader carries no file handle. A
+    shard with links, external storage or virtual datasets (``foreign``) is refused on opening.
     """
 
     def __init__(self, path: str | os.PathLike):
@@ -241,6 +267,9 @@ class ShardReader:
         with self._open() as f:
             if f.attrs.get("schema") != SCHEMA:
                 raise PrepareError(self.path, f"not a {SCHEMA} shard")
+            outside = foreign(f)
+            if outside:
+                raise PrepareError(self.path, f"refused: {outside}, which would read outside the shard")
             version = int(f.attrs.get("schema_version", -1))
             if version not in READS_VERSIONS:
                 raise PrepareError(self.path, f"{SCHEMA} schema version {version}; this reader reads versions "

@@ -153,3 +153,66 @@ def test_reprs_are_short(tmp_path):
     with shards.ShardReader(path) as reader:
         assert repr(reader) == f"ShardReader({str(path)!r}, split='test', sequences=2, frames=254)"
         assert repr(reader[1]) == "Sequence(name='V1_0', video='V1', frames=4, fps=30, actions=2)"
+
+
+def _tamper(path, how, secret):
+    """Add to a written shard what a crafted one could hold: a link or a dataset reading another file."""
+    with h5py.File(path, "a") as f:
+        if how == "external link":
+            f["frames/extra"] = h5py.ExternalLink(str(secret), "/data")
+        elif how == "soft link":
+            f["sequences/alias"] = h5py.SoftLink("/sequences/name")
+        elif how == "external storage":
+            del f["sequences/name"]
+            f.create_dataset("sequences/name", shape=(3,), dtype="S8", external=[(str(secret), 0, 24)])
+        else:  # a virtual dataset over another file's data
+            layout = h5py.VirtualLayout(shape=(4,), dtype="f8")
+            layout[:] = h5py.VirtualSource(str(secret), "/data", shape=(4,))
+            f.create_virtual_dataset("frames/extra", layout)
+
+
+@pytest.mark.parametrize("how", ["external link", "soft link", "external storage", "virtual dataset"])
+def test_a_shard_that_would_read_outside_itself_is_refused_by_every_reader_and_verify(tmp_path, how):
+    import json
+    from prepare import manifest
+    from prepare.dataset import ShardFolder
+    from prepare.pipeline.shard import verify
+
+    secret = tmp_path / "elsewhere.h5"
+    with h5py.File(secret, "w") as f:
+        f["data"] = np.arange(4.0)
+    (tmp_path / "secret.txt").write_bytes(b"root:x:0:0:root:/root:/bin/bash\n")
+    if how == "external storage":
+        secret = tmp_path / "secret.txt"
+    folder = tmp_path / "shards"
+    folder.mkdir()
+    path = folder / "train-00000.h5"
+    shards.write(path, sequences(np.random.default_rng(0), [5, 6, 7]), [("c000", "zero"), ("c001", "one")],
+                 dataset="d", split="train", body_model="smpl")
+    _tamper(path, how, secret)
+    with pytest.raises(PrepareError, match="refused: .* which would read outside the shard") as info:
+        shards.ShardReader(path)
+    assert "root:" not in str(info.value)
+    entry = {"file": path.name, "split": "train", "sha256": manifest.sha256_file(path), "sequences": 3, "frames": 18}
+    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "shards": [entry], "classes": [],
+                "totals": {"frames_in": 18, "frames_kept": 18, "frames_dropped": {}, "sequences": 3}}
+    (folder / "manifest.json").write_text(json.dumps(contents))
+    problems = verify(folder)  # the sha256 matches: only the structure can tell
+    assert len(problems) == 1 and "would read outside the shard" in problems[0], problems
+    with pytest.raises(PrepareError, match="would read outside"):
+        ShardFolder(folder).readers("train")
+
+
+@pytest.mark.parametrize("name", ["/etc/passwd", "../elsewhere/train-00000.h5", "sub/train-00000.h5", ".h5"])
+def test_a_manifest_naming_a_shard_outside_its_folder_is_refused(tmp_path, name):
+    import json
+    from prepare.dataset import ShardFolder
+    from prepare.pipeline.shard import verify
+
+    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "classes": [],
+                "shards": [{"file": name, "split": "train", "sha256": "0", "sequences": 0, "frames": 0}],
+                "totals": {"frames_in": 0, "frames_kept": 0, "frames_dropped": {}, "sequences": 0}}
+    (tmp_path / "manifest.json").write_text(json.dumps(contents))
+    assert any("not a plain file name in its folder" in p for p in verify(tmp_path))
+    with pytest.raises(PrepareError, match="not a plain file name"):
+        ShardFolder(tmp_path)

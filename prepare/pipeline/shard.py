@@ -285,7 +285,10 @@ def verify(folder: str | Path) -> list[str]:
         contents = manifest.read_json(folder / "manifest.json")
     except FileNotFoundError:
         return [f"{folder / 'manifest.json'}: not found"]
-    problems = []
+    problems = [f"{folder / 'manifest.json'}: names the shard {str(s.get('file'))[:80]!r}: not a plain file name in "
+                f"its folder" for s in contents["shards"] if not shards.plain_shard_name(s.get("file"))]
+    if problems:
+        return problems
     listed = {shard["file"] for shard in contents["shards"]}
     problems += [f"{path}: a shard the manifest does not list" for path in sorted(folder.glob("*.h5"))
                  if path.name not in listed]
