@@ -61,9 +61,10 @@ _SEPARATOR = -len(SUFFIX) - _FRAME_DIGITS - 1
 
 
 def frame_index(name: str) -> int | None:
-    """Frame number of ``<stem>_<frame:012d>_keypoints.json``; None for other names."""
+    """Frame number of ``<stem>_<frame:012d>_keypoints.json`` (twelve ASCII digits); None for other names."""
     digits = name[_DIGITS]
-    if not name.endswith(SUFFIX) or len(name) <= -_SEPARATOR or name[_SEPARATOR] != "_" or not digits.isdigit():
+    if not name.endswith(SUFFIX) or len(name) <= -_SEPARATOR or name[_SEPARATOR] != "_" or not (
+            digits.isascii() and digits.isdigit()):  # str.isdigit alone takes Arabic-Indic digits and superscripts
         return None
     return int(digits)
 
