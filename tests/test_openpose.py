@@ -50,10 +50,6 @@ def test_frame_index_from_file_name():
     assert openpose.frame_index("46GP8_00000000000\u0661_keypoints.json") is None
     assert openpose.frame_index("46GP8_00000000001\u00b2_keypoints.json") is None
     assert openpose.frame_index("46GP8_" + "\u0660" * 11 + "\u0661_keypoints.json") is None
-    # Only ASCII digits: Arabic-Indic digits once became frame 1, and a superscript two stopped the stage
-    assert openpose.frame_index("46GP8_00000000000\u0661_keypoints.json") is None
-    assert openpose.frame_index("46GP8_00000000001\u00b2_keypoints.json") is None
-    assert openpose.frame_index("46GP8_" + "\u0660" * 11 + "\u0661_keypoints.json") is None
 
 
 def test_coco_18_is_mapped_into_body_25():
