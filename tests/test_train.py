@@ -236,3 +236,16 @@ def test_an_out_that_holds_a_run_is_refused_unless_resumed_or_forced(shards, tmp
     assert (tmp_path / "checkpoint.pt").read_bytes() == before  # nothing was overwritten
     result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 3, "--force", *sets(TINY))
     assert result.exit_code == 0 and [int(r["step"]) for r in rows(tmp_path)] == [1, 2, 3], result.output
+
+
+def test_sigterm_lets_the_step_finish_and_keeps_a_checkpoint(shards, tmp_path, monkeypatch):
+    """SLURM and Kubernetes send SIGTERM before they stop a job: it is taken as Ctrl-C."""
+    previous = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        _interrupt_at(monkeypatch, 2, lambda: os.kill(os.getpid(), signal.SIGTERM))  # in step 3
+        result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 10, *sets(TINY))
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert result.exit_code == 130 and "interrupted at step 3 of 10" in result.output, result.output
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["step"] == 3

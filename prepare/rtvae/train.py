@@ -196,24 +196,26 @@ def _save(path: Path, model, optimizer, step, model_cfg, train_cfg, dataset) -> 
 
 @contextlib.contextmanager
 def _stop_between_steps():
-    """Yields a function that says whether Ctrl-C was pressed: the step under way finishes first, so that
-    its checkpoint is whole; a second Ctrl-C interrupts at once. In the main thread, and only where
-    Python's own handler is in place (elsewhere Ctrl-C interrupts as usual)."""
+    """Yields a function that says whether Ctrl-C (or SIGTERM, as SLURM and Kubernetes send before they
+    stop a job) came: the step under way finishes first, so that its checkpoint is whole; a second Ctrl-C
+    interrupts at once. In the main thread, and only for a signal whose handler is Python's own (SIGINT)
+    or the default (SIGTERM); elsewhere the signals act as usual."""
     asked = threading.Event()
+    defaults = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
 
     def handler(signum, frame):
         asked.set()
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
-    ours = threading.current_thread() is threading.main_thread() and \
-        signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    if ours:
-        signal.signal(signal.SIGINT, handler)
+    main = threading.current_thread() is threading.main_thread()
+    ours = [s for s, default in defaults.items() if main and signal.getsignal(s) is default]
+    for signum in ours:
+        signal.signal(signum, handler)
     try:
         yield asked.is_set
     finally:
-        if ours:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+        for signum in ours:
+            signal.signal(signum, defaults[signum])
 
 
 def train(shards: str | Path, out: str | Path, model: str | None = None, steps: int | None = None,
