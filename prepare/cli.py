@@ -49,6 +49,7 @@ def _context(work, overrides, jobs=None, force=False, body_models=None, config=N
     stage's outputs are read as they were made, so the setting would apply nowhere)."""
     from .executor import backend, default_jobs
     from .pipeline import Context, parameters
+    params = parameters(overrides, config)  # every value checked first
     for text in overrides if stage else ():
         other = split_setting(text)[0].partition(".")[0]
         if other != stage:
@@ -56,7 +57,7 @@ def _context(work, overrides, jobs=None, force=False, body_models=None, config=N
                                f"were made; change it with `prepare {other} --set` or `prepare run --set`")
     if scheduler:  # workers elsewhere resolve paths against their own folder: give them absolute ones
         work, body_models = Path(work).resolve(), body_models and os.path.abspath(body_models)
-    ctx = Context(Path(work), parameters(overrides, config), jobs or default_jobs(), force, body_models,
+    ctx = Context(Path(work), params, jobs or default_jobs(), force, body_models,
                   say=lambda message: click.echo(message, err=True), scheduler=scheduler)
     # the command's per-video work runs on Dask, or on one process pool, until it ends
     shared = ctx.shared_folders(raw) if scheduler else ()

@@ -74,7 +74,7 @@ RULES: dict[str, Rule] = {
     "report.max_video_pages": at_least(0),
     "shard.shard_size_mb": POSITIVE,
     "shard.compression": one_of(*COMPRESSION),
-    "shard.fps": at_least(0),
+    "shard.fps": Rule("0 (each video's own rate) or a rate from 1 to 1000", lambda v: v == 0 or 1 <= v <= 1000),
     "shard.smooth": one_of("none", "savgol"),
     "shard.smooth_window": at_least(3),
     "shard.smooth_order": at_least(1),

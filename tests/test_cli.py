@@ -43,7 +43,9 @@ def test_sample_index_and_run_through_the_cli(tmp_path):
 
 
 BAD_SETTINGS = {"filter.tua=2": "filter.tua: unknown parameter", "filter.tau=high": "filter.tau=high: must be a number",
-                "filter.excluded_joints=Nek": "must be names from Nose", "shard.shard_size_mb=0": "must be a number > 0"}
+                "filter.excluded_joints=Nek": "must be names from Nose", "shard.shard_size_mb=0": "must be a number > 0",
+                "shard.fps=0.0001": "0 (each video's own rate) or a rate from 1 to 1000",
+                "shard.fps=1e300": "0 (each video's own rate) or a rate from 1 to 1000"}
 
 
 def _stage_commands(raw, work):
