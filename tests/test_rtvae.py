@@ -488,3 +488,11 @@ def test_a_crafted_checkpoint_is_refused_and_its_payload_does_not_run(trained, t
 
 def shards_of(checkpoint):
     return json.loads((checkpoint.parent / "config.json").read_text())["shards"]
+
+
+def test_a_checkpoint_whose_config_does_not_fit_its_weights_is_refused_before_any_allocation(trained, tmp_path):
+    state = torch.load(trained, weights_only=True)
+    state["model_config"] = {**state["model_config"], "d_model": 65536, "layers": 64, "ff": 65536}
+    torch.save(state, tmp_path / "checkpoint.pt")
+    with pytest.raises(PrepareError, match="not a checkpoint this version can load .*shapes its config makes"):
+        load(tmp_path / "checkpoint.pt")

@@ -535,8 +535,14 @@ def load(checkpoint: str | Path, device: str = "cpu"):
     """The model of a checkpoint (in eval mode) and the checkpoint's metadata."""
     state = read_checkpoint(checkpoint, device)
     try:
-        net = build(ModelConfig(**state["model_config"])).to(device)
-        net.load_state_dict(state["model"])
+        cfg = ModelConfig(**state["model_config"])
+        with torch.device("meta"):  # the shapes its config makes, allocating nothing
+            shapes = {k: tuple(v.shape) for k, v in build(cfg).state_dict().items()}
+        weights = state["model"]
+        if not isinstance(weights, dict) or {k: tuple(getattr(v, "shape", ())) for k, v in weights.items()} != shapes:
+            raise ValueError("its weights do not have the shapes its config makes")
+        net = build(cfg).to(device)
+        net.load_state_dict(weights)
     except (TypeError, ValueError, RuntimeError) as exc:  # SettingError is a ValueError
         first = (str(exc).strip().splitlines() or [""])[0]
         raise PrepareError(checkpoint, f"not a checkpoint this version can load ({first})") from None
