@@ -575,8 +575,10 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
 @_domain_errors
 def paper(shards, out, subset_shards, overrides, profile, jobs, device):
     """Regenerate the paper's tables 2-6 and figure 5: train every model and ablation with several seeds and
-    score them with a recogniser trained on the real data, untimed (the paper's setting: no model is told
-    each action's frames) and timed.
+    score them with a recogniser trained on the real data.
+
+    Every model is scored untimed (the paper's setting: no model is told each action's frames), and the
+    multi-action tables also timed.
 
     Example: prepare paper --shards build/eval/shards --out build/paper
     """

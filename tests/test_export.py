@@ -242,7 +242,7 @@ def test_action_names_resolve_to_codes():
 @pytest.fixture(scope="module")
 def checkpoint(shards, tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
-    train(shards, run, "rtvae", 3, TINY, say=lambda _: None)
+    train(shards, run, "rtvae", 3, TINY + ["timing=spans"], say=lambda _: None)  # it takes frame counts too
     return run / "checkpoint.pt"
 
 

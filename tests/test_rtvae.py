@@ -16,7 +16,7 @@ from prepare.rtvae.model import CausalLinearAttention, ModelConfig, build
 from prepare.rtvae.train import TrainingError, dataset_for, evaluate, load, train
 
 TINY = ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=20", "num_frames=40", "batch_size=8", "lr=3e-3",
-        "log_every=1", "checkpoint_every=1000"]
+        "log_every=1", "checkpoint_every=1000", "schedule=constant", "warmup=0", "kl_warmup=50"]
 VARIANTS = [("rtvae", []), ("rtvae", ["timing=spans"]), ("rtvae", ["latent_stats=average"]), ("rtvae", ["latent_per=frame"]),
             ("rtvae", ["latent_per=sequence"]), ("rtvae", ["look_back_ahead=false"]), ("rtvae-single", []),
             ("actor-multi", []), ("actor", [])]
