@@ -69,7 +69,7 @@ ABLATIONS = ("RTVAE-Multi", "Average stats", "All diff-latent", "Single latent",
 STANDARD = ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
             "diversity_tr_gt", "multimodality_tr_gt", "diversity_tr_gen", "multimodality_tr_gen")
 UNTIMED = ("frames_tr_gen", "order_tr_gt", "order_tr_gen")  # untimed only: each action's share, all in order
-PERCENT = re.compile(r"accuracy|semantic")
+PERCENT = re.compile(r"accuracy|semantic|order")  # shares, shown in %
 
 
 @dataclass(frozen=True)
@@ -354,7 +354,7 @@ def table(name: str, evaluations: list[Evaluation], results: dict[Evaluation, li
         if name == "table2_posterior":
             method = f"{e.variant}, {'posterior mean' if e.latents == 'posterior' else 'prior'}"
         cells = [method] if len(lead) == 1 else [e.frames, method]
-        rows.append(cells + [_cell(combine(results.get(e), c)) for c in columns])
+        rows.append(cells + [_cell(combine(results.get(e), c), 2 if c.startswith("frames") else None) for c in columns])
     return lead + list(columns), rows
 
 
