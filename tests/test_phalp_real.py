@@ -2,7 +2,8 @@
 
 Each file stores, per detection, the tracker's own projection of its joints (``2d_joints``): the record's
 weak-perspective camera must land on it. The files are in tests/data/phalp (their origins in
-tests/data/SOURCES.md); ``PHALP_REAL_SAMPLES`` names another folder of ``*.pkl`` results to run them on.
+tests/data/SOURCES.md), and in the shared real samples beside the checkout when they are there
+(../shared/samples/real/phalp); ``PHALP_REAL_SAMPLES`` names another folder of ``*.pkl`` results instead.
 """
 
 from __future__ import annotations
@@ -20,8 +21,11 @@ from prepare.joints import NUM_BODY_25
 from prepare.pipeline import extract, parameters
 from prepare.sample import importers
 
-FOLDER = Path(os.environ.get("PHALP_REAL_SAMPLES", Path(__file__).parent / "data" / "phalp"))
-FILES = sorted(FOLDER.glob("*.pkl"))
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "samples" / "real" / "phalp"
+FOLDERS = [Path(os.environ["PHALP_REAL_SAMPLES"])] if "PHALP_REAL_SAMPLES" in os.environ else \
+    [Path(__file__).parent / "data" / "phalp", SHARED]
+FILES = sorted({p.name: p for folder in FOLDERS for p in sorted(folder.glob("*.pkl"))}.values())  # one per name
+FOLDER = FOLDERS[0]
 FPS = 30.0
 MAX_MEDIAN_PX = 5.0
 
