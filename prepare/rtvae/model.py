@@ -245,11 +245,12 @@ class Prior(nn.Module):
             for weight in (self.table.weight, self.context.weight, self.context.bias):
                 nn.init.zeros_(weight)
 
-    def forward(self, labels: torch.Tensor | None, shape, span: torch.Tensor | None = None):
+    def forward(self, labels: torch.Tensor | None, shape, span: torch.Tensor | None = None, device=None):
         """(mu, logvar) of shape (*shape, size): per class and place when ``labels`` (shape; places on the
-        last axis) are given and the prior is learned; ``span`` (B,): each item's frames per action."""
+        last axis) are given and the prior is learned; ``span`` (B,): each item's frames per action. N(0, I)
+        is on ``device``, else the labels'."""
         if self.table is None or labels is None:
-            zeros = torch.zeros(*shape, self.size, device=self._device())
+            zeros = torch.zeros(*shape, self.size, device=device if labels is None else labels.device)
             return zeros, zeros
         out = self.table(labels)
         if span is not None:
@@ -258,11 +259,8 @@ class Prior(nn.Module):
             out = out + self.context(torch.cat([place.expand(*labels.shape, -1), length.expand(*labels.shape, -1)], -1))
         return out.chunk(2, -1)
 
-    def _device(self):
-        return next(self.parameters()).device if self.table is not None else torch.device("cpu")
-
     def sample(self, labels: torch.Tensor | None, shape, generator=None, device=None, span=None) -> torch.Tensor:
-        mu, logvar = self.forward(labels, shape, span)
+        mu, logvar = self.forward(labels, shape, span, device)
         noise = torch.randn((*shape, self.size), generator=generator, device=device or mu.device)
         return mu.to(noise.device) + noise * (0.5 * logvar.to(noise.device)).exp()
 
@@ -374,7 +372,8 @@ class RTVAE(nn.Module):
             else:
                 last = (batch["lengths"] - 1).clamp_min(0)[:, None, None].expand(-1, 1, mu.shape[-1])
                 mu, logvar = mu.gather(1, last), logvar.gather(1, last)
-            return Latents(mu, logvar, *self.prior(None, mu.shape[:2]), torch.ones(mu.shape[:2], device=mu.device))
+            return Latents(mu, logvar, *self.prior(None, mu.shape[:2], device=mu.device),
+                           torch.ones(mu.shape[:2], device=mu.device))
         membership = batch["membership"].float()
         if self.cfg.latent_stats == "average":
             weights = membership / membership.sum(1, keepdim=True).clamp_min(1)
