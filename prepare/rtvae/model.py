@@ -53,7 +53,6 @@ from torch import nn
 from .. import params as settings
 
 EPS = 1e-6
-TIMINGS = ("none", "spans")
 
 
 @dataclass
