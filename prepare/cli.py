@@ -340,15 +340,25 @@ def diff(first, second):
 
 
 @main.command()
-@click.argument("stage", required=False, type=click.Choice(list(STAGE_BY_NAME)))
+@click.argument("stage", required=False, type=click.Choice([*STAGE_BY_NAME, "train"]))
 @config_option
 @set_option
 @_domain_errors
 def params(stage, config, overrides):
-    """Print the resolved stage settings and where each comes from (stage file, --config or --set).
+    """Print the resolved stage settings and where each comes from (stage file, --config or --set);
+    `params train`: the trainer's (stages/train.toml, then --set model.KEY=VALUE or train.KEY=VALUE).
 
     Example: prepare params filter --set filter.tau=1.5
     """
+    if stage == "train":
+        from .params import load_trainer, split
+        if config is not None:
+            raise click.UsageError("--config holds stage settings; the trainer's are changed with --set")
+        given = {split(text)[0].rpartition(".")[2] for text in overrides}
+        for table, entries in load_trainer(overrides).items():
+            for key, value in entries.items():
+                click.echo(f"{table}.{key} = {_toml(value)}    # {'--set' if key in given else 'stages/train.toml'}")
+        return
     from .params import resolve
     values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config)
     for name in [stage] if stage else list(STAGE_BY_NAME):

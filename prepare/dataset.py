@@ -77,6 +77,9 @@ class ShardFolder:
         try:
             self.manifest = read_json(path)
         except (FileNotFoundError, NotADirectoryError):
+            inner = self.root / "shards"
+            if (inner / MANIFEST).is_file():  # a WORK folder given for its shards
+                raise PrepareError(path, f"no shard manifest; did you mean {Path(folder) / 'shards'}?") from None
             raise PrepareError(path, "no shard manifest; run `prepare shard` first") from None
         if not isinstance(self.manifest, dict) or self.manifest.get("schema") != SCHEMA:
             raise PrepareError(path, f"not a {SCHEMA} manifest")

@@ -8,6 +8,7 @@ allowed; the command line turns it into a usage error (exit 2).
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass
@@ -245,13 +246,19 @@ def resolve(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = ()
     return params, sources
 
 
+def _did_you_mean(name: str, known) -> str:
+    """``; did you mean X?`` for the known name closest to a mistyped one, or nothing when none is close."""
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.75)
+    return f"; did you mean {close[0]}?" if close else ""
+
+
 def _put(params: dict, stage: str, name: str, value, stages) -> None:
     key = f"{stage}.{name}"
     if stage not in params:
-        raise SettingError(f"{key}: unknown stage {stage!r} (stages: {', '.join(stages)})")
+        raise SettingError(f"{key}: unknown stage {stage!r}{_did_you_mean(stage, stages)} (stages: {', '.join(stages)})")
     if name not in params[stage] or name == "version":
-        known = ", ".join(f"{stage}.{k}" for k in params[stage] if k != "version") or "none"
-        raise SettingError(f"{key}: unknown parameter (known: {known})")
+        known = [f"{stage}.{k}" for k in params[stage] if k != "version"]
+        raise SettingError(f"{key}: unknown parameter{_did_you_mean(key, known)} (known: {', '.join(known) or 'none'})")
     params[stage][name] = coerce(key, value, params[stage][name])
 
 
@@ -273,8 +280,10 @@ def load_trainer(overrides: tuple[str, ...] | list[str] = (), values: dict | Non
         table, _, bare = name.rpartition(".")
         table = table or where.get(bare)
         if table not in tables or bare not in tables[table]:
-            known = ", ".join(f"{t}.{k}" for t, entries in tables.items() for k in entries)
-            raise SettingError(f"{name}: unknown setting (known: {known})")
+            known = [f"{t}.{k}" for t, entries in tables.items() for k in entries]
+            guess = _did_you_mean(name if "." in name else f"{where.get(bare, 'train')}.{name}", known) or \
+                _did_you_mean(name, [k.partition(".")[2] for k in known])
+            raise SettingError(f"{name}: unknown setting{guess} (known: {', '.join(known)})")
         tables[table][bare] = coerce(f"{table}.{bare}", value, tables[table][bare])
 
     for table, entries in (run or {}).items():

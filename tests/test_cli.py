@@ -192,7 +192,7 @@ def test_a_run_takes_its_settings_from_one_file_and_params_shows_their_sources(c
     result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work",
                                            str(work), "--config", str(config)], catch_exceptions=False)
     assert result.exit_code == 1 and result.output.startswith(
-        f"Error: {config}: filter.min_lenth: unknown parameter (known: filter.tau, filter.min_confidence, "
+        f"Error: {config}: filter.min_lenth: unknown parameter; did you mean filter.min_length? (known: filter.tau, filter.min_confidence, "
         "filter.max_bad_joints, filter.min_length, ") and len(result.output.strip().splitlines()) == 1
 
 
@@ -255,3 +255,14 @@ def test_ctrl_c_in_a_run_names_the_stage_and_exits_130(charades_raw, charades_wo
                                            str(work), "--set", "filter.tau=2"], catch_exceptions=False)
     assert result.exit_code == 130 and "interrupted in filter; rerun to resume" in result.output, result.output
     assert "Aborted" not in result.output
+
+
+def test_params_train_prints_the_trainer_settings_with_their_sources():
+    result = CliRunner().invoke(cli.main, ["params", "train", "--set", "train.lr=2e-3", "--set", "d_model=96"],
+                                catch_exceptions=False)
+    assert result.exit_code == 0
+    lines = result.output.splitlines()
+    assert "train.lr = 0.002    # --set" in lines and "model.d_model = 96    # --set" in lines
+    assert "model.timing = \"none\"    # stages/train.toml" in lines and all(l.startswith(("model.", "train.")) for l in lines)
+    result = CliRunner().invoke(cli.main, ["params", "train", "--set", "train.lrr=1"], catch_exceptions=False)
+    assert result.exit_code == 2 and "train.lrr: unknown setting; did you mean train.lr?" in result.output

@@ -49,6 +49,24 @@ def test_trainer_settings_take_the_same_path(text, problem):
         params.load_trainer([text])
 
 
+@pytest.mark.parametrize("text, guess", [
+    ("model.dmodel=3", "model.d_model"), ("train.lrr=1", "train.lr"), ("stepz=3", "train.steps"),
+    ("modl.kl_weight=1", "model.kl_weight"), ("model.xyz=1", None)])
+def test_a_mistyped_trainer_setting_names_the_closest(text, guess):
+    with pytest.raises(params.SettingError) as caught:
+        params.load_trainer([text])
+    assert (f"did you mean {guess}?" in str(caught.value)) if guess else "did you mean" not in str(caught.value)
+
+
+@pytest.mark.parametrize("text, guess", [
+    ("filter.tua=2", "filter.tau"), ("filtr.tau=2", "filter"), ("shard.compresion=gzip", "shard.compression"),
+    ("filter.zzz=1", None)])
+def test_a_mistyped_stage_setting_names_the_closest(text, guess):
+    with pytest.raises(params.SettingError) as caught:
+        params.load(("index", "extract", "filter", "shard"), [text])
+    assert (f"did you mean {guess}?" in str(caught.value)) if guess else "did you mean" not in str(caught.value)
+
+
 def test_trainer_settings_by_bare_or_table_name():
     tables = params.load_trainer(["steps=7", "model.d_model=64", "lr=1"], {"model": "actor"})
     assert tables["train"]["steps"] == 7 and tables["model"]["d_model"] == 64

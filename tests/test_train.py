@@ -249,3 +249,11 @@ def test_sigterm_lets_the_step_finish_and_keeps_a_checkpoint(shards, tmp_path, m
         signal.signal(signal.SIGTERM, previous)
     assert result.exit_code == 130 and "interrupted at step 3 of 10" in result.output, result.output
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["step"] == 3
+
+
+def test_a_work_folder_given_for_its_shards_is_named_in_the_error(charades_work, tmp_path):
+    result = CliRunner().invoke(cli.main, ["train", "--shards", str(charades_work), "--out", str(tmp_path / "run"),
+                                           "--steps", "1"], catch_exceptions=False)
+    assert result.exit_code == 1 and result.output.strip().splitlines() == [
+        f"Error: {charades_work.resolve() / 'manifest.json'}: no shard manifest; did you mean {charades_work / 'shards'}?"]
+    assert not (tmp_path / "run").exists()
