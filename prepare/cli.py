@@ -94,6 +94,17 @@ def _device(ctx, param, value):
         raise click.BadParameter(exc.problem.removeprefix("--device "), param_hint="--device") from None
 
 
+def _trainer_settings(ctx, param, value):
+    """The trainer's --set, checked first (an eager option): a bad one is refused before torch loads."""
+    from .params import load_trainer
+    try:
+        load_trainer(list(value))
+    except SettingError as exc:  # as _domain_errors says it
+        click.echo(f"Error: --set {exc}", err=True)
+        raise click.exceptions.Exit(2) from None
+    return value
+
+
 device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
                              callback=_device, help="auto: cuda when a CUDA device is available, else cpu.")
 shards_option = click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
@@ -407,7 +418,7 @@ def verify(shards):
                    "[default: rtvae; on --resume the run's own].")
 @click.option("--steps", type=click.IntRange(min=1), default=None,
               help="Train until this step [default: stages/train.toml; on --resume the run's own].")
-@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", is_eager=True, callback=_trainer_settings,
               help="Override a model or training setting, e.g. --set model.latent_stats=average --set train.lr=1e-4 "
                    "(repeatable). On --resume: the settings to change on purpose.")
 @device_option

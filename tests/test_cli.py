@@ -1,5 +1,7 @@
 import json
 import shutil
+import subprocess
+import sys
 
 import click
 import pytest
@@ -266,3 +268,12 @@ def test_params_train_prints_the_trainer_settings_with_their_sources():
     assert "model.timing = \"none\"    # stages/train.toml" in lines and all(l.startswith(("model.", "train.")) for l in lines)
     result = CliRunner().invoke(cli.main, ["params", "train", "--set", "train.lrr=1"], catch_exceptions=False)
     assert result.exit_code == 2 and "train.lrr: unknown setting; did you mean train.lr?" in result.output
+
+
+def test_a_bad_trainer_setting_is_refused_before_torch_loads(tmp_path):
+    script = ("import sys\nfrom prepare import cli\ntry:\n    cli.main(['train', '--shards', sys.argv[1], '--out', sys.argv[2], "
+              "'--set', 'model.dmodel=3'])\nexcept SystemExit as exc:\n    print(exc.code, 'torch' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path), str(tmp_path / "run")], capture_output=True,
+                          text=True, check=True)
+    assert done.stdout.split() == ["2", "False"]
+    assert done.stderr.startswith("Error: --set model.dmodel: unknown setting; did you mean model.d_model?")

@@ -189,12 +189,24 @@ def test_tensorboard_events_when_it_is_importable(shards, tmp_path, monkeypatch)
             written.append(("close",))
 
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=Writer))
-    train(shards, tmp_path, "rtvae", 2, TINY + ["train.validate_every=2"], say=quiet)
+    said = []
+    train(shards, tmp_path, "rtvae", 2, TINY + ["train.validate_every=2"], say=said.append)
+    assert not [line for line in said if "TensorBoard" in line]
     train(shards, tmp_path, "rtvae", 3, TINY, resume=True, say=quiet)
     assert written[0] == ("open", str(tmp_path / "tensorboard"), 0)
     assert ("val_rc", 2) in written and ("val_rc", 1) not in written and ("steps_per_s", 1) in written
     assert ("open", str(tmp_path / "tensorboard"), 2) in written and written[-1] == ("close",)  # resumed at 2
     assert ("loss", 3) in written
+
+
+def test_a_missing_tensorboard_is_said_once(shards, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import fails
+    said = []
+    train(shards, tmp_path, "rtvae", 2, TINY, say=said.append)
+    assert [line for line in said if "TensorBoard" in line] == [
+        f"no TensorBoard events (tensorboard is not installed; `pip install tensorboard` adds them): the log is "
+        f"{tmp_path / 'log.csv'} and {tmp_path / 'loss.png'}"]
+    assert not (tmp_path / "tensorboard").exists()
 
 
 def test_a_progress_bar_on_a_terminal(shards, tmp_path, monkeypatch):

@@ -272,6 +272,9 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
 
     history = []
     log = RunLog(out, start)
+    if log.events is None:
+        say(f"no TensorBoard events (tensorboard is not installed; `pip install tensorboard` adds them): "
+            f"the log is {out / LOG} and {out / PLOT}")
     bar = tqdm(total=cfg.steps, initial=start, unit="step", file=sys.stderr, dynamic_ncols=True,
                disable=None if progress else True)
 
