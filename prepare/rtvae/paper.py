@@ -398,9 +398,10 @@ def ordering(p: dict, evaluations: dict[str, list[Evaluation]], results) -> list
                      f"{show(rtvae)} against {show(actor)}): {verdict(_better(rtvae, actor))}")
         prior = rtvae
         posterior = value("RTVAE-Multi", n, "accuracy_tr_gen", latents="posterior")
-        close = None if prior is None or posterior is None else abs(prior[0] - posterior[0]) <= 3
-        lines.append(f"- {n} frames: RTVAE-Multi generating from its prior within 3 points of decoding the posterior "
-                     f"mean ({show(prior)} against {show(posterior)}): {verdict(close)}")
+        close = None if prior is None or posterior is None else prior[0] >= posterior[0] - 3
+        lines.append(f"- {n} frames: RTVAE-Multi generating from its prior at most 3 points below decoding the "
+                     f"posterior mean, so that its latents generate ({show(prior)} against {show(posterior)}): "
+                     f"{verdict(close)}")
     for n in p["lengths"]:
         single, actor = value("RTVAE-Single", n, "accuracy_tr_gen"), value("ACTOR", n, "accuracy_tr_gen")
         on_par = None if single is None or actor is None else not (_better(actor, single) or _better(single, actor))
