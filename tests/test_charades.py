@@ -77,3 +77,15 @@ def test_bad_files(tmp_path):
         charades.parse_actions("c01 1 2", "row")
     with pytest.raises(PrepareError, match="file not found"):
         charades.read_annotations(tmp_path / "missing.csv")
+
+
+@pytest.mark.parametrize("length", ["nan", "inf", "-5", "1e7"])
+def test_a_length_that_is_not_a_duration_rejects_its_video_alone(tmp_path, length):
+    header = ",".join(charades.COLUMNS)
+    good = "AAAAA,S1,Kitchen,6,7,Yes,A person cooks.,stove,,c092 1.0 2.0,30.0"
+    bad = f"BBBBB,S1,Kitchen,6,7,Yes,A person cooks.,stove,,c092 1.0 2.0,{length}"
+    (tmp_path / "a.csv").write_text(f"{header}\n{good}\n{bad}\n")
+    videos = {v.id: v for v in charades.read_annotations(tmp_path / "a.csv")}
+    assert videos["AAAAA"].problem is None and videos["AAAAA"].length == 30.0
+    assert videos["BBBBB"].problem == (f"line 3: video BBBBB: length {length!r} is not a duration in seconds "
+                                       "(0 to 86400)") and videos["BBBBB"].length == 0.0

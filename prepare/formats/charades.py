@@ -22,6 +22,7 @@ from ..errors import PrepareError
 COLUMNS = ("id", "subject", "scene", "quality", "relevance", "verified", "script", "objects",
            "descriptions", "actions", "length")
 EGO_COLUMNS = ("egocentric", "charades_video")
+MAX_LENGTH_S = 24 * 3600  # an annotated length beyond a day is an error in the file, not a recording
 _SEGMENT = re.compile(r"^(c\d{3}) (-?\d+(?:\.\d+)?) (-?\d+(?:\.\d+)?)$")
 
 
@@ -73,6 +74,9 @@ def _video(row: dict) -> Video:
         length = float(row["length"])
     except ValueError:
         raise PrepareError(None, f"video {row['id']}: length {row['length']!r} is not a number") from None
+    if not 0 <= length <= MAX_LENGTH_S:  # nan, inf and negative lengths too
+        raise PrepareError(None, f"video {row['id']}: length {row['length']!r} is not a duration in seconds "
+                                 f"(0 to {MAX_LENGTH_S:g})")
     ego = row.get("egocentric")
     return Video(id=row["id"], length=length, actions=parse_actions(row["actions"]),
                  subject=row["subject"], scene=row["scene"], quality=_optional_int(row, "quality"),
