@@ -612,15 +612,19 @@ def paper(shards, out, subset_shards, overrides, profile, jobs, device):
 @click.option("--work", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="A prepared work folder.")
 @click.argument("video_id", required=False)
+@click.option("--frames", is_flag=True, help="With VIDEO_ID: also each dropped frame, with its bad joints, median "
+                                             "deviation, head size and why (judged again from its extract file).")
 @_domain_errors
-def inspect(work, video_id):
+def inspect(work, video_id, frames):
     """Summarise a prepared work folder, or tell one video's filtering story (its dropped runs and why),
     with what each reason code shown means.
 
-    Example: prepare inspect --work build/sample S0002
+    Example: prepare inspect --work build/sample S0002 --frames
     """
     from . import summary
-    click.echo(summary.video(work, video_id) if video_id else summary.dataset(work))
+    if frames and not video_id:
+        raise click.UsageError("--frames lists one video's frames: give its VIDEO_ID")
+    click.echo(summary.video(work, video_id, frames) if video_id else summary.dataset(work))
 
 
 def _verbose_after_the_command(ctx, param, value):

@@ -1,8 +1,9 @@
-"""What the reason codes mean, and the dropped frames of frames.csv read as runs.
+"""What the reason codes mean, and the runs of dropped frames that filter/frames.csv holds.
 
 The one home of the words the report pages and ``prepare inspect`` use for a dropped frame: a short
 definition per reason code (``quality.REASONS``), the part of the deviation rule that fired, and
-the runs of consecutive frames dropped for the same reason.
+the runs of consecutive frames dropped for the same reason: frames.csv's rows (``Run.row`` and
+``Run.from_row``), one per run, so that the table grows with the runs and not with the frames.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Iterable
+
+import numpy as np
 
 from .quality import REASONS, FilterParams
 
@@ -51,12 +54,16 @@ def label(reason: str, rule: str = "") -> str:
     return f"{reason} ({RULE_PARTS[rule]})" if rule in RULE_PARTS else reason
 
 
+# frames.csv: one row per run of dropped frames, [start, end) as every table gives frames.
+RUN_COLUMNS = ["video", "start", "end", "frames", "reason", "rule", "detail", "shown", "median_deviation", "varies"]
+
+
 @dataclass
 class Run:
-    """Consecutive frames of one video dropped for the same reason (and the same part of the rule).
+    """Consecutive frames [start, end) of one video dropped for the same reason (and the same part of the rule).
 
-    ``shown`` is the run's worst frame (largest median deviation; the middle frame when no frame has
-    one) and ``detail`` what frames.csv says about it (the same for every frame unless ``varies``).
+    ``shown`` is the run's worst frame (largest median deviation ``worst``, in head sizes; the middle frame
+    when no frame has one) and ``detail`` why that frame was dropped (the same for every frame unless ``varies``).
     """
 
     video: str
@@ -82,38 +89,40 @@ class Run:
     def label(self) -> str:
         return label(self.reason, self.rule)
 
+    def row(self) -> list:
+        """Its frames.csv row (RUN_COLUMNS)."""
+        return [self.video, self.start, self.end, self.length, self.reason, self.rule, self.detail, self.shown,
+                "" if not math.isfinite(self.worst) else f"{self.worst:.4g}", int(self.varies)]
 
-def _number(text: str | None) -> float:
-    try:
-        return float(text)
-    except (TypeError, ValueError):
-        return math.nan
-
-
-def runs(rows: Iterable[dict]) -> Iterable[Run]:
-    """The runs of frames.csv rows, in the file's order (one video's frames in increasing order).
-
-    Columns are read by name: ``rule`` and ``detail`` may be absent (older work folders).
-    """
-    run, details = None, []
-    for row in rows:
-        frame, rule = int(row["frame"]), row.get("rule") or ""
-        if run is None or (row["video"], row["reason"], rule, frame) != (run.video, run.reason, run.rule, run.end):
-            if run is not None:
-                yield _finish(run, details)
-            run, details = Run(row["video"], row["reason"], rule, frame, frame), []
-        run.end = frame + 1
-        details.append(row.get("detail") or "")
-        median = _number(row.get("median_deviation"))
-        if math.isfinite(median) and not median <= run.worst:  # the first finite value, then any larger one
-            run.shown, run.worst = frame, median
-    if run is not None:
-        yield _finish(run, details)
+    @classmethod
+    def from_row(cls, row: dict) -> "Run":
+        """A frames.csv row read back (csv.DictReader's strings)."""
+        return cls(row["video"], row["reason"], row["rule"], int(row["start"]), int(row["end"]), int(row["shown"]),
+                   float(row["median_deviation"]) if row["median_deviation"] else math.nan, row["detail"],
+                   row["varies"] == "1")
 
 
-def _finish(run: Run, details: list[str]) -> Run:
-    if run.shown < 0:  # no frame has a deviation: the middle frame
-        run.shown = run.start + (run.length - 1) // 2
-    run.detail = details[run.shown - run.start]
-    run.varies = len(set(details)) > 1
-    return run
+def runs_of(video: str, frames: np.ndarray, reason: Iterable[str], rule: Iterable[str], detail: Iterable[str],
+            median: np.ndarray) -> list[Run]:
+    """The runs of a video's dropped ``frames`` (increasing) with their reason, rule, detail and median
+    deviation (nan where none): a new run wherever a frame is not the next one or its reason or rule changes."""
+    frames = np.asarray(frames, dtype=np.int64)
+    if not len(frames):
+        return []
+    reason, rule, detail = (np.asarray(list(v), dtype=object) for v in (reason, rule, detail))
+    median = np.asarray(median, dtype=float)
+    cut = np.flatnonzero((np.diff(frames) != 1) | (reason[1:] != reason[:-1]) | (rule[1:] != rule[:-1])) + 1
+    found = []
+    for a, b in zip([0, *cut], [*cut, len(frames)]):
+        deviation = median[a:b]
+        finite = np.isfinite(deviation)
+        pick = a + (int(np.argmax(np.where(finite, deviation, -np.inf))) if finite.any() else (b - a - 1) // 2)
+        found.append(Run(video, str(reason[a]), str(rule[a] or ""), int(frames[a]), int(frames[b - 1]) + 1,
+                         int(frames[pick]), float(median[pick]), str(detail[pick]),
+                         bool((detail[a:b] != detail[a]).any())))
+    return found
+
+
+def read_runs(rows: Iterable[dict]) -> Iterable[Run]:
+    """frames.csv's runs, in the file's order (a video's runs together, by frame)."""
+    return (Run.from_row(row) for row in rows)

@@ -94,9 +94,9 @@ def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
     raw = Path(index["raw"])
     videos = read_csv(work / "index" / "videos.csv")
     accounting = {r["video"]: r for r in read_csv(work / "filter" / "videos.csv")}
-    dropped: dict[str, list[dict]] = {}
-    for row in read_csv(work / "filter" / "frames.csv"):
-        dropped.setdefault(row["video"], []).append(row)
+    dropped: dict[str, list[reasons.Run]] = {}
+    for run in reasons.read_runs(read_csv(work / "filter" / "frames.csv")):
+        dropped.setdefault(run.video, []).append(run)
     shard_set = manifest.read_json(work / "shards" / "manifest.json")
     split = {f"{r['video']}_{r['segment']}": r["split"] for r in read_csv(work / "filter" / "selection.csv")}
     recipe = {
@@ -105,7 +105,7 @@ def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
         "parameters": {s.name: found[s.name]["parameters"] for s in STAGES[:4]},
         "videos": [{"id": r["id"], "split": r["split"], "status": accounting[r["id"]]["status"],
                     "frames": int(accounting[r["id"]]["frames"]), "kept": int(accounting[r["id"]]["kept"]),
-                    "message": accounting[r["id"]]["message"], "dropped": [[run.start, run.end, run.reason, run.rule] for run in reasons.runs(dropped.get(r["id"], []))]}
+                    "message": accounting[r["id"]]["message"], "dropped": [[run.start, run.end, run.reason, run.rule] for run in dropped.get(r["id"], [])]}
                    for r in videos],
         "sequences": [{"name": s["name"], "video": s["video"], "split": split[s["name"]],
                        "source_start": int(s["source_start"]), "source_end": int(s["source_end"]),

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 from . import manifest, reasons
 from .errors import PrepareError
-from .pipeline import out_of_date, read_csv
+from .pipeline import out_of_date, read_csv, selection
 from .quality import REASONS, FilterParams
 
 
@@ -61,13 +62,19 @@ def dry_run(counts: dict, limits: dict) -> str:
     return "\n".join(lines)
 
 
-def _frames_of(path: Path, video_id: str) -> list[dict]:
-    """frames.csv's rows of one video (the file lists a video's frames together)."""
+def _runs_of(path: Path, video_id: str) -> list[reasons.Run]:
+    """frames.csv's runs of one video."""
     with open(path, newline="", encoding="utf-8") as f:
-        return [r for r in csv.DictReader(f) if r["video"] == video_id]
+        return list(reasons.read_runs(r for r in csv.DictReader(f) if r["video"] == video_id))
 
 
-def video(work: str | Path, video_id: str) -> str:
+def _deviation(value: float) -> str:
+    return f"{value:6.2f}" if math.isfinite(value) else f"{'–':>6}"
+
+
+def video(work: str | Path, video_id: str, frames: bool = False) -> str:
+    """What happened to one video: its accounting, dropped runs, segments and dropped actions; ``frames``:
+    also each dropped frame, judged again from its extract file."""
     work = Path(work)
     _need(work / "filter")
     rows = [r for r in read_csv(work / "filter" / "videos.csv") if r["video"] == video_id]
@@ -79,8 +86,7 @@ def video(work: str | Path, video_id: str) -> str:
              + (f": {row['message']}" if status and row["message"] else "")]
     shown = [reason for reason in REASONS if int(row[reason])]
     lines += [f"  {reason:<13}{int(row[reason]):>7,d}" for reason in shown]
-    frames = _frames_of(work / "filter" / "frames.csv", video_id)
-    runs = list(reasons.runs(frames))
+    runs = _runs_of(work / "filter" / "frames.csv", video_id)
     lines.append(f"dropped runs ({len(runs)}):")
     lines += [f"  {r.frames}  {r.label}"
               + (f"  {'frame ' + str(r.shown) + ': ' if r.varies else ''}{r.detail}" if r.detail else "") for r in runs]
@@ -88,11 +94,17 @@ def video(work: str | Path, video_id: str) -> str:
     lines.append(f"segments ({len(segments)}):")
     lines += [f"  {video_id}_{s['segment']}  frames {s['start']}-{s['end']} ({s['length']})  {s['actions'] or '-'}"
               for s in segments]
-    worst = sorted((r for r in frames if r["median_deviation"]), key=lambda r: -float(r["median_deviation"]))[:5]
+    worst = sorted((r for r in runs if math.isfinite(r.worst)), key=lambda r: -r.worst)[:5]
     if worst:
-        lines.append("worst frames (median deviation in head sizes):")
-        lines += [f"  frame {r['frame']:>6}  {r['reason']:<13} median {float(r['median_deviation']):6.2f}  "
-                  f"bad joints {r['bad_joints']:>2}  head {float(r['scale']):.1f} px" for r in worst]
+        lines.append("worst frames (median deviation in head sizes, the worst of each run):")
+        lines += [f"  frame {r.shown:>6}  {r.reason:<13} median {r.worst:6.2f}" for r in worst]
+    if frames:
+        judged = selection.judged_frames(work, video_id)
+        lines.append("dropped frames (bad joints, median deviation in head sizes, head size in pixels):"
+                     if judged is not None else "dropped frames: the video was not judged (see its run above)")
+        lines += [f"  frame {r['frame']:>6}  {reasons.label(r['reason'], r['rule']):<13}  bad joints {r['bad_joints']:>2}  "
+                  f"median {_deviation(r['median_deviation'])}  head {r['scale']:.1f} px  {r['detail']}"
+                  for r in judged or []]
     dropped = [r for r in read_csv(work / "filter" / "actions_dropped.csv") if r["video"] == video_id]
     lines += [f"action dropped: {r['label']} {r['start']}-{r['end']} s ({r['reason']})" for r in dropped]
     overlays = work / "reports" / "videos" / video_id

@@ -16,7 +16,7 @@ import pytest
 
 from prepare import manifest, quality, shards
 from prepare.errors import PrepareError
-from prepare.pipeline import run, run_all, shard
+from prepare.pipeline import run, run_all, selection, shard
 from prepare.shards import ShardReader
 
 from conftest import make_context
@@ -27,8 +27,13 @@ def rows(path):
         return list(csv.DictReader(f))
 
 
+def dropped(work):
+    """Every dropped frame with its run's frames.csv row: {(video, frame): row}."""
+    return {(r["video"], f): r for r in rows(work / "filter" / "frames.csv") for f in range(int(r["start"]), int(r["end"]))}
+
+
 def reasons(work, video):
-    return {int(r["frame"]): r["reason"] for r in rows(work / "filter" / "frames.csv") if r["video"] == video}
+    return {frame: r["reason"] for (v, frame), r in dropped(work).items() if v == video}
 
 
 def test_index_lists_every_video_and_rejects_the_unreadable(charades_work):
@@ -44,8 +49,9 @@ def test_accounting_is_exact_on_the_sample(charades_work):
     for row in rows(charades_work / "filter" / "videos.csv"):
         dropped = sum(int(row[r]) for r in quality.REASONS)
         assert int(row["kept"]) + dropped == int(row["frames"]), row["video"]
-        frames = [r for r in rows(charades_work / "filter" / "frames.csv") if r["video"] == row["video"]]
-        assert len(frames) == dropped and len({r["frame"] for r in frames}) == dropped
+        runs_ = [r for r in rows(charades_work / "filter" / "frames.csv") if r["video"] == row["video"]]
+        frames = [f for r in runs_ for f in range(int(r["start"]), int(r["end"]))]
+        assert len(frames) == dropped and len(set(frames)) == dropped and all(int(r["frames"]) > 0 for r in runs_)
         kept = sum(int(s["length"]) for s in rows(charades_work / "filter" / "selection.csv") if s["video"] == row["video"])
         assert kept == int(row["kept"])
         total_in += int(row["frames"])
@@ -82,7 +88,12 @@ def test_missing_and_nan_fits(charades_work):
 
 
 def test_every_dropped_frame_says_why_in_words(charades_work):
-    found = {(r["video"], int(r["frame"])): r for r in rows(charades_work / "filter" / "frames.csv")}
+    found = {(video, r["frame"]): r for video in ("S0001", "S0002", "S0003", "S0006")
+             for r in selection.judged_frames(charades_work, video)}
+    found["S0005", 0] = dropped(charades_work)["S0005", 0]  # rejected before the filter: its run alone
+    for run_ in rows(charades_work / "filter" / "frames.csv"):  # each run's detail is its shown frame's
+        if (run_["video"], int(run_["shown"])) in found:
+            assert found[run_["video"], int(run_["shown"])]["detail"] == run_["detail"]
     assert found["S0002", 48]["detail"].startswith("openpose/S0002/S0002_000000000048_keypoints.json: not valid JSON")
     assert found["S0002", 49]["detail"] == ("openpose/S0002/S0002_000000000049_keypoints.json: pose_keypoints_2d has "
                                             "74 values, expected 75 (BODY_25) or 54 (COCO-18)")

@@ -2,7 +2,7 @@
 browser opens it."""
 
 import csv
-import itertools
+import io
 import re
 import shutil
 import subprocess
@@ -30,15 +30,9 @@ def read(path):
 
 
 def dropped_runs(work, video):
-    """(reason, rule, first, last) of the runs of consecutive frames.csv rows with the same reason and rule."""
-    frames = [r for r in read(work / "filter" / "frames.csv") if r["video"] == video]
-    found = []
-    for (reason, rule), group in itertools.groupby(frames, key=lambda r: (r["reason"], r.get("rule", ""))):
-        numbers = [int(r["frame"]) for r in group]
-        for _, run_ in itertools.groupby(enumerate(numbers), key=lambda p: p[1] - p[0]):  # consecutive frames
-            run_ = [f for _, f in run_]
-            found.append((reason, rule, run_[0], run_[-1]))
-    return found
+    """(reason, rule, first, last) of a video's runs in frames.csv."""
+    return [(r["reason"], r["rule"], int(r["start"]), int(r["end"]) - 1)
+            for r in read(work / "filter" / "frames.csv") if r["video"] == video]
 
 
 def run_rows(page):
@@ -66,12 +60,9 @@ def test_every_file_the_pages_reference_exists(charades_work):
         for target in referenced(page):
             assert (page.parent / target).exists(), f"{page.name} -> {target}"
     assert "S0005.mp4: OpenCV cannot open" in (reports / "index.html").read_text()  # rejected, with its message
-    tables = {"videos.csv": charades_work / "filter" / "videos.csv", "frames.csv": charades_work / "filter" / "frames.csv",
-              "segments.csv": charades_work / "shards" / "sequences.csv"}
-    for table, source in tables.items():
-        with open(reports / table, newline="") as copy, open(source, newline="") as original:
-            copied, rows = list(csv.DictReader(copy)), list(csv.DictReader(original))
-        assert len(copied) == len(rows) > 0 and copied == rows, table
+    tables = ["../filter/videos.csv", "../filter/frames.csv", "../shards/sequences.csv"]  # linked, not copied
+    assert [t for t in referenced(reports / "index.html") if t.endswith(".csv")] == tables
+    assert not list(reports.glob("*.csv"))
 
 
 def _overlay(work, video, frame):
@@ -180,7 +171,7 @@ def edited_work(charades_work, tmp_path_factory):
     edit(work / "filter" / "videos.csv",
          lambda row: row.update(message="<script>alert('gone')</script> & more") if row["video"] == "S0006" else None)
     edit(work / "filter" / "frames.csv",
-         lambda row: row.update(rule="both") if row["video"] == "S0001" and 122 <= int(row["frame"]) < 130 else None)
+         lambda row: row.update(rule="both") if row["video"] == "S0001" and row["start"] == "122" else None)
     run(make_context(work, force=True), "report")
     return work
 
@@ -212,7 +203,7 @@ def test_each_deviation_run_says_which_part_of_the_rule_fired(charades_work, edi
     index = (edited_work / "reports" / "index.html").read_text()
     frames = read(edited_work / "filter" / "frames.csv")
     for rule in reasons.RULE_PARTS:
-        count = sum(r["reason"] == "deviation" and r["rule"] == rule for r in frames)
+        count = sum(int(r["frames"]) for r in frames if r["reason"] == "deviation" and r["rule"] == rule)
         assert re.search(rf'id="dropped_deviation_{rule}">([\d,]+)<', index)[1] == f"{count:,}"
 
 
@@ -309,6 +300,25 @@ def test_reason_definitions_on_the_pages_and_in_inspect(charades_work):
     assert "frames 200–235 (36 frames)  deviation (low confidence)" in output
 
 
+def test_inspect_frames_lists_each_dropped_frame_of_one_video(charades_work):
+    runner = CliRunner()
+    output = runner.invoke(cli.main, ["inspect", "--work", str(charades_work), "S0002", "--frames"],
+                           catch_exceptions=False).output
+    listed = [line for line in output.splitlines() if line.startswith("  frame ") and " head " in line]
+    row = next(r for r in read(charades_work / "filter" / "videos.csv") if r["video"] == "S0002")
+    assert len(listed) == int(row["frames"]) - int(row["kept"])  # every dropped frame, one line each
+    assert [int(line.split()[1]) for line in listed] == sorted(
+        f for r in read(charades_work / "filter" / "frames.csv") if r["video"] == "S0002"
+        for f in range(int(r["start"]), int(r["end"])))
+    assert any(line.startswith("  frame     48  no_keypoints") and "S0002_000000000048_keypoints.json: not valid JSON"
+               in line for line in listed)
+    rejected = runner.invoke(cli.main, ["inspect", "--work", str(charades_work), "S0005", "--frames"],
+                             catch_exceptions=False).output
+    assert "dropped frames: the video was not judged (see its run above)" in rejected
+    alone = runner.invoke(cli.main, ["inspect", "--work", str(charades_work), "--frames"], catch_exceptions=False)
+    assert alone.exit_code == 2 and "--frames lists one video's frames: give its VIDEO_ID" in alone.output
+
+
 def test_paths_are_shown_relative_to_raw(edited_work):
     index = (edited_work / "reports" / "index.html").read_text()
     raw = manifest.read_manifest(edited_work / "index")["raw"]
@@ -340,16 +350,29 @@ def test_a_forced_rerun_writes_the_same_pages_but_the_header(charades_work, tmp_
             assert page.read_bytes() == again.read_bytes(), page.name
 
 
-def test_runs_are_read_from_frames_csv_with_or_without_the_new_columns():
-    rows = [{"video": "A", "frame": str(f), "reason": "deviation", "rule": rule, "median_deviation": m, "detail": d}
-            for f, rule, m, d in [(3, "deviation", "1.5", "x"), (4, "deviation", "2.5", "y"), (5, "deviation", "2", "x"),
-                                  (6, "confidence", "0.5", "z"), (9, "deviation", "3", "w")]]
-    rows += [{"video": "A", "frame": str(f), "reason": "no_fit", "median_deviation": ""} for f in (10, 11, 12, 13)]
-    rows += [{"video": "B", "frame": "14", "reason": "no_fit", "rule": "", "median_deviation": "", "detail": "gone"}]
-    found = [(r.video, r.reason, r.rule, r.start, r.end, r.shown, r.detail, r.varies) for r in reasons.runs(rows)]
+def test_runs_split_where_a_frame_is_not_the_next_or_its_reason_or_rule_changes():
+    frames = [3, 4, 5, 6, 9, 10, 11, 12, 13]
+    reason = ["deviation"] * 5 + ["no_fit"] * 4
+    rule = ["deviation", "deviation", "deviation", "confidence", "deviation", "", "", "", ""]
+    detail = ["x", "y", "x", "z", "w", "", "", "", ""]
+    median = [1.5, 2.5, 2, 0.5, 3] + [np.nan] * 4
+    found = [(r.video, r.reason, r.rule, r.start, r.end, r.shown, r.detail, r.varies)
+             for r in reasons.runs_of("A", frames, reason, rule, detail, median)]
     assert found == [("A", "deviation", "deviation", 3, 6, 4, "y", True), ("A", "deviation", "confidence", 6, 7, 6, "z", False),
-                     ("A", "deviation", "deviation", 9, 10, 9, "w", False), ("A", "no_fit", "", 10, 14, 11, "", False),
-                     ("B", "no_fit", "", 14, 15, 14, "gone", False)]
+                     ("A", "deviation", "deviation", 9, 10, 9, "w", False), ("A", "no_fit", "", 10, 14, 11, "", False)]
+    assert reasons.runs_of("A", [], [], [], [], []) == []
+
+
+def test_a_run_reads_back_from_its_row():
+    run_ = reasons.Run("A,1", "deviation", "both", 3, 9, 5, 2.25, 'say "why", twice', True)
+    text = io.StringIO()
+    csv.writer(text).writerows([reasons.RUN_COLUMNS, run_.row()])
+    row, = csv.DictReader(io.StringIO(text.getvalue()))
+    assert reasons.Run.from_row(row) == run_ and row["frames"] == "6"
+    plain = reasons.Run("B", "no_fit", "", 0, 4, 1)
+    back = reasons.Run.from_row(dict(zip(reasons.RUN_COLUMNS, map(str, plain.row()))))
+    assert np.isnan(back.worst) and (back.video, back.start, back.end, back.shown, back.detail, back.varies) == \
+        ("B", 0, 4, 1, "", False)
 
 
 def test_overlays_go_to_every_reason_in_turn_the_longest_runs_first():

@@ -1,3 +1,4 @@
+import csv
 import json
 import shutil
 
@@ -92,10 +93,10 @@ def test_the_dry_run_counts_what_the_real_run_keeps_and_drops(charades_work, tmp
     result = CliRunner().invoke(cli.main, ["filter", "--work", str(work), "--dry-run",
                                            *[a for s in settings for a in ("--set", s)]], catch_exceptions=False)
     assert result.exit_code == 0 and f"implausible  {predicted['frames_dropped']['implausible']:>9,d}" in result.output
-    rows = [line.split(",") for line in (work / "filter" / "frames.csv").read_text().splitlines()[1:]]
-    implausible = [r for r in rows if r[2] == "implausible"]
-    assert implausible and all(r[3] in ("jerk", "foot_skate", "jerk+foot_skate") for r in implausible)
-    assert all(" beyond " in r[-1] for r in implausible)
+    with open(work / "filter" / "frames.csv", newline="") as f:
+        implausible = [r for r in csv.DictReader(f) if r["reason"] == "implausible"]
+    assert implausible and all(r["rule"] in ("jerk", "foot_skate", "jerk+foot_skate") for r in implausible)
+    assert all(" beyond " in r["detail"] for r in implausible)
 
 
 def test_motion_scores_reach_the_shards(charades_work):

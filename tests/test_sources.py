@@ -56,7 +56,7 @@ def test_a_source_runs_into_shards_that_verify_with_every_frame_accounted_for(pr
     for video in videos:
         assert int(video["kept"]) + sum(int(video[r]) for r in REASONS) == int(video["frames"])
     dropped = _rows(work / "filter" / "frames.csv")
-    assert len(dropped) == sum(sum(int(v[r]) for r in REASONS) for v in videos)
+    assert sum(int(r["frames"]) for r in dropped) == sum(sum(int(v[r]) for r in REASONS) for v in videos)
     assert (work / "reports" / "index.html").exists()
 
 

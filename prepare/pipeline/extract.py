@@ -430,5 +430,5 @@ def notes(ctx, found: dict) -> list[str]:
             f"{where} (detail)"] if counts["videos_rejected"] else []
     if counts.get("problems"):
         said.append(f"{plural(counts['problems'], 'input file')} could not be used; the detail column of {where} names "
-                    "each with its problem")
+                    "them with their problem (`prepare inspect VIDEO --frames`: each frame's)")
     return said

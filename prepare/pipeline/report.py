@@ -1,7 +1,8 @@
 """report: a static HTML report of what was kept and dropped, and why, with overlays and CSV tables.
 
 Writes ``WORK/reports/index.html`` (the dataset), ``videos/<video>.html`` with a timeline, the dropped
-runs and their overlays per video, and ``videos.csv``, ``frames.csv``, ``segments.csv`` for pandas.
+runs and their overlays per video; the index links to the stages' own tables (``filter/videos.csv``,
+``filter/frames.csv``, ``shards/sequences.csv``) rather than copying them.
 Everything but the header's date and command line is a function of the inputs and parameters. The
 folder is written whole, then made the generation that the link ``WORK/reports`` points to.
 """
@@ -13,7 +14,6 @@ import datetime
 import functools
 import os
 import shlex
-import shutil
 import sys
 from collections import Counter
 from pathlib import Path
@@ -28,7 +28,7 @@ from ..formats import prox, video as videos
 from ..quality import REASONS, FilterParams
 from . import Step, extract, index, read_csv
 
-VERSION = 2
+VERSION = 3  # 3: the index links to the stages' tables; frames.csv holds runs
 
 
 def _frame_images(raw: Path, row: dict, kind: str, frames: list[int]) -> dict[int, np.ndarray | None]:
@@ -82,7 +82,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     """The page and overlays of one video: its timeline, its dropped runs (one overlay each, up to a cap).
 
     The per-frame figures are recomputed from the extract file with the filter's own functions (cheap,
-    vectorised): frames.csv holds only the dropped frames, and the timeline needs all of them.
+    vectorised): frames.csv holds only the runs of dropped frames, and the timeline needs every frame.
     """
     row, video, kept_segments, runs, nav = job
     folder = out / "videos" / row["id"]
@@ -139,11 +139,11 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
 
 
 def _runs_by_video(path: Path) -> tuple[dict[str, list[reasons.Run]], Counter]:
-    """frames.csv read once, as runs per video, and the deviation frames per part of the rule."""
+    """frames.csv read once, its runs per video, and the deviation frames per part of the rule."""
     by_video: dict[str, list[reasons.Run]] = {}
     parts = Counter()
     with open(path, newline="", encoding="utf-8") as f:
-        for run in reasons.runs(csv.DictReader(f)):
+        for run in reasons.read_runs(csv.DictReader(f)):
             by_video.setdefault(run.video, []).append(run)
             if run.reason == "deviation" and run.rule:
                 parts[run.rule] += run.length
@@ -221,9 +221,6 @@ def work(step: Step) -> tuple[dict, dict]:
                              scores=[(name, scores.UNITS[name], contents.get("scores", {}).get(name, {}))
                                      for name in scores.SCORES])
     (partial / "index.html").write_text(page, encoding="utf-8")
-    for name in ("videos.csv", "frames.csv"):
-        shutil.copyfile(ctx.folder("filter") / name, partial / name)
-    shutil.copyfile(ctx.folder("shard") / "sequences.csv", partial / "segments.csv")
     manifest.publish(partial, out)
     counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
     return counts, {"index": str(out / "index.html")}

@@ -4,8 +4,11 @@ Writes a selection, not copies, so retuning tau never reruns extract:
     selection.csv        kept segments: video, segment, split, start, end (source frames, end exclusive),
                          length, fps, actions ("code start end;..." frames relative to the segment) and
                          seconds (the same actions' annotated times in the video, in the same order)
-    frames.csv           one row per dropped frame: video, frame, reason, rule (for ``deviation``: which part of
-                         the rule, quality.PARTS), bad_joints, median_deviation, scale, detail (why, in words)
+    frames.csv           one row per run of frames dropped for the same reason (reasons.RUN_COLUMNS): video,
+                         start, end (end exclusive), frames, reason, rule (for ``deviation``: which part of the
+                         rule, quality.PARTS), detail (why, in words), shown (the frame the detail is of: the
+                         run's worst), its median_deviation, varies (1: the frames' details differ); a rejected
+                         video is one row. ``prepare inspect --frames`` gives one video's frames one by one
     videos.csv           per video: status (ok, empty: read but no frame kept, video_rejected), frames, kept
                          and dropped by reason (they add up to frames)
     actions_dropped.csv  annotated actions that reach no frame: start_after_end, outside_video, unknown_label
@@ -24,13 +27,12 @@ from typing import Iterable
 
 import numpy as np
 
-from .. import executor, manifest, quality, scores, segments
+from .. import executor, manifest, quality, reasons, scores, segments
 from ..quality import REASONS, FilterParams
-from . import Step, extract, index, plural
+from . import Step, extract, index, plural, read_csv
 
-VERSION = 2
+VERSION = 3  # 3: frames.csv holds runs, not frames
 SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions", "seconds"]
-FRAME_COLUMNS = ["video", "frame", "reason", "rule", "bad_joints", "median_deviation", "scale", "detail"]
 VIDEO_COLUMNS = ["video", "split", "status", "frames", "kept", *REASONS, "message"]
 ACTION_COLUMNS = ["video", "label", "start", "end", "reason"]
 
@@ -45,7 +47,7 @@ class VideoRows:
     dropped: list[int]  # frames per reason, in REASONS order
     video: list
     selection: list[list]
-    frame_rows: str  # frames.csv's rows of the video, as CSV text (made where the video was judged)
+    frame_rows: str  # frames.csv's rows of the video (its runs), as CSV text (made where the video was judged)
     actions: list[tuple]
 
 
@@ -97,10 +99,6 @@ def _details(reason: np.ndarray, why: np.ndarray, verdict: quality.FrameVerdict,
     return detail
 
 
-def _number(value: float) -> str:
-    return "" if not np.isfinite(value) else f"{value:.4g}"
-
-
 def _csv(rows: Iterable[list]) -> str:
     text = io.StringIO()
     csv.writer(text, lineterminator="\n").writerows(rows)
@@ -119,16 +117,14 @@ def _video_rows(row: dict, result, message: str) -> VideoRows:
         frames = int(row["frames"] or 0)
         counts = [0] * len(REASONS)
         counts[REASONS.index("video_rejected")] = frames
-        dropped = ([row["id"], f, "video_rejected", "", "", "", "", message] for f in range(frames))
+        dropped = [reasons.Run(row["id"], "video_rejected", "", 0, frames, 0, detail=message).row()] if frames else []
         video = [row["id"], row["split"], "video_rejected", frames, 0, *counts, message]
         return VideoRows("video_rejected", frames, 0, counts, video, [], _csv(dropped), [])
     frames, counts = result["frames"], result["counts"]
     selection = [[row["id"], k, row["split"], a, b, b - a, repr(result["fps"]), segments.format_actions(acts),
                   segments.format_seconds(acts)] for k, a, b, acts in result["segments"]]
-    dropped = ([row["id"], int(f), REASONS[r], p, int(n), _number(m), _number(s), d]
-               for f, r, p, n, m, s, d in zip(result["dropped"], result["reason"], result["rule"],
-                                              result["bad_joints"], result["median"], result["scale"],
-                                              result["detail"]))
+    dropped = (run.row() for run in reasons.runs_of(row["id"], result["dropped"], [REASONS[r] for r in result["reason"]],
+                                                    result["rule"], result["detail"], result["median"]))
     kept = frames - sum(counts)
     status = "ok" if kept else "empty"
     video = [row["id"], row["split"], status, frames, kept, *counts, message]
@@ -196,7 +192,7 @@ def work(step: Step) -> tuple[dict, dict]:
     videos = _videos(step.ctx, step.params)
     limits = next(videos)
     totals = Totals()
-    tables = {"selection": SELECTION_COLUMNS, "frames": FRAME_COLUMNS, "videos": VIDEO_COLUMNS,
+    tables = {"selection": SELECTION_COLUMNS, "frames": reasons.RUN_COLUMNS, "videos": VIDEO_COLUMNS,
               "actions_dropped": ACTION_COLUMNS}
     with contextlib.ExitStack() as stack:  # written as results arrive: one video in memory at a time
         files, writers = {}, {}
@@ -224,6 +220,28 @@ def dry_run(ctx, params: dict) -> tuple[dict, dict]:
     return totals.counts(), limits.values
 
 
+FRAME_VIEW = ["frame", "reason", "rule", "bad_joints", "median_deviation", "scale", "detail"]
+
+
+def judged_frames(work: Path, video_id: str) -> list[dict] | None:
+    """One video's dropped frames one by one (FRAME_VIEW; scale: the head size in pixels), judged again from
+    its extract file with the filter's recorded settings and thresholds; None for a video that was not judged
+    (rejected before the filter: frames.csv's one row says why)."""
+    work = Path(work)
+    found = manifest.read_manifest(work / "filter")
+    extracted = (manifest.read_manifest(work / "extract") or {}).get("videos", {})
+    if found is None or extracted.get(video_id, {}).get("status") != "ok":
+        return None
+    row = next(r for r in read_csv(work / "index" / "videos.csv") if r["id"] == video_id)
+    classes = {r["code"]: r["name"] for r in read_csv(work / "index" / "classes.csv")}
+    settings = {name: text for name, text in scores.Limits.settings(found["parameters"]).items() if text != ""}
+    result = filter_video(work / "extract", FilterParams.from_params(found["parameters"]),
+                          scores.Limits(found["limits"], settings), classes, {**row, "extracted": extracted[video_id]})
+    return [dict(zip(FRAME_VIEW, (int(f), REASONS[r], p, int(n), float(m), float(s), d)))
+            for f, r, p, n, m, s, d in zip(result["dropped"], result["reason"], result["rule"], result["bad_joints"],
+                                           result["median"], result["scale"], result["detail"])]
+
+
 HINTS = {"no_keypoints": "are the OpenPose files where the layout expects them?",
          "no_fit": "are the fit files where the layout expects them?",
          "bad_fit": "the fits hold values that are not finite, a camera scale or head depth that is not positive",
@@ -245,5 +263,6 @@ def notes(ctx, found: dict) -> list[str]:
         said.append(f"{plural(counts['videos_empty'], 'video')} kept no frame (status empty in "
                     f"{ctx.folder('filter') / 'videos.csv'})")
     if counts["frames_in"] > counts["frames_kept"]:
-        said.append(f"why each frame was dropped: {ctx.folder('filter') / 'frames.csv'} (reason, rule, detail)")
+        said.append(f"why each frame was dropped: {ctx.folder('filter') / 'frames.csv'} (a row per run: reason, rule, "
+                    "detail; `prepare inspect VIDEO --frames` lists a video's frames)")
     return said
