@@ -599,3 +599,24 @@ def test_a_damaged_extract_file_is_never_used_and_the_next_run_makes_it_again(ch
     run_all(make_context(work), "charades", charades_raw)
     assert path.exists() and (work / "extract" / "S0002.h5").stat().st_mtime_ns == stamp  # only S0001 redone
     assert {p.name: p.read_bytes() for p in (work / "shards").glob("*.h5")} == shards_before
+
+
+def test_annotated_videos_absent_from_raw_are_one_row_each_in_frames_csv(charades_raw, tmp_path):
+    """The full Charades CSVs beside a RAW that holds a few of their videos: each absent video is rejected,
+    its annotated frames accounted for, in one row."""
+    raw, work = tmp_path / "raw", tmp_path / "work"
+    shutil.copytree(charades_raw, raw)
+    absent = 2000
+    with open(raw / "Charades_v1_train.csv", "a", encoding="utf-8") as f:
+        f.writelines(f"X{n:04d},S1,Kitchen,6,7,Yes,A person cooks.,stove,,c092 1.0 20.0,30.0\n" for n in range(absent))
+    ctx = make_context(work)
+    run(ctx, "index", "charades", raw)
+    for stage in ("extract", "filter"):
+        run(ctx, stage)
+    runs_ = rows(work / "filter" / "frames.csv")
+    away = [r for r in runs_ if r["video"].startswith("X")]
+    assert len(away) == absent and {(r["start"], r["reason"]) for r in away} == {("0", "video_rejected")}
+    assert all(int(r["end"]) == int(r["frames"]) == 900 for r in away)  # 30 s at the sample's 30 fps
+    videos = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
+    assert sum(int(v["frames"]) - int(v["kept"]) for v in videos.values()) == sum(int(r["frames"]) for r in runs_)
+    assert (work / "filter" / "frames.csv").stat().st_size < 200 * (len(runs_) + 1)  # bytes grow with the runs
