@@ -49,6 +49,12 @@ def definitions(rule: FilterParams | None = None) -> dict[str, str]:
     return {code: DEFINITIONS[code].format(**values) for code in REASONS}
 
 
+def span(start: int, end: int) -> str:
+    """Frames [start, end) as a person reads them wherever the tool shows frames in words: first–last, both
+    included, and how many ("frames 122–164 (43 frames)", "frame 70"). Tables give start and end, end excluded."""
+    return f"frame {start}" if end - start == 1 else f"frames {start}–{end - 1} ({end - start} frames)"
+
+
 def label(reason: str, rule: str = "") -> str:
     """A run's reason in words: the code, and for deviation the part of the rule when it is known."""
     return f"{reason} ({RULE_PARTS[rule]})" if rule in RULE_PARTS else reason
@@ -83,7 +89,7 @@ class Run:
     @property
     def frames(self) -> str:
         """The run's frames in words: "frames 122–164 (43 frames)", or "frame 70"."""
-        return f"frame {self.start}" if self.length == 1 else f"frames {self.start}–{self.end - 1} ({self.length} frames)"
+        return span(self.start, self.end)
 
     @property
     def label(self) -> str:

@@ -248,9 +248,9 @@ def diff(a: dict, b: dict) -> list[str]:
               if ta["frames_dropped"].get(r, 0) != tb["frames_dropped"].get(r, 0)]
     sa = {(s["video"], s["source_start"], s["source_end"]): s for s in a["sequences"]}
     sb = {(s["video"], s["source_start"], s["source_end"]): s for s in b["sequences"]}
-    lines += [f"sequence {k[0]} frames {k[1]}-{k[2]}: only in the first" for k in sorted(set(sa) - set(sb))]
-    lines += [f"sequence {k[0]} frames {k[1]}-{k[2]}: only in the second" for k in sorted(set(sb) - set(sa))]
-    lines += [f"sequence {k[0]} frames {k[1]}-{k[2]}: actions differ" for k in sorted(set(sa) & set(sb))
+    lines += [f"sequence {k[0]} {reasons.span(k[1], k[2])}: only in the first" for k in sorted(set(sa) - set(sb))]
+    lines += [f"sequence {k[0]} {reasons.span(k[1], k[2])}: only in the second" for k in sorted(set(sb) - set(sa))]
+    lines += [f"sequence {k[0]} {reasons.span(k[1], k[2])}: actions differ" for k in sorted(set(sa) & set(sb))
               if sa[k]["actions"] != sb[k]["actions"]]
     ha, hb = {s["file"]: s["sha256"] for s in a["shards"]}, {s["file"]: s["sha256"] for s in b["shards"]}
     lines += [f"shard {f}: bytes differ" if f in ha and f in hb else

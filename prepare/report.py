@@ -64,8 +64,8 @@ def relative(text: str, *folders: str | os.PathLike) -> str:
 
 
 def actions_text(actions: str, classes: dict[str, str]) -> list[str]:
-    """A segment's actions ("code start end;...") as "c097 Sitting in a chair: frames 0-80"."""
-    return [f"{named(a.label, classes)}: frames {a.start}–{a.end}" for a in segments.parse_actions(actions)]
+    """A segment's actions ("code start end;...") as "c097 Sitting in a chair: frames 0–79 (80 frames)"."""
+    return [f"{named(a.label, classes)}: {reasons.span(a.start, a.end)}" for a in segments.parse_actions(actions)]
 
 
 def named(code: str, classes: dict[str, str]) -> str:

@@ -10,6 +10,7 @@ from . import manifest, reasons
 from .errors import PrepareError
 from .pipeline import out_of_date, read_csv, selection
 from .quality import REASONS, FilterParams
+from .segments import parse_actions
 
 
 def _need(path: Path):
@@ -92,7 +93,8 @@ def video(work: str | Path, video_id: str, frames: bool = False) -> str:
               + (f"  {'frame ' + str(r.shown) + ': ' if r.varies else ''}{r.detail}" if r.detail else "") for r in runs]
     segments = [r for r in read_csv(work / "filter" / "selection.csv") if r["video"] == video_id]
     lines.append(f"segments ({len(segments)}):")
-    lines += [f"  {video_id}_{s['segment']}  frames {s['start']}-{s['end']} ({s['length']})  {s['actions'] or '-'}"
+    lines += [f"  {video_id}_{s['segment']}  {reasons.span(int(s['start']), int(s['end']))}  "
+              + ("; ".join(f"{a.label} {reasons.span(a.start, a.end)}" for a in parse_actions(s["actions"])) or "-")
               for s in segments]
     worst = sorted((r for r in runs if math.isfinite(r.worst)), key=lambda r: -r.worst)[:5]
     if worst:

@@ -48,7 +48,7 @@ def test_diff_says_where_two_builds_differ(charades_work, tmp_path):
     lines = result.output.splitlines()
     assert "parameter filter.tau: 1.0 -> 2.0" in lines and "shard train-00000.h5: bytes differ" in lines
     assert any(line.startswith("frames dropped as deviation: 111 -> ") for line in lines)
-    assert "sequence S0001 frames 0-122: only in the first" in lines
+    assert "sequence S0001 frames 0–121 (122 frames): only in the first" in lines
 
 
 def test_a_recipe_of_an_out_of_date_work_folder_is_refused(charades_work, tmp_path):

@@ -334,7 +334,7 @@ def test_the_header_and_the_values_are_for_people(charades_work, charades_raw):
     assert "<td>excluded_joints</td><td>Neck, RHip, LHip</td>" in index and "[&#39;Neck" not in index
     assert "<td>c144 Fixing their hair</td>" in index  # the class name beside its code
     assert str(charades_raw) not in index and "Charades_v1_480/S0005.mp4: OpenCV cannot open" in index
-    assert "c149 Someone is laughing: frames 2–56" in (charades_work / "reports" / "videos" / "S0001.html").read_text()
+    assert "c149 Someone is laughing: frames 2–55 (54 frames)" in (charades_work / "reports" / "videos" / "S0001.html").read_text()
 
 
 def test_a_forced_rerun_writes_the_same_pages_but_the_header(charades_work, tmp_path):
