@@ -56,3 +56,29 @@ def test_proxd_beta_alias_and_missing_keys(tmp_path):
         pickle.dump(data, f, protocol=2)
     with pytest.raises(PrepareError, match="lacks transl"):
         fits.read_proxd(tmp_path / "000.pkl")
+
+
+def _vibe_track(n=5):
+    return {"pose": np.zeros((n, 72)), "betas": np.zeros((n, 10)), "joints3d": np.zeros((n, 49, 3)),
+            "orig_cam": np.ones((n, 4)), "frame_ids": np.arange(n)}
+
+
+@pytest.mark.parametrize("tracks, problem", [
+    ({"a": _vibe_track()}, "track id 'a' is a str, expected an integer"),
+    ({(1, 2): _vibe_track()}, r"track id '\(1, 2\)' is a tuple, expected an integer"),
+    ({True: _vibe_track()}, "track id 'True' is a bool, expected an integer"),
+    ({1: {**_vibe_track(), "pose": "x" * 72}}, "track 1: pose holds str"),
+    ({1: {**_vibe_track(), "pose": np.full((5, 72), None)}}, "refused an array of Python objects"),
+    ({1: {**_vibe_track(), "frame_ids": np.zeros((5, 1), int)}}, r"frame_ids has shape \(5, 1\)"),
+    ({1: {**_vibe_track(), "frame_ids": np.arange(5) + 0.5}}, "expected \\(n,\\) whole numbers"),
+])
+def test_a_vibe_file_of_other_types_is_a_problem_of_that_file(tmp_path, tracks, problem):
+    joblib.dump(tracks, tmp_path / "vibe_output.pkl")
+    with pytest.raises(PrepareError, match=problem):
+        fits.read_vibe(tmp_path / "vibe_output.pkl")
+
+
+def test_vibe_frame_ids_stored_as_whole_floats_are_read(tmp_path):
+    joblib.dump({np.int64(2): {**_vibe_track(), "frame_ids": np.arange(5.0)}}, tmp_path / "vibe_output.pkl")
+    track, = fits.read_vibe(tmp_path / "vibe_output.pkl")
+    assert track.track_id == 2 and track.frame_ids.tolist() == [0, 1, 2, 3, 4]

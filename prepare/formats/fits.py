@@ -50,12 +50,20 @@ def read_vibe(path: str | os.PathLike, max_bytes: int = pickles.MAX_BYTES) -> li
         raise PrepareError(path, f"expected a dict of tracks, found {type(data).__name__}")
     tracks = []
     for track_id, track in data.items():
+        if isinstance(track_id, bool) or not isinstance(track_id, (int, np.integer)):
+            raise PrepareError(path, f"track id {str(track_id)[:40]!r} is a {type(track_id).__name__}, expected an integer")
         if not isinstance(track, dict):
             raise PrepareError(path, f"track {track_id!r} is a {type(track).__name__}, expected a dict")
         missing = [k for k in VIBE_KEYS if k not in track]
         if missing:
             raise PrepareError(path, f"track {track_id!r} lacks {', '.join(missing)}")
         arrays = {k: np.asarray(track[k]) for k in VIBE_KEYS}
+        for key, values in arrays.items():
+            if values.dtype.kind not in "iuf":
+                raise PrepareError(path, f"track {track_id!r}: {key} holds {values.dtype.name} values, expected numbers")
+        ids = arrays["frame_ids"]
+        if ids.ndim != 1 or not np.array_equal(ids, np.round(ids)):  # whole numbers, even when stored as floats
+            raise PrepareError(path, f"track {track_id!r}: frame_ids has shape {ids.shape}, expected (n,) whole numbers")
         n = len(arrays["frame_ids"])
         expected = {"pose": (n, POSE_SIZE["smpl"]), "betas": (n, 10), "orig_cam": (n, 4)}
         for key, shape in expected.items():
