@@ -252,6 +252,29 @@ def foreign(f: h5py.File) -> str | None:
     return None
 
 
+SMALL_TABLES = ("sequences", "actions", "classes")  # read whole on opening a shard
+INFLATION = 64  # the most a table's declared bytes may exceed the file's (compression, fill values)
+
+
+def _oversized(f: h5py.File, file_bytes: int) -> str | None:
+    """The first small table that declares more bytes than the file could hold, or whose rows do not
+    match its group's; in words. None when they are all plausible (checked before any is read)."""
+    limit = INFLATION * file_bytes + 2**20
+    for group in SMALL_TABLES:
+        rows = set()
+        for name, table in f.get(group, {}).items():
+            if not isinstance(table, h5py.Dataset):
+                continue
+            declared = table.size * table.dtype.itemsize
+            if declared > limit:
+                return (f"{group}/{name} declares shape {table.shape} ({declared / 2**30:.3g} GiB), more than a "
+                        f"shard of {file_bytes:,} bytes can hold")
+            rows.add(table.shape[0] if table.shape else None)
+        if len(rows) > 1:
+            return f"the tables of {group}/ have different numbers of rows ({', '.join(map(str, sorted(rows, key=str)))})"
+    return None
+
+
 class ShardReader:
     """Random access to the sequences of one shard, by index or name, without loading the shard.
 
@@ -275,6 +298,9 @@ class ShardReader:
                 raise PrepareError(self.path, f"{SCHEMA} schema version {version}; this reader reads versions "
                                               f"{', '.join(map(str, READS_VERSIONS))}")
             self.schema_version = version
+            oversized = _oversized(f, self.path.stat().st_size)
+            if oversized:
+                raise PrepareError(self.path, f"refused: {oversized}")
             self.attrs = {**CONVENTIONS, **f.attrs}
             self.names = list(f["sequences/name"].asstr()[:])
             self.videos = list(f["sequences/video"].asstr()[:])

@@ -203,6 +203,34 @@ def test_a_shard_that_would_read_outside_itself_is_refused_by_every_reader_and_v
         ShardFolder(folder).readers("train")
 
 
+@pytest.mark.parametrize("group, name, shape, problem", [
+    ("sequences", "betas", (2**33, 10), r"sequences/betas declares shape \(8589934592, 10\) \(320 GiB\), more than a shard"),
+    ("actions", "label", (2**40,), r"actions/label declares shape \(1099511627776,\)"),
+    ("sequences", "fps", (4,), r"the tables of sequences/ have different numbers of rows \(3, 4\)")])
+def test_a_shard_declaring_tables_it_cannot_hold_is_refused_before_reading_them(tmp_path, group, name, shape, problem):
+    from prepare.pipeline.shard import verify
+    import json
+    from prepare import manifest
+
+    folder = tmp_path / "shards"
+    folder.mkdir()
+    path = folder / "train-00000.h5"
+    shards.write(path, sequences(np.random.default_rng(0), [5, 6, 7]), [("c000", "zero"), ("c001", "one")],
+                 dataset="d", split="train", body_model="smpl")
+    with h5py.File(path, "a") as f:  # chunked: the file stays small, whatever the declared shape
+        dtype = f[f"{group}/{name}"].dtype
+        del f[f"{group}/{name}"]
+        f.create_dataset(f"{group}/{name}", shape=shape, dtype=dtype, chunks=(1024, *shape[1:]) if shape[0] > 1024 else None)
+    with pytest.raises(PrepareError, match=problem):
+        shards.ShardReader(path)
+    entry = {"file": path.name, "split": "train", "sha256": manifest.sha256_file(path), "sequences": 3, "frames": 18}
+    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "shards": [entry], "classes": [],
+                "totals": {"frames_in": 18, "frames_kept": 18, "frames_dropped": {}, "sequences": 3}}
+    (folder / "manifest.json").write_text(json.dumps(contents))
+    problems = verify(folder)
+    assert len(problems) == 1 and "refused: " in problems[0], problems
+
+
 @pytest.mark.parametrize("name", ["/etc/passwd", "../elsewhere/train-00000.h5", "sub/train-00000.h5", ".h5"])
 def test_a_manifest_naming_a_shard_outside_its_folder_is_refused(tmp_path, name):
     import json
