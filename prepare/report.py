@@ -11,9 +11,11 @@ from __future__ import annotations
 import functools
 import math
 import os
+import re
 from pathlib import Path
 
 import jinja2
+import markupsafe
 import numpy as np
 
 from . import reasons, segments
@@ -29,10 +31,23 @@ def colour(reason: str, rule: str = "") -> str:
     return RULE_COLOURS.get(rule, COLOURS[reason]) if reason == "deviation" else COLOURS[reason]
 
 
+# Characters that reorder or hide the text around them (bidirectional overrides, isolates and marks): a
+# class name or message holding one is shown with the character named, e.g. "<U+202E>", not obeyed.
+HIDDEN = re.compile("[\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]")
+
+
+def visible(value):
+    """A value as the pages show it: text with its reordering characters named (then HTML-escaped)."""
+    if isinstance(value, str) and not isinstance(value, markupsafe.Markup):
+        return HIDDEN.sub(lambda m: f"<U+{ord(m.group()):04X}>", value)
+    return value
+
+
 @functools.cache
 def _templates() -> jinja2.Environment:
     env = jinja2.Environment(loader=jinja2.PackageLoader("prepare", "templates"), autoescape=True,
-                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
+                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True,
+                             finalize=visible)
     env.filters["num"] = lambda n: f"{int(n):,}"
     env.globals.update(colour=colour, COLOURS=COLOURS, RULE_PARTS=reasons.RULE_PARTS, REASONS=REASONS)
     return env

@@ -165,6 +165,8 @@ def edited_work(charades_work, tmp_path_factory):
     absolute = f"{manifest.read_manifest(work / 'index')['raw']}/Charades_v1_480/S0005.mp4: OpenCV cannot open it"
 
     edit(work / "index" / "videos.csv", rename("id"))
+    edit(work / "index" / "classes.csv",
+         lambda row: row.update(name="Someone \u202eis laughing\u2066") if row["code"] == "c149" else None)
     edit(work / "filter" / "videos.csv", lambda row: row.update(message=absolute) if row["video"] == "S0005" else None)
     edit(work / "filter" / "videos.csv", rename("video"))
     edit(work / "filter" / "frames.csv", rename("video"))
@@ -182,6 +184,9 @@ def test_hostile_video_ids_and_messages_are_escaped(edited_work):
     page = (edited_work / "reports" / "videos" / "S0006.html").read_text()
     assert "<script>alert" not in page and "&lt;script&gt;alert(&#39;gone&#39;)&lt;/script&gt; &amp; more" in page
     assert not any("img" in p.name for p in (edited_work / "reports" / "videos").iterdir())  # no page for that id
+    pages = [edited_work / "reports" / "index.html", *(edited_work / "reports" / "videos").glob("*.html")]
+    assert not any(c in p.read_text() for p in pages for c in "\u202e\u2066")  # reordering characters are named
+    assert "Someone &lt;U+202E&gt;is laughing&lt;U+2066&gt;" in (edited_work / "reports" / "videos" / "S0001.html").read_text()
 
 
 def test_each_deviation_run_says_which_part_of_the_rule_fired(charades_work, edited_work):
