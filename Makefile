@@ -57,8 +57,11 @@ paper: $(EVAL_RAW)/.complete ## The paper's tables 2-6 and figure 5 on the evalu
 	$(PREPARE) run --dataset charades --raw $(EVAL_RAW) --work $(EVAL) --no-report $(JOBS_FLAG)
 	$(PREPARE) paper --shards $(EVAL)/shards --out $(PAPER) --profile $(PROFILE) $(if $(SUBSET),--subset-shards $(SUBSET)) $(if $(DEVICE),--device $(DEVICE))
 
-test: $(VENV)/.installed ## Run the tests
+test: $(VENV)/.installed ## Run the tests (the full suite, as CI does)
 	$(BIN)/pytest -q
+
+test-fast: $(VENV)/.installed ## The fast lane for the edit-test loop: the tests that prepare no dataset and train no model
+	$(BIN)/pytest -q -m "not slow"
 
 bench: $(VENV)/.installed ## Each stage's frames/s at 1 and 2 jobs and on a LocalCluster, warm and cold, beside the floor
 	$(BIN)/python bench/bench_prepare.py
@@ -72,4 +75,4 @@ bench-train: prepare ## Time generation (100 to 100,000 frames) and training of 
 clean: ## Remove build outputs (not .venv)
 	rm -rf build
 
-.PHONY: help setup prepare demo train paper test bench bench-scale bench-train clean
+.PHONY: help setup prepare demo train paper test test-fast bench bench-scale bench-train clean

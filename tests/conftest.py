@@ -16,6 +16,20 @@ def make_context(work: Path, overrides=(), jobs: int = 1, force: bool = False) -
     return Context(Path(work), parameters(overrides), jobs, force)
 
 
+# A test that takes one of these (directly or through another fixture) prepares a dataset or trains a
+# model: it is marked slow, and `make test-fast` (pytest -m "not slow") leaves it out; a test that does
+# such work itself carries @pytest.mark.slow.
+SLOW_FIXTURES = {"charades_raw", "prox_raw", "charades_work", "prox_work", "shards", "edited_work", "prepared",
+                 "resampled", "cluster", "trained", "trained_with_spans", "checkpoint", "recognizer", "eval_shards"}
+SLOW_FILES = {"test_paper.py", "test_make.py"}  # whole-command tests
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())) or item.path.name in SLOW_FILES:
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def charades_raw(tmp_path_factory) -> Path:
     return sample.write("charades", tmp_path_factory.mktemp("charades-raw"))

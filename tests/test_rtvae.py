@@ -318,6 +318,7 @@ def test_the_prior_is_learned_per_class_and_generation_draws_from_it():
     assert torch.allclose(gaussian_kl(mu, logvar, pm, plv), torch.distributions.kl_divergence(p, q).sum(-1), atol=1e-5)
 
 
+@pytest.mark.slow  # trains the toy model (about a minute)
 def test_the_decoder_finds_each_actions_frames_itself(tmp_path):
     """With spans withheld, RTVAE-Multi trained briefly on a toy set of three classes generates each asked
     action, in the asked order, in most of 20 draws from its prior (classes told apart by their pose)."""
