@@ -36,6 +36,17 @@ def test_refuses_arbitrary_classes_by_name(tmp_path):
         pickles.load(path)
 
 
+def test_a_class_name_with_a_line_break_is_refused_in_one_line(tmp_path):
+    def text(value: str) -> bytes:  # SHORT_BINUNICODE
+        return b"\x8c" + bytes([len(value.encode())]) + value.encode()
+
+    path = tmp_path / "fit.pkl"
+    path.write_bytes(b"\x80\x04" + text("\noblib.numpy_pickle") + text("NumpyArrayWrapper") + b"\x93.")  # STACK_GLOBAL
+    with pytest.raises(PrepareError) as info:
+        pickles.load(path)
+    assert "\n" not in str(info.value) and "refused to load '\\noblib.numpy_pickle.NumpyArrayWrapper'" in str(info.value)
+
+
 @pytest.mark.parametrize("compress", [0, 3])
 def test_loads_joblib_arrays_scalars_and_containers(tmp_path, compress):
     data = {0: {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "s": np.float64(2.5), "l": [1, (2, "x")],

@@ -49,7 +49,9 @@ class _Unpickler(numpy_pickle.NumpyUnpickler):
     def find_class(self, module: str, name: str):
         if (module, name) in ALLOWED or (module == "numpy.dtypes" and name.endswith("DType")):
             return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"refused to load {module}.{name}: only numpy arrays and builtin containers are allowed")
+        named = f"{module}.{name}"[:120]
+        named = named if named.isprintable() else repr(named)  # a name the file made up stays on one line
+        raise pickle.UnpicklingError(f"refused to load {named}: only numpy arrays and builtin containers are allowed")
 
     max_bytes = MAX_BYTES
 
