@@ -20,6 +20,12 @@ from .params import SettingError, split as split_setting
 from .pipeline import BY_NAME as STAGE_BY_NAME, StageInterrupted
 
 
+def _bad_setting(exc: SettingError):
+    """A bad setting is bad usage: one line, exit 2."""
+    click.echo(f"Error: --set {exc}", err=True)
+    raise click.exceptions.Exit(2) from None
+
+
 def _domain_errors(fn):
     """Library errors become one-line messages with exit status 1; a bad setting is bad usage (exit 2)."""
     @functools.wraps(fn)
@@ -32,8 +38,7 @@ def _domain_errors(fn):
             logging.getLogger("prepare").info("%s", exc.details.rstrip())
             raise click.ClickException(f"{exc} (nothing was recorded; rerun to redo it, -v for the traceback)") from None
         except SettingError as exc:
-            click.echo(f"Error: --set {exc}", err=True)
-            raise click.exceptions.Exit(2) from None
+            _bad_setting(exc)
         except StageInterrupted as exc:  # Ctrl-C: as a shell reports SIGINT
             click.echo(str(exc), err=True)
             raise click.exceptions.Exit(130) from None
@@ -99,9 +104,8 @@ def _trainer_settings(ctx, param, value):
     from .params import load_trainer
     try:
         load_trainer(list(value))
-    except SettingError as exc:  # as _domain_errors says it
-        click.echo(f"Error: --set {exc}", err=True)
-        raise click.exceptions.Exit(2) from None
+    except SettingError as exc:
+        _bad_setting(exc)
     return value
 
 
