@@ -1,7 +1,8 @@
 """Benchmark of the preparation pipeline on a larger generated sample (``make bench``).
 
 Prints frames per second for each stage and the whole run at --jobs 1 and 2 and on a LocalCluster of
-2 Dask workers, beside the floor of merely reading and parsing the same keypoint files; warm (medians
+2 Dask workers, beside the floor of merely reading and parsing the same keypoint files and the contract
+floor (that, loading every fit file and writing the shards' bytes once: what any run must do); warm (medians
 of runs in alternation) and cold (after dropping the page cache, as root); the report's rate beside the
 pipeline's; the time of a no-op rerun; and peak memory at two dataset sizes (it should not grow with
 the dataset).
@@ -62,6 +63,27 @@ def parse_floor(raw: Path) -> tuple[int, float]:
     return frames, time.perf_counter() - started
 
 
+def contract_floor(raw: Path, shard_bytes: int) -> tuple[int, float]:
+    """Frames per second of what any run must do, one core: parse every keypoint file (as ``parse_floor``), load
+    every fit file (through the restricted unpickler, as the tool must) and write the shards' bytes once."""
+    from prepare.formats import pickles
+
+    frames, parsing = parse_floor(raw)
+    started = time.perf_counter()
+    for path in sorted((raw / "vibe").glob("*/*.pkl")):
+        pickles.load(path)
+    loading = time.perf_counter() - started
+    started = time.perf_counter()
+    target = BUILD / "floor.bin"
+    block = os.urandom(1 << 22)
+    with open(target, "wb") as out:
+        for _ in range(shard_bytes // len(block)):
+            out.write(block)
+        out.write(block[:shard_bytes % len(block)])
+    target.unlink()
+    return frames, parsing + loading + time.perf_counter() - started
+
+
 def cannot_drop_caches() -> str | None:
     """Why the page cache cannot be dropped here (cold runs are then skipped), or None."""
     if os.geteuid() != 0:
@@ -99,8 +121,9 @@ def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
             timings[stage.name] = time.perf_counter() - t
     timings["run"] = sum(timings[s] for s in PREPARATION)
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
+    shard_bytes = sum(p.stat().st_size for p in (Path(work) / "shards").glob("*.h5"))
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
-    print(json.dumps({"timings": timings, "frames": frames, "peak_mb": peak / 1024}))
+    print(json.dumps({"timings": timings, "frames": frames, "shard_bytes": shard_bytes, "peak_mb": peak / 1024}))
 
 
 def measure(raw: Path, jobs: int, scheduler: str = "", cold: bool = False) -> dict:
@@ -151,12 +174,14 @@ def main() -> None:
     load_before = os.getloadavg()
     parse_floor(large)  # not counted: the warm runs should find the keypoint files in the page cache
     # The machine may be shared: the configurations run in alternation, and each figure is a median.
-    floors, trials = [], {name: [] for name in CONFIGS}
+    floors, contract, trials = [], [], {name: [] for name in CONFIGS}
     for _ in range(args.repeats):
         frames_read, seconds = parse_floor(large)
         floors.append(frames_read / seconds)
         for name, (jobs, scheduler) in CONFIGS.items():
             trials[name].append(measure(large, jobs, scheduler))
+        frames_read, seconds = contract_floor(large, trials["jobs 1"][-1]["shard_bytes"])
+        contract.append(frames_read / seconds)
     runs = {name: typical(found) for name, found in trials.items()}
     no_cold = cannot_drop_caches()
     cold, cold_floor = {}, None
@@ -186,7 +211,11 @@ def main() -> None:
         pairs = median([a["timings"][stage] / b["timings"][stage] for a, b in zip(trials["jobs 1"], trials["jobs 2"])])
         print(f"{stage:<10}" + "".join(f"{v:>14,.0f}" for v in [*warm, *chilled]) + f"{pairs:>9.2f}x")
     whole = frames / runs["jobs 1"]["timings"]["run"]
-    print(f"\nwhole run (index to shard), jobs 1: {whole:,.0f} frames/s = {whole / floor:.2f} x the read + parse floor")
+    must = median(contract)
+    print(f"\ncontract floor (one core: parse every keypoint file, load every fit file, write the shard bytes once): "
+          f"{must:,.0f} frames/s (runs: {', '.join(f'{f:,.0f}' for f in contract)})")
+    print(f"whole run (index to shard), jobs 1: {whole:,.0f} frames/s = {whole / must:.2f} x the contract floor "
+          f"({whole / floor:.2f} x the read + parse floor)")
     if cold:
         for stage in ("extract", "run"):
             rate = frames / cold["jobs 1"]["timings"][stage]

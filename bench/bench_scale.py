@@ -5,7 +5,12 @@ links, so that the disk holds one copy of the raw files whatever the size (the r
 frames as the disk allows, up to ``--frames``: the work folder needs about 2 kB a frame. It is prepared
 (index to shard) at --jobs 1 and 2 and, for the memory, at half the size; printed: frames/s, the peak
 memory of the main process and of the largest worker at both sizes (it should not grow with the dataset),
-and the time 8M frames would take at 1, 2 and 16 workers.
+the time 8M frames would take at 1, 2 and 16 workers, and WORK's size per stage at the full size.
+
+Then a Charades-sized index: the full real Charades CSVs (9,848 annotated videos; ``--charades-csvs``)
+beside the bench sample's videos, prepared to the report: each absent video is one rejection, and what
+that costs is printed: the time and WORK's size per stage, and the report's index (its size, and the
+time headless Chromium takes to load it, where Chromium is installed).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from bench_prepare import BUILD, PREPARATION, parse_floor, raw_dataset  # noqa: 
 
 WORK_BYTES_PER_FRAME = 2000  # extract files, shards, filter tables
 TARGET = 8_000_000
+CHARADES_CSVS = Path(__file__).resolve().parents[2] / "shared" / "samples" / "real" / "charades"
 
 
 def _ids(csv_path: Path) -> list[dict]:
@@ -72,41 +78,92 @@ def scaled_raw(base: Path, copies: int) -> Path:
     return raw
 
 
-def child(raw: str, work: str, jobs: int) -> None:
-    """Prepare RAW into WORK (index to shard) in this process; print timings and peak memory as JSON."""
+def charades_sized(base: Path, csvs: Path) -> Path:
+    """``base``'s videos (hard links) with the full real Charades CSVs appended to its annotations."""
+    raw = BUILD / "charades-sized"
+    if (raw / ".complete").exists():
+        return raw
+    shutil.rmtree(raw, ignore_errors=True)
+    print(f"linking {base} beside the annotations of {csvs} into {raw} ...", file=sys.stderr)
+    shutil.copytree(base, raw, copy_function=os.link, ignore=shutil.ignore_patterns(".complete"))
+    for split in ("train", "test"):
+        rows = (csvs / f"Charades_v1_{split}.csv").read_text(encoding="utf-8").splitlines(keepends=True)[1:]
+        target = raw / f"Charades_v1_{split}.csv"
+        text = target.read_text(encoding="utf-8")
+        target.unlink()  # a hard link to base's file: written anew, not through the link
+        target.write_text(text + "".join(rows), encoding="utf-8")
+    (raw / ".complete").touch()
+    return raw
+
+
+def stage_sizes(work: Path) -> dict[str, int]:
+    """Bytes per stage folder of WORK (a link to a generation: the generation's)."""
+    from prepare.pipeline import STAGES
+
+    return {stage.folder: sum(p.stat().st_size for p in (work / stage.folder).resolve().rglob("*") if p.is_file())
+            for stage in STAGES if (work / stage.folder).exists()}
+
+
+def sizes_line(sizes: dict[str, int]) -> str:
+    beyond = sum(sizes.values()) - sizes["shards"] - sizes["extract"]
+    return (f"WORK {sum(sizes.values()) / 1e6:,.1f} MB: " + ", ".join(f"{k} {v / 1e6:,.1f} MB" for k, v in sizes.items())
+            + f"; beyond the shards and the extract files: {beyond / 1e6:,.1f} MB = {beyond / sizes['shards']:.1%} "
+            f"of the shards (extract files: {sizes['extract'] / sizes['shards']:.2f} x the shards)")
+
+
+def chromium_load(page: Path) -> float | None:
+    """Seconds headless Chromium takes to load ``page`` and give its DOM, or None without Chromium."""
+    found = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+    if found is None:
+        return None
+    started = time.perf_counter()
+    subprocess.run([found, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", page.resolve().as_uri()],
+                   capture_output=True, check=True, timeout=600)
+    return time.perf_counter() - started
+
+
+def child(raw: str, work: str, jobs: int, until: int = len(PREPARATION)) -> None:
+    """Prepare RAW into WORK (index to shard, or to ``until`` stages) in this process; print timings, peak
+    memory and WORK's size per stage as JSON."""
     from prepare import executor
     from prepare.pipeline import STAGES, Context, parameters, run
 
     ctx = Context(Path(work), parameters(), jobs)
     stages = {}
     with executor.backend(None, jobs):  # one pool for every stage, as a command has
-        for stage in STAGES[: len(PREPARATION)]:
+        for stage in STAGES[:until]:
             started = time.perf_counter()
             run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
             stages[stage.name] = time.perf_counter() - started
-    seconds = sum(stages.values())
+    seconds = sum(stages[s] for s in PREPARATION)
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
-    print(json.dumps({"seconds": seconds, "stages": stages, "frames": frames,
+    print(json.dumps({"seconds": seconds, "stages": stages, "frames": frames, "sizes": stage_sizes(Path(work)),
                       "main_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                       "worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
 
 
-def measure(raw: Path, jobs: int) -> dict:
+def measure(raw: Path, jobs: int, until: int = len(PREPARATION), keep: bool = False) -> dict:
     work = BUILD / f"work-{raw.name}-j{jobs}"
     shutil.rmtree(work, ignore_errors=True)
-    done = subprocess.run([sys.executable, __file__, "--child", str(raw), str(work), str(jobs)],
+    done = subprocess.run([sys.executable, __file__, "--child", str(raw), str(work), str(jobs), str(until)],
                           capture_output=True, text=True, check=True)
-    shutil.rmtree(work, ignore_errors=True)
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    if keep:
+        result["work"] = str(work)
+    else:
+        shutil.rmtree(work, ignore_errors=True)
+    return result
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--frames", type=int, default=1_000_000, help="frames wanted (at most; the disk decides)")
-    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--charades-csvs", type=Path, default=CHARADES_CSVS,
+                        help="a folder with the full Charades_v1_train.csv and _test.csv (the Charades-sized index)")
+    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        child(args.child[0], args.child[1], int(args.child[2]))
+        child(args.child[0], args.child[1], int(args.child[2]), int(args.child[3]))
         return
     base = raw_dataset(126)
     base_frames = sum(len(os.listdir(base / "openpose" / v)) for v in os.listdir(base / "openpose"))
@@ -138,6 +195,22 @@ def main() -> None:
           f"{two['worker_mb']:.0f} MB)")
     print(f"8M frames: jobs 1 {TARGET / rate[1] / 60:.1f} min, jobs 2 {TARGET / rate[2] / 60:.1f} min, 16 workers "
           f"about {at16 / 60:.1f} min (Amdahl's law with the serial share {serial:.2f} that jobs 1 and 2 imply)")
+    print(f"at {one['frames']:,} frames, {sizes_line(one['sizes'])}")
+    if not (args.charades_csvs / "Charades_v1_train.csv").exists():
+        print(f"Charades-sized index: skipped (no Charades_v1_train.csv in {args.charades_csvs}; --charades-csvs)")
+        return
+    sized = measure(charades_sized(base, args.charades_csvs), 2, until=len(PREPARATION) + 1, keep=True)
+    work = Path(sized.pop("work"))
+    index = work / "reports" / "index.html"
+    with open(work / "index" / "videos.csv", encoding="utf-8") as f:
+        annotated = sum(1 for _ in f) - 1
+    loaded = chromium_load(index)
+    print(f"\nCharades-sized index: {annotated:,} annotated videos, {sized['frames']:,} frames of them in RAW "
+          f"(jobs 2): " + ", ".join(f"{k} {v:.1f} s" for k, v in sized["stages"].items()))
+    print(f"{sizes_line(sized['sizes'])}; frames.csv {(work / 'filter' / 'frames.csv').stat().st_size / 1e6:.1f} MB, "
+          f"the report's index {index.stat().st_size / 1e6:.1f} MB, "
+          + (f"loaded by headless Chromium in {loaded:.1f} s" if loaded is not None else "no Chromium to load it"))
+    shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -49,21 +49,27 @@ def _domain_errors(fn):
 
 
 def _context(work, overrides, jobs=None, force=False, body_models=None, config=None, scheduler=None, raw=None,
-             stage=None):
+             stage=None, keep=True):
     """The run's context; ``stage``: a single-stage command, which refuses a --set of another stage (that
-    stage's outputs are read as they were made, so the setting would apply nowhere)."""
+    stage's outputs are read as they were made, so the setting would apply nowhere). The settings start from
+    those WORK keeps (``WORK/params.toml``), and are kept there when ``keep``: saying which changed."""
     from .executor import backend, default_jobs
+    from .params import KEPT, keep as keep_settings
     from .pipeline import Context, parameters
-    params = parameters(overrides, config)  # every value checked first
+    params = parameters(overrides, config, work)  # every value checked first
     for text in overrides if stage else ():
         other = split_setting(text)[0].partition(".")[0]
         if other != stage:
             raise SettingError(f"{text}: `prepare {stage}` runs the {stage} stage alone, on {other}'s outputs as they "
                                f"were made; change it with `prepare {other} --set` or `prepare run --set`")
+    changed = keep_settings(Path(work), params) if keep else []
+    if changed:
+        click.echo(f"{Path(work) / KEPT}: {', '.join(changed)} (kept: the next runs in this WORK start from it)",
+                   err=True)
     if scheduler:  # workers elsewhere resolve paths against their own folder: give them absolute ones
         work, body_models = Path(work).resolve(), body_models and os.path.abspath(body_models)
     ctx = Context(Path(work), params, jobs or default_jobs(), force, body_models,
-                  say=lambda message: click.echo(message, err=True), scheduler=scheduler)
+                  say=_say, scheduler=scheduler)
     # the command's per-video work runs on Dask, or on one process pool, until it ends
     shared = ctx.shared_folders(raw) if scheduler else ()
     click.get_current_context().with_resource(backend(scheduler, ctx.jobs, shared))
@@ -148,6 +154,22 @@ class Commands(click.Group):
 
 
 HELP_VERBOSE = "Say why each stage is redone, and log warnings about individual files."
+HELP_QUIET = "No progress bars or progress lines: only warnings, errors and where the results are."
+
+
+def _say(message: str) -> None:
+    """A progress line, on stderr (none with -q)."""
+    from .executor import quiet
+    if not quiet():
+        click.echo(message, err=True)
+
+
+def _quiet(ctx, param, value):
+    if value:
+        from .executor import QUIET
+        before = os.environ.get(QUIET)
+        os.environ[QUIET] = "1"  # workers inherit it; the command's end restores it (a program may call main twice)
+        ctx.call_on_close(lambda: os.environ.update({QUIET: before}) if before is not None else os.environ.pop(QUIET))
 
 
 def _verbosity(verbose: bool) -> None:
@@ -161,20 +183,21 @@ def _verbosity(verbose: bool) -> None:
 @click.group(cls=Commands, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 120})
 @click.version_option(__version__, prog_name="prepare")
 @click.option("-v", "--verbose", is_flag=True, help=HELP_VERBOSE)
+@click.option("-q", "--quiet", is_flag=True, expose_value=False, is_eager=True, callback=_quiet, help=HELP_QUIET)
 def main(verbose):
     """Turn action-recognition recordings into clean multi-action motion shards.
 
     Stages: index -> extract -> filter -> shard -> report (run them all with `prepare run`).
-    Every command takes -v, before or after its name.
+    Every command takes -v and -q, before or after its name.
     Example: prepare run --dataset charades --raw RAW --work WORK
     """
     _verbosity(verbose)
 
 
 def _report(result, work):
-    click.echo(f"{result.stage}: {'up to date' if result.skipped else 'done'}", err=True)
+    _say(f"{result.stage}: {'up to date' if result.skipped else 'done'}")
     for note in result.notes:
-        click.echo(f"  {note}", err=True)
+        _say(f"  {note}")
     _warn_out_of_date(work)
 
 
@@ -238,7 +261,7 @@ def _stage_command(name, doc, dry_run=False):
     @_domain_errors
     def command(work, config, overrides, jobs, scheduler, force, body_models, dry_run=False, plot=None):
         from .pipeline import run as run_stage
-        ctx = _context(work, overrides, jobs, force, body_models, config, scheduler, stage=name)
+        ctx = _context(work, overrides, jobs, force, body_models, config, scheduler, stage=name, keep=not dry_run)
         if plot is not None and not dry_run:
             raise click.UsageError("--plot goes with --dry-run")
         if dry_run:
@@ -283,7 +306,7 @@ def run(dataset, raw, work, config, overrides, jobs, scheduler, force, body_mode
     """
     from . import recipe as recipes
     from .executor import default_jobs
-    from .pipeline import run_all
+    from .pipeline import BY_NAME, run_all
     wanted = None
     if recipe is not None:
         if config is not None:
@@ -303,7 +326,9 @@ def run(dataset, raw, work, config, overrides, jobs, scheduler, force, body_mode
     results = run_all(_context(work, overrides, jobs, force, body_models, config, scheduler, raw), dataset, raw,
                       "shard" if no_report else until)
     if results[-1].stage == "report":
-        click.echo(f"report: {results[-1].manifest['index']}", err=True)
+        # in this WORK (the manifest names the folder it was written in, which a copied WORK is not)
+        click.echo(f"report: {Path(work) / BY_NAME['report'].folder / Path(results[-1].manifest['index']).name}",
+                   err=True)
     _warn_out_of_date(work)
     if wanted is not None and results[-1].stage in ("shard", "report"):
         differs = recipes.compare_shards(wanted, work)
@@ -358,39 +383,33 @@ def diff(first, second):
 @click.argument("stage", required=False, type=click.Choice([*STAGE_BY_NAME, "train"]))
 @config_option
 @set_option
+@click.option("--work", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="A work folder: its kept settings (WORK/params.toml) come after the stage files.")
 @_domain_errors
-def params(stage, config, overrides):
-    """Print the resolved stage settings and where each comes from (stage file, --config or --set);
-    `params train`: the trainer's (stages/train.toml, then --set model.KEY=VALUE or train.KEY=VALUE).
+def params(stage, config, overrides, work):
+    """Print the resolved stage settings and where each comes from (stage file, --config or --set).
 
-    Example: prepare params filter --set filter.tau=1.5
+    With --work, a WORK's kept settings (WORK/params.toml) come after the stage files. `params train`: the
+    trainer's (stages/train.toml, then --set model.KEY=VALUE or train.KEY=VALUE).
+
+    Example: prepare params filter --work WORK --set filter.tau=1.5
     """
+    from .params import toml_value
     if stage == "train":
         from .params import load_trainer, split
-        if config is not None:
-            raise click.UsageError("--config holds stage settings; the trainer's are changed with --set")
+        if config is not None or work is not None:
+            raise click.UsageError("--config and --work hold stage settings; the trainer's are changed with --set")
         given = {split(text)[0].rpartition(".")[2] for text in overrides}
         for table, entries in load_trainer(overrides).items():
             for key, value in entries.items():
-                click.echo(f"{table}.{key} = {_toml(value)}    # {'--set' if key in given else 'stages/train.toml'}")
+                click.echo(f"{table}.{key} = {toml_value(value)}    # {'--set' if key in given else 'stages/train.toml'}")
         return
     from .params import resolve
-    values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config)
+    values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config, work)
     for name in [stage] if stage else list(STAGE_BY_NAME):
         for key, value in values[name].items():
             if key != "version":
-                click.echo(f"{name}.{key} = {_toml(value)}    # {sources[name][key]}")
-
-
-def _toml(value) -> str:
-    """A value as it is written in a settings file and after --set."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return f'"{value}"'
-    if isinstance(value, list):
-        return "[" + ", ".join(map(_toml, value)) + "]"
-    return repr(value)
+                click.echo(f"{name}.{key} = {toml_value(value)}    # {sources[name][key]}")
 
 
 @main.command()
@@ -442,7 +461,7 @@ def train(shards, out, model, steps, overrides, device, resume, force):
     _warn_out_of_date(Path(shards).parent)
     try:
         trainer.train(shards, out, model, steps, list(overrides), device, resume,
-                      say=lambda message: click.echo(message, err=True), progress=True, force=force)
+                      say=_say, progress=True, force=force)
     except trainer.Interrupted as stopped:
         click.echo(str(stopped), err=True)
         raise click.exceptions.Exit(130) from None
@@ -493,7 +512,7 @@ def generate(checkpoint, actions, frames, chunk, out, fmt, preview, seed, device
             raise PrepareError(target.parent, "the output folder does not exist")
     names, ends, frames = gen.parse_actions(actions, frames)
     motion = gen.generate(checkpoint, names, frames, seed, device, chunk, ends)
-    export.write(out, motion, fmt, body_models, say=lambda message: click.echo(message, err=True))
+    export.write(out, motion, fmt, body_models, say=_say)
     spans = ", ".join(f"{code} {start}-{end}" for code, start, end in
                       zip(motion["actions"], [0, *motion["ends"][:-1]], motion["ends"]))
     click.echo(f"wrote {frames} frames of {spans} ({motion['timing']} timing) to {out}", err=True)
@@ -522,7 +541,7 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
     """
     from .rtvae.recognition import RECOGNIZER, train_recognizer as fit
     fit(shards, out, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, num_frames=frames,
-        say=lambda message: click.echo(message, err=True))
+        say=_say)
     click.echo(f"recogniser: {out / RECOGNIZER}", err=True)
 
 
@@ -574,7 +593,7 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
         from .rtvae import evaluate as protocol
         result = protocol.evaluate(checkpoint, recognizer, shards, frames, device, repetitions=repetitions, seed=seed,
                                    match=match, timing=timing, latents=latents, min_segment=min_segment,
-                                   say=lambda message: click.echo(message, err=True))
+                                   say=_say)
         click.echo(protocol.format_results(result))
     if json_path is not None:
         from .manifest import write_json
@@ -609,7 +628,7 @@ def paper(shards, out, subset_shards, overrides, profile, jobs, device):
     """
     from .rtvae.paper import run as regenerate
     regenerate(shards, out, list(overrides), subset_shards, device, jobs,
-               say=lambda message: click.echo(message, err=True), profile=profile)
+               say=_say, profile=profile)
 
 
 @main.command()
@@ -636,9 +655,11 @@ def _verbose_after_the_command(ctx, param, value):
         _verbosity(True)
 
 
-for _command in main.commands.values():  # -v after the subcommand too: prepare filter --work W -v
+for _command in main.commands.values():  # -v and -q after the subcommand too: prepare filter --work W -v
     _command.params.append(click.Option(["-v", "--verbose"], is_flag=True, expose_value=False, is_eager=True,
                                         callback=_verbose_after_the_command, help=HELP_VERBOSE))
+    _command.params.append(click.Option(["-q", "--quiet"], is_flag=True, expose_value=False, is_eager=True,
+                                        callback=_quiet, help=HELP_QUIET))
 
 
 if __name__ == "__main__":

@@ -110,12 +110,19 @@ def _checked(results, label: str):
         yield result
 
 
-def progress(iterable, total: int, label: str, show: bool | None = None):
-    """A progress bar on a terminal, nothing otherwise."""
+QUIET = "PREPARE_QUIET"  # set to 1 (`prepare -q`): no progress bars, in this process and its workers
+
+
+def quiet() -> bool:
+    return os.environ.get(QUIET) == "1"
+
+
+def progress(iterable, total: int, label: str, show: bool | None = None, unit: str = "video"):
+    """A progress bar on a terminal (or where ``show``), nothing otherwise or when ``quiet()``."""
     from tqdm import tqdm
 
-    disable = not sys.stderr.isatty() if show is None else not show
-    return tqdm(iterable, total=total, desc=label, unit="video", disable=disable, leave=False)
+    disable = quiet() or (not sys.stderr.isatty() if show is None else not show)
+    return tqdm(iterable, total=total, desc=label, unit=unit, disable=disable, leave=False, file=sys.stderr)
 
 
 def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
@@ -216,6 +223,18 @@ def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str
 
 _ACTIVE: list[_Pool | _Dask] = []
 os.register_at_fork(after_in_child=_ACTIVE.clear)  # a forked worker runs its items itself, on no backend
+
+
+def _one_torch_thread() -> None:
+    """In a forked worker of a process that has used torch (a notebook that trained, then prepares): torch runs
+    one thread. The parent's OpenMP threads are not copied into the child, and its first parallel region
+    (smplx making a body model) would wait for them forever; the parallelism is the workers'."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
+os.register_at_fork(after_in_child=_one_torch_thread)
 
 
 class _Pool:

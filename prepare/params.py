@@ -9,6 +9,7 @@ allowed; the command line turns it into a usage error (exit 2).
 from __future__ import annotations
 
 import difflib
+import json
 import math
 import tomllib
 from dataclasses import dataclass
@@ -212,28 +213,42 @@ def _checked(table: str, values: dict, path) -> dict:
         raise PrepareError(path, f"bad value {exc}") from None
 
 
-def load(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = (), config=None) -> dict[str, dict]:
-    """Resolved parameters of the named stages: their files, then a run's ``config`` file (TOML, one table
-    per stage), then ``stage.key=value`` overrides."""
-    return resolve(stages, overrides, config)[0]
+def load(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = (), config=None,
+         work: Path | None = None) -> dict[str, dict]:
+    """Resolved parameters of the named stages: their files, then the settings ``work`` keeps (``KEPT``), then a
+    run's ``config`` file (TOML, one table per stage), then ``stage.key=value`` overrides."""
+    return resolve(stages, overrides, config, work)[0]
 
 
-def resolve(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = (),
-            config=None) -> tuple[dict[str, dict], dict[str, dict]]:
-    """``load``'s parameters, and where each value came from: the stage file, the config file or --set."""
-    params = {stage: _checked(stage, _read(stage), STAGE_FILES / f"{stage}.toml") for stage in stages}
+KEPT = "params.toml"  # in a WORK folder: the settings it was last built with, where they differ from the stage files
+
+
+def defaults(stages: tuple[str, ...]) -> dict[str, dict]:
+    """The stage files' values."""
+    return {stage: _checked(stage, _read(stage), STAGE_FILES / f"{stage}.toml") for stage in stages}
+
+
+def resolve(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = (), config=None,
+            work: Path | None = None) -> tuple[dict[str, dict], dict[str, dict]]:
+    """``load``'s parameters, and where each value came from: the stage file, WORK's kept settings, the config
+    file or --set."""
+    params = defaults(stages)
     sources = {stage: {k: f"stages/{stage}.toml" for k in params[stage]} for stage in stages}
+    kept = Path(work) / KEPT if work is not None else None
+    layers = [(read_toml(kept, ""), kept, str(kept))] if kept is not None and kept.is_file() else []
     if config is not None:  # a settings file, or tables given whole (a recipe's)
-        tables = config if isinstance(config, dict) else read_toml(Path(config), "run settings file not found")
+        layers.append((config, None, "the recipe") if isinstance(config, dict) else
+                      (read_toml(Path(config), "run settings file not found"), config, str(config)))
+    for tables, path, origin in layers:
         for stage, table in tables.items():
             if not isinstance(table, dict):
-                raise PrepareError(config, f"{stage} = ...: expected a table per stage, e.g. [filter] tau = 1.5")
+                raise PrepareError(path, f"{stage} = ...: expected a table per stage, e.g. [filter] tau = 1.5")
             for name, value in table.items():
                 try:
                     _put(params, stage, name, value, stages)
                 except SettingError as exc:
-                    raise PrepareError(None if isinstance(config, dict) else config, str(exc)) from None
-                sources[stage][name] = "the recipe" if isinstance(config, dict) else str(config)
+                    raise PrepareError(path, str(exc)) from None
+                sources[stage][name] = origin
     for text in overrides:
         key, value = split(text)
         stage, _, name = key.partition(".")
@@ -244,6 +259,41 @@ def resolve(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = ()
         raise SettingError(f"shard.smooth_order={shard['smooth_order']}: must be smaller than shard.smooth_window "
                            f"({shard['smooth_window']})")
     return params, sources
+
+
+def keep(work: Path, params: dict[str, dict]) -> list[str]:
+    """Write ``work``'s kept settings: each of ``params`` that differs from its stage file. Returns one line per
+    setting that this changes (``filter.tau 1.0 -> 0.5``); the file is rewritten only then."""
+    from .manifest import write_text
+
+    base = defaults(tuple(params))
+    path = Path(work) / KEPT
+    before = read_toml(path, "") if path.is_file() else {}
+    after = {stage: {k: v for k, v in values.items() if k != "version" and v != base[stage][k]}
+             for stage, values in params.items()}
+    changed = [f"{stage}.{k} {toml_value(before.get(stage, {}).get(k, base[stage][k]))} -> {toml_value(values[k])}"
+               for stage, values in params.items() for k in values
+               if k != "version" and before.get(stage, {}).get(k, base[stage][k]) != values[k]]
+    if changed:
+        lines = ["# The settings this WORK was last built with, where they differ from stages/*.toml. `prepare run`",
+                 "# and the stage commands start from them; --set or --config changes them (delete this file to go",
+                 "# back to the stage files)."]
+        for stage, values in after.items():
+            if values:
+                lines += ["", f"[{stage}]", *(f"{k} = {toml_value(v)}" for k, v in values.items())]
+        write_text(path, "\n".join(lines) + "\n")
+    return changed
+
+
+def toml_value(value) -> str:
+    """A value as it is written in a settings file and after --set."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)  # a TOML basic string, escapes and all
+    if isinstance(value, list):
+        return "[" + ", ".join(map(toml_value, value)) + "]"
+    return repr(value)
 
 
 def _did_you_mean(name: str, known) -> str:

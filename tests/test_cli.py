@@ -1,4 +1,5 @@
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -157,6 +158,57 @@ def test_the_shards_record_the_settings_their_inputs_were_made_with(charades_wor
     recorded = json.loads((work / "shards" / "manifest.json").read_text())["parameters"]
     assert recorded["filter"]["tau"] == 1.0 and recorded["shard"]["compression"] == "gzip"
     assert recorded["filter"] == json.loads((work / "filter" / "_manifest.json").read_text())["parameters"]
+
+
+def test_a_work_keeps_its_settings_so_that_the_suggested_prepare_run_does_not_undo_them(charades_work, charades_raw,
+                                                                                         tmp_path):
+    """As DVC keeps params.yaml beside its pipeline: a --set is kept in WORK/params.toml, `prepare run` (which the
+    out-of-date warning suggests) starts from it, `prepare params --work` shows it, and setting a value back to the
+    stage file's removes it."""
+    runner = CliRunner()
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    kept = work / "params.toml"
+    result = runner.invoke(cli.main, ["filter", "--work", str(work), "--set", "filter.tau=0.5"], catch_exceptions=False)
+    assert result.exit_code == 0
+    assert f"{kept}: filter.tau 1.0 -> 0.5 (kept: the next runs in this WORK start from it)" in result.output
+    assert "[filter]\ntau = 0.5\n" in kept.read_text()
+    run = ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work", str(work)]
+    result = runner.invoke(cli.main, run, catch_exceptions=False)
+    assert result.exit_code == 0 and "params.toml" not in result.output
+    assert "filter   up to date" in result.output and "shard    done" in result.output
+    assert json.loads((work / "filter" / "_manifest.json").read_text())["parameters"]["tau"] == 0.5
+    shown = runner.invoke(cli.main, ["params", "filter", "--work", str(work)], catch_exceptions=False).output
+    assert f"filter.tau = 0.5    # {kept}" in shown and "filter.min_length = 30    # stages/filter.toml" in shown
+    result = runner.invoke(cli.main, [*run, "--set", "filter.tau=1.0"], catch_exceptions=False)
+    assert f"{kept}: filter.tau 0.5 -> 1.0 (kept" in result.output and "filter   done" in result.output
+    assert "tau" not in kept.read_text()
+    dry = runner.invoke(cli.main, ["filter", "--work", str(work), "--set", "filter.tau=3", "--dry-run"],
+                        catch_exceptions=False)
+    assert dry.exit_code == 0 and "params.toml" not in dry.output and "tau" not in kept.read_text()
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_quiet_leaves_only_warnings_and_where_the_results_are(charades_work, charades_raw, tmp_path, where):
+    from prepare import executor
+
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    args = ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work", str(work)]
+    loud = CliRunner().invoke(cli.main, args, catch_exceptions=False)
+    quiet = CliRunner().invoke(cli.main, ["-q", *args] if where == "before" else [*args, "-q"], catch_exceptions=False)
+    assert loud.exit_code == quiet.exit_code == 0
+    assert "index    up to date" in loud.output and "rejected" in loud.output
+    assert quiet.output.splitlines() == [f"report: {work / 'reports' / 'index.html'}"]
+    assert executor.QUIET not in os.environ  # the command's end restores the environment
+    with executor.progress(range(3), 3, "videos", show=True) as shown:
+        assert not shown.disable
+    os.environ[executor.QUIET] = "1"
+    try:
+        with executor.progress(range(3), 3, "videos", show=True) as hidden:
+            assert hidden.disable
+    finally:
+        del os.environ[executor.QUIET]
 
 
 def test_run_until_a_stage_stops_there(charades_raw, tmp_path):

@@ -114,3 +114,15 @@ def test_the_core_install_does_not_import_dask_without_the_scheduler_option(char
               "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))\n")
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]"
+
+
+def test_workers_forked_after_torch_ran_threads_do_not_hang_in_torch():
+    """A process that trained (torch's OpenMP threads running), then prepares AMASS (smplx in forked workers):
+    a worker's first parallel torch op would wait forever for threads that were not forked with it."""
+    script = ("import torch\nfrom prepare import executor\n"
+              "torch.set_num_threads(2)\na = torch.randn(1500, 1500)\n(a @ a).sum()\n"
+              "def work(n):\n    b = torch.randn(1500, 1500)\n    return n + int((b @ b).shape[0])\n"
+              "print(executor.run(work, [0, 1, 2, 3], jobs=2))\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[1500, 1501, 1502, 1503]"

@@ -1,6 +1,7 @@
 """`prepare paper` end to end at a toy size: every table and panel is written, and a rerun does no work."""
 
 import csv
+import re
 
 from click.testing import CliRunner
 
@@ -18,7 +19,7 @@ def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work
     said = []
     # The gpu profile's plumbing, at a toy size on the CPU: its file goes under the settings, --set over it.
     result = paper.run(shards, out, TOY, subset_shards=shards, jobs=2, say=said.append, profile="gpu")
-    assert any(m.startswith("trained") and m.endswith("RTVAE-Multi, seed 0") for m in said)
+    assert any(re.fullmatch(r"trained \d+/\d+: RTVAE-Multi, seed 0 \(\d+ s\)", m) for m in said)  # with its seconds
     timed = [f"{v}{'' if v in paper.TAKES_SPANS else ' ' + paper.NOT_TIMED}" for v in paper.TIMED]
     for name, variants in {"table2": paper.MULTI, "table2_timed": timed, "table3": paper.SINGLE,
                            "table4": paper.ABLATIONS, "table5": paper.ABLATIONS, "table6": paper.MULTI,

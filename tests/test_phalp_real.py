@@ -134,7 +134,7 @@ def test_a_real_file_keeps_its_fitted_frames_through_extract_and_the_filter_rule
            "keypoints": f"openpose/{video}", "fits": str(fits.relative_to(raw))}
     params = parameters()
     extract.extract_video(raw, "charades", {"fits_format": "phalp"}, params["extract"], tmp_path / "extract",
-                          None, row)
+                          None, True, row)
     with extract.read(tmp_path / "extract", video, None) as f:
         status, projected = f["status"][:], f["projected"][:]
         keypoints, ppm = f["keypoints"][:], f["pixels_per_metre"][:]

@@ -601,6 +601,53 @@ def test_a_damaged_extract_file_is_never_used_and_the_next_run_makes_it_again(ch
     assert {p.name: p.read_bytes() for p in (work / "shards").glob("*.h5")} == shards_before
 
 
+def test_a_stage_whose_outputs_are_gone_or_changed_is_redone_in_the_same_run(charades_work, charades_raw, tmp_path,
+                                                                            caplog):
+    """As DVC does with its outputs: a deleted extract file or an edited table makes its stage stale, `prepare run`
+    redoes just that work and says why; what follows is up to date when the redone outputs are the same."""
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    frames_csv = (work / "filter" / "frames.csv").read_bytes()
+    kept = (work / "extract" / "S0002.h5").stat().st_mtime_ns
+    (work / "extract" / "S0004.h5").unlink()
+    with open(work / "filter" / "frames.csv", "a", encoding="utf-8") as f:
+        f.write("edited by hand\n")
+    (work / "extract" / "notes.txt").write_text("a user's file beside the outputs is not one of them")
+    with caplog.at_level("INFO", logger="prepare"):
+        results = run_all(make_context(work), "charades", charades_raw)
+    assert [r.skipped for r in results] == [True, False, False, True, True]
+    assert [m for m in caplog.messages if "changed" in m] == [
+                               "extract: its outputs changed since it wrote them: S0004.h5 missing",
+                               "filter: its outputs changed since it wrote them: frames.csv changed"]
+    assert (work / "extract" / "S0004.h5").exists() and (work / "filter" / "frames.csv").read_bytes() == frames_csv
+    assert (work / "extract" / "S0002.h5").stat().st_mtime_ns == kept  # only the missing file was made again
+    assert all(r.skipped for r in run_all(make_context(work), "charades", charades_raw))
+
+
+def test_force_reads_an_input_again_that_changed_under_the_same_size_and_mtime(charades_raw, tmp_path):
+    """`cp -p` or `rsync -a` of a corrected keypoint file keeps its size and mtime: the stamp cannot see it (a
+    rerun keeps the extract file), and --force reads every input again."""
+    from prepare.pipeline import extract
+
+    raw, work = tmp_path / "raw", tmp_path / "work"
+    shutil.copytree(charades_raw, raw)
+    run_all(make_context(work), "charades", raw)
+    path = raw / "openpose" / "S0001" / "S0001_000000000010_keypoints.json"
+    before, stamp = path.read_text(), path.stat()
+    x = json.loads(before)["people"][0]["pose_keypoints_2d"][0]
+    path.write_text(before.replace(f'"pose_keypoints_2d":[{x},', f'"pose_keypoints_2d":[{x + 1:.3f},', 1))
+    assert path.stat().st_size == stamp.st_size
+    os.utime(path, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+
+    def nose_x():
+        with extract.read(work / "extract", "S0001", None) as f:
+            return float(f["keypoints"][10][0][0])
+
+    assert all(r.skipped for r in run_all(make_context(work), "charades", raw)) and nose_x() == pytest.approx(x)
+    run_all(make_context(work, force=True), "charades", raw)
+    assert nose_x() == pytest.approx(x + 1)
+
+
 def test_annotated_videos_absent_from_raw_are_one_row_each_in_frames_csv(charades_raw, tmp_path):
     """The full Charades CSVs beside a RAW that holds a few of their videos: each absent video is rejected,
     its annotated frames accounted for, in one row."""

@@ -1,11 +1,13 @@
 """The preparation stages: index -> extract -> filter -> shard -> report, and the one runner they share.
 
 Each stage module gives ``work(step)``, or, when its fingerprint covers more than its upstream stage and
-its parameters, ``plan(step, ...)``: those inputs and the work. The runner does the rest, the same way for every stage: it reads the upstream
-manifest, skips the work when the stored fingerprint matches, says why a stage is stale when it is not,
-removes the old manifest before the work starts (so an interrupted rewrite is never taken as complete)
-and writes ``_manifest.json`` last. One command at a time works in a WORK folder (a lock); leftovers
-of an interrupted run are swept away before a stage starts, and a stage that fails leaves none.
+its parameters, ``plan(step, ...)``: those inputs and the work. The runner does the rest, the same way for
+every stage: it reads the upstream manifest, skips the work when the stored fingerprint matches and the
+stage's outputs are as it wrote them (their sizes and mtimes, kept under ``WORK/.outputs``), says why a
+stage is stale when it is not, removes the old manifest before the work starts (so an interrupted
+rewrite is never taken as complete) and writes ``_manifest.json`` last, then the outputs' stamps. One
+command at a time works in a WORK folder (a lock); leftovers of an interrupted run are swept away before
+a stage starts, and a stage that fails leaves none.
 """
 
 from __future__ import annotations
@@ -49,9 +51,10 @@ STAGES = (Stage("index", "index", "index", None), Stage("extract", "extract", "e
 BY_NAME = {s.name: s for s in STAGES}
 
 
-def parameters(overrides: tuple[str, ...] | list[str] = (), config=None) -> dict[str, dict]:
-    """Every stage's resolved parameters (stage files, a run's config file, --set), checked before any stage runs."""
-    return settings.load(tuple(BY_NAME), overrides, config)
+def parameters(overrides: tuple[str, ...] | list[str] = (), config=None, work: Path | None = None) -> dict[str, dict]:
+    """Every stage's resolved parameters (stage files, the settings ``work`` keeps, a run's config file, --set),
+    checked before any stage runs."""
+    return settings.load(tuple(BY_NAME), overrides, config, work)
 
 
 @dataclass
@@ -213,9 +216,11 @@ def _run(ctx: Context, name: str, *args) -> StageResult:
                                        *plan.inputs)
     found = manifest.read_manifest(step.out)
     current = found is not None and found.get("fingerprint") == step.fingerprint
-    if current and not ctx.force:
+    changed = outputs_changed(ctx.work, name, found["fingerprint"], step.out) if current else None
+    if current and not changed and not ctx.force:
         return StageResult(name, True, found, _notes(module, ctx, found))
-    log.info("%s: %s", name, "--force" if current else stale_because(found, module.VERSION, step.params))
+    log.info("%s: %s", name, changed if changed and not ctx.force else
+             "--force" if current else stale_because(found, module.VERSION, step.params))
     _sweep(ctx.work, step.out)
     manifest.invalidate(step.out)
     try:
@@ -225,11 +230,43 @@ def _run(ctx: Context, name: str, *args) -> StageResult:
             shutil.rmtree(scratch, ignore_errors=True)
     written = manifest.write_manifest(step.out, name, module.VERSION, step.fingerprint, step.params, counts,
                                       upstream=upstream and upstream["fingerprint"], **extra)
+    manifest.write_json(_stamps(ctx.work, name), {"fingerprint": step.fingerprint, "outputs": outputs(step.out)})
     return StageResult(name, False, written, _notes(module, ctx, written))
 
 
 def _notes(module, ctx: Context, found: dict) -> list[str]:
     return module.notes(ctx, found) if hasattr(module, "notes") else []
+
+
+def _stamps(work: Path, stage: str) -> Path:
+    """Where the stamps of a stage's outputs are kept: beside the stage folders, so that those stay the same
+    bytes whenever they are made again."""
+    return work / ".outputs" / f"{stage}.json"
+
+
+def outputs(folder: Path) -> dict[str, list]:
+    """The stamp (size, mtime) of every file a stage wrote in its folder, by its path there (not the manifest)."""
+    folder = folder.resolve()
+    return {path.relative_to(folder).as_posix(): manifest.file_stamp(path) for path in sorted(folder.rglob("*"))
+            if path.is_file() and path.name != manifest.MANIFEST and not path.name.endswith(".partial")}
+
+
+def outputs_changed(work: Path, stage: str, fingerprint: str, folder: Path, shown: int = 3) -> str | None:
+    """Why the outputs the stage recorded with ``fingerprint`` are no longer what it wrote (missing, or another
+    size or mtime), or None. Files added beside them are not its outputs; none recorded: not checked."""
+    try:
+        recorded = manifest.read_json(_stamps(work, stage))
+    except (FileNotFoundError, PrepareError):
+        return None
+    if recorded.get("fingerprint") != fingerprint:
+        return None
+    now = outputs(folder) if folder.is_dir() else {}
+    differ = [f"{name} {'missing' if name not in now else 'changed'}" for name, stamp in recorded["outputs"].items()
+              if now.get(name) != stamp]
+    if not differ:
+        return None
+    more = f" and {len(differ) - shown} more" if len(differ) > shown else ""
+    return f"its outputs changed since it wrote them: {', '.join(differ[:shown])}{more}"
 
 
 def out_of_date(work: str | os.PathLike, until: str = STAGES[-1].name) -> str | None:

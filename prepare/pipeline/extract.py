@@ -315,11 +315,13 @@ def _reusable(target: Path, fingerprint: str) -> dict | None:
     return None
 
 
-def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, body_models, row: dict) -> dict:
-    """Extract one video into ``out/<id>.h5`` unless a sound file with the same fingerprint is there."""
+def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, body_models, reuse: bool,
+                  row: dict) -> dict:
+    """Extract one video into ``out/<id>.h5`` unless ``reuse`` and a sound file with the same fingerprint is there
+    (the fingerprint sees the inputs' sizes and mtimes: ``--force`` reads them all again)."""
     target = within(out, f"{row['id']}.h5")
     fingerprint = manifest.digest(VERSION, params, row["fingerprint"])[:20]
-    if target.exists() and (done := _reusable(target, fingerprint)) is not None:
+    if reuse and target.exists() and (done := _reusable(target, fingerprint)) is not None:
         return done
     data = {"prox": _prox, "amass": _amass, "charades": _charades}[kind](raw, row, params, layout, body_models)
     usable = ~np.isin(data["status"], (quality.NO_FIT, quality.BAD_FIT))
@@ -410,7 +412,7 @@ def _extract_all(step: Step) -> tuple[dict, dict]:
     step.out.mkdir(parents=True, exist_ok=True)
     rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
     run = functools.partial(extract_video, Path(step.upstream["raw"]), layout["kind"], layout, step.params, step.out,
-                            ctx.body_models)
+                            ctx.body_models, not ctx.force)
     videos = {}
     for row, result in zip(rows, executor.run(run, rows, ctx.jobs, "extract")):
         if isinstance(result, executor.Failure):

@@ -69,6 +69,7 @@ import numpy as np
 import torch
 
 from ..errors import PrepareError
+from ..executor import progress
 from . import metrics
 from .data import MotionDataset, collate
 from .recognition import Recognizer, features_and_predictions, frame_log_probs, load_recognizer
@@ -325,7 +326,7 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: Eva
         if value is not None:
             runs.setdefault(name, []).append(value)
 
-    for r in range(repetitions):
+    for r in progress(range(repetitions), repetitions, "evaluate", unit="generation"):
         for s, split in enumerate(splits):
             tag = SPLIT_NAMES.get(split, split)
             sequences = _generate(net, windows[split], options, r, s, device)

@@ -36,8 +36,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import re
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -162,7 +164,8 @@ def _train(job: dict) -> str:
     from .recognition import train_recognizer
     from .train import train, torch_threads
 
-    folder = Path(job["folder"])
+    folder, started = Path(job["folder"]), time.perf_counter()
+    os.environ[executor.QUIET] = "1"  # side by side in this pool: the parent's lines are the progress
     with torch_threads(job["threads"]):
         if job["model"] == "recognizer":
             train_recognizer(job["shards"], folder, steps=job["steps"], num_frames=job["frames"],
@@ -170,7 +173,7 @@ def _train(job: dict) -> str:
         else:
             train(job["shards"], folder, job["model"], job["steps"], job["overrides"], job["device"], say=lambda m: None)
     manifest.write_json(folder / DONE, job["made_from"])
-    return job["name"]
+    return f"{job['name']} ({time.perf_counter() - started:.0f} s)"
 
 
 def _score(job: dict) -> str:
@@ -178,6 +181,8 @@ def _score(job: dict) -> str:
     from .evaluate import NoWindows, evaluate
     from .train import torch_threads
 
+    started = time.perf_counter()
+    os.environ[executor.QUIET] = "1"
     try:
         with torch_threads(job["threads"]):
             result = evaluate(job["checkpoint"], job["recognizer"], job["shards"], job["frames"], job["device"],
@@ -185,7 +190,7 @@ def _score(job: dict) -> str:
     except NoWindows as exc:  # e.g. no window with exactly k actions at this length: the point is left out
         result = {"missing": str(exc)}
     manifest.write_json(job["path"], result)
-    return job["name"]
+    return f"{job['name']} ({time.perf_counter() - started:.0f} s)"
 
 
 class Paper:

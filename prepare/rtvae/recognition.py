@@ -38,6 +38,7 @@ from torch import nn
 
 from .. import manifest
 from ..errors import PrepareError
+from ..executor import progress
 from ..joints import SMPL_PARENTS
 from .data import MotionDataset, collate, features
 from .model import FeatureScale
@@ -289,7 +290,8 @@ def train_recognizer(shards: str | Path, out: str | Path, steps: int = 300, batc
         f"{len(train_set)} sequences, {len(train_set.classes)} classes, {steps} steps, {device}")
     started = time.perf_counter()
     model.train()
-    for step in range(steps):
+    bar = progress(range(steps), steps, "recogniser", unit="step")
+    for step in bar:
         rng = np.random.default_rng([seed, step])
         picks = rng.choice(len(train_set), size=batch_size, p=weights)
         batch = collate([_draw(train_set, int(i), rng, min_frames) for i in picks])
@@ -301,7 +303,8 @@ def train_recognizer(shards: str | Path, out: str | Path, steps: int = 300, batc
         optimizer.step()
         schedule.step()
         if (step + 1) % 50 == 0 or step + 1 == steps:
-            say(f"step {step + 1:>5}  loss {loss.item():.4f}")
+            with bar.external_write_mode():  # a line above the bar
+                say(f"step {step + 1:>5}  loss {loss.item():.4f}")
     seconds = time.perf_counter() - started
     model.eval()
     train_windows = action_windows(train_set, num_frames, min_frames)

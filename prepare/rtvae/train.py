@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from .. import manifest
 from .. import params as settings
+from ..executor import quiet
 from ..errors import PrepareError
 from .data import MotionDataset, collate
 from .model import ModelConfig, build
@@ -276,7 +277,7 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
         say(f"no TensorBoard events (tensorboard is not installed; `pip install tensorboard` adds them): "
             f"the log is {out / LOG} and {out / PLOT}")
     bar = tqdm(total=cfg.steps, initial=start, unit="step", file=sys.stderr, dynamic_ncols=True,
-               disable=None if progress else True)
+               disable=None if progress and not quiet() else True)
 
     def tell(message: str) -> None:
         with tqdm.external_write_mode():  # a line above the bar
