@@ -80,7 +80,7 @@ def scaled_raw(base: Path, copies: int) -> Path:
 
 def charades_sized(base: Path, csvs: Path) -> Path:
     """``base``'s videos (hard links) with the full real Charades CSVs appended to its annotations."""
-    raw = BUILD / "charades-sized"
+    raw = BUILD / f"charades-sized-{base.name}"
     if (raw / ".complete").exists():
         return raw
     shutil.rmtree(raw, ignore_errors=True)
