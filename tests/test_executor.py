@@ -116,6 +116,7 @@ def test_the_core_install_does_not_import_dask_without_the_scheduler_option(char
     assert done.stdout.strip() == "[]"
 
 
+@pytest.mark.slow  # a fresh interpreter that imports torch
 def test_workers_forked_after_torch_ran_threads_do_not_hang_in_torch():
     """A process that trained (torch's OpenMP threads running), then prepares AMASS (smplx in forked workers):
     a worker's first parallel torch op would wait forever for threads that were not forked with it."""
