@@ -28,12 +28,20 @@ REPEATS = 3
 PREPARATION = ("index", "extract", "filter", "shard")  # the whole run; the report is timed on its own
 
 
+def to_make(raw: Path, what: str) -> bool:
+    """Whether the generated raw folder ``raw`` must be made (it was not completed before): then it is emptied
+    and the making is said. The maker touches ``raw/.complete`` when done."""
+    if (raw / ".complete").exists():
+        return False
+    shutil.rmtree(raw, ignore_errors=True)
+    print(f"{what} {raw} ...", file=sys.stderr)
+    return True
+
+
 def raw_dataset(videos: int) -> Path:
     raw = BUILD / f"raw-{videos}"
-    if not (raw / ".complete").exists():
+    if to_make(raw, f"writing a {videos}-video sample to"):
         from prepare import sample
-        shutil.rmtree(raw, ignore_errors=True)
-        print(f"writing a {videos}-video sample to {raw} ...", file=sys.stderr)
         sample.write("charades", raw, videos=videos, seconds=SECONDS, jobs=os.cpu_count() or 1)
         (raw / ".complete").touch()
     return raw

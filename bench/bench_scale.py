@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_prepare import BUILD, PREPARATION, parse_floor, raw_dataset  # noqa: E402
+from bench_prepare import BUILD, PREPARATION, parse_floor, raw_dataset, to_make  # noqa: E402
 
 WORK_BYTES_PER_FRAME = 2000  # extract files, shards, filter tables
 TARGET = 8_000_000
@@ -43,10 +43,8 @@ def _ids(csv_path: Path) -> list[dict]:
 def scaled_raw(base: Path, copies: int) -> Path:
     """``copies`` of ``base``'s videos under new ids, as hard links (annotations rewritten)."""
     raw = BUILD / f"scale-{copies}"
-    if (raw / ".complete").exists():
+    if not to_make(raw, f"linking {copies} copies of {base} into"):
         return raw
-    shutil.rmtree(raw, ignore_errors=True)
-    print(f"linking {copies} copies of {base} into {raw} ...", file=sys.stderr)
     for name in ("Charades_v1_classes.txt",):
         (raw / name).parent.mkdir(parents=True, exist_ok=True)
         os.link(base / name, raw / name)
@@ -81,10 +79,8 @@ def scaled_raw(base: Path, copies: int) -> Path:
 def charades_sized(base: Path, csvs: Path) -> Path:
     """``base``'s videos (hard links) with the full real Charades CSVs appended to its annotations."""
     raw = BUILD / f"charades-sized-{base.name}"
-    if (raw / ".complete").exists():
+    if not to_make(raw, f"linking {base} beside the annotations of {csvs} into"):
         return raw
-    shutil.rmtree(raw, ignore_errors=True)
-    print(f"linking {base} beside the annotations of {csvs} into {raw} ...", file=sys.stderr)
     shutil.copytree(base, raw, copy_function=os.link, ignore=shutil.ignore_patterns(".complete"))
     for split in ("train", "test"):
         rows = (csvs / f"Charades_v1_{split}.csv").read_text(encoding="utf-8").splitlines(keepends=True)[1:]
