@@ -12,7 +12,7 @@ from torch.utils.data import DataLoader
 from prepare.dataset import ShardDataset, ShardFolder, membership, pose_6d, window_starts
 from prepare.errors import PrepareError
 from prepare import rotation
-from prepare.rtvae.data import MotionDataset, collate
+from prepare.rtvae.data import MotionDataset, collate, features
 from prepare.shards import ShardReader
 
 
@@ -111,7 +111,8 @@ def test_a_folder_is_resolved_once(shards, tmp_path):
     for i in range(len(data)):
         _same(data[i], reference[i])
     with ShardReader(old / "train-00000.h5") as reader:
-        assert np.array_equal(motion._read(0)[0], reader[0].pose)
+        seq = reader[0]
+        assert torch.equal(motion.item(0, np.random.default_rng(0))["x"], features(seq.pose, seq.transl))
     assert len(ShardDataset(link, "train", window=20)) != len(reference)  # a new one reads the new generation
 
 

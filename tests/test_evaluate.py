@@ -94,11 +94,11 @@ def test_partition_and_cut():
     with pytest.raises(ValueError):
         ev.partition([(0, 1)] * 4, 3)
     x = torch.arange(10.0)[:, None].repeat(1, 9)  # one joint: 6 rotation values, 3 translation
-    segments = ev.cut(x, [4, 10], joints=1, max_frames=4)
+    segments = ev.cut(x, [4, 10], max_frames=4)
     assert [k for k, _ in segments] == [0, 1]
     assert segments[1][1][:, 0].tolist() == [5, 6, 7, 8]  # centre-cropped
     assert segments[1][1][:, 6].tolist() == [0, 1, 2, 3]  # translation from the segment's first frame
-    assert [k for k, _ in ev.cut(x, [1, 10], joints=1, min_frames=2)] == [1]
+    assert [k for k, _ in ev.cut(x, [1, 10], min_frames=2)] == [1]
 
 
 def test_frame_logits_are_a_class_activation_map():

@@ -85,7 +85,8 @@ def test_batches_of_unequal_length(shards):
 def test_features_are_6d_rotations_of_the_poses(shards):
     from scipy.spatial.transform import Rotation
     data = MotionDataset(shards, "train", num_frames=10**6)  # the window is the whole sequence
-    pose, transl, _ = data._read(0)
+    r, j = data.index[0]
+    pose, transl = data.readers[r][j].pose, data.readers[r][j].transl
     x = data.item(0, np.random.default_rng(1))["x"]
     assert x.shape == (len(pose), 24 * 6 + 3)
     matrices = rotation.six_d_to_matrix(x[:, :144].reshape(len(x), 24, 6).double())

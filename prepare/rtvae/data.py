@@ -28,8 +28,14 @@ from ..errors import PrepareError
 
 def features(pose: np.ndarray, transl: np.ndarray) -> torch.Tensor:
     """(T, P) axis-angle and (T, 3) metres -> (T, P/3*6 + 3): 6D rotations, translation from frame 0."""
-    transl = torch.as_tensor(transl, dtype=torch.float32)
-    return torch.cat([pose_6d(pose), transl - transl[:1]], dim=1)
+    return rebased(torch.cat([pose_6d(pose), torch.as_tensor(transl, dtype=torch.float32)], dim=1))
+
+
+def rebased(x: torch.Tensor) -> torch.Tensor:
+    """Features (T, F) whose last three columns (the translation) start at 0 on frame 0 (a new tensor)."""
+    x = x.clone()
+    x[:, -3:] -= x[:1, -3:].clone()
+    return x
 
 
 def one_rate(rates: list[str]) -> tuple[float, list[str]]:
@@ -103,10 +109,11 @@ class MotionDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
-    def _read(self, i: int):
+    def _read(self, i: int) -> torch.Tensor:
+        """Sequence i's features, its translation as stored (a window re-bases it): converted once."""
         r, j = self.index[i]
         seq = self.readers[r][j]
-        return seq.pose, seq.transl, self.actions[i]
+        return torch.cat([pose_6d(seq.pose), torch.as_tensor(seq.transl, dtype=torch.float32)], dim=1)
 
     def feature_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-feature mean and standard deviation over every frame of the split's sequences.
@@ -143,8 +150,8 @@ class MotionDataset(Dataset):
 
     def item(self, i: int, rng: np.random.Generator, focus: int | None = None) -> dict:
         """Sequence i: a random window (or action) drawn with ``rng``, around its action ``focus`` if given."""
-        pose, transl, actions = self._load(i)
-        length, size = len(pose), int(rng.integers(self.min_frames, self.num_frames + 1))
+        x, actions = self._load(i), self.actions[i]
+        length, size = len(x), int(rng.integers(self.min_frames, self.num_frames + 1))
         if self.mode == "single":
             label, a, b = actions[rng.integers(len(actions)) if focus is None else focus]
             start = int(rng.integers(a, max(a, b - size) + 1))
@@ -152,7 +159,7 @@ class MotionDataset(Dataset):
             actions = [(label, 0, end - start)]
         else:
             start, end, actions = self._window(actions, length, size, rng, focus)
-        return {"x": features(pose[start:end], transl[start:end]),
+        return {"x": rebased(x[start:end]),
                 "membership": membership([(a, b) for _, a, b in actions], end - start),
                 "labels": torch.tensor([self.classes.index(label) for label, _, _ in actions], dtype=torch.long)}
 

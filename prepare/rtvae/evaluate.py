@@ -71,7 +71,7 @@ import torch
 from ..errors import PrepareError
 from ..executor import progress
 from . import metrics
-from .data import MotionDataset, collate
+from .data import MotionDataset, collate, rebased
 from .recognition import Recognizer, features_and_predictions, frame_log_probs, load_recognizer
 
 SPLIT_NAMES = {"train": "tr", "test": "test"}
@@ -102,7 +102,7 @@ def partition(action_spans: Sequence[tuple[int, int]], frames: int) -> list[int]
     return ends + [frames]
 
 
-def cut(x: torch.Tensor, ends: Sequence[int], joints: int, max_frames: int | None = None,
+def cut(x: torch.Tensor, ends: Sequence[int], max_frames: int | None = None,
         min_frames: int = 1) -> list[tuple[int, torch.Tensor]]:
     """(action index, segment) for each action's frames of x (T, F): centre-cropped to ``max_frames``,
     translation re-based to the segment's first frame; segments under ``min_frames`` are left out."""
@@ -115,9 +115,7 @@ def cut(x: torch.Tensor, ends: Sequence[int], joints: int, max_frames: int | Non
         if max_frames is not None and b - a > max_frames:
             a += (b - a - max_frames) // 2
             b = a + max_frames
-        segment = x[a:b].clone()
-        segment[:, joints * 6:] -= segment[:1, joints * 6:].clone()
-        segments.append((k, segment))
+        segments.append((k, rebased(x[a:b])))
     return segments
 
 
@@ -261,7 +259,7 @@ def _score(recognizer: Recognizer, sequences: list[torch.Tensor], windows: list[
         shortest = 1  # the alignment gave every action its least frames: none is left out
     segments, labels = [], []
     for x, window, cuts in zip(sequences, windows, ends):
-        for k, segment in cut(x, cuts, recognizer.cfg.joints, options.recognizer_frames, shortest):
+        for k, segment in cut(x, cuts, options.recognizer_frames, shortest):
             segments.append(segment)
             labels.append(window["labels"][k])
     feats, predicted = features_and_predictions(recognizer, segments, options.batch_size, device)

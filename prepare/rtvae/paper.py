@@ -348,7 +348,7 @@ def table(name: str, evaluations: list[Evaluation], results: dict[Evaluation, li
     """(header, rows) of a table."""
     columns = {"table5": ("semantic_tr_gen",),
                "table4": ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
-                          *UNTIMED),
+                          "multimodality_tr_gt", "multimodality_tr_gen", *UNTIMED),  # accuracy bought with variety shows
                "table2_posterior": ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen",
                                     "fid_tr_gen", *UNTIMED)}.get(name)
     columns = columns or (STANDARD if name.endswith("_timed") or name == "table3" else STANDARD + UNTIMED)
