@@ -290,3 +290,29 @@ def test_a_crafted_amass_file_runs_no_code(tmp_path):
     with pytest.raises(PrepareError, match="not a readable npz"):
         amass.read_amass(path)
     assert not marker.exists()
+
+
+def test_an_amass_archive_is_sized_before_it_is_read(tmp_path):
+    """A small npz cannot fill memory: what its arrays would take is checked from the zip directory and the
+    array headers before any is read, against extract.max_fit_mb."""
+    import io
+    import zipfile
+    (motion,) = importers.example("amass-smplh")
+    path = importers.write_amass(tmp_path / "seq_poses.npz", motion)
+    arrays = dict(np.load(path))
+    bomb = tmp_path / "bomb_poses.npz"
+    np.savez_compressed(bomb, **{**arrays, "poses": np.zeros((20_000, 156)), "trans": np.zeros((20_000, 3))})  # 25 MB
+    assert bomb.stat().st_size < 1 << 20
+    with pytest.raises(PrepareError, match=r"bomb_poses.npz: holds 24 MB of arrays, more than the limit of 16 MB"):
+        amass.read_amass(bomb, max_bytes=16 << 20)
+    assert len(amass.read_amass(bomb, max_bytes=32 << 20)) == 20_000
+    liar = tmp_path / "liar_poses.npz"  # a header that claims 8 TB beside 80 bytes of data
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (10**12,)})
+    with zipfile.ZipFile(liar, "w") as archive:
+        for key, value in arrays.items():
+            buffer = io.BytesIO()
+            np.save(buffer, value)
+            archive.writestr(f"{key}.npy", header.getvalue() + b"\0" * 80 if key == "poses" else buffer.getvalue())
+    with pytest.raises(PrepareError, match=r"liar_poses.npz: poses.npy: its header claims 8,000,000,000,000 bytes"):
+        amass.read_amass(liar)

@@ -147,3 +147,52 @@ def test_an_array_wrapper_whose_state_is_not_a_plain_header_is_refused(tmp_path,
         pickles.load(path)
     assert str(path) in str(info.value) and "\n" not in str(info.value)
     assert not marker.exists()
+
+
+def _global(module: str, name: str) -> bytes:
+    return f"c{module}\n{name}\n".encode()
+
+
+def _int(n: int) -> bytes:
+    return b"\x8a" + bytes([len(n.to_bytes(8, "little", signed=True))]) + n.to_bytes(8, "little", signed=True)  # LONG1
+
+
+def _text(value: str) -> bytes:  # BINUNICODE
+    return b"X" + len(value.encode()).to_bytes(4, "little") + value.encode()
+
+
+HALF_GB = 1 << 29
+MADE = {  # 17-60 byte files whose calls would allocate hundreds of MB from a number
+    "bytearray of a number": _global("builtins", "bytearray") + _int(HALF_GB) + b"\x85R.",
+    "ndarray by shape": _global("numpy", "ndarray") + _int(HALF_GB) + b"\x85\x85R.",
+    "ndarray by shape, newobj": _global("numpy", "ndarray") + _int(HALF_GB) + b"\x85\x85\x81.",
+    "reconstruct by shape": (_global("numpy.core.multiarray", "_reconstruct") + _global("numpy", "ndarray")
+                             + _int(HALF_GB) + b"\x85" + _text("b") + b"\x87R."),
+    "nested codecs": (_global("_codecs", "encode") + b"q\x00" + b"h\x00" * 29 + _text("ab") + _text("latin1")
+                      + b"\x86R" + (b"\x8c\x03hex\x86R") * 29 + b"."),  # 2 bytes doubled 29 times: 1 GB
+}
+
+
+@pytest.mark.parametrize("case", list(MADE))
+def test_memory_made_from_a_number_counts_against_the_limit(tmp_path, case):
+    """The limit caps what the file's calls allocate, not only the bytes read: a few bytes cannot ask for 512 MB."""
+    path = tmp_path / "vibe_output.pkl"
+    path.write_bytes(b"\x80\x02" + MADE[case])
+    assert path.stat().st_size < 400
+    with pytest.raises(PrepareError) as info:
+        pickles.load(path, max_bytes=1 << 20)
+    assert str(path) in str(info.value) and ("limit" in str(info.value) or "refused" in str(info.value)
+                                             or "number" in str(info.value))
+
+
+def test_what_pickles_write_for_bytes_and_bytearrays_still_loads(tmp_path):
+    data = {"b": b"\x00\xffab", "a": bytearray(b"xy"), "s": np.float32(1.5), "z": np.zeros((3, 2), np.float16)}
+    for protocol in (2, 4, 5):
+        path = tmp_path / f"p{protocol}.pkl"
+        path.write_bytes(pickle.dumps(data, protocol=protocol))
+        back = pickles.load(path, max_bytes=1 << 20)
+        assert back["b"] == data["b"] and back["a"] == data["a"] and back["s"] == 1.5
+        assert back["z"].shape == (3, 2) and back["z"].dtype == np.float16
+    path.write_bytes(pickle.dumps(np.zeros(1 << 18, np.float32), protocol=2))  # 1 MB of array
+    with pytest.raises(PrepareError, match="limit"):
+        pickles.load(path, max_bytes=1 << 19)

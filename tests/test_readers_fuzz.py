@@ -13,7 +13,7 @@ from pathlib import Path
 import joblib
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 from prepare.errors import PrepareError
 from prepare.formats import charades, fits, openpose, pickles, prox
@@ -86,6 +86,43 @@ def _proxd_bytes() -> bytes:
 @given(data=_mutations(_proxd_bytes()))
 def test_proxd_fits_and_any_pickle(tmp_path, data):
     _reads(tmp_path / "000.pkl", data, fits.read_proxd, pickles.load)
+
+
+CALLABLES = st.sampled_from([
+    ("joblib.numpy_pickle", "NumpyArrayWrapper"), ("numpy", "ndarray"), ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "scalar"), ("numpy.core.numeric", "_frombuffer"), ("numpy", "dtype"),
+    ("builtins", "bytearray"), ("__builtin__", "bytearray"), ("_codecs", "encode"), ("builtins", "dict"),
+    ("collections", "defaultdict"), ("builtins", "complex"), ("os", "system"), ("builtins", "eval")])
+VALUES = st.recursive(
+    st.one_of(st.none(), st.sampled_from([0, 1, 3, -1, 1 << 26, 1 << 29, 1 << 40, -(1 << 62)]), st.booleans(),
+              st.sampled_from(["b", "f8", "O", "latin1", "hex", "base64", "zlib", "C", "shape", "dtype", "subclass",
+                               "touch ran"]), st.binary(max_size=12)),
+    lambda inner: st.one_of(st.lists(inner, max_size=4).map(tuple), st.dictionaries(st.sampled_from(
+        ["shape", "dtype", "order", "subclass", "allow_mmap", "x"]), inner, max_size=4)), max_leaves=10)
+
+
+@FUZZ
+@example(callable_=("numpy", "ndarray"), args=(1 << 26,), state=None, how=pickle.REDUCE, tail=b"")
+@given(callable_=CALLABLES, args=st.lists(VALUES, max_size=4).map(tuple), state=st.none() | VALUES,
+       how=st.sampled_from([pickle.REDUCE, pickle.NEWOBJ]), tail=st.binary(max_size=16))
+def test_calls_and_states_the_unpickler_is_asked_to_make(tmp_path, monkeypatch, callable_, args, state, how, tail):
+    """A named callable, called (REDUCE or NEWOBJ) with drawn arguments and built with a drawn state: the load
+    returns plain data or one line naming the file, never runs a command, never makes more than its limit."""
+    import tracemalloc
+    monkeypatch.chdir(tmp_path)  # where "touch ran" would leave its mark
+    body = pickle.dumps(args, protocol=2)[2:-1] + how  # the arguments without their PROTO and STOP, then the call
+    if state is not None:
+        body += pickle.dumps(state, protocol=2)[2:-1] + pickle.BUILD
+    path = tmp_path / "vibe_output.pkl"
+    path.write_bytes(b"\x80\x02c%s\n%s\n" % tuple(p.encode() for p in callable_) + body + pickle.STOP + tail)
+    tracemalloc.start()
+    try:
+        _reads(path, path.read_bytes(), lambda p: pickles.load(p, max_bytes=1 << 20))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 << 20
+    assert not (tmp_path / "ran").exists()
 
 
 ROW = (DATA / "Charades_v1_train.HEAD11LINES.csv").read_text(encoding="utf-8").splitlines()[1]  # a real row

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PrepareError, is_input_error
+from .pickles import MAX_BYTES
 from .record import GENDERS, MODEL_JOINTS, MotionRecord, checked
 
 RATE_KEYS = ("mocap_framerate", "mocap_frame_rate")
@@ -48,9 +49,36 @@ class BabelSequence:
     actions: tuple[Action, ...]  # ordered by start, then end
 
 
-def read_amass(path: str | os.PathLike) -> MotionRecord:
-    """One AMASS sequence: SMPL-H or SMPL-X, world z up, every mocap frame."""
+def _check_sizes(path, max_bytes: int) -> None:
+    """Refuse an archive whose arrays read here would take more than ``max_bytes``, or whose array header
+    claims more than its member holds, from the zip's directory and the arrays' headers, before any is read
+    (a zip member never gives more than its declared size, so a small file cannot fill memory)."""
+    total = 0
+    with zipfile.ZipFile(path) as archive:
+        for name in (f"{key}.npy" for key in WANTED):
+            if name not in archive.NameToInfo:
+                continue
+            info = archive.getinfo(name)
+            with archive.open(info) as member:
+                version = np.lib.format.read_magic(member)
+                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                    np.lib.format.read_array_header_2_0
+                shape, _, dtype = read_header(member)
+            claimed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if claimed > info.file_size:
+                raise PrepareError(path, f"{name}: its header claims {claimed:,} bytes, the archive holds {info.file_size:,}")
+            total += info.file_size
+    if total > max_bytes:
+        raise PrepareError(path, f"holds {total / 2**20:.0f} MB of arrays, more than the limit of "
+                                 f"{max_bytes / 2**20:.0f} MB (extract.max_fit_mb)")
+
+
+def read_amass(path: str | os.PathLike, max_bytes: int = MAX_BYTES) -> MotionRecord:
+    """One AMASS sequence: SMPL-H or SMPL-X, world z up, every mocap frame; an archive whose arrays take
+    more than ``max_bytes`` is refused before they are read."""
     try:  # only the arrays read here are loaded, never a pickled object (allow_pickle=False)
+        if zipfile.is_zipfile(path):
+            _check_sizes(path, max_bytes)
         loaded = np.load(path, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):
             raise PrepareError(path, "a single array, expected an npz archive of arrays")

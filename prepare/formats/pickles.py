@@ -5,12 +5,16 @@ code the file names. This loader admits only the classes below; anything else is
 is imported or called, with an error naming the file and the class. It is safe by itself, whatever
 joblib does: arrays of Python objects are refused before joblib reads them (some joblib versions
 read those with a plain, unrestricted ``pickle.load``). Only regular files are read (no FIFO, device
-or symbolic link), and a file that decompresses to more than ``max_bytes`` is refused, so a small
-compressed file cannot fill memory.
+or symbolic link). Memory is capped at ``max_bytes`` twice over, so that a small file cannot fill it:
+by what the file decompresses to, and by what the calls it makes would allocate from their arguments
+(an array's shape, a bytearray's length, a codec that multiplies its input), counted before each call.
 """
 
 from __future__ import annotations
 
+import _codecs
+import _compat_pickle
+import codecs
 import errno
 import os
 import pickle
@@ -37,6 +41,43 @@ ALLOWED = frozenset({
 })
 
 
+try:  # numpy >= 2 (numpy.core is its deprecated alias)
+    from numpy._core.multiarray import _reconstruct, scalar
+    NUMPY_CORE = "numpy._core"
+except ImportError:  # pragma: no cover - numpy 1.x
+    from numpy.core.multiarray import _reconstruct, scalar
+    NUMPY_CORE = "numpy.core"
+
+
+def _array_bytes(shape, dtype) -> int:
+    """The bytes an array of this shape and dtype takes."""
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    return int(np.prod([int(n) for n in shape], dtype=object)) * np.dtype(dtype).itemsize
+
+
+def allocates(func, args: tuple, kwargs: dict) -> int:
+    """The bytes a call the unpickler is asked to make would allocate beyond its arguments' own size (0 for
+    the containers, whose size is what the file holds); refuses the calls that make memory from a number."""
+    if func is bytearray and args and not isinstance(args[0], (bytes, bytearray, str, list, tuple)):
+        raise pickle.UnpicklingError("a bytearray made from a number: pickles store a bytearray's contents")
+    if func is _codecs.encode:
+        encoding = args[1] if len(args) > 1 else kwargs.get("encoding", "utf-8")
+        try:
+            latin = isinstance(args[0], str) and isinstance(encoding, str) and codecs.lookup(encoding).name == "iso8859-1"
+        except (IndexError, LookupError):
+            latin = False
+        if not latin:  # what pickles write for bytes; other codecs (hex, base64, zlib) multiply or expand data
+            raise pickle.UnpicklingError(f"refused _codecs.encode({encoding!r}): pickles store bytes as latin-1 text")
+    if func is np.ndarray:
+        return _array_bytes(args[0] if args else kwargs.get("shape", ()), args[1] if len(args) > 1 else
+                            kwargs.get("dtype", float))
+    if func is _reconstruct:
+        return _array_bytes(args[1], args[2])
+    if func is scalar:
+        return np.dtype(args[0]).itemsize
+    return 0
+
+
 # What joblib's array wrapper holds (its __init__'s fields), the only state it may be built with.
 WRAPPER_FIELDS = frozenset({"subclass", "shape", "order", "dtype", "allow_mmap", "numpy_array_alignment_bytes"})
 
@@ -47,6 +88,11 @@ class _Unpickler(numpy_pickle.NumpyUnpickler):
     dispatch = dict(numpy_pickle.NumpyUnpickler.dispatch)
 
     def find_class(self, module: str, name: str):
+        if self.proto < 3 and self.fix_imports:  # Python 2's names, as pickle itself maps them (__builtin__.set)
+            module, name = _compat_pickle.NAME_MAPPING.get((module, name), (module, name))
+            module = _compat_pickle.IMPORT_MAPPING.get(module, module)
+        if module.startswith("numpy.core") and NUMPY_CORE != "numpy.core":  # older files' name of numpy >= 2's module
+            module = NUMPY_CORE + module[len("numpy.core"):]
         if (module, name) in ALLOWED or (module == "numpy.dtypes" and name.endswith("DType")):
             return super().find_class(module, name)
         named = f"{module}.{name}"[:120]
@@ -54,6 +100,28 @@ class _Unpickler(numpy_pickle.NumpyUnpickler):
         raise pickle.UnpicklingError(f"refused to load {named}: only numpy arrays and builtin containers are allowed")
 
     max_bytes = MAX_BYTES
+    made = 0  # bytes the file's calls have allocated so far
+
+    def _call(self, func, args, kwargs=None) -> None:
+        """Count what a call would allocate against ``max_bytes``, before it is made."""
+        try:
+            self.made += allocates(func, tuple(args), dict(kwargs or {}))
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise pickle.UnpicklingError(f"a malformed call to {getattr(func, '__name__', func)} ({exc})") from None
+        if self.made > self.max_bytes:
+            raise pickle.UnpicklingError(f"makes arrays of {self.made / 2**20:.0f} MB, more than the limit")
+
+    def load_reduce(self):
+        self._call(self.stack[-2], self.stack[-1])
+        numpy_pickle.NumpyUnpickler.load_reduce(self)
+
+    def load_newobj(self):
+        self._call(self.stack[-2], self.stack[-1])
+        numpy_pickle.NumpyUnpickler.load_newobj(self)
+
+    def load_newobj_ex(self):
+        self._call(self.stack[-3], self.stack[-2], self.stack[-1])
+        numpy_pickle.NumpyUnpickler.load_newobj_ex(self)
 
     def load_build(self):
         """Refuse an array of Python objects, or one larger than the file may hold, before joblib reads it."""
@@ -84,6 +152,9 @@ class _Unpickler(numpy_pickle.NumpyUnpickler):
 
     dispatch[pickle.BUILD[0]] = load_build
     dispatch[pickle.BYTEARRAY8[0]] = load_bytearray8
+    dispatch[pickle.REDUCE[0]] = load_reduce
+    dispatch[pickle.NEWOBJ[0]] = load_newobj
+    dispatch[pickle.NEWOBJ_EX[0]] = load_newobj_ex
 
 
 class _Bounded:

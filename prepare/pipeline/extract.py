@@ -162,7 +162,7 @@ def _amass(raw: Path, row: dict, params: dict, layout: dict, body_models: str | 
     """An AMASS sequence (no video, no keypoints): stored as SMPL, the 22 body joints every model shares
     (SMPL's two hand joints at rest) and the first 10 betas, turned into the camera frame; BODY_25 joints
     through the SMPL model. The 2D check does not apply (``projection`` kind "none")."""
-    motion = amass.read_amass(raw / row["fits"])
+    motion = amass.read_amass(raw / row["fits"], _bytes(params["max_fit_mb"]))
     frames = len(motion)
     pose = np.zeros((frames, POSE_SIZE["smpl"]), np.float32)
     pose[:, :3 * record.BODY_JOINTS] = motion.body_pose
