@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from prepare import camera
 from prepare.errors import PrepareError
-from prepare.formats import amass, fits, pare, phalp, pickles, wham
+from prepare.formats import amass, fits, pare, phalp, pickles, prox, wham
 from prepare.formats.record import MotionRecord, axis_angle_to_matrix, from_vibe, matrix_to_axis_angle, subject
 from prepare.sample import importers
 
@@ -247,6 +247,12 @@ def test_damaged_babel_files(tmp_path):
     path.write_text("{not json")
     with pytest.raises(PrepareError, match="val.json: not readable JSON"):
         amass.read_babel(path)
+    path.write_text('{"5": ' * 100_000 + "1" + "}" * 100_000)
+    with pytest.raises(PrepareError, match="val.json: not readable JSON: nested too deeply"):
+        amass.read_babel(path)
+    path.write_text('{"f": [[[' * 50_000 + "]]]" * 50_000 + "}")
+    with pytest.raises(PrepareError, match="Color.json: not readable JSON: nested too deeply"):
+        prox.read_calibration(path.rename(tmp_path / "Color.json"))
     with pytest.raises(PrepareError, match="no such AMASS file"):
         amass.amass_path(tmp_path, "CMU/CMU/1/1_01_poses.npz")
     with pytest.raises(PrepareError, match="inside the AMASS root"):

@@ -14,7 +14,6 @@ the start of the sequence; ``seq_ann`` labels span the whole sequence. The "extr
 
 from __future__ import annotations
 
-import json
 import os
 import zipfile
 from dataclasses import dataclass
@@ -22,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PrepareError, is_input_error
+from ..errors import PrepareError
+from . import read_json
 from .pickles import MAX_BYTES
 from .record import GENDERS, MODEL_JOINTS, MotionRecord, checked
 
@@ -121,22 +121,9 @@ def _text(path, name: str, value: np.ndarray) -> str:
     return (item.decode("latin1") if isinstance(item, bytes) else str(item)).strip().lower()
 
 
-def _read_json(path: str | os.PathLike):
-    try:
-        return json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PrepareError(path, "file not found") from None
-    except OSError as exc:
-        if not is_input_error(exc):
-            raise
-        raise PrepareError(path, f"cannot read ({exc.strerror})") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise PrepareError(path, f"not readable JSON ({exc})") from None
-
-
 def read_babel(path: str | os.PathLike) -> list[BabelSequence]:
     """Every labelled sequence of a BABEL file, with its ordered actions (labels without text are skipped)."""
-    data = _read_json(path)
+    data = read_json(path)
     if not isinstance(data, dict):
         raise PrepareError(path, f"expected an object of sequences keyed by babel_sid, found {type(data).__name__}")
     return [_sequence(path, str(sid), ann) for sid, ann in data.items()]
@@ -208,7 +195,7 @@ def read_labelled(root: str | os.PathLike, sequence: BabelSequence) -> tuple[Mot
 def read_categories(path: str | os.PathLike) -> dict[str, str]:
     """BABEL's action categories (``action_label_2_idx.json``: ``{"walk": 0, ...}``) as {code: category},
     in index order; the code is ``a`` and the index in three digits (``a000``): plain, as the tables need."""
-    data = _read_json(path)
+    data = read_json(path)
     if not isinstance(data, dict) or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
                                              for i in data.values()):
         raise PrepareError(path, "expected an object of action categories and their indices ({\"walk\": 0, ...})")

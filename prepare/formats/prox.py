@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from ..errors import PrepareError
+from . import read_json
 from .charades import Action
 from .video import VideoInfo
 
@@ -94,18 +95,8 @@ class Calibration:
         return float((self.camera_matrix[0, 0] + self.camera_matrix[1, 1]) / 2)
 
 
-def _read_json(path):
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except FileNotFoundError:
-        raise PrepareError(path, "file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise PrepareError(path, f"not valid JSON ({exc})") from None
-
-
 def read_calibration(path: str | os.PathLike) -> Calibration:
-    data = _read_json(path)
+    data = read_json(path)
     try:
         f = np.asarray(data["f"], float)
         c = np.asarray(data["c"], float)
@@ -131,7 +122,7 @@ def write_calibration(path: str | os.PathLike, calibration: Calibration) -> None
 
 def read_cam2world(path: str | os.PathLike) -> np.ndarray:
     try:
-        matrix = np.asarray(_read_json(path), float)
+        matrix = np.asarray(read_json(path), float)
     except (TypeError, ValueError) as exc:
         raise PrepareError(path, f"expected a 4x4 matrix of numbers ({exc})") from None
     if matrix.shape != (4, 4):
