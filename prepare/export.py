@@ -430,11 +430,7 @@ def write_video(path: Path, images: Iterable[np.ndarray], fps: float) -> int:
     count = 1
     with atomic_path(path) as tmp:
         if suffix == ".gif":
-            from PIL import Image
-            rest = [Image.fromarray(image) for image in images]
-            count += len(rest)
-            Image.fromarray(first).save(tmp, format="GIF", save_all=True, append_images=rest,
-                                        duration=max(round(1000 / fps), 20), loop=0)
+            count = _write_gif(tmp, first, images, fps)
         else:
             import cv2
             height, width = first.shape[:2]
@@ -452,6 +448,51 @@ def write_video(path: Path, images: Iterable[np.ndarray], fps: float) -> int:
             finally:
                 writer.release()
                 staging.unlink(missing_ok=True)
+    return count
+
+
+def _gif_parts(image) -> tuple[bytes, bytes]:
+    """A one-frame GIF from Pillow, cut into its header with the colour table, and its image (descriptor
+    and LZW data), without the extensions between them and the trailer after."""
+    import io
+    buffer = io.BytesIO()
+    image.save(buffer, format="GIF", optimize=False)
+    data = buffer.getvalue()
+    at = 13 + (3 << ((data[10] & 7) + 1) if data[10] & 0x80 else 0)
+    head = data[:at]
+    while data[at] == 0x21:  # an extension: its label, then sub-blocks up to one of length 0
+        at += 2
+        while data[at]:
+            at += data[at] + 1
+        at += 1
+    return head, data[at:-1]
+
+
+def _write_gif(path: Path, first: np.ndarray, images, fps: float) -> int:
+    """An animated GIF written a frame at a time, so that memory holds one frame however long the motion
+    (Pillow's animated save holds them all): every frame in one palette, the first frame's 128 main colours
+    and a 5 x 5 x 5 grid of the rest (within 32 of any colour), encoded by Pillow and written after a graphic
+    control block with the frame's delay. Returns the frame count."""
+    from PIL import Image
+    levels = (0, 64, 128, 191, 255)
+    grid = [c for r in levels for g in levels for b in levels for c in (r, g, b)]
+    palette = Image.new("P", (1, 1))
+    palette.putpalette(Image.fromarray(first).quantize(128, dither=Image.Dither.NONE).getpalette()[:3 * 128] + grid)
+
+    def indexed(frame: np.ndarray):
+        return Image.fromarray(frame).quantize(palette=palette, dither=Image.Dither.NONE)
+
+    head, image = _gif_parts(indexed(first))
+    delay = max(round(100 / fps), 2).to_bytes(2, "little")  # in 1/100 s
+    control = b"\x21\xf9\x04\x04" + delay + b"\x00\x00"  # disposal: keep the frame; no transparency
+    count = 1
+    with open(path, "wb") as out:
+        out.write(b"GIF89a" + head[6:] + b"\x21\xff\x0bNETSCAPE2.0\x03\x01\x00\x00\x00")  # loop for ever
+        out.write(control + image)
+        for frame in images:
+            out.write(control + _gif_parts(indexed(frame))[1])
+            count += 1
+        out.write(b"\x3b")
     return count
 
 

@@ -296,3 +296,32 @@ def test_generate_picks_the_format_from_the_name(checkpoint, tmp_path, name, che
     result = invoke("--checkpoint", checkpoint, "--actions", "c097", "--frames", 20, "--out", tmp_path / name)
     assert result.exit_code == 0, result.stderr
     assert check(tmp_path / name)
+
+
+def test_a_gif_preview_is_streamed_and_reads_back_frame_by_frame(tmp_path):
+    """Memory holds one frame of a .gif however many there are, and every frame reads back as drawn."""
+    import tracemalloc
+    from PIL import Image, ImageSequence
+    rng = np.random.default_rng(0)
+    colours = rng.integers(0, 256, (40, 3), dtype=np.uint8)
+
+    def frames(n):  # 200 x 320 images of a few colours, each frame different
+        for i in range(n):
+            image = np.zeros((200, 320, 3), np.uint8)
+            image[:, : 8 * (i % 40) + 8] = colours[i % 40]
+            image[100:, :] = colours[(7 * i) % 40]
+            yield image
+
+    tracemalloc.start()
+    try:
+        assert export.write_video(tmp_path / "p.gif", frames(300), fps=25.0) == 300
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 10 * 200 * 320 * 3  # 300 frames would be 58 MB
+    with Image.open(tmp_path / "p.gif") as gif:
+        assert gif.n_frames == 300 and gif.info["loop"] == 0
+        for i, (frame, drawn) in enumerate(zip(ImageSequence.Iterator(gif), frames(300))):
+            assert frame.info["duration"] == 40
+            error = np.abs(np.asarray(frame.convert("RGB"), np.int16) - drawn).max()
+            assert error <= (2 if i == 0 else 40)  # the first frame's colours, then the palette's grid
