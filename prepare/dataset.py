@@ -25,13 +25,14 @@ Example::
 from __future__ import annotations
 
 import os
+import weakref
 from pathlib import Path
 
 import torch
 from torch.utils.data import Dataset
 
 from .errors import PrepareError
-from .manifest import read_json
+from .manifest import lease, read_json
 from .rotation import axis_angle_to_6d
 from .shards import SCHEMA, ShardReader, clip_actions, plain_shard_name
 
@@ -69,10 +70,14 @@ def window_starts(length: int, window: int | None = None, stride: int | None = N
 
 
 class ShardFolder:
-    """A shard folder, resolved once: its manifest, classes, and the shard readers of each split."""
+    """A shard folder, resolved once: its manifest, classes, and the shard readers of each split.
+
+    While it is open (in any process it is passed to), its generation of WORK/shards stays on disk,
+    however many times `prepare shard` writes a new one."""
 
     def __init__(self, folder: str | os.PathLike):
         self.root = Path(folder).resolve()
+        self._hold()
         path = self.root / MANIFEST
         try:
             self.manifest = read_json(path)
@@ -88,6 +93,15 @@ class ShardFolder:
             raise PrepareError(path, f"names the shard {str(strange[0])[:80]!r}: not a plain file name in its folder")
         self.classes = [c["code"] for c in self.manifest["classes"]]
         self.class_names = [c["name"] for c in self.manifest["classes"]]
+
+    def _hold(self) -> None:
+        fd = lease(self.root)
+        if fd is not None:
+            weakref.finalize(self, os.close, fd)
+
+    def __setstate__(self, state: dict) -> None:  # a worker process takes its own lease
+        self.__dict__.update(state)
+        self._hold()
 
     @property
     def splits(self) -> list[str]:

@@ -8,6 +8,7 @@ stage version and counts. A stage whose stored fingerprint matches does no work.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import io
 import json
@@ -149,11 +150,45 @@ def invalidate(folder: str | os.PathLike) -> None:
         os.unlink(Path(folder) / MANIFEST)
 
 
+def lease(folder: Path) -> int | None:
+    """A reader's hold on a folder generation: a shared lock on the folder, which ``publish`` never removes
+    while any process holds one. Released when the returned descriptor is closed or its process ends;
+    None where the file system has no locks."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _leased(folder: Path) -> bool:
+    """Whether a reader holds a lease on the folder."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+
+
 def publish(new: Path, link: Path) -> Path:
     """Make the completely written folder ``new`` the generation that ``link`` points to, in one atomic step.
 
     Generations are ``.<link name>.<n>`` beside the link. A reader that resolved the link once keeps reading
-    its generation whole: the previous one stays until the next switch; older ones are removed.
+    its generation whole: the previous one stays until the next switch, and any older one while a reader
+    holds its ``lease``; the others are removed.
     """
     link = Path(link).absolute()  # generations and the link's target compared as absolute paths
     generations = {int(p.name.rsplit(".", 1)[1]): p for p in link.parent.glob(f".{link.name}.*")
@@ -170,6 +205,6 @@ def publish(new: Path, link: Path) -> Path:
     os.symlink(current.name, pointer)
     os.replace(pointer, link)
     for old in generations.values():
-        if old != previous:
+        if old != previous and not _leased(old):
             shutil.rmtree(old, ignore_errors=True)
     return current

@@ -141,3 +141,29 @@ def test_reprs_name_the_folder_not_the_data(shards):
     assert repr(motion) == (f"MotionDataset({root!r}, split='test', mode='multi', sequences=1, "
                             f"classes={len(motion.present)}, frames=20-50)")
     assert repr(ShardFolder(shards)) == f"ShardFolder({root!r}, dataset='charades', splits=['test', 'train'])"
+
+
+def test_an_open_folder_keeps_its_generation_through_any_number_of_switches(shards, tmp_path):
+    """A dataset opened on WORK/shards reads its own generation after two (or more) new ones are published,
+    also in a worker process it is pickled to; once every holder is gone, the next switch removes it."""
+    import gc
+    import pickle
+    from prepare.manifest import publish
+    link = tmp_path / "shards"
+    first = tmp_path / ".shards.new"
+    shutil.copytree(shards, first)
+    held = publish(first, link)
+    data = ShardDataset(link, "train", window=20)
+    copy = pickle.loads(pickle.dumps(data))  # as a spawned DataLoader worker gets it
+    for _ in range(3):
+        shutil.copytree(shards, tmp_path / ".shards.new")
+        publish(tmp_path / ".shards.new", link)
+    assert held.exists() and link.resolve() != held
+    _same(data[0], copy[0])
+    _same(data[len(data) - 1], ShardDataset(held, "train", window=20)[len(data) - 1])
+    del data, copy
+    gc.collect()
+    shutil.copytree(shards, tmp_path / ".shards.new")
+    publish(tmp_path / ".shards.new", link)
+    assert not held.exists()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".shards")) == [".shards.4", ".shards.5"]
