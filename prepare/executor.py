@@ -40,6 +40,7 @@ PR_SET_PDEATHSIG = 1
 INSTALL_DASK = "pip install 'prepare[dask]'"
 CONNECT_TIMEOUT_S = 30  # reaching a running scheduler
 WORKERS_TIMEOUT_S = 600  # a cluster whose workers are still being started (a batch queue) may take minutes
+POLL_S = 5  # how often a stage waiting on the cluster checks that it still has workers
 TASKS_PER_WORKER = 8  # Dask tasks per worker thread: enough to balance the load, few enough to keep overhead low
 
 
@@ -373,7 +374,9 @@ class _Dask:
         try:
             for n, future in enumerate(futures):
                 try:
-                    results = future.result()
+                    results = self._result(client, future, f"{label} stopped", _name(batches[n][0]))
+                except WorkError:
+                    raise
                 except Exception as exc:  # the tasks catch their own errors: this is the cluster's
                     first = (str(exc).strip().splitlines() or [""])[0]
                     why = "a Dask worker died running" if type(exc).__name__ == "KilledWorker" else "the Dask cluster lost"
@@ -386,6 +389,26 @@ class _Dask:
                 yield from results
         finally:
             client.cancel(futures[done:])  # a stopped stage does not wait for the rest
+
+    @staticmethod
+    def _result(client, future, stopped: str, item: str):
+        """The future's result; a cluster left without any worker for ``WORKERS_TIMEOUT_S`` stops the stage
+        with the workers it lost named (a scheduler would otherwise hold the task for ever)."""
+        known, alone = set(client.nthreads()), None
+        while True:
+            try:
+                return future.result(timeout=POLL_S)
+            except TimeoutError:
+                workers = set(client.nthreads())
+                known |= workers
+                if workers:
+                    alone = None
+                    continue
+                alone = alone or time.monotonic()
+                if time.monotonic() - alone >= WORKERS_TIMEOUT_S:
+                    raise WorkError(f"{stopped}: the Dask cluster has had no worker for {WORKERS_TIMEOUT_S:g} s "
+                                    f"(lost {', '.join(sorted(known)) or 'every worker'}) while running {item}",
+                                    "") from None
 
     def close(self) -> None:
         for part in (self.client, self.cluster):

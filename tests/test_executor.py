@@ -127,3 +127,30 @@ def test_workers_forked_after_torch_ran_threads_do_not_hang_in_torch():
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[1500, 1501, 1502, 1503]"
+
+
+@pytest.mark.slow
+def test_a_cluster_left_without_workers_stops_the_stage_naming_the_lost_one(monkeypatch):
+    """A running scheduler whose only worker is killed would hold the task for ever: the stage stops after
+    WORKERS_TIMEOUT_S without a worker, naming the worker it lost."""
+    import signal
+    import threading
+    import time
+    distributed = pytest.importorskip("distributed")
+    monkeypatch.setattr(executor, "WORKERS_TIMEOUT_S", 1)
+    monkeypatch.setattr(executor, "POLL_S", 0.2)
+    with distributed.LocalCluster(n_workers=0, dashboard_address=":0", silence_logs=50) as scheduler:
+        worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", scheduler.scheduler_address,
+                                   "--no-nanny", "--nthreads", "1", "--no-dashboard"],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            with executor.backend(scheduler.scheduler_address, 1):
+                threading.Timer(2.0, os.kill, (worker.pid, signal.SIGKILL)).start()
+                started = time.monotonic()
+                with pytest.raises(WorkError, match=r"extract stopped: the Dask cluster has had no worker for 1 s "
+                                                    r"\(lost tcp://[^)]+\) while running 60"):
+                    executor.run(time.sleep, [60], 1, "extract")
+                assert time.monotonic() - started < 30
+        finally:
+            worker.kill()
+            worker.wait()
