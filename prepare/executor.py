@@ -335,6 +335,7 @@ class _Dask:
         self.scheduler, self.jobs, self.folders = scheduler, jobs, list(shared)
         self.client = self.cluster = None
         self.shared: dict[str, int] = {}
+        self.workers: set[str] = set()
 
     def _connect(self):
         if self.client is not None:
@@ -355,6 +356,7 @@ class _Dask:
             self.close()
             raise PrepareError(None, f"cannot reach the Dask scheduler at {self.scheduler} ({exc})") from None
         self.shared = _identities(self.folders)
+        self.workers = set(self.client.nthreads())  # every worker seen, to name those lost
         for problem in self.client.run(_unseen, self.shared).values():
             if problem:
                 self.close()
@@ -390,24 +392,23 @@ class _Dask:
         finally:
             client.cancel(futures[done:])  # a stopped stage does not wait for the rest
 
-    @staticmethod
-    def _result(client, future, stopped: str, item: str):
+    def _result(self, client, future, stopped: str, item: str):
         """The future's result; a cluster left without any worker for ``WORKERS_TIMEOUT_S`` stops the stage
         with the workers it lost named (a scheduler would otherwise hold the task for ever)."""
-        known, alone = set(client.nthreads()), None
+        alone = None
         while True:
             try:
                 return future.result(timeout=POLL_S)
             except TimeoutError:
                 workers = set(client.nthreads())
-                known |= workers
+                self.workers |= workers
                 if workers:
                     alone = None
                     continue
                 alone = alone or time.monotonic()
                 if time.monotonic() - alone >= WORKERS_TIMEOUT_S:
                     raise WorkError(f"{stopped}: the Dask cluster has had no worker for {WORKERS_TIMEOUT_S:g} s "
-                                    f"(lost {', '.join(sorted(known)) or 'every worker'}) while running {item}",
+                                    f"(lost {', '.join(sorted(self.workers)) or 'every worker'}) while running {item}",
                                     "") from None
 
     def close(self) -> None:

@@ -144,6 +144,8 @@ def test_a_cluster_left_without_workers_stops_the_stage_naming_the_lost_one(monk
                                    "--no-nanny", "--nthreads", "1", "--no-dashboard"],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
+            with distributed.Client(scheduler.scheduler_address) as client:
+                client.wait_for_workers(1, timeout=120)
             with executor.backend(scheduler.scheduler_address, 1):
                 threading.Timer(2.0, os.kill, (worker.pid, signal.SIGKILL)).start()
                 started = time.monotonic()
