@@ -15,12 +15,24 @@ JOBS_FLAG := $(if $(JOBS),--jobs $(JOBS))
 help: ## List the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
 
-setup: $(VENV)/.installed ## Create .venv and install the package with its test extras (once) [TORCH_INDEX=]
+# The index torch was installed from, when one was given: `make setup TORCH_INDEX=...` with another one (or
+# on a .venv that `make demo` or `make test` built from PyPI) reinstalls torch, the same pinned version, from it.
+TORCH_STAMP := $(VENV)/.torch-index
+INSTALLED_INDEX := $(shell cat $(TORCH_STAMP) 2>/dev/null)
+
+setup: $(VENV)/.installed ## Create .venv and install the package with its test extras; TORCH_INDEX= takes torch from that index (PyTorch's CPU wheels: README)
+ifneq ($(TORCH_INDEX),)
+ifneq ($(TORCH_INDEX),$(INSTALLED_INDEX))
+	$(BIN)/pip install --quiet --force-reinstall --no-deps -c constraints.txt --index-url $(TORCH_INDEX) torch
+	echo '$(TORCH_INDEX)' > $(TORCH_STAMP)
+endif
+endif
 
 $(VENV)/.installed: setup.cfg pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -c constraints.txt $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX)) -e '.[test]'
+	$(if $(TORCH_INDEX),echo '$(TORCH_INDEX)' > $(TORCH_STAMP))
 	touch $@
 
 build/sample-raw/.complete: $(VENV)/.installed $(wildcard prepare/sample/*.py)

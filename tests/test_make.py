@@ -65,3 +65,20 @@ def test_the_installed_wheel_runs_the_sample_outside_the_checkout(tmp_path):
     done = subprocess.run([*tool, "run", "--dataset", "charades", "--raw", "raw", "--work", "work", "--jobs", "1"], **run)
     assert done.returncode == 0, done.stderr
     assert subprocess.run([*tool, "verify", "--shards", "work/shards"], **run).returncode == 0
+
+
+def test_setup_with_a_new_torch_index_reinstalls_torch_from_it(tmp_path):
+    """`make setup TORCH_INDEX=...` after `make demo` built .venv from PyPI must not say "Nothing to be done"."""
+    venv = tmp_path / "venv"
+    venv.mkdir()
+    (venv / ".installed").touch()
+
+    def dry(*args):
+        return make("-n", f"VENV={venv}", "-o", f"{venv}/.installed", "setup", *args).stdout
+
+    index = "https://download.pytorch.org/whl/cpu"
+    assert f"--force-reinstall --no-deps -c constraints.txt --index-url {index} torch" in dry(f"TORCH_INDEX={index}")
+    (venv / ".torch-index").write_text(index + "\n")
+    assert "pip" not in dry(f"TORCH_INDEX={index}")  # installed from that index already
+    assert "--index-url https://example.org/whl torch" in dry("TORCH_INDEX=https://example.org/whl")
+    assert "pip" not in dry()  # no index asked for: torch stays as installed
