@@ -3,6 +3,7 @@
 import json
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,3 +168,25 @@ def test_an_open_folder_keeps_its_generation_through_any_number_of_switches(shar
     publish(tmp_path / ".shards.new", link)
     assert not held.exists()
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".shards")) == [".shards.4", ".shards.5"]
+
+
+def _readme_block(marker: str) -> str:
+    """The README's python example that contains ``marker``."""
+    import re
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    return next(b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if marker in b)
+
+
+@pytest.mark.slow
+def test_the_readmes_dataloader_example_runs_under_spawn_and_names_every_batch_key(shards, tmp_path):
+    import re
+    import subprocess
+    import sys
+    example = _readme_block("DataLoader(")
+    listed = set(re.findall(r'batch\["(\w+)"\]', example))
+    assert listed == set(ShardDataset(shards, "train", window=60, pad=True)[0])  # every key an item has, no other
+    script = tmp_path / "example.py"
+    script.write_text("import multiprocessing\nmultiprocessing.set_start_method('spawn', force=True)\n"
+                      + example.replace("build/sample/shards", str(shards)).replace("num_workers=4", "num_workers=2"))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
