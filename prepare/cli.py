@@ -6,6 +6,7 @@ Exit codes: 0 success; 1 a domain error (one line naming the file and the proble
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import os
 import sys
@@ -16,7 +17,7 @@ import click
 from . import __version__
 from .errors import PrepareError, WorkError
 from .layout import DATASETS
-from .params import SettingError, split as split_setting
+from .params import SettingError, split as split_setting, trainer_config
 from .pipeline import BY_NAME as STAGE_BY_NAME, StageInterrupted
 
 
@@ -361,10 +362,42 @@ def recipe(work, out, jobs):
 
 
 @main.command()
+@click.option("--work", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A work folder.")
+@click.option("--dataset", type=click.Choice(DATASETS), default=None,
+              help="The raw layout [default: the one the WORK was indexed with].")
+@click.option("--raw", type=click.Path(exists=True, file_okay=False), default=None,
+              help="The raw dataset folder [default: the one the WORK was indexed from].")
+@config_option
+@set_option
+@click.option("--json", "as_json", is_flag=True, help="One JSON object: each stage, whether it is up to date, why not.")
+@_domain_errors
+def status(work, dataset, raw, config, overrides, as_json):
+    """Say for each stage whether `prepare run` (with these settings) would redo it, and why; nothing runs.
+
+    Exits 0 either way. Example: prepare status --work build/sample --set filter.tau=1.5
+    """
+    from . import manifest
+    from .pipeline import status as judge
+    held = manifest.read_manifest(Path(work) / "index") or {}
+    dataset, raw = dataset or held.get("dataset"), raw or held.get("raw")
+    if not dataset or not raw:
+        raise click.UsageError(f"{work} holds no complete index: give --dataset and --raw")
+    found = judge(_context(work, overrides, config=config, keep=False), dataset, raw)
+    if as_json:
+        click.echo(json.dumps({"work": str(work), "dataset": dataset, "raw": str(raw), "stages": [
+            {"stage": name, "up_to_date": reason is None, "why": reason} for name, reason in found]}, indent=2))
+        return
+    for name, reason in found:
+        click.echo(f"{name:<8} {'up to date' if reason is None else 'would run: ' + reason}")
+
+
+@main.command()
 @click.argument("first", type=click.Path(exists=True, path_type=Path))
 @click.argument("second", type=click.Path(exists=True, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="One JSON object: whether they differ, and each difference.")
 @_domain_errors
-def diff(first, second):
+def diff(first, second, as_json):
     """Say where two builds differ: each a WORK folder or a recipe file.
 
     Parameters, videos, frames kept per reason, sequences, actions and shard bytes, one line each; exit 1
@@ -372,6 +405,10 @@ def diff(first, second):
     """
     from . import recipe as recipes
     lines = recipes.diff(recipes.load(first), recipes.load(second))
+    if as_json:
+        click.echo(json.dumps({"first": str(first), "second": str(second), "same": not lines, "differences": lines},
+                              indent=2, ensure_ascii=False))
+        raise click.exceptions.Exit(1 if lines else 0)
     for line in lines:
         click.echo(line)
     if lines:
@@ -385,37 +422,46 @@ def diff(first, second):
 @set_option
 @click.option("--work", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="A work folder: its kept settings (WORK/params.toml) come after the stage files.")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object: {stage: {key: {value, source}}}.")
 @_domain_errors
-def params(stage, config, overrides, work):
+def params(stage, config, overrides, work, as_json):
     """Print the resolved stage settings and where each comes from (stage file, --config or --set).
 
     With --work, a WORK's kept settings (WORK/params.toml) come after the stage files. `params train`: the
-    trainer's (stages/train.toml, then --set model.KEY=VALUE or train.KEY=VALUE).
+    trainer's (stages/train.toml, then a trainer --config, then --set model.KEY=VALUE or train.KEY=VALUE).
 
     Example: prepare params filter --work WORK --set filter.tau=1.5
     """
     from .params import toml_value
     if stage == "train":
         from .params import load_trainer, split
-        if config is not None or work is not None:
-            raise click.UsageError("--config and --work hold stage settings; the trainer's are changed with --set")
-        given = {split(text)[0].rpartition(".")[2] for text in overrides}
-        for table, entries in load_trainer(overrides).items():
-            for key, value in entries.items():
-                click.echo(f"{table}.{key} = {toml_value(value)}    # {'--set' if key in given else 'stages/train.toml'}")
+        if work is not None:
+            raise click.UsageError("--work holds stage settings; the trainer's come from --config and --set")
+        given = {split(text)[0].rpartition(".")[2]: "--set" for text in overrides}
+        from_file = {split(text)[0].rpartition(".")[2]: str(config) for text in trainer_config(config)}
+        resolved = {table: {key: (value, given.get(key) or from_file.get(key) or "stages/train.toml")
+                            for key, value in entries.items()}
+                    for table, entries in load_trainer([*trainer_config(config), *overrides]).items()}
+    else:
+        from .params import resolve
+        values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config, work)
+        resolved = {name: {key: (value, sources[name][key]) for key, value in values[name].items() if key != "version"}
+                    for name in ([stage] if stage else list(STAGE_BY_NAME))}
+    if as_json:
+        click.echo(json.dumps({table: {key: {"value": value, "source": str(source)} for key, (value, source)
+                                       in entries.items()} for table, entries in resolved.items()}, indent=2,
+                              ensure_ascii=False))
         return
-    from .params import resolve
-    values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config, work)
-    for name in [stage] if stage else list(STAGE_BY_NAME):
-        for key, value in values[name].items():
-            if key != "version":
-                click.echo(f"{name}.{key} = {toml_value(value)}    # {sources[name][key]}")
+    for table, entries in resolved.items():
+        for key, (value, source) in entries.items():
+            click.echo(f"{table}.{key} = {toml_value(value)}    # {source}")
 
 
 @main.command()
 @shards_option
+@click.option("--json", "as_json", is_flag=True, help="One JSON object: whether the shards match, and each problem.")
 @_domain_errors
-def verify(shards):
+def verify(shards, as_json):
     """Re-hash every shard against its manifest and check the schema and frame accounting.
 
     Exits 1 naming the file on any mismatch. Example: prepare verify --shards WORK/shards
@@ -423,6 +469,10 @@ def verify(shards):
     from .pipeline.shard import verify as check
     _warn_out_of_date(Path(shards).parent)
     problems = check(shards)
+    if as_json:
+        click.echo(json.dumps({"shards": str(shards), "ok": not problems, "problems": problems}, indent=2,
+                              ensure_ascii=False))
+        raise click.exceptions.Exit(1 if problems else 0)
     for problem in problems:
         click.echo(problem, err=True)
     if problems:
@@ -441,6 +491,9 @@ def verify(shards):
                    "[default: rtvae; on --resume the run's own].")
 @click.option("--steps", type=click.IntRange(min=1), default=None,
               help="Train until this step [default: stages/train.toml; on --resume the run's own].")
+@click.option("--config", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="A TOML file of trainer settings, [model] and [train] tables as in stages/train.toml; "
+                   "--set wins over it. On --resume: settings to change on purpose, as --set.")
 @click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", is_eager=True, callback=_trainer_settings,
               help="Override a model or training setting, e.g. --set model.latent_stats=average --set train.lr=1e-4 "
                    "(repeatable). On --resume: the settings to change on purpose.")
@@ -450,13 +503,14 @@ def verify(shards):
 @click.option("--force", is_flag=True, help="Start again from scratch in an OUT that holds a run (its files are "
                                             "overwritten); without it such an OUT is refused.")
 @_domain_errors
-def train(shards, out, model, steps, overrides, device, resume, force):
+def train(shards, out, model, steps, config, overrides, device, resume, force):
     """Train RTVAE-Multi (or an ACTOR baseline) on prepared shards.
 
     Shows a progress bar on a terminal and a log line every log_every steps; Ctrl-C saves a checkpoint.
 
     Example: prepare train --shards build/sample/shards --out build/runs/sample --steps 300
     """
+    overrides = _trainer_settings(None, None, [*trainer_config(config), *overrides])  # before torch loads
     from .rtvae import train as trainer
     _warn_out_of_date(Path(shards).parent)
     try:

@@ -285,6 +285,19 @@ def keep(work: Path, params: dict[str, dict]) -> list[str]:
     return changed
 
 
+def trainer_config(path: Path | None) -> list[str]:
+    """A trainer config file (TOML: ``[model]`` and ``[train]`` tables, as stages/train.toml) as the ``--set``
+    overrides it stands for, in its order; none without a file."""
+    if path is None:
+        return []
+    data = read_toml(Path(path), "trainer config not found")
+    strange = [t for t, entries in data.items() if t not in ("model", "train") or not isinstance(entries, dict)]
+    if strange:
+        raise PrepareError(path, f"[{strange[0]}]: a trainer config holds only [model] and [train] tables")
+    return [f"{table}.{key}={toml_value(value)}" for table, entries in data.items() for key, value in entries.items()
+            if key != "version"]
+
+
 def toml_value(value) -> str:
     """A value as it is written in a settings file and after --set."""
     if isinstance(value, bool):

@@ -3,6 +3,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import click
 import pytest
@@ -322,6 +323,28 @@ def test_params_train_prints_the_trainer_settings_with_their_sources():
     assert result.exit_code == 2 and "train.lrr: unknown setting; did you mean train.lr?" in result.output
 
 
+def test_a_trainer_config_file_is_read_as_its_settings_and_set_wins_over_it(tmp_path):
+    config = tmp_path / "small.toml"
+    config.write_text('[model]\nd_model = 64\ntiming = "spans"\n[train]\nlr = 2e-3\n')
+    result = CliRunner().invoke(cli.main, ["params", "train", "--config", str(config), "--set", "train.lr=1e-3"],
+                                catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert f"model.d_model = 64    # {config}" in lines and f'model.timing = "spans"    # {config}' in lines
+    assert "train.lr = 0.001    # --set" in lines and "model.heads = 4    # stages/train.toml" in lines
+    config.write_text("[filter]\ntau = 1.5\n")
+    result = CliRunner().invoke(cli.main, ["params", "train", "--config", str(config)], catch_exceptions=False)
+    assert result.exit_code == 1 and f"{config}: [filter]: a trainer config holds only [model] and [train] tables" \
+        in result.output
+    config.write_text("[model]\nd_modle = 64\n")
+    script = ("import sys\nfrom prepare import cli\ntry:\n    cli.main(['train', '--shards', sys.argv[1], '--out', sys.argv[2], "
+              "'--config', sys.argv[3]])\nexcept SystemExit as exc:\n    print(exc.code, 'torch' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path), str(tmp_path / "run"), str(config)],
+                          capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["2", "False"] and "model.d_modle: unknown setting; did you mean model.d_model?" \
+        in done.stderr
+
+
 def test_a_bad_trainer_setting_is_refused_before_torch_loads(tmp_path):
     script = ("import sys\nfrom prepare import cli\ntry:\n    cli.main(['train', '--shards', sys.argv[1], '--out', sys.argv[2], "
               "'--set', 'model.dmodel=3'])\nexcept SystemExit as exc:\n    print(exc.code, 'torch' in sys.modules)\n")
@@ -329,3 +352,53 @@ def test_a_bad_trainer_setting_is_refused_before_torch_loads(tmp_path):
                           text=True, check=True)
     assert done.stdout.split() == ["2", "False"]
     assert done.stderr.startswith("Error: --set model.dmodel: unknown setting; did you mean model.d_model?")
+
+
+def test_status_says_which_stages_would_run_and_why_and_changes_nothing(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    before = sorted((p.relative_to(work), p.stat().st_mtime_ns) for p in work.rglob("*"))
+
+    def status(*args):
+        result = CliRunner().invoke(cli.main, ["status", "--work", str(work), *args], catch_exceptions=False)
+        assert result.exit_code == 0, result.output
+        return result.output
+
+    assert status().splitlines() == [f"{s:<8} up to date" for s in ("index", "extract", "filter", "shard", "report")]
+    lines = status("--set", "filter.tau=1.5").splitlines()
+    assert lines[:2] == ["index    up to date", "extract  up to date"]
+    assert lines[2].startswith("filter   would run: parameters changed: ") and "tau 1.0 -> 1.5" in lines[2]
+    assert lines[3:] == ["shard    would run: filter runs before it", "report   would run: filter runs before it"]
+    assert sorted((p.relative_to(work), p.stat().st_mtime_ns) for p in work.rglob("*")) == before  # nothing written
+    shard = next((work / "shards").glob("*.h5"))
+    shard.unlink()
+    found = json.loads(status("--json"))
+    assert found["dataset"] == "charades" and [s["up_to_date"] for s in found["stages"]] == [True, True, True, False,
+                                                                                            False]
+    assert found["stages"][3]["why"] == f"its outputs changed since it wrote them: {shard.name} missing"
+
+
+def test_verify_params_and_diff_speak_json(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    result = CliRunner().invoke(cli.main, ["verify", "--shards", str(work / "shards"), "--json"], catch_exceptions=False)
+    assert result.exit_code == 0 and json.loads(result.output) == {"shards": str(work / "shards"), "ok": True,
+                                                                   "problems": []}
+    result = CliRunner().invoke(cli.main, ["params", "filter", "--set", "filter.tau=1.5", "--json"],
+                                catch_exceptions=False)
+    assert json.loads(result.output)["filter"]["tau"] == {"value": 1.5, "source": "--set"}
+    result = CliRunner().invoke(cli.main, ["diff", str(charades_work), str(work), "--json"], catch_exceptions=False)
+    assert result.exit_code == 0 and json.loads(result.output)["same"] is True
+    next((work / "shards").glob("*.h5")).write_bytes(b"not a shard")
+    result = CliRunner().invoke(cli.main, ["verify", "--shards", str(work / "shards"), "--json"], catch_exceptions=False)
+    found = json.loads(result.output)
+    assert result.exit_code == 1 and found["ok"] is False and found["problems"]
+
+
+def test_shell_completion_works_as_the_readme_says():
+    done = subprocess.run([str(Path(sys.executable).parent / "prepare")], env={**os.environ,
+                          "_PREPARE_COMPLETE": "bash_source"}, capture_output=True, text=True)
+    assert done.returncode == 0 and "complete -o nosort -F _prepare_completion prepare" in done.stdout
+    done = subprocess.run([str(Path(sys.executable).parent / "prepare")], capture_output=True, text=True, env={
+        **os.environ, "_PREPARE_COMPLETE": "bash_complete", "COMP_WORDS": "prepare sta", "COMP_CWORD": "1"})
+    assert "plain,status" in done.stdout.splitlines()

@@ -202,7 +202,21 @@ def run(ctx: Context, name: str, *args) -> StageResult:
             raise StageInterrupted(name) from None
 
 
-def _run(ctx: Context, name: str, *args) -> StageResult:
+@dataclass
+class Judged:
+    """A stage before it runs: its step, the work it would do, its stored manifest, and why it would run
+    (``reason``; None when it is up to date)."""
+
+    module: object
+    step: Step
+    plan: Plan
+    found: dict | None
+    reason: str | None
+
+
+def judge(ctx: Context, name: str, *args) -> Judged:
+    """Whether a stage is up to date, from its inputs' fingerprint, its settings and its recorded outputs,
+    without doing its work; ``args``: index's dataset and RAW."""
     stage = BY_NAME[name]
     module = stage.load()
     upstream = ctx.upstream(stage.upstream) if stage.upstream else None
@@ -217,10 +231,29 @@ def _run(ctx: Context, name: str, *args) -> StageResult:
     found = manifest.read_manifest(step.out)
     current = found is not None and found.get("fingerprint") == step.fingerprint
     changed = outputs_changed(ctx.work, name, found["fingerprint"], step.out) if current else None
-    if current and not changed and not ctx.force:
+    reason = ("--force" if ctx.force else changed) if current else stale_because(found, module.VERSION, step.params)
+    return Judged(module, step, plan, found, reason)
+
+
+def status(ctx: Context, dataset: str, raw: str | os.PathLike) -> list[tuple[str, str | None]]:
+    """For each stage in order, why `prepare run` would redo it (None: up to date); once a stage would run,
+    every later one would too, as its upstream changes."""
+    found: list[tuple[str, str | None]] = []
+    for stage in STAGES:
+        earlier = next((name for name, reason in found if reason), None)
+        if earlier:
+            found.append((stage.name, f"{earlier} runs before it"))
+        else:
+            found.append((stage.name, judge(ctx, stage.name, *((dataset, raw) if stage.name == "index" else ())).reason))
+    return found
+
+
+def _run(ctx: Context, name: str, *args) -> StageResult:
+    judged = judge(ctx, name, *args)
+    module, step, plan, found = judged.module, judged.step, judged.plan, judged.found
+    if judged.reason is None:
         return StageResult(name, True, found, _notes(module, ctx, found))
-    log.info("%s: %s", name, changed if changed and not ctx.force else
-             "--force" if current else stale_because(found, module.VERSION, step.params))
+    log.info("%s: %s", name, judged.reason)
     _sweep(ctx.work, step.out)
     manifest.invalidate(step.out)
     try:
