@@ -5,6 +5,7 @@ Exit codes: 0 success; 1 a domain error (one line naming the file and the proble
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
@@ -158,11 +159,51 @@ HELP_VERBOSE = "Say why each stage is redone, and log warnings about individual 
 HELP_QUIET = "No progress bars or progress lines: only warnings, errors and where the results are."
 
 
-def _say(message: str) -> None:
-    """A progress line, on stderr (none with -q)."""
+_RUN_LOGS: list[logging.Handler] = []  # the run logs being written (`prepare run`)
+
+
+def _say(message: str, always: bool = False) -> None:
+    """A progress line, on stderr (none with -q unless ``always``), and in the run log."""
     from .executor import quiet
-    if not quiet():
+    if always or not quiet():
         click.echo(message, err=True)
+    for handler in _RUN_LOGS:
+        handler.emit(logging.makeLogRecord({"msg": message, "levelno": logging.INFO, "levelname": "INFO"}))
+
+
+@contextlib.contextmanager
+def _run_log(work: Path):
+    """WORK/logs/run-<UTC time>.log, whatever -v and -q show: the command, each stage's lines, why a stage
+    ran (the -v lines), warnings, and how the run ended (with a worker's traceback)."""
+    from datetime import datetime, timezone
+    folder = Path(work) / "logs"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"run-{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S-%f')}.log"
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    root = logging.getLogger()
+    level = root.level
+    for console in root.handlers:  # the terminal keeps showing what it did
+        console.setLevel(max(console.level, level))
+    root.setLevel(min(level, logging.INFO))
+    root.addHandler(handler)
+    _RUN_LOGS.append(handler)
+    handler.emit(logging.makeLogRecord({"msg": "prepare " + " ".join(sys.argv[1:]), "levelno": logging.INFO,
+                                        "levelname": "INFO"}))
+    try:
+        yield path
+    except BaseException as exc:
+        ended = "interrupted" if isinstance(exc, (KeyboardInterrupt, StageInterrupted)) else \
+            f"stopped: {type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0]}"
+        logging.getLogger("prepare").error("%s%s", ended, f"\n{exc.details}" if isinstance(exc, WorkError) else "")
+        raise
+    else:
+        logging.getLogger("prepare").info("done")
+    finally:
+        _RUN_LOGS.remove(handler)
+        root.removeHandler(handler)
+        root.setLevel(level)
+        handler.close()
 
 
 def _quiet(ctx, param, value):
@@ -205,7 +246,7 @@ def _report(result, work):
 def _warn_out_of_date(work) -> None:
     from .pipeline import out_of_date
     if (line := out_of_date(work)) is not None:
-        click.echo(f"warning: {line}", err=True)
+        _say(f"warning: {line}", always=True)
 
 
 @main.command()
@@ -324,13 +365,14 @@ def run(dataset, raw, work, config, overrides, jobs, scheduler, force, body_mode
         config = recipes.parameters(wanted)
     elif dataset is None:
         raise click.UsageError("Missing option '--dataset' (or give --recipe).")
-    results = run_all(_context(work, overrides, jobs, force, body_models, config, scheduler, raw), dataset, raw,
-                      "shard" if no_report else until)
-    if results[-1].stage == "report":
-        # in this WORK (the manifest names the folder it was written in, which a copied WORK is not)
-        click.echo(f"report: {Path(work) / BY_NAME['report'].folder / Path(results[-1].manifest['index']).name}",
-                   err=True)
-    _warn_out_of_date(work)
+    ctx = _context(work, overrides, jobs, force, body_models, config, scheduler, raw)
+    with _run_log(work):
+        results = run_all(ctx, dataset, raw, "shard" if no_report else until)
+        if results[-1].stage == "report":
+            # in this WORK (the manifest names the folder it was written in, which a copied WORK is not)
+            _say(f"report: {Path(work) / BY_NAME['report'].folder / Path(results[-1].manifest['index']).name}",
+                 always=True)
+        _warn_out_of_date(work)
     if wanted is not None and results[-1].stage in ("shard", "report"):
         differs = recipes.compare_shards(wanted, work)
         for line in differs:

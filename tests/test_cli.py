@@ -402,3 +402,22 @@ def test_shell_completion_works_as_the_readme_says():
     done = subprocess.run([str(Path(sys.executable).parent / "prepare")], capture_output=True, text=True, env={
         **os.environ, "_PREPARE_COMPLETE": "bash_complete", "COMP_WORDS": "prepare sta", "COMP_CWORD": "1"})
     assert "plain,status" in done.stdout.splitlines()
+
+
+def test_each_run_leaves_a_log_in_work_whatever_the_terminal_shows(charades_raw, tmp_path):
+    work = tmp_path / "work"
+    args = ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work", str(work), "--no-report"]
+    assert CliRunner().invoke(cli.main, ["-q", *args], catch_exceptions=False).exit_code == 0
+    result = CliRunner().invoke(cli.main, [*args, "--set", "filter.tau=1.5"], catch_exceptions=False)
+    assert result.exit_code == 0 and "parameters changed" not in result.output  # -v was not given
+    first, second = sorted((work / "logs").glob("run-*.log"))
+    text = first.read_text()
+    assert "INFO index    done" in text and "INFO shard    done" in text and text.rstrip().endswith("INFO done")
+    text = second.read_text()
+    assert "INFO index    up to date" in text and "filter: parameters changed: " in text and "tau 1.0 -> 1.5" in text
+    shutil.rmtree(work / "index")
+    (work / "index").write_text("")  # a file where the index folder goes: the run stops
+    result = CliRunner().invoke(cli.main, args, catch_exceptions=False)
+    assert result.exit_code == 1
+    last = sorted((work / "logs").glob("run-*.log"))[-1].read_text().rstrip().splitlines()[-1]
+    assert " ERROR stopped: " in last
