@@ -7,10 +7,12 @@ import numpy as np
 
 from .joints import BODY_25_LIMBS
 
-# BGR colours: OpenPose keypoints green, projected joints pink, the miss between them white.
+# BGR colours: OpenPose keypoints green, projected joints pink, the miss between them white; a keypoint
+# OpenPose found but less confident than the rule's minimum (so not compared) is an orange cross.
 OBSERVED = (80, 220, 60)
 PROJECTED = (200, 80, 255)
 MISS = (255, 255, 255)
+UNSURE = (0, 160, 255)
 RADIUS = 3
 
 
@@ -22,11 +24,13 @@ def draw(image: np.ndarray, keypoints: np.ndarray, projected: np.ndarray, min_co
          joints=range(25)) -> np.ndarray:
     """Draw keypoints (25, 3) and projected joints (25, 2) on a copy of a BGR image.
 
-    Limbs of each skeleton are drawn thin, a white line joins each pair of corresponding joints,
-    and the projected joints are drawn last, so the pixel at a projected joint is pink.
+    Limbs of each skeleton are drawn thin, a white line joins each pair of corresponding joints, a keypoint
+    below ``min_confidence`` (but found) is an orange cross, and the projected joints are drawn last, so
+    the pixel at a projected joint is pink.
     """
     out = image.copy()
     seen = keypoints[:, 2] >= min_confidence
+    unsure = (keypoints[:, 2] > 0) & ~seen & np.isfinite(keypoints[:, :2]).all(axis=1)
     fitted = np.isfinite(projected).all(axis=1)
     for a, b in BODY_25_LIMBS:
         if seen[a] and seen[b]:
@@ -39,6 +43,8 @@ def draw(image: np.ndarray, keypoints: np.ndarray, projected: np.ndarray, min_co
     for j in joints:
         if seen[j]:
             cv2.circle(out, _point(keypoints[j]), RADIUS, OBSERVED, -1)
+        elif unsure[j]:
+            cv2.drawMarker(out, _point(keypoints[j]), UNSURE, cv2.MARKER_TILTED_CROSS, 2 * RADIUS + 3, 1)
     for j in joints:
         if fitted[j]:
             cv2.circle(out, _point(projected[j]), RADIUS, PROJECTED, -1)

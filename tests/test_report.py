@@ -97,6 +97,18 @@ def test_kept_overlay_shows_the_point_sets_together(charades_work):
         assert _pixel(image, projected[j]) == overlay.PROJECTED
 
 
+def test_an_overlay_marks_the_keypoints_too_unsure_to_compare():
+    """A keypoint below min_confidence is not compared: it is drawn as an orange cross, not as a green dot
+    that would make a low-confidence frame look perfect; one OpenPose did not find (confidence 0) is not drawn."""
+    keypoints = np.array([[20.0 + 15 * j, 40.0, 0.9] for j in range(25)], np.float32)
+    keypoints[3, 2], keypoints[5, 2] = 0.05, 0.0
+    projected = np.full((25, 2), np.nan, np.float32)
+    drawn = overlay.draw(np.zeros((80, 400, 3), np.uint8), keypoints, projected, min_confidence=0.1)
+    assert _pixel(drawn, keypoints[0]) == overlay.OBSERVED
+    assert _pixel(drawn, keypoints[3]) == overlay.UNSURE
+    assert _pixel(drawn, keypoints[5]) == (0, 0, 0)
+
+
 def test_prox_report_draws_on_the_mirrored_colour_frames(prox_work):
     video = "N3Office_00150_01"
     shown = sorted((prox_work / "reports" / "videos" / video).glob("frame-*.png"))
