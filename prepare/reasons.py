@@ -41,6 +41,12 @@ STATUS_TEXT = {"ok": "ok", "video_rejected": "rejected: the video could not be u
                "empty": "empty: read, but no frame was kept"}
 
 
+def dropped_for(counts: dict[str, int]) -> str:
+    """Why a video kept no frame, from its frames per reason: "all 180 frames dropped: 120 no_fit, 60 deviation"."""
+    found = sorted(((int(n), code) for code, n in counts.items() if int(n)), key=lambda x: (-x[0], x[1]))
+    return f"all {sum(n for n, _ in found):,} frames dropped: " + ", ".join(f"{n:,} {code}" for n, code in found)
+
+
 def definitions(rule: FilterParams | None = None) -> dict[str, str]:
     """Each reason code's definition, with the rule's values filled in (the defaults when none is given)."""
     rule = rule or FilterParams()

@@ -294,7 +294,9 @@ def test_an_empty_video_is_not_shown_as_ok(charades_work):
     row = re.search(r'<tr data-split="\w+" data-status="([\w-]+)"[^>]*>\n<td><a href="videos/S0006.html">.*?</tr>',
                     index, re.S)
     assert row[1] == "not-ok" and '<td class="bad">empty</td>' in row[0]
-    assert '<td>S0006</td><td class="bad">empty: read, but no frame was kept</td>' in index  # among the videos not ok
+    counts = {r["video"]: r for r in read(charades_work / "filter" / "videos.csv")}["S0006"]
+    assert f'<td>S0006</td><td class="bad">empty: read, but no frame was kept</td><td>all {int(counts["frames"])} ' \
+           f'frames dropped: {int(counts["no_fit"])} no_fit</td>' in index  # among the videos not ok, with why
     assert "empty: read, but no frame was kept" in (charades_work / "reports" / "videos" / "S0006.html").read_text()
 
 

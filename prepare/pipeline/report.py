@@ -270,7 +270,8 @@ def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pag
                "counts": {r: int(v[r]) for r in REASONS}, "reasons": [r for r in REASONS if int(v[r])]}
               for v in filtered.values()]
     not_ok = [{"video": v["video"], "status_text": reasons.STATUS_TEXT.get(v["status"], v["status"]),
-               "message": report.relative(v["message"], raw, ctx.work)} for v in filtered.values() if v["status"] != "ok"]
+               "message": report.relative(v["message"], raw, ctx.work) or reasons.dropped_for({r: v[r] for r in REASONS})}
+              for v in filtered.values() if v["status"] != "ok"]
     dropped_actions = [{**a, "label": report.named(a["label"], classes)}
                        for a in read_csv(ctx.folder("filter") / "actions_dropped.csv")]
     stages = {**{s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter", "shard")}, "report": own}
