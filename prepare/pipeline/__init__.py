@@ -262,7 +262,7 @@ def _run(ctx: Context, name: str, *args) -> StageResult:
         for scratch in step.scratches:  # swapped into place when the work succeeded; else not wanted
             shutil.rmtree(scratch, ignore_errors=True)
     written = manifest.write_manifest(step.out, name, module.VERSION, step.fingerprint, step.params, counts,
-                                      upstream=upstream and upstream["fingerprint"], **extra)
+                                      upstream=step.upstream and step.upstream["fingerprint"], **extra)
     manifest.write_json(_stamps(ctx.work, name), {"fingerprint": step.fingerprint, "outputs": outputs(step.out)})
     return StageResult(name, False, written, _notes(module, ctx, written))
 

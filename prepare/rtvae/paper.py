@@ -418,9 +418,23 @@ def ordering(p: dict, evaluations: dict[str, list[Evaluation]], results) -> list
         for metric in ("accuracy_tr_gen", "semantic_tr_gen"):
             theirs = value(variant, n, metric)
             holds = None if ours[metric] is None or theirs is None else ours[metric][0] >= theirs[0]
+            beside = _beside(value, variant, n, show) if holds is False and metric == "accuracy_tr_gen" else ""
             lines.append(f"- {n} frames: RTVAE-Multi at or above {variant} in {metric} ({show(ours[metric])} against "
-                         f"{show(theirs)}): {verdict(holds)}")
+                         f"{show(theirs)}{beside}): {verdict(holds)}")
     return lines
+
+
+def _beside(value, variant: str, n: int, show) -> str:
+    """What else differs where an ablation out-scores RTVAE-Multi in accuracy: its variety and FID, beside the real
+    data's variety (accuracy can be bought by generating closer to each class's mean)."""
+    parts = []
+    for metric, real in (("multimodality_tr_gen", "multimodality_tr_gt"), ("diversity_tr_gen", "diversity_tr_gt"),
+                         ("fid_tr_gen", None)):
+        theirs, ours = value(variant, n, metric), value("RTVAE-Multi", n, metric)
+        if theirs is not None and ours is not None:
+            truth = value("RTVAE-Multi", n, real) if real else None
+            parts.append(f"{metric} {show(theirs)} against {show(ours)}" + (f" (real {truth[0]:.1f})" if truth else ""))
+    return f"; beside it, {'; '.join(parts)}" if parts else ""
 
 
 def curves(evaluations: dict[str, list[Evaluation]], results) -> dict[str, dict[str, list[tuple]]]:
