@@ -117,6 +117,16 @@ def _trainer_settings(ctx, param, value):
     return value
 
 
+def _trainer_config(ctx, param, value):
+    """A trainer --config, checked first (an eager option), as the --set lines it stands for."""
+    if value is not None:
+        try:
+            _trainer_settings(ctx, param, trainer_config(value))
+        except PrepareError as exc:
+            raise click.ClickException(str(exc)) from None
+    return value
+
+
 device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
                              callback=_device, help="auto: cuda when a CUDA device is available, else cpu.")
 shards_option = click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
@@ -533,7 +543,8 @@ def verify(shards, as_json):
                    "[default: rtvae; on --resume the run's own].")
 @click.option("--steps", type=click.IntRange(min=1), default=None,
               help="Train until this step [default: stages/train.toml; on --resume the run's own].")
-@click.option("--config", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+@click.option("--config", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None, is_eager=True,
+              callback=_trainer_config,
               help="A TOML file of trainer settings, [model] and [train] tables as in stages/train.toml; "
                    "--set wins over it. On --resume: settings to change on purpose, as --set.")
 @click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", is_eager=True, callback=_trainer_settings,
@@ -552,7 +563,7 @@ def train(shards, out, model, steps, config, overrides, device, resume, force):
 
     Example: prepare train --shards build/sample/shards --out build/runs/sample --steps 300
     """
-    overrides = _trainer_settings(None, None, [*trainer_config(config), *overrides])  # before torch loads
+    overrides = [*trainer_config(config), *overrides]  # each checked by its option, before torch loads
     from .rtvae import train as trainer
     _warn_out_of_date(Path(shards).parent)
     try:

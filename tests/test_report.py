@@ -106,7 +106,8 @@ def test_an_overlay_marks_the_keypoints_too_unsure_to_compare():
     drawn = overlay.draw(np.zeros((80, 400, 3), np.uint8), keypoints, projected, min_confidence=0.1)
     assert _pixel(drawn, keypoints[0]) == overlay.OBSERVED
     assert _pixel(drawn, keypoints[3]) == overlay.UNSURE
-    assert _pixel(drawn, keypoints[5]) == (0, 0, 0)
+    below = np.array([0, 2, 0])  # inside a dot's radius, off the limb lines (all at y = 40)
+    assert _pixel(drawn, keypoints[0] + below) == overlay.OBSERVED and _pixel(drawn, keypoints[5] + below) == (0, 0, 0)
 
 
 def test_prox_report_draws_on_the_mirrored_colour_frames(prox_work):
