@@ -192,8 +192,8 @@ def _run_log(work: Path):
     handler = logging.FileHandler(path, encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     root = logging.getLogger()
-    level = root.level
-    for console in root.handlers:  # the terminal keeps showing what it did
+    level, consoles = root.level, {console: console.level for console in root.handlers}
+    for console in consoles:  # the terminal keeps showing what it did
         console.setLevel(max(console.level, level))
     root.setLevel(min(level, logging.INFO))
     root.addHandler(handler)
@@ -213,6 +213,8 @@ def _run_log(work: Path):
         _RUN_LOGS.remove(handler)
         root.removeHandler(handler)
         root.setLevel(level)
+        for console, before in consoles.items():
+            console.setLevel(before)
         handler.close()
 
 
@@ -489,11 +491,12 @@ def params(stage, config, overrides, work, as_json):
         from .params import load_trainer, split
         if work is not None:
             raise click.UsageError("--work holds stage settings; the trainer's come from --config and --set")
+        from_config = trainer_config(config)
         given = {split(text)[0].rpartition(".")[2]: "--set" for text in overrides}
-        from_file = {split(text)[0].rpartition(".")[2]: str(config) for text in trainer_config(config)}
+        from_file = {split(text)[0].rpartition(".")[2]: str(config) for text in from_config}
         resolved = {table: {key: (value, given.get(key) or from_file.get(key) or "stages/train.toml")
                             for key, value in entries.items()}
-                    for table, entries in load_trainer([*trainer_config(config), *overrides]).items()}
+                    for table, entries in load_trainer([*from_config, *overrides]).items()}
     else:
         from .params import resolve
         values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config, work)
