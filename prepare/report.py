@@ -208,12 +208,14 @@ def dry_run(now: dict, proposed: dict, path: Path, title: str) -> None:
 
 def coverage(before: dict[str, int], after: dict[str, int], names: dict[str, str], path: Path, top: int = 30) -> None:
     """Frames per class annotated in the input, and kept in the shards (the classes with most frames)."""
+    import textwrap
     codes = sorted(before, key=lambda c: -before[c])[:top]
-    fig, ax = _pyplot().subplots(figsize=(7, 0.28 * len(codes) + 1.2), layout="constrained")
+    labels = [textwrap.fill(f"{c} {names.get(c, '')}", 38, max_lines=2, placeholder=" …") for c in codes]
+    fig, ax = _pyplot().subplots(figsize=(8, 0.4 * len(codes) + 1.2), layout="constrained")
     y = np.arange(len(codes))
     ax.barh(y, [before[c] for c in codes], color="#c9d6e8", label="annotated")
     ax.barh(y, [after.get(c, 0) for c in codes], height=0.5, color="#4c78a8", label="kept")
-    ax.set_yticks(y, [f"{c} {names.get(c, '')[:34]}" for c in codes], fontsize=8)
+    ax.set_yticks(y, labels, fontsize=8)  # a class's whole name, on two lines where it is long
     ax.invert_yaxis()
     ax.set(xlabel="frames", title="Frames per action class")
     ax.legend(loc="lower right", fontsize=8)
