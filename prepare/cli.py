@@ -747,8 +747,10 @@ def paper(shards, out, subset_shards, overrides, profile, jobs, device):
 @click.argument("video_id", required=False)
 @click.option("--frames", is_flag=True, help="With VIDEO_ID: also each dropped frame, with its bad joints, median "
                                              "deviation, head size and why (judged again from its extract file).")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object: the dataset's totals, or the video's runs, "
+                                                      "segments and dropped actions (frames as start, end excluded).")
 @_domain_errors
-def inspect(work, video_id, frames):
+def inspect(work, video_id, frames, as_json):
     """Summarise a prepared work folder, or tell one video's filtering story (its dropped runs and why),
     with what each reason code shown means.
 
@@ -757,6 +759,11 @@ def inspect(work, video_id, frames):
     from . import summary
     if frames and not video_id:
         raise click.UsageError("--frames lists one video's frames: give its VIDEO_ID")
+    if frames and as_json:
+        raise click.UsageError("--frames is for reading; --json gives the video's runs")
+    if as_json:
+        click.echo(json.dumps(summary.facts(work, video_id), indent=2, ensure_ascii=False))
+        return
     click.echo(summary.video(work, video_id, frames) if video_id else summary.dataset(work))
 
 

@@ -1,4 +1,5 @@
-"""Plain-text summaries of a work folder: the whole dataset, or one video's filtering story."""
+"""Summaries of a work folder, the whole dataset or one video's filtering story: as text, or as ``facts``
+(plain data for `prepare inspect --json`; frame ranges there are start and end, end excluded, as in the tables)."""
 
 from __future__ import annotations
 
@@ -63,6 +64,39 @@ def dry_run(counts: dict, limits: dict) -> str:
     return "\n".join(lines)
 
 
+def facts(work: str | Path, video_id: str | None = None) -> dict:
+    """What ``dataset`` or ``video`` says, as plain data."""
+    work = Path(work)
+    if video_id is None:
+        _need(work / "shards")
+        contents = manifest.read_json(work / "shards" / "manifest.json")
+        report = work / "reports" / "index.html"
+        return {"dataset": contents["dataset"], "shards": len(contents["shards"]), **contents["totals"],
+                "out_of_date": out_of_date(work), "shards_folder": str(work / "shards"),
+                "report": str(report) if report.exists() else None}
+    row = _video_row(work, video_id)
+    return {"video": video_id, "split": row["split"], "status": row["status"], "message": row["message"],
+            "frames": int(row["frames"]), "kept": int(row["kept"]),
+            "frames_dropped": {reason: int(row[reason]) for reason in REASONS},
+            "runs": [{"start": r.start, "end": r.end, "reason": r.reason, "rule": r.rule, "detail": r.detail,
+                      "worst_frame": r.shown, "worst_deviation": r.worst if math.isfinite(r.worst) else None}
+                     for r in _runs_of(work / "filter" / "frames.csv", video_id)],
+            "segments": [{"sequence": f"{video_id}_{s['segment']}", "start": int(s["start"]), "end": int(s["end"]),
+                          "actions": [{"label": a.label, "start": a.start, "end": a.end}
+                                      for a in parse_actions(s["actions"])]}
+                         for s in read_csv(work / "filter" / "selection.csv") if s["video"] == video_id],
+            "actions_dropped": [r for r in read_csv(work / "filter" / "actions_dropped.csv") if r["video"] == video_id]}
+
+
+def _video_row(work: Path, video_id: str) -> dict:
+    """A video's row of filter/videos.csv."""
+    _need(work / "filter")
+    rows = [r for r in read_csv(work / "filter" / "videos.csv") if r["video"] == video_id]
+    if not rows:
+        raise PrepareError(work / "filter" / "videos.csv", f"no video {video_id!r}")
+    return rows[0]
+
+
 def _runs_of(path: Path, video_id: str) -> list[reasons.Run]:
     """frames.csv's runs of one video."""
     with open(path, newline="", encoding="utf-8") as f:
@@ -77,11 +111,7 @@ def video(work: str | Path, video_id: str, frames: bool = False) -> str:
     """What happened to one video: its accounting, dropped runs, segments and dropped actions; ``frames``:
     also each dropped frame, judged again from its extract file."""
     work = Path(work)
-    _need(work / "filter")
-    rows = [r for r in read_csv(work / "filter" / "videos.csv") if r["video"] == video_id]
-    if not rows:
-        raise PrepareError(work / "filter" / "videos.csv", f"no video {video_id!r}")
-    row = rows[0]
+    row = _video_row(work, video_id)
     status = "" if row["status"] == "ok" else f" - {reasons.STATUS_TEXT.get(row['status'], row['status'])}"
     lines = [f"video {video_id} ({row['split']}): {row['frames']} frames, {row['kept']} kept{status}"
              + (f": {row['message']}" if status and row["message"] else "")]

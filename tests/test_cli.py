@@ -389,6 +389,15 @@ def test_verify_params_and_diff_speak_json(charades_work, tmp_path):
     assert json.loads(result.output)["filter"]["tau"] == {"value": 1.5, "source": "--set"}
     result = CliRunner().invoke(cli.main, ["diff", str(charades_work), str(work), "--json"], catch_exceptions=False)
     assert result.exit_code == 0 and json.loads(result.output)["same"] is True
+    result = CliRunner().invoke(cli.main, ["inspect", "--work", str(work), "--json"], catch_exceptions=False)
+    totals = json.loads(result.output)
+    assert totals["dataset"] == "charades" and totals["frames_in"] == totals["frames_kept"] + sum(
+        totals["frames_dropped"].values())
+    result = CliRunner().invoke(cli.main, ["inspect", "--work", str(work), "S0001", "--json"], catch_exceptions=False)
+    video = json.loads(result.output)
+    runs = {(r["start"], r["end"]): r["reason"] for r in video["runs"]}
+    assert sum(end - start for start, end in runs) == video["frames"] - video["kept"]  # every dropped frame, once
+    assert all(runs[key] for key in runs) and video["segments"][0]["sequence"] == "S0001_0"
     next((work / "shards").glob("*.h5")).write_bytes(b"not a shard")
     result = CliRunner().invoke(cli.main, ["verify", "--shards", str(work / "shards"), "--json"], catch_exceptions=False)
     found = json.loads(result.output)
