@@ -397,7 +397,7 @@ def test_verify_params_and_diff_speak_json(charades_work, tmp_path):
     video = json.loads(result.output)
     runs = {(r["start"], r["end"]): r["reason"] for r in video["runs"]}
     assert sum(end - start for start, end in runs) == video["frames"] - video["kept"]  # every dropped frame, once
-    assert all(runs[key] for key in runs) and video["segments"][0]["sequence"] == "S0001_0"
+    assert set(runs.values()) <= set(totals["frames_dropped"]) and video["segments"][0]["sequence"] == "S0001_0"
     next((work / "shards").glob("*.h5")).write_bytes(b"not a shard")
     result = CliRunner().invoke(cli.main, ["verify", "--shards", str(work / "shards"), "--json"], catch_exceptions=False)
     found = json.loads(result.output)

@@ -28,7 +28,12 @@ from ..errors import PrepareError
 
 def features(pose: np.ndarray, transl: np.ndarray) -> torch.Tensor:
     """(T, P) axis-angle and (T, 3) metres -> (T, P/3*6 + 3): 6D rotations, translation from frame 0."""
-    return rebased(torch.cat([pose_6d(pose), torch.as_tensor(transl, dtype=torch.float32)], dim=1))
+    return rebased(stored(pose, transl))
+
+
+def stored(pose: np.ndarray, transl: np.ndarray) -> torch.Tensor:
+    """(T, P) axis-angle and (T, 3) metres -> the features with the translation as stored."""
+    return torch.cat([pose_6d(pose), torch.as_tensor(transl, dtype=torch.float32)], dim=1)
 
 
 def rebased(x: torch.Tensor) -> torch.Tensor:
@@ -113,7 +118,7 @@ class MotionDataset(Dataset):
         """Sequence i's features, its translation as stored (a window re-bases it): converted once."""
         r, j = self.index[i]
         seq = self.readers[r][j]
-        return torch.cat([pose_6d(seq.pose), torch.as_tensor(seq.transl, dtype=torch.float32)], dim=1)
+        return stored(seq.pose, seq.transl)
 
     def feature_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-feature mean and standard deviation over every frame of the split's sequences.
