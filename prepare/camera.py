@@ -2,7 +2,12 @@
 
 Weak perspective (VIBE's ``orig_cam``): u = W/2 (1 + sx (X + tx)), v = H/2 (1 + sy (Y + ty)), joints in
 the camera's orientation (x right, y down). Pinhole with OpenCV distortion (k1 k2 p1 p2 k3) for PROX.
-All functions take (frames, joints, 3) metres and return (frames, joints, 2) pixels.
+The projections take (frames, joints, 3) metres and return (frames, joints, 2) pixels.
+
+A weak-perspective camera is a pinhole camera of focal length f at the body's depth Z: both give
+W/2 sx = f / Z pixels per metre, so the body sits at (tx, ty, 2 f / (sx W)) (as SPIN and VIBE relate
+their crop camera to a translation). f is not known from a weak camera; ``diagonal_focal`` is the usual
+assumption (WHAM's demo, CLIFF), a field of view of about 53 degrees across the diagonal.
 """
 
 from __future__ import annotations
@@ -24,6 +29,19 @@ def weak_perspective(joints: np.ndarray, cam: np.ndarray, width: int, height: in
 def weak_pixels_per_metre(cam: np.ndarray, width: int) -> np.ndarray:
     """(F,) pixels per metre of a weak-perspective camera: sx W / 2."""
     return cam[:, 0] * (width / 2)
+
+
+def diagonal_focal(width: float, height: float) -> float:
+    """The focal length (pixels) assumed for a camera that is not calibrated: the image diagonal."""
+    return float((width * width + height * height) ** 0.5)
+
+
+def weak_perspective_translation(cam: np.ndarray, width: int, focal: float) -> np.ndarray:
+    """(F, 3) metres: where a pinhole camera of ``focal`` pixels sees the body as the weak cameras (F, 4) do:
+    (tx, ty, 2 focal / (sx width)). NaN where a camera is not finite or its scale is not positive."""
+    cam = np.asarray(cam, np.float64)
+    sx = np.where(cam[:, 0] > 0, cam[:, 0], np.nan)
+    return np.stack([cam[:, 2], cam[:, 3], 2 * focal / (sx * width)], axis=1)
 
 
 def pinhole(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:

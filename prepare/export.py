@@ -380,7 +380,8 @@ def frame_labels(names, ends, frames: int) -> list[str]:
 
 def render_frames(joints: np.ndarray, parents, labels: list[str], size: int = 360) -> Iterable[np.ndarray]:
     """RGB images (size, 2 size, 3) of upright joints (N, J, 3): the front view (from the camera: x, y)
-    beside the side view (z, y), the ground line, and each frame's label written at the top."""
+    beside the side view (z, y), the ground line, the root's path so far (joint 0: how far the body has
+    travelled), and each frame's label written at the top."""
     import cv2
     margin = 0.15
     low, high = joints.reshape(-1, 3).min(0), joints.reshape(-1, 3).max(0)
@@ -392,12 +393,14 @@ def render_frames(joints: np.ndarray, parents, labels: list[str], size: int = 36
     def pixel(u, v, cu, cv):
         return round(size / 2 + (u - cu) * scale), round(size / 2 - (v - cv) * scale)
 
-    for frame, label in zip(joints, labels):
+    for f, (frame, label) in enumerate(zip(joints, labels)):
         image = np.full((size, 2 * size, 3), 255, np.uint8)
         for panel, (axis, cu) in enumerate(((0, centre[0]), (2, centre[2]))):
             x0 = panel * size
             ground = pixel(0, 0, 0, centre[1])[1]
             cv2.line(image, (x0, ground), (x0 + size - 1, ground), (170, 170, 170), 1)
+            path = [(x0 + px, py) for px, py in (pixel(p[axis], p[1], cu, centre[1]) for p in joints[:f + 1, 0])]
+            cv2.polylines(image, [np.int32(path)], False, (120, 200, 120), 2, cv2.LINE_AA)
             points = [(x0 + px, py) for px, py in (pixel(p[axis], p[1], cu, centre[1]) for p in frame)]
             for j, parent in enumerate(parents[:len(frame)]):
                 if parent >= 0:

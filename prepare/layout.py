@@ -36,6 +36,14 @@ def within(folder: str | os.PathLike, name: str) -> Path:
     return Path(folder) / name
 
 
+def relative(text: str, *folders: str | os.PathLike) -> str:
+    """``text`` with every path under one of ``folders`` (RAW, WORK) written relative to it."""
+    for folder in folders:
+        for form in {os.fspath(folder), os.path.abspath(folder)}:
+            text = text.replace(form.rstrip(os.sep) + os.sep, "")
+    return text
+
+
 @dataclass(frozen=True)
 class Layout:
     """Path templates relative to RAW ({id}: video or recording, {scene}: PROX scene)."""

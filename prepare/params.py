@@ -78,6 +78,7 @@ RULES: dict[str, Rule] = {
     "shard.compression": one_of(*COMPRESSION),
     "shard.fps": Rule("0 (each video's own rate) or a rate from 1 to 1000", lambda v: v == 0 or 1 <= v <= 1000),
     "shard.smooth": one_of("none", "savgol"),
+    "shard.translation": one_of("camera", "none"),
     "shard.smooth_window": at_least(3),
     "shard.smooth_order": at_least(1),
     "model.model": one_of("rtvae", "rtvae-single", "actor-multi", "actor"),

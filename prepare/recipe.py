@@ -21,7 +21,7 @@ from pathlib import Path
 
 from . import __version__, executor, manifest, reasons, segments
 from .errors import PrepareError
-from .layout import DATASETS, safe_id
+from .layout import DATASETS, relative, safe_id
 from .pipeline import BY_NAME, STAGES, out_of_date, read_csv
 
 SCHEMA = "prepare.recipe"
@@ -131,7 +131,8 @@ def fingerprint(raw: Path, layout: dict, videos: list[dict], jobs: int = 1) -> d
 
 
 def check(recipe: dict, raw: str | os.PathLike, jobs: int = 1) -> list[str]:
-    """Where the raw inputs differ from the recipe's fingerprints, one line each (video and file named)."""
+    """Where the raw inputs differ from the recipe's fingerprints, one line each (video and file named, relative
+    to RAW)."""
     raw = Path(raw)
     expected = recipe["inputs"]
     problems = [f"{raw / name}: {_differs(want, _file(raw / name))}" for name, want in expected["files"].items()
@@ -143,7 +144,7 @@ def check(recipe: dict, raw: str | os.PathLike, jobs: int = 1) -> list[str]:
         for kind in INPUTS:
             if want.get(kind) != now.get(kind):
                 problems.append(f"{row['id']}: {_where(raw / row[kind], want.get(kind), now.get(kind))}")
-    return problems
+    return [relative(p, raw) for p in problems]
 
 
 def _differs(want, now) -> str:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import re
 from pathlib import Path
 
@@ -68,14 +67,6 @@ def value_text(value) -> str:
     if isinstance(value, dict):
         return ", ".join(f"{k} = {value_text(v)}" for k, v in value.items()) or "(none)"
     return "(none)" if value is None or value == "" else str(value)
-
-
-def relative(text: str, *folders: str | os.PathLike) -> str:
-    """``text`` with every path under one of ``folders`` (RAW, WORK) written relative to it."""
-    for folder in folders:
-        for form in {os.fspath(folder), os.path.abspath(folder)}:
-            text = text.replace(form.rstrip(os.sep) + os.sep, "")
-    return text
 
 
 def actions_text(actions: str, classes: dict[str, str]) -> list[str]:

@@ -37,10 +37,16 @@ def from_6d(six: np.ndarray) -> np.ndarray:
 def savgol(pose: np.ndarray, transl: np.ndarray, joints: np.ndarray, window: int,
            order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A segment's pose (N, 3J), translation (N, 3) and joints (N, 25, 3), smoothed (same shapes and types)."""
-    size = _window(len(pose), window, order)
-    if size is None:
+    if _window(len(pose), window, order) is None:
         return pose, transl, joints
+    return (from_6d(savgol_series(to_6d(pose), window, order)).astype(pose.dtype),
+            savgol_series(transl, window, order), savgol_series(joints, window, order))
+
+
+def savgol_series(values: np.ndarray, window: int, order: int) -> np.ndarray:
+    """Values (N, ...) smoothed along the first axis (same shape and type)."""
+    size = _window(len(values), window, order)
+    if size is None:
+        return values
     from scipy.signal import savgol_filter
-    smooth = lambda values: savgol_filter(values.astype(np.float64), size, order, axis=0, mode="interp")  # noqa: E731
-    return (from_6d(smooth(to_6d(pose))).astype(pose.dtype), smooth(transl).astype(transl.dtype),
-            smooth(joints).astype(joints.dtype))
+    return savgol_filter(values.astype(np.float64), size, order, axis=0, mode="interp").astype(values.dtype)

@@ -58,3 +58,12 @@ def prox_work(prox_raw, tmp_path_factory) -> Path:
 def shards(charades_work) -> Path:
     """The Charades sample's shards."""
     return charades_work / "shards"
+
+
+@pytest.fixture(scope="session")
+def eval_shards(tmp_path_factory) -> Path:
+    """A small evaluation sample (96 videos of 32 classes) through the pipeline."""
+    raw = sample.write("charades", tmp_path_factory.mktemp("eval-raw"), videos=96, jobs=2, profile="eval")
+    work = tmp_path_factory.mktemp("eval-work")
+    run_all(make_context(work, jobs=2), "charades", raw, "shard")
+    return work / "shards"

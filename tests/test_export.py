@@ -221,6 +221,19 @@ def test_preview_writes_every_frame_with_its_label(tmp_path):
         export.write_preview(tmp_path / "p.avi", motion)
 
 
+def test_preview_draws_the_path_the_root_has_travelled():
+    joints = np.zeros((10, 2, 3))
+    joints[:, 1, 1] = 0.5  # a joint above the root, which walks 2 m across (x) and 1 m away (z)
+    joints[:, :, 0] += np.linspace(0, 2, 10)[:, None]
+    joints[:, :, 2] += np.linspace(0, 1, 10)[:, None]
+    images = [image.astype(int) for image in export.render_frames(joints, [-1, 0], [""] * 10, size=200)]
+    green = [(image[..., 1] > image[..., 0] + 40) & (image[..., 1] > image[..., 2] + 40) for image in images]
+    columns = np.flatnonzero(green[-1].any(axis=0))
+    front, side = columns[columns < 200], columns[columns >= 200]
+    assert np.ptp(side) > 50 and abs(np.ptp(front) - 2 * np.ptp(side)) < 12  # twice as far across as away
+    assert green[0].sum() < 30  # at the first frame there is no path yet (a dot at most)
+
+
 def test_action_names_resolve_to_codes():
     classes = ["c097", "c150", "c151", "c153", "c005"]
     names = ["Walking through a doorway", "Someone is running somewhere", "Someone is going from standing to sitting",

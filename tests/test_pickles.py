@@ -149,6 +149,19 @@ def test_an_array_wrapper_whose_state_is_not_a_plain_header_is_refused(tmp_path,
     assert not marker.exists()
 
 
+@pytest.mark.parametrize("dtype", ["float64", "object"])
+def test_an_array_wrapper_made_by_a_call_is_refused(tmp_path, dtype):
+    """A wrapper whose header comes from its constructor (REDUCE with arguments), then an empty state, would
+    pass a check of the state alone: an 8 TiB array, or an array of objects that joblib reads without limits."""
+    header = (np.ndarray, (1 << 40,) if dtype == "float64" else (1,), "C", np.dtype(dtype))
+    call = (b"\x80\x02" + _global("joblib.numpy_pickle", "NumpyArrayWrapper")
+            + pickle.dumps(header, protocol=2)[2:-1] + pickle.REDUCE + b"}" + pickle.BUILD + pickle.STOP)
+    path = tmp_path / "vibe_output.pkl"
+    path.write_bytes(call)
+    with pytest.raises(PrepareError, match="array header made by a call"):
+        pickles.load(path)
+
+
 def _global(module: str, name: str) -> bytes:
     return f"c{module}\n{name}\n".encode()
 

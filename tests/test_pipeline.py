@@ -667,3 +667,67 @@ def test_annotated_videos_absent_from_raw_are_one_row_each_in_frames_csv(charade
     videos = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
     assert sum(int(v["frames"]) - int(v["kept"]) for v in videos.values()) == sum(int(r["frames"]) for r in runs_)
     assert (work / "filter" / "frames.csv").stat().st_size < 200 * (len(runs_) + 1)  # bytes grow with the runs
+
+
+def _sequences(shard_folder: Path) -> dict:
+    out = {}
+    for path in sorted(shard_folder.glob("*.h5")):
+        with ShardReader(path) as reader:
+            out.update({s.name: s for s in (reader[i] for i in range(len(reader)))})
+    return out
+
+
+def test_weak_perspective_fits_are_placed_where_their_cameras_see_them(charades_work, tmp_path):
+    """The sample's cameras (VIBE fits) see the body from about 2 f / (sx W) = 2 x 400 / (0.6 x 320) = 4.17 m:
+    the shards carry that depth, a body that sits goes down, the joints move with the translation; with
+    shard.translation=none it stays at the camera."""
+    placed = _sequences(charades_work / "shards")
+    depths = np.concatenate([s.transl[:, 2] for s in placed.values()])
+    assert 3.4 < depths.min() and depths.max() < 5.0 and abs(np.median(depths) - 4.17) < 0.1
+    sitting = [s for s in placed.values() if any(code == "c151" and end - start > 30 for code, start, end in s.actions)]
+    assert sitting and max(np.ptp(s.transl[:, 1]) for s in sitting) > 0.25  # y is down: the pelvis goes 0.35 m down
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    run(make_context(work, ["shard.translation=none"]), "shard")
+    still = _sequences(work / "shards")
+    assert still.keys() == placed.keys()
+    for name, s in still.items():
+        assert not s.transl.any()
+        assert np.allclose(placed[name].joints - placed[name].transl[:, None], s.joints, atol=1e-5)
+
+
+def test_messages_about_raw_files_name_them_relative_to_raw(charades_raw, tmp_path):
+    """A rejected video's message (filter/videos.csv) and a file's problem (the extract file's problems) name
+    the file as the layout does, relative to RAW, whichever way RAW was given."""
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    (raw / "vibe" / "S0000" / "vibe_output.pkl").write_bytes(b"\x80\x02cos\nsystem\n.")  # a refused global
+    keypoints = sorted((raw / "openpose" / "S0001").iterdir())[5]
+    keypoints.write_text("{not json")
+    ctx = make_context(tmp_path / "work")
+    for stage in ("index", "extract", "filter"):
+        run(ctx, stage, *(("charades", raw) if stage == "index" else ()))
+    rows = {r["video"]: r for r in csv.DictReader(open(tmp_path / "work" / "filter" / "videos.csv"))}
+    assert rows["S0000"]["status"] == "video_rejected"
+    assert rows["S0000"]["message"].startswith("vibe/S0000/vibe_output.pkl: ")
+    with h5py.File(tmp_path / "work" / "extract" / "S0001.h5") as f:
+        problems = json.loads(f.attrs["problems"])
+    assert problems and all(p.startswith(f"openpose/S0001/{keypoints.name}") for p in problems), problems
+    assert str(tmp_path) not in (tmp_path / "work" / "filter" / "videos.csv").read_text() + str(problems)
+
+
+def test_another_joblib_stops_extract_and_rejects_no_video(charades_raw, tmp_path, monkeypatch):
+    """The fit reader builds on one joblib's internals: with another installed, extract stops naming the
+    fix and records nothing, so that once it is fixed the same run rejects no video for it."""
+    import joblib
+    from prepare.errors import WorkError
+    ctx = make_context(tmp_path / "work")
+    run(ctx, "index", "charades", charades_raw)
+    monkeypatch.setattr(joblib, "__version__", "1.4.2")
+    with pytest.raises(WorkError, match=r"joblib 1.4.2 is installed.*pip install joblib==1.6.0"):
+        run(ctx, "extract")
+    assert not (tmp_path / "work" / "extract" / "_manifest.json").exists()
+    monkeypatch.undo()
+    run(ctx, "extract")
+    videos = json.loads((tmp_path / "work" / "extract" / "_manifest.json").read_text())["videos"]
+    assert not [v for v in videos.values() if "joblib" in v.get("message", "")]

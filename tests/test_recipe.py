@@ -34,7 +34,7 @@ def test_a_recipe_rebuilds_byte_identical_shards_and_names_a_changed_input(chara
     changed = raw / "openpose" / "S0001" / "S0001_000000000033_keypoints.json"
     changed.write_text(changed.read_text().replace("0.9", "0.8", 1))
     result = prepare("run", "--recipe", written, "--raw", raw, "--work", tmp_path / "other")
-    assert result.exit_code == 1 and f"S0001: {changed}: content differs" in result.output
+    assert result.exit_code == 1 and f"S0001: {changed.relative_to(raw)}: content differs" in result.output
     assert "nothing was run" in result.output and not (tmp_path / "other").exists()
 
 
@@ -72,7 +72,7 @@ def test_a_recipe_cannot_make_the_check_read_outside_raw(charades_raw, charades_
     made = recipe.build(charades_work)
     made["inputs"]["videos"]["S0001"]["paths"]["keypoints"] = "../../../etc"
     problems = recipe.check(made, charades_raw)
-    assert problems == [f"S0001: {charades_raw / '../../../etc'}: missing"]  # named, never read
+    assert problems == ["S0001: ../../../etc: missing"]  # named as the recipe names it, never read
 
 
 def test_a_mocap_dataset_rebuilds_from_its_recipe(tmp_path):

@@ -37,7 +37,7 @@ def test_a_saved_recogniser_round_trips(trained, shards):
     windows = rec.action_windows(MotionDataset(shards, "train", 60, "single"), 60, 15)
     _, predicted = rec.features_and_predictions(model, [x for x, _ in windows])
     labels = torch.tensor([label for _, label in windows])
-    assert (torch.as_tensor(predicted) == labels).float().mean().item() == summary["accuracy_train"]
+    assert (torch.as_tensor(predicted) == labels).double().mean().item() == pytest.approx(summary["accuracy_train"])
 
 
 def test_training_is_deterministic(shards, tmp_path):
@@ -92,22 +92,6 @@ def test_the_adjacency_follows_the_smpl_tree():
     assert torch.allclose(full, full.T)
     assert full[0, 3] > 0 and full[0, 4] == 0  # pelvis - spine1 are linked; pelvis - left knee are not
     assert rec.adjacency(22, partitioned=False).shape == (1, 22, 22)
-
-
-@pytest.fixture(scope="module")
-def eval_shards(tmp_path_factory):
-    """A small evaluation sample (96 videos of 32 classes) through the pipeline."""
-    from prepare import sample
-    from prepare.pipeline import run
-
-    from conftest import make_context
-
-    raw = sample.write("charades", tmp_path_factory.mktemp("eval-raw"), videos=96, jobs=2, profile="eval")
-    work = tmp_path_factory.mktemp("eval-work")
-    ctx = make_context(work, jobs=2)
-    for stage in ("index", "extract", "filter", "shard"):
-        run(ctx, stage, *(("charades", raw) if stage == "index" else ()))
-    return work / "shards"
 
 
 def test_the_recogniser_learns_the_evaluation_sample(eval_shards, tmp_path):

@@ -14,7 +14,7 @@ import pytest
 from click.testing import CliRunner
 from markupsafe import escape
 
-from prepare import __version__, cli, manifest, overlay, quality, reasons, report
+from prepare import __version__, cli, layout, manifest, overlay, quality, reasons, report
 from prepare.pipeline import run
 
 from conftest import make_context
@@ -409,7 +409,7 @@ def test_overlays_go_to_every_reason_in_turn_the_longest_runs_first():
 def test_parameters_and_paths_read_as_values():
     assert [report.value_text(v) for v in (1.0, 0.25, True, ["Neck", "RHip"], [], None, 30, {"a": 1.5})] == \
         ["1", "0.25", "true", "Neck, RHip", "(none)", "(none)", "30", "a = 1.5"]
-    assert report.relative("/data/raw/v/S1.mp4: bad; /w/extract/S1.h5: old", "/data/raw/", "/w") == \
+    assert layout.relative("/data/raw/v/S1.mp4: bad; /w/extract/S1.h5: old", "/data/raw/", "/w") == \
         "v/S1.mp4: bad; extract/S1.h5: old"
     nav = report.neighbours(["a", "b", "c"], {"a": {"no_fit"}, "b": set(), "c": {"no_fit", "deviation"}})
     assert nav["a"] == {"previous": None, "next": "b", "next_with": {"no_fit": "c", "deviation": "c"}}

@@ -410,6 +410,27 @@ def test_outputs_with_a_body_model(prox_work, prox_raw, tmp_path):
     assert len(mesh.vertices) == 10475
 
 
+def _pelvis_travel(checkpoint, action: str, seed: int, folder) -> float:
+    """Metres the pelvis moves over the ground in 200 generated frames of one action, read back from the BVH."""
+    from test_export import bvh_positions
+    export.write_bvh(folder / "m.bvh", gen.generate(checkpoint, [action], 200, seed=seed))
+    names, positions = bvh_positions(folder / "m.bvh")
+    pelvis = positions[:, names.index("pelvis")] / 100  # centimetres
+    return float(np.linalg.norm(pelvis[-1, [0, 2]] - pelvis[0, [0, 2]]))
+
+
+def test_generated_walking_walks(eval_shards, tmp_path):
+    """Trained on the evaluation sample, whose walking moves through the room and whose cameras follow it (the
+    shards place the body from them), "walk" travels: its pelvis moves more than half a metre in 200 frames
+    of the BVH (the training windows have at most 120: the model makes steps, not positions), and laughing
+    stays about where it is."""
+    train(eval_shards, tmp_path, "rtvae", 800, ["d_model=64", "ff=128", "dropout=0", "min_frames=60",
+                                                 "num_frames=120", "lr=2e-3", "balanced=false"], say=lambda _: None)
+    walk = [_pelvis_travel(tmp_path / "checkpoint.pt", "c097", seed, tmp_path) for seed in range(3)]
+    laugh = [_pelvis_travel(tmp_path / "checkpoint.pt", "c149", seed, tmp_path) for seed in range(3)]
+    assert np.median(walk) > 0.5 and np.median(walk) > 3 * np.median(laugh), (walk, laugh)
+
+
 def test_bvh_export(trained, tmp_path):
     motion = gen.generate(trained, ["c097", "c151"], 30)
     export.write_bvh(tmp_path / "m.bvh", motion)

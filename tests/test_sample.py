@@ -176,3 +176,22 @@ def test_eval_sample_passes_the_pipeline(tmp_path):
                 overlaps += sum(b[1] < a[2] for a, b in itertools.pairwise(acts))
     assert len(codes) >= 30 and overlaps >= 5 and splits == {"train", "test"}
     assert 0.95 <= kept / written < 1.0  # a drift or two is cut out
+
+
+def test_the_samples_walking_moves_through_the_room_and_its_cameras_follow(charades_raw):
+    """Where a sample video walks, its fit's weak cameras place the body (the focal length the image diagonal,
+    as the shard stage assumes) over a metre of travel, and the keypoints, drawn through the same cameras,
+    grow as the body comes nearer."""
+    from prepare import camera
+    from prepare.formats import fits
+    walking = [(v, a) for v in charades.read_annotations(charades_raw / "Charades_v1_train.csv")
+               for a in v.actions if a.label == "c097"]
+    assert walking
+    video, action = walking[0]
+    track = max(fits.read_vibe(charades_raw / "vibe" / video.id / "vibe_output.pkl"), key=lambda t: len(t.frame_ids))
+    fps = len(track.frame_ids) / video.length
+    frames = slice(round(action.start * fps) + 15, round(action.end * fps) - 15)  # away from its ramps
+    width, height = sample.CHARADES_SIZE
+    where = camera.weak_perspective_translation(track.cam[frames], width, camera.diagonal_focal(width, height))
+    assert np.linalg.norm(where[-1] - where[0]) > 0.5  # metres
+    assert where[-1, 2] < where[0, 2] - 0.4 and track.cam[frames][-1, 0] > track.cam[frames][0, 0]  # nearer, larger

@@ -21,12 +21,14 @@ import pickle
 import stat
 import struct
 
+import joblib
 import numpy as np
 from joblib import numpy_pickle
 
 from ..errors import PrepareError, is_input_error
 
 MAX_BYTES = 4 << 30  # 4 GiB: a VIBE file of a long video with vertices is a few hundred MB
+JOBLIB = "1.6.0"  # the release whose NumpyUnpickler this reader builds on and is tested with
 
 ALLOWED = frozenset({
     ("builtins", "dict"), ("builtins", "list"), ("builtins", "tuple"), ("builtins", "set"),
@@ -68,6 +70,8 @@ def allocates(func, args: tuple, kwargs: dict) -> int:
             latin = False
         if not latin:  # what pickles write for bytes; other codecs (hex, base64, zlib) multiply or expand data
             raise pickle.UnpicklingError(f"refused _codecs.encode({encoding!r}): pickles store bytes as latin-1 text")
+    if func is numpy_pickle.NumpyArrayWrapper and (args or kwargs):
+        raise pickle.UnpicklingError("an array header made by a call: joblib writes it as the wrapper's plain state")
     if func is np.ndarray:
         return _array_bytes(args[0] if args else kwargs.get("shape", ()), args[1] if len(args) > 1 else
                             kwargs.get("dtype", float))
@@ -130,7 +134,7 @@ class _Unpickler(numpy_pickle.NumpyUnpickler):
             if type(state) is not dict or not set(state) <= WRAPPER_FIELDS:
                 # pickle's slot-state path, (dict, slots), would set any attribute unchecked, an object dtype too
                 raise pickle.UnpicklingError("a malformed array header (not a plain dict of the array's fields)")
-            try:
+            try:  # its header is its state alone: a wrapper made by a call with arguments is refused (allocates)
                 dtype = np.dtype(state.get("dtype", np.float64))
                 size = int(np.prod([int(n) for n in state.get("shape", ())], dtype=object)) * dtype.itemsize
             except (TypeError, ValueError) as exc:
@@ -190,7 +194,13 @@ class _Bounded:
 
 
 def load(path: str | os.PathLike, max_bytes: int = MAX_BYTES):
-    """Load a pickle or joblib file, admitting only plain data of at most ``max_bytes`` decompressed."""
+    """Load a pickle or joblib file, admitting only plain data of at most ``max_bytes`` decompressed.
+
+    Another joblib than ``JOBLIB`` is the environment's problem, not the file's: RuntimeError, which stops the
+    stage (no video is rejected for it, nothing is cached)."""
+    if joblib.__version__ != JOBLIB:
+        raise RuntimeError(f"joblib {joblib.__version__} is installed, and fit files are read through joblib "
+                           f"{JOBLIB}'s internals: pip install joblib=={JOBLIB}")
     path = os.fspath(path)
     try:
         with open(path, "rb", opener=_regular_file) as raw:

@@ -34,7 +34,7 @@ from .. import camera, executor, manifest, quality, scores
 from ..errors import PrepareError, WorkError
 from ..formats import amass, fits, openpose, pare, phalp, prox, record, wham
 from ..joints import NUM_BODY_25, POSE_SIZE
-from ..layout import within
+from ..layout import relative, within
 from . import Plan, Step, index, plural
 
 VERSION = 2
@@ -113,7 +113,7 @@ def _charades(raw: Path, row: dict, params: dict, layout: dict, body_models: str
         pose[ids], betas[ids] = subject.pose[inside], subject.betas[inside]
         if fits_format == "wham":
             transl[ids] = subject.trans[inside]
-        else:  # weak perspective: no translation (PHALP's is for its own virtual camera)
+        else:  # weak perspective: shard places the body from the cameras (PHALP's translation is for its own camera)
             joints[ids], cam[ids] = subject.joints[inside], subject.cam[inside]
         has_fit[ids] = True
     if fits_format == "wham":
@@ -269,8 +269,7 @@ def _assemble(raw, row, people, projected, ppm, has_fit, usable, fit_why, params
 def _why_runs(raw, why: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(F,) why texts as runs: each run's first frame and its text (paths relative to RAW)."""
     starts = np.flatnonzero(np.r_[True, why[1:] != why[:-1]]) if len(why) else np.zeros(0, np.int64)
-    prefix = f"{raw}{os.sep}"
-    return starts.astype(np.int64), np.array([str(w).replace(prefix, "") for w in why[starts]], dtype=object)
+    return starts.astype(np.int64), np.array([relative(str(w), raw) for w in why[starts]], dtype=object)
 
 
 def reproject(f: h5py.File, joints: np.ndarray, start: int) -> np.ndarray:
@@ -283,6 +282,17 @@ def reproject(f: h5py.File, joints: np.ndarray, start: int) -> np.ndarray:
         return camera.weak_perspective(joints, cam, int(f.attrs["width"]), int(f.attrs["height"])).astype(np.float32)
     uv = camera.pinhole(joints, np.array(projection["camera_matrix"]), np.array(projection["dist"]))
     return (camera.mirror(uv, projection["mirror_width"]) if projection["mirror_width"] else uv).astype(np.float32)
+
+
+def placement(f: h5py.File, start: int, frames: int) -> np.ndarray | None:
+    """(frames, 3) metres: where the weak-perspective cameras of frames ``start``.. place the body in the camera
+    frame (``camera.weak_perspective_translation``, the focal length the image diagonal); None for the other
+    projections, whose fits carry their own translation."""
+    if json.loads(f.attrs["projection"])["kind"] != "weak":
+        return None
+    width, height = int(f.attrs["width"]), int(f.attrs["height"])
+    return camera.weak_perspective_translation(f["camera"][start:start + frames], width,
+                                               camera.diagonal_focal(width, height))
 
 
 def read_why(f: h5py.File) -> np.ndarray:
@@ -338,7 +348,8 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
             f.create_dataset(key, data=value, dtype=dtype, track_times=False)
         attrs = dict(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]), width=int(row["width"]),
                      height=int(row["height"]), body_model=body_model, fingerprint=fingerprint,
-                     problems=json.dumps(problems), content=_content(data), projection=json.dumps(projection))
+                     problems=json.dumps([relative(p, raw) for p in problems]), content=_content(data),
+                     projection=json.dumps(projection))
         if note:  # only where there is one: the files of pixel keypoints are as before
             attrs["keypoints_note"] = note
         f.attrs.update(attrs)
@@ -406,17 +417,17 @@ def require_body_model(raw: Path, layout: dict, body_models: str | None) -> None
 
 
 def _extract_all(step: Step) -> tuple[dict, dict]:
-    ctx, layout = step.ctx, step.upstream["layout"]
+    ctx, layout, raw = step.ctx, step.upstream["layout"], Path(step.upstream["raw"])
     if _needs_body_model(layout):
-        require_body_model(Path(step.upstream["raw"]), layout, ctx.body_models)
+        require_body_model(raw, layout, ctx.body_models)
     step.out.mkdir(parents=True, exist_ok=True)
     rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
-    run = functools.partial(extract_video, Path(step.upstream["raw"]), layout["kind"], layout, step.params, step.out,
+    run = functools.partial(extract_video, raw, layout["kind"], layout, step.params, step.out,
                             ctx.body_models, not ctx.force)
     videos = {}
     for row, result in zip(rows, executor.run(run, rows, ctx.jobs, "extract")):
         if isinstance(result, executor.Failure):
-            videos[row["id"]] = {"status": "video_rejected", "message": result.message}
+            videos[row["id"]] = {"status": "video_rejected", "message": relative(result.message, raw)}
         else:
             videos[row["id"]] = {"status": "ok", **result}
     ok = [v for v in videos.values() if v["status"] == "ok"]

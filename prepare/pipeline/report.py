@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import __version__, executor, manifest, overlay, quality, reasons, report, scores, segments
 from ..errors import PrepareError
-from ..layout import safe_id, within
+from ..layout import relative, safe_id, within
 from ..formats import prox, video as videos
 from ..quality import REASONS, FilterParams
 from . import Step, extract, index, read_csv
@@ -73,7 +73,7 @@ def _draw(folder: Path, raw: Path, kind: str, row: dict, rule: FilterParams, key
         drawn = overlay.draw(image, keypoints[f], projected[f], rule.min_confidence, rule.compared())
         cv2.imwrite(os.fspath(folder / f"frame-{f:06d}.png"), drawn)
         figures.append({"anchor": f"frame-{f:06d}", "src": f"{row['id']}/frame-{f:06d}.png",
-                        "caption": report.relative(text, raw, work)})
+                        "caption": relative(text, raw, work)})
     return figures
 
 
@@ -112,7 +112,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
             figures = _draw(folder, raw, kind, row, rule, keypoints, projected, chosen, work)
     overlaid = {id(r) for r in shown}
     run_rows = [{"start": r.start, "last": r.end - 1, "length": r.length, "reason": r.reason, "rule": r.rule,
-                 "shown": r.shown, "detail": report.relative(r.detail, raw, work), "varies": r.varies,
+                 "shown": r.shown, "detail": relative(r.detail, raw, work), "varies": r.varies,
                  "anchor": f"frame-{r.shown:06d}" if id(r) in overlaid else None,
                  "left_out": "left out (see below)" if readable else "none: the video was not read"} for r in runs]
     left_out = ""
@@ -130,7 +130,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
         head=shared["head"], video=row["id"], split=video["split"], frames=int(video["frames"]),
         kept=int(video["kept"]), ok=video["status"] == "ok",
         status_text=reasons.STATUS_TEXT.get(video["status"], video["status"]),
-        message=report.relative(video["message"], raw, work), nav=nav, counts=counts, readable=readable,
+        message=relative(video["message"], raw, work), nav=nav, counts=counts, readable=readable,
         timeline=timeline, no_fit=no_fit, legend=legend, runs=run_rows, figures=figures, left_out=left_out,
         segments=segments_rows, definitions=shared["definitions"], tau=f"{rule.tau:g}",
         min_confidence=f"{rule.min_confidence:g}")
@@ -270,7 +270,7 @@ def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pag
                "counts": {r: int(v[r]) for r in REASONS}, "reasons": [r for r in REASONS if int(v[r])]}
               for v in filtered.values()]
     not_ok = [{"video": v["video"], "status_text": reasons.STATUS_TEXT.get(v["status"], v["status"]),
-               "message": report.relative(v["message"], raw, ctx.work) or reasons.dropped_for({r: v[r] for r in REASONS})}
+               "message": relative(v["message"], raw, ctx.work) or reasons.dropped_for({r: v[r] for r in REASONS})}
               for v in filtered.values() if v["status"] != "ok"]
     dropped_actions = [{**a, "label": report.named(a["label"], classes)}
                        for a in read_csv(ctx.folder("filter") / "actions_dropped.csv")]

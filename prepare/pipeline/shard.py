@@ -25,7 +25,8 @@ from ..joints import POSE_SIZE
 from ..quality import REASONS, FilterParams
 from . import Step, extract, index, plural, read_csv, write_csv
 
-VERSION = 2
+VERSION = 3
+PLACEMENT_S = 1.0  # a translation derived from weak cameras is smoothed over about this long (order 2)
 SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "fps", "actions",
                     "seconds", "speed_m_s", "acceleration_m_s2", "rate_check"]
 # speed, acceleration: the median of the joints' at the sequence's rate; rate_check: why its motion
@@ -100,6 +101,7 @@ class Writing:
     target: Fraction | None  # shard.fps as a rate; None keeps each video's
     smoothing: tuple[int, int] | None  # Savitzky–Golay (window, order), or none
     rule: FilterParams  # to measure the reprojection error before and after smoothing
+    translation: str  # shard.translation: "camera" places weak-perspective fits where their cameras see them
 
 
 def _smoothed(f, row: dict, data: dict, how: Writing) -> tuple[dict, dict]:
@@ -122,6 +124,17 @@ def _smoothed(f, row: dict, data: dict, how: Writing) -> tuple[dict, dict]:
          "reprojection_smoothed": after[1]}
 
 
+def _placed(f, row: dict, data: dict) -> dict:
+    """A weak-perspective segment where its cameras place it (``extract.placement``), smoothed over about
+    ``PLACEMENT_S`` (a depth from a fit's scale jitters with it): added to its translation and its joints."""
+    transl = extract.placement(f, int(row["start"]), len(data["joints"]))
+    if transl is None:
+        return data
+    window = 2 * int(float(row["fps"]) * PLACEMENT_S / 2) + 1
+    transl = smooth.savgol_series(transl, window, 2).astype(np.float32)
+    return {**data, "transl": data["transl"] + transl, "joints": data["joints"] + transl[:, None]}
+
+
 def _sequence(f, row: dict, how: Writing) -> tuple[shards.Sequence, dict | None]:
     """One kept segment of an open extract file, smoothed when asked, at its own rate or resampled to the
     target; and what smoothing did to it."""
@@ -131,6 +144,8 @@ def _sequence(f, row: dict, how: Writing) -> tuple[shards.Sequence, dict | None]
     effect = None
     if how.smoothing is not None:
         data, effect = _smoothed(f, row, data, how)
+    if how.translation == "camera":
+        data = _placed(f, row, data)
     motion = {name: f[f"score_{name}"][a:b] for name in scores.SCORES}
     source = segments.exact_fps(float(row["fps"]))
     at = _positions(row, target)
@@ -200,7 +215,7 @@ def work(step: Step) -> tuple[dict, dict]:
     made_with = {s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter")}  # as the inputs were made
     how = Writing(ctx.folder("extract"), partial, classes, dataset, params["compression"], pose_size, body_model,
                   target, None if params["smooth"] == "none" else (params["smooth_window"], params["smooth_order"]),
-                  FilterParams.from_params(made_with["filter"]))
+                  FilterParams.from_params(made_with["filter"]), params["translation"])
     extracted = ctx.upstream("extract")["videos"]
     jobs = [(name, rows, {r["video"]: extracted.get(r["video"]) for r in rows}) for name, rows in planned]
     written = executor.run(functools.partial(write_shard, how), jobs, ctx.jobs, "shard")

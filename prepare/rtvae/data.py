@@ -120,8 +120,9 @@ class MotionDataset(Dataset):
         seq = self.readers[r][j]
         return stored(seq.pose, seq.transl)
 
-    def feature_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-feature mean and standard deviation over every frame of the split's sequences.
+    def feature_stats(self, transform=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-feature mean and standard deviation over every frame of the split's sequences, of their
+        features or of ``transform(features)`` (as a network reads them: ``model.to_steps``).
 
         Summed sequence by sequence (in float64), so memory holds one sequence, however large the split.
         """
@@ -130,6 +131,7 @@ class MotionDataset(Dataset):
         for r, j in self.index:
             seq = self.readers[r][j]
             x = features(seq.pose, seq.transl).double()
+            x = x if transform is None else transform(x)
             total = x.sum(0) if total is None else total + x.sum(0)
             squares = (x ** 2).sum(0) if squares is None else squares + (x ** 2).sum(0)
             frames += len(x)

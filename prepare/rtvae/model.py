@@ -275,28 +275,59 @@ def per_latent(kl: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return (kl * valid).sum() / valid.sum().clamp_min(1)
 
 
+def to_steps(x: torch.Tensor) -> torch.Tensor:
+    """Features (..., T, F) whose translation (the last three columns, from frame 0) becomes each frame's step
+    from the frame before (0 on the first frame)."""
+    out = x.clone()
+    out[..., 1:, -3:] = x[..., 1:, -3:] - x[..., :-1, -3:]
+    out[..., :1, -3:] = 0
+    return out
+
+
+def from_steps(y: torch.Tensor, start: torch.Tensor | None = None) -> torch.Tensor:
+    """The inverse of ``to_steps``: the steps summed into the translation from frame 0, or from ``start`` (..., 3)
+    (where the frames before ended)."""
+    out = y.clone()
+    out[..., -3:] = y[..., -3:].cumsum(-2) + (0 if start is None else start[..., None, :])
+    return out
+
+
 class FeatureScale(nn.Module):
     """The training data's per-feature mean and scale: networks read and write standardised features.
 
     A feature that hardly moves in the data (a hand, the translation of fits without one) gets a scale of
-    at least ``floor``, so that small errors on it are not blown up.
+    at least ``floor``, so that small errors on it are not blown up. With ``steps``, the translation is read
+    and written as each frame's step (``to_steps``), whose scale is at least ``STEP_FLOOR``: a body moves by the
+    same step in every frame of a walk, wherever the frame lies in its window, which a recurrent decoder can
+    go on making for any number of frames; the written steps are summed back into the translation.
     """
 
-    def __init__(self, features: int, floor: float = 0.1):
+    STEP_FLOOR = 0.002  # metres per frame: 6 cm/s at 30 fps
+
+    def __init__(self, features: int, floor: float = 0.1, steps: bool = False):
         super().__init__()
-        self.floor = floor
+        self.floor, self.steps = floor, steps
         self.register_buffer("mean", torch.zeros(features))
         self.register_buffer("std", torch.ones(features))
 
     def fit(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """From the per-feature mean and standard deviation of the features as the network reads them. Steps are
+        scaled about 0 (their root mean square), not about their mean: a network's neutral output is then a body
+        that stays where it is, not one that drifts at the data's mean velocity."""
+        mean, std, floor = mean.clone(), std.clone(), torch.full_like(std, self.floor)
+        if self.steps:
+            std[-3:] = (std[-3:] ** 2 + mean[-3:] ** 2).sqrt()
+            mean[-3:], floor[-3:] = 0, self.STEP_FLOOR
         self.mean.copy_(mean)
-        self.std.copy_(std.clamp_min(self.floor))
+        self.std.copy_(torch.maximum(std, floor))
 
     def unit(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.mean) / self.std
+        return ((to_steps(x) if self.steps else x) - self.mean) / self.std
 
-    def real(self, y: torch.Tensor) -> torch.Tensor:
-        return y * self.std + self.mean
+    def real(self, y: torch.Tensor, start: torch.Tensor | None = None) -> torch.Tensor:
+        """Features in real units, the translation from frame 0 or from ``start`` (with ``steps``)."""
+        x = y * self.std + self.mean
+        return from_steps(x, start) if self.steps else x
 
 
 def reconstruction(out, x, mask):
@@ -324,7 +355,7 @@ class RTVAE(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.scale = FeatureScale(cfg.features)
+        self.scale = FeatureScale(cfg.features, steps=True)
         self.pose_in = nn.Linear(cfg.features, d)
         self.action = nn.Embedding(cfg.num_classes, d)
         self.order = nn.Linear(d, d)  # place(k) = order(sinusoid(k)): an action's index in the list
@@ -514,14 +545,16 @@ class RTVAE(nn.Module):
         batch = self._conditions(labels[None], torch.ones(1, len(labels), dtype=torch.bool, device=device),
                                  torch.tensor([frames], device=device), ends)
         z = None if self.cfg.latent_per == "frame" else self._prior_latents(batch, None, generator, device)
-        state = None
+        state, at = None, None  # the decoder's state, where the body is after the frames so far
         for start in range(0, frames, chunk):
             length = min(chunk, frames - start)
             membership = self._membership(torch.arange(start, start + length, device=device), batch, ends)
             latents = z if z is not None else self._prior_latents(batch, length, generator, device)
             memory, allowed = self._memory_from(latents, batch, start, membership)
             out, state = self.decode(memory, allowed, batch, start, membership, state)
-            yield self.scale.real(out[0])
+            motion = self.scale.real(out[0], at)
+            at = motion[-1, -3:]
+            yield motion
 
 
 class ActorVAE(nn.Module):
@@ -541,7 +574,7 @@ class ActorVAE(nn.Module):
         d = cfg.d_model
         self.slots = cfg.max_actions if cfg.model == "actor-multi" else 1
         self.sub = d // self.slots
-        self.scale = FeatureScale(cfg.features)
+        self.scale = FeatureScale(cfg.features, steps=True)
         self.pose_in = nn.Linear(cfg.features, d)
         self.mu_query = nn.Embedding(cfg.num_classes, d)
         self.sigma_query = nn.Embedding(cfg.num_classes, d)

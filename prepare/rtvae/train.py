@@ -34,7 +34,7 @@ from .. import params as settings
 from ..executor import quiet
 from ..errors import PrepareError
 from .data import MotionDataset, collate
-from .model import ModelConfig, build
+from .model import ModelConfig, build, to_steps
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -254,7 +254,7 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)  # the initial weights
     net = build(model_cfg)
-    net.scale.fit(*dataset.feature_stats())  # the networks read and write standardised features
+    net.scale.fit(*dataset.feature_stats(to_steps if net.scale.steps else None))  # as the networks read them
     net = net.to(device)
     optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     checkpoint_path = out / CHECKPOINT

@@ -333,10 +333,8 @@ def _write_charades_video(layout: layouts.Layout, out: Path, source, seed: int, 
     seconds = frames / template.fps
     actions, pose, shift, betas, scale = source.motion(i, rng, frames, template.fps)
     pose[:, :3] = (TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
-    shift_cam = TURN_TO_CAMERA.apply(shift)
     joints = skeleton.body_25(pose, None, scale)
-    cam = np.stack([np.full(frames, WEAK_SCALE), np.full(frames, WEAK_SCALE * width / height),
-                    shift_cam[:, 0], PELVIS_BELOW_CENTRE + shift_cam[:, 1]], axis=1)
+    cam = _following(TURN_TO_CAMERA.apply(shift), width, height)
     true_2d = camera.weak_perspective(joints, cam, width, height)
     kp = _keypoints(true_2d, rng, template, frames)
 
@@ -393,6 +391,19 @@ def _write_charades_video(layout: layouts.Layout, out: Path, source, seed: int, 
         charades_video=video_id.removesuffix("EGO") if ego else None)
 
 
+def _following(shift_cam: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Weak cameras (F, 4) that see a body moved by ``shift_cam`` (F, 3, camera frame) from in front of a pinhole
+    camera (the focal length the image diagonal) at WEAK_SCALE: the scale follows the depth, the offsets x and y;
+    the travel is centred in x and z, so that the body stays in the picture."""
+    at = shift_cam.copy()
+    for axis in (0, 2):  # y is left as it is: a body that sits goes down
+        at[:, axis] -= (at[:, axis].min() + at[:, axis].max()) / 2
+    focal = camera.diagonal_focal(width, height)
+    depth = 2 * focal / (WEAK_SCALE * width) + at[:, 2]
+    sx = 2 * focal / (depth * width)
+    return np.stack([sx, sx * width / height, at[:, 0], PELVIS_BELOW_CENTRE + at[:, 1]], axis=1)
+
+
 def _write_fits(fits_format: str, path: Path, tracks: dict, video_id: str, fps: float) -> None:
     """The sample's VIBE tracks in ``fits_format``, as that project's code writes its file."""
     if fits_format == "vibe":
@@ -415,9 +426,7 @@ def _wham_record(weak: MotionRecord, width: int) -> MotionRecord:
     """The camera-frame SMPL motion WHAM would give for a weak-perspective fit: the translation that its
     pinhole camera (focal length the image diagonal) projects like the weak camera at the body's origin;
     NaN where the fit is."""
-    sx, tx, ty = (weak.cam[:, i].astype(np.float64) for i in (0, 2, 3))
-    focal = wham.intrinsics(*CHARADES_SIZE)[0, 0]
-    trans = np.stack([tx, ty, 2 * focal / (sx * width)], axis=1)
+    trans = camera.weak_perspective_translation(weak.cam, width, wham.intrinsics(*CHARADES_SIZE)[0, 0])
     trans[~np.isfinite(weak.joints).all(axis=(1, 2))] = np.nan
     world_root = (TURN_TO_CAMERA.inv() * Rotation.from_rotvec(weak.pose[:, :3].astype(np.float64))).as_rotvec()
     return MotionRecord("smpl", weak.pose, weak.betas, weak.frame_ids, weak.fps, "camera",

@@ -52,6 +52,7 @@ def _gait(t, pose, transl, hz, amp, arms):
 def walk(t, pose, transl):
     _gait(t, pose, transl, 0.9, 0.45, 0.35)
     pose[:, 0, Y] = 0.5 * np.sin(2 * np.pi * 0.15 * t)  # turning while walking through
+    return np.tile([0.2, 0.0, 0.5], (len(t), 1))  # towards the camera and a little aside, 0.54 m/s
 
 
 def run(t, pose, transl):
