@@ -201,12 +201,12 @@ def coverage(before: dict[str, int], after: dict[str, int], names: dict[str, str
     """Frames per class annotated in the input, and kept in the shards (the classes with most frames)."""
     import textwrap
     codes = sorted(before, key=lambda c: -before[c])[:top]
-    labels = [textwrap.fill(f"{c} {names.get(c, '')}", 38, max_lines=2, placeholder=" …") for c in codes]
+    labels = [textwrap.fill(f"{c} {names.get(c, '')}", 38) for c in codes]  # Charades' names: 3 lines at most
     fig, ax = _pyplot().subplots(figsize=(8, 0.4 * len(codes) + 1.2), layout="constrained")
     y = np.arange(len(codes))
     ax.barh(y, [before[c] for c in codes], color="#c9d6e8", label="annotated")
     ax.barh(y, [after.get(c, 0) for c in codes], height=0.5, color="#4c78a8", label="kept")
-    ax.set_yticks(y, labels, fontsize=8)  # a class's whole name, on two lines where it is long
+    ax.set_yticks(y, labels, fontsize=8)  # a class's whole name, on more lines where it is long
     ax.invert_yaxis()
     ax.set(xlabel="frames", title="Frames per action class")
     ax.legend(loc="lower right", fontsize=8)

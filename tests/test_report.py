@@ -6,6 +6,7 @@ import io
 import re
 import shutil
 import subprocess
+from importlib import resources
 
 import cv2
 import h5py
@@ -15,6 +16,7 @@ from click.testing import CliRunner
 from markupsafe import escape
 
 from prepare import __version__, cli, layout, manifest, overlay, quality, reasons, report
+from prepare.formats import charades
 from prepare.pipeline import run
 
 from conftest import make_context
@@ -153,6 +155,45 @@ def test_headless_chromium_opens_the_report(charades_work, tmp_path):
             capture_output=True, text=True, timeout=120)
         assert done.returncode == 0 and "Uncaught" not in done.stderr, done.stderr[-2000:]
         assert shown in done.stdout  # the index's script ran: it counts the rows its filters show
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Chromium is not installed (Debian package chromium)")
+def test_the_videos_table_fits_a_1280_pixel_window(charades_work, tmp_path):
+    """Laid out by Chromium in a window 1280 pixels wide, the index's videos table needs no horizontal scrollbar."""
+    page = (charades_work / "reports" / "index.html").read_text()
+    measure = ('<script>const box = document.querySelector("#video-table").parentElement;'
+               'document.title = "width " + box.scrollWidth + " of " + box.clientWidth;</script>')
+    copy = charades_work / "reports" / "measured-index.html"  # beside the page: its links and styles resolve
+    copy.write_text(page.replace("</body>", measure + "</body>"))
+    try:
+        done = subprocess.run(
+            ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-sync",
+             "--disable-background-networking", "--disable-component-update", f"--user-data-dir={tmp_path / 'profile'}",
+             "--window-size=1280,900", "--dump-dom", copy.as_uri()], capture_output=True, text=True, timeout=120)
+    finally:
+        copy.unlink()
+    found = re.search(r"<title>width (\d+) of (\d+)</title>", done.stdout)
+    assert found, done.stderr[-2000:]
+    needed, shown = map(int, found.groups())
+    assert 1000 < shown <= 1280 and needed <= shown
+
+
+def test_the_coverage_plot_writes_each_class_name_whole_and_apart(tmp_path, monkeypatch):
+    """The 30 longest Charades class names: each label is the code and the whole name (on two lines where it
+    is long), inside the figure, and no two labels overlap."""
+    names = charades.read_code_file(resources.files("prepare.data").joinpath("Charades_v1_classes.txt"))
+    longest = sorted(names, key=lambda c: -len(names[c]))[:30]
+    shown = {}
+    monkeypatch.setattr(report, "_save", lambda fig, path: shown.update(fig=fig))
+    report.coverage({c: 1000 - i for i, c in enumerate(longest)}, {c: 500 for c in longest}, names, tmp_path / "c.png")
+    fig = shown["fig"]
+    fig.canvas.draw()
+    labels = fig.axes[0].get_yticklabels()
+    assert [" ".join(t.get_text().split()) for t in labels] == [f"{c} {' '.join(names[c].split())}" for c in longest]
+    boxes = [t.get_window_extent() for t in labels]
+    whole = fig.bbox
+    assert all(b.x0 >= whole.x0 and b.x1 <= whole.x1 and b.y0 >= whole.y0 and b.y1 <= whole.y1 for b in boxes)
+    assert not any(a.overlaps(b) for a, b in zip(boxes, boxes[1:]))
 
 
 @pytest.fixture(scope="module")
