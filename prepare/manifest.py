@@ -127,6 +127,8 @@ def read_json(path: str | os.PathLike):
             return json.load(f)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise PrepareError(path, f"damaged: not valid JSON ({exc})") from None
+        except RecursionError:  # written by hand or by another tool: this tool nests a few levels
+            raise PrepareError(path, "damaged: not valid JSON (nested too deeply)") from None
 
 
 def read_manifest(folder: str | os.PathLike) -> dict | None:

@@ -234,9 +234,10 @@ def plain_shard_name(name) -> bool:
 
 
 def foreign(f: h5py.File) -> str | None:
-    """What in a shard would make a reader read outside its bytes, or None: a soft or external link, an
-    object with external raw storage, a virtual dataset (shards are written with none of them)."""
-    pending = [("", f)]
+    """What in a shard would make a reader read outside its bytes, or walk it for ever, or None: a soft or
+    external link, an object with external raw storage, a virtual dataset, a group reached by two hard links
+    (a loop, or a table in two places): shards are written as a plain tree with none of them."""
+    pending, seen = [("", f)], {f.id}
     while pending:
         prefix, group = pending.pop()
         for name in group:
@@ -246,6 +247,9 @@ def foreign(f: h5py.File) -> str | None:
                 return f"{path} is a {type(link).__name__}"
             item = group[name]
             if isinstance(item, h5py.Group):
+                if item.id in seen:
+                    return f"{path} links back to a group reached before"
+                seen.add(item.id)
                 pending.append((path, item))
             elif isinstance(item, h5py.Dataset) and (item.external or item.is_virtual):
                 return f"{path} {'is a virtual dataset' if item.is_virtual else 'keeps its data in another file'}"
@@ -262,6 +266,8 @@ def _oversized(f: h5py.File, file_bytes: int) -> str | None:
     limit = INFLATION * file_bytes + 2**20
     for group in SMALL_TABLES:
         rows = set()
+        if not isinstance(f.get(group, {}), (dict, h5py.Group)):
+            return f"{group} is not a group of tables"
         for name, table in f.get(group, {}).items():
             if not isinstance(table, h5py.Dataset):
                 continue
@@ -287,6 +293,9 @@ class ShardReader:
         self.path = Path(path)
         self._file: h5py.File | None = None
         self._pid: int | None = None
+        if self.path.is_symlink():
+            raise PrepareError(self.path, "refused: a symbolic link, which could read any file (a shard is a file "
+                                          "of its folder)")
         with self._open() as f:
             if f.attrs.get("schema") != SCHEMA:
                 raise PrepareError(self.path, f"not a {SCHEMA} shard")

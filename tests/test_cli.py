@@ -102,11 +102,12 @@ def test_module_entry_point():
 def test_the_environment_gets_one_line(charades_work, tmp_path):
     work = tmp_path / "work"
     shutil.copytree(charades_work, work)
-    (work / "shards" / "manifest.json").write_text('{"shards": [')  # damaged
-    for args in (["verify", "--shards", str(work / "shards")], ["inspect", "--work", str(work)]):
-        result = CliRunner().invoke(cli.main, args, catch_exceptions=False)
-        assert result.exit_code == 1 and "manifest.json: damaged: not valid JSON" in result.output, result.output
-        assert result.output.strip().count("\n") == 0
+    for damage in ('{"shards": [', '{"shards": ' + "[" * 100_000 + "]" * 100_000 + "}"):  # cut short; nested deep
+        (work / "shards" / "manifest.json").write_text(damage)
+        for args in (["verify", "--shards", str(work / "shards")], ["inspect", "--work", str(work)]):
+            result = CliRunner().invoke(cli.main, args, catch_exceptions=False)
+            assert result.exit_code == 1 and "manifest.json: damaged: not valid JSON" in result.output, result.output
+            assert result.output.strip().count("\n") == 0
     blocked = tmp_path / "a-file"
     blocked.write_text("")  # WORK cannot be made below a file (as root, a read-only folder would not stop us)
     result = CliRunner().invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(charades_work), "--work",

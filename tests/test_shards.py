@@ -203,6 +203,45 @@ def test_a_shard_that_would_read_outside_itself_is_refused_by_every_reader_and_v
         ShardFolder(folder).readers("train")
 
 
+@pytest.mark.parametrize("how, problem", [
+    ("symbolic link", "refused: a symbolic link"),
+    ("loop", "frames/loop links back to a group reached before"),
+    ("classes a table", "classes is not a group of tables")])
+def test_a_shard_that_is_a_link_loops_or_has_tables_out_of_place_is_refused(tmp_path, how, problem):
+    """A shard file that links elsewhere, a hard link that makes a loop (a walk of it would never end), or a
+    group that is a table: each refused in one line by every reader and by verify, never a traceback or a hang."""
+    import json
+    from prepare import manifest
+    from prepare.dataset import ShardFolder
+    from prepare.pipeline.shard import verify
+
+    folder = tmp_path / "shards"
+    folder.mkdir()
+    path = folder / "train-00000.h5"
+    written = tmp_path / "elsewhere.h5" if how == "symbolic link" else path
+    shards.write(written, sequences(np.random.default_rng(0), [5, 6, 7]), [("c000", "zero"), ("c001", "one")],
+                 dataset="d", split="train", body_model="smpl")
+    if how == "symbolic link":
+        path.symlink_to(written)
+    else:
+        with h5py.File(path, "a") as f:
+            if how == "loop":
+                f["frames/loop"] = f["frames"]
+            else:
+                del f["classes"]
+                f["classes"] = np.zeros(2)
+    with pytest.raises(PrepareError, match=problem):
+        shards.ShardReader(path)
+    entry = {"file": path.name, "split": "train", "sha256": manifest.sha256_file(path), "sequences": 3, "frames": 18}
+    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "shards": [entry], "classes": [],
+                "totals": {"frames_in": 18, "frames_kept": 18, "frames_dropped": {}, "sequences": 3}}
+    (folder / "manifest.json").write_text(json.dumps(contents))
+    problems = verify(folder)
+    assert len(problems) == 1 and problem.split(": ")[-1] in problems[0], problems
+    with pytest.raises(PrepareError, match=problem):
+        ShardFolder(folder).readers("train")
+
+
 @pytest.mark.parametrize("group, name, shape, problem", [
     ("sequences", "betas", (2**33, 10), r"sequences/betas declares shape \(8589934592, 10\) \(320 GiB\), more than a shard"),
     ("actions", "label", (2**40,), r"actions/label declares shape \(1099511627776,\)"),
