@@ -52,6 +52,17 @@ def test_frame_index_from_file_name():
     assert openpose.frame_index("46GP8_" + "\u0660" * 11 + "\u0661_keypoints.json") is None
 
 
+def test_a_keypoint_file_whose_name_gives_no_frame_is_a_problem_of_that_file(tmp_path):
+    person = '{"version":1.3,"people":[{"pose_keypoints_2d":[%s]}]}' % ",".join(["10,20,0.9"] * 25)
+    for f in range(2):
+        (tmp_path / f"v_{f:012d}_keypoints.json").write_text(person)
+    odd = "v_00000000000\u0661_keypoints.json"  # Arabic-Indic one: not frame 1
+    (tmp_path / odd).write_text('{"version":1.3,"people":[]}')
+    kp = openpose.read_video(tmp_path, 2)
+    assert kp.count.tolist() == [1, 1] and kp.present.all()  # frame 1 keeps its own file
+    assert kp.misnamed == (f"{tmp_path / odd}: not named <stem>_<frame: 12 ASCII digits>_keypoints.json; not read",)
+
+
 def test_coco_18_is_mapped_into_body_25():
     coco = np.arange(54, dtype=float).reshape(18, 3) + 1
     text = '{"version":1.0,"people":[{"pose_keypoints":[%s]}]}' % ",".join(map(str, coco.ravel()))

@@ -58,8 +58,8 @@ def test_each_action_moves_differently():
 
 
 def test_keypoint_files_are_openpose_json(charades_raw):
-    files = openpose.list_frames(charades_raw / "openpose" / "S0001")
-    assert len(files) == 250 and files[0] == "S0001_000000000000_keypoints.json"
+    files, misnamed = openpose.list_frames(charades_raw / "openpose" / "S0001")
+    assert len(files) == 250 and misnamed == [] and files[0] == "S0001_000000000000_keypoints.json"
     assert openpose.read_file(charades_raw / "openpose" / "S0001" / files[0]).shape == (1, 25, 3)
 
 

@@ -1,3 +1,4 @@
+import cv2
 import pytest
 
 from prepare.errors import PrepareError
@@ -35,3 +36,30 @@ def test_a_video_with_a_damaged_tail_is_probed_from_its_container_and_its_lost_f
     assert video.grab(cut, 0).shape == (48, 64, 3)
     with pytest.raises(PrepareError, match="cut.avi: frame 29 does not decode"):
         video.grab(cut, 29)
+
+
+@pytest.mark.parametrize("claims", [{cv2.CAP_PROP_FRAME_COUNT: 2**40}, {cv2.CAP_PROP_FPS: 1e300},
+                                    {cv2.CAP_PROP_FRAME_WIDTH: 100_000}])
+def test_a_container_that_claims_what_no_video_holds_is_a_problem_of_that_video(monkeypatch, claims):
+    """A crafted header could ask the report for a 100,000-pixel frame or the accounting for 2^40 frames."""
+    values = {cv2.CAP_PROP_FPS: 30.0, cv2.CAP_PROP_FRAME_COUNT: 300, cv2.CAP_PROP_FRAME_WIDTH: 320,
+              cv2.CAP_PROP_FRAME_HEIGHT: 240, **claims}
+
+    class Claims:
+        def get(self, prop):
+            return values[prop]
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(video, "_open", lambda path: Claims())
+    with pytest.raises(PrepareError, match="beyond what this tool reads"):
+        video.probe("crafted.mp4")
+
+
+def test_frames_counted_from_keypoint_names_are_not_taken_from_a_stray_name():
+    from prepare.pipeline import index
+    names = [f"v_{f:012d}_keypoints.json" for f in range(5, 100)]  # the first five files are missing
+    assert index._frames_named(names) == 100
+    assert index._frames_named(names + ["v_999999999999_keypoints.json"]) == 96  # as many as there are files
+    assert index._frames_named(["odd_keypoints.json"]) == 1

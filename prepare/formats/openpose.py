@@ -41,6 +41,7 @@ class VideoKeypoints:
     present: (frames,) bool, the frame had a readable file.
     problems: {frame: message} for files that were unreadable (their frames are not present).
     note: what ``to_pixels`` did to the coordinates, in words ("" when they were pixels as read).
+    misnamed: a message for each keypoint file whose name gives no frame number (it is not read).
     """
 
     people: np.ndarray
@@ -48,6 +49,7 @@ class VideoKeypoints:
     present: np.ndarray
     problems: dict[int, str]
     note: str = ""
+    misnamed: tuple[str, ...] = ()
 
     @classmethod
     def empty(cls, frames: int) -> "VideoKeypoints":
@@ -130,15 +132,18 @@ def read_file(path: str | os.PathLike) -> np.ndarray:
     return parse(data, path)
 
 
-def list_frames(folder: str | os.PathLike) -> dict[int, str]:
-    """Map frame index -> file name for the keypoint files in ``folder``."""
-    frames = {}
+def list_frames(folder: str | os.PathLike) -> tuple[dict[int, str], list[str]]:
+    """Map frame index -> file name for the keypoint files in ``folder``, and the names of the files that end
+    like keypoint files but give no frame number (sorted)."""
+    frames, misnamed = {}, []
     with os.scandir(folder) as entries:
         for entry in entries:
             index = frame_index(entry.name)
             if index is not None:
                 frames[index] = entry.name
-    return frames
+            elif entry.name.endswith(SUFFIX):
+                misnamed.append(entry.name)
+    return frames, sorted(misnamed)
 
 
 MAX_FILE_BYTES = 16 << 20  # an OpenPose file with faces and hands for many people is well under 1 MB
@@ -146,8 +151,13 @@ MAX_FILE_BYTES = 16 << 20  # an OpenPose file with faces and hands for many peop
 
 def read_video(folder: str | os.PathLike, num_frames: int, max_people: int = 8,
                max_file_bytes: int = MAX_FILE_BYTES) -> VideoKeypoints:
-    """Read every ``<stem>_<frame:012d>_keypoints.json`` of a video (``--video`` output) into one array."""
-    return read_frames(folder, list_frames(folder), num_frames, max_people, max_file_bytes)
+    """Read every ``<stem>_<frame:012d>_keypoints.json`` of a video (``--video`` output) into one array; a
+    file named otherwise is a problem of that file (``misnamed``), not a frame."""
+    names, misnamed = list_frames(folder)
+    found = read_frames(folder, names, num_frames, max_people, max_file_bytes)
+    return replace(found, misnamed=tuple(
+        f"{os.path.join(folder, name)}: not named <stem>_<frame: 12 ASCII digits>_keypoints.json; not read"
+        for name in misnamed))
 
 
 def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: int, max_people: int = 8,

@@ -30,6 +30,11 @@ def _open(path) -> cv2.VideoCapture:
     return capture
 
 
+MAX_FRAMES = 24 * 3600 * 120  # a day at 120 fps: a larger count is a damaged or crafted container
+MAX_FPS = 1000
+MAX_SIDE = 16384  # pixels: the report decodes a few frames of each video
+
+
 def probe(path: str | os.PathLike) -> VideoInfo:
     """Read a video's rate, frame count and size from its container.
 
@@ -46,6 +51,9 @@ def probe(path: str | os.PathLike) -> VideoInfo:
         height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
         if not fps or fps <= 0 or frames <= 0 or width <= 0:
             raise PrepareError(path, f"no usable stream (fps {fps}, {frames} frames, {width}x{height})")
+        if not (fps <= MAX_FPS and frames <= MAX_FRAMES and width <= MAX_SIDE and height <= MAX_SIDE):
+            raise PrepareError(path, f"claims {frames} frames at {fps:g} fps of {width}x{height}, beyond what this "
+                                     f"tool reads (at most {MAX_FRAMES:,} frames, {MAX_FPS} fps, {MAX_SIDE} pixels a side)")
     finally:
         capture.release()
     return VideoInfo(float(fps), frames, width, height)

@@ -99,7 +99,7 @@ def _charades(raw: Path, row: dict, params: dict, layout: dict, body_models: str
     betas = np.zeros((frames, 10), np.float32)
     transl = np.zeros((frames, 3), np.float32)
     has_fit = np.zeros(frames, bool)
-    problems = list(people.problems.values())
+    problems = [*people.problems.values(), *people.misnamed]
     missing = f"no fit file {row['fits']}"
     subject = None
     if fit_path.exists():
@@ -203,7 +203,7 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     files = {i: f"{n.stem}{openpose.SUFFIX}" for i, n in enumerate(names) if f"{n.stem}{openpose.SUFFIX}" in present}
     people = openpose.read_frames(kp_dir, files, frames, params["max_people"], _bytes(params["max_keypoint_file_mb"]))
     people = openpose.to_pixels(people, width, int(row["height"]), params["match_min_confidence"], kp_dir)
-    problems = list(people.problems.values())
+    problems = [*people.problems.values(), *people.misnamed]
 
     inputs = {k: np.zeros((frames, n), np.float32) for k, n in fits.PROXD_SIZES.items()}
     has_fit = np.zeros(frames, bool)

@@ -152,10 +152,18 @@ def _probe(raw: Path, kind: str, tolerance: float, row: dict) -> dict:
         row.update(status="video_rejected", message=str(exc).replace(f"{raw}{os.sep}", ""))
         if not row["frames_from"] and row["has_keypoints"]:
             names = [n for n in os.listdir(keypoints) if n.endswith(openpose.SUFFIX)]
-            numbers = [i for i in map(openpose.frame_index, names) if i is not None]
             if names:
-                row.update(frames=max(numbers) + 1 if numbers else len(names), frames_from="keypoints")
+                row.update(frames=_frames_named(names), frames_from="keypoints")
     return row
+
+
+def _frames_named(names: list[str]) -> int:
+    """The frames of a video counted from its keypoint files' names (OpenPose writes one per frame): the last
+    frame named, unless that is past twice the number of files (a stray name such as frame 999999999999,
+    which would count a trillion frames): then the number of files."""
+    numbers = [i for i in map(openpose.frame_index, names) if i is not None]
+    last = max(numbers, default=-1) + 1
+    return last if 0 < last <= 2 * len(names) else len(names)
 
 
 def _count_the_rest(rows: list[dict]) -> None:
