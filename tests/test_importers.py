@@ -322,3 +322,7 @@ def test_an_amass_archive_is_sized_before_it_is_read(tmp_path):
             archive.writestr(f"{key}.npy", header.getvalue() + b"\0" * 80 if key == "poses" else buffer.getvalue())
     with pytest.raises(PrepareError, match=r"liar_poses.npz: poses.npy: its header claims 8,000,000,000,000 bytes"):
         amass.read_amass(liar)
+    bare = tmp_path / "bare_poses.npz"  # a bare .npy under an npz name, claiming 8 TB
+    bare.write_bytes(header.getvalue() + b"\0" * 80)
+    with pytest.raises(PrepareError, match=r"bare_poses.npz: not an npz archive"):
+        amass.read_amass(bare)

@@ -77,12 +77,10 @@ def read_amass(path: str | os.PathLike, max_bytes: int = MAX_BYTES) -> MotionRec
     """One AMASS sequence: SMPL-H or SMPL-X, world z up, every mocap frame; an archive whose arrays take
     more than ``max_bytes`` is refused before they are read."""
     try:  # only the arrays read here are loaded, never a pickled object (allow_pickle=False)
-        if zipfile.is_zipfile(path):
-            _check_sizes(path, max_bytes)
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise PrepareError(path, "a single array, expected an npz archive of arrays")
-        with loaded as npz:
+        if not zipfile.is_zipfile(path):  # np.load would read a bare array, of whatever size its header claims
+            raise PrepareError(path, "not an npz archive (a zip of .npy arrays)")
+        _check_sizes(path, max_bytes)
+        with np.load(path, allow_pickle=False) as npz:
             data = {k: npz[k] for k in WANTED if k in npz.files}
     except FileNotFoundError:
         raise PrepareError(path, "file not found") from None
