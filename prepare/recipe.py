@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import json
 import os
 from pathlib import Path
 
 from . import __version__, executor, manifest, reasons, segments
 from .errors import PrepareError
-from .layout import DATASETS, relative, safe_id
+from .layout import DATASETS, MANIFESTS, relative, safe_id
 from .pipeline import BY_NAME, STAGES, out_of_date, read_csv
 
 SCHEMA = "prepare.recipe"
@@ -188,10 +189,25 @@ def read(path: str | os.PathLike) -> dict:
     if recipe.get("schema_version") != SCHEMA_VERSION:
         raise PrepareError(path, f"recipe schema version {recipe.get('schema_version')}; this version reads "
                                  f"{SCHEMA_VERSION}")
-    problem = _problem(recipe)
+    problem = _problem(recipe) or _unlike_schema(recipe)
     if problem:
         raise PrepareError(path, f"not a usable recipe: {problem}")
     return recipe
+
+
+@functools.cache
+def _validator():
+    import jsonschema  # imported when a recipe is read: a fraction of a second off every other command
+    return jsonschema.Draft202012Validator(json.loads(MANIFESTS.joinpath("schemas", "recipe.schema.json").read_text()))
+
+
+def _unlike_schema(recipe: dict) -> str | None:
+    """Where a recipe departs from its schema (``manifests/schemas/recipe.schema.json``), in one line, or None."""
+    error = next(iter(_validator().iter_errors(recipe)), None)
+    if error is None:
+        return None
+    where = ".".join(map(str, error.absolute_path)) or "the recipe"
+    return f"{where}: {error.message[:160]}"
 
 
 def _problem(recipe: dict) -> str | None:

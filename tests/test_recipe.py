@@ -104,6 +104,9 @@ def test_a_hostile_recipe_is_refused_before_any_of_it_is_used(charades_raw, char
         "video": (crafted(lambda r: r["inputs"]["videos"].update({"../S0001": {"paths": {}}})), "not a plain video id"),
         "types": (crafted(lambda r: r.update(parameters=["filter"])), "parameters must be a table"),
         "no inputs": (crafted(lambda r: r.pop("inputs")), "inputs must be a table"),
+        "a file's fingerprint": (crafted(lambda r: r["inputs"]["files"].update({"Charades_v1_train.csv": 1})),
+                                 "inputs.files.Charades_v1_train.csv: 1 is not of type 'object'"),
+        "no videos": (crafted(lambda r: r.pop("videos")), "the recipe: 'videos' is a required property"),
     }
     for name, (hostile, problem) in cases.items():
         path = tmp_path / f"{name}.json"
