@@ -313,7 +313,8 @@ def test_generate_picks_the_format_from_the_name(checkpoint, tmp_path, name, che
 
 def test_a_gif_preview_is_streamed_and_reads_back_frame_by_frame(tmp_path):
     """Memory holds one frame of a .gif however many there are, and every frame reads back as drawn."""
-    import tracemalloc
+    import subprocess
+    import sys
     from PIL import Image, ImageSequence
     rng = np.random.default_rng(0)
     colours = rng.integers(0, 256, (40, 3), dtype=np.uint8)
@@ -325,13 +326,26 @@ def test_a_gif_preview_is_streamed_and_reads_back_frame_by_frame(tmp_path):
             image[100:, :] = colours[(7 * i) % 40]
             yield image
 
-    tracemalloc.start()
-    try:
-        assert export.write_video(tmp_path / "p.gif", frames(300), fps=25.0) == 300
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
-    assert peak < 10 * 200 * 320 * 3  # 300 frames would be 58 MB
+    assert export.write_video(tmp_path / "p.gif", frames(300), fps=25.0) == 300
+    # Memory, measured in a process of its own (Pillow's buffers are not Python's) by its peak resident set
+    # (VmHWM: ru_maxrss would carry the parent's over exec): 1000 frames would be 192 MB.
+    script = (
+        "import re, sys, numpy as np\n"
+        "from pathlib import Path\n"
+        "from prepare import export\n"
+        "def peak():\n"
+        "    return int(re.search(r'VmHWM:\\s+(\\d+)', Path('/proc/self/status').read_text()).group(1))\n"
+        "def frames(n):\n"
+        "    for i in range(n):\n"
+        "        image = np.zeros((200, 320, 3), np.uint8)\n"
+        "        image[:, : 8 * (i % 40) + 8] = 40 + i % 200\n"
+        "        yield image\n"
+        "export.write_video(Path(sys.argv[1], 'warm.gif'), frames(5), fps=25.0)\n"
+        "before = peak()\n"
+        "export.write_video(Path(sys.argv[1], 'long.gif'), frames(1000), fps=25.0)\n"
+        "print(peak() - before)\n")
+    grown = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, check=True)
+    assert int(grown.stdout) < 40 * 1024, grown.stdout  # kilobytes
     with Image.open(tmp_path / "p.gif") as gif:
         assert gif.n_frames == 300 and gif.info["loop"] == 0
         for i, (frame, drawn) in enumerate(zip(ImageSequence.Iterator(gif), frames(300))):
