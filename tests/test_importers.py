@@ -324,5 +324,5 @@ def test_an_amass_archive_is_sized_before_it_is_read(tmp_path):
         amass.read_amass(liar)
     bare = tmp_path / "bare_poses.npz"  # a bare .npy under an npz name, claiming 8 TB
     bare.write_bytes(header.getvalue() + b"\0" * 80)
-    with pytest.raises(PrepareError, match=r"bare_poses.npz: not an npz archive"):
+    with pytest.raises(PrepareError, match=r"bare_poses.npz: not a readable npz \(not a zip archive"):
         amass.read_amass(bare)

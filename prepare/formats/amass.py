@@ -78,7 +78,7 @@ def read_amass(path: str | os.PathLike, max_bytes: int = MAX_BYTES) -> MotionRec
     more than ``max_bytes`` is refused before they are read."""
     try:  # only the arrays read here are loaded, never a pickled object (allow_pickle=False)
         if not zipfile.is_zipfile(path):  # np.load would read a bare array, of whatever size its header claims
-            raise PrepareError(path, "not an npz archive (a zip of .npy arrays)")
+            raise PrepareError(path, "not a readable npz (not a zip archive of .npy arrays)")
         _check_sizes(path, max_bytes)
         with np.load(path, allow_pickle=False) as npz:
             data = {k: npz[k] for k in WANTED if k in npz.files}
