@@ -155,6 +155,16 @@ def test_reprs_are_short(tmp_path):
         assert repr(reader[1]) == "Sequence(name='V1_0', video='V1', frames=4, fps=30, actions=2)"
 
 
+def _one_shard_manifest(folder, path) -> None:
+    """A manifest.json for ``folder`` naming the one shard ``path`` (3 sequences, 18 frames) with its sha256."""
+    import json
+    from prepare import manifest
+    entry = {"file": path.name, "split": "train", "sha256": manifest.sha256_file(path), "sequences": 3, "frames": 18}
+    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "shards": [entry], "classes": [],
+                "totals": {"frames_in": 18, "frames_kept": 18, "frames_dropped": {}, "sequences": 3}}
+    (folder / "manifest.json").write_text(json.dumps(contents))
+
+
 def _tamper(path, how, secret):
     """Add to a written shard what a crafted one could hold: a link or a dataset reading another file."""
     with h5py.File(path, "a") as f:
@@ -173,8 +183,6 @@ def _tamper(path, how, secret):
 
 @pytest.mark.parametrize("how", ["external link", "soft link", "external storage", "virtual dataset"])
 def test_a_shard_that_would_read_outside_itself_is_refused_by_every_reader_and_verify(tmp_path, how):
-    import json
-    from prepare import manifest
     from prepare.dataset import ShardFolder
     from prepare.pipeline.shard import verify
 
@@ -193,10 +201,7 @@ def test_a_shard_that_would_read_outside_itself_is_refused_by_every_reader_and_v
     with pytest.raises(PrepareError, match="refused: .* which would read outside the shard") as info:
         shards.ShardReader(path)
     assert "root:" not in str(info.value)
-    entry = {"file": path.name, "split": "train", "sha256": manifest.sha256_file(path), "sequences": 3, "frames": 18}
-    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "shards": [entry], "classes": [],
-                "totals": {"frames_in": 18, "frames_kept": 18, "frames_dropped": {}, "sequences": 3}}
-    (folder / "manifest.json").write_text(json.dumps(contents))
+    _one_shard_manifest(folder, path)
     problems = verify(folder)  # the sha256 matches: only the structure can tell
     assert len(problems) == 1 and "would read outside the shard" in problems[0], problems
     with pytest.raises(PrepareError, match="would read outside"):
@@ -210,8 +215,6 @@ def test_a_shard_that_would_read_outside_itself_is_refused_by_every_reader_and_v
 def test_a_shard_that_is_a_link_loops_or_has_tables_out_of_place_is_refused(tmp_path, how, problem):
     """A shard file that links elsewhere, a hard link that makes a loop (a walk of it would never end), or a
     group that is a table: each refused in one line by every reader and by verify, never a traceback or a hang."""
-    import json
-    from prepare import manifest
     from prepare.dataset import ShardFolder
     from prepare.pipeline.shard import verify
 
@@ -232,10 +235,7 @@ def test_a_shard_that_is_a_link_loops_or_has_tables_out_of_place_is_refused(tmp_
                 f["classes"] = np.zeros(2)
     with pytest.raises(PrepareError, match=problem):
         shards.ShardReader(path)
-    entry = {"file": path.name, "split": "train", "sha256": manifest.sha256_file(path), "sequences": 3, "frames": 18}
-    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "shards": [entry], "classes": [],
-                "totals": {"frames_in": 18, "frames_kept": 18, "frames_dropped": {}, "sequences": 3}}
-    (folder / "manifest.json").write_text(json.dumps(contents))
+    _one_shard_manifest(folder, path)
     problems = verify(folder)
     assert len(problems) == 1 and problem.split(": ")[-1] in problems[0], problems
     with pytest.raises(PrepareError, match=problem):
@@ -248,8 +248,6 @@ def test_a_shard_that_is_a_link_loops_or_has_tables_out_of_place_is_refused(tmp_
     ("sequences", "fps", (4,), r"the tables of sequences/ have different numbers of rows \(3, 4\)")])
 def test_a_shard_declaring_tables_it_cannot_hold_is_refused_before_reading_them(tmp_path, group, name, shape, problem):
     from prepare.pipeline.shard import verify
-    import json
-    from prepare import manifest
 
     folder = tmp_path / "shards"
     folder.mkdir()
@@ -262,10 +260,7 @@ def test_a_shard_declaring_tables_it_cannot_hold_is_refused_before_reading_them(
         f.create_dataset(f"{group}/{name}", shape=shape, dtype=dtype, chunks=(1024, *shape[1:]) if shape[0] > 1024 else None)
     with pytest.raises(PrepareError, match=problem):
         shards.ShardReader(path)
-    entry = {"file": path.name, "split": "train", "sha256": manifest.sha256_file(path), "sequences": 3, "frames": 18}
-    contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "shards": [entry], "classes": [],
-                "totals": {"frames_in": 18, "frames_kept": 18, "frames_dropped": {}, "sequences": 3}}
-    (folder / "manifest.json").write_text(json.dumps(contents))
+    _one_shard_manifest(folder, path)
     problems = verify(folder)
     assert len(problems) == 1 and "refused: " in problems[0], problems
 
