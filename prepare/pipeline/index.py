@@ -19,7 +19,7 @@ from pathlib import Path
 from .. import executor, manifest, segments
 from ..errors import PrepareError
 from ..formats import amass, charades, openpose, prox, video
-from ..layout import Layout, load as load_layout, safe_id
+from ..layout import Layout, load as load_layout, relative, safe_id
 from . import Context, Plan, Step, plural, read_csv, write_csv
 
 VERSION = 2
@@ -149,7 +149,7 @@ def _probe(raw: Path, kind: str, tolerance: float, row: dict) -> dict:
             raise PrepareError(video_path, f"lasts {lasts:.2f} s ({info.frames} frames at {info.fps:g} fps) but "
                                            f"is annotated as {float(row['length']):g} s")
     except PrepareError as exc:
-        row.update(status="video_rejected", message=str(exc).replace(f"{raw}{os.sep}", ""))
+        row.update(status="video_rejected", message=relative(str(exc), raw))
         if not row["frames_from"] and row["has_keypoints"]:
             names = [n for n in os.listdir(keypoints) if n.endswith(openpose.SUFFIX)]
             if names:
