@@ -1,9 +1,12 @@
-"""Smoothing a kept segment's fit in time: Savitzky–Golay (scipy), rotations on a continuous representation.
+"""Smoothing a kept segment's fit in time: Savitzky–Golay, rotations on a continuous representation.
 
 Rotations are filtered as their 6D representation (the first two columns of the rotation matrix,
 continuous where axis-angle jumps) and turned back into rotations by Gram–Schmidt; translation and joints
 are filtered as they are. A window longer than the segment shrinks to the longest odd one it holds; a
 segment too short for the polynomial is left as it is.
+
+The filter is scipy.signal.savgol_filter's (mode "interp"), computed here from its definition: importing
+scipy.signal takes over a second (it imports scipy.stats), which every shard stage would pay.
 """
 
 from __future__ import annotations
@@ -44,9 +47,20 @@ def savgol(pose: np.ndarray, transl: np.ndarray, joints: np.ndarray, window: int
 
 
 def savgol_series(values: np.ndarray, window: int, order: int) -> np.ndarray:
-    """Values (N, ...) smoothed along the first axis (same shape and type)."""
+    """Values (N, ...) smoothed along the first axis (same shape and type).
+
+    Each value is the least-squares polynomial of degree ``order`` over the window centred on it, at its
+    centre; the first and last half-windows are the polynomial of the first and last whole window.
+    """
     size = _window(len(values), window, order)
     if size is None:
         return values
-    from scipy.signal import savgol_filter
-    return savgol_filter(values.astype(np.float64), size, order, axis=0, mode="interp").astype(values.dtype)
+    half = size // 2
+    x = values.reshape(len(values), -1).astype(np.float64)
+    vander = np.vander(np.arange(-half, half + 1, dtype=np.float64), order + 1, increasing=True)
+    fit = np.linalg.pinv(vander)  # a window's values -> its polynomial's coefficients
+    out = np.empty_like(x)
+    out[half:len(x) - half] = np.lib.stride_tricks.sliding_window_view(x, size, axis=0) @ fit[0]
+    out[:half] = vander[:half] @ (fit @ x[:size])
+    out[len(x) - half:] = vander[half + 1:] @ (fit @ x[len(x) - size:])
+    return out.reshape(values.shape).astype(values.dtype)

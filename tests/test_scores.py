@@ -125,6 +125,18 @@ def test_smoothing_keeps_rotations_valid_and_takes_the_jitter_out():
     assert smooth.savgol(short, short, np.zeros((2, 25, 3)), 9, 2)[0] is short  # too short: left as it is
 
 
+@pytest.mark.parametrize("frames, window, order", [(90, 9, 2), (31, 31, 2), (40, 41, 3), (8, 9, 2), (12, 5, 4)])
+def test_savgol_is_scipys_filter(frames, window, order):
+    """The hand-written filter (scipy.signal is slow to import) is scipy.signal.savgol_filter, edges included."""
+    from scipy.signal import savgol_filter
+    from prepare import smooth
+    values = np.random.default_rng(frames).normal(size=(frames, 4, 3)).cumsum(0).astype(np.float32)
+    fitted = min(window, frames - 1 + frames % 2)  # the longest odd window the series holds
+    expected = savgol_filter(values.astype(np.float64), fitted, order, axis=0, mode="interp").astype(np.float32)
+    found = smooth.savgol_series(values, window, order)
+    assert found.dtype == np.float32 and np.allclose(found, expected, rtol=1e-6, atol=1e-6)
+
+
 def test_a_smoothed_build_reports_jitter_and_reprojection_before_and_after(charades_work, tmp_path):
     work = tmp_path / "work"
     shutil.copytree(charades_work, work, symlinks=True)
