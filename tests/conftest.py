@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import lzma
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,12 @@ from prepare import sample
 from prepare.pipeline import Context, parameters, run_all
 
 DATA = Path(__file__).parent / "data"
+
+
+def official_csv(split: str) -> str:
+    """The official Charades v1 annotation file of ``split`` ("train" or "test"), whole: 9,848 videos in all
+    (tests/data/charades_full, xz-compressed)."""
+    return lzma.decompress((DATA / "charades_full" / f"Charades_v1_{split}.csv.xz").read_bytes()).decode("utf-8")
 
 
 def make_context(work: Path, overrides=(), jobs: int = 1, force: bool = False) -> Context:

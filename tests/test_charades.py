@@ -3,7 +3,21 @@ import pytest
 from prepare.errors import PrepareError
 from prepare.formats import charades
 
-from conftest import DATA
+from conftest import DATA, official_csv
+
+
+def test_the_whole_official_files_parse_as_released(tmp_path):
+    """Counts of the release, as its files hold them: 9,848 videos, 66,500 actions, 223 videos without one,
+    7 segments that start after they end, 19,623 that end past the video's length; no row is a problem."""
+    videos = []
+    for split in ("train", "test"):
+        (tmp_path / f"{split}.csv").write_text(official_csv(split), encoding="utf-8")
+        videos += charades.read_annotations(tmp_path / f"{split}.csv")
+    assert len(videos) == 9848 and len({v.id for v in videos}) == 9848
+    assert not [v for v in videos if v.problem]
+    actions = [(v, a) for v in videos for a in v.actions]
+    assert len(actions) == 66500 and sum(not v.actions for v in videos) == 223
+    assert sum(a.start > a.end for _, a in actions) == 7 and sum(a.end > v.length for v, a in actions) == 19623
 
 
 def test_real_train_rows():

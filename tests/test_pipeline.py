@@ -19,7 +19,7 @@ from prepare.errors import PrepareError
 from prepare.pipeline import run, run_all, selection, shard
 from prepare.shards import ShardReader
 
-from conftest import make_context
+from conftest import make_context, official_csv
 
 
 def rows(path):
@@ -262,7 +262,7 @@ def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work,
             "def slow(self):\n"
             "    real(self); import time; time.sleep(30)\n"
             "shards.ShardWriter.close = slow\n"
-            "from prepare.pipeline import run; from conftest import make_context\n"
+            "from prepare.pipeline import run; from conftest import make_context, official_csv\n"
             f"run(make_context({str(work)!r}), 'shard')\n")
     child = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parent)
     partial = work / ".shards.partial"
@@ -667,6 +667,39 @@ def test_annotated_videos_absent_from_raw_are_one_row_each_in_frames_csv(charade
     videos = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
     assert sum(int(v["frames"]) - int(v["kept"]) for v in videos.values()) == sum(int(r["frames"]) for r in runs_)
     assert (work / "filter" / "frames.csv").stat().st_size < 200 * (len(runs_) + 1)  # bytes grow with the runs
+
+
+def test_the_official_charades_files_beside_the_sample_stay_small_and_open(charades_raw, tmp_path):
+    """The whole official annotation files (9,848 videos) beside the sample's seven: every absent video is one
+    rejected run, every frame is accounted for, WORK stays under 50 MB, the report's index opens in headless
+    Chromium, and inspect --frames gives an absent video's reason."""
+    raw, work = tmp_path / "raw", tmp_path / "work"
+    shutil.copytree(charades_raw, raw)
+    sample = {r["id"] for split in ("train", "test") for r in rows(raw / f"Charades_v1_{split}.csv")}
+    for split in ("train", "test"):
+        with open(raw / f"Charades_v1_{split}.csv", "a", encoding="utf-8") as f:
+            f.write(official_csv(split).split("\n", 1)[1])
+    run_all(make_context(work, jobs=2), "charades", raw)
+    videos = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
+    assert len(videos) == 7 + 9848
+    runs_ = rows(work / "filter" / "frames.csv")
+    assert sum(int(v["frames"]) - int(v["kept"]) for v in videos.values()) == sum(int(r["frames"]) for r in runs_)
+    absent = [r for r in runs_ if r["video"] not in sample]
+    assert len(absent) == 9848 and {r["reason"] for r in absent} == {"video_rejected"}
+    size = sum(p.stat().st_size for p in work.rglob("*") if p.is_file())
+    assert size < 50e6, f"WORK holds {size / 1e6:.1f} MB"
+    if shutil.which("chromium"):
+        done = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                               "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr",
+                               "--dump-dom", (work / "reports" / "index.html").as_uri()],
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0 and "Uncaught" not in done.stderr, done.stderr[-2000:]
+        assert "of 9855 videos shown" in done.stdout  # the index's script ran over every row
+    from click.testing import CliRunner
+    from prepare import cli
+    output = CliRunner().invoke(cli.main, ["inspect", "--work", str(work), "46GP8", "--frames"],
+                                catch_exceptions=False).output
+    assert "video_rejected" in output and "46GP8.mp4" in output, output
 
 
 def _sequences(shard_folder: Path) -> dict:
