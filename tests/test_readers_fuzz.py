@@ -7,6 +7,7 @@ formats' own pieces) so that the parsers get past their first check and into the
 from __future__ import annotations
 
 import io
+import os
 import pickle
 from pathlib import Path
 
@@ -88,6 +89,14 @@ def test_proxd_fits_and_any_pickle(tmp_path, data):
     _reads(tmp_path / "000.pkl", data, fits.read_proxd, pickles.load)
 
 
+class _Touch:
+    def __reduce__(self):
+        return os.system, ("touch ran",)
+
+
+RUNS = pickle.dumps(_Touch(), protocol=2)  # a pickle that leaves "ran" where it runs, if anything runs it
+ALLOCATES = b"\x80\x02c__builtin__\nbytearray\nJ\x00\x00\x00\x04\x85R."  # bytearray(64 MiB), from 29 bytes
+HEADER = {"subclass": np.ndarray, "shape": (1,), "order": "C", "dtype": np.dtype(object), "allow_mmap": False}
 CALLABLES = st.sampled_from([
     ("joblib.numpy_pickle", "NumpyArrayWrapper"), ("numpy", "ndarray"), ("numpy.core.multiarray", "_reconstruct"),
     ("numpy._core.multiarray", "scalar"), ("numpy.core.numeric", "_frombuffer"), ("numpy", "dtype"),
@@ -96,23 +105,36 @@ CALLABLES = st.sampled_from([
 VALUES = st.recursive(
     st.one_of(st.none(), st.sampled_from([0, 1, 3, -1, 1 << 26, 1 << 29, 1 << 40, -(1 << 62)]), st.booleans(),
               st.sampled_from(["b", "f8", "O", "latin1", "hex", "base64", "zlib", "C", "shape", "dtype", "subclass",
-                               "touch ran"]), st.binary(max_size=12)),
+                               "touch ran"]), st.binary(max_size=12),
+              st.sampled_from([np.dtype(object), np.dtype("f8"), np.dtype("i4"), np.ndarray]), st.just(HEADER)),
     lambda inner: st.one_of(st.lists(inner, max_size=4).map(tuple), st.dictionaries(st.sampled_from(
-        ["shape", "dtype", "order", "subclass", "allow_mmap", "x"]), inner, max_size=4)), max_leaves=10)
+        ["shape", "dtype", "order", "subclass", "allow_mmap", "numpy_array_alignment_bytes", "x"]), inner,
+        max_size=6)), max_leaves=10)
+WRAPPER = ("joblib.numpy_pickle", "NumpyArrayWrapper")
 
 
 @FUZZ
-@example(callable_=("numpy", "ndarray"), args=(1 << 26,), state=None, how=pickle.REDUCE, tail=b"")
+@example(callable_=("numpy", "ndarray"), args=(1 << 26,), state=None, how=pickle.REDUCE, payload=b"", tail=b"")
+@example(callable_=WRAPPER, args=(), state=(None, HEADER), how=pickle.NEWOBJ, payload=ALLOCATES, tail=b"")  # slot state
+@example(callable_=WRAPPER, args=(), state=({}, HEADER), how=pickle.NEWOBJ, payload=ALLOCATES, tail=b"")
+@example(callable_=WRAPPER, args=(), state=HEADER, how=pickle.NEWOBJ, payload=ALLOCATES, tail=b"")  # an object dtype
+@example(callable_=WRAPPER, args=(np.ndarray, (1,), "C", np.dtype(object)), state={}, how=pickle.REDUCE,
+         payload=ALLOCATES, tail=b"")  # the header from the constructor's arguments
+@example(callable_=WRAPPER, args=(), state=(None, HEADER), how=pickle.NEWOBJ, payload=RUNS, tail=b"")
 @given(callable_=CALLABLES, args=st.lists(VALUES, max_size=4).map(tuple), state=st.none() | VALUES,
-       how=st.sampled_from([pickle.REDUCE, pickle.NEWOBJ]), tail=st.binary(max_size=16))
-def test_calls_and_states_the_unpickler_is_asked_to_make(tmp_path, monkeypatch, callable_, args, state, how, tail):
-    """A named callable, called (REDUCE or NEWOBJ) with drawn arguments and built with a drawn state: the load
-    returns plain data or one line naming the file, never runs a command, never makes more than its limit."""
+       how=st.sampled_from([pickle.REDUCE, pickle.NEWOBJ]), payload=st.sampled_from([b"", RUNS, ALLOCATES]) | st.binary(max_size=8),
+       tail=st.binary(max_size=16))
+def test_calls_and_states_the_unpickler_is_asked_to_make(tmp_path, monkeypatch, callable_, args, state, how, payload,
+                                                         tail):
+    """A named callable, called (REDUCE or NEWOBJ) with drawn arguments and built with a drawn state (then a
+    payload, which joblib reads as the array's data: an object array's is read by an unpickler of joblib's
+    own, which counts no memory): the load returns plain data or one line naming the file, never runs a
+    command, never makes more than its limit."""
     import tracemalloc
     monkeypatch.chdir(tmp_path)  # where "touch ran" would leave its mark
     body = pickle.dumps(args, protocol=2)[2:-1] + how  # the arguments without their PROTO and STOP, then the call
     if state is not None:
-        body += pickle.dumps(state, protocol=2)[2:-1] + pickle.BUILD
+        body += pickle.dumps(state, protocol=2)[2:-1] + pickle.BUILD + payload
     path = tmp_path / "vibe_output.pkl"
     path.write_bytes(b"\x80\x02c%s\n%s\n" % tuple(p.encode() for p in callable_) + body + pickle.STOP + tail)
     tracemalloc.start()
