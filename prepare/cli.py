@@ -366,6 +366,9 @@ def run(dataset, raw, work, config, overrides, jobs, scheduler, force, body_mode
         if config is not None:
             raise click.UsageError("--recipe gives every setting; leave --config out")
         wanted = recipes.read(recipe)
+        raised = recipes.raised_cap(wanted, overrides)
+        if raised:
+            raise PrepareError(recipe, raised)
         dataset = dataset or wanted["dataset"]
         if dataset != wanted["dataset"]:
             raise click.UsageError(f"--dataset {dataset}: the recipe is of {wanted['dataset']}")

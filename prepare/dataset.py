@@ -76,8 +76,7 @@ class ShardFolder:
     however many times `prepare shard` writes a new one."""
 
     def __init__(self, folder: str | os.PathLike):
-        self.root = Path(folder).resolve()
-        self._hold()
+        self.root = self._hold(Path(folder))
         path = self.root / MANIFEST
         try:
             self.manifest = read_json(path)
@@ -94,14 +93,23 @@ class ShardFolder:
         self.classes = [c["code"] for c in self.manifest["classes"]]
         self.class_names = [c["name"] for c in self.manifest["classes"]]
 
-    def _hold(self) -> None:
-        fd = lease(self.root)
+    def _hold(self, folder: Path) -> Path:
+        """``folder`` resolved, with a lease on the generation it resolved to. It is resolved again once leased,
+        until both agree: new generations published in between could have removed the first one."""
+        for _ in range(100):
+            root = folder.resolve()
+            fd = lease(root)
+            if folder.resolve() == root:
+                break
+            if fd is not None:
+                os.close(fd)
         if fd is not None:
             weakref.finalize(self, os.close, fd)
+        return root
 
-    def __setstate__(self, state: dict) -> None:  # a worker process takes its own lease
+    def __setstate__(self, state: dict) -> None:  # a worker process takes its own lease on the same generation
         self.__dict__.update(state)
-        self._hold()
+        self._hold(self.root)
 
     @property
     def splits(self) -> list[str]:

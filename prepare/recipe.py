@@ -28,6 +28,7 @@ from .pipeline import BY_NAME, STAGES, out_of_date, read_csv
 SCHEMA = "prepare.recipe"
 SCHEMA_VERSION = 1
 SHORT = 4  # bytes of each file's digest
+CAPS = ("extract.max_fit_mb", "extract.max_keypoint_file_mb")  # what one hostile input file may make the tool read
 
 
 def _file(path: Path) -> dict | None:
@@ -175,6 +176,21 @@ def parameters(recipe: dict) -> dict[str, dict]:
     """A recipe's stage settings as a config table set (without the stage files' versions)."""
     return {stage: {k: v for k, v in values.items() if k != "version"} for stage, values in recipe["parameters"].items()
             if stage in BY_NAME}
+
+
+def raised_cap(recipe: dict, overrides=()) -> str | None:
+    """A size cap (``CAPS``) the recipe sets above this install's default, unless the command line's --set
+    ``overrides`` set it too, as one line; or None. A recipe from someone else may lower a cap, never lift it."""
+    from .pipeline import parameters as defaults
+    given = {override.split("=", 1)[0].strip() for override in overrides}
+    found = defaults()
+    for key in CAPS:
+        stage, name = key.split(".")
+        value = recipe["parameters"].get(stage, {}).get(name)
+        if key not in given and isinstance(value, (int, float)) and value > found[stage][name]:
+            return (f"parameters.{key} is {value}, above this install's {found[stage][name]}: a recipe may lower a "
+                    f"size cap, not raise it (give --set {key}={value} to raise it yourself)")
+    return None
 
 
 def read(path: str | os.PathLike) -> dict:

@@ -170,6 +170,28 @@ def test_an_open_folder_keeps_its_generation_through_any_number_of_switches(shar
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".shards")) == [".shards.4", ".shards.5"]
 
 
+def test_a_folder_switched_while_it_is_opened_is_read_whole(shards, tmp_path, monkeypatch):
+    """Two generations published between resolving WORK/shards and leasing what it resolved to remove that
+    generation: the folder is resolved again, and the newest one is read."""
+    from prepare import dataset
+    from prepare.manifest import publish
+    link = tmp_path / "shards"
+    shutil.copytree(shards, tmp_path / ".shards.new")
+    publish(tmp_path / ".shards.new", link)
+    real, switched = dataset.lease, []
+
+    def late(folder):  # two `prepare shard --force` runs land just before the lease is taken
+        if not switched:
+            for _ in range(2):
+                shutil.copytree(shards, tmp_path / ".shards.new")
+                switched.append(publish(tmp_path / ".shards.new", link))
+        return real(folder)
+
+    monkeypatch.setattr(dataset, "lease", late)
+    opened = ShardFolder(link)
+    assert opened.root == switched[-1] and len(ShardDataset(opened, "train", window=20)) > 0
+
+
 def _readme_block(marker: str) -> str:
     """The README's python example that contains ``marker``."""
     import re

@@ -1,7 +1,6 @@
 import csv
 import errno
 import json
-import logging
 import os
 import shutil
 from dataclasses import replace
@@ -60,7 +59,7 @@ def test_a_keypoint_file_whose_name_gives_no_frame_is_a_problem_of_that_file(tmp
     (tmp_path / odd).write_text('{"version":1.3,"people":[]}')
     kp = openpose.read_video(tmp_path, 2)
     assert kp.count.tolist() == [1, 1] and kp.present.all()  # frame 1 keeps its own file
-    assert kp.misnamed == (f"{tmp_path / odd}: not named <stem>_<frame: 12 ASCII digits>_keypoints.json; not read",)
+    assert kp.unread == (f"{tmp_path / odd}: not named <stem>_<frame: 12 ASCII digits>_keypoints.json; not read",)
 
 
 def test_coco_18_is_mapped_into_body_25():
@@ -90,15 +89,14 @@ def test_bad_files_name_the_file_and_problem(text, problem):
     assert str(info.value).startswith("openpose/46GP8/46GP8_000000000017_keypoints.json: ")
 
 
-def test_corrupt_file_drops_its_frame_with_a_warning(tmp_path, caplog):
+def test_a_corrupt_file_drops_its_frame_and_a_file_past_the_end_is_not_read(tmp_path):
     good = openpose.format_file(np.ones((1, 25, 3)))
-    for f in range(3):
+    for f in (0, 1, 2, 5):
         (tmp_path / f"v_{f:012d}_keypoints.json").write_text(good if f != 1 else good[:40])
-    with caplog.at_level(logging.WARNING):
-        kp = openpose.read_video(tmp_path, 3)
+    kp = openpose.read_video(tmp_path, 3)
     assert kp.present.tolist() == [True, False, True]
-    assert "v_000000000001_keypoints.json" in kp.problems[1]
-    assert "v_000000000001_keypoints.json" in caplog.text
+    assert kp.problems[1].startswith(f"{tmp_path / 'v_000000000001_keypoints.json'}: not valid JSON")
+    assert kp.unread == (f"{tmp_path / 'v_000000000005_keypoints.json'}: frame 5 is past the video's 3 frames; not read",)
 
 
 def test_format_matches_openpose_and_round_trips():

@@ -729,17 +729,19 @@ def test_weak_perspective_fits_are_placed_where_their_cameras_see_them(charades_
         assert np.allclose(placed[name].joints - placed[name].transl[:, None], s.joints, atol=1e-5)
 
 
-def test_messages_about_raw_files_name_them_relative_to_raw(charades_raw, tmp_path):
-    """A rejected video's message (filter/videos.csv) and a file's problem (the extract file's problems) name
-    the file as the layout does, relative to RAW, whichever way RAW was given."""
+def test_messages_about_raw_files_name_them_relative_to_raw(charades_raw, tmp_path, caplog):
+    """A rejected video's message (filter/videos.csv), a file's problem (the extract file's problems) and its
+    warning name the file as the layout does, relative to RAW, whichever way RAW was given."""
     raw = tmp_path / "raw"
     shutil.copytree(charades_raw, raw)
     (raw / "vibe" / "S0000" / "vibe_output.pkl").write_bytes(b"\x80\x02cos\nsystem\n.")  # a refused global
     keypoints = sorted((raw / "openpose" / "S0001").iterdir())[5]
     keypoints.write_text("{not json")
     ctx = make_context(tmp_path / "work")
-    for stage in ("index", "extract", "filter"):
-        run(ctx, stage, *(("charades", raw) if stage == "index" else ()))
+    with caplog.at_level("WARNING", logger="prepare"):
+        for stage in ("index", "extract", "filter"):
+            run(ctx, stage, *(("charades", raw) if stage == "index" else ()))
+    assert f"openpose/S0001/{keypoints.name}: not valid JSON" in caplog.messages[0] and str(tmp_path) not in caplog.text
     rows = {r["video"]: r for r in csv.DictReader(open(tmp_path / "work" / "filter" / "videos.csv"))}
     assert rows["S0000"]["status"] == "video_rejected"
     assert rows["S0000"]["message"].startswith("vibe/S0000/vibe_output.pkl: ")

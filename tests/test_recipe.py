@@ -86,8 +86,8 @@ def test_a_mocap_dataset_rebuilds_from_its_recipe(tmp_path):
 
 def test_a_hostile_recipe_is_refused_before_any_of_it_is_used(charades_raw, charades_work, tmp_path):
     """Recipes come from others: a path outside RAW among the checked files, a dataset that is a path, a
-    video id that is a path, a table of the wrong type or JSON nested too deeply is one line, and nothing
-    outside RAW is read (a matching sha256 would otherwise say nothing: a content oracle)."""
+    video id that is a path, a table of the wrong type, a size cap raised or JSON nested too deeply is one
+    line, and nothing outside RAW is read (a matching sha256 would otherwise say nothing: a content oracle)."""
     made = recipe.build(charades_work)
     passwd = "/etc/passwd"
 
@@ -114,6 +114,15 @@ def test_a_hostile_recipe_is_refused_before_any_of_it_is_used(charades_raw, char
         result = prepare("run", "--recipe", path, "--raw", charades_raw, "--work", tmp_path / name)
         assert result.exit_code == 1 and problem in result.output and result.output.count("\n") == 1, result.output
         assert "root:" not in result.output and not (tmp_path / name).exists()
+    raised = crafted(lambda r: r["parameters"]["extract"].update(max_fit_mb=10 ** 9))
+    path = tmp_path / "raised.json"
+    path.write_text(json.dumps(raised))
+    result = prepare("run", "--recipe", path, "--raw", charades_raw, "--work", tmp_path / "raised")
+    assert result.exit_code == 1 and result.output.count("\n") == 1 and not (tmp_path / "raised").exists()
+    assert "parameters.extract.max_fit_mb is 1000000000, above this install's 4096: a recipe may lower a size cap, " \
+           "not raise it" in result.output, result.output
+    lowered = crafted(lambda r: r["parameters"]["extract"].update(max_keypoint_file_mb=1))
+    assert recipe.raised_cap(lowered) is None and recipe.raised_cap(raised, ["extract.max_fit_mb=1000000000"]) is None
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
     result = prepare("run", "--recipe", deep, "--raw", charades_raw, "--work", tmp_path / "deep")

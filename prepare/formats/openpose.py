@@ -10,7 +10,6 @@ told from the coordinates and rescaled to pixels (``to_pixels``).
 from __future__ import annotations
 
 import errno
-import logging
 import os
 import stat
 import time
@@ -24,7 +23,6 @@ import simdjson
 from ..errors import PrepareError, is_input_error
 from ..joints import COCO_18_TO_BODY_25, NUM_BODY_25
 
-log = logging.getLogger(__name__)
 
 SUFFIX = "_keypoints.json"
 _FRAME_DIGITS = 12
@@ -41,7 +39,8 @@ class VideoKeypoints:
     present: (frames,) bool, the frame had a readable file.
     problems: {frame: message} for files that were unreadable (their frames are not present).
     note: what ``to_pixels`` did to the coordinates, in words ("" when they were pixels as read).
-    misnamed: a message for each keypoint file whose name gives no frame number (it is not read).
+    unread: a message for each keypoint file that is not read as a frame: its name gives no frame number,
+        or its frame lies past the video's end.
     """
 
     people: np.ndarray
@@ -49,7 +48,7 @@ class VideoKeypoints:
     present: np.ndarray
     problems: dict[int, str]
     note: str = ""
-    misnamed: tuple[str, ...] = ()
+    unread: tuple[str, ...] = ()
 
     @classmethod
     def empty(cls, frames: int) -> "VideoKeypoints":
@@ -152,20 +151,20 @@ MAX_FILE_BYTES = 16 << 20  # an OpenPose file with faces and hands for many peop
 def read_video(folder: str | os.PathLike, num_frames: int, max_people: int = 8,
                max_file_bytes: int = MAX_FILE_BYTES) -> VideoKeypoints:
     """Read every ``<stem>_<frame:012d>_keypoints.json`` of a video (``--video`` output) into one array; a
-    file named otherwise is a problem of that file (``misnamed``), not a frame."""
+    file named otherwise is a problem of that file (``unread``), not a frame."""
     names, misnamed = list_frames(folder)
     found = read_frames(folder, names, num_frames, max_people, max_file_bytes)
-    return replace(found, misnamed=tuple(
+    return replace(found, unread=tuple(
         f"{os.path.join(folder, name)}: not named <stem>_<frame: 12 ASCII digits>_keypoints.json; not read"
-        for name in misnamed))
+        for name in misnamed) + found.unread)
 
 
 def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: int, max_people: int = 8,
                 max_file_bytes: int = MAX_FILE_BYTES) -> VideoKeypoints:
     """Read the keypoint files ``names`` ({frame: file name in folder}) into one array.
 
-    A corrupt, unreadable, wrong-length or too large file drops that frame with a warning naming the
-    file; a missing file leaves the frame absent. Files past ``num_frames`` are ignored with a warning.
+    A corrupt, unreadable, wrong-length or too large file drops that frame, its problem recorded naming the
+    file; a missing file leaves the frame absent. Files past ``num_frames`` are not read (``unread``).
     An OS error that is not the file's (an I/O error, too many open files) is raised.
     """
     folder = os.fspath(folder)
@@ -173,13 +172,13 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
     count = np.zeros(num_frames, np.int32)
     problems: dict[int, str] = {}
     rows, columns, buffers = [], [], []  # gathered, then copied into the array in one go
-    wanted = []
+    wanted, unread = [], []
     for index, name in sorted(names.items()):
         if index < num_frames:
             wanted.append((index, name))
         else:
-            log.warning("%s: frame %d is past the video's %d frames; ignored", os.path.join(folder, name), index,
-                        num_frames)
+            unread.append(f"{os.path.join(folder, name)}: frame {index} is past the video's {num_frames} frames; "
+                          "not read")
     directory = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
     contents = _contents([name for _, name in wanted], directory, max_file_bytes)
     try:
@@ -201,7 +200,6 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
                 columns.extend(range(len(found)))
                 buffers.extend(found)
                 continue
-            log.warning("%s; frame dropped as no_keypoints", problems[index])
     finally:
         contents.close()  # its readers are done before the folder they read is closed
         os.close(directory)
@@ -210,7 +208,7 @@ def read_frames(folder: str | os.PathLike, names: dict[int, str], num_frames: in
         people[rows, columns] = np.frombuffer(b"".join(buffers), np.float64).reshape(-1, NUM_BODY_25, 3)
     present = np.zeros(num_frames, bool)
     present[[i for i in names if i < num_frames and i not in problems]] = True
-    return VideoKeypoints(people, count, present, problems)
+    return VideoKeypoints(people, count, present, problems, unread=tuple(unread))
 
 
 READERS = 8  # keypoint files read at a time once they come from the disk: a cold disk or a network file

@@ -23,6 +23,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 
@@ -36,6 +37,8 @@ from ..formats import amass, fits, openpose, pare, phalp, prox, record, wham
 from ..joints import NUM_BODY_25, POSE_SIZE
 from ..layout import relative, within
 from . import Plan, Step, index, plural
+
+log = logging.getLogger(__name__)
 
 VERSION = 2
 HEAD = [0, 15, 16, 17, 18]  # nose, eyes, ears: where the pinhole scale is taken
@@ -99,7 +102,7 @@ def _charades(raw: Path, row: dict, params: dict, layout: dict, body_models: str
     betas = np.zeros((frames, 10), np.float32)
     transl = np.zeros((frames, 3), np.float32)
     has_fit = np.zeros(frames, bool)
-    problems = [*people.problems.values(), *people.misnamed]
+    problems = [*people.problems.values(), *people.unread]
     missing = f"no fit file {row['fits']}"
     subject = None
     if fit_path.exists():
@@ -203,7 +206,7 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     files = {i: f"{n.stem}{openpose.SUFFIX}" for i, n in enumerate(names) if f"{n.stem}{openpose.SUFFIX}" in present}
     people = openpose.read_frames(kp_dir, files, frames, params["max_people"], _bytes(params["max_keypoint_file_mb"]))
     people = openpose.to_pixels(people, width, int(row["height"]), params["match_min_confidence"], kp_dir)
-    problems = [*people.problems.values(), *people.misnamed]
+    problems = [*people.problems.values(), *people.unread]
 
     inputs = {k: np.zeros((frames, n), np.float32) for k, n in fits.PROXD_SIZES.items()}
     has_fit = np.zeros(frames, bool)
@@ -337,7 +340,9 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
     usable = ~np.isin(data["status"], (quality.NO_FIT, quality.BAD_FIT))
     motion = scores.frame_scores(data["joints"], data["pose"], data["betas"], float(row["fps"]), usable)
     data.update({f"score_{name}": values for name, values in motion.items()})
-    problems = data.pop("problems")
+    problems = [relative(p, raw) for p in data.pop("problems")]
+    for problem in problems:
+        log.warning("%s", problem)
     note = data.pop("note", "")
     body_model = data.pop("body_model")
     projection = data.pop("projection")
@@ -348,7 +353,7 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
             f.create_dataset(key, data=value, dtype=dtype, track_times=False)
         attrs = dict(video=row["id"], fps=float(row["fps"]), frames=int(row["frames"]), width=int(row["width"]),
                      height=int(row["height"]), body_model=body_model, fingerprint=fingerprint,
-                     problems=json.dumps([relative(p, raw) for p in problems]), content=_content(data),
+                     problems=json.dumps(problems), content=_content(data),
                      projection=json.dumps(projection))
         if note:  # only where there is one: the files of pixel keypoints are as before
             attrs["keypoints_note"] = note
