@@ -652,8 +652,8 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
 
     Example: prepare train-recognizer --shards build/sample/shards --out build/runs/recognizer
     """
-    from .rtvae.recognition import RECOGNIZER, train_recognizer as fit
-    fit(shards, out, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, num_frames=frames,
+    from .rtvae.recognition import RECOGNIZER, Schedule, train_recognizer as fit
+    fit(shards, out, Schedule(steps=steps, batch_size=batch_size, lr=lr, seed=seed, num_frames=frames), device,
         say=_say)
     click.echo(f"recogniser: {out / RECOGNIZER}", err=True)
 

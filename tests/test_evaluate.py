@@ -32,7 +32,7 @@ def recognizer(shards):
 def trained(shards, tmp_path_factory):
     """A recogniser that tells the sample's actions apart (most of them)."""
     out = tmp_path_factory.mktemp("recognizer")
-    rec.train_recognizer(shards, out, steps=100, seed=0, say=lambda _: None)
+    rec.train_recognizer(shards, out, rec.Schedule(steps=100, seed=0), say=lambda _: None)
     return rec.load_recognizer(out / rec.RECOGNIZER)[0]
 
 
@@ -129,7 +129,7 @@ def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, t
     result = ev.evaluate_model(stub, recognizer, shards, options, **QUIET)
     m = result["metrics"]
     assert result["timing"] == timing and result["latents"] == "prior" and result["min_segment"] == 20
-    roomy = {s: len(ev.conditioning_windows(shards, s, FRAMES, segment=20)[0]) for s in ("train", "test")}
+    roomy = {s: len(ev.conditioning_windows(shards, s, FRAMES, which=ev.Which(segment=20))[0]) for s in ("train", "test")}
     assert roomy["train"] < len(ev.conditioning_windows(shards, "train", FRAMES)[0])  # some windows left out
     n = roomy["train"] + roomy["test"]
     assert result["sequences"] == roomy and len(stub.calls) == 2 * n
@@ -234,6 +234,6 @@ def test_conditioning_follows_the_windows(shards):
         assert np.all(np.diff([0] + w["ends"]) > 0) and torch.equal(w["membership"], item["membership"])
     single, _ = ev.conditioning_windows(shards, "train", FRAMES, mode="single")
     assert all(len(w["labels"]) == 1 for w in single)
-    roomy, _ = ev.conditioning_windows(shards, "train", FRAMES, segment=20)  # K actions need 20 K frames
+    roomy, _ = ev.conditioning_windows(shards, "train", FRAMES, which=ev.Which(segment=20))  # K actions need 20 K frames
     kept = [(w["labels"], len(w["x"])) for w in found if len(w["labels"]) * 20 <= len(w["x"])]
     assert 0 < len(kept) < len(found) and kept == [(w["labels"], len(w["x"])) for w in roomy]

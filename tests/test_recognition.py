@@ -15,7 +15,7 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="module")
 def trained(shards, tmp_path_factory):
     out = tmp_path_factory.mktemp("recognizer")
-    summary = rec.train_recognizer(shards, out, steps=150, seed=0, say=lambda _: None)
+    summary = rec.train_recognizer(shards, out, rec.Schedule(steps=150, seed=0), say=lambda _: None)
     return out, summary
 
 
@@ -42,11 +42,11 @@ def test_a_saved_recogniser_round_trips(trained, shards):
 
 def test_training_is_deterministic(shards, tmp_path):
     for run in ("a", "b"):
-        rec.train_recognizer(shards, tmp_path / run, steps=3, seed=5, say=lambda _: None)
+        rec.train_recognizer(shards, tmp_path / run, rec.Schedule(steps=3, seed=5), say=lambda _: None)
     a = torch.load(tmp_path / "a" / rec.RECOGNIZER, weights_only=True)["state_dict"]
     b = torch.load(tmp_path / "b" / rec.RECOGNIZER, weights_only=True)["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    rec.train_recognizer(shards, tmp_path / "c", steps=3, seed=6, say=lambda _: None)
+    rec.train_recognizer(shards, tmp_path / "c", rec.Schedule(steps=3, seed=6), say=lambda _: None)
     c = torch.load(tmp_path / "c" / rec.RECOGNIZER, weights_only=True)["state_dict"]
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
@@ -95,5 +95,5 @@ def test_the_adjacency_follows_the_smpl_tree():
 
 
 def test_the_recogniser_learns_the_evaluation_sample(eval_shards, tmp_path):
-    summary = rec.train_recognizer(eval_shards, tmp_path / "rec", steps=1000, say=lambda m: None)
+    summary = rec.train_recognizer(eval_shards, tmp_path / "rec", rec.Schedule(steps=1000), say=lambda m: None)
     assert summary["windows_test"] >= 80 and summary["accuracy_test"] >= 0.9, summary

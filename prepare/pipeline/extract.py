@@ -25,6 +25,7 @@ import hashlib
 import json
 import logging
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -42,6 +43,31 @@ log = logging.getLogger(__name__)
 
 VERSION = 2
 HEAD = [0, 15, 16, 17, 18]  # nose, eyes, ears: where the pinhole scale is taken
+
+
+@dataclass(frozen=True)
+class Fitted:
+    """A video's body fit frame by frame, as an adapter hands it to the stage: SMPL-family parameters, BODY_25
+    joints in the camera frame, their projection into the image and its pixels per metre; per frame whether
+    a fit is there (``has_fit``) and sound (``usable``), and why not (``why``); how it was projected."""
+
+    pose: np.ndarray
+    betas: np.ndarray
+    transl: np.ndarray
+    joints: np.ndarray
+    projected: np.ndarray
+    pixels_per_metre: np.ndarray
+    has_fit: np.ndarray
+    usable: np.ndarray
+    why: np.ndarray
+    body_model: str
+    projection: dict
+    camera: np.ndarray | None = None  # weak perspective: (F, 4) sx, sy, tx, ty
+
+    def datasets(self) -> dict[str, np.ndarray]:
+        """The fit's datasets of the extract file."""
+        found = {"pose": self.pose, "betas": self.betas, "joints": self.joints, "transl": self.transl}
+        return found if self.camera is None else {**found, "camera": self.camera}
 
 
 def _finite(*arrays: np.ndarray) -> np.ndarray:
@@ -120,41 +146,40 @@ def _charades(raw: Path, row: dict, params: dict, layout: dict, body_models: str
             joints[ids], cam[ids] = subject.joints[inside], subject.cam[inside]
         has_fit[ids] = True
     if fits_format == "wham":
-        return _pinhole_smpl(raw, row, params, layout, body_models, people, problems, has_fit, missing,
-                             pose, betas, transl, (width, height))
+        model = functools.partial(_body_model, raw, layout, body_models, "smpl")
+        fitted = _pinhole_smpl(model, {"pose": pose, "betas": betas, "transl": transl}, has_fit, missing,
+                               (width, height))
+        return _assemble(raw, row, people, fitted, params, problems)
     usable, fit_why = _fit_why(has_fit, missing, {
         "joints not finite": _finite(joints), "camera not finite": _finite(cam), "pose not finite": _finite(pose),
         "betas not finite": _finite(betas), "camera scale not positive": np.nan_to_num(cam[:, 0]) > 0})
-    projected = camera.weak_perspective(joints, cam, width, height).astype(np.float32)
-    ppm = camera.weak_pixels_per_metre(cam, width).astype(np.float32)
-    return _assemble(raw, row, people, projected, ppm, has_fit, usable, fit_why, params, problems,
-                     pose=pose, betas=betas, joints=joints, transl=transl, body_model="smpl",
-                     camera=cam, projection={"kind": "weak"})
+    fitted = Fitted(pose, betas, transl, joints, camera.weak_perspective(joints, cam, width, height).astype(np.float32),
+                    camera.weak_pixels_per_metre(cam, width).astype(np.float32), has_fit, usable, fit_why, "smpl",
+                    {"kind": "weak"}, camera=cam)
+    return _assemble(raw, row, people, fitted, params, problems)
 
 
-def _pinhole_smpl(raw, row, params, layout, body_models, people, problems, has_fit, missing, pose, betas, transl,
-                  size) -> dict:
-    """Camera-frame SMPL fits (WHAM): BODY_25 joints through the SMPL model, projected with the pinhole
-    camera WHAM assumes (``wham.intrinsics``)."""
+def _pinhole_smpl(model, smpl: dict[str, np.ndarray], has_fit: np.ndarray, missing: str,
+                  size: tuple[int, int]) -> Fitted:
+    """Camera-frame SMPL fits (WHAM; ``smpl``: pose, betas, transl): BODY_25 joints through the SMPL model
+    (``model()`` loads it), projected with the pinhole camera WHAM assumes (``wham.intrinsics``)."""
+    pose, betas, transl = smpl["pose"], smpl["betas"], smpl["transl"]
     frames = len(has_fit)
     finite = {"pose not finite": _finite(pose), "betas not finite": _finite(betas),
               "translation not finite": _finite(transl)}
     usable = has_fit & np.logical_and.reduce(list(finite.values()))
     joints = np.full((frames, NUM_BODY_25, 3), np.nan, np.float32)
     if usable.any():
-        model = _body_model(raw, layout, body_models, "smpl")
-        joints[usable] = model.joints({"global_orient": pose[usable, :3], "body_pose": pose[usable, 3:],
-                                       "betas": betas[usable], "transl": transl[usable]})
+        joints[usable] = model().joints({"global_orient": pose[usable, :3], "body_pose": pose[usable, 3:],
+                                         "betas": betas[usable], "transl": transl[usable]})
     matrix = wham.intrinsics(*size)
-    projected = camera.pinhole(joints, matrix).astype(np.float32)
     depth = np.full(frames, np.nan, np.float32)
     depth[usable] = joints[usable][:, HEAD, 2].mean(axis=1)
     usable, fit_why = _fit_why(has_fit, missing, {**finite, "head not in front of the camera": ~usable | (depth > 0)})
-    ppm = camera.pinhole_pixels_per_metre(depth, float(matrix[0, 0])).astype(np.float32)
-    return _assemble(raw, row, people, projected, ppm, has_fit, usable, fit_why, params, problems,
-                     pose=pose, betas=betas, joints=joints, transl=transl, body_model="smpl",
-                     projection={"kind": "pinhole", "camera_matrix": matrix.tolist(), "dist": [0.0] * 5,
-                                 "mirror_width": 0})
+    return Fitted(pose, betas, transl, joints, camera.pinhole(joints, matrix).astype(np.float32),
+                  camera.pinhole_pixels_per_metre(depth, float(matrix[0, 0])).astype(np.float32), has_fit, usable,
+                  fit_why, "smpl", {"kind": "pinhole", "camera_matrix": matrix.tolist(), "dist": [0.0] * 5,
+                                    "mirror_width": 0})
 
 
 # AMASS's world (z up, y away from the camera) in the shards' camera frame (x right, y down, z forward).
@@ -240,33 +265,36 @@ def _prox(raw: Path, row: dict, params: dict, layout: dict, body_models: str | N
     usable, fit_why = _fit_why(has_fit, missing, {**finite, "head not in front of the camera": ~usable | (depth > 0)})
     ppm = camera.pinhole_pixels_per_metre(depth, calibration.focal).astype(np.float32)
     pose = np.concatenate([inputs["global_orient"], inputs["body_pose"]], axis=1)
-    return _assemble(raw, row, people, projected.astype(np.float32), ppm, has_fit, usable, fit_why,
-                     params, problems, pose=pose, betas=inputs["betas"], joints=joints, transl=inputs["transl"],
-                     body_model="smplx", projection={"kind": "pinhole", "camera_matrix": calibration.camera_matrix.tolist(),
-                                                     "dist": calibration.dist.tolist(),
-                                                     "mirror_width": 0 if layout["keypoints_mirrored"] else width})
+    projection = {"kind": "pinhole", "camera_matrix": calibration.camera_matrix.tolist(),
+                  "dist": calibration.dist.tolist(), "mirror_width": 0 if layout["keypoints_mirrored"] else width}
+    fitted = Fitted(pose, inputs["betas"], inputs["transl"], joints, projected.astype(np.float32), ppm, has_fit,
+                    usable, fit_why, "smplx", projection)
+    return _assemble(raw, row, people, fitted, params, problems)
 
 
-def _assemble(raw, row, people, projected, ppm, has_fit, usable, fit_why, params, problems,
-              **fit) -> dict:
+def _assemble(raw: Path, row: dict, people: openpose.VideoKeypoints, fitted: Fitted, params: dict,
+              problems: list[str]) -> dict:
+    """A video's extract datasets: its keypoints matched to the fit, each frame's status and why."""
     keypoints_missing = ("no keypoint file for this frame" if (raw / row["keypoints"]).is_dir()
                          else f"no keypoint folder {row['keypoints']}")
-    frames = len(has_fit)
-    person = quality.best_person(projected, people.people, people.count, ppm, params["match_min_confidence"])
+    frames = len(fitted.has_fit)
+    person = quality.best_person(fitted.projected, people.people, people.count, fitted.pixels_per_metre,
+                                 params["match_min_confidence"])
     keypoints = people.people[np.arange(frames), person]
     status = np.full(frames, quality.OK, np.uint8)
     status[people.count == 0] = quality.NO_KEYPOINTS
-    status[has_fit & ~usable] = quality.BAD_FIT
-    status[~has_fit] = quality.NO_FIT
+    status[fitted.has_fit & ~fitted.usable] = quality.BAD_FIT
+    status[~fitted.has_fit] = quality.NO_FIT
     why = np.where(people.present, "OpenPose found no person in this frame", keypoints_missing).astype(object)
     for frame, problem in people.problems.items():
         why[frame] = problem
-    why = np.where(status == quality.NO_KEYPOINTS, why, fit_why)
+    why = np.where(status == quality.NO_KEYPOINTS, why, fitted.why)
     why[status == quality.OK] = ""
     starts, texts = _why_runs(raw, why)
-    return {"keypoints": keypoints, "projected": projected, "pixels_per_metre": ppm, "status": status,
-            "person": person.astype(np.int16), "why_start": starts, "why": texts, "problems": problems,
-            "note": people.note, **fit}
+    return {"keypoints": keypoints, "projected": fitted.projected, "pixels_per_metre": fitted.pixels_per_metre,
+            "status": status, "person": person.astype(np.int16), "why_start": starts, "why": texts,
+            "problems": problems, "note": people.note, "body_model": fitted.body_model,
+            "projection": fitted.projection, **fitted.datasets()}
 
 
 def _why_runs(raw, why: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

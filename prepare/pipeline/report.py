@@ -56,8 +56,9 @@ def _run_caption(run: reasons.Run, verdict: quality.FrameVerdict, fitted: bool, 
 
 
 def _draw(folder: Path, raw: Path, kind: str, row: dict, rule: FilterParams, keypoints: np.ndarray,
-          projected: np.ndarray, chosen: list[tuple[int, str]], work: Path) -> list[dict]:
-    """The overlays of the chosen (frame, caption) pairs, written beside the page."""
+          projected: np.ndarray, chosen: list[tuple[int, str]]) -> list[dict]:
+    """The overlays of the chosen (frame, caption) pairs, written beside the page (captions name RAW's files
+    relative to it)."""
     try:
         images = _frame_images(raw, row, kind, [f for f, _ in chosen])
     except PrepareError as exc:  # an unreadable video still gets its overlays, on a blank frame
@@ -73,7 +74,7 @@ def _draw(folder: Path, raw: Path, kind: str, row: dict, rule: FilterParams, key
         drawn = overlay.draw(image, keypoints[f], projected[f], rule.min_confidence, rule.compared())
         cv2.imwrite(os.fspath(folder / f"frame-{f:06d}.png"), drawn)
         figures.append({"anchor": f"frame-{f:06d}", "src": f"{row['id']}/frame-{f:06d}.png",
-                        "caption": relative(text, raw, work)})
+                        "caption": relative(text, raw)})
     return figures
 
 
@@ -109,7 +110,8 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
             chosen.append((f, f"frame {f}: kept ({row['id']}_{s['segment']}), "
                               f"median {verdict.median_deviation[f]:.2f} head sizes."))
         if int(row["width"]):  # mocap has no image to draw on
-            figures = _draw(folder, raw, kind, row, rule, keypoints, projected, chosen, work)
+            figures = _draw(folder, raw, kind, row, rule, keypoints, projected,
+                            [(f, relative(text, work)) for f, text in chosen])
     overlaid = {id(r) for r in shown}
     run_rows = [{"start": r.start, "last": r.end - 1, "length": r.length, "reason": r.reason, "rule": r.rule,
                  "shown": r.shown, "detail": relative(r.detail, raw, work), "varies": r.varies,
@@ -215,7 +217,7 @@ def work(step: Step) -> tuple[dict, dict]:
         failed.insert(0, ("the summary plots", plots.message))
     if failed:
         raise PrepareError(partial, f"the report of {failed[0][0]} failed: {failed[0][1]}")
-    values = _index_values(contents, filtered, parts, pages, definitions, classes, head, plots, raw, ctx, params)
+    values = _index_values(contents, filtered, parts, pages, shared, plots, ctx, params)
     page = report.index_page(**values, rate_flags=[s for s in sequences if s.get("rate_check")],
                              smoothing=contents.get("smoothing"),
                              scores=[(name, scores.UNITS[name], contents.get("scores", {}).get(name, {}))
@@ -250,9 +252,12 @@ def _summary_plots(out: Path, sequences: list[dict], coverage: tuple[Counter, Co
     return plots
 
 
-def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pages: set[str], definitions: dict,
-                  classes: dict, head: dict, plots: list, raw: Path, ctx, own: dict) -> dict:
-    """What the index template shows, from the shard manifest and the filter's tables."""
+def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pages: set[str], shared: dict,
+                  plots: list, ctx, own: dict) -> dict:
+    """What the index template shows, from the shard manifest and the filter's tables (``shared``: the page
+    head, the reasons' definitions and the class names, as the video pages have them)."""
+    head, definitions, classes = shared["head"], shared["definitions"], shared["classes"]
+    raw = Path(ctx.upstream("index")["raw"])
     t = contents["totals"]
     share = (lambda n: f"{100 * n / t['frames_in']:.1f} %") if t["frames_in"] else (lambda n: "")
     summary = [("videos", "videos", t["videos"], ""), ("videos rejected", "videos_rejected", t["videos_rejected"], ""),

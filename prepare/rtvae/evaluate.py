@@ -123,16 +123,24 @@ class NoWindows(PrepareError):
     """No window of a split fits what an evaluation asks for (a length, an action count, the classes)."""
 
 
-def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str = "multi",
-                         max_actions: int | None = None, *, actions: int | None = None,
-                         classes: Sequence[str] | None = None, limit: int | None = None,
-                         segment: int = 1) -> tuple[list[dict], MotionDataset]:
-    """The fixed windows of a split: {x (T, F), labels [K], membership (T, K), ends [K]} and the dataset.
+@dataclass(frozen=True)
+class Which:
+    """Which windows of a split are taken. ``actions``: only windows with exactly that many actions;
+    ``classes``: only windows whose actions are all of these codes (a generator trained on a class subset);
+    ``limit``: the first so many; ``segment``: only windows whose K actions can each have that many of the T
+    frames (K segment <= T)."""
 
-    ``actions``: only windows with exactly that many actions; ``classes``: only windows whose actions
-    are all of these codes (a generator trained on a class subset); ``limit``: the first so many;
-    ``segment``: only windows whose K actions can each have that many of the T frames (K segment <= T).
-    """
+    actions: int | None = None
+    classes: Sequence[str] | None = None
+    limit: int | None = None
+    segment: int = 1
+
+
+def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str = "multi",
+                         max_actions: int | None = None, which: Which = Which()) -> tuple[list[dict], MotionDataset]:
+    """The fixed windows of a split (``which`` of them): {x (T, F), labels [K], membership (T, K), ends [K]}
+    and the dataset."""
+    actions, classes, limit, segment = which.actions, which.classes, which.limit, which.segment
     dataset = MotionDataset(shards, split, frames, mode, max_actions)
     allowed = None if classes is None else {dataset.classes.index(c) for c in classes if c in dataset.classes}
     windows = []
@@ -291,9 +299,9 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: Eva
     windows, datasets = {}, {}
     for split in dict.fromkeys([*options.labels_from, options.reference_split]):
         try:
-            windows[split], datasets[split] = conditioning_windows(shards, split, frames, mode, max_actions,
-                                                                   actions=options.actions, classes=options.trained,
-                                                                   limit=options.limit, segment=options.min_segment)
+            windows[split], datasets[split] = conditioning_windows(
+                shards, split, frames, mode, max_actions,
+                Which(options.actions, options.trained, options.limit, options.min_segment))
         except NoWindows:
             if split == "train" or split == options.reference_split:
                 raise
@@ -314,7 +322,7 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: Eva
     # k-action sequence must find its labels among all of them), the first ``references`` of the split.
     if options.semantic:
         found, _ = conditioning_windows(shards, options.reference_split, frames, mode, max_actions,
-                                        classes=options.trained, limit=options.references)
+                                        Which(classes=options.trained, limit=options.references))
         reference = [w["x"].numpy() for w in found]
         reference_labels = [w["labels"] for w in found]
 

@@ -161,15 +161,15 @@ def _current(folder: Path, made_from: dict) -> bool:
 
 def _train(job: dict) -> str:
     """One training run (or the recogniser), in a worker process; ``done.json`` is written when it is complete."""
-    from .recognition import train_recognizer
+    from .recognition import Schedule, train_recognizer
     from .train import train, torch_threads
 
     folder, started = Path(job["folder"]), time.perf_counter()
     os.environ[executor.QUIET] = "1"  # side by side in this pool: the parent's lines are the progress
     with torch_threads(job["threads"]):
         if job["model"] == "recognizer":
-            train_recognizer(job["shards"], folder, steps=job["steps"], num_frames=job["frames"],
-                             device=job["device"], say=lambda m: None)
+            train_recognizer(job["shards"], folder, Schedule(steps=job["steps"], num_frames=job["frames"]),
+                             job["device"], say=lambda m: None)
         else:
             train(job["shards"], folder, job["model"], job["steps"], job["overrides"], job["device"], say=lambda m: None)
     manifest.write_json(folder / DONE, job["made_from"])

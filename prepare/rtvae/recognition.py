@@ -260,17 +260,31 @@ def _draw(dataset: MotionDataset, i: int, rng: np.random.Generator, min_frames: 
 
 
 # -- training --------------------------------------------------------------------------------------
-def train_recognizer(shards: str | Path, out: str | Path, steps: int = 300, batch_size: int = 16, lr: float = 1e-2,
-                     seed: int = 0, device: str = "cpu", num_frames: int = 60, min_frames: int = 15,
-                     config: dict | None = None,
-                     say: Callable[[str], None] = print) -> dict:
+@dataclass(frozen=True)
+class Schedule:
+    """How the recogniser is trained: its steps, batch size, peak learning rate (one cycle) and seed, and the
+    windows it sees (at most ``num_frames`` of one action, at least ``min_frames``)."""
+
+    steps: int = 300
+    batch_size: int = 16
+    lr: float = 1e-2
+    seed: int = 0
+    num_frames: int = 60
+    min_frames: int = 15
+
+
+def train_recognizer(shards: str | Path, out: str | Path, schedule: Schedule = Schedule(), device: str = "cpu",
+                     config: dict | None = None, say: Callable[[str], None] = print) -> dict:
     """Train on single-action windows of the train split; write OUT/recognizer.pt and recognizer.json.
 
-    Returns the summary written to recognizer.json: accuracies on the fixed train and test windows
-    (test None when the split has no action), window counts, steps and seconds.
+    ``config`` changes the network's ``RecognizerConfig``. Returns the summary written to recognizer.json:
+    accuracies on the fixed train and test windows (test None when the split has no action), window
+    counts, steps and seconds.
     """
     out = Path(out)
-    min_frames = min(min_frames, num_frames)
+    steps, batch_size, lr, seed, num_frames = (schedule.steps, schedule.batch_size, schedule.lr, schedule.seed,
+                                               schedule.num_frames)
+    min_frames = min(schedule.min_frames, num_frames)
     if device == "cuda" and not torch.cuda.is_available():
         raise PrepareError(None, "--device cuda: no CUDA device is available")
     train_set = MotionDataset(shards, "train", num_frames, mode="single")

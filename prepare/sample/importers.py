@@ -152,7 +152,7 @@ def write_phalp(path: str | os.PathLike, records: list[MotionRecord], width: int
             i = detections[(record.track_id, last)][1]
             bbox_cam, cam_t = (c[i] for c in cameras[record.track_id])
             centre, scale = (b[i] for b in boxes[record.track_id])
-            person = _phalp_person(record, i, bbox_cam, cam_t, centre, scale, name, width, height)
+            person = _phalp_person(record, i, bbox_cam, cam_t, centre, scale, name, (width, height))
             frame["tid"].append(record.track_id)
             frame["bbox"].append(person["bbox"])
             frame["tracked_time"].append(t - last)
@@ -174,9 +174,11 @@ PHALP_HISTORY_KEYS = ("appe", "loca", "pose", "center", "scale", "size", "img_pa
 PHALP_LIST_KEYS = ("tracked_ids", "tracked_bbox", "tid", "bbox", "tracked_time") + PHALP_HISTORY_KEYS
 
 
-def _phalp_person(record, i, bbox_cam, cam_t, centre, scale, name, width, height) -> dict:
-    """One detection's history entry; ``scale`` is the padded box's [w, h] pixels, stored as PHALP's
-    deep_sort ``Detection`` leaves it: one float, the longer side over the image's longer side."""
+def _phalp_person(record, i, bbox_cam, cam_t, centre, scale, name, size: tuple[int, int]) -> dict:
+    """One detection's history entry in an image of ``size`` (width, height); ``scale`` is the padded box's
+    [w, h] pixels, stored as PHALP's deep_sort ``Detection`` leaves it: one float, the longer side over the
+    image's longer side."""
+    width, height = size
     rotations = axis_angle_to_matrix(record.pose[i].reshape(24, 3))
     joints = np.zeros((45, 3), np.float32)  # 25 BODY_25, 19 extra regressed joints, the origin
     joints[:25] = record.joints[i]
