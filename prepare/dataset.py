@@ -34,9 +34,8 @@ from torch.utils.data import Dataset
 from .errors import PrepareError
 from .manifest import lease, read_json
 from .rotation import axis_angle_to_6d
-from .shards import SCHEMA, ShardReader, clip_actions, plain_shard_name
+from .shards import MANIFEST, SCHEMA, ShardReader, clip_actions, plain_shard_name
 
-MANIFEST = "manifest.json"
 ROTATIONS = ("axis-angle", "6d")
 
 

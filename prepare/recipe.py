@@ -23,7 +23,8 @@ from pathlib import Path
 from . import __version__, executor, manifest, reasons, segments
 from .errors import PrepareError
 from .layout import DATASETS, MANIFESTS, relative, safe_id
-from .pipeline import BY_NAME, STAGES, out_of_date, read_csv
+from .pipeline import BY_NAME, STAGES, out_of_date, selection, shard
+from .pipeline import index as index_stage
 
 SCHEMA = "prepare.recipe"
 SCHEMA_VERSION = 1
@@ -94,28 +95,29 @@ def build(work: str | os.PathLike, jobs: int = 1, inputs: bool = True) -> dict:
             raise PrepareError(work / stage.folder, f"the {stage.name} stage has not completed; run `prepare run` first")
     index = found["index"]
     raw = Path(index["raw"])
-    videos = read_csv(work / "index" / "videos.csv")
-    accounting = {r["video"]: r for r in read_csv(work / "filter" / "videos.csv")}
+    videos = index_stage.videos(work)
+    accounting = selection.accounts(work)
     dropped: dict[str, list[reasons.Run]] = {}
-    for run in reasons.read_runs(read_csv(work / "filter" / "frames.csv")):
+    for run in selection.dropped_runs(work):
         dropped.setdefault(run.video, []).append(run)
-    shard_set = manifest.read_json(work / "shards" / "manifest.json")
-    split = {f"{r['video']}_{r['segment']}": r["split"] for r in read_csv(work / "filter" / "selection.csv")}
+    shard_set = shard.contents(work)
+    split = {s.name: s.split for s in selection.kept_segments(work)}
     recipe = {
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "prepare_version": __version__,
         "shard_schema_version": shard_set["schema_version"], "dataset": index["dataset"], "layout": index["layout"],
         "parameters": {s.name: found[s.name]["parameters"] for s in STAGES[:4]},
-        "videos": [{"id": r["id"], "split": r["split"], "status": accounting[r["id"]]["status"],
-                    "frames": int(accounting[r["id"]]["frames"]), "kept": int(accounting[r["id"]]["kept"]),
-                    "message": accounting[r["id"]]["message"], "dropped": [[run.start, run.end, run.reason, run.rule] for run in dropped.get(r["id"], [])]}
+        "videos": [{"id": r["id"], "split": r["split"], "status": accounting[r["id"]].status,
+                    "frames": accounting[r["id"]].frames, "kept": accounting[r["id"]].kept,
+                    "message": accounting[r["id"]].message,
+                    "dropped": [[run.start, run.end, run.reason, run.rule] for run in dropped.get(r["id"], [])]}
                    for r in videos],
         "sequences": [{"name": s["name"], "video": s["video"], "split": split[s["name"]],
                        "source_start": int(s["source_start"]), "source_end": int(s["source_end"]),
                        "actions": [[a.label, a.start, a.end, start, end] for a, (_, start, end) in
                                    zip(segments.parse_actions(s["actions"]), segments.parse_times(s["seconds"]))]}
-                      for s in read_csv(work / "shards" / "sequences.csv")],
-        "shards": [{k: shard[k] for k in ("file", "split", "sha256", "sequences", "frames")}
-                   for shard in shard_set["shards"]],
+                      for s in shard.sequences(work)],
+        "shards": [{k: written[k] for k in ("file", "split", "sha256", "sequences", "frames")}
+                   for written in shard_set["shards"]],
         "totals": shard_set["totals"],
     }
     if inputs:
@@ -253,7 +255,7 @@ def _problem(recipe: dict) -> str | None:
 
 def compare_shards(recipe: dict, work: str | os.PathLike) -> list[str]:
     """Shards of a rebuild whose bytes differ from the recipe's, one line each."""
-    built = {s["file"]: s["sha256"] for s in manifest.read_json(Path(work) / "shards" / "manifest.json")["shards"]}
+    built = {s["file"]: s["sha256"] for s in shard.contents(work)["shards"]}
     wanted = {s["file"]: s["sha256"] for s in recipe["shards"]}
     return [f"{name}: {'missing' if name not in built else 'not in the recipe' if name not in wanted else 'bytes differ'}"
             for name in sorted(set(built) | set(wanted)) if built.get(name) != wanted.get(name)]

@@ -30,6 +30,7 @@ from .scores import SCORES
 from .segments import exact_fps
 
 SCHEMA = "prepare.motion-shard"
+MANIFEST = "manifest.json"  # a shard folder's list of its shards, totals and classes
 SCHEMA_VERSION = 2
 READS_VERSIONS = (1, 2)
 # File attributes of a version 2 shard that say how to read the frames.

@@ -3,13 +3,13 @@
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
 from . import manifest, reasons
 from .errors import PrepareError
-from .pipeline import out_of_date, read_csv, selection
+from .pipeline import out_of_date, selection, shard
+from .pipeline import report as report_stage
 from .quality import REASONS, FilterParams
 from .segments import parse_actions
 
@@ -34,7 +34,7 @@ def _definitions(work: Path, codes: list[str]) -> list[str]:
 def dataset(work: str | Path) -> str:
     work = Path(work)
     _need(work / "shards")
-    contents = manifest.read_json(work / "shards" / "manifest.json")
+    contents = shard.contents(work)
     t = contents["totals"]
     share = (lambda n: f"{n:>9,d}  {100 * n / t['frames_in']:5.1f} %") if t["frames_in"] else (lambda n: f"{n:>9,d}")
     lines = [f"dataset {contents['dataset']}: {t['videos']} videos ({t['videos_rejected']} rejected), "
@@ -46,9 +46,9 @@ def dataset(work: str | Path) -> str:
     if (stale := out_of_date(work)) is not None:
         lines.append(f"warning: {stale}")
     lines.append(f"shards: {work / 'shards'}")
-    report = work / "reports" / "index.html"
-    if report.exists():
-        lines.append(f"report: {report}")
+    page = report_stage.index_page(work)
+    if page.exists():
+        lines.append(f"report: {page}")
     return "\n".join(lines)
 
 
@@ -69,38 +69,36 @@ def facts(work: str | Path, video_id: str | None = None) -> dict:
     work = Path(work)
     if video_id is None:
         _need(work / "shards")
-        contents = manifest.read_json(work / "shards" / "manifest.json")
-        report = work / "reports" / "index.html"
+        contents = shard.contents(work)
+        page = report_stage.index_page(work)
         return {"dataset": contents["dataset"], "shards": len(contents["shards"]), **contents["totals"],
                 "out_of_date": out_of_date(work), "shards_folder": str(work / "shards"),
-                "report": str(report) if report.exists() else None}
-    row = _video_row(work, video_id)
-    return {"video": video_id, "split": row["split"], "status": row["status"], "message": row["message"],
-            "frames": int(row["frames"]), "kept": int(row["kept"]),
-            "frames_dropped": {reason: int(row[reason]) for reason in REASONS},
+                "report": str(page) if page.exists() else None}
+    account = _account(work, video_id)
+    return {"video": video_id, "split": account.split, "status": account.status, "message": account.message,
+            "frames": account.frames, "kept": account.kept, "frames_dropped": account.dropped,
             "runs": [{"start": r.start, "end": r.end, "reason": r.reason, "rule": r.rule, "detail": r.detail,
                       "worst_frame": r.shown, "worst_deviation": r.worst if math.isfinite(r.worst) else None}
-                     for r in _runs_of(work / "filter" / "frames.csv", video_id)],
-            "segments": [{"sequence": f"{video_id}_{s['segment']}", "start": int(s["start"]), "end": int(s["end"]),
+                     for r in _runs_of(work, video_id)],
+            "segments": [{"sequence": s.name, "start": s.start, "end": s.end,
                           "actions": [{"label": a.label, "start": a.start, "end": a.end}
-                                      for a in parse_actions(s["actions"])]}
-                         for s in read_csv(work / "filter" / "selection.csv") if s["video"] == video_id],
-            "actions_dropped": [r for r in read_csv(work / "filter" / "actions_dropped.csv") if r["video"] == video_id]}
+                                      for a in parse_actions(s.actions)]}
+                         for s in selection.kept_segments(work) if s.video == video_id],
+            "actions_dropped": [r for r in selection.dropped_actions(work) if r["video"] == video_id]}
 
 
-def _video_row(work: Path, video_id: str) -> dict:
-    """A video's row of filter/videos.csv."""
+def _account(work: Path, video_id: str) -> selection.Account:
+    """A video's accounting (the filter's videos.csv)."""
     _need(work / "filter")
-    rows = [r for r in read_csv(work / "filter" / "videos.csv") if r["video"] == video_id]
-    if not rows:
-        raise PrepareError(work / "filter" / "videos.csv", f"no video {video_id!r}")
-    return rows[0]
+    found = selection.accounts(work).get(video_id)
+    if found is None:
+        raise PrepareError(selection.table(work, "videos"), f"no video {video_id!r}")
+    return found
 
 
-def _runs_of(path: Path, video_id: str) -> list[reasons.Run]:
-    """frames.csv's runs of one video."""
-    with open(path, newline="", encoding="utf-8") as f:
-        return list(reasons.read_runs(r for r in csv.DictReader(f) if r["video"] == video_id))
+def _runs_of(work: Path, video_id: str) -> list[reasons.Run]:
+    """The dropped runs of one video."""
+    return [run for run in selection.dropped_runs(work) if run.video == video_id]
 
 
 def _deviation(value: float) -> str:
@@ -111,20 +109,20 @@ def video(work: str | Path, video_id: str, frames: bool = False) -> str:
     """What happened to one video: its accounting, dropped runs, segments and dropped actions; ``frames``:
     also each dropped frame, judged again from its extract file."""
     work = Path(work)
-    row = _video_row(work, video_id)
-    status = "" if row["status"] == "ok" else f" - {reasons.STATUS_TEXT.get(row['status'], row['status'])}"
-    lines = [f"video {video_id} ({row['split']}): {row['frames']} frames, {row['kept']} kept{status}"
-             + (f": {row['message']}" if status and row["message"] else "")]
-    shown = [reason for reason in REASONS if int(row[reason])]
-    lines += [f"  {reason:<13}{int(row[reason]):>7,d}" for reason in shown]
-    runs = _runs_of(work / "filter" / "frames.csv", video_id)
+    account = _account(work, video_id)
+    status = "" if account.status == "ok" else f" - {reasons.STATUS_TEXT.get(account.status, account.status)}"
+    lines = [f"video {video_id} ({account.split}): {account.frames} frames, {account.kept} kept{status}"
+             + (f": {account.message}" if status and account.message else "")]
+    shown = [reason for reason in REASONS if account.dropped[reason]]
+    lines += [f"  {reason:<13}{account.dropped[reason]:>7,d}" for reason in shown]
+    runs = _runs_of(work, video_id)
     lines.append(f"dropped runs ({len(runs)}):")
     lines += [f"  {r.frames}  {r.label}"
               + (f"  {'frame ' + str(r.shown) + ': ' if r.varies else ''}{r.detail}" if r.detail else "") for r in runs]
-    segments = [r for r in read_csv(work / "filter" / "selection.csv") if r["video"] == video_id]
+    segments = [s for s in selection.kept_segments(work) if s.video == video_id]
     lines.append(f"segments ({len(segments)}):")
-    lines += [f"  {video_id}_{s['segment']}  {reasons.span(int(s['start']), int(s['end']))}  "
-              + ("; ".join(f"{a.label} {reasons.span(a.start, a.end)}" for a in parse_actions(s["actions"])) or "-")
+    lines += [f"  {s.name}  {reasons.span(s.start, s.end)}  "
+              + ("; ".join(f"{a.label} {reasons.span(a.start, a.end)}" for a in parse_actions(s.actions)) or "-")
               for s in segments]
     worst = sorted((r for r in runs if math.isfinite(r.worst)), key=lambda r: -r.worst)[:5]
     if worst:
@@ -137,9 +135,9 @@ def video(work: str | Path, video_id: str, frames: bool = False) -> str:
         lines += [f"  frame {r['frame']:>6}  {reasons.label(r['reason'], r['rule']):<13}  bad joints {r['bad_joints']:>2}  "
                   f"median {_deviation(r['median_deviation'])}  head {r['scale']:.1f} px  {r['detail']}"
                   for r in judged or []]
-    dropped = [r for r in read_csv(work / "filter" / "actions_dropped.csv") if r["video"] == video_id]
+    dropped = [r for r in selection.dropped_actions(work) if r["video"] == video_id]
     lines += [f"action dropped: {r['label']} {r['start']}-{r['end']} s ({r['reason']})" for r in dropped]
-    overlays = work / "reports" / "videos" / video_id
+    overlays = report_stage.video_folder(work, video_id)
     if overlays.exists():
         lines.append(f"overlays: {overlays}")
     return "\n".join(lines + _definitions(work, shown))

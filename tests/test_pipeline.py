@@ -300,14 +300,14 @@ def test_an_interrupted_extract_resumes_with_the_videos_left(charades_raw, tmp_p
 
 
 def test_shard_plan_splits_evenly_and_in_order():
-    selection = [{"split": split, "video": f"V{i:03d}", "segment": "0", "length": "1000"}
-                 for i, split in enumerate(["train"] * 10 + ["test"] * 3)]
-    plan = shard.plan_shards(selection, shard_size_mb=0.9, pose_size=72)  # 1000 frames are 0.93 MB
+    kept = [selection.Segment(f"V{i:03d}", 0, split, 0, 1000, 1000, 30.0, "", "")
+            for i, split in enumerate(["train"] * 10 + ["test"] * 3)]
+    plan = shard.plan_shards(kept, shard_size_mb=0.9, pose_size=72)  # 1000 frames are 0.93 MB
     assert [name for name, _ in plan] == ["test-00000.h5", "test-00001.h5", "test-00002.h5"] + \
         [f"train-{n:05d}.h5" for n in range(10)]
-    plan = shard.plan_shards(selection, shard_size_mb=4, pose_size=72)  # 9.3 MB of train in 3 shards of 3-4 videos
+    plan = shard.plan_shards(kept, shard_size_mb=4, pose_size=72)  # 9.3 MB of train in 3 shards of 3-4 videos
     assert [len(rows) for _, rows in plan] == [3, 4, 3, 3]
-    assert [r["video"] for _, rows in plan for r in rows] == sorted(r["video"] for r in selection if r["split"] == "test") \
+    assert [r.video for _, rows in plan for r in rows] == sorted(r.video for r in kept if r.split == "test") \
         + [f"V{i:03d}" for i in range(10)]
 
 

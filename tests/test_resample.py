@@ -6,7 +6,7 @@ from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
 from prepare import cli, resample, segments
-from prepare.pipeline import shard
+from prepare.pipeline import selection, shard
 from prepare.shards import ShardReader
 
 
@@ -106,8 +106,9 @@ def test_at_30_fps_the_30_fps_sequences_are_the_same_bytes_and_every_shard_verif
 
 
 def test_the_same_rate_is_the_identity():
-    row = {"video": "V", "segment": "0", "start": "10", "end": "40", "length": "30", "fps": "30.0",
-           "actions": "c001 0 12;c002 12 30", "seconds": "c001 0.2 0.73;c002 0.73 1.5"}
+    row = selection.Segment.from_row({"video": "V", "segment": "0", "split": "train", "start": "10", "end": "40",
+                                      "length": "30", "fps": "30.0", "actions": "c001 0 12;c002 12 30",
+                                      "seconds": "c001 0.2 0.73;c002 0.73 1.5"})
     assert shard.frames_out(row, Fraction(30)) == shard.frames_out(row, None) == 30
     assert shard.segment_actions(row, Fraction(30)) == shard.segment_actions(row, None)
     assert [(a.start, a.end) for a in shard.segment_actions(row, Fraction(15))] == [(0, 6), (6, 15)]

@@ -454,7 +454,7 @@ def _extract_all(step: Step) -> tuple[dict, dict]:
     if _needs_body_model(layout):
         require_body_model(raw, layout, ctx.body_models)
     step.out.mkdir(parents=True, exist_ok=True)
-    rows = [r for r in index.videos(ctx) if r["status"] == "ok"]
+    rows = [r for r in index.videos(ctx.work) if r["status"] == "ok"]
     run = functools.partial(extract_video, raw, layout["kind"], layout, step.params, step.out,
                             ctx.body_models, not ctx.force)
     videos = {}
@@ -471,7 +471,8 @@ def _extract_all(step: Step) -> tuple[dict, dict]:
 
 
 def notes(ctx, found: dict) -> list[str]:
-    counts, where = found["counts"], ctx.folder("filter") / "frames.csv"
+    counts = found["counts"]
+    where = "the filter's frames.csv"  # its notes say where that is
     said = [f"{plural(counts['videos_rejected'], 'video')} rejected, each with its reason in the extract manifest and in "
             f"{where} (detail)"] if counts["videos_rejected"] else []
     if counts.get("problems"):

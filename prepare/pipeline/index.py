@@ -224,9 +224,11 @@ def notes(ctx: Context, found: dict) -> list[str]:
     return said
 
 
-def videos(ctx: Context) -> list[dict]:
-    return read_csv(ctx.folder("index") / "videos.csv")
+def videos(work: Path) -> list[dict]:
+    """The rows of WORK's index/videos.csv (``COLUMNS``), as written."""
+    return read_csv(Path(work) / "index" / "videos.csv")
 
 
-def classes(ctx: Context) -> dict[str, str]:
-    return {r["code"]: r["name"] for r in read_csv(ctx.folder("index") / "classes.csv")}
+def classes(work: Path) -> dict[str, str]:
+    """WORK's action classes, {code: name} (index/classes.csv)."""
+    return {r["code"]: r["name"] for r in read_csv(Path(work) / "index" / "classes.csv")}

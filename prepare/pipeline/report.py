@@ -9,7 +9,6 @@ folder is written whole, then made the generation that the link ``WORK/reports``
 
 from __future__ import annotations
 
-import csv
 import datetime
 import functools
 import os
@@ -26,7 +25,7 @@ from ..errors import PrepareError
 from ..layout import relative, safe_id, within
 from ..formats import prox, video as videos
 from ..quality import REASONS, FilterParams
-from . import Step, extract, index, read_csv
+from . import Step, extract, index, selection, shard
 
 VERSION = 3  # 3: the index links to the stages' tables; frames.csv holds runs
 
@@ -89,7 +88,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     folder = out / "videos" / row["id"]
     folder.mkdir(parents=True, exist_ok=True)
     extract_file = within(work / "extract", f"{row['id']}.h5")
-    readable = video["status"] != "video_rejected" and extract_file.exists()
+    readable = video.status != "video_rejected" and extract_file.exists()
     cap = params["overlays"]
     shown = report.pick_runs(runs, cap) if readable else []
     figures, timeline, no_fit = [], None, False
@@ -106,8 +105,8 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
                                        rule.max_bad_joints, joints)
         chosen = [(r.shown, _run_caption(r, verdict, fitted[r.shown], seen[r.shown], joints)) for r in shown]
         for s in kept_segments[: params["segment_overlays"]]:
-            f = (int(s["start"]) + int(s["end"])) // 2
-            chosen.append((f, f"frame {f}: kept ({row['id']}_{s['segment']}), "
+            f = (s.start + s.end) // 2
+            chosen.append((f, f"frame {f}: kept ({s.name}), "
                               f"median {verdict.median_deviation[f]:.2f} head sizes."))
         if int(row["width"]):  # mocap has no image to draw on
             figures = _draw(folder, raw, kind, row, rule, keypoints, projected,
@@ -123,16 +122,14 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
                     f"at most {cap} (report.overlays), the longest run of each reason first.")
     present = dict.fromkeys((r.reason, r.rule) for r in sorted(runs, key=lambda r: REASONS.index(r.reason)))
     legend = [(report.COLOURS["kept"], "kept")] + [(report.colour(r, p), reasons.label(r, p)) for r, p in present]
-    counts = [{"code": r, "frames": int(video[r]), "definition": shared["definitions"][r],
-               "next": nav["next_with"].get(r)} for r in REASONS if int(video[r])]
-    segments_rows = [{"name": f"{row['id']}_{s['segment']}", "start": int(s["start"]), "end": int(s["end"]) - 1,
-                      "length": int(s["length"]), "actions": report.actions_text(s["actions"], shared["classes"])}
-                     for s in kept_segments]
+    counts = [{"code": r, "frames": video.dropped[r], "definition": shared["definitions"][r],
+               "next": nav["next_with"].get(r)} for r in REASONS if video.dropped[r]]
+    segments_rows = [{"name": s.name, "start": s.start, "end": s.end - 1, "length": s.length,
+                      "actions": report.actions_text(s.actions, shared["classes"])} for s in kept_segments]
     page = report.video_page(
-        head=shared["head"], video=row["id"], split=video["split"], frames=int(video["frames"]),
-        kept=int(video["kept"]), ok=video["status"] == "ok",
-        status_text=reasons.STATUS_TEXT.get(video["status"], video["status"]),
-        message=relative(video["message"], raw, work), nav=nav, counts=counts, readable=readable,
+        head=shared["head"], video=row["id"], split=video.split, frames=video.frames, kept=video.kept,
+        ok=video.status == "ok", status_text=reasons.STATUS_TEXT.get(video.status, video.status),
+        message=relative(video.message, raw, work), nav=nav, counts=counts, readable=readable,
         timeline=timeline, no_fit=no_fit, legend=legend, runs=run_rows, figures=figures, left_out=left_out,
         segments=segments_rows, definitions=shared["definitions"], tau=f"{rule.tau:g}",
         min_confidence=f"{rule.min_confidence:g}")
@@ -140,15 +137,14 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     return {"overlays": [f["src"] for f in figures]}
 
 
-def _runs_by_video(path: Path) -> tuple[dict[str, list[reasons.Run]], Counter]:
-    """frames.csv read once, its runs per video, and the deviation frames per part of the rule."""
+def _runs_by_video(work: Path) -> tuple[dict[str, list[reasons.Run]], Counter]:
+    """The filter's dropped runs read once, per video, and the deviation frames per part of the rule."""
     by_video: dict[str, list[reasons.Run]] = {}
     parts = Counter()
-    with open(path, newline="", encoding="utf-8") as f:
-        for run in reasons.read_runs(csv.DictReader(f)):
-            by_video.setdefault(run.video, []).append(run)
-            if run.reason == "deviation" and run.rule:
-                parts[run.rule] += run.length
+    for run in selection.dropped_runs(work):
+        by_video.setdefault(run.video, []).append(run)
+        if run.reason == "deviation" and run.rule:
+            parts[run.rule] += run.length
     return by_video, parts
 
 
@@ -163,7 +159,7 @@ def _header(step: Step) -> dict:
     return {"date": date, "command": _command(), "version": __version__, "fingerprint": step.fingerprint}
 
 
-def _coverage(rows: list[dict], selection: list[dict], classes: dict) -> tuple[Counter, Counter]:
+def _coverage(rows: list[dict], kept: list[selection.Segment], classes: dict) -> tuple[Counter, Counter]:
     before, after = Counter(), Counter()
     for row in rows:
         if not row["fps"]:
@@ -171,8 +167,8 @@ def _coverage(rows: list[dict], selection: list[dict], classes: dict) -> tuple[C
         actions, _ = segments.annotated_actions(row["actions"], float(row["fps"]), int(row["frames"]), classes)
         for a in actions:
             before[a.label] += a.end - a.start
-    for s in selection:
-        for a in segments.parse_actions(s["actions"]):
+    for s in kept:
+        for a in segments.parse_actions(s.actions):
             after[a.label] += a.end - a.start
     return before, after
 
@@ -183,32 +179,31 @@ def work(step: Step) -> tuple[dict, dict]:
     raw = Path(index_manifest["raw"])
     rule = FilterParams.from_params(ctx.upstream("filter")["parameters"])
     definitions = reasons.definitions(rule)
-    contents = manifest.read_json(ctx.folder("shard") / "manifest.json")
+    contents = shard.contents(ctx.work)
     extracted = ctx.upstream("extract")["videos"]
-    rows = [{**r, "extracted": extracted.get(r["id"])} for r in index.videos(ctx)]
-    classes = index.classes(ctx)
-    filtered = {r["video"]: r for r in read_csv(ctx.folder("filter") / "videos.csv")}
-    selection = read_csv(ctx.folder("filter") / "selection.csv")
-    by_video: dict[str, list[dict]] = {}
-    for s in selection:
-        by_video.setdefault(s["video"], []).append(s)
-    runs, parts = _runs_by_video(ctx.folder("filter") / "frames.csv")
+    rows = [{**r, "extracted": extracted.get(r["id"])} for r in index.videos(ctx.work)]
+    classes = index.classes(ctx.work)
+    filtered = selection.accounts(ctx.work)
+    kept = selection.kept_segments(ctx.work)
+    by_video: dict[str, list[selection.Segment]] = {}
+    for s in kept:
+        by_video.setdefault(s.video, []).append(s)
+    runs, parts = _runs_by_video(ctx.work)
 
     partial = step.scratch()
     (partial / "videos").mkdir()
-    dropped = lambda v: int(v["frames"]) - int(v["kept"])  # noqa: E731
-    ranked = sorted((r for r in rows if safe_id(r["id"])), key=lambda r: -dropped(filtered[r["id"]]))
+    ranked = sorted((r for r in rows if safe_id(r["id"])), key=lambda r: -filtered[r["id"]].lost)
     pages = {r["id"] for r in ranked[: params["max_video_pages"]]}
     order = [r["id"] for r in rows if r["id"] in pages]
-    nav = report.neighbours(order, {v: {c for c in REASONS if int(filtered[v][c])} for v in order})
+    nav = report.neighbours(order, {v: {c for c in REASONS if filtered[v].dropped[c]} for v in order})
     head = _header(step)
     shared = {"head": head, "definitions": definitions, "classes": classes}
     jobs = [(r, filtered[r["id"]], by_video.get(r["id"], []), runs.get(r["id"], []), nav[r["id"]])
             for r in rows if r["id"] in pages]
     pages_of = functools.partial(video_report, ctx.work, partial, raw, index_manifest["layout"]["kind"], rule,
                                  params, shared)
-    sequences = read_csv(ctx.folder("shard") / "sequences.csv")
-    plots_of = functools.partial(_summary_plots, partial, sequences, _coverage(rows, selection, classes), classes)
+    sequences = shard.sequences(ctx.work)
+    plots_of = functools.partial(_summary_plots, partial, sequences, _coverage(rows, kept, classes), classes)
     # The summary plots are drawn by a worker too, first, beside the video pages.
     plots, *results = executor.run(functools.partial(_report_item, pages_of, plots_of),
                                    [{"name": "the summary plots"}, *jobs], ctx.jobs, "report")
@@ -226,6 +221,16 @@ def work(step: Step) -> tuple[dict, dict]:
     manifest.publish(partial, out)
     counts = {"pages": len(jobs), "overlays": sum(len(r["overlays"]) for r in results)}
     return counts, {"index": str(out / "index.html")}
+
+
+def index_page(work: Path) -> Path:
+    """Where WORK's report index lies (it may not have been written)."""
+    return Path(work) / "reports" / "index.html"
+
+
+def video_folder(work: Path, video: str) -> Path:
+    """Where the report keeps a video's overlays."""
+    return Path(work) / "reports" / "videos" / video
 
 
 def _report_item(pages_of, plots_of, item):
@@ -252,7 +257,7 @@ def _summary_plots(out: Path, sequences: list[dict], coverage: tuple[Counter, Co
     return plots
 
 
-def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pages: set[str], shared: dict,
+def _index_values(contents: dict, filtered: dict[str, selection.Account], parts: Counter, pages: set[str], shared: dict,
                   plots: list, ctx, own: dict) -> dict:
     """What the index template shows, from the shard manifest and the filter's tables (``shared``: the page
     head, the reasons' definitions and the class names, as the video pages have them)."""
@@ -269,16 +274,14 @@ def _index_values(contents: dict, filtered: dict[str, dict], parts: Counter, pag
                 "share": share(t["frames_dropped"][r]),
                 "parts": [{"rule": p, "text": reasons.RULE_DEFINITIONS[p], "frames": parts[p], "share": share(parts[p])}
                           for p in reasons.RULE_PARTS if r == "deviation" and parts]} for r in REASONS]
-    videos = [{"video": v["video"], "page": f"videos/{v['video']}.html" if v["video"] in pages else None,
-               "split": v["split"], "status": v["status"], "ok": v["status"] == "ok",
-               "frames": int(v["frames"]), "kept": int(v["kept"]), "dropped": int(v["frames"]) - int(v["kept"]),
-               "counts": {r: int(v[r]) for r in REASONS}, "reasons": [r for r in REASONS if int(v[r])]}
+    videos = [{"video": v.video, "page": f"videos/{v.video}.html" if v.video in pages else None,
+               "split": v.split, "status": v.status, "ok": v.status == "ok", "frames": v.frames, "kept": v.kept,
+               "dropped": v.lost, "counts": v.dropped, "reasons": [r for r in REASONS if v.dropped[r]]}
               for v in filtered.values()]
-    not_ok = [{"video": v["video"], "status_text": reasons.STATUS_TEXT.get(v["status"], v["status"]),
-               "message": relative(v["message"], raw, ctx.work) or reasons.dropped_for({r: v[r] for r in REASONS})}
-              for v in filtered.values() if v["status"] != "ok"]
-    dropped_actions = [{**a, "label": report.named(a["label"], classes)}
-                       for a in read_csv(ctx.folder("filter") / "actions_dropped.csv")]
+    not_ok = [{"video": v.video, "status_text": reasons.STATUS_TEXT.get(v.status, v.status),
+               "message": relative(v.message, raw, ctx.work) or reasons.dropped_for(v.dropped)}
+              for v in filtered.values() if v.status != "ok"]
+    dropped_actions = [{**a, "label": report.named(a["label"], classes)} for a in selection.dropped_actions(ctx.work)]
     stages = {**{s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter", "shard")}, "report": own}
     parameters = {s: [(k, report.value_text(v)) for k, v in values.items()] for s, values in stages.items()}
     return {"head": head, "dataset": contents["dataset"], "summary": summary, "dropped": dropped, "plots": plots,

@@ -22,6 +22,7 @@ import functools
 import io
 import json
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Iterable
 
@@ -35,6 +36,86 @@ VERSION = 3  # 3: frames.csv holds runs, not frames
 SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions", "seconds"]
 VIDEO_COLUMNS = ["video", "split", "status", "frames", "kept", *REASONS, "message"]
 ACTION_COLUMNS = ["video", "label", "start", "end", "reason"]
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A kept segment: one row of selection.csv (``SELECTION_COLUMNS``)."""
+
+    video: str
+    segment: int
+    split: str
+    start: int  # source frames, end exclusive
+    end: int
+    length: int
+    fps: float  # the video's rate as written
+    actions: str  # "code start end;..." frames relative to the segment (``segments.parse_actions``)
+    seconds: str  # the same actions' annotated times in the video
+
+    @classmethod
+    def from_row(cls, row: dict[str, str]) -> "Segment":
+        return cls(row["video"], int(row["segment"]), row["split"], int(row["start"]), int(row["end"]),
+                   int(row["length"]), float(row["fps"]), row["actions"], row["seconds"])
+
+    @property
+    def rate(self) -> Fraction:
+        """The rate as the exact fraction it stands for (29.97: 30000/1001)."""
+        return segments.exact_fps(self.fps)
+
+    @property
+    def name(self) -> str:
+        """The sequence's name in the shards: ``<video>_<segment>``."""
+        return f"{self.video}_{self.segment}"
+
+
+@dataclass(frozen=True)
+class Account:
+    """A video's accounting: one row of videos.csv (``VIDEO_COLUMNS``); ``dropped`` by reason adds up to
+    ``frames`` - ``kept``."""
+
+    video: str
+    split: str
+    status: str  # ok, empty (read but no frame kept), video_rejected
+    frames: int
+    kept: int
+    dropped: dict[str, int]  # frames per reason, every one of REASONS
+    message: str
+
+    @classmethod
+    def from_row(cls, row: dict[str, str]) -> "Account":
+        return cls(row["video"], row["split"], row["status"], int(row["frames"]), int(row["kept"]),
+                   {r: int(row[r]) for r in REASONS}, row["message"])
+
+    @property
+    def lost(self) -> int:
+        """Frames dropped, for any reason."""
+        return self.frames - self.kept
+
+
+def table(work: Path, name: str) -> Path:
+    """Where the filter's table ``name`` (selection, frames, videos, actions_dropped) lies in WORK."""
+    return Path(work) / "filter" / f"{name}.csv"
+
+
+def kept_segments(work: Path) -> list[Segment]:
+    """selection.csv: every kept segment, in the file's order."""
+    return [Segment.from_row(row) for row in read_csv(table(work, "selection"))]
+
+
+def accounts(work: Path) -> dict[str, Account]:
+    """videos.csv: each video's accounting, by video id."""
+    return {row["video"]: Account.from_row(row) for row in read_csv(table(work, "videos"))}
+
+
+def dropped_runs(work: Path) -> Iterable[reasons.Run]:
+    """frames.csv: the runs of dropped frames, a video's together (read as they are iterated)."""
+    with open(table(work, "frames"), newline="", encoding="utf-8") as f:
+        yield from reasons.read_runs(csv.DictReader(f))
+
+
+def dropped_actions(work: Path) -> list[dict[str, str]]:
+    """actions_dropped.csv's rows (``ACTION_COLUMNS``)."""
+    return read_csv(table(work, "actions_dropped"))
 
 
 @dataclass
@@ -135,8 +216,8 @@ def _videos(ctx, params: dict):
     """Each video's rows, in the index's order, judged by the filter's ``params`` (one video in memory at a
     time); first the thresholds on the motion scores, resolved (percentiles over the dataset's frames)."""
     rule = FilterParams.from_params(params)
-    rows = index.videos(ctx)
-    classes = index.classes(ctx)
+    rows = index.videos(ctx.work)
+    classes = index.classes(ctx.work)
     extracted = ctx.upstream("extract")["videos"]
     message = {r["id"]: r["message"] or extracted.get(r["id"], {}).get("message", "") for r in rows}
     todo = [{**r, "extracted": extracted[r["id"]], "message": message[r["id"]]}
@@ -232,8 +313,8 @@ def judged_frames(work: Path, video_id: str) -> list[dict] | None:
     extracted = (manifest.read_manifest(work / "extract") or {}).get("videos", {})
     if found is None or extracted.get(video_id, {}).get("status") != "ok":
         return None
-    row = next(r for r in read_csv(work / "index" / "videos.csv") if r["id"] == video_id)
-    classes = {r["code"]: r["name"] for r in read_csv(work / "index" / "classes.csv")}
+    row = next(r for r in index.videos(work) if r["id"] == video_id)
+    classes = index.classes(work)
     settings = {name: text for name, text in scores.Limits.settings(found["parameters"]).items() if text != ""}
     result = filter_video(work / "extract", FilterParams.from_params(found["parameters"]),
                           scores.Limits(found["limits"], settings), classes, {**row, "extracted": extracted[video_id]})
@@ -261,8 +342,8 @@ def notes(ctx, found: dict) -> list[str]:
                     f"{HINTS[reason]}")
     if counts.get("videos_empty"):
         said.append(f"{plural(counts['videos_empty'], 'video')} kept no frame (status empty in "
-                    f"{ctx.folder('filter') / 'videos.csv'})")
+                    f"{table(ctx.work, 'videos')})")
     if counts["frames_in"] > counts["frames_kept"]:
-        said.append(f"why each frame was dropped: {ctx.folder('filter') / 'frames.csv'} (a row per run: reason, rule, "
+        said.append(f"why each frame was dropped: {table(ctx.work, 'frames')} (a row per run: reason, rule, "
                     "detail; `prepare inspect VIDEO --frames` lists a video's frames)")
     return said

@@ -23,7 +23,7 @@ from .. import executor, manifest, quality, resample, scores, segments, shards, 
 from ..errors import PrepareError
 from ..joints import POSE_SIZE
 from ..quality import REASONS, FilterParams
-from . import Step, extract, index, plural, read_csv, write_csv
+from . import Step, extract, index, plural, read_csv, selection, write_csv
 
 VERSION = 3
 PLACEMENT_S = 1.0  # a translation derived from weak cameras is smoothed over about this long (order 2)
@@ -37,17 +37,18 @@ def _frame_bytes(pose_size: int) -> int:
     return 4 * (pose_size + 3 + 75 + 75) + 8
 
 
-def plan_shards(selection: list[dict], shard_size_mb: float, pose_size: int) -> list[tuple[str, list[dict]]]:
+def plan_shards(kept: list[selection.Segment], shard_size_mb: float,
+                pose_size: int) -> list[tuple[str, list[selection.Segment]]]:
     """Group segments into shards: [(file name, segments)] in a deterministic order.
 
     Each split gets as few shards as keep them under about ``shard_size_mb``, of about equal size,
     so that they can be written in parallel in about equal time.
     """
-    groups: list[tuple[str, list[dict]]] = []
-    ordered = sorted(selection, key=lambda r: (r["split"], r["video"], int(r["segment"])))
-    for split, rows in itertools.groupby(ordered, key=lambda r: r["split"]):
+    groups: list[tuple[str, list[selection.Segment]]] = []
+    ordered = sorted(kept, key=lambda r: (r.split, r.video, r.segment))
+    for split, rows in itertools.groupby(ordered, key=lambda r: r.split):
         rows = list(rows)
-        sizes = [int(r["length"]) * _frame_bytes(pose_size) for r in rows]
+        sizes = [r.length * _frame_bytes(pose_size) for r in rows]
         count = max(1, math.ceil(sum(sizes) / (shard_size_mb * 1e6)))
         target, done, shards = sum(sizes) / count, 0.0, []
         for row, size in zip(rows, sizes):
@@ -64,26 +65,25 @@ def target_rate(fps: float) -> Fraction | None:
     return segments.exact_fps(fps) if fps else None
 
 
-def frames_out(row: dict, target: Fraction | None) -> int:
+def frames_out(row: selection.Segment, target: Fraction | None) -> int:
     """How many frames a kept segment has in the shards."""
     at = _positions(row, target)
-    return int(row["length"]) if at is None else len(at)
+    return row.length if at is None else len(at)
 
 
-def _positions(row: dict, target: Fraction | None) -> np.ndarray | None:
+def _positions(row: selection.Segment, target: Fraction | None) -> np.ndarray | None:
     """Where a segment's frames in the shards lie in its source frames; None when it keeps its own rate."""
-    source = segments.exact_fps(float(row["fps"]))
-    return None if target is None or target == source else resample.positions(int(row["length"]), source, target)
+    return None if target is None or target == row.rate else resample.positions(row.length, row.rate, target)
 
 
-def segment_actions(row: dict, target: Fraction | None) -> list[segments.FrameRange]:
+def segment_actions(row: selection.Segment, target: Fraction | None) -> list[segments.FrameRange]:
     """A kept segment's actions in its frames in the shards, with their annotated seconds."""
     actions = [segments.FrameRange(x.label, x.start, x.end, (t[1], t[2])) for x, t in
-               zip(segments.parse_actions(row["actions"]), segments.parse_times(row["seconds"]))]
+               zip(segments.parse_actions(row.actions), segments.parse_times(row.seconds))]
     at = _positions(row, target)
     if at is None:
         return actions
-    start = Fraction(int(row["start"])) / segments.exact_fps(float(row["fps"]))
+    start = Fraction(row.start) / row.rate
     return segments.resampled_actions([(x.label, *x.seconds) for x in actions], start, target, len(at))
 
 
@@ -104,10 +104,9 @@ class Writing:
     translation: str  # shard.translation: "camera" places weak-perspective fits where their cameras see them
 
 
-def _smoothed(f, row: dict, data: dict, how: Writing) -> tuple[dict, dict]:
+def _smoothed(f, row: selection.Segment, data: dict, how: Writing) -> tuple[dict, dict]:
     """A segment's fit smoothed in time, and what that did: its jerk and reprojection error before and after."""
-    a = int(row["start"])
-    fps = float(row["fps"])
+    a, fps = row.start, row.fps
     pose, transl, joints = smooth.savgol(data["pose"], data["transl"], data["joints"], *how.smoothing)
     ppm = f["pixels_per_metre"][a:a + len(joints)]
 
@@ -124,21 +123,21 @@ def _smoothed(f, row: dict, data: dict, how: Writing) -> tuple[dict, dict]:
          "reprojection_smoothed": after[1]}
 
 
-def _placed(f, row: dict, data: dict) -> dict:
+def _placed(f, row: selection.Segment, data: dict) -> dict:
     """A weak-perspective segment where its cameras place it (``extract.placement``), smoothed over about
     ``PLACEMENT_S`` (a depth from a fit's scale jitters with it): added to its translation and its joints."""
-    transl = extract.placement(f, int(row["start"]), len(data["joints"]))
+    transl = extract.placement(f, row.start, len(data["joints"]))
     if transl is None:
         return data
-    window = 2 * int(float(row["fps"]) * PLACEMENT_S / 2) + 1
+    window = 2 * int(row.fps * PLACEMENT_S / 2) + 1
     transl = smooth.savgol_series(transl, window, 2).astype(np.float32)
     return {**data, "transl": data["transl"] + transl, "joints": data["joints"] + transl[:, None]}
 
 
-def _sequence(f, row: dict, how: Writing) -> tuple[shards.Sequence, dict | None]:
+def _sequence(f, row: selection.Segment, how: Writing) -> tuple[shards.Sequence, dict | None]:
     """One kept segment of an open extract file, smoothed when asked, at its own rate or resampled to the
     target; and what smoothing did to it."""
-    a, b = int(row["start"]), int(row["end"])
+    a, b = row.start, row.end
     target = how.target
     data = {k: f[k][a:b] for k in ("pose", "transl", "joints", "keypoints", "betas")}
     effect = None
@@ -147,7 +146,7 @@ def _sequence(f, row: dict, how: Writing) -> tuple[shards.Sequence, dict | None]
     if how.translation == "camera":
         data = _placed(f, row, data)
     motion = {name: f[f"score_{name}"][a:b] for name in scores.SCORES}
-    source = segments.exact_fps(float(row["fps"]))
+    source = row.rate
     at = _positions(row, target)
     if at is not None:
         data = {"pose": resample.rotations(data["pose"], at), "betas": data["betas"],
@@ -156,7 +155,7 @@ def _sequence(f, row: dict, how: Writing) -> tuple[shards.Sequence, dict | None]
     frames = segment_actions(row, target)
     rate = source if at is None else target
     return shards.Sequence(
-        name=f"{row['video']}_{row['segment']}", video=row["video"], fps=float(rate), betas=data["betas"].mean(axis=0),
+        name=row.name, video=row.video, fps=float(rate), betas=data["betas"].mean(axis=0),
         pose=data["pose"], transl=data["transl"], joints=data["joints"], keypoints=data["keypoints"],
         source_frame=np.arange(a, b, dtype=np.int64) if at is None else a + np.rint(at).astype(np.int64),
         actions=[(x.label, x.start, x.end) for x in frames], rate=str(rate), source_rate=str(source),
@@ -176,16 +175,16 @@ class _Video:
         return self._read[name]
 
 
-def write_shard(how: Writing, job: tuple[str, list[dict], dict]) -> dict:
+def write_shard(how: Writing, job: tuple[str, list[selection.Segment], dict]) -> dict:
     """Write one planned shard, reading each segment's rows from its video's extract file (checked against
     its entry in extract's manifest: ``job`` holds those of its videos)."""
     name, rows, extracted = job
     path = how.out / name
     frames = sum(frames_out(r, how.target) for r in rows)
     motion, sample, effects = [], [], []
-    with shards.ShardWriter(path, frames, how.pose_size, how.classes, dataset=how.dataset, split=rows[0]["split"],
+    with shards.ShardWriter(path, frames, how.pose_size, how.classes, dataset=how.dataset, split=rows[0].split,
                             body_model=how.body_model, compression=how.compression) as writer:
-        for video, pieces in itertools.groupby(rows, key=lambda r: r["video"]):
+        for video, pieces in itertools.groupby(rows, key=lambda r: r.video):
             with extract.read(how.extract_dir, video, extracted.get(video)) as f:
                 whole = _Video(f)
                 for row in pieces:
@@ -194,7 +193,7 @@ def write_shard(how: Writing, job: tuple[str, list[dict], dict]) -> dict:
                     motion.append(scores.motion(sequence.joints, sequence.fps))
                     sample.append({k: v[::SAMPLE_EVERY].copy() for k, v in sequence.scores.items()})
                     effects += [effect] if effect else []
-    return {"file": name, "split": rows[0]["split"], "sha256": writer.sha256, "bytes": path.stat().st_size,
+    return {"file": name, "split": rows[0].split, "sha256": writer.sha256, "bytes": path.stat().st_size,
             "sequences": len(rows), "frames": frames, "motion": motion,
             "sample": {k: np.concatenate([s[k] for s in sample]) for k in scores.SCORES} if sample else {},
             "effects": effects}
@@ -204,11 +203,11 @@ def work(step: Step) -> tuple[dict, dict]:
     ctx, upstream, out, params, fingerprint = step.ctx, step.upstream, step.out, step.params, step.fingerprint
     index_manifest = ctx.upstream("index")
     dataset = index_manifest["dataset"]
-    classes = list(index.classes(ctx).items())
-    selection = read_csv(ctx.folder("filter") / "selection.csv")
+    classes = list(index.classes(ctx.work).items())
+    kept = selection.kept_segments(ctx.work)
     body_model = index_manifest["layout"]["body_model"]
     pose_size = POSE_SIZE[body_model]
-    planned = plan_shards(selection, params["shard_size_mb"], pose_size)
+    planned = plan_shards(kept, params["shard_size_mb"], pose_size)
 
     partial = step.scratch()
     target = target_rate(params["fps"])
@@ -217,7 +216,7 @@ def work(step: Step) -> tuple[dict, dict]:
                   target, None if params["smooth"] == "none" else (params["smooth_window"], params["smooth_order"]),
                   FilterParams.from_params(made_with["filter"]), params["translation"])
     extracted = ctx.upstream("extract")["videos"]
-    jobs = [(name, rows, {r["video"]: extracted.get(r["video"]) for r in rows}) for name, rows in planned]
+    jobs = [(name, rows, {r.video: extracted.get(r.video) for r in rows}) for name, rows in planned]
     written = executor.run(functools.partial(write_shard, how), jobs, ctx.jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
@@ -232,10 +231,10 @@ def work(step: Step) -> tuple[dict, dict]:
         start = 0
         for row in group:
             length, actions = frames_out(row, target), segment_actions(row, target)
-            rate = target or segments.exact_fps(float(row["fps"]))
-            rows.append({"name": f"{row['video']}_{row['segment']}", "video": row["video"], "shard": file,
-                         "start": start, "length": length, "source_start": row["start"],
-                         "source_end": row["end"], "fps": str(rate), "actions": segments.format_actions(actions),
+            rate = target or row.rate
+            rows.append({"name": row.name, "video": row.video, "shard": file,
+                         "start": start, "length": length, "source_start": row.start,
+                         "source_end": row.end, "fps": str(rate), "actions": segments.format_actions(actions),
                          "seconds": segments.format_seconds(actions)})
             speed, acceleration = motion[len(rows) - 1]
             rows[-1].update(speed_m_s=f"{speed:.4g}", acceleration_m_s2=f"{acceleration:.4g}",
@@ -255,7 +254,7 @@ def work(step: Step) -> tuple[dict, dict]:
                 "scores": _percentiles(samples), "smoothing": _smoothing(params, effects),
                 "parameters": {**made_with, "shard": params},
                 "fingerprint": fingerprint}
-    manifest.write_json(partial / "manifest.json", contents)
+    manifest.write_json(partial / shards.MANIFEST, contents)
     manifest.publish(partial, out)
     return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_written"],
             "rate_flags": sum(bool(c) for c in checks)}, {}
@@ -287,6 +286,16 @@ def _percentiles(samples: list[dict]) -> dict:
     return out
 
 
+def sequences(work: Path) -> list[dict[str, str]]:
+    """sequences.csv's rows (``SEQUENCE_COLUMNS``): every sequence written, in the shards' order."""
+    return read_csv(Path(work) / "shards" / "sequences.csv")
+
+
+def contents(work: Path) -> dict:
+    """WORK's shard manifest, of the generation WORK/shards points to now."""
+    return manifest.read_json(Path(work) / "shards" / shards.MANIFEST)
+
+
 def notes(ctx, found: dict) -> list[str]:
     flagged = found["counts"].get("rate_flags", 0)
     return [f"{plural(flagged, 'sequence')} move unlike the rest at their frame rate (a wrong rate?): the rate_check column "
@@ -297,10 +306,10 @@ def verify(folder: str | Path) -> list[str]:
     """Problems found re-hashing the shards against ``manifest.json`` and checking schema and accounting."""
     folder = Path(folder).resolve()  # one generation throughout
     try:
-        contents = manifest.read_json(folder / "manifest.json")
+        contents = manifest.read_json(folder / shards.MANIFEST)
     except FileNotFoundError:
-        return [f"{folder / 'manifest.json'}: not found"]
-    problems = [f"{folder / 'manifest.json'}: names the shard {str(s.get('file'))[:80]!r}: not a plain file name in "
+        return [f"{folder / shards.MANIFEST}: not found"]
+    problems = [f"{folder / shards.MANIFEST}: names the shard {str(s.get('file'))[:80]!r}: not a plain file name in "
                 f"its folder" for s in contents["shards"] if not shards.plain_shard_name(s.get("file"))]
     if problems:
         return problems
@@ -335,10 +344,10 @@ def verify(folder: str | Path) -> list[str]:
     totals = contents["totals"]
     dropped = sum(totals["frames_dropped"].get(r, 0) for r in REASONS)
     if totals["frames_kept"] + dropped != totals["frames_in"]:
-        problems.append(f"{folder / 'manifest.json'}: kept {totals['frames_kept']} + dropped {dropped} "
+        problems.append(f"{folder / shards.MANIFEST}: kept {totals['frames_kept']} + dropped {dropped} "
                         f"!= frames in {totals['frames_in']}")
     written = totals.get("frames_written", totals["frames_kept"])  # they differ when resampled (shard.fps)
     if not problems and (frames != written or sequences != totals["sequences"]):
-        problems.append(f"{folder / 'manifest.json'}: shards hold {frames} frames / {sequences} sequences, "
+        problems.append(f"{folder / shards.MANIFEST}: shards hold {frames} frames / {sequences} sequences, "
                         f"totals say {written} / {totals['sequences']}")
     return problems

@@ -49,6 +49,7 @@ import numpy as np
 from .. import executor, manifest, params as settings
 from ..errors import PrepareError
 from ..executor import default_jobs
+from ..shards import MANIFEST as SHARD_MANIFEST
 from .train import configs
 
 # name: (model, settings beside the paper's trainer settings); each ablation changes one setting
@@ -206,7 +207,7 @@ class Paper:
             if model == "actor-multi" and max(p["curve_actions"]) > model_values["max_actions"]:
                 raise settings.SettingError(f"paper.curve_actions={max(p['curve_actions'])}: must be at most "
                                             f"ACTOR-Multi's max_actions={model_values['max_actions']}")
-        self.data = {s: manifest.read_json(Path(self._shards(s)) / "manifest.json")["fingerprint"]
+        self.data = {s: manifest.read_json(Path(self._shards(s)) / SHARD_MANIFEST)["fingerprint"]
                      for s in ((False, True) if subset_shards else (False,))}
 
     def _shards(self, subset: bool) -> str:

@@ -1,0 +1,51 @@
+"""The house rules the code keeps: each stage's tables are opened by name in the stage that writes them
+alone (every other module reads them through that stage's readers), and functions take few parameters."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PREPARE = Path(__file__).resolve().parent.parent / "prepare"
+
+# A file a stage writes in WORK -> the modules that may name it (the stage; for a format, its module).
+OWNERS = {
+    "videos.csv": {"pipeline/index.py", "pipeline/selection.py"},  # index's listing and filter's accounting
+    "classes.csv": {"pipeline/index.py"},
+    "selection.csv": {"pipeline/selection.py"},
+    "frames.csv": {"pipeline/selection.py"},
+    "actions_dropped.csv": {"pipeline/selection.py"},
+    "sequences.csv": {"pipeline/shard.py"},
+    "manifest.json": {"shards.py"},  # the shard folder's manifest: the shard format's
+    "index.html": {"pipeline/report.py", "report.py"},  # the report's page, and its template
+}
+MAX_PARAMETERS = 8
+# Click commands and the trainer's entry point still take more; this list may only shrink.
+LONG = {"cli.py:_context", "cli.py:run", "cli.py:train", "cli.py:generate", "cli.py:evaluate", "cli.py:command",
+        "rtvae/train.py:train", "rtvae/train.py:_train"}
+
+
+def _modules():
+    for path in sorted(PREPARE.rglob("*.py")):
+        yield path.relative_to(PREPARE).as_posix(), ast.parse(path.read_text(encoding="utf-8"))
+
+
+def test_no_module_names_another_stages_files():
+    named = [f"{module}:{node.lineno} names {node.value}" for module, tree in _modules() for node in ast.walk(tree)
+             if isinstance(node, ast.Constant) and node.value in OWNERS and module not in OWNERS[node.value]]
+    assert not named, "read them through the stage that writes them:\n" + "\n".join(named)
+
+
+def test_no_function_takes_more_than_eight_parameters():
+    found = set()
+    for module, tree in _modules():
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                a = node.args
+                names = [*a.posonlyargs, *a.args, *a.kwonlyargs, *filter(None, [a.vararg, a.kwarg])]
+                if names and names[0].arg in ("self", "cls"):
+                    names = names[1:]
+                if len(names) > MAX_PARAMETERS:
+                    found.add(f"{module}:{node.name}")
+    assert found <= LONG, f"more than {MAX_PARAMETERS} parameters: {sorted(found - LONG)}"
+    assert not LONG - found, f"no longer long, take them off LONG: {sorted(LONG - found)}"
