@@ -4,7 +4,10 @@ alone (every other module reads them through that stage's readers), and function
 from __future__ import annotations
 
 import ast
+import dataclasses
 from pathlib import Path
+
+from prepare.scores import SCORES
 
 PREPARE = Path(__file__).resolve().parent.parent / "prepare"
 
@@ -49,3 +52,30 @@ def test_no_function_takes_more_than_eight_parameters():
                     found.add(f"{module}:{node.name}")
     assert found <= LONG, f"more than {MAX_PARAMETERS} parameters: {sorted(found - LONG)}"
     assert not LONG - found, f"no longer long, take them off LONG: {sorted(LONG - found)}"
+
+
+def _defaults(cls) -> dict:
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+
+
+def test_the_settings_classes_default_to_the_stage_files():
+    """The user-visible defaults are the TOML files in stages/; the dataclasses built from them give the
+    same values when made without them (FilterParams(), ModelConfig(), TrainConfig())."""
+    from prepare import params as settings
+    from prepare.pipeline import parameters
+    from prepare.quality import FilterParams
+    from prepare.rtvae.model import ModelConfig
+    from prepare.rtvae.train import TrainConfig
+    trainer = settings.load_trainer((), {}, None)
+    filter_file = {k: tuple(v) if isinstance(v, list) else v for k, v in parameters()["filter"].items()}
+    for cls, table, elsewhere in [(FilterParams, filter_file, {"version", *(f"max_{s}" for s in SCORES)}),
+                                  (ModelConfig, trainer["model"], set()), (TrainConfig, trainer["train"], set())]:
+        defaults = _defaults(cls)
+        assert {k: defaults[k] for k in defaults.keys() & table.keys()} == \
+            {k: table[k] for k in defaults.keys() & table.keys()}, cls.__name__
+        assert table.keys() - defaults.keys() - elsewhere <= {"classes"}, cls.__name__  # a list: a factory's
+
+
+def test_the_known_datasets_are_the_layout_files():
+    from prepare.layout import DATASETS, MANIFESTS
+    assert set(DATASETS) == {p.name[:-len(".toml")] for p in MANIFESTS.iterdir() if p.name.endswith(".toml")}

@@ -262,15 +262,14 @@ def _draw(dataset: MotionDataset, i: int, rng: np.random.Generator, min_frames: 
 # -- training --------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Schedule:
-    """How the recogniser is trained: its steps, batch size, peak learning rate (one cycle) and seed, and the
-    windows it sees (at most ``num_frames`` of one action, at least ``min_frames``)."""
+    """How the recogniser is trained."""
 
-    steps: int = 300
-    batch_size: int = 16
-    lr: float = 1e-2
-    seed: int = 0
-    num_frames: int = 60
-    min_frames: int = 15
+    steps: int = 300  # optimiser steps
+    batch_size: int = 16  # windows a step
+    lr: float = 1e-2  # the peak of the one-cycle schedule
+    seed: int = 0  # the initial weights, the windows drawn and dropout
+    num_frames: int = 60  # a window holds at most this many frames of one action,
+    min_frames: int = 15  # and at least this many
 
 
 def train_recognizer(shards: str | Path, out: str | Path, schedule: Schedule = Schedule(), device: str = "cpu",
