@@ -557,12 +557,12 @@ def verify(shards, as_json):
               help="Override a model or training setting, e.g. --set model.latent_stats=average --set train.lr=1e-4 "
                    "(repeatable). On --resume: the settings to change on purpose.")
 @device_option
-@click.option("--resume", is_flag=True,
+@click.option("--resume", "start", flag_value="resume",
               help="Continue from OUT/checkpoint.pt exactly where it stopped, with the run's own settings.")
-@click.option("--force", is_flag=True, help="Start again from scratch in an OUT that holds a run (its files are "
-                                            "overwritten); without it such an OUT is refused.")
+@click.option("--force", "start", flag_value="again", help="Start again from scratch in an OUT that holds a run (its "
+                                                           "files are overwritten); without it such an OUT is refused.")
 @_domain_errors
-def train(shards, out, model, steps, config, overrides, device, resume, force):
+def train(shards, out, model, steps, config, overrides, device, start):
     """Train RTVAE-Multi (or an ACTOR baseline) on prepared shards.
 
     Shows a progress bar on a terminal and a log line every log_every steps; Ctrl-C saves a checkpoint.
@@ -573,8 +573,8 @@ def train(shards, out, model, steps, config, overrides, device, resume, force):
     from .rtvae import train as trainer
     _warn_out_of_date(Path(shards).parent)
     try:
-        trainer.train(shards, out, model, steps, list(overrides), device, resume,
-                      say=_say, progress=True, force=force)
+        trainer.train(shards, out, model, [*overrides, *([f"train.steps={steps}"] if steps is not None else [])],
+                      device, start or "new", say=_say, progress=True)
     except trainer.Interrupted as stopped:
         click.echo(str(stopped), err=True)
         raise click.exceptions.Exit(130) from None

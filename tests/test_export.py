@@ -255,7 +255,7 @@ def test_action_names_resolve_to_codes():
 @pytest.fixture(scope="module")
 def checkpoint(shards, tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
-    train(shards, run, "rtvae", 3, TINY + ["timing=spans"], say=lambda _: None)  # it takes frame counts too
+    train(shards, run, "rtvae", TINY + ["timing=spans", "train.steps=3"], say=lambda _: None)  # it takes frame counts too
     return run / "checkpoint.pt"
 
 

@@ -23,9 +23,8 @@ OWNERS = {
     "index.html": {"pipeline/report.py", "report.py"},  # the report's page, and its template
 }
 MAX_PARAMETERS = 8
-# Click commands and the trainer's entry point still take more; this list may only shrink.
-LONG = {"cli.py:_context", "cli.py:run", "cli.py:train", "cli.py:generate", "cli.py:evaluate", "cli.py:command",
-        "rtvae/train.py:train", "rtvae/train.py:_train"}
+# Click commands that still take more; this list may only shrink.
+LONG = {"cli.py:_context", "cli.py:run", "cli.py:generate", "cli.py:evaluate", "cli.py:command"}
 
 
 def _modules():

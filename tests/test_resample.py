@@ -145,9 +145,9 @@ def test_training_on_mixed_rates_says_so_and_on_resampled_shards_does_not(charad
     from prepare.rtvae.train import train
     said = []
     tiny = ["model.d_model=16", "model.ff=16", "model.layers=1", "model.heads=2", "train.batch_size=2"]
-    train(charades_work / "shards", tmp_path / "a", "rtvae", 1, tiny, say=said.append)
+    train(charades_work / "shards", tmp_path / "a", "rtvae", tiny + ["train.steps=1"], say=said.append)
     assert any("warning: the shards mix frame rates (24, 25, 2997/100, 30 fps); the model works at the most common, "
                "29.97 fps" in line for line in said)
     said.clear()
-    train(resampled / "shards", tmp_path / "b", "rtvae", 1, tiny, say=said.append)
+    train(resampled / "shards", tmp_path / "b", "rtvae", tiny + ["train.steps=1"], say=said.append)
     assert not any("mix frame rates" in line for line in said)

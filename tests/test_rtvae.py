@@ -26,7 +26,7 @@ SMALL = {"pose_dim": 72, "num_classes": 10, "d_model": 32, "heads": 2, "ff": 64,
 @pytest.fixture(scope="module")
 def trained(shards, tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
-    train(shards, run, "rtvae", 30, TINY, say=lambda _: None)
+    train(shards, run, "rtvae", TINY + ["train.steps=30"], say=lambda _: None)
     return run / "checkpoint.pt"
 
 
@@ -115,7 +115,7 @@ def test_class_balanced_weights(shards):
 
 @pytest.mark.parametrize("model, extra", VARIANTS, ids=[" ".join([m, *e]) for m, e in VARIANTS])
 def test_training_lowers_the_reconstruction_loss(shards, tmp_path, model, extra):
-    history = train(shards, tmp_path, model, 200, TINY + extra, say=lambda _: None)
+    history = train(shards, tmp_path, model, TINY + extra + ["train.steps=200"], say=lambda _: None)
     first = np.mean([h["rc"] for h in history[:5]])
     last = np.mean([h["rc"] for h in history[-10:]])
     # The loss is in standardised features: predicting the data's mean leaves each feature's variance over
@@ -128,9 +128,10 @@ def test_training_lowers_the_reconstruction_loss(shards, tmp_path, model, extra)
 
 
 def test_resume_continues_exactly(shards, tmp_path):
-    straight = train(shards, tmp_path / "a", "rtvae", 24, TINY, say=lambda _: None)
-    train(shards, tmp_path / "b", "rtvae", 12, TINY, say=lambda _: None)
-    resumed = train(shards, tmp_path / "b", "rtvae", 24, TINY, resume=True, say=lambda _: None)
+    straight = train(shards, tmp_path / "a", "rtvae", TINY + ["train.steps=24"], say=lambda _: None)
+    train(shards, tmp_path / "b", "rtvae", TINY + ["train.steps=12"], say=lambda _: None)
+    resumed = train(shards, tmp_path / "b", "rtvae", TINY + ["train.steps=24"], start="resume",
+                    say=lambda _: None)
     assert resumed[0]["step"] == 13
     assert [h["loss"] for h in resumed] == pytest.approx([h["loss"] for h in straight[12:]], rel=1e-6, abs=1e-9)
     a, b = (torch.load(p / "checkpoint.pt", weights_only=True) for p in (tmp_path / "a", tmp_path / "b"))
@@ -146,7 +147,7 @@ def test_nan_loss_stops_with_a_clear_message(shards, tmp_path, monkeypatch):
 
     monkeypatch.setattr(trainer, "collate", poisoned)
     with pytest.raises(TrainingError, match="step 1: the loss is nan"):
-        train(shards, tmp_path, "rtvae", 5, TINY, say=lambda _: None)
+        train(shards, tmp_path, "rtvae", TINY + ["train.steps=5"], say=lambda _: None)
 
 
 @pytest.mark.parametrize("frames", [10, 5000])
@@ -164,7 +165,7 @@ def test_generation_of_any_length_and_action_count(trained, frames, count):
 @pytest.fixture(scope="module")
 def trained_with_spans(shards, tmp_path_factory):
     run = tmp_path_factory.mktemp("spans")
-    train(shards, run, "rtvae", 30, TINY + ["timing=spans"], say=lambda _: None)
+    train(shards, run, "rtvae", TINY + ["timing=spans", "train.steps=30"], say=lambda _: None)
     return run / "checkpoint.pt"
 
 
@@ -327,9 +328,9 @@ def test_the_decoder_finds_each_actions_frames_itself(tmp_path):
     import toy
 
     folder = toy.write(tmp_path / "toy")
-    train(folder, tmp_path / "run", "rtvae", 500, ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=60",
+    train(folder, tmp_path / "run", "rtvae", ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=60",
           "num_frames=120", "batch_size=16", "lr=3e-3", "warmup=50", "kl_warmup=100", "validate_every=0", "dropout=0",
-          "checkpoint_every=1000", "log_every=100"], say=lambda _: None)
+          "checkpoint_every=1000", "log_every=100", "train.steps=500"], say=lambda _: None)
     net, _ = load(tmp_path / "run" / "checkpoint.pt")
     for order in [(2, 0, 1), (1, 2, 0)]:
         found = []
@@ -374,7 +375,7 @@ def test_class_subset_and_variable_windows(shards, tmp_path):
     rng = np.random.default_rng(0)
     lengths = [len(data.draw(rng)["x"]) for _ in range(200)]
     assert min(lengths) < 40 and max(lengths) == 60 and all(set(l) <= set(data.present) for l in data.labels)
-    train(shards, tmp_path, "rtvae", 2, TINY + ["classes=c097,c151"], say=lambda _: None)
+    train(shards, tmp_path, "rtvae", TINY + ["classes=c097,c151", "train.steps=2"], say=lambda _: None)
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["trained_classes"] == ["c097", "c151"]
     with pytest.raises(PrepareError, match="unknown code c999"):
         MotionDataset(shards, "train", classes=["c999"])
@@ -387,7 +388,7 @@ def test_unknown_action_lists_the_known_ones(trained):
 
 def test_actor_multi_takes_at_most_m_actions(shards, tmp_path):
     assert ModelConfig().max_actions == 8  # the paper: at most 8 actions per sequence
-    train(shards, tmp_path, "actor-multi", 2, TINY + ["max_actions=4"], say=lambda _: None)
+    train(shards, tmp_path, "actor-multi", TINY + ["max_actions=4", "train.steps=2"], say=lambda _: None)
     classes = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["trained_classes"]
     assert gen.generate(tmp_path / "checkpoint.pt", classes[:4], 60)["pose"].shape == (60, 72)
     with pytest.raises(PrepareError, match="at most 4 action"):
@@ -395,7 +396,7 @@ def test_actor_multi_takes_at_most_m_actions(shards, tmp_path):
 
 
 def test_outputs_with_a_body_model(prox_work, prox_raw, tmp_path):
-    train(prox_work / "shards", tmp_path / "run", "rtvae", 5, TINY, say=lambda _: None)
+    train(prox_work / "shards", tmp_path / "run", "rtvae", TINY + ["train.steps=5"], say=lambda _: None)
     checkpoint = tmp_path / "run" / "checkpoint.pt"
     classes = torch.load(checkpoint, weights_only=True)["trained_classes"]
     motion = gen.generate(checkpoint, classes[:2], 20)
@@ -424,8 +425,8 @@ def test_generated_walking_walks(eval_shards, tmp_path):
     shards place the body from them), "walk" travels: its pelvis moves more than half a metre in 200 frames
     of the BVH (the training windows have at most 120: the model makes steps, not positions), and laughing
     stays about where it is."""
-    train(eval_shards, tmp_path, "rtvae", 800, ["d_model=64", "ff=128", "dropout=0", "min_frames=60",
-                                                 "num_frames=120", "lr=2e-3", "balanced=false"], say=lambda _: None)
+    train(eval_shards, tmp_path, "rtvae", ["d_model=64", "ff=128", "dropout=0", "min_frames=60", "num_frames=120",
+                                           "lr=2e-3", "balanced=false", "train.steps=800"], say=lambda _: None)
     walk = [_pelvis_travel(tmp_path / "checkpoint.pt", "c097", seed, tmp_path) for seed in range(3)]
     laugh = [_pelvis_travel(tmp_path / "checkpoint.pt", "c149", seed, tmp_path) for seed in range(3)]
     assert np.median(walk) > 0.5 and np.median(walk) > 3 * np.median(laugh), (walk, laugh)
@@ -474,12 +475,12 @@ def test_train_generate_and_evaluate_commands(shards, tmp_path):
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present: the GPU path runs instead")
 def test_cuda_without_a_device_is_a_clear_error(shards, tmp_path):
     with pytest.raises(PrepareError, match="no CUDA device is available"):
-        train(shards, tmp_path, "rtvae", 1, TINY, device="cuda", say=lambda _: None)
+        train(shards, tmp_path, "rtvae", TINY + ["train.steps=1"], device="cuda", say=lambda _: None)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
 def test_training_and_generation_on_cuda(shards, tmp_path):
-    history = train(shards, tmp_path, "rtvae", 50, TINY, device="cuda", say=lambda _: None)
+    history = train(shards, tmp_path, "rtvae", TINY + ["train.steps=50"], device="cuda", say=lambda _: None)
     assert history[-1]["rc"] < history[0]["rc"]
     classes = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["trained_classes"]
     assert gen.generate(tmp_path / "checkpoint.pt", classes[:3], 500, device="cuda")["pose"].shape == (500, 72)
@@ -500,7 +501,8 @@ def test_a_crafted_checkpoint_is_refused_and_its_payload_does_not_run(trained, t
     state["model_config"] = _RunsACommand(marker)
     torch.save(state, tmp_path / "checkpoint.pt")
     for attempt in (lambda: gen.generate(tmp_path / "checkpoint.pt", ["c097"], 10),
-                    lambda: train(shards_of(trained), tmp_path, "rtvae", 2, TINY, resume=True, say=lambda _: None)):
+                    lambda: train(shards_of(trained), tmp_path, "rtvae", TINY + ["train.steps=2"], start="resume",
+                                  say=lambda _: None)):
         with pytest.raises(PrepareError, match=r"checkpoint.pt: not a readable checkpoint \(UnpicklingError: ") as error:
             attempt()
         assert "\n" not in str(error.value) and not marker.exists()

@@ -76,7 +76,7 @@ def test_a_short_run_keeps_a_checkpoint_a_log_with_validation_and_a_plot(shards,
 def test_validation_only_where_asked_and_the_plot_at_intervals(shards, tmp_path, monkeypatch):
     plotted = []
     monkeypatch.setattr(trainer, "plot_log", lambda log, png: plotted.append(len(rows(log.parent))))
-    train(shards, tmp_path, "rtvae", 7, TINY + ["train.validate_every=3"], say=quiet)
+    train(shards, tmp_path, "rtvae", TINY + ["train.validate_every=3", "train.steps=7"], say=quiet)
     log = rows(tmp_path)
     assert [r["step"] for r in log if r["val_rc"]] == ["3", "6", "7"]  # every 3 steps and at the end
     assert plotted == [3, 6, 7]  # redrawn at each validation, and at the end with every row
@@ -89,7 +89,7 @@ def test_shards_without_a_test_split_train_without_validation(shards, tmp_path):
     index["shards"] = [s for s in index["shards"] if s["split"] != "test"]
     (copy / "manifest.json").write_text(json.dumps(index))
     said = []
-    train(copy, tmp_path / "run", "rtvae", 2, TINY, say=said.append)
+    train(copy, tmp_path / "run", "rtvae", TINY + ["train.steps=2"], say=said.append)
     assert "no validation: these shards have no test split" in said
     assert [r["val_rc"] for r in rows(tmp_path / "run")] == ["", ""]
 
@@ -110,14 +110,14 @@ def _raise():
 
 
 def test_ctrl_c_saves_a_checkpoint_and_the_resumed_run_matches_an_uninterrupted_one(shards, tmp_path, monkeypatch):
-    straight = train(shards, tmp_path / "a", "rtvae", 10, TINY, say=quiet)
+    straight = train(shards, tmp_path / "a", "rtvae", TINY + ["train.steps=10"], say=quiet)
     _interrupt_at(monkeypatch, 6, _raise)  # in step 7, before it changes anything
     with pytest.raises(trainer.Interrupted, match=r"interrupted at step 6 of 10; continue with --resume") as stopped:
-        train(shards, tmp_path / "b", "rtvae", 10, TINY, say=quiet)
+        train(shards, tmp_path / "b", "rtvae", TINY + ["train.steps=10"], say=quiet)
     assert stopped.value.step == 6 and torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["step"] == 6
     assert str(pickle.loads(pickle.dumps(stopped.value))) == str(stopped.value)  # as from a worker process
     monkeypatch.undo()
-    resumed = train(shards, tmp_path / "b", resume=True, say=quiet)  # the run's own model, steps and settings
+    resumed = train(shards, tmp_path / "b", start="resume", say=quiet)  # the run's own model, steps and settings
     assert [h["step"] for h in resumed] == list(range(7, 11))
     assert [h["loss"] for h in resumed] == [h["loss"] for h in straight[6:]]
     assert [r["step"] for r in rows(tmp_path / "b")] == [str(n) for n in range(1, 11)]
@@ -131,10 +131,10 @@ def test_a_run_that_broke_resumes_from_its_last_checkpoint_and_drops_the_later_l
 
     _interrupt_at(monkeypatch, 6, broken)
     with pytest.raises(MemoryError):
-        train(shards, tmp_path, "rtvae", 8, TINY + ["train.checkpoint_every=4"], say=quiet)
+        train(shards, tmp_path, "rtvae", TINY + ["train.checkpoint_every=4", "train.steps=8"], say=quiet)
     assert len(rows(tmp_path)) == 6 and torch.load(tmp_path / "checkpoint.pt", weights_only=True)["step"] == 4
     monkeypatch.undo()
-    resumed = train(shards, tmp_path, resume=True, say=quiet)
+    resumed = train(shards, tmp_path, start="resume", say=quiet)
     assert [r["step"] for r in rows(tmp_path)] == [str(n) for n in range(1, 9)]
     assert [float(r["loss"]) for r in rows(tmp_path)[4:]] == pytest.approx([h["loss"] for h in resumed], rel=1e-5)
 
@@ -155,7 +155,7 @@ def test_ctrl_c_lets_the_step_finish_and_the_command_exits_130(shards, tmp_path,
 
 
 def test_resume_refuses_a_changed_setting_by_name_unless_it_is_set(shards, tmp_path):
-    train(shards, tmp_path, "rtvae", 3, TINY, say=quiet)
+    train(shards, tmp_path, "rtvae", TINY + ["train.steps=3"], say=quiet)
     result = invoke("train", "--shards", shards, "--out", tmp_path, "--resume", "--model", "actor")
     assert result.exit_code == 1 and result.output.strip().count("\n") == 0, result.output
     assert "model.model 'rtvae' -> 'actor'" in result.output and "--set" in result.output
@@ -169,7 +169,7 @@ def test_resume_refuses_a_changed_setting_by_name_unless_it_is_set(shards, tmp_p
     changes = json.loads((tmp_path / "config.json").read_text())["changes"]  # ... and is recorded
     assert changes == [{"step": 3, "model.dropout": [0.1, 0.2], "train.steps": [3, 5], "train.lr": [3e-3, 1e-3]}]
     with pytest.raises(PrepareError, match=r"do not fit model.d_model 32 -> 64"):
-        train(shards, tmp_path, steps=6, overrides=["model.d_model=64"], resume=True, say=quiet)
+        train(shards, tmp_path, overrides=["model.d_model=64", "train.steps=6"], start="resume", say=quiet)
 
 
 def test_tensorboard_events_when_it_is_importable(shards, tmp_path, monkeypatch):
@@ -190,9 +190,9 @@ def test_tensorboard_events_when_it_is_importable(shards, tmp_path, monkeypatch)
 
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=Writer))
     said = []
-    train(shards, tmp_path, "rtvae", 2, TINY + ["train.validate_every=2"], say=said.append)
+    train(shards, tmp_path, "rtvae", TINY + ["train.validate_every=2", "train.steps=2"], say=said.append)
     assert not [line for line in said if "TensorBoard" in line]
-    train(shards, tmp_path, "rtvae", 3, TINY, resume=True, say=quiet)
+    train(shards, tmp_path, "rtvae", TINY + ["train.steps=3"], start="resume", say=quiet)
     assert written[0] == ("open", str(tmp_path / "tensorboard"), 0)
     assert ("val_rc", 2) in written and ("val_rc", 1) not in written and ("steps_per_s", 1) in written
     assert ("open", str(tmp_path / "tensorboard"), 2) in written and written[-1] == ("close",)  # resumed at 2
@@ -202,7 +202,7 @@ def test_tensorboard_events_when_it_is_importable(shards, tmp_path, monkeypatch)
 def test_a_missing_tensorboard_is_said_once(shards, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import fails
     said = []
-    train(shards, tmp_path, "rtvae", 2, TINY, say=said.append)
+    train(shards, tmp_path, "rtvae", TINY + ["train.steps=2"], say=said.append)
     assert [line for line in said if "TensorBoard" in line] == [
         f"no TensorBoard events (tensorboard is not installed; `pip install tensorboard` adds them): the log is "
         f"{tmp_path / 'log.csv'} and {tmp_path / 'loss.png'}"]
@@ -216,12 +216,12 @@ def test_a_progress_bar_on_a_terminal(shards, tmp_path, monkeypatch):
 
     screen = Terminal()
     monkeypatch.setattr(sys, "stderr", screen)
-    train(shards, tmp_path, "rtvae", 4, TINY, say=quiet, progress=True)
+    train(shards, tmp_path, "rtvae", TINY + ["train.steps=4"], say=quiet, progress=True)
     bar = screen.getvalue()
     assert "4/4 [" in bar and ("step/s" in bar or "s/step" in bar)  # the rate, whichever way round tqdm shows it
     quiet_screen = Terminal()
     monkeypatch.setattr(sys, "stderr", quiet_screen)
-    train(shards, tmp_path / "b", "rtvae", 2, TINY, say=quiet)  # the library is quiet unless asked
+    train(shards, tmp_path / "b", "rtvae", TINY + ["train.steps=2"], say=quiet)  # the library is quiet unless asked
     assert quiet_screen.getvalue() == ""
 
 
@@ -240,7 +240,7 @@ def test_device_auto_is_the_cpu_here_and_cuda_is_one_line(shards, tmp_path):
 
 
 def test_an_out_that_holds_a_run_is_refused_unless_resumed_or_forced(shards, tmp_path):
-    train(shards, tmp_path, "rtvae", 2, TINY, say=quiet)
+    train(shards, tmp_path, "rtvae", TINY + ["train.steps=2"], say=quiet)
     before = (tmp_path / "checkpoint.pt").read_bytes()
     result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 3, *sets(TINY))
     assert result.exit_code == 1 and result.output.count("\n") == 1, result.output

@@ -172,7 +172,8 @@ def _train(job: dict) -> str:
             train_recognizer(job["shards"], folder, Schedule(steps=job["steps"], num_frames=job["frames"]),
                              job["device"], say=lambda m: None)
         else:
-            train(job["shards"], folder, job["model"], job["steps"], job["overrides"], job["device"], say=lambda m: None)
+            train(job["shards"], folder, job["model"], [*job["overrides"], f"train.steps={job['steps']}"], job["device"],
+                  say=lambda m: None)
     manifest.write_json(folder / DONE, job["made_from"])
     return f"{job['name']} ({time.perf_counter() - started:.0f} s)"
 

@@ -219,35 +219,43 @@ def _stop_between_steps():
             signal.signal(signum, defaults[signum])
 
 
-def train(shards: str | Path, out: str | Path, model: str | None = None, steps: int | None = None,
-          overrides: list[str] = (), device: str = "cpu", resume: bool = False,
-          say: Callable[[str], None] = print, progress: bool = False, force: bool = False) -> list[dict]:
+STARTS = ("new", "resume", "again")  # a run into a fresh folder, continued from its checkpoint, or begun again
+
+
+def train(shards: str | Path, out: str | Path, model: str | None = None, overrides: list[str] = (),
+          device: str = "cpu", start: str = "new", say: Callable[[str], None] = print,
+          progress: bool = False) -> list[dict]:
     """Train and return this call's log rows (step, loss, rc, kl, lr, steps_per_s, val_rc, seconds).
 
-    ``model`` and ``steps`` default to stages/train.toml's, or on ``resume`` to the run's own settings,
-    which ``overrides`` (``--set``) change on purpose. ``progress``: a progress bar on stderr when it is
-    a terminal. Ctrl-C saves a checkpoint and raises ``Interrupted``. A folder that holds a run is
-    trained into again only on ``resume`` (continue it) or ``force`` (start it again).
+    ``model`` and every setting default to stages/train.toml's, or when ``start`` is "resume" to the run's
+    own, which ``overrides`` (``--set``: ``train.steps=N`` goes that far) change on purpose. ``progress``: a
+    progress bar on stderr when it is a terminal. Ctrl-C saves a checkpoint and raises ``Interrupted``. A
+    folder that holds a run is trained into again only to "resume" it or to begin it "again".
     """
+    if start not in STARTS:
+        raise ValueError(f"start={start!r}: one of {', '.join(STARTS)}")
     out = Path(out)
     device = pick_device(device)
-    state, changes = None, {}
-    if resume:
+    resumed = None
+    if start == "resume":
         if not (out / CHECKPOINT).exists():
             raise PrepareError(out / CHECKPOINT, "no checkpoint to resume from")
         state = read_checkpoint(out / CHECKPOINT)
-        model_values, cfg, changes = resumed_configs(out / CHECKPOINT, state, model, list(overrides), steps)
+        model_values, cfg, changes = resumed_configs(out / CHECKPOINT, state, model, list(overrides))
+        resumed = (state, changes)
     else:
-        model_values, cfg = configs(model, list(overrides), steps)  # a bad setting fails before any work
-        if (out / CHECKPOINT).exists() and not force:
+        model_values, cfg = configs(model, list(overrides))  # a bad setting fails before any work
+        if (out / CHECKPOINT).exists() and start != "again":
             raise PrepareError(out, "already holds a run (checkpoint.pt); --resume continues it, --force starts it "
                                     "again from scratch (or give another --out)")
     with torch_threads(cfg.threads):
-        return _train(shards, out, model_values, cfg, device, state, changes, say, progress)
+        return _train(shards, out, model_values, cfg, device, resumed, say, progress)
 
 
-def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str, state: dict | None,
-           changes: dict, say, progress: bool) -> list[dict]:
+def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
+           resumed: tuple[dict, dict] | None, say, progress: bool) -> list[dict]:
+    """Train in ``out``; ``resumed``: the checkpoint's state and the settings changed on purpose, or None."""
+    state, changes = resumed or (None, {})
     dataset = dataset_for(shards, "train", ModelConfig(**{**model_values, "num_classes": 1}), dataclasses.asdict(cfg))
     model_cfg = ModelConfig(**{**model_values, "pose_dim": dataset.pose_dim, "num_classes": len(dataset.classes)})
     validation, note = _validation_set(shards, dataset, model_cfg, cfg)
