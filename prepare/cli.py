@@ -6,11 +6,13 @@ Exit codes: 0 success; 1 a domain error (one line naming the file and the proble
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import json
 import logging
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
@@ -50,15 +52,15 @@ def _domain_errors(fn):
     return wrapper
 
 
-def _context(work, overrides, jobs=None, force=False, body_models=None, config=None, scheduler=None, raw=None,
-             stage=None, keep=True):
+def _context(how: StageOptions, body_models=None, raw=None, stage=None, keep=True):
     """The run's context; ``stage``: a single-stage command, which refuses a --set of another stage (that
     stage's outputs are read as they were made, so the setting would apply nowhere). The settings start from
     those WORK keeps (``WORK/params.toml``), and are kept there when ``keep``: saying which changed."""
     from .executor import backend, default_jobs
     from .params import KEPT, keep as keep_settings
     from .pipeline import Context, parameters
-    params = parameters(overrides, config, work)  # every value checked first
+    work, overrides, scheduler = how.work, how.overrides, how.scheduler
+    params = parameters(overrides, how.config, work)  # every value checked first
     for text in overrides if stage else ():
         other = split_setting(text)[0].partition(".")[0]
         if other != stage:
@@ -70,7 +72,7 @@ def _context(work, overrides, jobs=None, force=False, body_models=None, config=N
                    err=True)
     if scheduler:  # workers elsewhere resolve paths against their own folder: give them absolute ones
         work, body_models = Path(work).resolve(), body_models and os.path.abspath(body_models)
-    ctx = Context(Path(work), params, jobs or default_jobs(), force, body_models,
+    ctx = Context(Path(work), params, how.jobs or default_jobs(), how.force, body_models,
                   say=_say, scheduler=scheduler)
     # the command's per-video work runs on Dask, or on one process pool, until it ends
     shared = ctx.shared_folders(raw) if scheduler else ()
@@ -136,11 +138,51 @@ config_option = click.option("--config", type=click.Path(exists=True, dir_okay=F
                                    "--set wins over it. `prepare params` shows what is resolved.")
 
 
-def stage_options(fn):
-    """The options every stage command shares."""
-    for option in (force_option, scheduler_option, jobs_option, set_option, config_option, work_option):
-        fn = option(fn)
-    return fn
+def grouped(name: str, make, *options):
+    """Click ``options`` handed to the command as one value, ``make(**their values)``, under ``name``."""
+    def probe():
+        pass
+    for option in options:
+        option(probe)
+    keys = {p.name for p in probe.__click_params__}
+
+    def decorate(fn):
+        @functools.wraps(fn)
+        def command(**values):
+            mine = {k: values.pop(k) for k in keys}
+            return fn(**values, **{name: make(**mine)})
+        for option in reversed(options):  # listed in --help in the order given
+            command = option(command)
+        return command
+    return decorate
+
+
+@dataclass(frozen=True)
+class StageOptions:
+    """What every stage command is told: its WORK, the settings (--config, then each --set), how to run the
+    per-video work (--jobs, --scheduler) and whether to redo it (--force)."""
+
+    work: Path
+    config: Path | dict | None  # a file, or the tables a recipe gives
+    overrides: tuple[str, ...]
+    jobs: int | None
+    scheduler: str | None
+    force: bool
+
+
+@dataclass(frozen=True)
+class Output:
+    """Where `generate` writes: the motion (a file, or a folder of meshes) in a format, a preview animation,
+    and the body models a mesh or the joints need."""
+
+    out: Path
+    fmt: str | None
+    preview: Path | None
+    body_models: str | None
+
+
+stage_options = grouped("how", StageOptions, work_option, config_option, set_option, jobs_option, scheduler_option,
+                        force_option)
 
 
 SECTIONS = (("Prepare a dataset (in pipeline order)", ("sample", "index", "extract", "filter", "shard", "report", "run")),
@@ -294,11 +336,10 @@ def sample(dataset, out, videos, seconds, seed, profile, jobs):
 @raw_option
 @stage_options
 @_domain_errors
-def index(dataset, raw, work, config, overrides, jobs, scheduler, force):
+def index(dataset, raw, how):
     """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
     from .pipeline import run as run_stage
-    _report(run_stage(_context(work, overrides, jobs, force, config=config, scheduler=scheduler, raw=raw,
-                               stage="index"), "index", dataset, raw), work)
+    _report(run_stage(_context(how, raw=raw, stage="index"), "index", dataset, raw), how.work)
 
 
 dry_run_option = click.option("--dry-run", is_flag=True,
@@ -313,9 +354,9 @@ def _stage_command(name, doc, dry_run=False):
     @stage_options
     @body_option
     @_domain_errors
-    def command(work, config, overrides, jobs, scheduler, force, body_models, dry_run=False, plot=None):
+    def command(how, body_models, dry_run=False, plot=None):
         from .pipeline import run as run_stage
-        ctx = _context(work, overrides, jobs, force, body_models, config, scheduler, stage=name, keep=not dry_run)
+        ctx = _context(how, body_models, stage=name, keep=not dry_run)
         if plot is not None and not dry_run:
             raise click.UsageError("--plot goes with --dry-run")
         if dry_run:
@@ -325,10 +366,10 @@ def _stage_command(name, doc, dry_run=False):
             click.echo(summary.dry_run(counts, limits))
             if plot is not None:
                 from . import report
-                report.dry_run(ctx.upstream(name)["counts"], counts, plot, " ".join(overrides) or "the same settings")
+                report.dry_run(ctx.upstream(name)["counts"], counts, plot, " ".join(how.overrides) or "the same settings")
                 click.echo(f"plot: {plot}", err=True)
             return
-        _report(run_stage(ctx, name), work)
+        _report(run_stage(ctx, name), how.work)
     return plot_option(dry_run_option(command)) if dry_run else command
 
 
@@ -352,7 +393,7 @@ _stage_command("report", "Write the filtered-frame report: WORK/reports/index.ht
               help="Rebuild the dataset a recipe describes (`prepare recipe`): its layout and settings, after "
                    "checking RAW against its fingerprints; the shards are then compared with its sha256s.")
 @_domain_errors
-def run(dataset, raw, work, config, overrides, jobs, scheduler, force, body_models, until, no_report, recipe):
+def run(dataset, raw, how, body_models, until, no_report, recipe):
     """Run every stage: index, extract, filter, shard, report.
 
     Each stage does no work when its inputs and settings are unchanged.
@@ -361,26 +402,26 @@ def run(dataset, raw, work, config, overrides, jobs, scheduler, force, body_mode
     from . import recipe as recipes
     from .executor import default_jobs
     from .pipeline import BY_NAME, run_all
-    wanted = None
+    wanted, work = None, how.work
     if recipe is not None:
-        if config is not None:
+        if how.config is not None:
             raise click.UsageError("--recipe gives every setting; leave --config out")
         wanted = recipes.read(recipe)
-        raised = recipes.raised_cap(wanted, overrides)
+        raised = recipes.raised_cap(wanted, how.overrides)
         if raised:
             raise PrepareError(recipe, raised)
         dataset = dataset or wanted["dataset"]
         if dataset != wanted["dataset"]:
             raise click.UsageError(f"--dataset {dataset}: the recipe is of {wanted['dataset']}")
-        differs = recipes.check(wanted, raw, jobs or default_jobs())
+        differs = recipes.check(wanted, raw, how.jobs or default_jobs())
         if differs:
             for line in differs:
                 click.echo(line, err=True)
             raise click.ClickException(f"RAW differs from the recipe in {len(differs)} inputs (above); nothing was run")
-        config = recipes.parameters(wanted)
+        how = dataclasses.replace(how, config=recipes.parameters(wanted))
     elif dataset is None:
         raise click.UsageError("Missing option '--dataset' (or give --recipe).")
-    ctx = _context(work, overrides, jobs, force, body_models, config, scheduler, raw)
+    ctx = _context(how, body_models, raw)
     with _run_log(work):
         results = run_all(ctx, dataset, raw, "shard" if no_report else until)
         if results[-1].stage == "report":
@@ -440,7 +481,7 @@ def status(work, dataset, raw, config, overrides, as_json):
     dataset, raw = dataset or held.get("dataset"), raw or held.get("raw")
     if not dataset or not raw:
         raise click.UsageError(f"{work} holds no complete index: give --dataset and --raw")
-    found = judge(_context(work, overrides, config=config, keep=False), dataset, raw)
+    found = judge(_context(StageOptions(work, config, overrides, None, None, False), keep=False), dataset, raw)
     if as_json:
         click.echo(json.dumps({"work": str(work), "dataset": dataset, "raw": str(raw), "stages": [
             {"stage": name, "up_to_date": reason is None, "why": reason} for name, reason in found]}, indent=2))
@@ -595,19 +636,21 @@ def train(shards, out, model, steps, config, overrides, device, start):
 @click.option("--chunk", type=click.IntRange(min=1), default=64, show_default=True,
               help="RTVAE: frames decoded per step of the recurrence (memory stays constant whatever --frames). "
                    "The ACTOR models decode all frames at once and take no frame counts.")
-@click.option("--out", required=True, type=click.Path(path_type=Path),
-              help="FILE.npz (camera coordinates, as the shards), FILE.amass.npz (AMASS, Z-up), FILE.bvh (Y-up), "
-                   "FILE.npy (SMPL joint positions, Y-up), FILE.zip (a PLY mesh per frame, Y-up; needs a body "
-                   "model), or a folder with --format mesh.")
-@click.option("--format", "fmt", type=click.Choice(["npz", "amass", "bvh", "joints", "mesh"]), default=None,
-              help="Output format [default: from the file name].")
-@click.option("--preview", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write a skeleton animation, FILE.mp4 or FILE.gif, with each frame's action written on it.")
+@grouped("to", Output,
+         click.option("--out", required=True, type=click.Path(path_type=Path),
+                      help="FILE.npz (camera coordinates, as the shards), FILE.amass.npz (AMASS, Z-up), FILE.bvh "
+                           "(Y-up), FILE.npy (SMPL joint positions, Y-up), FILE.zip (a PLY mesh per frame, Y-up; needs "
+                           "a body model), or a folder with --format mesh."),
+         click.option("--format", "fmt", type=click.Choice(["npz", "amass", "bvh", "joints", "mesh"]), default=None,
+                      help="Output format [default: from the file name]."),
+         click.option("--preview", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                      help="Also write a skeleton animation, FILE.mp4 or FILE.gif, with each frame's action written "
+                           "on it."),
+         body_option)
 @click.option("--seed", type=int, default=0, show_default=True)
 @device_option
-@body_option
 @_domain_errors
-def generate(checkpoint, actions, frames, chunk, out, fmt, preview, seed, device, body_models):
+def generate(checkpoint, actions, frames, chunk, to, seed, device):
     """Generate motion for an ordered list of actions and any number of frames.
 
     Example: prepare generate --checkpoint build/runs/sample/checkpoint.pt --actions c097:120,c151 --frames 300
@@ -615,7 +658,8 @@ def generate(checkpoint, actions, frames, chunk, out, fmt, preview, seed, device
     """
     from . import export
     from .rtvae import generate as gen
-    fmt = export.format_for(out, fmt)
+    out, preview, body_models = to.out, to.preview, to.body_models
+    fmt = export.format_for(out, to.fmt)
     targets = [out] if fmt != "mesh" or out.suffix.lower() == ".zip" else []
     if preview is not None:
         export.check_preview(preview)
@@ -668,29 +712,31 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
                    "diversity, multimodality, semantic consistency). Without it: the reconstruction error.")
 @click.option("--split", type=click.Choice(["train", "test"]), default="test", show_default=True,
               help="Without --recognizer: which split to evaluate on.")
-@click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True,
-              help="With --recognizer: the length of the generated sequences (the conditioning windows').")
-@click.option("--repetitions", type=click.IntRange(min=1), default=20, show_default=True,
-              help="With --recognizer: generations per window; metrics are mean ± 1.96 sigma / sqrt(repetitions).")
-@click.option("--match", type=click.Choice(["ordered", "set"]), default="ordered", show_default=True,
-              help="With --recognizer: semantic consistency wants the label lists equal in order, or as sets.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
-              help="With --recognizer: the seed of the generations and of the metrics' random pairs.")
-@click.option("--timing", type=click.Choice(["untimed", "timed"]), default="untimed", show_default=True,
-              help="With --recognizer: untimed, the paper's setting (the generator gets the labels and the length; "
-                   "segments are found by aligning the recogniser's per-frame scores), or timed (each action's "
-                   "frames given; only for a model trained with model.timing=spans).")
-@click.option("--latents", type=click.Choice(["prior", "posterior"]), default="prior", show_default=True,
-              help="With --recognizer: generate from the prior, or decode the posterior mean of each real window "
-                   "(the reference that generation is compared against).")
-@click.option("--min-segment", type=click.IntRange(min=1), default=15, show_default=True,
-              help="With --recognizer: the shortest action segment, in frames, that is scored.")
+@grouped("asked", dict,  # the protocol's options, as evaluate() takes them
+         click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True,
+                      help="With --recognizer: the length of the generated sequences (the conditioning windows')."),
+         click.option("--repetitions", type=click.IntRange(min=1), default=20, show_default=True,
+                      help="With --recognizer: generations per window; metrics are mean ± 1.96 sigma / "
+                           "sqrt(repetitions)."),
+         click.option("--match", type=click.Choice(["ordered", "set"]), default="ordered", show_default=True,
+                      help="With --recognizer: semantic consistency wants the label lists equal in order, or as "
+                           "sets."),
+         click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+                      help="With --recognizer: the seed of the generations and of the metrics' random pairs."),
+         click.option("--timing", type=click.Choice(["untimed", "timed"]), default="untimed", show_default=True,
+                      help="With --recognizer: untimed, the paper's setting (the generator gets the labels and the "
+                           "length; segments are found by aligning the recogniser's per-frame scores), or timed "
+                           "(each action's frames given; only for a model trained with model.timing=spans)."),
+         click.option("--latents", type=click.Choice(["prior", "posterior"]), default="prior", show_default=True,
+                      help="With --recognizer: generate from the prior, or decode the posterior mean of each real "
+                           "window (the reference that generation is compared against)."),
+         click.option("--min-segment", type=click.IntRange(min=1), default=15, show_default=True,
+                      help="With --recognizer: the shortest action segment, in frames, that is scored."))
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the results to this JSON file.")
 @device_option
 @_domain_errors
-def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, seed, timing, latents, min_segment,
-             json_path, device):
+def evaluate(checkpoint, shards, recognizer, split, asked, json_path, device):
     """Score a trained generator: the paper's metrics with --recognizer, else its reconstruction error
     (the MSE of standardised features, as the loss).
 
@@ -704,9 +750,7 @@ def evaluate(checkpoint, shards, recognizer, split, frames, repetitions, match, 
                    f"(standardised features) on {result['sequences']} {split} sequences")
     else:
         from .rtvae import evaluate as protocol
-        result = protocol.evaluate(checkpoint, recognizer, shards, frames, device, repetitions=repetitions, seed=seed,
-                                   match=match, timing=timing, latents=latents, min_segment=min_segment,
-                                   say=_say)
+        result = protocol.evaluate(checkpoint, recognizer, shards, device=device, say=_say, **asked)
         click.echo(protocol.format_results(result))
     if json_path is not None:
         from .manifest import write_json

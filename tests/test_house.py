@@ -23,8 +23,6 @@ OWNERS = {
     "index.html": {"pipeline/report.py", "report.py"},  # the report's page, and its template
 }
 MAX_PARAMETERS = 8
-# Click commands that still take more; this list may only shrink.
-LONG = {"cli.py:_context", "cli.py:run", "cli.py:generate", "cli.py:evaluate", "cli.py:command"}
 
 
 def _modules():
@@ -39,7 +37,7 @@ def test_no_module_names_another_stages_files():
 
 
 def test_no_function_takes_more_than_eight_parameters():
-    found = set()
+    found = []
     for module, tree in _modules():
         for node in ast.walk(tree):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
@@ -48,9 +46,8 @@ def test_no_function_takes_more_than_eight_parameters():
                 if names and names[0].arg in ("self", "cls"):
                     names = names[1:]
                 if len(names) > MAX_PARAMETERS:
-                    found.add(f"{module}:{node.name}")
-    assert found <= LONG, f"more than {MAX_PARAMETERS} parameters: {sorted(found - LONG)}"
-    assert not LONG - found, f"no longer long, take them off LONG: {sorted(LONG - found)}"
+                    found.append(f"{module}:{node.lineno} {node.name} takes {len(names)}")
+    assert not found, f"more than {MAX_PARAMETERS} parameters (group them): {found}"
 
 
 def _defaults(cls) -> dict:
