@@ -60,19 +60,30 @@ class BodyModel:
                                           ext=path.suffix[1:])
             except (KeyError, ValueError, OSError, RuntimeError) as exc:
                 raise PrepareError(path, f"not a usable {model_type.upper()} model ({exc})") from None
-        self.to_body_25 = torch.as_tensor(TO_BODY_25[model_type])
+        self.to_body_25 = np.asarray(TO_BODY_25[model_type])
 
-    def joints(self, params: dict[str, np.ndarray], chunk: int = 1024) -> np.ndarray:
-        """BODY_25 joints (F, 25, 3) of (F, k) parameter arrays."""
+    def all_joints(self, params: dict[str, np.ndarray], chunk: int = 1024) -> np.ndarray:
+        """Every joint the model outputs (F, J, 3) of (F, k) parameter arrays, in its own order (the pelvis
+        first); (0, 0, 3) for no frame."""
         torch = self._torch
         frames = len(params["global_orient"])
         params = self._complete(params, frames)
-        body25 = [np.zeros((0, 25, 3), np.float32)]
+        out = []
         with torch.no_grad():
             for start in range(0, frames, chunk):
                 batch = {k: torch.as_tensor(np.asarray(v[start:start + chunk], np.float32)) for k, v in params.items()}
-                body25.append(self.model(**batch, return_verts=False).joints[:, self.to_body_25].numpy())
-        return np.concatenate(body25)
+                out.append(self.model(**batch, return_verts=False).joints.numpy())
+        return np.concatenate(out) if out else np.zeros((0, 0, 3), np.float32)
+
+    def joints(self, params: dict[str, np.ndarray], chunk: int = 1024) -> np.ndarray:
+        """BODY_25 joints (F, 25, 3) of (F, k) parameter arrays."""
+        found = self.all_joints(params, chunk)
+        return found[:, self.to_body_25] if len(found) else np.zeros((0, 25, 3), np.float32)
+
+    def rest_pelvis(self, betas: np.ndarray) -> np.ndarray:
+        """(N, 3) the pelvis at zero pose and translation of each shape ``betas`` (N, B): where the root
+        rotation turns the body about."""
+        return self.all_joints({"global_orient": np.zeros((len(betas), 3), np.float32), "betas": betas})[:, 0]
 
     def _complete(self, params: dict[str, np.ndarray], frames: int) -> dict[str, np.ndarray]:
         """Every input smplx needs, zeros where not given (smplx would broadcast a batch of one)."""

@@ -12,7 +12,6 @@ assumption (WHAM's demo, CLIFF), a field of view of about 53 degrees across the 
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from .joints import BODY_25_FLIP
@@ -56,14 +55,6 @@ def pinhole(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray | No
                 y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
     fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
     return np.stack([fx * x + cx, fy * y + cy], axis=-1)
-
-
-def pinhole_opencv(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
-    """The same projection through ``cv2.projectPoints`` (one call per frame; the reference)."""
-    dist = np.zeros(5) if dist is None else np.asarray(dist, float)
-    flat = points.reshape(-1, 3).astype(np.float64)
-    uv, _ = cv2.projectPoints(flat, np.zeros(3), np.zeros(3), camera_matrix.astype(np.float64), dist)
-    return uv.reshape(points.shape[:-1] + (2,))
 
 
 def pinhole_pixels_per_metre(depth: np.ndarray, focal: float) -> np.ndarray:

@@ -131,8 +131,9 @@ def _trainer_config(ctx, param, value):
 
 device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
                              callback=_device, help="auto: cuda when a CUDA device is available, else cpu.")
-shards_option = click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
-                              help="A shards folder (with manifest.json), e.g. WORK/shards.")
+def shards_option(help: str = "A shards folder (with manifest.json), e.g. WORK/shards."):
+    return click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+                        help=help)
 config_option = click.option("--config", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
                               help="A TOML file of stage settings, one table per stage ([filter] tau = 1.5); "
                                    "--set wins over it. `prepare params` shows what is resolved.")
@@ -557,7 +558,7 @@ def params(stage, config, overrides, work, as_json):
 
 
 @main.command()
-@shards_option
+@shards_option()
 @click.option("--json", "as_json", is_flag=True, help="One JSON object: whether the shards match, and each problem.")
 @_domain_errors
 def verify(shards, as_json):
@@ -580,8 +581,7 @@ def verify(shards, as_json):
 
 
 @main.command()
-@click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="A shards folder (with manifest.json), e.g. WORK/shards.")
+@shards_option()
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="The run folder: config.json, checkpoint.pt, log.csv, loss.png (and tensorboard/ when "
                    "TensorBoard is installed).")
@@ -679,8 +679,7 @@ def generate(checkpoint, actions, frames, chunk, to, seed, device):
 
 
 @main.command("train-recognizer")
-@click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="A shards folder (with manifest.json): trained on its train split, scored on its test split.")
+@shards_option("A shards folder (with manifest.json): trained on its train split, scored on its test split.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="The run folder: recognizer.pt and recognizer.json (its accuracies).")
 @click.option("--steps", type=click.IntRange(min=1), default=1000, show_default=True, help="Optimiser steps.")
@@ -705,8 +704,7 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
 @main.command()
 @click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="RUN/checkpoint.pt written by `prepare train`.")
-@click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="A shards folder with the classes the checkpoint knows.")
+@shards_option("A shards folder with the classes the checkpoint knows.")
 @click.option("--recognizer", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="RUN/recognizer.pt from `prepare train-recognizer`: run the paper's metrics (accuracy, FID, "
                    "diversity, multimodality, semantic consistency). Without it: the reconstruction error.")
@@ -758,8 +756,7 @@ def evaluate(checkpoint, shards, recognizer, split, asked, json_path, device):
 
 
 @main.command()
-@click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="The shard set every model is trained and scored on (e.g. the PROX evaluation sample's).")
+@shards_option("The shard set every model is trained and scored on (e.g. the PROX evaluation sample's).")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="The report folder: table2-6.md/.csv, figure5.png, report.md, and runs/ (resumable).")
 @click.option("--subset-shards", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,

@@ -143,25 +143,10 @@ def model_params(motion: dict) -> dict:
     return params
 
 
-def model_joints(model, params: dict, chunk: int = 1024) -> np.ndarray:
-    """Every joint the body model outputs (N, J, 3), in the model's own order (SMPL's first)."""
-    import torch
-    frames = len(params["global_orient"])
-    full = model._complete(params, frames)
-    out = []
-    with torch.no_grad():
-        for start in range(0, frames, chunk):
-            batch = {k: torch.as_tensor(np.asarray(v[start:start + chunk], np.float32)) for k, v in full.items()}
-            out.append(model.model(**batch, return_verts=False).joints.numpy())
-    return np.concatenate(out) if out else np.zeros((0, 0, 3), np.float32)
-
-
 def rest_pelvis(model, motion: dict) -> np.ndarray:
     """The body model's pelvis at zero pose and translation (for the motion's shape)."""
-    zero = {k: np.zeros_like(v[:1]) for k, v in model_params(motion).items() if k != "betas"}
-    if "betas" in motion:
-        zero["betas"] = np.asarray(motion["betas"], np.float32)[None]
-    return model_joints(model, zero)[0, 0].astype(np.float64)
+    betas = np.asarray(motion["betas"], np.float32)[None] if "betas" in motion else np.zeros((1, 10), np.float32)
+    return model.rest_pelvis(betas)[0].astype(np.float64)
 
 
 @dataclass
@@ -186,7 +171,7 @@ def body_of(motion: dict, models=None) -> Body:
         return Body(joints, joints, SMPL_FEET, np.zeros(3), "the SMPL rest skeleton (approximate bone lengths)",
                     missing=why)
     from .body import TO_BODY_25
-    everything = model_joints(model, model_params(motion))
+    everything = model.all_joints(model_params(motion))
     return Body(everything[:, :count], everything[:, list(TO_BODY_25[motion["body_model"]])], BODY_25_FEET,
                 rest_pelvis(model, motion), f"the {motion['body_model'].upper()} body model", model)
 

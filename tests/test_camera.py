@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -5,13 +6,21 @@ from prepare import camera
 from prepare.joints import BODY_25
 
 
+def _opencv(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
+    """The projection through ``cv2.projectPoints``: the reference."""
+    dist = np.zeros(5) if dist is None else np.asarray(dist, float)
+    uv, _ = cv2.projectPoints(points.reshape(-1, 3).astype(np.float64), np.zeros(3), np.zeros(3),
+                              camera_matrix.astype(np.float64), dist)
+    return uv.reshape(points.shape[:-1] + (2,))
+
+
 def test_numpy_pinhole_with_distortion_agrees_with_opencv():
     rng = np.random.default_rng(0)
     points = np.column_stack([rng.uniform(-1, 1, (500, 2)), rng.uniform(1.5, 6, 500)]).reshape(20, 25, 3)
     matrix = np.array([[1060.53, 0, 951.3], [0, 1060.39, 536.77], [0, 0, 1]])
     dist = np.array([0.05, -0.02, 0.001, -0.0005, 0.003])
-    assert np.abs(camera.pinhole(points, matrix, dist) - camera.pinhole_opencv(points, matrix, dist)).max() < 1e-6
-    assert np.abs(camera.pinhole(points, matrix) - camera.pinhole_opencv(points, matrix)).max() < 1e-6
+    assert np.abs(camera.pinhole(points, matrix, dist) - _opencv(points, matrix, dist)).max() < 1e-6
+    assert np.abs(camera.pinhole(points, matrix) - _opencv(points, matrix)).max() < 1e-6
 
 
 def test_weak_perspective_by_hand():

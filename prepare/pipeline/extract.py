@@ -207,7 +207,7 @@ def _amass(raw: Path, row: dict, params: dict, layout: dict, body_models: str | 
                               "betas": betas[usable], "transl": motion.trans[usable]})
         joints[usable] = world @ WORLD_TO_CAMERA.T
         # The root turns about the rest pelvis: the translation that places the turned body where it was.
-        pelvis = model.joints({"global_orient": np.zeros((int(usable.sum()), 3)), "betas": betas[usable]})[:, 8]
+        pelvis = model.rest_pelvis(betas[usable])
         transl[usable] = (motion.trans[usable] + pelvis) @ WORLD_TO_CAMERA.T - pelvis
         turned = Rotation.from_matrix(WORLD_TO_CAMERA) * Rotation.from_rotvec(pose[usable, :3].astype(np.float64))
         pose[usable, :3] = turned.as_rotvec()
