@@ -109,7 +109,7 @@ def drop_caches() -> None:
 
 def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
     """Run the pipeline in this process and print stage timings and peak memory as JSON."""
-    from prepare import executor
+    from prepare.core import executor
     from prepare.pipeline import STAGES, Context, parameters, run
 
     for stage in STAGES:  # imports are not the stages' work

@@ -121,7 +121,7 @@ def chromium_load(page: Path) -> float | None:
 def child(raw: str, work: str, jobs: int, until: int = len(PREPARATION)) -> None:
     """Prepare RAW into WORK (index to shard, or to ``until`` stages) in this process; print timings, peak
     memory and WORK's size per stage as JSON."""
-    from prepare import executor
+    from prepare.core import executor
     from prepare.pipeline import STAGES, Context, parameters, run
 
     ctx = Context(Path(work), parameters(), jobs)

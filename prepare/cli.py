@@ -18,9 +18,9 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import PrepareError, WorkError
-from .layout import DATASETS
-from .params import SettingError, split as split_setting, trainer_config
+from .core.errors import PrepareError, WorkError
+from .core.layout import DATASETS
+from .core.params import SettingError, split as split_setting, trainer_config
 from .pipeline import BY_NAME as STAGE_BY_NAME, StageInterrupted
 
 
@@ -56,8 +56,8 @@ def _context(how: StageOptions, body_models=None, raw=None, stage=None, keep=Tru
     """The run's context; ``stage``: a single-stage command, which refuses a --set of another stage (that
     stage's outputs are read as they were made, so the setting would apply nowhere). The settings start from
     those WORK keeps (``WORK/params.toml``), and are kept there when ``keep``: saying which changed."""
-    from .executor import backend, default_jobs
-    from .params import KEPT, keep as keep_settings
+    from .core.executor import backend, default_jobs
+    from .core.params import KEPT, keep as keep_settings
     from .pipeline import Context, parameters
     work, overrides, scheduler = how.work, how.overrides, how.scheduler
     params = parameters(overrides, how.config, work)  # every value checked first
@@ -111,7 +111,7 @@ def _device(ctx, param, value):
 
 def _trainer_settings(ctx, param, value):
     """The trainer's --set, checked first (an eager option): a bad one is refused before torch loads."""
-    from .params import load_trainer
+    from .core.params import load_trainer
     try:
         load_trainer(list(value))
     except SettingError as exc:
@@ -217,7 +217,7 @@ _RUN_LOGS: list[logging.Handler] = []  # the run logs being written (`prepare ru
 
 def _say(message: str, always: bool = False) -> None:
     """A progress line, on stderr (none with -q unless ``always``), and in the run log."""
-    from .executor import quiet
+    from .core.executor import quiet
     if always or not quiet():
         click.echo(message, err=True)
     for handler in _RUN_LOGS:
@@ -263,7 +263,7 @@ def _run_log(work: Path):
 
 def _quiet(ctx, param, value):
     if value:
-        from .executor import QUIET
+        from .core.executor import QUIET
         before = os.environ.get(QUIET)
         os.environ[QUIET] = "1"  # workers inherit it; the command's end restores it (a program may call main twice)
         ctx.call_on_close(lambda: os.environ.update({QUIET: before}) if before is not None else os.environ.pop(QUIET))
@@ -361,13 +361,13 @@ def _stage_command(name, doc, dry_run=False):
         if plot is not None and not dry_run:
             raise click.UsageError("--plot goes with --dry-run")
         if dry_run:
-            from . import summary
+            from .pipeline import summary
             from .pipeline.selection import dry_run as judge
             counts, limits = judge(ctx, ctx.params[name])
             click.echo(summary.dry_run(counts, limits))
             if plot is not None:
-                from . import report
-                report.dry_run(ctx.upstream(name)["counts"], counts, plot, " ".join(how.overrides) or "the same settings")
+                from .outputs import pages
+                pages.dry_run(ctx.upstream(name)["counts"], counts, plot, " ".join(how.overrides) or "the same settings")
                 click.echo(f"plot: {plot}", err=True)
             return
         _report(run_stage(ctx, name), how.work)
@@ -400,8 +400,8 @@ def run(dataset, raw, how, body_models, until, no_report, recipe):
     Each stage does no work when its inputs and settings are unchanged.
     Example: prepare run --dataset charades --raw RAW --work WORK --jobs 4
     """
-    from . import recipe as recipes
-    from .executor import default_jobs
+    from .pipeline import recipe as recipes
+    from .core.executor import default_jobs
     from .pipeline import BY_NAME, run_all
     wanted, work = None, how.work
     if recipe is not None:
@@ -452,8 +452,9 @@ def recipe(work, out, jobs):
     `prepare run --recipe recipe.json --raw RAW --work NEW`.
     Example: prepare recipe --work build/sample --out recipe.json
     """
-    from . import manifest, recipe as recipes
-    from .executor import default_jobs
+    from .core import manifest
+    from .pipeline import recipe as recipes
+    from .core.executor import default_jobs
     made = recipes.build(work, jobs or default_jobs())
     manifest.write_json(out, made)
     click.echo(f"{out}: {len(made['sequences'])} sequences, {len(made['videos'])} videos, "
@@ -476,7 +477,7 @@ def status(work, dataset, raw, config, overrides, as_json):
 
     Exits 0 either way. Example: prepare status --work build/sample --set filter.tau=1.5
     """
-    from . import manifest
+    from .core import manifest
     from .pipeline import status as judge
     held = manifest.read_manifest(Path(work) / "index") or {}
     dataset, raw = dataset or held.get("dataset"), raw or held.get("raw")
@@ -502,7 +503,7 @@ def diff(first, second, as_json):
     Parameters, videos, frames kept per reason, sequences, actions and shard bytes, one line each; exit 1
     when they differ. Example: prepare diff build/sample recipe.json
     """
-    from . import recipe as recipes
+    from .pipeline import recipe as recipes
     lines = recipes.diff(recipes.load(first), recipes.load(second))
     if as_json:
         click.echo(json.dumps({"first": str(first), "second": str(second), "same": not lines, "differences": lines},
@@ -531,9 +532,9 @@ def params(stage, config, overrides, work, as_json):
 
     Example: prepare params filter --work WORK --set filter.tau=1.5
     """
-    from .params import toml_value
+    from .core.params import toml_value
     if stage == "train":
-        from .params import load_trainer, split
+        from .core.params import load_trainer, split
         if work is not None:
             raise click.UsageError("--work holds stage settings; the trainer's come from --config and --set")
         from_config = trainer_config(config)
@@ -543,7 +544,7 @@ def params(stage, config, overrides, work, as_json):
                             for key, value in entries.items()}
                     for table, entries in load_trainer([*from_config, *overrides]).items()}
     else:
-        from .params import resolve
+        from .core.params import resolve
         values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config, work)
         resolved = {name: {key: (value, sources[name][key]) for key, value in values[name].items() if key != "version"}
                     for name in ([stage] if stage else list(STAGE_BY_NAME))}
@@ -656,7 +657,7 @@ def generate(checkpoint, actions, frames, chunk, to, seed, device):
     Example: prepare generate --checkpoint build/runs/sample/checkpoint.pt --actions c097:120,c151 --frames 300
     --out walk-sit.bvh --preview walk-sit.mp4
     """
-    from . import export
+    from .outputs import export
     from .rtvae import generate as gen
     out, preview, body_models = to.out, to.preview, to.body_models
     fmt = export.format_for(out, to.fmt)
@@ -751,7 +752,7 @@ def evaluate(checkpoint, shards, recognizer, split, asked, json_path, device):
         result = protocol.evaluate(checkpoint, recognizer, shards, device=device, say=_say, **asked)
         click.echo(protocol.format_results(result))
     if json_path is not None:
-        from .manifest import write_json
+        from .core.manifest import write_json
         write_json(json_path, result)
 
 
@@ -800,7 +801,7 @@ def inspect(work, video_id, frames, as_json):
 
     Example: prepare inspect --work build/sample S0002 --frames
     """
-    from . import summary
+    from .pipeline import summary
     if frames and not video_id:
         raise click.UsageError("--frames lists one video's frames: give its VIDEO_ID")
     if frames and as_json:

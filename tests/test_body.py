@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from prepare.body import BodyModel, model_dir
-from prepare.errors import PrepareError
+from prepare.geometry.body import BodyModel, model_dir
+from prepare.core.errors import PrepareError
 from prepare.sample import bodymodel, skeleton
 
 

@@ -2,8 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from prepare import camera
-from prepare.joints import BODY_25
+from prepare.geometry import camera
+from prepare.geometry.joints import BODY_25
 
 
 def _opencv(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:

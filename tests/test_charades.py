@@ -1,6 +1,6 @@
 import pytest
 
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.formats import charades
 
 from conftest import DATA, official_csv

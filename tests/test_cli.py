@@ -192,7 +192,7 @@ def test_a_work_keeps_its_settings_so_that_the_suggested_prepare_run_does_not_un
 
 @pytest.mark.parametrize("where", ["before", "after"])
 def test_quiet_leaves_only_warnings_and_where_the_results_are(charades_work, charades_raw, tmp_path, where):
-    from prepare import executor
+    from prepare.core import executor
 
     work = tmp_path / "work"
     shutil.copytree(charades_work, work, symlinks=True)

@@ -10,11 +10,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from prepare.dataset import ShardDataset, ShardFolder, membership, pose_6d, window_starts
-from prepare.errors import PrepareError
-from prepare import rotation
+from prepare.outputs.dataset import ShardDataset, ShardFolder, membership, pose_6d, window_starts
+from prepare.core.errors import PrepareError
+from prepare.geometry import rotation
 from prepare.rtvae.data import MotionDataset, collate, features
-from prepare.shards import ShardReader
+from prepare.outputs.shards import ShardReader
 
 
 def test_window_starts():
@@ -149,7 +149,7 @@ def test_an_open_folder_keeps_its_generation_through_any_number_of_switches(shar
     also in a worker process it is pickled to; once every holder is gone, the next switch removes it."""
     import gc
     import pickle
-    from prepare.manifest import publish
+    from prepare.core.manifest import publish
     link = tmp_path / "shards"
     first = tmp_path / ".shards.new"
     shutil.copytree(shards, first)
@@ -173,8 +173,8 @@ def test_an_open_folder_keeps_its_generation_through_any_number_of_switches(shar
 def test_a_folder_switched_while_it_is_opened_is_read_whole(shards, tmp_path, monkeypatch):
     """Two generations published between resolving WORK/shards and leasing what it resolved to remove that
     generation: the folder is resolved again, and the newest one is read."""
-    from prepare import dataset
-    from prepare.manifest import publish
+    from prepare.outputs import dataset
+    from prepare.core.manifest import publish
     link = tmp_path / "shards"
     shutil.copytree(shards, tmp_path / ".shards.new")
     publish(tmp_path / ".shards.new", link)

@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from prepare import cli, executor
-from prepare.errors import PrepareError, WorkError
+from prepare import cli
+from prepare.core import executor
+from prepare.core.errors import PrepareError, WorkError
 
 pytest.importorskip("distributed")
 
@@ -120,7 +121,7 @@ def test_the_core_install_does_not_import_dask_without_the_scheduler_option(char
 def test_workers_forked_after_torch_ran_threads_do_not_hang_in_torch():
     """A process that trained (torch's OpenMP threads running), then prepares AMASS (smplx in forked workers):
     a worker's first parallel torch op would wait forever for threads that were not forked with it."""
-    script = ("import torch\nfrom prepare import executor\n"
+    script = ("import torch\nfrom prepare.core import executor\n"
               "torch.set_num_threads(2)\na = torch.randn(1500, 1500)\n(a @ a).sum()\n"
               "def work(n):\n    b = torch.randn(1500, 1500)\n    return n + int((b @ b).shape[0])\n"
               "print(executor.run(work, [0, 1, 2, 3], jobs=2))\n")

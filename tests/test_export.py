@@ -10,9 +10,10 @@ import torch
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from prepare import cli, export
-from prepare.errors import PrepareError
-from prepare.joints import SMPL_JOINTS, SMPL_PARENTS
+from prepare import cli
+from prepare.outputs import export
+from prepare.core.errors import PrepareError
+from prepare.geometry.joints import SMPL_JOINTS, SMPL_PARENTS
 from prepare.rtvae import generate as gen
 from prepare.rtvae.train import train
 
@@ -332,7 +333,7 @@ def test_a_gif_preview_is_streamed_and_reads_back_frame_by_frame(tmp_path):
     script = (
         "import re, sys, numpy as np\n"
         "from pathlib import Path\n"
-        "from prepare import export\n"
+        "from prepare.outputs import export\n"
         "def peak():\n"
         "    return int(re.search(r'VmHWM:\\s+(\\d+)', Path('/proc/self/status').read_text()).group(1))\n"
         "def frames(n):\n"

@@ -4,7 +4,7 @@ import joblib
 import numpy as np
 import pytest
 
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.formats import fits, record
 
 

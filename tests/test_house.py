@@ -7,7 +7,7 @@ import ast
 import dataclasses
 from pathlib import Path
 
-from prepare.scores import SCORES
+from prepare.rules.scores import SCORES
 
 PREPARE = Path(__file__).resolve().parent.parent / "prepare"
 
@@ -19,8 +19,8 @@ OWNERS = {
     "frames.csv": {"pipeline/selection.py"},
     "actions_dropped.csv": {"pipeline/selection.py"},
     "sequences.csv": {"pipeline/shard.py"},
-    "manifest.json": {"shards.py"},  # the shard folder's manifest: the shard format's
-    "index.html": {"pipeline/report.py", "report.py"},  # the report's page, and its template
+    "manifest.json": {"outputs/shards.py"},  # the shard folder's manifest: the shard format's
+    "index.html": {"pipeline/report.py", "outputs/pages.py"},  # the report's page, and its template
 }
 MAX_PARAMETERS = 8
 
@@ -57,9 +57,9 @@ def _defaults(cls) -> dict:
 def test_the_settings_classes_default_to_the_stage_files():
     """The user-visible defaults are the TOML files in stages/; the dataclasses built from them give the
     same values when made without them (FilterParams(), ModelConfig(), TrainConfig())."""
-    from prepare import params as settings
+    from prepare.core import params as settings
     from prepare.pipeline import parameters
-    from prepare.quality import FilterParams
+    from prepare.rules.quality import FilterParams
     from prepare.rtvae.model import ModelConfig
     from prepare.rtvae.train import TrainConfig
     trainer = settings.load_trainer((), {}, None)
@@ -73,5 +73,5 @@ def test_the_settings_classes_default_to_the_stage_files():
 
 
 def test_the_known_datasets_are_the_layout_files():
-    from prepare.layout import DATASETS, MANIFESTS
+    from prepare.core.layout import DATASETS, MANIFESTS
     assert set(DATASETS) == {p.name[:-len(".toml")] for p in MANIFESTS.iterdir() if p.name.endswith(".toml")}

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prepare import camera
-from prepare.errors import PrepareError
+from prepare.geometry import camera
+from prepare.core.errors import PrepareError
 from prepare.formats import amass, fits, pare, phalp, pickles, prox, wham
 from prepare.formats.record import MotionRecord, axis_angle_to_matrix, from_vibe, matrix_to_axis_angle, subject
 from prepare.sample import importers

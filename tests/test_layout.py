@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from prepare import layout
+from prepare.core import layout
 
 
 @pytest.mark.parametrize("name", ["S0001", "N3Office_00150_01", "a.b-c_d", "7"])

@@ -5,7 +5,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from prepare import manifest
+from prepare.core import manifest
 
 SCHEMAS = Path(__file__).resolve().parent.parent / "manifests" / "schemas"
 

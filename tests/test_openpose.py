@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from prepare import sample
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.formats import openpose, video
-from prepare.joints import BODY_25
+from prepare.geometry.joints import BODY_25
 from prepare.pipeline import run_all
 
 from conftest import DATA, make_context

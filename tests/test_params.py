@@ -1,7 +1,7 @@
 import pytest
 
-from prepare import params
-from prepare.errors import PrepareError
+from prepare.core import params
+from prepare.core.errors import PrepareError
 from prepare.pipeline import parameters
 
 

@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prepare import camera, quality
+from prepare.geometry import camera
+from prepare.rules import quality
 from prepare.formats import phalp, pickles
-from prepare.joints import NUM_BODY_25
+from prepare.geometry.joints import NUM_BODY_25
 from prepare.pipeline import extract, parameters
 from prepare.sample import importers
 

@@ -6,7 +6,7 @@ import joblib
 import numpy as np
 import pytest
 
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.formats import pickles
 
 

@@ -14,10 +14,12 @@ import joblib
 import numpy as np
 import pytest
 
-from prepare import manifest, quality, shards
-from prepare.errors import PrepareError
+from prepare.core import manifest
+from prepare.rules import quality
+from prepare.outputs import shards
+from prepare.core.errors import PrepareError
 from prepare.pipeline import run, run_all, selection, shard
-from prepare.shards import ShardReader
+from prepare.outputs.shards import ShardReader
 
 from conftest import make_context, official_csv
 
@@ -257,12 +259,12 @@ def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work,
     expected = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
     shutil.rmtree(work / "shards")
     # A child process writes the shards and is killed after its first shard, before the stage completes.
-    code = ("from prepare import shards\n"
+    code = ("from prepare.outputs import shards\n"
             "real = shards.ShardWriter.close\n"
             "def slow(self):\n"
             "    real(self); import time; time.sleep(30)\n"
             "shards.ShardWriter.close = slow\n"
-            "from prepare.pipeline import run; from conftest import make_context, official_csv\n"
+            "from prepare.pipeline import run; from conftest import make_context\n"
             f"run(make_context({str(work)!r}), 'shard')\n")
     child = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parent)
     partial = work / ".shards.partial"
@@ -313,7 +315,7 @@ def test_shard_plan_splits_evenly_and_in_order():
 
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_a_bug_in_a_stage_stops_it_and_is_never_cached_as_a_rejection(jobs, charades_raw, tmp_path, monkeypatch):
-    from prepare.errors import WorkError
+    from prepare.core.errors import WorkError
     from prepare.pipeline import extract
 
     work = tmp_path / "work"
@@ -412,7 +414,7 @@ def test_leftovers_of_a_killed_run_are_swept_and_a_failed_stage_leaves_none(char
     def full_disk(*args):
         raise OSError(28, "No space left on device")
 
-    from prepare.errors import WorkError
+    from prepare.core.errors import WorkError
 
     monkeypatch.setattr(shards.ShardWriter, "close", full_disk)
     with pytest.raises(WorkError, match="No space left on device"):
@@ -427,7 +429,7 @@ def _pid(_item) -> int:
 
 
 def test_one_pool_serves_every_call_of_a_backend_block_and_each_call_outside_starts_its_own():
-    from prepare import executor
+    from prepare.core import executor
 
     with executor.backend(None, 2):
         inside = set().union(*(executor.run(_pid, range(8), 2, "t") for _ in range(4)))
@@ -437,7 +439,7 @@ def test_one_pool_serves_every_call_of_a_backend_block_and_each_call_outside_sta
 
 
 def test_stages_run_one_by_one_on_a_kept_pool_each_take_the_work_folder_again(charades_raw, tmp_path):
-    from prepare import executor
+    from prepare.core import executor
 
     ctx = make_context(tmp_path / "work", jobs=2)
     with executor.backend(None, 2):  # the workers forked while index held WORK do not keep it locked
@@ -455,8 +457,8 @@ def _bug_or_mark(job):
 
 
 def test_a_stage_stopped_on_a_kept_pool_leaves_no_item_running_and_starts_no_more(tmp_path):
-    from prepare import executor
-    from prepare.errors import WorkError
+    from prepare.core import executor
+    from prepare.core.errors import WorkError
 
     with executor.backend(None, 2):
         with pytest.raises(WorkError, match="a bug"):
@@ -474,7 +476,7 @@ def _every_seventh_rejected(n: int) -> int:
 
 
 def test_the_pool_gives_every_result_in_order_whatever_the_chunks():
-    from prepare import executor
+    from prepare.core import executor
 
     with executor.backend(None, 2):
         found = executor.run(_every_seventh_rejected, range(300), 2, "t")
@@ -483,7 +485,7 @@ def test_the_pool_gives_every_result_in_order_whatever_the_chunks():
 
 
 def test_a_bug_ends_its_chunk_and_the_items_after_it_do_not_run(tmp_path):
-    from prepare import executor
+    from prepare.core import executor
 
     results, _ = executor._chunk(_bug_or_mark, [(tmp_path, 1), (tmp_path, 0), (tmp_path, 2)])
     assert results[0] == 1 and isinstance(results[1], executor._Broken) and len(results) == 2
@@ -494,7 +496,7 @@ def test_a_bug_ends_its_chunk_and_the_items_after_it_do_not_run(tmp_path):
                                                          (4, 126, 2, 0.0005), (32, 9848, 16, 0.002), (0, 5, 8, 0.1),
                                                          (4, 126, 2, 0.02), (4, 126, 2, 3.0)])
 def test_items_go_to_the_workers_in_chunks_sized_by_their_cost_that_shrink_to_single_items(start, count, jobs, seconds):
-    from prepare import executor
+    from prepare.core import executor
 
     chunks = executor.chunks(start, count, jobs, seconds)
     sizes = [b - a for a, b in chunks]
@@ -507,7 +509,7 @@ def test_items_go_to_the_workers_in_chunks_sized_by_their_cost_that_shrink_to_si
 
 
 def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
-    script = ("import os, time\nfrom prepare import executor\n"
+    script = ("import os, time\nfrom prepare.core import executor\n"
               f"def work(i):\n    open({str(tmp_path)!r} + f'/{{os.getpid()}}', 'w').close(); time.sleep(60)\n"
               "list(executor.imap(work, range(2), jobs=2))\n")
     parent = subprocess.Popen([sys.executable, "-c", script])
@@ -545,8 +547,8 @@ def test_non_finite_betas_make_the_frame_a_bad_fit(charades_raw, tmp_path):
 
 
 def test_a_worker_killed_by_the_system_stops_the_stage_with_one_line():
-    from prepare import executor
-    from prepare.errors import WorkError
+    from prepare.core import executor
+    from prepare.core.errors import WorkError
 
     with pytest.raises(WorkError, match=r"^extract stopped: a worker process died") as error:
         list(executor.imap(_die, range(4), jobs=2, label="extract"))
@@ -564,7 +566,7 @@ def _die(item):
 
 
 def test_an_extract_file_recorded_without_its_stamp_is_checked_by_its_checksum(tmp_path):
-    from prepare.errors import WorkError
+    from prepare.core.errors import WorkError
     from prepare.pipeline import extract
 
     (tmp_path / "S0001.h5").write_bytes(b"not what was written")
@@ -577,7 +579,7 @@ def test_an_extract_file_recorded_without_its_stamp_is_checked_by_its_checksum(t
 
 def test_a_damaged_extract_file_is_never_used_and_the_next_run_makes_it_again(charades_work, charades_raw, tmp_path,
                                                                               monkeypatch):
-    from prepare.errors import WorkError
+    from prepare.core.errors import WorkError
 
     work = tmp_path / "work"
     shutil.copytree(charades_work, work)  # sizes and mtimes kept: the files are taken as written, not re-hashed
@@ -755,7 +757,7 @@ def test_another_joblib_stops_extract_and_rejects_no_video(charades_raw, tmp_pat
     """The fit reader builds on one joblib's internals: with another installed, extract stops naming the
     fix and records nothing, so that once it is fixed the same run rejects no video for it."""
     import joblib
-    from prepare.errors import WorkError
+    from prepare.core.errors import WorkError
     ctx = make_context(tmp_path / "work")
     run(ctx, "index", "charades", charades_raw)
     monkeypatch.setattr(joblib, "__version__", "1.4.2")

@@ -2,7 +2,7 @@ import json
 import numpy as np
 import pytest
 
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.formats import prox
 
 from conftest import DATA

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from prepare import quality
-from prepare.joints import BODY_25
+from prepare.rules import quality
+from prepare.geometry.joints import BODY_25
 
 PARAMS = quality.FilterParams()  # tau 1, min_confidence 0.1, max_bad_joints 10, head 0.2 m
 

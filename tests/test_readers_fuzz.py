@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings, strategies as st
 
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.formats import charades, fits, openpose, pickles, prox
 
 DATA = Path(__file__).parent / "data"

@@ -5,7 +5,8 @@ from pathlib import Path
 import jsonschema
 from click.testing import CliRunner
 
-from prepare import cli, recipe
+from prepare import cli
+from prepare.pipeline import recipe
 
 SCHEMA = Path(__file__).resolve().parent.parent / "manifests" / "schemas" / "recipe.schema.json"
 

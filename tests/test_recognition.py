@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.rtvae import recognition as rec
 from prepare.rtvae.data import MotionDataset
 

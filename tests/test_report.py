@@ -15,7 +15,10 @@ import pytest
 from click.testing import CliRunner
 from markupsafe import escape
 
-from prepare import __version__, cli, layout, manifest, overlay, quality, reasons, report
+from prepare import __version__, cli
+from prepare.core import layout, manifest
+from prepare.outputs import overlay, pages
+from prepare.rules import quality, reasons
 from prepare.formats import charades
 from prepare.pipeline import run
 
@@ -184,8 +187,8 @@ def test_the_coverage_plot_writes_each_class_name_whole_and_apart(tmp_path, monk
     names = charades.read_code_file(resources.files("prepare.data").joinpath("Charades_v1_classes.txt"))
     longest = sorted(names, key=lambda c: -len(names[c]))[:30]
     shown = {}
-    monkeypatch.setattr(report, "_save", lambda fig, path: shown.update(fig=fig))
-    report.coverage({c: 1000 - i for i, c in enumerate(longest)}, {c: 500 for c in longest}, names, tmp_path / "c.png")
+    monkeypatch.setattr(pages, "_save", lambda fig, path: shown.update(fig=fig))
+    pages.coverage({c: 1000 - i for i, c in enumerate(longest)}, {c: 500 for c in longest}, names, tmp_path / "c.png")
     fig = shown["fig"]
     fig.canvas.draw()
     labels = fig.axes[0].get_yticklabels()
@@ -440,19 +443,19 @@ def test_overlays_go_to_every_reason_in_turn_the_longest_runs_first():
     make = lambda reason, start, length: reasons.Run("A", reason, "", start, start + length)  # noqa: E731
     runs = [make("deviation", 0, 5), make("deviation", 10, 40), make("no_fit", 60, 3), make("deviation", 70, 20),
             make("short_segment", 100, 8)]
-    assert [(r.reason, r.start) for r in report.pick_runs(runs, 3)] == [("deviation", 10), ("no_fit", 60),
+    assert [(r.reason, r.start) for r in pages.pick_runs(runs, 3)] == [("deviation", 10), ("no_fit", 60),
                                                                        ("short_segment", 100)]
-    assert [r.start for r in report.pick_runs(runs, 2)] == [10, 100]  # the longest runs of their reasons
-    assert [r.start for r in report.pick_runs(runs, 4)] == [10, 60, 70, 100]
-    assert report.pick_runs(runs, 0) == []
+    assert [r.start for r in pages.pick_runs(runs, 2)] == [10, 100]  # the longest runs of their reasons
+    assert [r.start for r in pages.pick_runs(runs, 4)] == [10, 60, 70, 100]
+    assert pages.pick_runs(runs, 0) == []
 
 
 def test_parameters_and_paths_read_as_values():
-    assert [report.value_text(v) for v in (1.0, 0.25, True, ["Neck", "RHip"], [], None, 30, {"a": 1.5})] == \
+    assert [pages.value_text(v) for v in (1.0, 0.25, True, ["Neck", "RHip"], [], None, 30, {"a": 1.5})] == \
         ["1", "0.25", "true", "Neck, RHip", "(none)", "(none)", "30", "a = 1.5"]
     assert layout.relative("/data/raw/v/S1.mp4: bad; /w/extract/S1.h5: old", "/data/raw/", "/w") == \
         "v/S1.mp4: bad; extract/S1.h5: old"
-    nav = report.neighbours(["a", "b", "c"], {"a": {"no_fit"}, "b": set(), "c": {"no_fit", "deviation"}})
+    nav = pages.neighbours(["a", "b", "c"], {"a": {"no_fit"}, "b": set(), "c": {"no_fit", "deviation"}})
     assert nav["a"] == {"previous": None, "next": "b", "next_with": {"no_fit": "c", "deviation": "c"}}
     assert nav["c"] == {"previous": "b", "next": None, "next_with": {}}
 

@@ -5,9 +5,11 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from prepare import cli, resample, segments
+from prepare import cli
+from prepare.geometry import resample
+from prepare.rules import segments
 from prepare.pipeline import selection, shard
-from prepare.shards import ShardReader
+from prepare.outputs.shards import ShardReader
 
 
 def slerp_by_hand(q0: np.ndarray, q1: np.ndarray, w: float) -> np.ndarray:
@@ -122,7 +124,7 @@ def test_the_trainer_works_at_one_rate_and_says_when_rates_are_mixed():
 
 
 def test_a_sequence_whose_motion_contradicts_its_rate_is_flagged_not_dropped():
-    from prepare import scores
+    from prepare.rules import scores
     rng = np.random.default_rng(4)
     walk = np.cumsum(rng.normal(0, 0.01, size=(90, 25, 3)), axis=0)  # about 0.5 m/s at 30 fps
     figures = [scores.motion(walk + rng.normal(0, 1e-4, walk.shape), 30.0) for _ in range(12)]

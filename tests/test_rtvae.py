@@ -6,10 +6,11 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from prepare import cli, export
-from prepare.errors import PrepareError
+from prepare import cli
+from prepare.outputs import export
+from prepare.core.errors import PrepareError
 from prepare.rtvae import generate as gen
-from prepare import rotation
+from prepare.geometry import rotation
 from prepare.rtvae import train as trainer
 from prepare.rtvae.data import MotionDataset, collate
 from prepare.rtvae.model import CausalLinearAttention, ModelConfig, build

@@ -10,7 +10,7 @@ from prepare import sample
 from prepare.formats import charades, openpose, prox
 from prepare.pipeline import Context, parameters, run
 from prepare.sample import actions, motion, skeleton
-from prepare.shards import ShardReader
+from prepare.outputs.shards import ShardReader
 
 
 def digest_tree(root, exclude=(".mp4", ".jpg")):
@@ -182,7 +182,7 @@ def test_the_samples_walking_moves_through_the_room_and_its_cameras_follow(chara
     """Where a sample video walks, its fit's weak cameras place the body (the focal length the image diagonal,
     as the shard stage assumes) over a metre of travel, and the keypoints, drawn through the same cameras,
     grow as the body comes nearer."""
-    from prepare import camera
+    from prepare.geometry import camera
     from prepare.formats import fits
     walking = [(v, a) for v in charades.read_annotations(charades_raw / "Charades_v1_train.csv")
                for a in v.actions if a.label == "c097"]

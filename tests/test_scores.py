@@ -7,8 +7,9 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from prepare import cli, scores
-from prepare.joints import SMPL_JOINTS
+from prepare import cli
+from prepare.rules import scores
+from prepare.geometry.joints import SMPL_JOINTS
 from prepare.pipeline import run
 from prepare.pipeline.selection import dry_run
 
@@ -100,7 +101,7 @@ def test_the_dry_run_counts_what_the_real_run_keeps_and_drops(charades_work, tmp
 
 
 def test_motion_scores_reach_the_shards(charades_work):
-    from prepare.shards import ShardReader
+    from prepare.outputs.shards import ShardReader
     with ShardReader(next((charades_work / "shards").glob("train-*.h5"))) as reader:
         seq = reader[0]
         assert set(seq.scores) == set(scores.SCORES) and len(seq.scores["jerk"]) == len(seq)
@@ -110,7 +111,7 @@ def test_motion_scores_reach_the_shards(charades_work):
 
 
 def test_smoothing_keeps_rotations_valid_and_takes_the_jitter_out():
-    from prepare import smooth
+    from prepare.geometry import smooth
     rng = np.random.default_rng(5)
     t = np.arange(90) / FPS
     clean = Rotation.from_euler("x", 0.8 * np.sin(2 * np.pi * 0.5 * t)[:, None]).as_rotvec()  # a swinging joint
@@ -129,7 +130,7 @@ def test_smoothing_keeps_rotations_valid_and_takes_the_jitter_out():
 def test_savgol_is_scipys_filter(frames, window, order):
     """The hand-written filter (scipy.signal is slow to import) is scipy.signal.savgol_filter, edges included."""
     from scipy.signal import savgol_filter
-    from prepare import smooth
+    from prepare.geometry import smooth
     values = np.random.default_rng(frames).normal(size=(frames, 4, 3)).cumsum(0).astype(np.float32)
     fitted = min(window, frames - 1 + frames % 2)  # the longest odd window the series holds
     expected = savgol_filter(values.astype(np.float64), fitted, order, axis=0, mode="interp").astype(np.float32)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from prepare import segments
-from prepare.segments import FrameRange
+from prepare.rules import segments
+from prepare.rules.segments import FrameRange
 
 
 def test_runs():

@@ -4,8 +4,8 @@ import h5py
 import numpy as np
 import pytest
 
-from prepare import shards
-from prepare.errors import PrepareError
+from prepare.outputs import shards
+from prepare.core.errors import PrepareError
 
 
 def sequences(rng, lengths):
@@ -158,7 +158,7 @@ def test_reprs_are_short(tmp_path):
 def _one_shard_manifest(folder, path) -> None:
     """A manifest.json for ``folder`` naming the one shard ``path`` (3 sequences, 18 frames) with its sha256."""
     import json
-    from prepare import manifest
+    from prepare.core import manifest
     entry = {"file": path.name, "split": "train", "sha256": manifest.sha256_file(path), "sequences": 3, "frames": 18}
     contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "shards": [entry], "classes": [],
                 "totals": {"frames_in": 18, "frames_kept": 18, "frames_dropped": {}, "sequences": 3}}
@@ -183,7 +183,7 @@ def _tamper(path, how, secret):
 
 @pytest.mark.parametrize("how", ["external link", "soft link", "external storage", "virtual dataset"])
 def test_a_shard_that_would_read_outside_itself_is_refused_by_every_reader_and_verify(tmp_path, how):
-    from prepare.dataset import ShardFolder
+    from prepare.outputs.dataset import ShardFolder
     from prepare.pipeline.shard import verify
 
     secret = tmp_path / "elsewhere.h5"
@@ -215,7 +215,7 @@ def test_a_shard_that_would_read_outside_itself_is_refused_by_every_reader_and_v
 def test_a_shard_that_is_a_link_loops_or_has_tables_out_of_place_is_refused(tmp_path, how, problem):
     """A shard file that links elsewhere, a hard link that makes a loop (a walk of it would never end), or a
     group that is a table: each refused in one line by every reader and by verify, never a traceback or a hang."""
-    from prepare.dataset import ShardFolder
+    from prepare.outputs.dataset import ShardFolder
     from prepare.pipeline.shard import verify
 
     folder = tmp_path / "shards"
@@ -268,7 +268,7 @@ def test_a_shard_declaring_tables_it_cannot_hold_is_refused_before_reading_them(
 @pytest.mark.parametrize("name", ["/etc/passwd", "../elsewhere/train-00000.h5", "sub/train-00000.h5", ".h5"])
 def test_a_manifest_naming_a_shard_outside_its_folder_is_refused(tmp_path, name):
     import json
-    from prepare.dataset import ShardFolder
+    from prepare.outputs.dataset import ShardFolder
     from prepare.pipeline.shard import verify
 
     contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "classes": [],

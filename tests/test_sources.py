@@ -13,12 +13,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from prepare import cli, layout, segments
-from prepare.body import load_model
+from prepare import cli
+from prepare.core import layout
+from prepare.rules import segments
+from prepare.geometry.body import load_model
 from prepare.formats import amass
 from prepare.pipeline import shard
-from prepare.quality import REASONS
-from prepare.shards import ShardReader
+from prepare.rules.quality import REASONS
+from prepare.outputs.shards import ShardReader
 
 SOURCES = ("phalp", "pare", "wham", "amass")
 

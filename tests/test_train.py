@@ -16,7 +16,7 @@ import torch
 from click.testing import CliRunner
 
 from prepare import cli
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.rtvae import train as trainer
 from prepare.rtvae.train import train
 

@@ -1,7 +1,7 @@
 import cv2
 import pytest
 
-from prepare.errors import PrepareError
+from prepare.core.errors import PrepareError
 from prepare.formats import video
 
 

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from prepare import manifest, shards
+from prepare.core import manifest
+from prepare.outputs import shards
 
 CLASSES = [("c000", "arm up"), ("c001", "leg out"), ("c002", "bend")]
 HELD = np.zeros((3, 72), np.float32)  # the pose of each class: one joint turned by 1.2 rad

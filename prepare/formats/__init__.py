@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 
-from ..errors import PrepareError, is_input_error
+from ..core.errors import PrepareError, is_input_error
 
 
 def read_json(path: str | os.PathLike):

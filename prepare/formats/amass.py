@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PrepareError
+from ..core.errors import PrepareError
 from . import read_json
 from .pickles import MAX_BYTES
 from .record import GENDERS, MODEL_JOINTS, MotionRecord, checked

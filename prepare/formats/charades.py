@@ -17,7 +17,7 @@ import os
 import re
 from dataclasses import dataclass, field
 
-from ..errors import PrepareError
+from ..core.errors import PrepareError
 
 COLUMNS = ("id", "subject", "scene", "quality", "relevance", "verified", "script", "objects",
            "descriptions", "actions", "length")

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import PrepareError
-from ..joints import BODY_POSE_SIZE, NUM_BODY_25, POSE_SIZE
+from ..core.errors import PrepareError
+from ..geometry.joints import BODY_POSE_SIZE, NUM_BODY_25, POSE_SIZE
 from . import pickles
 
 VIBE_KEYS = ("pose", "betas", "joints3d", "orig_cam", "frame_ids")

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import simdjson
 
-from ..errors import PrepareError, is_input_error
-from ..joints import COCO_18_TO_BODY_25, NUM_BODY_25
+from ..core.errors import PrepareError, is_input_error
+from ..geometry.joints import COCO_18_TO_BODY_25, NUM_BODY_25
 
 
 SUFFIX = "_keypoints.json"

@@ -16,8 +16,8 @@ from fractions import Fraction
 
 import numpy as np
 
-from ..errors import PrepareError
-from ..joints import NUM_BODY_25
+from ..core.errors import PrepareError
+from ..geometry.joints import NUM_BODY_25
 from . import pickles
 from .record import MotionRecord, checked, entry, key_text, load_dict, matrix_to_axis_angle, rotation_error
 

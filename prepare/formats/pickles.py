@@ -25,7 +25,7 @@ import joblib
 import numpy as np
 from joblib import numpy_pickle
 
-from ..errors import PrepareError, is_input_error
+from ..core.errors import PrepareError, is_input_error
 
 MAX_BYTES = 4 << 30  # 4 GiB: a VIBE file of a long video with vertices is a few hundred MB
 JOBLIB = "1.6.0"  # the release whose NumpyUnpickler this reader builds on and is tested with

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..errors import PrepareError
+from ..core.errors import PrepareError
 from . import read_json
 from .charades import Action
 from .video import VideoInfo

@@ -22,8 +22,8 @@ from fractions import Fraction
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..errors import PrepareError
-from ..joints import NUM_BODY_25
+from ..core.errors import PrepareError
+from ..geometry.joints import NUM_BODY_25
 
 FRAMES = ("camera", "world-z-up", "world-y-up")
 GENDERS = ("neutral", "male", "female")

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..errors import PrepareError
+from ..core.errors import PrepareError
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from .. import executor, manifest, params as settings
-from ..errors import PrepareError
+from ..core import executor, manifest, params as settings
+from ..core.errors import PrepareError
 
 log = logging.getLogger("prepare")
 

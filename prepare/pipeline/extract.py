@@ -32,11 +32,13 @@ import h5py
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .. import camera, executor, manifest, quality, scores
-from ..errors import PrepareError, WorkError
+from ..geometry import camera
+from ..core import executor, manifest
+from ..rules import quality, scores
+from ..core.errors import PrepareError, WorkError
 from ..formats import amass, fits, openpose, pare, phalp, prox, record, wham
-from ..joints import NUM_BODY_25, POSE_SIZE
-from ..layout import relative, within
+from ..geometry.joints import NUM_BODY_25, POSE_SIZE
+from ..core.layout import relative, within
 from . import Plan, Step, index, plural
 
 log = logging.getLogger(__name__)
@@ -104,7 +106,7 @@ def _subject(fit_path: Path, fits_format: str, fps: float, max_bytes: int) -> re
 def _body_model(raw: Path, layout: dict, body_models: str | None, kind: str, gender: str = "neutral"):
     """The layout's body model: the option, else $PREPARE_BODY_MODELS, else the layout's ``body_models``; a
     gendered model where that file is there, else the neutral one."""
-    from ..body import FILES, load_model, model_dir
+    from ..geometry.body import FILES, load_model, model_dir
     directory = model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None)
     if not (directory / FILES[kind].format(gender=gender.upper())).exists():
         gender = "neutral"
@@ -429,7 +431,7 @@ def plan(step: Step) -> Plan:
     layout = step.upstream["layout"]
     body_stamp = None
     if _needs_body_model(layout):
-        from ..body import ENV
+        from ..geometry.body import ENV
         body_stamp = [step.ctx.body_models or os.environ.get(ENV)]
     return Plan([body_stamp], functools.partial(_extract_all, step))
 
@@ -437,7 +439,7 @@ def plan(step: Step) -> Plan:
 def require_body_model(raw: Path, layout: dict, body_models: str | None) -> None:
     """Before any video: the layout's body model must be there (else every video would be rejected for it),
     or this is one line naming the file and how to give the folder."""
-    from ..body import ENV, FILES, model_dir
+    from ..geometry.body import ENV, FILES, model_dir
     kind = layout["body_model"]
     try:
         directory = model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None)

@@ -16,10 +16,11 @@ import functools
 import os
 from pathlib import Path
 
-from .. import executor, manifest, segments
-from ..errors import PrepareError
+from ..core import executor, manifest
+from ..rules import segments
+from ..core.errors import PrepareError
 from ..formats import amass, charades, openpose, prox, video
-from ..layout import Layout, load as load_layout, relative, safe_id
+from ..core.layout import Layout, load as load_layout, relative, safe_id
 from . import Context, Plan, Step, plural, read_csv, write_csv
 
 VERSION = 2

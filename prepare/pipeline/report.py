@@ -20,11 +20,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import __version__, executor, manifest, overlay, quality, reasons, report, scores, segments
-from ..errors import PrepareError
-from ..layout import relative, safe_id, within
+from .. import __version__
+from ..core import executor, manifest
+from ..outputs import overlay, pages
+from ..rules import quality, reasons, scores, segments
+from ..core.errors import PrepareError
+from ..core.layout import relative, safe_id, within
 from ..formats import prox, video as videos
-from ..quality import REASONS, FilterParams
+from ..rules.quality import REASONS, FilterParams
 from . import Step, extract, index, selection, shard
 
 VERSION = 3  # 3: the index links to the stages' tables; frames.csv holds runs
@@ -90,7 +93,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     extract_file = within(work / "extract", f"{row['id']}.h5")
     readable = video.status != "video_rejected" and extract_file.exists()
     cap = params["overlays"]
-    shown = report.pick_runs(runs, cap) if readable else []
+    shown = pages.pick_runs(runs, cap) if readable else []
     figures, timeline, no_fit = [], None, False
     if readable:
         with extract.read(work / "extract", row["id"], row.get("extracted")) as f:
@@ -101,7 +104,7 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
         seen = (keypoints[..., 2] >= rule.min_confidence).any(axis=1)
         no_fit = not fitted.any()
         if not no_fit:
-            timeline = report.timeline(verdict.median_deviation, verdict.bad_joints, runs, rule.tau,
+            timeline = pages.timeline(verdict.median_deviation, verdict.bad_joints, runs, rule.tau,
                                        rule.max_bad_joints, joints)
         chosen = [(r.shown, _run_caption(r, verdict, fitted[r.shown], seen[r.shown], joints)) for r in shown]
         for s in kept_segments[: params["segment_overlays"]]:
@@ -121,12 +124,12 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
         left_out = (f"{len(runs) - len(shown)} of the {len(runs)} dropped runs have no overlay on this page: it shows "
                     f"at most {cap} (report.overlays), the longest run of each reason first.")
     present = dict.fromkeys((r.reason, r.rule) for r in sorted(runs, key=lambda r: REASONS.index(r.reason)))
-    legend = [(report.COLOURS["kept"], "kept")] + [(report.colour(r, p), reasons.label(r, p)) for r, p in present]
+    legend = [(pages.COLOURS["kept"], "kept")] + [(pages.colour(r, p), reasons.label(r, p)) for r, p in present]
     counts = [{"code": r, "frames": video.dropped[r], "definition": shared["definitions"][r],
                "next": nav["next_with"].get(r)} for r in REASONS if video.dropped[r]]
     segments_rows = [{"name": s.name, "start": s.start, "end": s.end - 1, "length": s.length,
-                      "actions": report.actions_text(s.actions, shared["classes"])} for s in kept_segments]
-    page = report.video_page(
+                      "actions": pages.actions_text(s.actions, shared["classes"])} for s in kept_segments]
+    page = pages.video_page(
         head=shared["head"], video=row["id"], split=video.split, frames=video.frames, kept=video.kept,
         ok=video.status == "ok", status_text=reasons.STATUS_TEXT.get(video.status, video.status),
         message=relative(video.message, raw, work), nav=nav, counts=counts, readable=readable,
@@ -193,13 +196,13 @@ def work(step: Step) -> tuple[dict, dict]:
     partial = step.scratch()
     (partial / "videos").mkdir()
     ranked = sorted((r for r in rows if safe_id(r["id"])), key=lambda r: -filtered[r["id"]].lost)
-    pages = {r["id"] for r in ranked[: params["max_video_pages"]]}
-    order = [r["id"] for r in rows if r["id"] in pages]
-    nav = report.neighbours(order, {v: {c for c in REASONS if filtered[v].dropped[c]} for v in order})
+    paged = {r["id"] for r in ranked[: params["max_video_pages"]]}  # the videos that get a page
+    order = [r["id"] for r in rows if r["id"] in paged]
+    nav = pages.neighbours(order, {v: {c for c in REASONS if filtered[v].dropped[c]} for v in order})
     head = _header(step)
     shared = {"head": head, "definitions": definitions, "classes": classes}
     jobs = [(r, filtered[r["id"]], by_video.get(r["id"], []), runs.get(r["id"], []), nav[r["id"]])
-            for r in rows if r["id"] in pages]
+            for r in rows if r["id"] in paged]
     pages_of = functools.partial(video_report, ctx.work, partial, raw, index_manifest["layout"]["kind"], rule,
                                  params, shared)
     sequences = shard.sequences(ctx.work)
@@ -212,8 +215,8 @@ def work(step: Step) -> tuple[dict, dict]:
         failed.insert(0, ("the summary plots", plots.message))
     if failed:
         raise PrepareError(partial, f"the report of {failed[0][0]} failed: {failed[0][1]}")
-    values = _index_values(contents, filtered, parts, pages, shared, plots, ctx, params)
-    page = report.index_page(**values, rate_flags=[s for s in sequences if s.get("rate_check")],
+    values = _index_values(contents, filtered, parts, paged, shared, plots, ctx, params)
+    page = pages.index_page(**values, rate_flags=[s for s in sequences if s.get("rate_check")],
                              smoothing=contents.get("smoothing"),
                              scores=[(name, scores.UNITS[name], contents.get("scores", {}).get(name, {}))
                                      for name in scores.SCORES])
@@ -245,19 +248,19 @@ def _summary_plots(out: Path, sequences: list[dict], coverage: tuple[Counter, Co
     if sequences:
         lengths = [int(s["length"]) for s in sequences]
         per_sequence = [len(segments.parse_actions(s["actions"])) for s in sequences]
-        report.histogram(lengths, out / "sequence_lengths.png", "Sequence length", "frames")
-        report.histogram(per_sequence, out / "actions_per_sequence.png", "Actions per sequence", "actions",
+        pages.histogram(lengths, out / "sequence_lengths.png", "Sequence length", "frames")
+        pages.histogram(per_sequence, out / "actions_per_sequence.png", "Actions per sequence", "actions",
                          bins=np.arange(max(per_sequence) + 2) - 0.5)
         plots += [("sequence_lengths.png", "sequence length histogram"),
                   ("actions_per_sequence.png", "actions per sequence histogram")]
     before, after = coverage
     if before:
-        report.coverage(before, after, classes, out / "class_coverage.png")
+        pages.coverage(before, after, classes, out / "class_coverage.png")
         plots.append(("class_coverage.png", "frames per action class before and after filtering"))
     return plots
 
 
-def _index_values(contents: dict, filtered: dict[str, selection.Account], parts: Counter, pages: set[str], shared: dict,
+def _index_values(contents: dict, filtered: dict[str, selection.Account], parts: Counter, paged: set[str], shared: dict,
                   plots: list, ctx, own: dict) -> dict:
     """What the index template shows, from the shard manifest and the filter's tables (``shared``: the page
     head, the reasons' definitions and the class names, as the video pages have them)."""
@@ -274,16 +277,16 @@ def _index_values(contents: dict, filtered: dict[str, selection.Account], parts:
                 "share": share(t["frames_dropped"][r]),
                 "parts": [{"rule": p, "text": reasons.RULE_DEFINITIONS[p], "frames": parts[p], "share": share(parts[p])}
                           for p in reasons.RULE_PARTS if r == "deviation" and parts]} for r in REASONS]
-    videos = [{"video": v.video, "page": f"videos/{v.video}.html" if v.video in pages else None,
+    videos = [{"video": v.video, "page": f"videos/{v.video}.html" if v.video in paged else None,
                "split": v.split, "status": v.status, "ok": v.status == "ok", "frames": v.frames, "kept": v.kept,
                "dropped": v.lost, "counts": v.dropped, "reasons": [r for r in REASONS if v.dropped[r]]}
               for v in filtered.values()]
     not_ok = [{"video": v.video, "status_text": reasons.STATUS_TEXT.get(v.status, v.status),
                "message": relative(v.message, raw, ctx.work) or reasons.dropped_for(v.dropped)}
               for v in filtered.values() if v.status != "ok"]
-    dropped_actions = [{**a, "label": report.named(a["label"], classes)} for a in selection.dropped_actions(ctx.work)]
+    dropped_actions = [{**a, "label": pages.named(a["label"], classes)} for a in selection.dropped_actions(ctx.work)]
     stages = {**{s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter", "shard")}, "report": own}
-    parameters = {s: [(k, report.value_text(v)) for k, v in values.items()] for s, values in stages.items()}
+    parameters = {s: [(k, pages.value_text(v)) for k, v in values.items()] for s, values in stages.items()}
     return {"head": head, "dataset": contents["dataset"], "summary": summary, "dropped": dropped, "plots": plots,
-            "videos": videos, "pages": len(pages), "splits": sorted({v["split"] for v in videos}), "not_ok": not_ok,
+            "videos": videos, "pages": len(paged), "splits": sorted({v["split"] for v in videos}), "not_ok": not_ok,
             "dropped_actions": dropped_actions, "parameters": parameters, "definitions": definitions}

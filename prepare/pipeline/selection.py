@@ -28,8 +28,9 @@ from typing import Iterable
 
 import numpy as np
 
-from .. import executor, manifest, quality, reasons, scores, segments
-from ..quality import REASONS, FilterParams
+from ..core import executor, manifest
+from ..rules import quality, reasons, scores, segments
+from ..rules.quality import REASONS, FilterParams
 from . import Step, extract, index, plural, read_csv
 
 VERSION = 3  # 3: frames.csv holds runs, not frames

@@ -19,10 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import executor, manifest, quality, resample, scores, segments, shards, smooth
-from ..errors import PrepareError
-from ..joints import POSE_SIZE
-from ..quality import REASONS, FilterParams
+from ..core import executor, manifest
+from ..rules import quality, scores, segments
+from ..geometry import resample, smooth
+from ..outputs import shards
+from ..core.errors import PrepareError
+from ..geometry.joints import POSE_SIZE
+from ..rules.quality import REASONS, FilterParams
 from . import Step, extract, index, plural, read_csv, selection, write_csv
 
 VERSION = 3

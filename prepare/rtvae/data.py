@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..dataset import ShardFolder, membership, pose_6d
-from ..errors import PrepareError
+from ..outputs.dataset import ShardFolder, membership, pose_6d
+from ..core.errors import PrepareError
 
 
 def features(pose: np.ndarray, transl: np.ndarray) -> torch.Tensor:

@@ -68,8 +68,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from ..errors import PrepareError
-from ..executor import progress
+from ..core.errors import PrepareError
+from ..core.executor import progress
 from . import metrics
 from .data import MotionDataset, collate, rebased
 from .recognition import Recognizer, features_and_predictions, frame_log_probs, load_recognizer

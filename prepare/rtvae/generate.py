@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import PrepareError
-from ..export import even_ends
-from ..rotation import six_d_to_axis_angle
+from ..core.errors import PrepareError
+from ..outputs.export import even_ends
+from ..geometry.rotation import six_d_to_axis_angle
 from .train import load, torch_threads
 
 

@@ -50,7 +50,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .. import params as settings
+from ..core import params as settings
 
 EPS = 1e-6
 

@@ -46,10 +46,10 @@ from typing import Callable
 
 import numpy as np
 
-from .. import executor, manifest, params as settings
-from ..errors import PrepareError
-from ..executor import default_jobs
-from ..shards import MANIFEST as SHARD_MANIFEST
+from ..core import executor, manifest, params as settings
+from ..core.errors import PrepareError
+from ..core.executor import default_jobs
+from ..outputs.shards import MANIFEST as SHARD_MANIFEST
 from .train import configs
 
 # name: (model, settings beside the paper's trainer settings); each ablation changes one setting

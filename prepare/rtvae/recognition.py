@@ -36,10 +36,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .. import manifest
-from ..errors import PrepareError
-from ..executor import progress
-from ..joints import SMPL_PARENTS
+from ..core import manifest
+from ..core.errors import PrepareError
+from ..core.executor import progress
+from ..geometry.joints import SMPL_PARENTS
 from .data import MotionDataset, collate, features
 from .model import FeatureScale
 

@@ -29,10 +29,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .. import manifest
-from .. import params as settings
-from ..executor import quiet
-from ..errors import PrepareError
+from ..core import manifest
+from ..core import params as settings
+from ..core.executor import quiet
+from ..core.errors import PrepareError
 from .data import MotionDataset, collate
 from .model import ModelConfig, build, to_steps
 

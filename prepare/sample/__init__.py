@@ -36,10 +36,11 @@ import joblib
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .. import camera, executor, layout as layouts
+from ..geometry import camera
+from ..core import executor, layout as layouts
 from ..formats import charades, openpose, prox, video, wham
 from ..formats.record import MODEL_JOINTS, MotionRecord
-from ..joints import BODY_25_LIMBS
+from ..geometry.joints import BODY_25_LIMBS
 from . import actions as eval_actions
 from . import bodymodel, importers, motion, skeleton
 

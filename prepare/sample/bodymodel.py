@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..joints import SMPL_PARENTS, SMPLX_EXTRA_VERTICES, SMPLX_PARENTS
+from ..geometry.joints import SMPL_PARENTS, SMPLX_EXTRA_VERTICES, SMPLX_PARENTS
 from .skeleton import EXTRA_BONES, EXTRA_REST, REST, smplx_rest
 
 NUM_VERTICES = 10475  # smplx picks extra joints by vertex ids up to 9929

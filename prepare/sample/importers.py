@@ -18,7 +18,7 @@ from pathlib import Path
 import joblib
 import numpy as np
 
-from .. import camera
+from ..geometry import camera
 from ..formats.amass import Action, BabelSequence
 from ..formats.record import MODEL_JOINTS, MotionRecord, axis_angle_to_matrix
 

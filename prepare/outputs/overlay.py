@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .joints import BODY_25_LIMBS
+from ..geometry.joints import BODY_25_LIMBS
 
 # BGR colours: OpenPose keypoints green, projected joints pink, the miss between them white; a keypoint
 # OpenPose found but less confident than the rule's minimum (so not compared) is an orange cross.

@@ -17,8 +17,8 @@ import jinja2
 import markupsafe
 import numpy as np
 
-from . import reasons, segments
-from .quality import REASONS
+from ..rules import reasons, segments
+from ..rules.quality import REASONS
 
 COLOURS = {"kept": "#b7e4b0", "no_keypoints": "#9e9e9e", "no_fit": "#8e6cc9", "bad_fit": "#333333",
            "deviation": "#e45756", "implausible": "#c96ca8", "short_segment": "#f2a541", "video_rejected": "#5b5b5b"}

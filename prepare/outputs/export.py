@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .errors import PrepareError
-from .joints import BODY_POSE_SIZE, SMPL_JOINTS, SMPL_PARENTS, SMPL_REST
-from .manifest import atomic_path
+from ..core.errors import PrepareError
+from ..geometry.joints import BODY_POSE_SIZE, SMPL_JOINTS, SMPL_PARENTS, SMPL_REST
+from ..core.manifest import atomic_path
 from .shards import CONVENTIONS
 
 CAMERA_TO_UPRIGHT = Rotation.from_euler("x", 180, degrees=True)
@@ -127,7 +127,7 @@ def rest_kinematics(pose: np.ndarray, pelvis: np.ndarray) -> np.ndarray:
 
 def load_body(motion: dict, models) -> tuple[object | None, str]:
     """The motion's body model, or None and why not (one line)."""
-    from .body import load_model, model_dir
+    from ..geometry.body import load_model, model_dir
     try:
         return load_model(model_dir(models), motion["body_model"]), ""
     except PrepareError as exc:
@@ -170,7 +170,7 @@ def body_of(motion: dict, models=None) -> Body:
         joints = rest_kinematics(motion["pose"], motion["transl"])
         return Body(joints, joints, SMPL_FEET, np.zeros(3), "the SMPL rest skeleton (approximate bone lengths)",
                     missing=why)
-    from .body import TO_BODY_25
+    from ..geometry.body import TO_BODY_25
     everything = model.all_joints(model_params(motion))
     return Body(everything[:, :count], everything[:, list(TO_BODY_25[motion["body_model"]])], BODY_25_FEET,
                 rest_pelvis(model, motion), f"the {motion['body_model'].upper()} body model", model)

@@ -23,11 +23,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .errors import PrepareError
-from .joints import BODY_25
-from .manifest import write_bytes
-from .scores import SCORES
-from .segments import exact_fps
+from ..core.errors import PrepareError
+from ..geometry.joints import BODY_25
+from ..core.manifest import write_bytes
+from ..rules.scores import SCORES
+from ..rules.segments import exact_fps
 
 SCHEMA = "prepare.motion-shard"
 MANIFEST = "manifest.json"  # a shard folder's list of its shards, totals and classes

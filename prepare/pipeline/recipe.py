@@ -20,11 +20,13 @@ import json
 import os
 from pathlib import Path
 
-from . import __version__, executor, manifest, reasons, segments
-from .errors import PrepareError
-from .layout import DATASETS, MANIFESTS, relative, safe_id
-from .pipeline import BY_NAME, STAGES, out_of_date, selection, shard
-from .pipeline import index as index_stage
+from .. import __version__
+from ..core import executor, manifest
+from ..rules import reasons, segments
+from ..core.errors import PrepareError
+from ..core.layout import DATASETS, MANIFESTS, relative, safe_id
+from . import BY_NAME, STAGES, out_of_date, selection, shard
+from . import index as index_stage
 
 SCHEMA = "prepare.recipe"
 SCHEMA_VERSION = 1
@@ -183,7 +185,7 @@ def parameters(recipe: dict) -> dict[str, dict]:
 def raised_cap(recipe: dict, overrides=()) -> str | None:
     """A size cap (``CAPS``) the recipe sets above this install's default, unless the command line's --set
     ``overrides`` set it too, as one line; or None. A recipe from someone else may lower a cap, never lift it."""
-    from .pipeline import parameters as defaults
+    from . import parameters as defaults
     given = {override.split("=", 1)[0].strip() for override in overrides}
     found = defaults()
     for key in CAPS:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import PrepareError
+from ..core.errors import PrepareError
 from .joints import BODY_POSE_SIZE, SMPL_TO_BODY_25, SMPLX_TO_BODY_25
 
 ENV = "PREPARE_BODY_MODELS"

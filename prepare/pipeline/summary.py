@@ -6,12 +6,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from . import manifest, reasons
-from .errors import PrepareError
-from .pipeline import out_of_date, selection, shard
-from .pipeline import report as report_stage
-from .quality import REASONS, FilterParams
-from .segments import parse_actions
+from ..core import manifest
+from ..rules import reasons
+from ..core.errors import PrepareError
+from . import out_of_date, selection, shard
+from . import report as report_stage
+from ..rules.quality import REASONS, FilterParams
+from ..rules.segments import parse_actions
 
 
 def _need(path: Path):

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .joints import BODY_25, SMPL_JOINTS
+from ..geometry.joints import BODY_25, SMPL_JOINTS
 
 SCORES = ("acceleration", "jerk", "foot_skate", "joint_limits", "shape")
 UNITS = {"acceleration": "m/s²", "jerk": "m/s³", "foot_skate": "m/s", "joint_limits": "joints", "shape": "z"}

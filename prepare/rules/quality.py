@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .joints import BODY_25
+from ..geometry.joints import BODY_25
 from .segments import runs
 
 # Reason codes (contract): exactly one per dropped frame.

@@ -12,7 +12,7 @@ HDF5 files lazily, once per process, so a dataset works with any DataLoader work
 Example::
 
     from torch.utils.data import DataLoader
-    from prepare.dataset import ShardDataset
+    from prepare.outputs.dataset import ShardDataset
 
     data = ShardDataset("build/sample/shards", "train", window=60, stride=30, pad=True, rotation="6d")
     for batch in DataLoader(data, batch_size=16, shuffle=True, num_workers=4):
@@ -31,9 +31,9 @@ from pathlib import Path
 import torch
 from torch.utils.data import Dataset
 
-from .errors import PrepareError
-from .manifest import lease, read_json
-from .rotation import axis_angle_to_6d
+from ..core.errors import PrepareError
+from ..core.manifest import lease, read_json
+from ..geometry.rotation import axis_angle_to_6d
 from .shards import MANIFEST, SCHEMA, ShardReader, clip_actions, plain_shard_name
 
 ROTATIONS = ("axis-angle", "6d")

@@ -18,10 +18,10 @@ from importlib import resources
 from typing import Callable
 
 from .errors import PrepareError
-from .joints import BODY_25
+from ..geometry.joints import BODY_25
 from .layout import read_toml
-from .scores import SCORES, is_threshold
-from .shards import COMPRESSION
+from ..rules.scores import SCORES, is_threshold
+from ..outputs.shards import COMPRESSION
 
 STAGE_FILES = resources.files("prepare._stages")
 TRAINER = "train"  # stages/train.toml: tables [model] and [train], set as model.key or train.key
