@@ -117,9 +117,10 @@ def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
     ctx = Context(Path(work), parameters(), jobs)
     timings = {}
     with executor.backend(scheduler or None, jobs, [work, raw]) as cluster:
-        if cluster is not None:
+        ctx.backend = cluster
+        if scheduler:
             started = time.perf_counter()
-            executor.run(abs, [-1], jobs, "start")  # start the cluster and check the shared folders
+            executor.run(abs, [-1], jobs, "start", on=cluster)  # start the cluster and check the shared folders
             timings["cluster_start"] = time.perf_counter() - started
         if cold:
             drop_caches()

@@ -126,7 +126,8 @@ def child(raw: str, work: str, jobs: int, until: int = len(PREPARATION)) -> None
 
     ctx = Context(Path(work), parameters(), jobs)
     stages = {}
-    with executor.backend(None, jobs):  # one pool for every stage, as a command has
+    with executor.backend(None, jobs) as pool:  # one pool for every stage, as a command has
+        ctx.backend = pool
         for stage in STAGES[:until]:
             started = time.perf_counter()
             run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)

@@ -60,6 +60,9 @@ def _context(how: StageOptions, body_models=None, raw=None, stage=None, keep=Tru
     from .core.params import KEPT, keep as keep_settings
     from .pipeline import Context, parameters
     work, overrides, scheduler = how.work, how.overrides, how.scheduler
+    if scheduler not in (None, "local") and how.jobs is not None:
+        raise click.UsageError(f"--jobs {how.jobs}: a running cluster ({scheduler}) has its own workers; --jobs sets "
+                               "how many work here, or with --scheduler local", ctx=click.get_current_context())
     params = parameters(overrides, how.config, work)  # every value checked first
     for text in overrides if stage else ():
         other = split_setting(text)[0].partition(".")[0]
@@ -76,7 +79,7 @@ def _context(how: StageOptions, body_models=None, raw=None, stage=None, keep=Tru
                   say=_say, scheduler=scheduler)
     # the command's per-video work runs on Dask, or on one process pool, until it ends
     shared = ctx.shared_folders(raw) if scheduler else ()
-    click.get_current_context().with_resource(backend(scheduler, ctx.jobs, shared))
+    ctx.backend = click.get_current_context().with_resource(backend(scheduler, ctx.jobs, shared))
     return ctx
 
 

@@ -61,10 +61,10 @@ def test_a_local_dask_cluster_writes_the_same_bytes_as_the_process_pool(charades
 
 
 def test_on_dask_bad_input_is_a_rejection_and_a_bug_stops_the_stage(cluster):
-    assert [r if isinstance(r, int) else r.message for r in executor.run(_judge, [0, 1, 2], 2, "t")] == \
+    assert [r if isinstance(r, int) else r.message for r in executor.run(_judge, [0, 1, 2], 2, "t", on=cluster)] == \
         [0, 1, "video-2.mp4: unreadable"]
     with pytest.raises(WorkError, match=r"extract stopped at 3: ValueError: a bug \(at test_executor.py:"):
-        executor.run(_judge, range(6), 2, "extract")
+        executor.run(_judge, range(6), 2, "extract", on=cluster)
 
 
 def test_on_dask_results_come_in_order_and_the_progress_bar_follows_them(cluster, monkeypatch):
@@ -73,17 +73,17 @@ def test_on_dask_results_come_in_order_and_the_progress_bar_follows_them(cluster
     bar = io.StringIO()
     monkeypatch.setattr(executor, "progress", lambda items, total, label: tqdm(items, total=total, desc=label,
                                                                               file=bar, mininterval=0))
-    assert executor.run(abs, range(-40, 0), 1, "many") == list(range(40, 0, -1))
+    assert executor.run(abs, range(-40, 0), 1, "many", on=cluster) == list(range(40, 0, -1))
     assert "many: 100%" in bar.getvalue() and "40/40" in bar.getvalue()
 
 
 def test_a_worker_that_does_not_see_a_shared_folder_is_one_error_before_any_work(tmp_path, monkeypatch):
     identities = executor._identities
     monkeypatch.setattr(executor, "_identities", lambda folders: {p: i + 1 for p, i in identities(folders).items()})
-    with executor.backend("local", 1, [tmp_path]):
+    with executor.backend("local", 1, [tmp_path]) as cluster:
         with pytest.raises(PrepareError, match=rf"^{tmp_path}: another folder than the one the command sees on the "
                                                "Dask worker on .*; WORK and RAW must be on a file system"):
-            executor.run(_judge, range(3), 1, "extract")
+            executor.run(_judge, range(3), 1, "extract", on=cluster)
     assert executor._unseen({str(tmp_path / "absent"): 1}).startswith(f"{tmp_path / 'absent'}: no such file")
     assert executor._unseen(identities([tmp_path])) is None
     # every task checks too (a worker may join the cluster later): it runs none of its items then
@@ -92,10 +92,17 @@ def test_a_worker_that_does_not_see_a_shared_folder_is_one_error_before_any_work
 
 
 def test_a_dask_worker_that_dies_stops_the_stage(tmp_path):
-    with executor.backend("local", 2):
+    with executor.backend("local", 2) as cluster:
         # the item named is the first of the batch the dead worker held, which depends on the scheduling
         with pytest.raises(WorkError, match=r"extract stopped: a Dask worker died running [0-5] \(KilledWorker"):
-            executor.run(_square_or_die, range(6), 2, "extract")
+            executor.run(_square_or_die, range(6), 2, "extract", on=cluster)
+
+
+def test_jobs_with_a_running_cluster_is_refused_not_ignored(charades_raw, tmp_path):
+    done = prepare("run", "--dataset", "charades", "--raw", str(charades_raw), "--work", str(tmp_path / "work"),
+                   "--scheduler", "tcp://127.0.0.1:9", "--jobs", "4", "--no-report")
+    assert done.exit_code == 2 and "--jobs 4: a running cluster (tcp://127.0.0.1:9) has its own workers" in done.output
+    assert not (tmp_path / "work").exists()
 
 
 def test_without_dask_the_scheduler_option_is_one_line_telling_how_to_install_it(charades_raw, tmp_path, monkeypatch):
@@ -147,12 +154,12 @@ def test_a_cluster_left_without_workers_stops_the_stage_naming_the_lost_one(monk
         try:
             with distributed.Client(scheduler.scheduler_address) as client:
                 client.wait_for_workers(1, timeout=120)
-            with executor.backend(scheduler.scheduler_address, 1):
+            with executor.backend(scheduler.scheduler_address, 1) as cluster:
                 threading.Timer(2.0, os.kill, (worker.pid, signal.SIGKILL)).start()
                 started = time.monotonic()
                 with pytest.raises(WorkError, match=r"extract stopped: the Dask cluster has had no worker for 1 s "
                                                     r"\(lost tcp://[^)]+\) while running 60"):
-                    executor.run(time.sleep, [60], 1, "extract")
+                    executor.run(time.sleep, [60], 1, "extract", on=cluster)
                 assert time.monotonic() - started < 30
         finally:
             worker.kill()

@@ -1,6 +1,7 @@
 """The stages end to end on the sample datasets: the planted problems land where they should."""
 
 import csv
+import dataclasses
 import json
 import os
 import shutil
@@ -431,8 +432,8 @@ def _pid(_item) -> int:
 def test_one_pool_serves_every_call_of_a_backend_block_and_each_call_outside_starts_its_own():
     from prepare.core import executor
 
-    with executor.backend(None, 2):
-        inside = set().union(*(executor.run(_pid, range(8), 2, "t") for _ in range(4)))
+    with executor.backend(None, 2) as pool:
+        inside = set().union(*(executor.run(_pid, range(8), 2, "t", on=pool) for _ in range(4)))
     outside = set().union(*(executor.run(_pid, range(8), 2, "t") for _ in range(4)))
     assert 1 <= len(inside) <= 2 and os.getpid() not in inside  # the same two workers throughout
     assert len(outside) >= 4 and not inside & outside  # at least one new worker for each call
@@ -441,8 +442,8 @@ def test_one_pool_serves_every_call_of_a_backend_block_and_each_call_outside_sta
 def test_stages_run_one_by_one_on_a_kept_pool_each_take_the_work_folder_again(charades_raw, tmp_path):
     from prepare.core import executor
 
-    ctx = make_context(tmp_path / "work", jobs=2)
-    with executor.backend(None, 2):  # the workers forked while index held WORK do not keep it locked
+    with executor.backend(None, 2) as pool:  # the workers forked while index held WORK do not keep it locked
+        ctx = dataclasses.replace(make_context(tmp_path / "work", jobs=2), backend=pool)
         for stage in ("index", "extract", "filter"):
             assert not (run(ctx, stage, "charades", charades_raw) if stage == "index" else run(ctx, stage)).skipped
 
@@ -460,13 +461,13 @@ def test_a_stage_stopped_on_a_kept_pool_leaves_no_item_running_and_starts_no_mor
     from prepare.core import executor
     from prepare.core.errors import WorkError
 
-    with executor.backend(None, 2):
+    with executor.backend(None, 2) as pool:
         with pytest.raises(WorkError, match="a bug"):
-            executor.run(_bug_or_mark, [(tmp_path, i) for i in range(40)], 2, "extract")
+            executor.run(_bug_or_mark, [(tmp_path, i) for i in range(40)], 2, "extract", on=pool)
         done = len(list(tmp_path.iterdir()))
         time.sleep(0.3)
         assert len(list(tmp_path.iterdir())) == done < 39  # the rest was cancelled; the started ones had ended
-        assert executor.run(abs, [-4, -5], 2, "filter") == [4, 5]
+        assert executor.run(abs, [-4, -5], 2, "filter", on=pool) == [4, 5]
 
 
 def _every_seventh_rejected(n: int) -> int:
@@ -478,8 +479,8 @@ def _every_seventh_rejected(n: int) -> int:
 def test_the_pool_gives_every_result_in_order_whatever_the_chunks():
     from prepare.core import executor
 
-    with executor.backend(None, 2):
-        found = executor.run(_every_seventh_rejected, range(300), 2, "t")
+    with executor.backend(None, 2) as pool:
+        found = executor.run(_every_seventh_rejected, range(300), 2, "t", on=pool)
     assert [r.message if isinstance(r, executor.Failure) else r for r in found] == \
         [f"video-{n}.mp4: unreadable" if n % 7 == 3 else n for n in range(300)]
 
@@ -553,10 +554,10 @@ def test_a_worker_killed_by_the_system_stops_the_stage_with_one_line():
     with pytest.raises(WorkError, match=r"^extract stopped: a worker process died") as error:
         list(executor.imap(_die, range(4), jobs=2, label="extract"))
     assert "\n" not in str(error.value)
-    with executor.backend(None, 2):  # a pool kept for a block: the same, and the next call gets fresh workers
+    with executor.backend(None, 2) as pool:  # a pool kept for a block: the same, and the next call gets fresh workers
         with pytest.raises(WorkError, match=r"^filter stopped: a worker process died"):
-            executor.run(_die, range(4), 2, "filter")
-        assert executor.run(abs, [-1, -2, -3], 2, "shard") == [1, 2, 3]
+            executor.run(_die, range(4), 2, "filter", on=pool)
+        assert executor.run(abs, [-1, -2, -3], 2, "shard", on=pool) == [1, 2, 3]
 
 
 def _die(item):

@@ -127,9 +127,10 @@ def progress(iterable, total: int, label: str, show: bool | None = None, unit: s
 
 
 def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
-         here: bool = False):
-    """Yield ``fn(item)`` for each item, in order, computed in ``jobs`` processes (or on the active ``backend``,
-    unless ``here``: work so small, such as reading file sizes, that starting a cluster would cost more).
+         here: bool = False, on: Backend | None = None):
+    """Yield ``fn(item)`` for each item, in order, computed in ``jobs`` processes: those of the pool ``on``
+    keeps (a ``backend``; without one, a pool for this call alone), or on the Dask cluster ``on`` reaches,
+    unless ``here`` (work so small, such as reading file sizes, that a cluster would cost more than it saves).
 
     Workers are forked, or started afresh with ``start="spawn"`` (for work that uses torch's threads:
     ``fn`` and the items must then be picklable; on Dask they always must). A ``PrepareError`` becomes a
@@ -137,15 +138,14 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     caller that writes them out as they come holds few at a time, however long the list.
     """
     items = list(items)
-    active = _ACTIVE[-1] if _ACTIVE else None
-    if isinstance(active, _Dask) and not here and items:
-        yield from _checked(progress(active.imap(fn, items, label), len(items), label), label)
+    if isinstance(on, _Dask) and not here and items:
+        yield from _checked(progress(on.imap(fn, items, label), len(items), label), label)
         return
     if jobs <= 1 or len(items) <= 1:
         yield from _checked((_guarded(fn, item) for item in progress(items, len(items), label)), label)
         return
-    kept = isinstance(active, _Pool) and active.jobs == jobs and start == "fork"
-    pool = active.get() if kept else ProcessPoolExecutor(max_workers=min(jobs, len(items)),
+    kept = isinstance(on, _Pool) and on.jobs == jobs and start == "fork"
+    pool = on.get() if kept else ProcessPoolExecutor(max_workers=min(jobs, len(items)),
                                                          mp_context=multiprocessing.get_context(start),
                                                          initializer=_die_with_parent)
     futures: collections.deque = collections.deque()
@@ -153,7 +153,7 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
         yield from _checked(progress(_pooled(pool, fn, items, jobs, futures), len(items), label), label)
     except BrokenProcessPool as exc:  # a worker was killed (out of memory, a signal): not the input's fault
         if kept:
-            active.close()  # the next stage gets fresh workers
+            on.close()  # the next stage gets fresh workers
         raise WorkError(f"{label} stopped: a worker process died ({exc})", traceback.format_exc()) from None
     finally:  # a stopped stage does not wait for the rest, and no item of it runs on after it
         for future in futures:
@@ -217,13 +217,9 @@ def _chunk(fn: Callable, items: list) -> tuple[list, float]:
 
 
 def run(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
-        here: bool = False) -> list:
+        here: bool = False, on: Backend | None = None) -> list:
     """``[fn(item) ...]`` in order, in ``jobs`` processes; bad input becomes a ``Failure`` (see ``imap``)."""
-    return list(imap(fn, items, jobs, label, start, here))
-
-
-_ACTIVE: list[_Pool | _Dask] = []
-os.register_at_fork(after_in_child=_ACTIVE.clear)  # a forked worker runs its items itself, on no backend
+    return list(imap(fn, items, jobs, label, start, here, on))
 
 
 def _one_torch_thread() -> None:
@@ -257,16 +253,11 @@ class _Pool:
             self.pool = None
 
 
-def in_backend() -> bool:
-    """Whether a ``backend`` block is open."""
-    return bool(_ACTIVE)
-
-
 @contextlib.contextmanager
 def backend(scheduler: str | None, jobs: int = 1, shared: Iterable[str | os.PathLike] = ()):
-    """Within the block, ``imap`` and ``run`` send their work to Dask distributed, or with ``scheduler`` None
-    to a process pool of ``jobs`` workers kept for the whole block (outside any block, each call starts its
-    own pool). The block yields the Dask client's holder, or None for the pool.
+    """Where the work of every ``imap`` and ``run`` given it (``on=``) goes while the block lasts: to Dask
+    distributed, or with ``scheduler`` None to a process pool of ``jobs`` workers kept for the whole block
+    (a call given no backend starts a pool of its own). The block yields the backend.
 
     ``scheduler`` is ``"local"``, for a ``LocalCluster`` of ``jobs`` single-threaded worker processes, or
     the address of a running cluster's scheduler. The cluster is started or reached on first use, and
@@ -275,11 +266,9 @@ def backend(scheduler: str | None, jobs: int = 1, shared: Iterable[str | os.Path
     first task and again by every task, and a worker that does not is one ``PrepareError``.
     """
     cluster = _Pool(jobs) if scheduler is None else _Dask(scheduler, jobs, shared)
-    _ACTIVE.append(cluster)
     try:
-        yield cluster if scheduler is not None else None
+        yield cluster
     finally:
-        _ACTIVE.pop()
         cluster.close()
 
 
@@ -418,3 +407,5 @@ class _Dask:
                     part.close()
         self.client = self.cluster = None
 
+
+Backend = _Pool | _Dask  # what ``backend`` yields

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import fcntl
 import functools
 import importlib
@@ -68,6 +69,15 @@ class Context:
     body_models: str | None = None
     say: Callable[[str], None] = field(default=lambda message: log.info(message))
     scheduler: str | None = None  # where per-video work runs: None (a process pool), "local" or a Dask address
+    backend: executor.Backend | None = None  # the pool or cluster that runs it (None: each stage starts a pool)
+
+    def run(self, fn: Callable, items, label: str, here: bool = False) -> list:
+        """``[fn(item) ...]`` on this run's backend, in ``jobs`` processes (``executor.run``)."""
+        return executor.run(fn, items, self.jobs, label, here=here, on=self.backend)
+
+    def imap(self, fn: Callable, items, label: str):
+        """``fn(item)`` for each item, as each is ready, on this run's backend (``executor.imap``)."""
+        return executor.imap(fn, items, self.jobs, label, on=self.backend)
 
     def shared_folders(self, raw: str | os.PathLike | None = None) -> list[Path]:
         """The folders every worker must see: WORK, and RAW (given, or the one the index stage recorded)."""
@@ -329,11 +339,13 @@ def stale_because(found: dict | None, version: int, params: dict) -> str:
 
 
 def run_all(ctx: Context, dataset: str, raw: str | os.PathLike, until: str = STAGES[-1].name) -> list[StageResult]:
-    """Every stage in order up to ``until``, each saying what it did, on one backend for all (``ctx.scheduler``,
-    unless one is already open)."""
-    on_one = contextlib.nullcontext() if executor.in_backend() else \
-        executor.backend(ctx.scheduler, ctx.jobs, ctx.shared_folders(raw) if ctx.scheduler else ())
-    with locked(ctx.work), on_one:
+    """Every stage in order up to ``until``, each saying what it did, on one backend for all: ``ctx.backend``,
+    or one opened for the run (``ctx.scheduler``)."""
+    with locked(ctx.work), contextlib.ExitStack() as stack:
+        if ctx.backend is None:
+            shared = ctx.shared_folders(raw) if ctx.scheduler else ()
+            ctx = dataclasses.replace(ctx, backend=stack.enter_context(executor.backend(ctx.scheduler, ctx.jobs,
+                                                                                         shared)))
         return _run_all(ctx, dataset, raw, until)
 
 

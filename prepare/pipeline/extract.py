@@ -460,7 +460,7 @@ def _extract_all(step: Step) -> tuple[dict, dict]:
     run = functools.partial(extract_video, raw, layout["kind"], layout, step.params, step.out,
                             ctx.body_models, not ctx.force)
     videos = {}
-    for row, result in zip(rows, executor.run(run, rows, ctx.jobs, "extract")):
+    for row, result in zip(rows, ctx.run(run, rows, "extract")):
         if isinstance(result, executor.Failure):
             videos[row["id"]] = {"status": "video_rejected", "message": relative(result.message, raw)}
         else:

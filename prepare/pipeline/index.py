@@ -190,7 +190,7 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
     else:
         rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
     # Here, not on a cluster: reading sizes and mtimes is cheap, and a rerun with nothing to do starts none.
-    stamps = executor.run(functools.partial(_stamp, raw), rows, ctx.jobs, "fingerprint", here=True)
+    stamps = ctx.run(functools.partial(_stamp, raw), rows, "fingerprint", here=True)
     failed = next((s for s in stamps if isinstance(s, executor.Failure)), None)
     if failed:
         raise PrepareError(raw, f"cannot fingerprint the inputs: {failed.message}")
@@ -199,7 +199,7 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
     def work():
         classes = amass.read_categories(classes_path) if layout.kind == "amass" else charades.read_code_file(classes_path)
         probe = functools.partial(_probe, raw, layout.kind, step.params["max_length_mismatch_s"])
-        found = [{**p, "fingerprint": s} for p, s in zip(executor.run(probe, rows, ctx.jobs, "index"), stamps)]
+        found = [{**p, "fingerprint": s} for p, s in zip(ctx.run(probe, rows, "index"), stamps)]
         _count_the_rest(found)
         write_csv(out / "videos.csv", COLUMNS, ([r[c] for c in COLUMNS] for r in found))
         write_csv(out / "classes.csv", ["code", "name"], classes.items())

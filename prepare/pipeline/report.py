@@ -208,8 +208,8 @@ def work(step: Step) -> tuple[dict, dict]:
     sequences = shard.sequences(ctx.work)
     plots_of = functools.partial(_summary_plots, partial, sequences, _coverage(rows, kept, classes), classes)
     # The summary plots are drawn by a worker too, first, beside the video pages.
-    plots, *results = executor.run(functools.partial(_report_item, pages_of, plots_of),
-                                   [{"name": "the summary plots"}, *jobs], ctx.jobs, "report")
+    plots, *results = ctx.run(functools.partial(_report_item, pages_of, plots_of),
+                              [{"name": "the summary plots"}, *jobs], "report")
     failed = [(f"video {job[0]['id']}", r.message) for job, r in zip(jobs, results) if isinstance(r, executor.Failure)]
     if isinstance(plots, executor.Failure):
         failed.insert(0, ("the summary plots", plots.message))

@@ -226,8 +226,7 @@ def _videos(ctx, params: dict):
     todo_ids = {r["id"] for r in todo}
     limits = scores.Limits.resolve(scores.Limits.settings(params), lambda: _samples(ctx.folder("extract"), todo))
     yield limits
-    results = executor.imap(functools.partial(judge_video, ctx.folder("extract"), rule, limits, classes), todo,
-                            ctx.jobs, "filter")
+    results = ctx.imap(functools.partial(judge_video, ctx.folder("extract"), rule, limits, classes), todo, "filter")
     for row in rows:
         result = next(results) if row["id"] in todo_ids else None
         if isinstance(result, VideoRows):

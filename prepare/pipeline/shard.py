@@ -220,7 +220,7 @@ def work(step: Step) -> tuple[dict, dict]:
                   FilterParams.from_params(made_with["filter"]), params["translation"])
     extracted = ctx.upstream("extract")["videos"]
     jobs = [(name, rows, {r.video: extracted.get(r.video) for r in rows}) for name, rows in planned]
-    written = executor.run(functools.partial(write_shard, how), jobs, ctx.jobs, "shard")
+    written = ctx.run(functools.partial(write_shard, how), jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
         raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
