@@ -19,7 +19,7 @@ from prepare.geometry import camera
 from prepare.rules import quality
 from prepare.formats import phalp, pickles
 from prepare.geometry.joints import NUM_BODY_25
-from prepare.pipeline import extract, parameters
+from prepare.pipeline import extract, extract_file, parameters
 from prepare.sample import importers
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "samples" / "real" / "phalp"
@@ -136,7 +136,7 @@ def test_a_real_file_keeps_its_fitted_frames_through_extract_and_the_filter_rule
     params = parameters()
     extract.extract_video(raw, "charades", {"fits_format": "phalp"}, params["extract"], tmp_path / "extract",
                           None, True, row)
-    with extract.read(tmp_path / "extract", video, None) as f:
+    with extract_file.read(tmp_path / "extract", video, None) as f:
         status, projected = f["status"][:], f["projected"][:]
         keypoints, ppm = f["keypoints"][:], f["pixels_per_metre"][:]
     fitted = status == quality.OK

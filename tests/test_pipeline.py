@@ -317,23 +317,23 @@ def test_shard_plan_splits_evenly_and_in_order():
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_a_bug_in_a_stage_stops_it_and_is_never_cached_as_a_rejection(jobs, charades_raw, tmp_path, monkeypatch):
     from prepare.core.errors import WorkError
-    from prepare.pipeline import extract
+    from prepare.formats import kinds
 
     work = tmp_path / "work"
     ctx = make_context(work, jobs=jobs)
     run(ctx, "index", "charades", charades_raw)
-    real = extract._charades
+    real = kinds.charades
 
     def broken(raw, row, *args):
         if row["id"] == "S0003":
             raise AttributeError("'NoneType' object has no attribute 'frame_ids'")
         return real(raw, row, *args)
 
-    monkeypatch.setattr(extract, "_charades", broken)
+    monkeypatch.setitem(kinds.ADAPTERS, "charades", broken)
     with pytest.raises(WorkError, match=r"extract stopped at S0003: AttributeError: 'NoneType' object"):
         run(ctx, "extract")
     assert manifest.read_manifest(work / "extract") is None  # nothing recorded as complete
-    monkeypatch.setattr(extract, "_charades", real)
+    monkeypatch.setitem(kinds.ADAPTERS, "charades", real)
     result = run(ctx, "extract")
     assert not result.skipped and result.manifest["videos"]["S0003"]["status"] == "ok"
     assert result.manifest["counts"]["videos_rejected"] == 0
@@ -568,13 +568,13 @@ def _die(item):
 
 def test_an_extract_file_recorded_without_its_stamp_is_checked_by_its_checksum(tmp_path):
     from prepare.core.errors import WorkError
-    from prepare.pipeline import extract
+    from prepare.pipeline import extract_file
 
     (tmp_path / "S0001.h5").write_bytes(b"not what was written")
     older = {"sha256": "0" * 64}  # a manifest from before stamps were recorded
     for video, problem in (("S0001", "changed since extract wrote it"), ("S0002", "missing")):
         with pytest.raises(WorkError, match=f"{video}.h5: {problem}; it is removed"):
-            extract.read(tmp_path, video, older)
+            extract_file.read(tmp_path, video, older)
     assert not (tmp_path / "S0001.h5").exists()
 
 
@@ -630,7 +630,7 @@ def test_a_stage_whose_outputs_are_gone_or_changed_is_redone_in_the_same_run(cha
 def test_force_reads_an_input_again_that_changed_under_the_same_size_and_mtime(charades_raw, tmp_path):
     """`cp -p` or `rsync -a` of a corrected keypoint file keeps its size and mtime: the stamp cannot see it (a
     rerun keeps the extract file), and --force reads every input again."""
-    from prepare.pipeline import extract
+    from prepare.pipeline import extract_file
 
     raw, work = tmp_path / "raw", tmp_path / "work"
     shutil.copytree(charades_raw, raw)
@@ -643,7 +643,7 @@ def test_force_reads_an_input_again_that_changed_under_the_same_size_and_mtime(c
     os.utime(path, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
 
     def nose_x():
-        with extract.read(work / "extract", "S0001", None) as f:
+        with extract_file.read(work / "extract", "S0001", None) as f:
             return float(f["keypoints"][10][0][0])
 
     assert all(r.skipped for r in run_all(make_context(work), "charades", raw)) and nose_x() == pytest.approx(x)

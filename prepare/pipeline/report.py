@@ -28,7 +28,7 @@ from ..core.errors import PrepareError
 from ..core.layout import relative, safe_id, within
 from ..formats import prox, video as videos
 from ..rules.quality import REASONS, FilterParams
-from . import Step, extract, index, selection, shard
+from . import Step, extract_file, index, selection, shard
 
 VERSION = 3  # 3: the index links to the stages' tables; frames.csv holds runs
 
@@ -90,13 +90,12 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
     row, video, kept_segments, runs, nav = job
     folder = out / "videos" / row["id"]
     folder.mkdir(parents=True, exist_ok=True)
-    extract_file = within(work / "extract", f"{row['id']}.h5")
-    readable = video.status != "video_rejected" and extract_file.exists()
+    readable = video.status != "video_rejected" and within(work / "extract", f"{row['id']}.h5").exists()
     cap = params["overlays"]
     shown = pages.pick_runs(runs, cap) if readable else []
     figures, timeline, no_fit = [], None, False
     if readable:
-        with extract.read(work / "extract", row["id"], row.get("extracted")) as f:
+        with extract_file.read(work / "extract", row["id"], row.get("extracted")) as f:
             keypoints, projected, ppm = f["keypoints"][:], f["projected"][:], f["pixels_per_metre"][:]
         verdict = quality.judge(projected, keypoints, ppm, rule)
         joints = len(rule.compared())

@@ -31,7 +31,7 @@ import numpy as np
 from ..core import executor, manifest
 from ..rules import quality, reasons, scores, segments
 from ..rules.quality import REASONS, FilterParams
-from . import Step, extract, index, plural, read_csv
+from . import Step, extract_file, index, plural, read_csv
 
 VERSION = 3  # 3: frames.csv holds runs, not frames
 SELECTION_COLUMNS = ["video", "segment", "split", "start", "end", "length", "fps", "actions", "seconds"]
@@ -134,9 +134,9 @@ class VideoRows:
 
 
 def filter_video(extract_dir: Path, params: FilterParams, limits: scores.Limits, classes: dict, row: dict) -> dict:
-    with extract.read(extract_dir, row["id"], row.get("extracted")) as f:
+    with extract_file.read(extract_dir, row["id"], row.get("extracted")) as f:
         keypoints, projected = f["keypoints"][:], f["projected"][:]
-        ppm, status, why = f["pixels_per_metre"][:], f["status"][:], extract.read_why(f)
+        ppm, status, why = f["pixels_per_metre"][:], f["status"][:], extract_file.read_why(f)
         fps, frames = float(f.attrs["fps"]), int(f.attrs["frames"])
         motion = {name: f[f"score_{name}"][:] for name in limits.values}
         projects = json.loads(f.attrs["projection"])["kind"] != "none"
@@ -239,7 +239,7 @@ def _samples(extract_dir: Path, todo: list[dict]) -> dict[str, np.ndarray]:
     """Every usable frame's motion scores, over the dataset (for thresholds given as percentiles)."""
     found = {name: [] for name in scores.SCORES}
     for row in todo:
-        with extract.read(extract_dir, row["id"], row["extracted"]) as f:
+        with extract_file.read(extract_dir, row["id"], row["extracted"]) as f:
             for name in scores.SCORES:
                 found[name].append(f[f"score_{name}"][:])
     return {name: np.concatenate(parts) if parts else np.zeros(0) for name, parts in found.items()}

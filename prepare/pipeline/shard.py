@@ -26,7 +26,7 @@ from ..outputs import shards
 from ..core.errors import PrepareError
 from ..geometry.joints import POSE_SIZE
 from ..rules.quality import REASONS, FilterParams
-from . import Step, extract, index, plural, read_csv, selection, write_csv
+from . import Step, extract_file, index, plural, read_csv, selection, write_csv
 
 VERSION = 3
 PLACEMENT_S = 1.0  # a translation derived from weak cameras is smoothed over about this long (order 2)
@@ -120,16 +120,16 @@ def _smoothed(f, row: selection.Segment, data: dict, how: Writing) -> tuple[dict
             float(np.nanmedian(deviation)) if np.isfinite(deviation).any() else np.nan
 
     before = effect(data["pose"], data["joints"], f["projected"][a:a + len(joints)])
-    after = effect(pose, joints, extract.reproject(f, joints, a))
+    after = effect(pose, joints, extract_file.reproject(f, joints, a))
     return {**data, "pose": pose, "transl": transl, "joints": joints}, \
         {"frames": len(joints), "jerk": before[0], "jerk_smoothed": after[0], "reprojection": before[1],
          "reprojection_smoothed": after[1]}
 
 
 def _placed(f, row: selection.Segment, data: dict) -> dict:
-    """A weak-perspective segment where its cameras place it (``extract.placement``), smoothed over about
+    """A weak-perspective segment where its cameras place it (``extract_file.placement``), smoothed over about
     ``PLACEMENT_S`` (a depth from a fit's scale jitters with it): added to its translation and its joints."""
-    transl = extract.placement(f, row.start, len(data["joints"]))
+    transl = extract_file.placement(f, row.start, len(data["joints"]))
     if transl is None:
         return data
     window = 2 * int(row.fps * PLACEMENT_S / 2) + 1
@@ -188,7 +188,7 @@ def write_shard(how: Writing, job: tuple[str, list[selection.Segment], dict]) ->
     with shards.ShardWriter(path, frames, how.pose_size, how.classes, dataset=how.dataset, split=rows[0].split,
                             body_model=how.body_model, compression=how.compression) as writer:
         for video, pieces in itertools.groupby(rows, key=lambda r: r.video):
-            with extract.read(how.extract_dir, video, extracted.get(video)) as f:
+            with extract_file.read(how.extract_dir, video, extracted.get(video)) as f:
                 whole = _Video(f)
                 for row in pieces:
                     sequence, effect = _sequence(whole, row, how)

@@ -1,0 +1,128 @@
+"""The extract file: ``WORK/extract/<video>.h5``, one per video, written by the extract stage and read back by
+filter, shard and the report (uncompressed):
+    keypoints (F, 25, 3) f4   the OpenPose person that best matches the projection (x, y, confidence)
+    projected (F, 25, 2) f4   the fit's BODY_25 joints projected into the image (pixels; NaN without a fit)
+    pixels_per_metre (F,) f4  at the head: sx W / 2 (weak perspective) or f / Z (pinhole)
+    camera (F, 4) f4          weak perspective (sx, sy, tx, ty) per frame (Charades with VIBE, PHALP or PARE fits;
+                              for PROX and WHAM the ``projection`` attribute holds a pinhole camera instead: matrix,
+                              distortion, mirroring; for AMASS its kind is "none": nothing is projected)
+    status (F,) u1            quality.OK, NO_KEYPOINTS, NO_FIT or BAD_FIT
+    score_<name> (F,) f4      the fit's motion scores (prepare.scores.SCORES; NaN without a usable fit)
+    why_start (R,) i8, why (R,) str   why each frame has its status, in runs: frames why_start[r] up to the
+                              next run's start share why[r] ("" for OK frames; paths relative to RAW)
+    pose (F, P) f4, transl (F, 3) f4, joints (F, 25, 3) f4, betas (F, 10) f4   the fit
+attrs: video, fps, frames, width, height, body_model, fingerprint, problems (JSON list), content (the
+sha256 of the datasets: an interrupted run's file is reused only when its content is still what was written),
+keypoints_note (only where the OpenPose files were normalised, ``--keypoint_scale`` 3 or 4, and ``keypoints``
+holds them rescaled to pixels; the manifest's ``message`` for the video, as filter's videos.csv shows it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..core import manifest
+from ..core.errors import WorkError
+from ..core.layout import within
+from ..geometry import camera
+from ..rules import quality
+
+
+def write(target: Path, data: dict[str, np.ndarray], attrs: dict) -> str:
+    """Write a video's datasets and attributes to ``target`` (atomically); its sha256."""
+    written = manifest.HDF5File(target, track_order=False)
+    with written as f:
+        for key, value in data.items():
+            dtype = h5py.string_dtype() if value.dtype == object else None
+            f.create_dataset(key, data=value, dtype=dtype, track_times=False)
+        f.attrs.update(attrs)
+    return written.sha256
+
+
+def reproject(f: h5py.File, joints: np.ndarray, start: int) -> np.ndarray:
+    """Joints (n, 25, 3) of frames ``start``.. of an extract file projected as extract projected its fit's."""
+    projection = json.loads(f.attrs["projection"])
+    if projection["kind"] == "none":  # mocap: nothing to project into
+        return np.full(joints.shape[:-1] + (2,), np.nan, np.float32)
+    if projection["kind"] == "weak":
+        cam = f["camera"][start:start + len(joints)]
+        return camera.weak_perspective(joints, cam, int(f.attrs["width"]), int(f.attrs["height"])).astype(np.float32)
+    uv = camera.pinhole(joints, np.array(projection["camera_matrix"]), np.array(projection["dist"]))
+    return (camera.mirror(uv, projection["mirror_width"]) if projection["mirror_width"] else uv).astype(np.float32)
+
+
+def placement(f: h5py.File, start: int, frames: int) -> np.ndarray | None:
+    """(frames, 3) metres: where the weak-perspective cameras of frames ``start``.. place the body in the camera
+    frame (``camera.weak_perspective_translation``, the focal length the image diagonal); None for the other
+    projections, whose fits carry their own translation."""
+    if json.loads(f.attrs["projection"])["kind"] != "weak":
+        return None
+    width, height = int(f.attrs["width"]), int(f.attrs["height"])
+    return camera.weak_perspective_translation(f["camera"][start:start + frames], width,
+                                               camera.diagonal_focal(width, height))
+
+
+def read_why(f: h5py.File) -> np.ndarray:
+    """(F,) why each frame of an extract file has its status ("" for OK frames)."""
+    starts, texts = f["why_start"][:], f["why"].asstr()[:]
+    return np.repeat(np.array(texts, dtype=object), np.diff(np.r_[starts, int(f.attrs["frames"])]))
+
+
+def content(data: dict) -> str:
+    """The sha256 of an extract file's datasets, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(data):
+        value = data[name]
+        h.update(name.encode())
+        h.update("\0".join(value).encode() if value.dtype == object else np.ascontiguousarray(value).tobytes())
+    return h.hexdigest()
+
+
+def reusable(target: Path, fingerprint: str) -> dict | None:
+    """The summary of a file an earlier, interrupted run wrote with this fingerprint, if its content is sound."""
+    try:
+        with h5py.File(target, "r") as f:
+            if f.attrs.get("fingerprint") != fingerprint:
+                return None
+            data = {k: f[k].asstr()[:].astype(object) if f[k].dtype.kind == "O" else f[k][:] for k in f}
+            if f.attrs.get("content") == content(data):
+                return summary(f.attrs, data["status"], target)
+    except (OSError, KeyError):
+        pass  # unreadable or incomplete leftovers are redone
+    return None
+
+
+def summary(attrs, status: np.ndarray, path: Path, sha256: str | None = None) -> dict:
+    """What the manifest records of a video's extract file: its counts, and its identity (``read`` checks it)."""
+    counts = np.bincount(status, minlength=4)
+    note = {"message": str(attrs["keypoints_note"])} if "keypoints_note" in attrs else {}  # filter's videos.csv
+    return {**note, "frames": int(attrs["frames"]), "problems": len(json.loads(attrs["problems"])),
+            **{quality.STATUS_REASON[s]: int(counts[s]) for s in quality.STATUS_REASON},
+            "sha256": sha256 or manifest.sha256_file(path), "stamp": manifest.file_stamp(path)}
+
+
+def read(extract_dir: Path, video: str, recorded: dict | None) -> h5py.File:
+    """A video's extract file, opened for reading once it is the one extract wrote: ``recorded`` is its entry
+    in extract's manifest (None, or no checksum: not checked). A file with the recorded size and mtime is
+    taken to be it; any other must have the recorded checksum.
+
+    A file that is missing or differs is not the input's fault: it is removed with the extract stage's
+    manifest, so that the next run makes it again, and the stage reading it stops (``WorkError``).
+    """
+    path = within(extract_dir, f"{video}.h5")
+    recorded = recorded or {}
+    stamp = recorded.get("stamp")  # absent from manifests written before it was recorded
+    if not recorded.get("sha256") or (stamp is not None and manifest.file_stamp(path) == stamp):
+        return h5py.File(path, "r")
+    found = manifest.sha256_file(path) if path.exists() else None
+    if found != recorded["sha256"]:
+        path.unlink(missing_ok=True)
+        manifest.invalidate(extract_dir)
+        raise WorkError(f"{path}: {'missing' if found is None else 'changed since extract wrote it'}; it is "
+                        "removed and the next run makes it again")
+    return h5py.File(path, "r")
