@@ -60,9 +60,6 @@ def _context(how: StageOptions, body_models=None, raw=None, stage=None, keep=Tru
     from .core.params import KEPT, keep as keep_settings
     from .pipeline import Context, parameters
     work, overrides, scheduler = how.work, how.overrides, how.scheduler
-    if scheduler not in (None, "local") and how.jobs is not None:
-        raise click.UsageError(f"--jobs {how.jobs}: a running cluster ({scheduler}) has its own workers; --jobs sets "
-                               "how many work here, or with --scheduler local", ctx=click.get_current_context())
     params = parameters(overrides, how.config, work)  # every value checked first
     for text in overrides if stage else ():
         other = split_setting(text)[0].partition(".")[0]
@@ -161,6 +158,13 @@ def grouped(name: str, make, *options):
     return decorate
 
 
+def _start(resume: bool, force: bool) -> str:
+    """How a training starts (``train``'s ``start``): --resume, --force, or neither."""
+    if resume and force:
+        raise click.UsageError("--resume continues the run in OUT and --force starts it again: give one")
+    return "resume" if resume else "again" if force else "new"
+
+
 @dataclass(frozen=True)
 class StageOptions:
     """What every stage command is told: its WORK, the settings (--config, then each --set), how to run the
@@ -172,6 +176,11 @@ class StageOptions:
     jobs: int | None
     scheduler: str | None
     force: bool
+
+    def __post_init__(self):
+        if self.scheduler not in (None, "local") and self.jobs is not None:
+            raise click.UsageError(f"--jobs {self.jobs}: a running cluster ({self.scheduler}) has its own workers; "
+                                   "--jobs sets how many work here, or with --scheduler local")
 
 
 @dataclass(frozen=True)
@@ -602,10 +611,12 @@ def verify(shards, as_json):
               help="Override a model or training setting, e.g. --set model.latent_stats=average --set train.lr=1e-4 "
                    "(repeatable). On --resume: the settings to change on purpose.")
 @device_option
-@click.option("--resume", "start", flag_value="resume",
-              help="Continue from OUT/checkpoint.pt exactly where it stopped, with the run's own settings.")
-@click.option("--force", "start", flag_value="again", help="Start again from scratch in an OUT that holds a run (its "
-                                                           "files are overwritten); without it such an OUT is refused.")
+@grouped("start", _start,
+         click.option("--resume", is_flag=True,
+                      help="Continue from OUT/checkpoint.pt exactly where it stopped, with the run's own settings."),
+         click.option("--force", is_flag=True,
+                      help="Start again from scratch in an OUT that holds a run (its files are overwritten); without "
+                           "it such an OUT is refused."))
 @_domain_errors
 def train(shards, out, model, steps, config, overrides, device, start):
     """Train RTVAE-Multi (or an ACTOR baseline) on prepared shards.
@@ -619,7 +630,7 @@ def train(shards, out, model, steps, config, overrides, device, start):
     _warn_out_of_date(Path(shards).parent)
     try:
         trainer.train(shards, out, model, [*overrides, *([f"train.steps={steps}"] if steps is not None else [])],
-                      device, start or "new", say=_say, progress=True)
+                      device, start, say=_say, progress=True)
     except trainer.Interrupted as stopped:
         click.echo(str(stopped), err=True)
         raise click.exceptions.Exit(130) from None

@@ -246,6 +246,10 @@ def test_an_out_that_holds_a_run_is_refused_unless_resumed_or_forced(shards, tmp
     assert result.exit_code == 1 and result.output.count("\n") == 1, result.output
     assert "already holds a run" in result.output and "--resume" in result.output and "--force" in result.output
     assert (tmp_path / "checkpoint.pt").read_bytes() == before  # nothing was overwritten
+    for both in (["--resume", "--force"], ["--force", "--resume"]):  # either order: neither wins silently
+        result = invoke("train", "--shards", shards, "--out", tmp_path, *both)
+        assert result.exit_code == 2 and "--resume continues the run in OUT and --force starts it again" in result.output
+    assert (tmp_path / "checkpoint.pt").read_bytes() == before
     result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", 3, "--force", *sets(TINY))
     assert result.exit_code == 0 and [int(r["step"]) for r in rows(tmp_path)] == [1, 2, 3], result.output
 

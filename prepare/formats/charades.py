@@ -4,7 +4,7 @@
 descriptions,actions,length`` (Charades-Ego v1 adds ``egocentric,charades_video``). ``actions`` is
 ``"c092 11.90 21.20;c147 0.00 12.60"`` (class, start s, end s), possibly empty; ``quality`` and
 ``relevance`` may be empty. Segments are returned as written: clipping (a negative start, an end past
-the video) and start > end are the remapping's business (``prepare.segments``). A row that cannot be
+the video) and start > end are the remapping's business (``prepare.rules.segments``). A row that cannot be
 read (a malformed action, a length that is not a number, too few fields) does not stop the file: it
 comes back with its ``problem``, for the video to be rejected with that reason. A UTF-8 byte order
 mark and CRLF line ends, as spreadsheets write them, read as the plain file does.

@@ -6,7 +6,7 @@ once, on opening, and the manifest and every shard are read from that resolved p
 mixes two generations.
 
 Frames are in camera coordinates (x right, y down, z forward) in metres, joints in BODY_25 order, and
-action ranges are half-open [start, end) frames (``prepare.shards.CONVENTIONS``). Readers open their
+action ranges are half-open [start, end) frames (``prepare.outputs.shards.CONVENTIONS``). Readers open their
 HDF5 files lazily, once per process, so a dataset works with any DataLoader worker start method.
 
 Example::
@@ -99,12 +99,12 @@ class ShardFolder:
             root = folder.resolve()
             fd = lease(root)
             if folder.resolve() == root:
-                break
+                if fd is not None:
+                    weakref.finalize(self, os.close, fd)
+                return root
             if fd is not None:
                 os.close(fd)
-        if fd is not None:
-            weakref.finalize(self, os.close, fd)
-        return root
+        raise PrepareError(folder, "switched to a new generation on every try to open it; try again")
 
     def __setstate__(self, state: dict) -> None:  # a worker process takes its own lease on the same generation
         self.__dict__.update(state)

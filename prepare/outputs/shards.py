@@ -52,7 +52,7 @@ SEQUENCE_FIELDS = {"name": str, "video": str, "start": np.int64, "length": np.in
 ACTION_FIELDS = {"sequence": np.int64, "label": np.int64, "start": np.int64, "end": np.int64}
 ACTION_SECONDS = ("start_seconds", "end_seconds")  # float64, NaN where the annotation's times are unknown
 COMPRESSION = ("none", "blosc-lz4", "zstd", "gzip")
-# Per-frame motion scores (prepare.scores), float32 at /frames/scores/<name>; NaN where unknown.
+# Per-frame motion scores (prepare.rules.scores), float32 at /frames/scores/<name>; NaN where unknown.
 
 
 @dataclass(repr=False)

@@ -7,7 +7,7 @@ filter, shard and the report (uncompressed):
                               for PROX and WHAM the ``projection`` attribute holds a pinhole camera instead: matrix,
                               distortion, mirroring; for AMASS its kind is "none": nothing is projected)
     status (F,) u1            quality.OK, NO_KEYPOINTS, NO_FIT or BAD_FIT
-    score_<name> (F,) f4      the fit's motion scores (prepare.scores.SCORES; NaN without a usable fit)
+    score_<name> (F,) f4      the fit's motion scores (prepare.rules.scores.SCORES; NaN without a usable fit)
     why_start (R,) i8, why (R,) str   why each frame has its status, in runs: frames why_start[r] up to the
                               next run's start share why[r] ("" for OK frames; paths relative to RAW)
     pose (F, P) f4, transl (F, 3) f4, joints (F, 25, 3) f4, betas (F, 10) f4   the fit

@@ -1,6 +1,6 @@
 """shard: the kept segments as HDF5 shards (schema v2), with ``manifest.json`` and ``sequences.csv``.
 
-With ``shard.fps`` set, every segment is resampled to that rate (``prepare.resample``) and its actions'
+With ``shard.fps`` set, every segment is resampled to that rate (``prepare.geometry.resample``) and its actions'
 frames are derived again from their annotated seconds, by the remap's rule; 0 keeps each video's rate.
 
 Segments go to shards in a fixed order (split, video, segment), about ``shard_size_mb`` each. They are
@@ -33,7 +33,7 @@ PLACEMENT_S = 1.0  # a translation derived from weak cameras is smoothed over ab
 SEQUENCE_COLUMNS = ["name", "video", "shard", "start", "length", "source_start", "source_end", "fps", "actions",
                     "seconds", "speed_m_s", "acceleration_m_s2", "rate_check"]
 # speed, acceleration: the median of the joints' at the sequence's rate; rate_check: why its motion
-# contradicts its rate (against the whole dataset: prepare.scores), or empty.
+# contradicts its rate (against the whole dataset: prepare.rules.scores), or empty.
 
 
 def _frame_bytes(pose_size: int) -> int:

@@ -4,7 +4,7 @@ Each item is a window of one sequence, of a length drawn from [``min_frames``, `
 = the 6D rotation of every joint plus the root translation relative to the window's first frame, the
 ordered action labels (K,) and per-frame membership (T, K). ``collate`` pads items into a batch with masks.
 
-The shard folder is opened through ``prepare.dataset.ShardFolder`` (resolved once; readers that open
+The shard folder is opened through ``prepare.outputs.dataset.ShardFolder`` (resolved once; readers that open
 their files lazily per process), so a dataset pickles into DataLoader workers of any start method.
 
 Class balance (``draw``): a class first, uniformly over the classes present, then one of its action

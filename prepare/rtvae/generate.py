@@ -2,7 +2,7 @@
 
 Actions are named by code (``c097``) or by name: a class whose name is the given text, or the one
 class the checkpoint was trained on whose name contains it (case-insensitive, e.g. ``walk``). The
-motion is in camera coordinates, as the shards; ``prepare.export`` writes it out (npz, AMASS npz,
+motion is in camera coordinates, as the shards; ``prepare.outputs.export`` writes it out (npz, AMASS npz,
 BVH, joint positions, meshes, previews).
 """
 
