@@ -3,6 +3,7 @@ import shutil
 from pathlib import Path
 
 import jsonschema
+import pytest
 from click.testing import CliRunner
 
 from prepare import cli
@@ -76,6 +77,7 @@ def test_a_recipe_cannot_make_the_check_read_outside_raw(charades_raw, charades_
     assert problems == ["S0001: ../../../etc: missing"]  # named as the recipe names it, never read
 
 
+@pytest.mark.slow  # prepares a dataset
 def test_a_mocap_dataset_rebuilds_from_its_recipe(tmp_path):
     raw, work = tmp_path / "raw", tmp_path / "work"
     assert prepare("sample", "--dataset", "amass", "--out", raw).exit_code == 0

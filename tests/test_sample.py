@@ -5,6 +5,7 @@ from collections import Counter
 from importlib import resources
 
 import numpy as np
+import pytest
 
 from prepare import sample
 from prepare.formats import charades, openpose, prox
@@ -131,6 +132,7 @@ def test_eval_classes_are_separable():
     assert np.mean(right) >= 0.9
 
 
+@pytest.mark.slow  # prepares a dataset
 def test_eval_profile_is_deterministic(tmp_path):
     """Same bytes twice (videos and images included), whatever the number of jobs; the seed matters."""
     a = sample.write("charades", tmp_path / "a", videos=2, profile="eval")
@@ -155,6 +157,7 @@ def test_eval_prox_layout(tmp_path):
             os.listdir(raw / "keypoints" / recording)) == len(os.listdir(raw / "PROXD" / recording / "results"))
 
 
+@pytest.mark.slow  # prepares a dataset
 def test_eval_sample_passes_the_pipeline(tmp_path):
     """12 eval videos through index, extract, filter and shard: 30+ classes, 4-8 actions per sequence
     with overlaps, both splits, and nearly every frame kept."""
