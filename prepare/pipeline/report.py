@@ -57,11 +57,9 @@ def _run_caption(run: reasons.Run, verdict: quality.FrameVerdict, fitted: bool, 
     return text
 
 
-def _draw(where: tuple[Path, Path, Path], kind: str, row: dict, rule: FilterParams, keypoints: np.ndarray,
+def _draw(folder: Path, raw: Path, kind: str, row: dict, rule: FilterParams, keypoints: np.ndarray,
           projected: np.ndarray, chosen: list[tuple[int, str]]) -> list[dict]:
-    """The overlays of the chosen (frame, caption) pairs, written into ``where``'s folder beside the page
-    (``where``: that folder, RAW and WORK; captions name their files relative to RAW or WORK)."""
-    folder, raw, work = where
+    """The overlays of the chosen (frame, caption) pairs, written beside the page."""
     try:
         images = _frame_images(raw, row, kind, [f for f, _ in chosen])
     except PrepareError as exc:  # an unreadable video still gets its overlays, on a blank frame
@@ -77,7 +75,7 @@ def _draw(where: tuple[Path, Path, Path], kind: str, row: dict, rule: FilterPara
         drawn = overlay.draw(image, keypoints[f], projected[f], rule.min_confidence, rule.compared())
         cv2.imwrite(os.fspath(folder / f"frame-{f:06d}.png"), drawn)
         figures.append({"anchor": f"frame-{f:06d}", "src": f"{row['id']}/frame-{f:06d}.png",
-                        "caption": relative(text, raw, work)})
+                        "caption": text})
     return figures
 
 
@@ -112,7 +110,8 @@ def video_report(work: Path, out: Path, raw: Path, kind: str, rule: FilterParams
             chosen.append((f, f"frame {f}: kept ({s.name}), "
                               f"median {verdict.median_deviation[f]:.2f} head sizes."))
         if int(row["width"]):  # mocap has no image to draw on
-            figures = _draw((folder, raw, work), kind, row, rule, keypoints, projected, chosen)
+            figures = [{**figure, "caption": relative(figure["caption"], raw, work)}
+                       for figure in _draw(folder, raw, kind, row, rule, keypoints, projected, chosen)]
     overlaid = {id(r) for r in shown}
     run_rows = [{"start": r.start, "last": r.end - 1, "length": r.length, "reason": r.reason, "rule": r.rule,
                  "shown": r.shown, "detail": relative(r.detail, raw, work), "varies": r.varies,
