@@ -729,8 +729,8 @@ def train_recognizer(shards, out, steps, batch_size, lr, frames, seed, device):
          click.option("--frames", type=click.IntRange(min=1), default=60, show_default=True,
                       help="With --recognizer: the length of the generated sequences (the conditioning windows')."),
          click.option("--repetitions", type=click.IntRange(min=1), default=20, show_default=True,
-                      help="With --recognizer: generations per window; metrics are mean ± 1.96 sigma / "
-                           "sqrt(repetitions)."),
+                      help="With --recognizer: generations per window; metrics are the mean ± its Student-t "
+                           "95 % interval over the repetitions."),
          click.option("--match", type=click.Choice(["ordered", "set"]), default="ordered", show_default=True,
                       help="With --recognizer: semantic consistency wants the label lists equal in order, or as "
                            "sets."),
@@ -784,20 +784,29 @@ def evaluate(checkpoint, shards, recognizer, split, asked, json_path, device):
 @click.option("--jobs", type=click.IntRange(min=1), default=None,
               help="Trainings and evaluations run at a time, each in its own process [default: the number of cores; "
                    "with --device cuda the profile's paper.jobs].")
+@click.option("--sweep", is_flag=True,
+              help="Instead of the tables: choose RTVAE-Multi's and ACTOR-Multi's lr and KL weight on a validation "
+                   "split held out of train (paper.holdout; paper.sweep_lr x paper.sweep_kl_weight, the same steps); "
+                   "writes OUT/sweep.md; stages/paper.toml's tuned_rtvae / tuned_actor carry the choice.")
 @device_option
 @_domain_errors
-def paper(shards, out, subset_shards, overrides, profile, jobs, device):
+def paper(shards, out, subset_shards, overrides, profile, jobs, sweep, device):
     """Regenerate the paper's tables 2-6 and figure 5: train every model and ablation with several seeds and
     score them with a recogniser trained on the real data.
 
     Every model is scored untimed (the paper's setting: no model is told each action's frames), and the
-    multi-action tables also timed.
+    multi-action tables also timed. Each cell: the mean over the seeds with its Student-t 95 % interval;
+    orderings are decided on paired differences.
 
     Example: prepare paper --shards build/eval/shards --out build/paper
     """
-    from .rtvae.paper import run as regenerate
-    regenerate(shards, out, list(overrides), subset_shards, device, jobs,
-               say=_say, profile=profile)
+    from .rtvae import paper as report
+    if sweep:
+        if subset_shards:
+            raise click.UsageError("--sweep tunes on --shards alone: leave out --subset-shards")
+        report.sweep(shards, out, list(overrides), device, jobs, say=_say, profile=profile)
+        return
+    report.run(shards, out, list(overrides), subset_shards, device, jobs, say=_say, profile=profile)
 
 
 @main.command()

@@ -9,15 +9,18 @@ import torch
 from prepare.rtvae import evaluate as ev
 from prepare.rtvae import recognition as rec
 from prepare.rtvae.data import MotionDataset
+from prepare.rtvae.model import even_bounds
 
 torch.set_num_threads(1)
 FRAMES = 60
 QUIET = dict(device="cpu", say=lambda _: None)
 STANDARD = {"accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
             "diversity_tr_gt", "diversity_tr_gen", "multimodality_tr_gt", "multimodality_tr_gen",
-            "semantic_tr_gen", "semantic_test_gen"}
+            "semantic_tr_gen", "semantic_test_gen", "semantic_tr_gt", "semantic_test_gt", "semantic_tr_chance",
+            "semantic_test_chance"}
 UNTIMED = {f"{name}_{split}_{kind}" for name in ("frames", "order") for split in ("tr", "test")
-           for kind in ("gt", "gen")}
+           for kind in ("gt", "gen")} | {f"{name}_{split}_{kind}" for name in ("boundary", "durations")
+                                         for split in ("tr", "test") for kind in ("gt", "even", "gen", "model")}
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +57,7 @@ class Stub:
             asked, spans = labels[n, :k].tolist(), None if ends is None else ends[n, :k].tolist()
             self.calls.append((asked, frames, spans))
             out[n, :frames] = self.make(asked, frames, spans, generator)
-        return out
+        return out, even_bounds(lengths, label_mask) if ends is None else ends
 
     def reconstruct(self, batch, spans=False):
         self.reconstructed.append((len(batch["x"]), spans))
@@ -125,7 +128,8 @@ def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, t
     align = ev.metrics.align
     monkeypatch.setattr(ev.metrics, "align", lambda *args: aligned.append(args[1]) or align(*args))
     stub = real_data_stub(shards, takes_spans=True)
-    options = ev.EvalOptions(repetitions=2, timing=timing, min_segment=20)  # above T / K of some 30-frame windows
+    # min_segment above T / K of some 30-frame windows; no floors (they align the same motion with other labels)
+    options = ev.EvalOptions(repetitions=2, timing=timing, min_segment=20, floors=False)
     result = ev.evaluate_model(stub, recognizer, shards, options, **QUIET)
     m = result["metrics"]
     assert result["timing"] == timing and result["latents"] == "prior" and result["min_segment"] == 20
@@ -141,9 +145,10 @@ def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, t
     assert all(set(v) == {"mean", "interval"} for v in m.values())
     for name in m:
         if name.endswith("_gen") and name.replace("_gen", "_gt") in m:
-            assert m[name] == m[name.replace("_gen", "_gt")], name
+            assert m[name]["mean"] == m[name.replace("_gen", "_gt")]["mean"], name
     assert abs(m["fid_tr_gen"]["mean"]) < 1e-3
-    assert m["semantic_tr_gen"] == {"mean": 1.0, "interval": 0.0}
+    # each copy is matched against the other references, as the real window is (leave-one-out): not 100 %
+    assert m["semantic_tr_gen"]["mean"] == m["semantic_tr_gt"]["mean"] < 1.0
     actions = sum(len(labels) for labels, frames in known if len(labels) * 20 <= frames)  # of the windows used
     if timing == "untimed":  # every asked action is scored
         assert result["segments"]["train"] + result["segments"]["test"] == actions
@@ -159,6 +164,13 @@ def test_a_generator_that_leaves_actions_out_cannot_hide_them_untimed(shards, tr
     for name in ("accuracy_tr_gen", "frames_tr_gen", "order_tr_gen"):
         assert lazy[name]["mean"] < honest[name]["mean"], name
     assert honest["accuracy_tr_gen"]["mean"] >= 0.6 and lazy["accuracy_tr_gt"] == honest["accuracy_tr_gt"]
+    # The floors: the same scoring with wrong labels gives the real motion much less than its own labels.
+    for kind in ("gt", "gen"):
+        asked = honest[f"accuracy_tr_{kind}_multi"]["mean"]
+        assert max(honest[f"accuracy_tr_{kind}_reversed"]["mean"], honest[f"accuracy_tr_{kind}_swapped"]["mean"]) \
+            < asked - 0.15, kind
+    # A copy of the real windows is aligned as the real ones are; the stub's own split is even.
+    assert honest["boundary_tr_gen"] == honest["boundary_tr_gt"] and honest["durations_tr_model"] == honest["durations_tr_even"]
 
 
 def test_timed_evaluation_needs_a_model_trained_with_spans(shards, recognizer):
@@ -179,7 +191,10 @@ def test_posterior_latents_decode_the_real_windows_once(shards, recognizer, timi
     assert result["repetitions"] == 1 and result["latents"] == "posterior" and not stub.calls
     assert stub.reconstructed == [(4, timing == "timed"), (4, timing == "timed"), (2, timing == "timed"),
                                   (1, timing == "timed")]  # train in batches of 4, then test
-    assert m["accuracy_tr_gen"] == m["accuracy_tr_gt"] and m["semantic_tr_gen"]["mean"] == 1.0
+    assert m["accuracy_tr_gen"] == m["accuracy_tr_gt"]
+    # a copy of each window is not matched to itself: it scores what real motion scores leave-one-out
+    assert m["semantic_tr_gen"]["mean"] == m["semantic_tr_gt"]["mean"] < 1.0
+    assert m["semantic_tr_chance"]["interval"] is None  # computed once, from the label lists alone
 
 
 def test_generation_is_batched_seeded_and_repeatable(shards, recognizer):
@@ -207,7 +222,8 @@ def test_generation_is_batched_seeded_and_repeatable(shards, recognizer):
     draws = []
     stub = Stub(lambda labels, frames, ends, generator: torch.zeros(frames, 147))
     stub.sample = lambda labels, label_mask, lengths, generator=None, ends=None: (
-        draws.append(torch.rand(1, generator=generator).item()) or torch.zeros(len(labels), int(lengths.max()), 147))
+        draws.append(torch.rand(1, generator=generator).item()) or torch.zeros(len(labels), int(lengths.max()), 147),
+        even_bounds(lengths, label_mask))
     ev.evaluate_model(stub, recognizer, shards, dataclasses.replace(options, repetitions=2, semantic=False), **QUIET)
     assert len(draws) == 2 * 3 and len(set(draws)) == 6  # 10 windows in batches of 4; a seed per batch and repetition
 

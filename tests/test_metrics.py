@@ -54,6 +54,29 @@ def test_diversity_and_multimodality_follow_actor():
     assert metrics.diversity(same, np.random.default_rng(0)) > 2.0
 
 
+def test_the_interval_is_student_t_over_the_values():
+    # Two known seeds: mean 2, s = sqrt(2) (ddof 1), t(0.975, 1) = 12.7062: the half-width is 12.7062.
+    mean, interval = metrics.summarise([1.0, 3.0])
+    assert mean == 2.0 and interval == pytest.approx(12.7062, abs=1e-4)
+    assert metrics.summarise([4.0, 5.0, 9.0])[1] == pytest.approx(4.3027 * np.std([4, 5, 9], ddof=1) / np.sqrt(3),
+                                                                  rel=1e-4)
+    assert np.isnan(metrics.summarise([7.0])[1]) and metrics.summarise([7.0])[0] == 7.0  # one value: no interval
+
+
+def test_boundaries_and_durations_against_the_annotated_partition():
+    annotated = [[30, 60], [20, 40, 60], [60]]  # the 1-action window does not count
+    assert metrics.boundary_error(annotated, annotated) == 0 and metrics.duration_distance(annotated, annotated) == 0
+    moved = [[40, 60], [20, 30, 60], [60]]  # 10 frames off, and (0 + 10) / 2 = 5 frames off
+    assert metrics.boundary_error(moved, annotated) == pytest.approx((10 + 5) / 2)
+    # K = 2: durations {40, 20} against {30, 30}: W1 = 10; K = 3: {20, 10, 30} against {20, 20, 20}: 20 / 3
+    assert metrics.duration_distance(moved, annotated) == pytest.approx((10 + 20 / 3) / 2)
+    # the same durations in another order: a distance of 0, an error of 20 frames
+    assert metrics.duration_distance([[40, 60]], [[20, 60]]) == 0 and metrics.boundary_error([[40, 60]], [[20, 60]]) == 20
+    assert metrics.boundary_error([[60]], [[60]]) is None and metrics.duration_distance([[60]], [[60]]) is None
+    with pytest.raises(ValueError):
+        metrics.boundary_error([[30, 50]], [[30, 60]])
+
+
 def test_repeat_gives_the_mean_and_the_95_percent_interval():
     values = iter(range(1, 21))
     seen = []
@@ -64,7 +87,7 @@ def test_repeat_gives_the_mean_and_the_95_percent_interval():
 
     mean, interval = metrics.repeat(fn, times=20, seed=0)
     assert mean == 10.5
-    assert interval == pytest.approx(1.96 * np.std(np.arange(1, 21)) / np.sqrt(20))
+    assert interval == pytest.approx(2.0930 * np.std(np.arange(1, 21), ddof=1) / np.sqrt(20), rel=1e-4)
     assert len(set(seen)) == 20  # a different generator each time
     assert metrics.repeat(lambda rng: rng.normal(), 5, seed=1) == metrics.repeat(lambda rng: rng.normal(), 5, seed=1)
 
@@ -157,6 +180,25 @@ def test_semantic_consistency():
     assert metrics.semantic_consistency(copies, half, reference, labels) == 0.5
     with pytest.raises(ValueError):
         metrics.semantic_consistency(copies, labels, reference, labels, match="bag")
+
+
+def test_semantic_consistency_leaves_the_source_out():
+    rng = np.random.default_rng(3)
+    reference = _references(rng)
+    labels = [[i % 4, 9] for i in range(len(reference))]  # every list shared by a quarter of the references
+    itself = list(range(len(reference)))
+    # The references themselves: each finds itself unless it is left out.
+    assert metrics.semantic_consistency(reference, labels, reference, labels) == 1.0
+    left_out = metrics.semantic_consistency(reference, labels, reference, labels, exclude=itself)
+    assert left_out < 1.0
+    nearest, _ = metrics.nearest_references(reference, reference, exclude=itself)
+    assert all(n != i for i, n in enumerate(nearest))
+    # chance: the share of the other references with the same list
+    n = len(reference)
+    shares = [(sum(1 for r in range(n) if r % 4 == g % 4) - 1) / (n - 1) for g in range(n)]
+    assert metrics.semantic_chance(labels, labels, exclude=itself) == pytest.approx(np.mean(shares))
+    assert metrics.semantic_chance(labels, labels) == pytest.approx(np.mean([sum(r % 4 == g % 4 for r in range(n)) / n
+                                                                           for g in range(n)]))
 
 
 def test_semantic_consistency_is_fast_on_a_few_hundred_references():

@@ -3,6 +3,7 @@
 import csv
 import re
 
+import pytest
 from click.testing import CliRunner
 
 from prepare import cli
@@ -38,10 +39,19 @@ def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work
     assert "accuracy_tr_gt" in header and "frames_tr_gen" in header and all(r[2] != "–" for r in rows)
     header, rows = result["tables"]["table2_posterior"]
     assert [r[1] for r in rows] == ["RTVAE-Multi, prior", "RTVAE-Multi, posterior mean"]
+    for name, column in (("table2_floors", "accuracy_tr_gen_swapped"), ("table4_floors", "accuracy_tr_gen_reversed"),
+                         ("table2_durations", "boundary_tr_even"), ("table5", "semantic_tr_chance")):
+        assert column in result["tables"][name][0], name
+    with open(out / "table2-values.csv", newline="") as f:  # every seed's and repetition's figure
+        values = list(csv.DictReader(f))
+    assert {(r["method"], r["seed"]) for r in values} == {(m, s) for m in paper.MULTI for s in ("0", "1")}
+    assert (out / "durations.png").stat().st_size > 5_000 and "durations.png" in (out / "report.md").read_text()
     header, rows = result["latents"]
     assert {r[0] for r in rows} >= set(paper.VARIANTS) and all(float(r[1].split(" ± ")[0]) >= 0 for r in rows)
     verdicts = ("holds", "does not hold", "missing)")
-    assert len(result["ordering"]) == 3 + 8 and all(line.endswith(verdicts) for line in result["ordering"])
+    verdicts = (*verdicts, "not distinguishable")
+    assert len(result["ordering"]) == 3 + 1 + 2 * (len(paper.ABLATIONS) - 1)
+    assert all(line.endswith(verdicts) for line in result["ordering"])
     report = (out / "report.md").read_text()
     assert "(gpu profile)" in report and '"curve_windows": 200' in report  # the gpu file's own value
     assert "## Does the paper's ordering hold here?" in report and result["ordering"][0] in report
@@ -62,14 +72,43 @@ def test_the_paper_runs_end_to_end_resumes_and_redoes_what_changed(charades_work
 def test_the_gpu_profile_sizes_the_run_for_one_device():
     cpu, gpu = paper.profile_settings("cpu"), paper.profile_settings("gpu", ["paper.seeds=4"])
     assert gpu["jobs"] > 1 and gpu["steps"] > cpu["steps"] and gpu["seeds"] == 4
-    assert cpu["steps"] >= 3000 and cpu["windows"] >= 200 and cpu["min_segment"] == 15 and cpu["references"] == 0
+    assert cpu["steps"] >= 2000 and cpu["seeds"] >= 3 and cpu["windows"] >= 200 and cpu["min_segment"] == 15 and cpu["references"] == 0
 
 
 def test_a_bad_paper_setting_is_one_line_before_any_work(charades_work, tmp_path):
-    for setting, problem in [("paper.seeds=0", "paper.seeds=0: must be a number >= 1"),
+    for setting, problem in [("paper.seeds=1", "paper.seeds=1: must be a number >= 2"),
                              ("paper.lengths=60,x", "must be a list of integers"),
                              ("paper.trainer=d_model=abc", "d_model=abc: must be an integer")]:
         result = CliRunner().invoke(cli.main, ["paper", "--shards", str(charades_work / "shards"), "--out",
                                                str(tmp_path / "p"), "--set", setting], catch_exceptions=False)
         assert result.exit_code == 2 and problem in result.output and result.output.count("\n") == 1, result.output
         assert not (tmp_path / "p").exists()
+
+
+def _seeds(metric: str, *values: float) -> list[dict]:
+    """Per-seed results of one evaluation: the metric's mean (a share, shown in %) per seed."""
+    return [{"metrics": {metric: {"mean": v / 100, "interval": 0.01}}} for v in values]
+
+
+def test_a_cell_is_the_seeds_mean_with_its_student_t_interval():
+    mean, interval = paper.combine(_seeds("accuracy_tr_gen", 60.0, 70.0), "accuracy_tr_gen")
+    # n = 2: t(0.975, 1) = 12.706, s = 7.071 (ddof 1): 12.706 * 7.071 / sqrt(2) = 63.53 (1.96 sigma / sqrt(2): 6.9)
+    assert mean == pytest.approx(65.0) and interval == pytest.approx(12.7062 * 5.0, rel=1e-4)
+    assert paper.within(_seeds("accuracy_tr_gen", 60.0, 70.0), "accuracy_tr_gen") == pytest.approx(1.0)
+
+
+def test_orderings_are_decided_on_paired_differences():
+    p = paper.profile_settings("cpu", ["paper.lengths=60", "paper.ablation_length=60"])
+    rtvae, actor = paper.Evaluation("RTVAE-Multi", 60, max_actions=8), paper.Evaluation("ACTOR-Multi", 60, max_actions=8)
+
+    def line(ours, theirs):
+        results = {rtvae: _seeds("accuracy_tr_gen", *ours), actor: _seeds("accuracy_tr_gen", *theirs)}
+        return paper.ordering(p, {}, results)[0]
+
+    # Overlapping seeds: the seeds differ by more than the models do.
+    assert line([60, 70, 65], [62, 66, 67]).endswith("not distinguishable")
+    # Seed by seed the gap is steady (9-11 points), though the two sets of seeds overlap: the paired test resolves it.
+    assert line([60, 70, 65], [50, 61, 54]).endswith(": holds")
+    assert line([50, 61, 54], [60, 70, 65]).endswith(": does not hold")
+    assert "paired difference +10.0" in line([60, 70, 65], [50, 61, 54])
+    assert line([60], [50]).endswith("missing)")  # one seed: no paired interval

@@ -13,7 +13,7 @@ from prepare.rtvae import generate as gen
 from prepare.geometry import rotation
 from prepare.rtvae import train as trainer
 from prepare.rtvae.data import MotionDataset, collate
-from prepare.rtvae.model import CausalLinearAttention, ModelConfig, build
+from prepare.rtvae.model import CausalLinearAttention, ModelConfig, build, even_bounds
 from prepare.rtvae.train import TrainingError, dataset_for, evaluate, load, train
 
 TINY = ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=20", "num_frames=40", "batch_size=8", "lr=3e-3",
@@ -178,7 +178,7 @@ def test_recurrent_generation_matches_one_shot_decoding(trained, trained_with_sp
                                              ends=ends))) for chunk in (1, 90))
     assert one.shape == (90, 147) and torch.allclose(one, shot, atol=1e-4)
     batched = net.sample(labels[None], torch.ones(1, 3, dtype=torch.bool), torch.tensor([90]),
-                         torch.Generator().manual_seed(0), None if ends is None else torch.tensor([ends]))
+                         torch.Generator().manual_seed(0), None if ends is None else torch.tensor([ends]))[0]
     assert torch.allclose(batched[0], one, atol=1e-4)  # the batched, parallel decoding is the same model
 
 
@@ -186,23 +186,24 @@ def test_batched_sampling_pads_without_changing_an_item():
     torch.manual_seed(0)
     net = build(ModelConfig(**SMALL)).eval()
     labels, mask = torch.tensor([[1, 2, 3], [4, 5, 0]]), torch.tensor([[True, True, True], [True, True, False]])
-    both = net.sample(labels, mask, torch.tensor([50, 30]), torch.Generator().manual_seed(1))
-    alone = net.sample(labels[1:, :2], mask[1:, :2], torch.tensor([30]))
+    both, bounds = net.sample(labels, mask, torch.tensor([50, 30]), torch.Generator().manual_seed(1))
+    alone, _ = net.sample(labels[1:, :2], mask[1:, :2], torch.tensor([30]))
     z = net._prior_latents({"labels": labels, "label_mask": mask, "lengths": torch.tensor([50, 30])}, None,
                            torch.Generator().manual_seed(1), "cpu")
-    assert both.shape == (2, 50, 147)
+    assert both.shape == (2, 50, 147) and torch.allclose(bounds[:, -1], torch.tensor([50.0, 30.0]))
     decoded = _decode(net, labels[1, :2], z[1:, :2], frames=30)  # item 1 from its own latents, unpadded
     assert torch.allclose(both[1, :30], net.scale.real(decoded), atol=1e-4)
     assert not torch.allclose(alone[0], both[1, :30], atol=1e-3)  # other latents, other motion
 
 
-def _decode(net, labels, z, ends=None, frames=60):
-    """Decode given latents (1, K, d) for ``labels``, one shot, in standardised features."""
-    k = len(labels)
-    batch = {"labels": labels[None], "label_mask": torch.ones(1, k, dtype=torch.bool), "lengths": torch.tensor([frames]),
-             "spans": torch.tensor([ends is not None])}
-    membership = net._membership(torch.arange(frames), batch, None if ends is None else torch.tensor([ends]))
-    memory, allowed = net._memory_from(z, batch, 0, membership)
+def _decode(net, labels, z, ends=None, frames=60, durations_from=None):
+    """Decode given latents (1, K, d) for ``labels``, one shot, in standardised features; the durations
+    decided from ``durations_from`` (other latents) where given."""
+    batch = net._conditions(labels[None], torch.ones(1, len(labels), dtype=torch.bool), torch.tensor([frames]),
+                            None if ends is None else torch.tensor([ends]))
+    membership = net._membership(torch.arange(frames), batch)
+    batch = net._bounded(batch, z if durations_from is None else durations_from)
+    memory, allowed = net._memory_from(z, batch, 0, frames)
     return net.decode(memory, allowed, batch, 0, membership)[0][0]
 
 
@@ -235,9 +236,9 @@ def test_only_a_model_trained_with_spans_is_told_the_frames_of_each_action(shard
     for cfg in (ModelConfig(**{**SMALL, "num_classes": 157}),
                 ModelConfig(**{**SMALL, "num_classes": 157, "look_back_ahead": False})):
         net = build(cfg).eval()
-        memory, allowed, _ = net.memory(batch, sample=False)
-        moved = {**batch, "membership": batch["membership"].roll(7, dims=1)}  # other spans, same latents
-        out, moved_out = (net.decode(memory, allowed, b, 0, b["membership"], mask=b["mask"])[0] for b in (batch, moved))
+        memory, allowed, told, _ = net.memory(batch, sample=False)
+        moved = {**told, "membership": told["membership"].roll(7, dims=1)}  # other spans, same latents
+        out, moved_out = (net.decode(memory, allowed, b, 0, b["membership"], mask=b["mask"])[0] for b in (told, moved))
         assert torch.equal(out, moved_out)
     paper = build(ModelConfig(**SMALL)).eval()
     assert not paper.takes_spans and timed.takes_spans
@@ -257,8 +258,8 @@ def test_each_ablation_changes_one_thing(shards):
     def make(**switch):
         net = build(ModelConfig(**{**SMALL, "num_classes": 157, **switch})).eval()
         missing, unexpected = net.load_state_dict(base.state_dict(), strict=False)
-        prior = ["prior.table.weight", "prior.context.weight", "prior.context.bias"]
-        assert not missing and unexpected == (prior if switch.get("latent_per") == "sequence" else [])
+        head = ["duration.weight", "duration.bias"]  # the even split needs no head
+        assert not missing and unexpected == (head if switch.get("durations") == "even" else [])
         return net
 
     with torch.no_grad():
@@ -276,28 +277,35 @@ def test_each_ablation_changes_one_thing(shards):
     assert torch.equal(net(batch, sample=False)[0], base(batch, sample=False)[0])  # at the means: RTVAE-Multi
     torch.manual_seed(1)
     with torch.no_grad():
-        memory, allowed, kl = net.memory(batch)
+        memory, allowed, _, losses = net.memory(batch)
     assert memory.shape[:3] == (*membership.shape[:2], membership.shape[2]) and torch.equal(
         allowed, base.memory(batch)[1])
     assert (memory[:, 0] - memory[:, 1]).abs().amax() > 0.1  # frames 0 and 1: different draws
-    assert float(kl) == pytest.approx(ours, rel=1e-5)  # the KL of a draw is the action latent's
+    assert float(losses["kl"]) == pytest.approx(ours, rel=1e-5)  # the KL of a draw is the action latent's
+    with torch.no_grad():  # a prior that is not N(0, I), so that dropping it would show
+        base.prior.table.weight.normal_()
     net = make(latent_per="sequence")  # one latent, plus each of the k actions' embeddings
-    memory, allowed, _ = net.memory(batch, sample=False)
+    memory, allowed, _, _ = net.memory(batch, sample=False)
     z = memory - net.actions(batch["labels"])
     assert memory.shape[1] == batch["labels"].shape[1] and torch.allclose(z, z[:, :1].expand_as(z), atol=1e-5)
+    with torch.no_grad():  # the prior stays the class prior: of the one latent, the mean of its actions' priors
+        one, each = net.latents(batch), base.latents(batch)
+    weights = label_mask.float() / label_mask.sum(1, keepdim=True)
+    assert torch.allclose(one.prior_mu[:, 0], (weights[..., None] * each.prior_mu).sum(1), atol=1e-5)
+    assert one.prior_mu.abs().amax() > 0.1
     for look in (True, False):  # look-back-ahead: a frame sees every latent, else only its own action's
         net = make(look_back_ahead=look)
-        memory, allowed, _ = net.memory(batch, sample=False)
+        memory, allowed, told, _ = net.memory(batch, sample=False)
         assert torch.equal(memory, base.memory(batch, sample=False)[0])
         inside = batch["mask"]
-        even = net.owners(batch, 0, membership)  # the only timing the untimed decoder has: an even split
-        want = label_mask[:, None].expand_as(allowed) if look else even
+        own = net.owners(told, torch.arange(membership.shape[1]))  # of the split the untimed decoder decided
+        want = label_mask[:, None].expand_as(allowed) if look else own
         assert torch.equal(allowed[inside], want[inside])
         labels, z = torch.tensor([1, 2]), torch.randn(1, 2, 32)
         changed = z.clone()
         changed[:, 1] += 3  # the second action's latent: frames of the first see it only with look-back-ahead
         first = slice(0, 30)
-        differs = (_decode(net, labels, z) - _decode(net, labels, changed))[first].abs().max()
+        differs = (_decode(net, labels, z) - _decode(net, labels, changed, durations_from=z))[first].abs().max()
         assert (differs > 1e-3) == look
 
 
@@ -339,6 +347,36 @@ def test_the_decoder_finds_each_actions_frames_itself(tmp_path):
             x = torch.cat(list(net.generate(torch.tensor(order), 100, generator=torch.Generator().manual_seed(seed))))
             found.append(toy.found(to_pose(x, 72)[0]))
         assert sum(f == list(order) for f in found) >= 14, (order, found)
+
+
+@pytest.mark.slow  # trains the toy model (about a minute)
+def test_the_decoder_decides_each_actions_duration(tmp_path):
+    """On a toy set whose classes each have their own duration (15-25, 35-45 and 60-80 frames), RTVAE-Multi's
+    latents decide the durations: from the prior, a short class gets a short share and a long class a long one,
+    whichever comes first; from the posterior, the boundaries land nearer the annotated ones than an even split."""
+    import toy
+
+    folder = toy.write(tmp_path / "toy", durations=toy.UNEVEN)
+    train(folder, tmp_path / "run", "rtvae", ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=60",
+          "num_frames=160", "batch_size=16", "lr=3e-3", "warmup=50", "kl_warmup=100", "validate_every=0", "dropout=0",
+          "checkpoint_every=1000", "log_every=100", "balanced=false", "train.steps=400"], say=lambda _: None)
+    net, state = load(tmp_path / "run" / "checkpoint.pt")
+    for order in [(0, 2), (2, 0)]:
+        shares = []
+        for seed in range(10):
+            plan = net.plan(torch.tensor(order), 100, generator=torch.Generator().manual_seed(seed))
+            shares.append(float(plan["batch"]["bounds"][0, 0]) / 100)
+        first = np.mean(shares)  # the first action's share: (15-25) against (60-80) frames, about 0.25
+        assert (first < 0.4) if order[0] == 0 else (first > 0.6), (order, shares)
+    data = MotionDataset(folder, "test", num_frames=160, min_frames=160)
+    batch = collate([data[i] for i in range(len(data))])
+    decided = net.boundaries(batch)
+    multi = batch["label_mask"].sum(1) > 1
+    inner = batch["label_mask"].clone()
+    inner[torch.arange(len(inner)), batch["label_mask"].sum(1) - 1] = False  # the inner boundaries
+    even = even_bounds(batch["lengths"], batch["label_mask"])
+    error = (decided - batch["ends"]).abs()[inner & multi[:, None]].mean()
+    assert error < 0.5 * (even - batch["ends"]).abs()[inner & multi[:, None]].mean(), error
 
 
 def test_parse_actions():

@@ -21,9 +21,14 @@ HELD[1, 2 * 3 + 2] = -1.2  # right hip about z
 HELD[2, 3 * 3 + 0] = 1.2  # spine about x
 
 
-def sequence(rng: np.random.Generator, order: tuple[int, ...], name: str) -> shards.Sequence:
-    """The actions of ``order`` one after another, 25-45 frames each, blended over 6 frames."""
-    lengths = rng.integers(25, 46, len(order))
+EVEN = ((25, 45),) * 3  # frames per action, by class: each class as long as the others
+UNEVEN = ((15, 25), (35, 45), (60, 80))  # each class its own duration
+
+
+def sequence(rng: np.random.Generator, order: tuple[int, ...], name: str, durations=EVEN) -> shards.Sequence:
+    """The actions of ``order`` one after another, of ``durations[class]`` (low, high) frames each, blended
+    over 6 frames."""
+    lengths = np.array([rng.integers(durations[c][0], durations[c][1] + 1) for c in order])
     frames = int(lengths.sum())
     target = np.concatenate([np.repeat(HELD[c][None], n, 0) for c, n in zip(order, lengths)])
     kernel = np.ones(6) / 6
@@ -39,14 +44,16 @@ def sequence(rng: np.random.Generator, order: tuple[int, ...], name: str) -> sha
                            action_seconds=[(a / 30, b / 30) for _, a, b in actions])
 
 
-def write(folder: Path, per_order: int = 8, seed: int = 0) -> Path:
-    """Every order of one, two and three distinct classes, ``per_order`` sequences each (train), one (test)."""
+def write(folder: Path, per_order: int = 8, seed: int = 0, durations=EVEN) -> Path:
+    """Every order of one, two and three distinct classes, ``per_order`` sequences each (train), one (test);
+    each action of its class's ``durations``."""
     rng = np.random.default_rng(seed)
     folder.mkdir(parents=True, exist_ok=True)
     orders = [o for k in (1, 2, 3) for o in itertools.permutations(range(3), k)]
     entries = []
     for split, count in (("train", per_order), ("test", 1)):
-        sequences = [sequence(rng, order, f"{split}{i}_{n}") for i, order in enumerate(orders) for n in range(count)]
+        sequences = [sequence(rng, order, f"{split}{i}_{n}", durations) for i, order in enumerate(orders)
+                     for n in range(count)]
         shards.write(folder / f"{split}-00000.h5", sequences, CLASSES, dataset="toy", split=split, body_model="smpl")
         entries.append({"file": f"{split}-00000.h5", "split": split, "sequences": len(sequences),
                         "frames": sum(len(s) for s in sequences)})

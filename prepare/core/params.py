@@ -91,11 +91,18 @@ RULES: dict[str, Rule] = {
     "model.prior": one_of("class", "standard"),
     "model.latent_stats": one_of("last", "average"),
     "model.latent_per": one_of("action", "frame", "sequence"),
+    "model.durations": one_of("learned", "even"),
+    "model.sub_latent": at_least(0),
     "model.max_actions": at_least(1),
     "model.min_frames": at_least(1),
     "model.num_frames": at_least(1),
     "model.kl_weight": at_least(0),
-    "paper.seeds": at_least(1),
+    "paper.seeds": at_least(2),
+    "paper.ablation_seeds": at_least(2),
+    "paper.holdout": between(0.01, 0.5),
+    "paper.sweep_lr": POSITIVE,
+    "paper.sweep_kl_weight": at_least(0),
+    "paper.sweep_repetitions": at_least(2),
     "paper.steps": at_least(1),
     "paper.recognizer_steps": at_least(1),
     "paper.recognizer_frames": at_least(2),
@@ -128,6 +135,7 @@ RULES: dict[str, Rule] = {
     "train.kl_warmup": at_least(0),
     "train.top_classes": at_least(0),
     "train.threads": at_least(0),
+    "train.holdout": between(0, 0.5),
 }
 
 

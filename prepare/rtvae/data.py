@@ -14,9 +14,11 @@ instances, uniformly, and a window around it; so every class is the focus of equ
 from __future__ import annotations
 
 import functools
+import hashlib
 from collections import Counter
 from fractions import Fraction
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -51,8 +53,20 @@ def one_rate(rates: list[str]) -> tuple[float, list[str]]:
     return float(Fraction(common)), sorted(counts, key=Fraction) if len(counts) > 1 else []
 
 
+VALIDATION = "val"  # the split held out of train (``holdout``): where trainer settings are chosen
+
+
+def held_out(video: str, share: float) -> bool:
+    """Whether a train video belongs to the validation split: a stable hash of its id, as a number in
+    [0, 1), is below ``share``. By video, so that no piece of a validation video is trained on."""
+    return int.from_bytes(hashlib.sha256(video.encode()).digest()[:8], "big") / 2 ** 64 < share
+
+
 class MotionDataset(Dataset):
     """The sequences of one split of a shard set that carry at least one action (of the kept classes).
+
+    ``holdout``: the share of the train split's videos held out of it (``held_out``) as the validation
+    split, ``split="val"``; train then leaves them out.
 
     mode "multi": windows with the actions in them (at most ``max_actions`` consecutive ones when given);
     mode "single": the frames of one action (ACTOR, RTVAE-Single), cut to the drawn length.
@@ -61,18 +75,23 @@ class MotionDataset(Dataset):
     """
 
     def __init__(self, shards: str | Path, split: str = "train", num_frames: int = 80, mode: str = "multi",
-                 max_actions: int | None = None, min_frames: int | None = None, classes=(), top_classes: int = 0):
+                 max_actions: int | None = None, min_frames: int | None = None, classes=(), top_classes: int = 0,
+                 holdout: float = 0.0):
         self.folder = ShardFolder(shards)
         self.root, self.manifest = self.folder.root, self.folder.manifest
         self.classes, self.class_names = self.folder.classes, self.folder.class_names
         self.split, self.num_frames, self.min_frames = split, num_frames, min(min_frames or num_frames, num_frames)
         self.mode, self.max_actions = mode, max_actions
-        self.readers = self.folder.readers(split)
+        if split == VALIDATION and not holdout:
+            raise PrepareError(self.root, "the validation split is held out of train: give a holdout share above 0")
+        self.readers = self.folder.readers("train" if split == VALIDATION else split)
         keep = self._subset(list(classes), top_classes)
         self.index, self.actions = [], []
         for r, reader in enumerate(self.readers):
             for i, actions in enumerate(reader.actions):
                 kept = [a for a in actions if keep is None or a[0] in keep]
+                if split in ("train", VALIDATION) and holdout and held_out(reader.videos[i], holdout) != (split == VALIDATION):
+                    continue
                 if kept:
                     self.index.append((r, i))
                     self.actions.append(kept)
@@ -199,12 +218,35 @@ class MotionDataset(Dataset):
         return self.item(i, np.random.default_rng(i))  # a fixed window per index: evaluation is repeatable
 
 
+def spans(membership: torch.Tensor) -> list[tuple[int, int]]:
+    """(start, end) of each action (column) of a (T, K) membership."""
+    out = []
+    for k in range(membership.shape[1]):
+        frames = torch.nonzero(membership[:, k]).flatten()
+        out.append((int(frames[0]), int(frames[-1]) + 1) if len(frames) else (0, 0))
+    return out
+
+
+def partition(action_spans: Sequence[tuple[int, int]], frames: int) -> list[int]:
+    """Cumulative ends (K,) of a partition of ``frames`` frames that follows the ordered actions' spans."""
+    k = len(action_spans)
+    if not 0 < k <= frames:
+        raise ValueError(f"cannot give {k} actions a frame each in {frames} frames")
+    ends = []
+    for i in range(k - 1):
+        boundary = (action_spans[i][1] + action_spans[i + 1][0]) // 2
+        low = ends[-1] + 1 if ends else 1
+        ends.append(min(max(boundary, low), frames - (k - 1 - i)))
+    return ends + [frames]
+
+
 def collate(items: list[dict]) -> dict:
     """Pad items of unequal length and action count into a batch with masks.
 
     x (B, T, F), mask (B, T), lengths (B,), labels (B, K), label_mask (B, K), membership (B, T, K),
-    action_end (B, K) one past the last frame of each action, spans (B,) whether the decoder is told
-    the frames of each action (the trainer hides them from some items).
+    action_end (B, K) one past the last frame of each action, ends (B, K) the cumulative ends of the
+    partition of the frames that follows the actions (``partition``; padding: the length), spans (B,)
+    whether the decoder is told the frames of each action (the trainer hides them from some items).
     """
     b = len(items)
     t = max(len(it["x"]) for it in items)
@@ -214,7 +256,7 @@ def collate(items: list[dict]) -> dict:
              "lengths": torch.tensor([len(it["x"]) for it in items]),
              "labels": torch.zeros(b, k, dtype=torch.long), "label_mask": torch.zeros(b, k, dtype=torch.bool),
              "membership": torch.zeros(b, t, k, dtype=torch.bool), "action_end": torch.zeros(b, k, dtype=torch.long),
-             "spans": torch.ones(b, dtype=torch.bool)}
+             "ends": torch.zeros(b, k, dtype=torch.long), "spans": torch.ones(b, dtype=torch.bool)}
     for n, it in enumerate(items):
         length, count = len(it["x"]), len(it["labels"])
         batch["x"][n, :length] = it["x"]
@@ -224,4 +266,7 @@ def collate(items: list[dict]) -> dict:
         batch["membership"][n, :length, :count] = it["membership"]
         frames = torch.arange(length)[:, None].expand(length, count)
         batch["action_end"][n, :count] = torch.where(it["membership"], frames + 1, 0).amax(0) if length else 0
+        batch["ends"][n] = length
+        if count:
+            batch["ends"][n, :count] = torch.tensor(partition(spans(it["membership"]), length))
     return batch

@@ -61,6 +61,7 @@ definitions. The protocol, and the choices the paper leaves open (``EvalOptions`
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -71,35 +72,15 @@ import torch
 from ..core.errors import PrepareError
 from ..core.executor import progress
 from . import metrics
-from .data import MotionDataset, collate, rebased
+from .data import VALIDATION, MotionDataset, collate, partition, rebased, spans
+from ..outputs.export import even_ends
+from .model import even_bounds, frame_ends
 from .recognition import Recognizer, features_and_predictions, frame_log_probs, load_recognizer
 
-SPLIT_NAMES = {"train": "tr", "test": "test"}
+SPLIT_NAMES = {"train": "tr", "test": "test", VALIDATION: VALIDATION}
 TIMINGS = ("untimed", "timed")
 LATENTS = ("prior", "posterior")
 MODES = ("multi", "single")
-
-
-def spans(membership: torch.Tensor) -> list[tuple[int, int]]:
-    """(start, end) of each action (column) of a (T, K) membership."""
-    out = []
-    for k in range(membership.shape[1]):
-        frames = torch.nonzero(membership[:, k]).flatten()
-        out.append((int(frames[0]), int(frames[-1]) + 1) if len(frames) else (0, 0))
-    return out
-
-
-def partition(action_spans: Sequence[tuple[int, int]], frames: int) -> list[int]:
-    """Cumulative ends (K,) of a partition of ``frames`` frames that follows the ordered actions' spans."""
-    k = len(action_spans)
-    if not 0 < k <= frames:
-        raise ValueError(f"cannot give {k} actions a frame each in {frames} frames")
-    ends = []
-    for i in range(k - 1):
-        boundary = (action_spans[i][1] + action_spans[i + 1][0]) // 2
-        low = ends[-1] + 1 if ends else 1
-        ends.append(min(max(boundary, low), frames - (k - 1 - i)))
-    return ends + [frames]
 
 
 def cut(x: torch.Tensor, ends: Sequence[int], max_frames: int | None = None,
@@ -137,11 +118,13 @@ class Which:
 
 
 def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str = "multi",
-                         max_actions: int | None = None, which: Which = Which()) -> tuple[list[dict], MotionDataset]:
-    """The fixed windows of a split (``which`` of them): {x (T, F), labels [K], membership (T, K), ends [K]}
-    and the dataset."""
+                         max_actions: int | None = None, which: Which = Which(),
+                         holdout: float = 0.0) -> tuple[list[dict], MotionDataset]:
+    """The fixed windows of a split (``which`` of them): {x (T, F), labels [K], membership (T, K), ends [K],
+    index (the dataset's item)} and the dataset; ``holdout``: the share of train held out as the validation
+    split (``data.MotionDataset``)."""
     actions, classes, limit, segment = which.actions, which.classes, which.limit, which.segment
-    dataset = MotionDataset(shards, split, frames, mode, max_actions)
+    dataset = MotionDataset(shards, split, frames, mode, max_actions, holdout=holdout)
     allowed = None if classes is None else {dataset.classes.index(c) for c in classes if c in dataset.classes}
     windows = []
     for i in range(len(dataset)):
@@ -152,7 +135,7 @@ def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str 
         if (actions is not None and len(labels) != actions) or (allowed is not None and not set(labels) <= allowed) \
                 or len(labels) * segment > len(item["x"]):  # every action needs its frames
             continue
-        windows.append({"x": item["x"], "labels": labels, "membership": item["membership"],
+        windows.append({"x": item["x"], "labels": labels, "membership": item["membership"], "index": i,
                         "ends": partition(spans(item["membership"]), len(item["x"]))})
     if not windows:
         raise NoWindows(shards, f"no {split} window of {frames} frames"
@@ -173,7 +156,9 @@ class EvalOptions:
     trained on (windows of other classes are left out); ``actions``: only windows with exactly this many
     actions; ``limit``: at most this many windows per split; ``references``: how many real windows semantic
     consistency matches against [default: all]; ``standard`` / ``semantic``: compute the recogniser's
-    metrics / semantic consistency; ``recognizer_frames``: the recogniser's training window.
+    metrics / semantic consistency; ``recognizer_frames``: the recogniser's training window; ``floors``: the
+    accuracy with wrong labels beside the accuracy (untimed, multi-action windows); ``holdout``: the share of
+    train held out as the validation split (the generator's own, from its checkpoint, unless given).
     """
 
     frames: int = 60
@@ -196,6 +181,8 @@ class EvalOptions:
     max_actions: int | None = None
     mode: str | None = None
     batch_size: int = 64
+    floors: bool = True
+    holdout: float = 0.0
 
     def __post_init__(self):
         for name in ("labels_from", "classes", "trained"):
@@ -214,8 +201,9 @@ class EvalOptions:
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(a for a in allowed if a)}, got {value!r}")
         metrics.labels_match([], [], self.match)
-        if "train" not in self.labels_from:
-            raise ValueError("labels_from must include train (FID, diversity and multimodality use it)")
+        if "train" not in self.labels_from and self.labels_from != (VALIDATION,):
+            raise ValueError(f"labels_from must include train (FID, diversity and multimodality use it), or be "
+                             f"{VALIDATION} alone")
 
 
 def _seed(*values: int) -> int:
@@ -224,9 +212,10 @@ def _seed(*values: int) -> int:
 
 @torch.no_grad()
 def _generate(net, windows: list[dict], options: EvalOptions, repetition: int, split: int,
-              device: str) -> list[torch.Tensor]:
-    """A sequence (T, F) for each window: sampled from the prior, or its decoded posterior mean."""
-    sequences = []
+              device: str) -> tuple[list[torch.Tensor], list[list[int]]]:
+    """A sequence (T, F) for each window, sampled from the prior or its decoded posterior mean, and the
+    cumulative end frames (K,) the decoder followed (given, decided by the model, or an even split)."""
+    sequences, decided = [], []
     for b, first in enumerate(range(0, len(windows), options.batch_size)):
         chunk = windows[first:first + options.batch_size]
         batch = {name: value.to(device) for name, value in collate(
@@ -234,29 +223,31 @@ def _generate(net, windows: list[dict], options: EvalOptions, repetition: int, s
         timed = options.timing == "timed"
         if options.latents == "posterior":
             x = net.reconstruct(batch, spans=timed)
+            decides = getattr(net, "boundaries", None)
+            bounds = batch["ends"] if timed else decides(batch) if decides else even_bounds(
+                batch["lengths"], batch["label_mask"])
         else:
-            ends = torch.zeros_like(batch["labels"]) + batch["lengths"][:, None]
-            for n, w in enumerate(chunk):
-                ends[n, :len(w["ends"])] = torch.tensor(w["ends"])
             generator = torch.Generator(device=device).manual_seed(_seed(options.seed, repetition, split, b))
-            x = net.sample(batch["labels"], batch["label_mask"], batch["lengths"], generator=generator,
-                           ends=ends if timed else None)
+            x, bounds = net.sample(batch["labels"], batch["label_mask"], batch["lengths"], generator=generator,
+                                   ends=batch["ends"] if timed else None)
         if tuple(x.shape[:2]) != tuple(batch["x"].shape[:2]) or x.shape[2] != chunk[0]["x"].shape[1]:
             raise PrepareError(None, f"the generator gave a batch of shape {tuple(x.shape)}, "
                                      f"{tuple(batch['x'].shape)} was asked for")
         sequences.extend(x[n, :len(w["x"])].float().cpu() for n, w in enumerate(chunk))
-    return sequences
+        decided.extend(frame_ends(bounds[n, :len(w["labels"])].float().cpu()) for n, w in enumerate(chunk))
+    return sequences, decided
 
 
 def _score(recognizer: Recognizer, sequences: list[torch.Tensor], windows: list[dict], options: EvalOptions,
-           device: str) -> dict:
+           device: str, scores: list | None = None) -> dict:
     """The action segments of sequences conditioned on these windows, classified: their features, labels and
-    accuracy; untimed, also the frame share and the in-order share of the sequences."""
+    accuracy; untimed, also the aligned ends, the frame share and the in-order share of the sequences, from
+    the recogniser's per-frame log-probabilities ``scores`` (computed when not given)."""
     scored = {}
     if options.timing == "timed":
         ends, shortest = [w["ends"] for w in windows], options.min_segment
     else:
-        scores = frame_log_probs(recognizer, sequences, options.batch_size, device)
+        scores = scores if scores is not None else frame_log_probs(recognizer, sequences, options.batch_size, device)
         least = [metrics.least_frames(len(x), len(w["labels"]), options.min_segment)
                  for x, w in zip(sequences, windows)]
         ends = [metrics.align(s, w["labels"], n) for s, w, n in zip(scores, windows, least)]
@@ -264,6 +255,7 @@ def _score(recognizer: Recognizer, sequences: list[torch.Tensor], windows: list[
                                           for s, w, e in zip(scores, windows, ends)]))
         scored["order"] = float(np.mean([metrics.in_order(s, w["labels"], n // 2)
                                          for s, w, n in zip(scores, windows, least)]))
+        scored.update(ends=ends, scores=scores)
         shortest = 1  # the alignment gave every action its least frames: none is left out
     segments, labels = [], []
     for x, window, cuts in zip(sequences, windows, ends):
@@ -274,6 +266,40 @@ def _score(recognizer: Recognizer, sequences: list[torch.Tensor], windows: list[
     labels = np.array(labels, dtype=np.int64)
     scored.update(features=feats, labels=labels, accuracy=metrics.accuracy(predicted, labels) if len(labels) else None)
     return scored
+
+
+def swapped(windows: list[dict]) -> list[list[int]]:
+    """Each window's label list replaced by that of the next window with as many actions (in order, the
+    last taking the first's): labels that belong to another window of the same K."""
+    out, groups = [list(w["labels"]) for w in windows], {}
+    for n, w in enumerate(windows):
+        groups.setdefault(len(w["labels"]), []).append(n)
+    for members in groups.values():
+        for n, other in zip(members, members[1:] + members[:1]):
+            out[n] = list(windows[other]["labels"])
+    return out
+
+
+def floors(recognizer: Recognizer, sequences: list[torch.Tensor], windows: list[dict], options: EvalOptions,
+           device: str, scores: list) -> dict:
+    """Untimed accuracy on the windows of at least 2 actions: as asked (``multi``), and what the same
+    scoring gives with wrong labels, the lists ``reversed`` and ``swapped`` among windows of the same K
+    (windows alone with their K are left out of that one): a floor for the alignment, which finds each
+    asked action's best segment, and so gives some accuracy to any motion."""
+    multi = [n for n, w in enumerate(windows) if len(w["labels"]) >= 2]
+    other = swapped([windows[n] for n in multi])
+    count = Counter(len(windows[n]["labels"]) for n in multi)
+    kept = [p for p, n in enumerate(multi) if count[len(windows[n]["labels"])] > 1]
+    asks = {"multi": (multi, [windows[n]["labels"] for n in multi]),
+            "reversed": (multi, [windows[n]["labels"][::-1] for n in multi]),
+            "swapped": ([multi[p] for p in kept], [other[p] for p in kept])}
+    out = {}
+    for name, (which, labels) in asks.items():
+        if which:
+            scored = _score(recognizer, [sequences[n] for n in which], [{**windows[n], "labels": list(l)}
+                            for n, l in zip(which, labels)], options, device, [scores[n] for n in which])
+            out[name] = scored["accuracy"]
+    return out
 
 
 def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: EvalOptions | None = None,
@@ -301,7 +327,7 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: Eva
         try:
             windows[split], datasets[split] = conditioning_windows(
                 shards, split, frames, mode, max_actions,
-                Which(options.actions, options.trained, options.limit, options.min_segment))
+                Which(options.actions, options.trained, options.limit, options.min_segment), options.holdout)
         except NoWindows:
             if split == "train" or split == options.reference_split:
                 raise
@@ -313,18 +339,26 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: Eva
         raise PrepareError(shards, "these shards have other classes or poses than the recogniser was trained on")
     splits = [s for s in options.labels_from if s in windows]
 
-    real = {}
+    untimed, multi = options.timing == "untimed", mode == "multi"
+    real, real_floors = {}, {}
     for split in splits:
         real[split] = _score(recognizer, [w["x"] for w in windows[split]], windows[split], options, device)
         if not len(real[split]["labels"]):
             raise NoWindows(shards, f"no {split} action segment of at least {options.min_segment} frames")
+        if untimed and multi and options.floors:
+            real_floors[split] = floors(recognizer, [w["x"] for w in windows[split]], windows[split], options,
+                                        device, real[split]["scores"])
     # The real sequences a generated one is matched against: windows of every action count (a generated
     # k-action sequence must find its labels among all of them), the first ``references`` of the split.
     if options.semantic:
         found, _ = conditioning_windows(shards, options.reference_split, frames, mode, max_actions,
-                                        Which(classes=options.trained, limit=options.references))
+                                        Which(classes=options.trained, limit=options.references), options.holdout)
         reference = [w["x"].numpy() for w in found]
         reference_labels = [w["labels"] for w in found]
+        position = {w["index"]: n for n, w in enumerate(found)}
+        # A window scored against the split it comes from leaves itself out of the references.
+        exclude = {split: [position.get(w["index"], -1) if split == options.reference_split else -1
+                           for w in windows[split]] for split in splits}
 
     runs: dict[str, list[float]] = {}
 
@@ -332,20 +366,48 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: Eva
         if value is not None:
             runs.setdefault(name, []).append(value)
 
+    for split in splits:  # what real motion and chance give, once
+        tag, annotated = SPLIT_NAMES.get(split, split), [w["ends"] for w in windows[split]]
+        if options.semantic:
+            labels = [w["labels"] for w in windows[split]]
+            record(f"semantic_{tag}_gt", metrics.semantic_consistency(
+                [w["x"].numpy() for w in windows[split]], labels, reference, reference_labels, match, exclude[split]))
+            record(f"semantic_{tag}_chance", metrics.semantic_chance(labels, reference_labels, match, exclude[split]))
+        if options.standard and untimed and multi:
+            even = [even_ends(len(w["labels"]), len(w["x"])) for w in windows[split]]
+            for kind, ends in (("gt", real[split]["ends"]), ("even", even)):
+                record(f"boundary_{tag}_{kind}", metrics.boundary_error(ends, annotated))
+                record(f"durations_{tag}_{kind}", metrics.duration_distance(ends, annotated))
+            for name, value in real_floors.get(split, {}).items():
+                record(f"accuracy_{tag}_gt_{name}", value)
+    examples = {}
+
     for r in progress(range(repetitions), repetitions, "evaluate", unit="generation"):
         for s, split in enumerate(splits):
             tag = SPLIT_NAMES.get(split, split)
-            sequences = _generate(net, windows[split], options, r, s, device)
+            sequences, decided = _generate(net, windows[split], options, r, s, device)
             if options.semantic:
                 record(f"semantic_{tag}_gen", metrics.semantic_consistency(
                     [x.numpy() for x in sequences], [w["labels"] for w in windows[split]], reference,
-                    reference_labels, match))
+                    reference_labels, match, exclude[split]))
             if not options.standard:
                 continue
             gen = _score(recognizer, sequences, windows[split], options, device)
             for kind, scored in (("gt", real[split]), ("gen", gen)):
                 for name in ("accuracy", "frames", "order"):
                     record(f"{name}_{tag}_{kind}", scored.get(name))
+            if untimed and multi:
+                annotated = [w["ends"] for w in windows[split]]
+                for kind, ends in (("gen", gen["ends"]), ("model", decided)):
+                    record(f"boundary_{tag}_{kind}", metrics.boundary_error(ends, annotated))
+                    record(f"durations_{tag}_{kind}", metrics.duration_distance(ends, annotated))
+                if options.floors:
+                    for name, value in floors(recognizer, sequences, windows[split], options, device,
+                                              gen["scores"]).items():
+                        record(f"accuracy_{tag}_gen_{name}", value)
+                if r == 0:
+                    examples[tag] = {"annotated": annotated, "aligned": gen["ends"], "model": decided,
+                                     "real_aligned": real[split]["ends"]}
             if split == "train":
                 gt = real["train"]
                 enough = len(gen["features"]) > 1 and len(gt["features"]) > 1
@@ -356,13 +418,17 @@ def evaluate_model(net, recognizer: Recognizer, shards: str | Path, options: Eva
                     record(f"multimodality_tr_{kind}", metrics.multimodality(
                         scored["features"], scored["labels"], np.random.default_rng([seed, r, 1])))
         say(f"repetition {r + 1}/{repetitions}")
-    summary = {name: dict(zip(("mean", "interval"), metrics.summarise(values))) for name, values in runs.items()}
+    summary = {}
+    for name, values in runs.items():
+        mean, interval = metrics.summarise(values)
+        summary[name] = {"mean": mean, "interval": None if np.isnan(interval) else interval}  # once: no interval
     return {"frames": frames, "repetitions": repetitions, "seed": seed, "mode": mode, "max_actions": max_actions,
             "match": match, "timing": options.timing, "latents": options.latents, "min_segment": options.min_segment,
             "labels_from": splits, "reference_split": options.reference_split,
             "sequences": {s: len(windows[s]) for s in splits},
             "actions": {s: float(np.mean([len(w["labels"]) for w in windows[s]])) for s in splits},
-            "segments": {s: len(real[s]["labels"]) for s in splits}, "metrics": summary, "values": runs}
+            "segments": {s: len(real[s]["labels"]) for s in splits}, "metrics": summary, "values": runs,
+            "ends": examples}
 
 
 def evaluate(checkpoint: str | Path, recognizer: str | Path, shards: str | Path, frames: int | None = None,
@@ -388,6 +454,8 @@ def evaluate(checkpoint: str | Path, recognizer: str | Path, shards: str | Path,
         filled["recognizer_frames"] = meta.get("num_frames")
     if options.trained is None and "trained" not in fields:
         filled["trained"] = state.get("trained_classes")
+    if "holdout" not in fields:
+        filled["holdout"] = state.get("train_config", {}).get("holdout", 0.0)
     try:
         result = evaluate_model(net, model, shards, dataclasses.replace(options, **filled), device, say)
     except Untimed as exc:
@@ -401,5 +469,6 @@ def format_results(result: dict) -> str:
              f"{result['repetitions']} repetitions, sequences "
              + ", ".join(f"{s} {n} ({result['segments'][s]} segments)" for s, n in result["sequences"].items())]
     for name, value in result["metrics"].items():
-        lines.append(f"{name:<24} {value['mean']:10.4f} ± {value['interval']:.4f}")
+        spread = "" if value["interval"] is None else f" ± {value['interval']:.4f}"
+        lines.append(f"{name:<28} {value['mean']:10.4f}{spread}")
     return "\n".join(lines)

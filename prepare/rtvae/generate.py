@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from ..core.errors import PrepareError
-from ..outputs.export import even_ends
 from ..geometry.rotation import six_d_to_axis_angle
+from .model import frame_ends
 from .train import load, torch_threads
 
 
@@ -99,10 +99,11 @@ def generate(checkpoint: str | Path, actions: list[str], frames: int, seed: int 
              chunk: int = 64, ends: list[int] | None = None) -> dict:
     """Pose and translation for ``frames`` frames of ``actions`` (codes or names, ``resolve_actions``)
     from a trained checkpoint; ``ends``: the cumulative end frame of each action (``parse_actions``), or
-    None (the model decides the timing; the motion then records the even split it was conditioned on).
+    None (the model decides the timing; the motion then records the split its decoder followed).
 
     Returns pose (N, P), transl (N, 3) in camera coordinates, actions (codes), names, ends, timing
-    ("given" or "even"), fps and body_model."""
+    ("given", "decided" by the model from its latents, or "even": a model that splits the frames evenly),
+    fps and body_model."""
     if frames < 1:
         raise PrepareError(None, "--frames must be at least 1")
     with torch_threads(0):
@@ -121,13 +122,16 @@ def _generate(checkpoint, actions, frames, seed, device, chunk, ends) -> dict:
     transl = np.empty((frames, 3), np.float32)
     at = 0
     try:
-        for block in net.generate(labels, frames, chunk=chunk, generator=generator, ends=ends):
+        plan = net.plan(labels, frames, generator=generator, ends=ends)
+        for block in net.play(plan, chunk=chunk):
             pose[at:at + len(block)], transl[at:at + len(block)] = to_pose(block, pose_dim)
             at += len(block)
     except ValueError as exc:
         raise PrepareError(checkpoint, str(exc)) from None
+    decided = ends if ends is not None else frame_ends(plan["batch"]["bounds"][0].cpu())
+    decides = net.cfg.model.startswith("rtvae") and net.cfg.durations == "learned"
+    timing = "given" if ends is not None else "decided" if decides else "even"
     return {"pose": pose, "transl": transl, "actions": np.array(codes),
             "names": np.array([names[classes.index(c)] for c in codes]),
-            "ends": np.array(ends if ends is not None else even_ends(len(codes), frames), np.int64),
-            "timing": "given" if ends is not None else "even", "fps": np.float32(state["fps"]),
+            "ends": np.array(decided, np.int64), "timing": timing, "fps": np.float32(state["fps"]),
             "body_model": state["body_model"]}

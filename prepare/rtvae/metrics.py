@@ -18,9 +18,11 @@ multimodality(features, labels, rng, pairs=20)
     0, as in ACTOR (whose pairs may coincide). Classes are visited in increasing order, so the result is a
     function of the rng's state.
 repeat(fn, times=20, seed=0) and summarise(values)
-    A metric computed ``times`` times, the i-th with ``np.random.default_rng([seed, i])``:
-    (mean, 1.96 σ / √times) with σ = np.std (ddof 0), the 95 % interval the papers report.
-semantic_consistency(generated, generated_labels, reference, reference_labels, match="ordered")
+    A metric computed ``times`` times, the i-th with ``np.random.default_rng([seed, i])``: (mean, the
+    half-width of its Student-t 95 % interval, t(0.975, n - 1) s / √n with s at ddof 1; nan for one value).
+    (The papers print 1.96 σ / √n with σ at ddof 0, which is narrower by a factor that grows as n falls:
+    9.2 at n = 2.)
+semantic_consistency(generated, generated_labels, reference, reference_labels, match="ordered", exclude=None)
     RTVAE-Multi, section 4: "the proportion of sequences whose conditioning labels match the labels of
     the closest sequence in the GT training set", from "cross-product distances between each 3D pose in
     generated sequence and each 3D pose in GT sequence". The paper finds the sequence-to-sequence
@@ -40,7 +42,18 @@ semantic_consistency(generated, generated_labels, reference, reference_labels, m
         / (T1 + T2). References are visited in increasing order of that bound, a batch at a time, and the
         search stops once the next bound exceeds the best cost; ties go to the lowest reference index;
       * "match": ``ordered`` — the ordered label lists are equal; ``set`` — the sets of labels are equal
-        (order and repeats ignored).
+        (order and repeats ignored);
+      * ``exclude``: for each generated sequence, the reference left out of its search (-1: none), so that
+        a real window scored against references that include it is scored leave-one-out and a copy of it
+        cannot match itself.
+    ``semantic_chance``: the same share were the nearest reference drawn uniformly from the references
+    (without the excluded one): the floor against which a figure is read.
+boundary_error(ends, annotated) and duration_distance(ends, annotated)
+    How the durations a generator gives compare with real ones, over windows of at least 2 actions, from
+    cumulative end frames (K,) per window: the mean absolute error (frames) of the K - 1 boundaries
+    against the annotated ones, per window, then over the windows; and the 1-Wasserstein distance
+    (frames) between the per-action durations and the annotated ones, per action count K, then weighted
+    by the windows of each K. None where no window has 2 actions.
 least_frames(frames, actions, min_segment), align(log_probs, labels, min_frames)
     The untimed segmentation of a sequence into its K asked actions: the monotone alignment of its frames
     to the ordered actions (contiguous segments in order that cover every frame, each of at least
@@ -62,9 +75,8 @@ import warnings
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy import linalg
+from scipy import linalg, stats
 
-Z_95 = 1.96
 MATCHES = ("ordered", "set")
 
 
@@ -123,9 +135,11 @@ def multimodality(features, labels, rng: np.random.Generator, pairs: int = 20) -
 
 
 def summarise(values: Sequence[float]) -> tuple[float, float]:
-    """(mean, 1.96 σ / √n) of repeated measurements."""
+    """(mean, half-width of the Student-t 95 % interval) of repeated measurements; nan for one value."""
     values = np.asarray(values, dtype=np.float64)
-    return float(values.mean()), float(Z_95 * values.std() / np.sqrt(len(values)))
+    if len(values) < 2:
+        return float(values.mean()), float("nan")
+    return float(values.mean()), float(stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values)))
 
 
 def repeat(fn: Callable[[np.random.Generator], float], times: int = 20, seed: int = 0) -> tuple[float, float]:
@@ -166,8 +180,10 @@ def dtw_costs(distances, lengths: Sequence[int] | None = None) -> np.ndarray:
     return previous[np.arange(count), lengths] / (rows + lengths)
 
 
-def nearest_references(generated: Sequence, reference: Sequence, batch: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    """For each generated sequence, the index of the nearest reference sequence and its DTW cost.
+def nearest_references(generated: Sequence, reference: Sequence, batch: int = 32,
+                       exclude: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """For each generated sequence, the index of the nearest reference sequence and its DTW cost; the
+    reference ``exclude[g]`` (-1: none) is left out of the g-th search.
 
     Exact: references are visited ``batch`` at a time in increasing order of a lower bound of the cost
     (every row's and every column's smallest distance), until the next bound exceeds the best cost.
@@ -190,6 +206,8 @@ def nearest_references(generated: Sequence, reference: Sequence, batch: int = 32
         cols = np.add.reduceat(np.sqrt(np.maximum(squared.min(0), 0)), offsets[:-1])
         bounds = (rows + cols) / (len(sequence) + lengths)
         order = np.argsort(bounds, kind="stable")
+        if exclude is not None:
+            order = order[order != exclude[g]]
         best, best_cost = -1, np.inf
         for start in range(0, len(order), batch):
             visit = order[start:start + batch]
@@ -211,17 +229,58 @@ def labels_match(a: Sequence[int], b: Sequence[int], match: str = "ordered") -> 
 
 
 def semantic_consistency(generated: Sequence, generated_labels: Sequence[Sequence[int]], reference: Sequence,
-                         reference_labels: Sequence[Sequence[int]], match: str = "ordered") -> float:
-    """The share of generated sequences whose conditioning labels equal those of the nearest reference."""
+                         reference_labels: Sequence[Sequence[int]], match: str = "ordered",
+                         exclude: Sequence[int] | None = None) -> float:
+    """The share of generated sequences whose conditioning labels equal those of the nearest reference
+    (the g-th searching all references but ``exclude[g]``)."""
     if len(generated) != len(generated_labels) or len(reference) != len(reference_labels):
         raise ValueError("each sequence needs its label list")
-    if not len(generated) or not len(reference):
+    if not len(generated) or len(reference) < 2 - (exclude is None):
         raise ValueError("semantic consistency needs generated and reference sequences")
     labels_match([], [], match)  # validate ``match`` before the work
-    nearest, _ = nearest_references(generated, reference)
+    nearest, _ = nearest_references(generated, reference, exclude=exclude)
     return float(np.mean([labels_match([int(x) for x in generated_labels[g]],
                                        [int(x) for x in reference_labels[r]], match)
                           for g, r in enumerate(nearest)]))
+
+
+def semantic_chance(generated_labels: Sequence[Sequence[int]], reference_labels: Sequence[Sequence[int]],
+                    match: str = "ordered", exclude: Sequence[int] | None = None) -> float:
+    """Semantic consistency were each nearest reference drawn uniformly (leaving out ``exclude[g]``)."""
+    shares = []
+    for g, labels in enumerate(generated_labels):
+        others = [r for n, r in enumerate(reference_labels) if exclude is None or n != exclude[g]]
+        shares.append(np.mean([labels_match([int(x) for x in labels], [int(x) for x in r], match) for r in others]))
+    return float(np.mean(shares))
+
+
+def _multi(ends, annotated):
+    pairs = [(np.asarray(e), np.asarray(a)) for e, a in zip(ends, annotated)]
+    if any(len(e) != len(a) or (len(e) and e[-1] != a[-1]) for e, a in pairs):
+        raise ValueError("each window needs as many ends as annotated ones, to the same last frame")
+    return [(e, a) for e, a in pairs if len(a) >= 2]
+
+
+def boundary_error(ends: Sequence[Sequence[int]], annotated: Sequence[Sequence[int]]) -> float | None:
+    """The mean absolute error (frames) of the inner boundaries ``ends`` against ``annotated``: per window
+    of at least 2 actions, then over those windows (None if none)."""
+    pairs = _multi(ends, annotated)
+    return float(np.mean([np.abs(e[:-1] - a[:-1]).mean() for e, a in pairs])) if pairs else None
+
+
+def duration_distance(ends: Sequence[Sequence[int]], annotated: Sequence[Sequence[int]]) -> float | None:
+    """The 1-Wasserstein distance (frames) between the per-action durations of ``ends`` and of
+    ``annotated``, per action count K >= 2, weighted by the windows of each K (None if none)."""
+    groups: dict[int, tuple[list, list]] = {}
+    for e, a in _multi(ends, annotated):
+        mine, theirs = groups.setdefault(len(a), ([], []))
+        mine.extend(np.diff(e, prepend=0))
+        theirs.extend(np.diff(a, prepend=0))
+    if not groups:
+        return None
+    weights = [len(mine) / k for k, (mine, _) in groups.items()]
+    distances = [stats.wasserstein_distance(mine, theirs) for mine, theirs in groups.values()]
+    return float(np.average(distances, weights=weights))
 
 
 def least_frames(frames: int, actions: int, min_segment: int) -> int:

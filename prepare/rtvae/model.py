@@ -8,13 +8,19 @@ cross-attention, and attends causally to the frames before it (linear attention,
 recurrence with a state of constant size).
 
 Timing. As in the paper, the decoder is not told which frames belong to which action (``timing =
-"none"``, the default): each query is the frame's timestamp plus its progress through the sequence in
-action units, (t + 1/2) K / T - 1/2, which needs only the total length T and the number of actions K;
-its cross-attention prefers, by a learned amount per head, the latents whose place is near its progress,
-and the decoder learns from the latents where each action's frames are. ``timing = "spans"`` is the
-option for fixed durations: each query also carries the embedding of its own action where the spans are
-given (in training for all but a ``span_dropout`` share of the items; at generation when the caller gives
-``ends``), else a learned "unknown" vector.
+"none"``, the default): it decides. ``durations = "learned"``: a head reads each action's share of the
+frames off its latent and action (a softmax over the list), trained on the annotated shares of the
+window's partition (``duration_loss``, the KL of the true shares to the predicted); at generation the
+latents drawn from the prior decide them, so durations vary from draw to draw as a class's do. The
+bounds decided, B_k, set each query's progress through the actions in action units, k + (t + 1/2 -
+B_{k-1}) / (B_k - B_{k-1}) - 1/2 (``progress``), and cross-attention prefers, by a learned amount per
+head, the action that progress is in (``pull``). In training the decoder follows the annotated
+partition while the head learns to predict it; it follows the head's bounds otherwise. ``durations =
+"even"`` splits the frames evenly instead (the progress is then (t + 1/2) K / T - 1/2, which needs only
+the length T and the number of actions K). ``timing = "spans"`` is the option for fixed durations: each
+query also carries the embedding of its own action where the spans are given (in training for all but a
+``span_dropout`` share of the items; at generation when the caller gives ``ends``), and the bounds are
+the given ones; else a learned "unknown" vector.
 
 Order. Softmax cross-attention over a set of latents cannot tell [A, B, C] from [C, B, A], so every
 action embedding (encoder input and decoder memory item) carries its place k in the list: ``place(k)``,
@@ -24,21 +30,25 @@ Prior. Each action latent has a learned prior of its class, p(z | a) = N(m_a, s_
 "class"``), shifted by its place in the list and the frames per action (both known at generation),
 fitted by the KL term itself: the class identity of the posteriors goes into m_a instead of costing KL,
 and z ~ p(z | a) lands where the decoder was trained. ``prior = "standard"`` is N(0, I).
-The KL is averaged per latent (nats per latent) and weighted by ``kl_weight``.
+The KL is summed over the latents and divided by the number of actions (nats per action), weighted
+by ``kl_weight``: a model with one latent per action and one with a latent per sequence pay the same
+price per nat of what their latents carry about a window.
 
 Ablations, each one change: ``latent_stats = "average"`` (statistics averaged over the action's frames),
 ``latent_per = "frame"`` (every frame draws its own sample of each action's latent), ``latent_per =
-"sequence"`` (one latent for the sequence, plus each action's embedding; prior N(0, I)),
-``look_back_ahead = false`` (a frame sees only its own action's latent: with timing "none" the action of
-an even split of the frames, the only timing the decoder has).
+"sequence"`` (one latent for the sequence, plus each action's embedding; its prior is the mean of its
+actions' class priors), ``look_back_ahead = false`` (a frame sees only its own action's latent: of the
+bounds it follows), ``durations = "even"`` (no duration head: an even split), ``progress = false`` and
+``pull = false`` (the queries carry the timestamp alone, and attention has no preference).
 
 ``rtvae-single`` is the same network trained on single-action windows (the paper's RTVAE-Single).
 Baselines: ``actor`` (ACTOR: softmax transformer VAE, one action, one-shot over the window) and
-``actor-multi`` (at most M = ``max_actions`` actions, the latent split into M sub-vectors of size d/M;
-the paper uses at most 8 actions per sequence). Neither takes spans.
+``actor-multi`` (at most M = ``max_actions`` actions, the latent split into M sub-vectors of size
+``sub_latent``, d/M by default as in the paper; at most 8 actions per sequence). Neither takes spans.
 
 Batches (``data.collate``): x (B, T, F) features, mask (B, T) valid frames, lengths (B,), labels (B, K)
-action classes in order, label_mask (B, K), membership (B, T, K) frame t inside action k, spans (B,).
+action classes in order, label_mask (B, K), membership (B, T, K) frame t inside action k, ends (B, K)
+the annotated partition's cumulative ends, spans (B,).
 """
 
 from __future__ import annotations
@@ -70,6 +80,10 @@ class ModelConfig:
     latent_stats: str = "last"  # rtvae: mu/sigma of an action from its last frame, or the average over it
     latent_per: str = "action"  # rtvae: a latent per action, a draw per frame, or one per sequence
     look_back_ahead: bool = True  # rtvae: every frame sees all k latents (else only its own action's)
+    durations: str = "learned"  # rtvae untimed: each action's share of the frames read off its latent, or "even"
+    progress: bool = True  # rtvae: each query carries its progress through the actions (in action units)
+    pull: bool = True  # rtvae: cross-attention prefers, by a learned amount per head, the action of that progress
+    sub_latent: int = 0  # actor-multi: the size of each of the M sub-latents (0: d_model / M, the paper's)
     max_actions: int = 8  # at most this many actions per training window; actor-multi: M
     min_frames: int = 60  # training windows: min(min_frames, num_frames)..num_frames frames, drawn per item
     num_frames: int = 240
@@ -78,9 +92,10 @@ class ModelConfig:
     def __post_init__(self):
         for name, value in self.as_dict().items():  # the same checks as the settings files and --set
             settings.coerce(f"model.{name}", value, value)
-        if self.d_model % self.heads or (self.model == "actor-multi" and self.d_model % self.max_actions):
+        actor_multi = self.model == "actor-multi" and not self.sub_latent
+        if self.d_model % self.heads or (actor_multi and self.d_model % self.max_actions):
             raise settings.SettingError(f"d_model={self.d_model}: must divide by heads={self.heads}"
-                                        + (f" and by max_actions={self.max_actions}" if self.model == "actor-multi" else ""))
+                                        + (f" and by max_actions={self.max_actions}" if actor_multi else ""))
 
     @property
     def single(self) -> bool:
@@ -121,6 +136,51 @@ def even_membership(t: torch.Tensor, label_mask: torch.Tensor, lengths: torch.Te
     owner = torch.minimum(t[None] * count // lengths[:, None].clamp_min(1), (count - 1).clamp_min(0))
     inside = t[None] < lengths[:, None]
     return F.one_hot(owner, label_mask.shape[1]).bool() & inside[..., None]
+
+
+def even_bounds(lengths: torch.Tensor, label_mask: torch.Tensor) -> torch.Tensor:
+    """(B, K) the cumulative end frame of each action in an even split of each item's frames (padding: the
+    length)."""
+    count = label_mask.sum(1, keepdim=True).clamp_min(1)
+    k = torch.arange(1, label_mask.shape[1] + 1, device=label_mask.device)
+    total = lengths[:, None].float()
+    return torch.where(label_mask, total * k / count, total)
+
+
+def share_bounds(logits: torch.Tensor, label_mask: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """(B, K) cumulative end frames from each action's share of the frames, softmax(``logits``) over the
+    item's actions (padding: the length)."""
+    shares = logits.masked_fill(~label_mask, float("-inf")).softmax(1).nan_to_num(0.0)
+    ends = shares.cumsum(1) * lengths[:, None].float()
+    return torch.where(label_mask, ends, lengths[:, None].float())
+
+
+def shares_of(bounds: torch.Tensor, label_mask: torch.Tensor) -> torch.Tensor:
+    """(B, K) each action's share of its item's frames, from cumulative ``bounds`` (0 for padding)."""
+    starts = F.pad(bounds[:, :-1], (1, 0))
+    total = bounds.gather(1, (label_mask.sum(1, keepdim=True) - 1).clamp_min(0)).clamp_min(EPS)
+    return torch.where(label_mask, (bounds - starts) / total, 0.0)
+
+
+def where_in(bounds: torch.Tensor, label_mask: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The action (B, len(t)) each frame t lies in, of the cumulative ``bounds`` (B, K), and its progress
+    through the actions in action units: k + (t + 1/2 - start_k) / (end_k - start_k) - 1/2, the index of
+    its action at the action's middle frame (with even bounds, (t + 1/2) K / T - 1/2). Differentiable in
+    the bounds."""
+    count = label_mask.sum(1, keepdim=True)
+    owner = (t[None, :, None] >= bounds[:, None, :]).sum(-1)
+    owner = torch.minimum(owner, (count - 1).clamp_min(0))
+    starts = F.pad(bounds[:, :-1], (1, 0))
+    start, end = starts.gather(1, owner), bounds.gather(1, owner)
+    return owner, owner + (t[None] + 0.5 - start) / (end - start).clamp_min(1e-3) - 0.5
+
+
+def duration_loss(bounds: torch.Tensor, ends: torch.Tensor, label_mask: torch.Tensor) -> torch.Tensor:
+    """KL(true || predicted) of each window's shares of its frames, the true from the partition ``ends``
+    (B, K), the predicted from ``bounds``; the mean over the windows (0 for one action)."""
+    true, predicted = shares_of(ends.float(), label_mask), shares_of(bounds, label_mask)
+    terms = torch.where(label_mask, true * (true.clamp_min(EPS).log() - predicted.clamp_min(EPS).log()), 0.0)
+    return terms.sum(1).mean()
 
 
 def spans_membership(t: torch.Tensor, ends: torch.Tensor, label_mask: torch.Tensor) -> torch.Tensor:
@@ -258,8 +318,16 @@ class Prior(nn.Module):
             out = out + self.context(torch.cat([place.expand(*labels.shape, -1), length.expand(*labels.shape, -1)], -1))
         return out.chunk(2, -1)
 
-    def sample(self, labels: torch.Tensor | None, shape, generator=None, device=None, span=None) -> torch.Tensor:
-        mu, logvar = self.forward(labels, shape, span, device)
+    def pooled(self, labels: torch.Tensor, label_mask: torch.Tensor, span: torch.Tensor):
+        """(mu, logvar) of shape (B, 1, size): the prior of one latent for each item's whole list, the mean of
+        its actions' priors (each at its place)."""
+        weights = (label_mask.float() / label_mask.sum(1, keepdim=True).clamp_min(1))[..., None]
+        return tuple((weights * part).sum(1, keepdim=True) for part in self.forward(labels, labels.shape, span))
+
+    def sample(self, labels: torch.Tensor | None, shape, generator=None, device=None, span=None,
+               stats=None) -> torch.Tensor:
+        """A draw of ``shape`` latents: of ``labels``' priors, or of given ``stats`` (mu, logvar)."""
+        mu, logvar = stats if stats is not None else self.forward(labels, shape, span, device)
         noise = torch.randn((*shape, self.size), generator=generator, device=device or mu.device)
         return mu.to(noise.device) + noise * (0.5 * logvar.to(noise.device)).exp()
 
@@ -269,10 +337,10 @@ def frames_per_action(lengths: torch.Tensor, label_mask: torch.Tensor) -> torch.
     return lengths.float() / label_mask.sum(1).clamp_min(1)
 
 
-def per_latent(kl: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """The mean KL (nats) over the valid latents of a batch."""
-    valid = valid.float()
-    return (kl * valid).sum() / valid.sum().clamp_min(1)
+def per_action(kl: torch.Tensor, valid: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """The KL (nats) of the valid latents of a batch over its number of ``actions``: every model, one latent
+    per action or one per sequence, pays the same weight per nat of what its latents carry about a window."""
+    return (kl * valid.float()).sum() / actions.float().sum().clamp_min(1)
 
 
 def to_steps(x: torch.Tensor) -> torch.Tensor:
@@ -337,14 +405,17 @@ def reconstruction(out, x, mask):
 
 
 class Latents:
-    """A batch's latent statistics: mu and logvar (B, N, d), their prior's, which are valid (B, N)."""
+    """A batch's latent statistics: mu and logvar (B, N, d), their prior's, which are valid (B, N), and the
+    actions they stand for (B, K) (the valid latents, unless one latent stands for a whole list)."""
 
-    def __init__(self, mu, logvar, prior_mu, prior_logvar, valid):
+    def __init__(self, mu, logvar, prior_mu, prior_logvar, valid, actions=None):
         self.mu, self.logvar, self.prior_mu, self.prior_logvar, self.valid = mu, logvar, prior_mu, prior_logvar, valid
+        self.actions = valid if actions is None else actions
 
     def kl(self) -> torch.Tensor:
-        """The mean KL per valid latent (nats)."""
-        return per_latent(gaussian_kl(self.mu, self.logvar, self.prior_mu, self.prior_logvar), self.valid)
+        """The KL per action (nats)."""
+        return per_action(gaussian_kl(self.mu, self.logvar, self.prior_mu, self.prior_logvar), self.valid,
+                          self.actions)
 
     def draw(self, sample: bool) -> torch.Tensor:
         return self.mu + (torch.randn_like(self.mu) * (0.5 * self.logvar).exp() if sample else 0)
@@ -364,7 +435,9 @@ class RTVAE(nn.Module):
         self.encoder = nn.ModuleList(RecurrentLayer(cfg, cross=False) for _ in range(cfg.layers))
         self.encoder_norm = nn.LayerNorm(d)
         self.mu, self.logvar = nn.Linear(d, d), nn.Linear(d, d)
-        self.prior = Prior(cfg.num_classes, d, "standard" if cfg.latent_per == "sequence" else cfg.prior)
+        self.prior = Prior(cfg.num_classes, d, cfg.prior)
+        if cfg.durations == "learned":
+            self.duration = nn.Linear(d, 1)  # each action's share of the frames (a logit), off its latent
         self.decoder = nn.ModuleList(RecurrentLayer(cfg, cross=True) for _ in range(cfg.layers))
         self.decoder_norm = nn.LayerNorm(d)
         self.pose_out = nn.Linear(d, cfg.features)
@@ -402,8 +475,9 @@ class RTVAE(nn.Module):
             else:
                 last = (batch["lengths"] - 1).clamp_min(0)[:, None, None].expand(-1, 1, mu.shape[-1])
                 mu, logvar = mu.gather(1, last), logvar.gather(1, last)
-            return Latents(mu, logvar, *self.prior(None, mu.shape[:2], device=mu.device),
-                           torch.ones(mu.shape[:2], device=mu.device))
+            span = frames_per_action(batch["lengths"], batch["label_mask"])
+            return Latents(mu, logvar, *self.prior.pooled(batch["labels"], batch["label_mask"], span),
+                           torch.ones(mu.shape[:2], device=mu.device), batch["label_mask"])
         membership = batch["membership"].float()
         if self.cfg.latent_stats == "average":
             weights = membership / membership.sum(1, keepdim=True).clamp_min(1)
@@ -416,52 +490,67 @@ class RTVAE(nn.Module):
 
     # -- latents -> memory -----------------------------------------------------------------------
     def memory(self, batch, sample: bool = True):
-        """Encode a batch: the decoder's memory, which frame sees which item (B, T, K), and the KL per latent."""
+        """Encode a batch: the decoder's memory, which frame sees which item (B, T, K), the batch with the
+        bounds the decoder follows, and the losses kl (per action) and duration (durations "learned")."""
         latents = self.latents(batch)
         z = latents.draw(sample)
         if self.cfg.latent_per == "frame" and sample:  # a draw per frame of each action's posterior
             t = batch["x"].shape[1]
             noise = torch.randn(z.shape[0], t, *z.shape[1:], device=z.device)
             z = latents.mu[:, None] + noise * (0.5 * latents.logvar[:, None]).exp()
-        memory, allowed = self._memory_from(z, batch, 0, batch["membership"])
-        return memory, allowed, latents.kl()
+        predicted = self.durations(batch, latents.mu if z.dim() == 4 else z)
+        # Training, the decoder follows the annotated partition while the head learns to predict it;
+        # otherwise it follows the head's (or the given spans).
+        follows = batch["ends"].float() if self.training and self.cfg.durations == "learned" else predicted
+        batch = {**batch, "bounds": self._told(batch, follows).detach()}
+        memory, allowed = self._memory_from(z, batch, 0, batch["membership"].shape[1])
+        losses = {"kl": latents.kl()}
+        if self.cfg.durations == "learned":
+            losses["duration"] = duration_loss(predicted, batch["ends"], batch["label_mask"])
+        return memory, allowed, batch, losses
 
-    def owners(self, batch, start: int, membership: torch.Tensor) -> torch.Tensor:
-        """(B, n, K) the action of each frame [start, start + n) as far as the decoder knows it: its
-        ``membership`` rows where the spans are given (timing "spans"), else an even split of the frames."""
-        t = torch.arange(start, start + membership.shape[1], device=membership.device)
-        even = even_membership(t, batch["label_mask"], batch["lengths"])
-        if not self.takes_spans:
-            return even
-        return torch.where(batch["spans"][:, None, None], membership, even)
+    def durations(self, batch, z: torch.Tensor) -> torch.Tensor:
+        """(B, K) the cumulative end frame of each action that the decoder decides from the latents z (B, K|1,
+        d): each action's share of the frames read off its latent and action (durations "learned"), else an
+        even split."""
+        label_mask, lengths = batch["label_mask"], batch["lengths"]
+        if self.cfg.durations != "learned":
+            return even_bounds(lengths, label_mask)
+        logits = self.duration(z + self.actions(batch["labels"])).squeeze(-1)
+        return share_bounds(logits, label_mask, lengths)
 
-    def _memory_from(self, z, batch, start: int, membership: torch.Tensor):
+    def _told(self, batch, bounds: torch.Tensor) -> torch.Tensor:
+        """The bounds the decoder follows: the given spans' ends where it is told them (timing "spans")."""
+        if not self.takes_spans or "ends" not in batch:
+            return bounds
+        return torch.where(batch["spans"][:, None], batch["ends"].to(bounds.dtype), bounds)
+
+    def owners(self, batch, t: torch.Tensor) -> torch.Tensor:
+        """(B, len(t), K) the action of each frame t as the decoder takes it, of the batch's ``bounds``."""
+        owner, _ = where_in(batch["bounds"], batch["label_mask"], t)
+        return F.one_hot(owner, batch["label_mask"].shape[1]).bool() & batch["label_mask"][:, None, :]
+
+    def _memory_from(self, z, batch, start: int, n: int):
         """The memory, each latent plus its action's embedding and place (one latent per sequence: it plus
-        each of the k), and which of the frames [start, start + n) of ``membership`` (B, n, K) sees which item."""
+        each of the k), and which of the frames [start, start + n) sees which item (B, n, K)."""
         labels, label_mask = batch["labels"], batch["label_mask"]
         actions = self.actions(labels)
         memory = z + (actions[:, None] if z.dim() == 4 else actions)
-        allowed = label_mask[:, None, :].expand(len(labels), membership.shape[1], -1)
+        allowed = label_mask[:, None, :].expand(len(labels), n, -1)
         if not self.cfg.look_back_ahead:  # each frame sees only its own action's latent
-            own = self.owners(batch, start, membership) & label_mask[:, None, :]
-            allowed = torch.where(own.any(-1, keepdim=True), own, allowed)
+            allowed = self.owners(batch, torch.arange(start, start + n, device=labels.device))
         return memory, allowed | ~allowed.any(-1, keepdim=True)  # a frame that may see nothing sees all
 
     # -- decoder ---------------------------------------------------------------------------------
-    @staticmethod
-    def progress(batch, t: torch.Tensor) -> torch.Tensor:
-        """(B, len(t)) each frame's progress in action units, (t + 1/2) K / T - 1/2: the index of its action
-        were the frames split evenly; it needs only each item's length and number of actions."""
-        count, total = batch["label_mask"].sum(1, keepdim=True), batch["lengths"][:, None]
-        return (t + 0.5) * count / total - 0.5
-
     def queries(self, batch, start: int, membership: torch.Tensor) -> torch.Tensor:
-        """Queries (B, n, d) of the frames [start, start + n) of ``membership`` (B, n, K), of sequences of
-        ``lengths`` frames: the timestamp and the progress in action units; with timing "spans", also the
-        frame's own actions where the item's spans are given (else "unknown")."""
+        """Queries (B, n, d) of the frames [start, start + n) of ``membership`` (B, n, K): the timestamp and
+        (``progress``) the frame's progress through the actions of the batch's bounds, in action units; with
+        timing "spans", also the frame's own actions where the item's spans are given (else "unknown")."""
         labels = batch["labels"]
         t = torch.arange(start, start + membership.shape[1], device=labels.device)
-        q = positional(t, self.cfg.d_model) + self.place(self.progress(batch, t))
+        q = positional(t, self.cfg.d_model).expand(len(labels), -1, -1)
+        if self.cfg.progress:
+            q = q + self.place(where_in(batch["bounds"], batch["label_mask"], t)[1])
         if not self.takes_spans:
             return q
         membership = membership.float()
@@ -470,10 +559,13 @@ class RTVAE(nn.Module):
 
     def decode(self, memory, allowed, batch, start: int, membership, state=None, mask=None):
         """Decode the frames [start, start + n) of ``membership`` (B, n, K), carrying the recurrent ``state``
-        from the frames before. Cross-attention prefers the actions near each frame's progress."""
+        from the frames before. With ``pull``, cross-attention prefers the action each frame's progress
+        through the batch's bounds is in."""
         t = torch.arange(start, start + membership.shape[1], device=membership.device)
-        places = torch.arange(batch["labels"].shape[1], device=membership.device)
-        distance = (self.progress(batch, t)[..., None] - places) ** 2
+        distance = None
+        if self.cfg.pull:
+            places = torch.arange(batch["labels"].shape[1], device=membership.device)
+            distance = (where_in(batch["bounds"], batch["label_mask"], t)[1][..., None] - places) ** 2
         h, new_state = self.queries(batch, start, membership), []
         for layer, s in zip(self.decoder, state or [None] * len(self.decoder)):
             h, s = layer(h, mask, s, memory, allowed, distance)
@@ -481,11 +573,18 @@ class RTVAE(nn.Module):
         return self.pose_out(self.decoder_norm(h)), new_state
 
     def forward(self, batch, sample: bool = True):
-        """Reconstruct a batch: the output in real units and the losses, rc (standardised MSE) and kl (per latent)."""
-        memory, allowed, kl = self.memory(batch, sample)
+        """Reconstruct a batch: the output in real units and the losses, rc (standardised MSE), kl (per
+        action) and duration (durations "learned")."""
+        memory, allowed, batch, losses = self.memory(batch, sample)
         out, _ = self.decode(memory, allowed, batch, 0, batch["membership"], mask=batch["mask"])
         rc = reconstruction(out, self.scale.unit(batch["x"]), batch["mask"])
-        return self.scale.real(out), {"rc": rc, "kl": kl}
+        return self.scale.real(out), {"rc": rc, **losses}
+
+    @torch.no_grad()
+    def boundaries(self, batch) -> torch.Tensor:
+        """(B, K) the cumulative end frames the untimed decoder decides for each item's posterior mean."""
+        batch = {**batch, "spans": torch.zeros_like(batch["spans"])}
+        return self.memory(batch, sample=False)[2]["bounds"]
 
     @torch.no_grad()
     def reconstruct(self, batch, spans: bool = False) -> torch.Tensor:
@@ -498,63 +597,86 @@ class RTVAE(nn.Module):
         if ends is not None and not self.takes_spans:
             raise ValueError(f"this {self.cfg.model} model was trained without action spans (model.timing = "
                              f"{self.cfg.timing}): it decides each action's frames itself; give no frame counts")
-        return {"labels": labels, "label_mask": label_mask, "lengths": lengths,
-                "spans": torch.full((len(labels),), ends is not None, device=labels.device)}
+        batch = {"labels": labels, "label_mask": label_mask, "lengths": lengths,
+                 "spans": torch.full((len(labels),), ends is not None, device=labels.device)}
+        return batch if ends is None else {**batch, "ends": ends}
 
     @staticmethod
-    def _membership(t, batch, ends) -> torch.Tensor:
+    def _membership(t, batch) -> torch.Tensor:
         """(B, len(t), K): the frames t in the given spans, or in an even split when there are none."""
-        return (spans_membership(t, ends, batch["label_mask"]) if ends is not None
-                else even_membership(t, batch["label_mask"], batch["lengths"]))
+        if "ends" in batch:
+            return spans_membership(t, batch["ends"], batch["label_mask"])
+        return even_membership(t, batch["label_mask"], batch["lengths"])
 
     def _prior_latents(self, batch, length: int | None, generator, device):
         """Latents drawn from the prior for a batch's labels and lengths: (B, K, d) per action, (B, 1, d) per
         sequence, or per frame of a chunk of ``length`` frames (B, length, K, d)."""
         labels, span = batch["labels"], frames_per_action(batch["lengths"], batch["label_mask"])
         if self.cfg.latent_per == "sequence":
-            return self.prior.sample(None, (len(labels), 1), generator, device)
+            stats = self.prior.pooled(labels, batch["label_mask"], span)
+            return self.prior.sample(None, (len(labels), 1), generator, device, stats=stats)
         if self.cfg.latent_per == "frame":
             return self.prior.sample(labels[:, None].expand(-1, length, -1), (len(labels), length, labels.shape[1]),
                                      generator, device, span)
         return self.prior.sample(labels, labels.shape, generator, device, span)
 
+    def _bounded(self, batch, z: torch.Tensor | None) -> dict:
+        """The batch with the bounds the decoder follows at generation: decided from the prior latents z (a
+        draw per frame: from the prior's mean, as training decides them from the posterior's)."""
+        if z is None or z.dim() == 4:
+            z = self.prior(batch["labels"], batch["labels"].shape,
+                           frames_per_action(batch["lengths"], batch["label_mask"]))[0]
+        return {**batch, "bounds": self._told(batch, self.durations(batch, z))}
+
     @torch.no_grad()
-    def sample(self, labels, label_mask, lengths, generator=None, ends=None) -> torch.Tensor:
-        """(B, T, F) motion from the prior, in real units, decoded in parallel: ``labels`` (B, K) padded,
-        ``label_mask`` (B, K), ``lengths`` (B,), ``ends`` (B, K) cumulative end frames (timing "spans") or None.
-        Frames past an item's length are padding."""
+    def sample(self, labels, label_mask, lengths, generator=None, ends=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T, F) motion from the prior, in real units, decoded in parallel, and the (B, K) cumulative end
+        frames the decoder followed: ``labels`` (B, K) padded, ``label_mask`` (B, K), ``lengths`` (B,),
+        ``ends`` (B, K) cumulative end frames (timing "spans") or None. Frames past an item's length are
+        padding."""
         batch = self._conditions(labels, label_mask, lengths, ends)
         t = int(lengths.max())
-        batch["membership"] = self._membership(torch.arange(t, device=labels.device), batch, ends)
+        batch["membership"] = self._membership(torch.arange(t, device=labels.device), batch)
         z = self._prior_latents(batch, t, generator, labels.device)
-        memory, allowed = self._memory_from(z, batch, 0, batch["membership"])
+        batch = self._bounded(batch, z)
+        memory, allowed = self._memory_from(z, batch, 0, t)
         mask = torch.arange(t, device=labels.device)[None] < lengths[:, None]
         out, _ = self.decode(memory, allowed, batch, 0, batch["membership"], mask=mask)
-        return self.scale.real(out)
+        return self.scale.real(out), batch["bounds"]
 
     @torch.no_grad()
-    def generate(self, labels: torch.Tensor, frames: int, chunk: int = 64, generator=None, ends=None):
-        """Yield (n, F) feature blocks, ``chunk`` frames at a time, of ``frames`` frames of the ordered actions
-        ``labels`` (K,). ``ends``: the K cumulative end frames of the actions (timing "spans" only), or None.
-
-        The decoder runs as a recurrence: its state has a fixed size, so memory does not grow with frames.
-        """
+    def plan(self, labels: torch.Tensor, frames: int, generator=None, ends=None) -> dict:
+        """What ``play`` decodes: ``frames`` frames of the ordered actions ``labels`` (K,), their latents drawn
+        from the prior, and the bounds (1, K) of the actions, the given ``ends`` (timing "spans") or the
+        model's own."""
         check_ends(ends, len(labels), frames)
         device = labels.device
         ends = None if ends is None else torch.as_tensor(ends, device=device)[None]
         batch = self._conditions(labels[None], torch.ones(1, len(labels), dtype=torch.bool, device=device),
                                  torch.tensor([frames], device=device), ends)
         z = None if self.cfg.latent_per == "frame" else self._prior_latents(batch, None, generator, device)
+        return {"batch": self._bounded(batch, z), "z": z, "frames": frames, "generator": generator}
+
+    @torch.no_grad()
+    def play(self, plan: dict, chunk: int = 64):
+        """Yield (n, F) feature blocks of a ``plan``, ``chunk`` frames at a time. The decoder runs as a
+        recurrence: its state has a fixed size, so memory does not grow with frames."""
+        batch, z, frames, device = plan["batch"], plan["z"], plan["frames"], plan["batch"]["labels"].device
         state, at = None, None  # the decoder's state, where the body is after the frames so far
         for start in range(0, frames, chunk):
             length = min(chunk, frames - start)
-            membership = self._membership(torch.arange(start, start + length, device=device), batch, ends)
-            latents = z if z is not None else self._prior_latents(batch, length, generator, device)
-            memory, allowed = self._memory_from(latents, batch, start, membership)
+            membership = self._membership(torch.arange(start, start + length, device=device), batch)
+            latents = z if z is not None else self._prior_latents(batch, length, plan["generator"], device)
+            memory, allowed = self._memory_from(latents, batch, start, length)
             out, state = self.decode(memory, allowed, batch, start, membership, state)
             motion = self.scale.real(out[0], at)
             at = motion[-1, -3:]
             yield motion
+
+    def generate(self, labels: torch.Tensor, frames: int, chunk: int = 64, generator=None, ends=None):
+        """Yield (n, F) feature blocks, ``chunk`` frames at a time, of ``frames`` frames of the ordered actions
+        ``labels`` (K,); ``ends``: the K cumulative end frames of the actions (timing "spans" only), or None."""
+        yield from self.play(self.plan(labels, frames, generator, ends), chunk)
 
 
 class ActorVAE(nn.Module):
@@ -562,8 +684,10 @@ class ActorVAE(nn.Module):
 
     Softmax transformers over a fixed-length window. ``actor``: per-class mu and sigma query tokens,
     one latent plus a per-class bias as the decoder's memory. ``actor-multi``: M pairs of query tokens
-    (one per action slot) give M sub-latents of size d / M, concatenated into one latent. The prior of
-    each sub-latent is that of RTVAE-Multi (``prior``). Neither takes action spans.
+    (one per action slot) give M sub-latents of size ``sub_latent`` (0: d / M, the paper's), concatenated
+    into one latent (projected to d when M sub-latents are not d wide). The prior of each sub-latent is
+    that of RTVAE-Multi (``prior``). Neither takes action spans; each action gets an even share of the
+    frames as far as anyone outside the decoder knows.
     """
 
     takes_spans = False
@@ -573,7 +697,8 @@ class ActorVAE(nn.Module):
         self.cfg = cfg
         d = cfg.d_model
         self.slots = cfg.max_actions if cfg.model == "actor-multi" else 1
-        self.sub = d // self.slots
+        self.sub = (cfg.sub_latent or d // self.slots) if cfg.model == "actor-multi" else d
+        self.widen = nn.Linear(self.slots * self.sub, d) if self.slots * self.sub != d else nn.Identity()
         self.scale = FeatureScale(cfg.features, steps=True)
         self.pose_in = nn.Linear(cfg.features, d)
         self.mu_query = nn.Embedding(cfg.num_classes, d)
@@ -611,7 +736,7 @@ class ActorVAE(nn.Module):
 
     def _memory_from(self, z, labels, valid):
         """One memory token: the sub-latents, each plus its action's bias; empty slots are zero."""
-        return ((z + self.bias(labels)) * valid[..., None]).reshape(z.shape[0], 1, -1)
+        return self.widen(((z + self.bias(labels)) * valid[..., None]).reshape(z.shape[0], 1, -1))
 
     def decode(self, memory, length: int, mask=None):
         t = torch.arange(length, device=memory.device)
@@ -631,28 +756,53 @@ class ActorVAE(nn.Module):
         return self.forward(batch, sample=False)[0]
 
     @torch.no_grad()
-    def sample(self, labels, label_mask, lengths, generator=None, ends=None) -> torch.Tensor:
-        """(B, T, F) motion from the prior for padded ``labels`` (B, K); see ``RTVAE.sample``."""
+    def sample(self, labels, label_mask, lengths, generator=None, ends=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T, F) motion from the prior for padded ``labels`` (B, K), and an even split's (B, K) ends; see
+        ``RTVAE.sample``."""
         if ends is not None:
             raise ValueError(f"{self.cfg.model} takes no action spans")
         if labels.shape[1] > self.slots and label_mask[:, self.slots:].any():
             raise ValueError(f"{self.cfg.model} takes at most {self.slots} action(s), got {labels.shape[1]}")
         span = frames_per_action(lengths, label_mask)
-        labels, valid = self._slots(labels, label_mask)
-        z = self.prior.sample(labels, labels.shape, generator, labels.device, span)
+        slot_labels, valid = self._slots(labels, label_mask)
+        z = self.prior.sample(slot_labels, slot_labels.shape, generator, labels.device, span)
         t = int(lengths.max())
         mask = torch.arange(t, device=labels.device)[None] < lengths[:, None]
-        return self.scale.real(self.decode(self._memory_from(z, labels, valid), t, mask))
+        motion = self.scale.real(self.decode(self._memory_from(z, slot_labels, valid), t, mask))
+        return motion, even_bounds(lengths, label_mask)
 
     @torch.no_grad()
-    def generate(self, labels: torch.Tensor, frames: int, chunk: int = 0, generator=None, ends=None):
-        """All ``frames`` frames in one shot (attention over all of them: time and memory grow as frames^2)."""
+    def plan(self, labels: torch.Tensor, frames: int, generator=None, ends=None) -> dict:
+        """See ``RTVAE.plan``; the bounds are an even split's (the decoder takes no timing)."""
         check_ends(ends, len(labels), frames)
-        device = labels.device
         if ends is not None:
             raise ValueError(f"{self.cfg.model} takes no action spans: give no frame counts")
-        yield self.sample(labels[None], torch.ones(1, len(labels), dtype=torch.bool, device=device),
-                          torch.tensor([frames], device=device), generator)[0]
+        device = labels.device
+        batch = {"labels": labels[None], "label_mask": torch.ones(1, len(labels), dtype=torch.bool, device=device),
+                 "lengths": torch.tensor([frames], device=device)}
+        return {"batch": {**batch, "bounds": even_bounds(batch["lengths"], batch["label_mask"])},
+                "generator": generator}
+
+    @torch.no_grad()
+    def play(self, plan: dict, chunk: int = 0):
+        """All the plan's frames in one shot (attention over all of them: time and memory grow as frames^2)."""
+        batch = plan["batch"]
+        yield self.sample(batch["labels"], batch["label_mask"], batch["lengths"], plan["generator"])[0][0]
+
+    def generate(self, labels: torch.Tensor, frames: int, chunk: int = 0, generator=None, ends=None):
+        """See ``RTVAE.generate``."""
+        yield from self.play(self.plan(labels, frames, generator, ends), chunk)
+
+
+def frame_ends(bounds: torch.Tensor) -> list[int]:
+    """Whole cumulative end frames (K,) of the float ``bounds`` (K,) a decoder followed: frame t is in the
+    first action whose bound exceeds it, so an end is a bound rounded up; each action keeps a frame."""
+    total = round(float(bounds[-1]))
+    ends = []
+    for k, bound in enumerate(bounds.tolist()[:-1]):
+        low = ends[-1] + 1 if ends else 1
+        ends.append(min(max(math.ceil(bound - 1e-4), low), total - (len(bounds) - 1 - k)))
+    return ends + [total]
 
 
 def build(cfg: ModelConfig) -> nn.Module:

@@ -50,12 +50,14 @@ from ..core import executor, manifest, params as settings
 from ..core.errors import PrepareError
 from ..core.executor import default_jobs
 from ..outputs.shards import MANIFEST as SHARD_MANIFEST
+from . import metrics
+from .data import VALIDATION
 from .train import configs
 
 # name: (model, settings beside the paper's trainer settings); each ablation changes one setting
 VARIANTS = {
     "RTVAE-Multi": ("rtvae", []),
-    "ACTOR-Multi": ("actor-multi", []),
+    "ACTOR-Multi": ("actor-multi", ["sub_latent=32"]),  # sub-latents as wide as the paper's (d 256 / M 8)
     "RTVAE-Multi, timed": ("rtvae", ["timing=spans"]),
     "RTVAE-Single": ("rtvae-single", []),
     "ACTOR": ("actor", []),
@@ -63,15 +65,23 @@ VARIANTS = {
     "All diff-latent": ("rtvae", ["latent_per=frame"]),
     "Single latent": ("rtvae", ["latent_per=sequence"]),
     "W/o look-b.-a.": ("rtvae", ["look_back_ahead=false"]),
+    "Even durations": ("rtvae", ["durations=even"]),
+    "W/o progress, pull": ("rtvae", ["progress=false", "pull=false"]),
 }
 MULTI, SINGLE = ("ACTOR-Multi", "RTVAE-Multi"), ("ACTOR", "RTVAE-Single")
 TIMED = ("ACTOR-Multi", "RTVAE-Multi", "RTVAE-Multi, timed")  # the rows of the timed tables
 TAKES_SPANS = {"RTVAE-Multi, timed"}
 MAX_ACTIONS = 8  # the paper's "at most 8 actions per sequence": ACTOR-Multi's M, and every multi-action window
-ABLATIONS = ("RTVAE-Multi", "Average stats", "All diff-latent", "Single latent", "W/o look-b.-a.")
+ABLATIONS = ("RTVAE-Multi", "Average stats", "All diff-latent", "Single latent", "W/o look-b.-a.", "Even durations",
+             "W/o progress, pull")
+MAIN = MULTI  # the models trained with ``seeds`` seeds; every other with ``ablation_seeds``
 STANDARD = ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
             "diversity_tr_gt", "multimodality_tr_gt", "diversity_tr_gen", "multimodality_tr_gen")
 UNTIMED = ("frames_tr_gen", "order_tr_gt", "order_tr_gen")  # untimed only: each action's share, all in order
+# untimed, windows of 2 or more actions: the accuracy as asked and with wrong labels, real and generated
+FLOORS = tuple(f"accuracy_tr_{kind}_{ask}" for kind in ("gt", "gen") for ask in ("multi", "reversed", "swapped"))
+# untimed, windows of 2 or more actions: boundary error and duration distance (frames) against the annotations
+DURATIONS = tuple(f"{m}_tr_{kind}" for m in ("boundary", "durations") for kind in ("even", "gt", "gen", "model"))
 PERCENT = re.compile(r"accuracy|semantic|order")  # shares, shown in %
 
 
@@ -132,7 +142,16 @@ def plan(p: dict, subset: bool) -> dict[str, list[Evaluation]]:
     }
     if subset:
         out["table6"], out["table6_timed"] = _both(MULTI, p["lengths"], subset=True)
+    for name in ("table2", "table4", "table6"):  # the same evaluations: the floors and the durations beside them
+        if name in out:
+            out[f"{name}_floors"] = out[name]
+    out["table2_durations"] = out["table2"] + [e for e in out["table2_posterior"] if e.latents == "posterior"]
     return out
+
+
+def tuned(p: dict, model: str) -> list[str]:
+    """The settings ``prepare paper --sweep`` chose for a model's family (RTVAE's or ACTOR's)."""
+    return list(p["tuned_rtvae"] if model.startswith("rtvae") else p["tuned_actor"])
 
 
 def _slug(name: str) -> str:
@@ -204,7 +223,7 @@ class Paper:
         self.device, self.jobs, self.say = device, jobs, say
         self.threads = max(1, default_jobs() // jobs)
         for model, extra in VARIANTS.values():  # every run's settings are checked before any work
-            model_values, _ = configs(model, [*p["trainer"], *extra], p["steps"])
+            model_values, _ = configs(model, [*p["trainer"], *tuned(p, model), *extra], p["steps"])
             if model == "actor-multi" and max(p["curve_actions"]) > model_values["max_actions"]:
                 raise settings.SettingError(f"paper.curve_actions={max(p['curve_actions'])}: must be at most "
                                             f"ACTOR-Multi's max_actions={model_values['max_actions']}")
@@ -227,9 +246,14 @@ class Paper:
     def _run(self, variant: str, seed: int, subset: bool) -> dict:
         """What a training run is made from."""
         model, extra = VARIANTS[variant]
-        overrides = [*self.p["trainer"], *extra, f"seed={seed}", f"checkpoint_every={self.p['steps']}"]
+        overrides = [*self.p["trainer"], *tuned(self.p, model), *extra, f"seed={seed}",
+                     f"checkpoint_every={self.p['steps']}"]
         overrides += [f"top_classes={self.p['subset_classes']}"] if subset else []
         return {"model": model, "settings": overrides, "steps": self.p["steps"], "data": self.data[subset]}
+
+    def seeds(self, variant: str) -> range:
+        """The training seeds of a variant: ``seeds`` for the main models, ``ablation_seeds`` for the rest."""
+        return range(self.p["seeds"] if variant in MAIN else self.p["ablation_seeds"])
 
     def train(self, evaluations: list[Evaluation]) -> None:
         """Train the recognisers and every run the evaluations need that is not complete and current."""
@@ -242,7 +266,7 @@ class Paper:
                              "frames": made_from["frames"], "device": self.device, "threads": self.threads,
                              "made_from": made_from})
         for variant, subset in dict.fromkeys((e.variant, e.subset) for e in evaluations):
-            for seed in range(self.p["seeds"]):
+            for seed in self.seeds(variant):
                 folder, made_from = _run_folder(self.out, variant, seed, subset), self._run(variant, seed, subset)
                 if not _current(folder, made_from):
                     jobs.append({"name": f"{variant}{' (class subset)' if subset else ''}, seed {seed}",
@@ -272,7 +296,7 @@ class Paper:
         evaluations = [e for e in evaluations if e.scored]
         jobs = []
         for e in evaluations:
-            for seed in range(self.p["seeds"]):
+            for seed in self.seeds(e.variant):
                 path = self._path(e, seed)
                 if not path.exists():
                     jobs.append({"name": f"{e.variant}{' (class subset)' if e.subset else ''}, seed {seed}: {e.key}",
@@ -283,7 +307,7 @@ class Paper:
         if jobs:
             self.say(f"running {len(jobs)} evaluations, {self.jobs} at a time")
             self._pool(_score, jobs, "evaluated")
-        return {e: [manifest.read_json(self._path(e, seed)) for seed in range(self.p["seeds"])] for e in evaluations}
+        return {e: [manifest.read_json(self._path(e, seed)) for seed in self.seeds(e.variant)] for e in evaluations}
 
     def latents(self, variants) -> dict[str, list[dict]]:
         """Each variant's last validation row of every seed: val_kl (KL per latent), active, val_rc."""
@@ -292,7 +316,7 @@ class Paper:
         out = {}
         for variant, subset in variants:
             rows = []
-            for seed in range(self.p["seeds"]):
+            for seed in self.seeds(variant):
                 logged = [r for r in read_log(_run_folder(self.out, variant, seed, subset) / LOG) if r.get("val_kl")]
                 if logged:
                     rows.append({name: float(logged[-1][name]) for name in ("val_kl", "active", "val_rc")})
@@ -301,27 +325,66 @@ class Paper:
 
 
 def spread(values) -> tuple[float, float]:
-    """The mean of per-seed values and 1.96 sigma / sqrt(seeds)."""
-    values = np.asarray(values, float)
-    return float(values.mean()), float(1.96 * values.std() / np.sqrt(len(values))) if len(values) > 1 else 0.0
+    """The mean of per-seed values and the half-width of its Student-t 95 % interval (ddof 1; nan for one
+    seed): t(0.975, n - 1) s / sqrt(n)."""
+    return metrics.summarise(values)
+
+
+def per_seed(results: list[dict] | None, name: str) -> list[float | None]:
+    """A metric's mean over the repetitions of each seed (None where a seed lacks it), in display units."""
+    scale = 100.0 if PERCENT.search(name) else 1.0
+    return [r["metrics"][name]["mean"] * scale if name in r.get("metrics", {}) else None for r in results or []]
 
 
 def combine(results: list[dict] | None, name: str) -> tuple[float, float] | None:
-    """The mean over seeds of a metric, and 1.96 sigma / sqrt(seeds) of the seeds' means."""
-    values = [r["metrics"][name]["mean"] for r in results or [] if name in r.get("metrics", {})]
-    if not values:
+    """The mean over seeds of a metric, and the t interval of the seeds' means (display units)."""
+    values = [v for v in per_seed(results, name) if v is not None]
+    return spread(values) if values else None
+
+
+def within(results: list[dict] | None, name: str) -> float | None:
+    """The spread that repeated generation adds inside a seed: the mean over the seeds of each seed's t
+    interval over its repetitions (display units); None when generation is deterministic or run once."""
+    scale = 100.0 if PERCENT.search(name) else 1.0
+    values = [r["metrics"][name]["interval"] for r in results or [] if name in r.get("metrics", {})]
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(values)) * scale if values else None
+
+
+def over_repetitions(result: dict, name: str) -> tuple[float, float] | None:
+    """One seed's figure and its t interval over the repetitions (display units)."""
+    figure = result.get("metrics", {}).get(name)
+    if figure is None:
         return None
     scale = 100.0 if PERCENT.search(name) else 1.0
-    mean, interval = spread(values)
-    return mean * scale, interval * scale
+    return figure["mean"] * scale, np.nan if figure["interval"] is None else figure["interval"] * scale
 
 
-def _cell(value: tuple[float, float] | None, digits: int | None = None) -> str:
+def paired(a: list[dict] | None, b: list[dict] | None, name: str) -> tuple[float, float, int] | None:
+    """The mean over the seeds both have of a's figure minus b's (same seed, same windows, same recogniser),
+    the t interval of those differences and their number; None without two pairs."""
+    pairs = [(x, y) for x, y in zip(per_seed(a, name), per_seed(b, name)) if x is not None and y is not None]
+    if len(pairs) < 2:
+        return None
+    mean, interval = spread([x - y for x, y in pairs])
+    return mean, interval, len(pairs)
+
+
+def decide(difference: tuple[float, float, int] | None) -> str:
+    """"above", "below" or "not distinguishable" (the interval covers 0), or "missing"."""
+    if difference is None:
+        return "missing"
+    mean, interval, _ = difference
+    return "above" if mean - interval > 0 else "below" if mean + interval < 0 else "not distinguishable"
+
+
+def _cell(value: tuple[float, float] | None, digits: int | None = None, inside: float | None = None) -> str:
     if value is None:
         return "–"
     mean, interval = value
     digits = digits if digits is not None else 1 if abs(mean) < 1000 else 0
-    return f"{mean:.{digits}f} ± {interval:.{digits}f}"
+    text = f"{mean:.{digits}f}" + ("" if not np.isfinite(interval) else f" ± {interval:.{digits}f}")
+    return text + ("" if inside is None else f" [{inside:.{digits}f}]")
 
 
 UNTIMED_NOTE = "untimed: no model is told the frames of each action"
@@ -335,6 +398,13 @@ TITLES = {
     "table5": f"Table 5: ablations, semantic consistency (correctly matched sequences, %); {UNTIMED_NOTE}",
     "table6": f"Table 6: the most frequent classes of the second shard set, multi-action windows; {UNTIMED_NOTE}",
     "table6_timed": "Table 6, timed: each action's frames given to the models that take them",
+    "table2_floors": f"Table 2, floors: accuracy on the windows of 2 or more actions as asked, and with the label "
+                     f"lists reversed or swapped between windows of as many actions; {UNTIMED_NOTE}",
+    "table4_floors": f"Table 4, floors and durations of the ablations; {UNTIMED_NOTE}",
+    "table6_floors": f"Table 6, floors (as table 2's); {UNTIMED_NOTE}",
+    "table2_durations": "Table 2, durations: on windows of 2 or more actions, the boundary error (frames, mean absolute) "
+                        "and the 1-Wasserstein distance of the per-action durations (frames), each against the "
+                        f"annotated partition; {UNTIMED_NOTE}",
 }
 NOT_TIMED = "†"  # a model trained without spans: it cannot take them, so it is not scored timed
 FOOTNOTE = f"{NOT_TIMED} trained without action spans: it cannot take them, so it is not scored timed.\n"
@@ -348,20 +418,24 @@ def title(name: str, p: dict) -> str:
 
 def table(name: str, evaluations: list[Evaluation], results: dict[Evaluation, list[dict]]) -> tuple[list, list]:
     """(header, rows) of a table."""
-    columns = {"table5": ("semantic_tr_gen",),
+    columns = {"table5": ("semantic_tr_gen", "semantic_tr_gt", "semantic_tr_chance"),
+               "table2_floors": FLOORS, "table6_floors": FLOORS, "table2_durations": DURATIONS,
+               "table4_floors": (*FLOORS[3:], "boundary_tr_model", "boundary_tr_gen", "durations_tr_model",
+                                 "durations_tr_gen"),
                "table4": ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen", "fid_tr_gen",
                           "multimodality_tr_gt", "multimodality_tr_gen", *UNTIMED),  # accuracy bought with variety shows
                "table2_posterior": ("accuracy_tr_gt", "accuracy_tr_gen", "accuracy_test_gt", "accuracy_test_gen",
                                     "fid_tr_gen", *UNTIMED)}.get(name)
     columns = columns or (STANDARD if name.endswith("_timed") or name == "table3" else STANDARD + UNTIMED)
-    lead = ["method"] if name in ("table4", "table5") else ["seq. length", "method"]
+    lead = ["method"] if name.startswith(("table4", "table5")) else ["seq. length", "method"]
     rows = []
     for e in evaluations:
         method = e.variant + ("" if e.scored else f" {NOT_TIMED}")
-        if name == "table2_posterior":
+        if name in ("table2_posterior", "table2_durations"):
             method = f"{e.variant}, {'posterior mean' if e.latents == 'posterior' else 'prior'}"
         cells = [method] if len(lead) == 1 else [e.frames, method]
-        rows.append(cells + [_cell(combine(results.get(e), c), 2 if c.startswith("frames") else None) for c in columns])
+        rows.append(cells + [_cell(combine(results.get(e), c), 2 if c.startswith("frames") else None,
+                                   within(results.get(e), c)) for c in columns])
     return lead + list(columns), rows
 
 
@@ -372,71 +446,59 @@ def latent_table(latents: dict[str, list[dict]]) -> tuple[list, list]:
     for variant, seeds in latents.items():
         if seeds:
             rows.append([variant, *(_cell(spread([s[k] for s in seeds]), 2) for k in ("val_kl", "active", "val_rc"))])
-    return ["method", "KL per latent (nats)", "active units (share)", "reconstruction (test)"], rows
-
-
-def _better(a, b, margin: float = 0.0) -> bool | None:
-    """Whether a's mean is above b's beyond both intervals (and ``margin``); None if either is missing."""
-    if a is None or b is None:
-        return None
-    return a[0] - a[1] > b[0] + b[1] + margin
+    return ["method", "KL per action (nats)", "active units (share)", "reconstruction (test)"], rows
 
 
 def ordering(p: dict, evaluations: dict[str, list[Evaluation]], results) -> list[str]:
-    """Whether the paper's orderings hold here, each a line computed from the tables' numbers."""
-    def value(variant, frames, metric, **fields):
-        """The figure of the main (not subset, not curve) evaluation of a variant that gives ``metric``."""
+    """Whether the paper's orderings hold here, each a line decided on the paired differences of the two
+    figures (seed by seed, on the same windows and recogniser) and their t interval."""
+    def seeds(variant, frames, metric, **fields):
+        """Every seed's result of the main (not subset, not curve) evaluation of a variant that gives ``metric``."""
         fields = {"actions": None, "timing": "untimed", "latents": "prior", "subset": False,
                   "semantic" if metric.startswith("semantic") else "standard": True, **fields}
         matches = [e for e in results if e.variant == variant and e.frames == frames
                    and all(getattr(e, k) == v for k, v in fields.items())]
-        return combine(results[matches[0]], metric) if matches else None
+        return results[matches[0]] if matches else None
 
     def verdict(holds: bool | None) -> str:
         return "holds" if holds else ("cannot be told (a figure is missing)" if holds is None else "does not hold")
 
-    def show(v) -> str:
-        return "–" if v is None else f"{v[0]:.1f} ± {v[1]:.1f}"
+    def compare(claim: str, a, b, metric: str, wanted: str) -> str:
+        difference = paired(a, b, metric)
+        found = decide(difference)
+        shown_verdict = verdict(None if found == "missing" else found == wanted)
+        if found == "not distinguishable" != wanted:
+            shown_verdict = found
+        shown = "" if difference is None else (f"; paired difference {difference[0]:+.1f} ± {difference[1]:.1f} "
+                                               f"over {difference[2]} seeds")
+        values = f"{_cell(combine(a, metric))} against {_cell(combine(b, metric))}"
+        return f"- {claim} ({metric} {values}{shown}): {shown_verdict}"
 
     lines = []
     for n in p["lengths"]:
-        rtvae, actor = value("RTVAE-Multi", n, "accuracy_tr_gen"), value("ACTOR-Multi", n, "accuracy_tr_gen")
-        lines.append(f"- {n} frames, untimed: RTVAE-Multi above ACTOR-Multi beyond both intervals (accuracy_tr_gen "
-                     f"{show(rtvae)} against {show(actor)}): {verdict(_better(rtvae, actor))}")
-        prior = rtvae
-        posterior = value("RTVAE-Multi", n, "accuracy_tr_gen", latents="posterior")
-        close = None if prior is None or posterior is None else prior[0] >= posterior[0] - 3
-        lines.append(f"- {n} frames: RTVAE-Multi generating from its prior at most 3 points below decoding the "
-                     f"posterior mean, so that its latents generate ({show(prior)} against {show(posterior)}): "
-                     f"{verdict(close)}")
+        rtvae, actor = seeds("RTVAE-Multi", n, "accuracy_tr_gen"), seeds("ACTOR-Multi", n, "accuracy_tr_gen")
+        lines.append(compare(f"{n} frames, untimed: RTVAE-Multi above ACTOR-Multi", rtvae, actor, "accuracy_tr_gen",
+                             "above"))
+        posterior = seeds("RTVAE-Multi", n, "accuracy_tr_gen", latents="posterior")
+        lines.append(compare(f"{n} frames: RTVAE-Multi generating from its prior on par with decoding the posterior "
+                             "mean (no difference resolved)", rtvae, posterior, "accuracy_tr_gen", "not distinguishable"))
+        posterior = seeds("RTVAE-Multi", n, "boundary_tr_gen", latents="posterior")
+        gen, even = combine(posterior, "boundary_tr_gen"), combine(posterior, "boundary_tr_even")
+        closer = None if gen is None or even is None else gen[0] + np.nan_to_num(gen[1]) <= 0.75 * even[0]
+        lines.append(f"- {n} frames: the untimed posterior reconstruction's boundaries (aligned by the recogniser) at "
+                     f"least 25 % closer to the annotated ones than the even split's, beyond its interval "
+                     f"({_cell(gen)} against {_cell(even)} frames): {verdict(closer)}")
     for n in p["lengths"]:
-        single, actor = value("RTVAE-Single", n, "accuracy_tr_gen"), value("ACTOR", n, "accuracy_tr_gen")
-        on_par = None if single is None or actor is None else not (_better(actor, single) or _better(single, actor))
-        lines.append(f"- {n} frames, one action: RTVAE-Single on par with ACTOR (no difference beyond both intervals; "
-                     f"{show(single)} against {show(actor)}): {verdict(on_par)}")
+        single, actor = seeds("RTVAE-Single", n, "accuracy_tr_gen"), seeds("ACTOR", n, "accuracy_tr_gen")
+        line = compare(f"{n} frames, one action: RTVAE-Single on par with ACTOR (no difference resolved)", single,
+                       actor, "accuracy_tr_gen", "not distinguishable")
+        lines.append(line)
     n = p["ablation_length"]
-    ours = {m: value("RTVAE-Multi", n, m) for m in ("accuracy_tr_gen", "semantic_tr_gen")}
     for variant in ABLATIONS[1:]:
         for metric in ("accuracy_tr_gen", "semantic_tr_gen"):
-            theirs = value(variant, n, metric)
-            holds = None if ours[metric] is None or theirs is None else ours[metric][0] >= theirs[0]
-            beside = _beside(value, variant, n, show) if holds is False and metric == "accuracy_tr_gen" else ""
-            lines.append(f"- {n} frames: RTVAE-Multi at or above {variant} in {metric} ({show(ours[metric])} against "
-                         f"{show(theirs)}{beside}): {verdict(holds)}")
+            lines.append(compare(f"{n} frames: RTVAE-Multi above {variant}", seeds("RTVAE-Multi", n, metric),
+                                 seeds(variant, n, metric), metric, "above"))
     return lines
-
-
-def _beside(value, variant: str, n: int, show) -> str:
-    """What else differs where an ablation out-scores RTVAE-Multi in accuracy: its variety and FID, beside the real
-    data's variety (accuracy can be bought by generating closer to each class's mean)."""
-    parts = []
-    for metric, real in (("multimodality_tr_gen", "multimodality_tr_gt"), ("diversity_tr_gen", "diversity_tr_gt"),
-                         ("fid_tr_gen", None)):
-        theirs, ours = value(variant, n, metric), value("RTVAE-Multi", n, metric)
-        if theirs is not None and ours is not None:
-            truth = value("RTVAE-Multi", n, real) if real else None
-            parts.append(f"{metric} {show(theirs)} against {show(ours)}" + (f" (real {truth[0]:.1f})" if truth else ""))
-    return f"; beside it, {'; '.join(parts)}" if parts else ""
 
 
 def curves(evaluations: dict[str, list[Evaluation]], results) -> dict[str, dict[str, list[tuple]]]:
@@ -450,6 +512,48 @@ def curves(evaluations: dict[str, list[Evaluation]], results) -> dict[str, dict[
                 lines.setdefault(e.variant, []).append((e.actions if panel == "figure5c" else e.frames, *value))
         panels[panel] = lines
     return panels
+
+
+def values(name: str, evaluations: list[Evaluation], results: dict[Evaluation, list[dict]]) -> tuple[list, list]:
+    """(header, rows) of every seed's and repetition's figure behind a table, one per row."""
+    columns = table(name, evaluations, results)[0]
+    metrics_shown = [c for c in columns if c not in ("seq. length", "method")]
+    rows = []
+    for e in evaluations:
+        for seed, result in enumerate(results.get(e) or []):
+            for metric in metrics_shown:
+                for repetition, value in enumerate(result.get("values", {}).get(metric, [])):
+                    rows.append([e.frames, e.variant, e.latents, metric, seed, repetition, value])
+    return ["seq. length", "method", "latents", "metric", "seed", "repetition", "value"], rows
+
+
+def plot_durations(evaluations: list[Evaluation], results, path: Path) -> None:
+    """Per-action durations (frames) of the windows of 2 and 3 actions, at each length: annotated, decided by
+    RTVAE-Multi from its prior, and found by the recogniser's alignment in its generated motion (seed 0)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [e for e in evaluations if e.variant == "RTVAE-Multi" and e.latents == "prior" and results.get(e)]
+    fig, axes = plt.subplots(2, max(len(shown), 1), figsize=(4.2 * max(len(shown), 1), 6), constrained_layout=True,
+                             squeeze=False)
+    for column, e in enumerate(shown):
+        ends = results[e][0].get("ends", {}).get("tr", {})
+        for row, k in enumerate((2, 3)):
+            ax = axes[row, column]
+            for kind, label in (("annotated", "real (annotated)"), ("model", "RTVAE-Multi (decided)"),
+                                ("aligned", "RTVAE-Multi (aligned)")):
+                durations = [d for n, e_ in enumerate(ends.get(kind, [])) if len(ends["annotated"][n]) == k
+                             for d in np.diff(e_, prepend=0)]
+                if durations:
+                    ax.hist(durations, bins=np.linspace(0, e.frames, 21), histtype="step", label=label, density=True)
+            ax.set(title=f"{e.frames} frames, {k} actions", xlabel="frames per action")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    with manifest.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
 
 
 def _markdown(header: list, rows: list) -> str:
@@ -526,16 +630,23 @@ def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_s
     orderings = ordering(p, evaluations, results)
     panels = curves(evaluations, results)
     page = [f"# The paper's tables on {shards}\n", f"Settings ({profile} profile): `{json.dumps(p)}`\n",
-            "Each figure: mean over the seeds ± 1.96 σ/√seeds of the seeds' means; accuracies and semantic "
-            "consistency in %. The columns are defined in the README (evaluation).\n",
+            "Each figure: the mean over the seeds of each seed's mean over its repetitions, ± the half-width of the "
+            "Student-t 95 % interval over the seeds (ddof 1); in brackets, the repetitions' own interval within a "
+            f"seed (mean over the seeds). Seeds: {p['seeds']} for RTVAE-Multi and ACTOR-Multi, {p['ablation_seeds']} "
+            "for every other model. An ordering is decided on the paired differences, seed by seed. Accuracies and "
+            "semantic consistency in %; every seed's and repetition's figure is in each table's -values.csv. The "
+            "columns are defined in the README (evaluation).\n",
             "## Does the paper's ordering hold here?\n", "\n".join(orderings) + "\n"]
     for name, (header, rows) in tables.items():
         text = _markdown(header, rows) + (f"\n{FOOTNOTE}" if name.endswith("_timed") else "")
         manifest.write_text(out / f"{name}.md", f"## {title(name, p)}\n\n" + text)
         manifest.write_text(out / f"{name}.csv", _csv(header, rows))
+        manifest.write_text(out / f"{name}-values.csv", _csv(*values(name, evaluations[name], results)))
         page += [f"## {title(name, p)}\n", text]
+    plot_durations(evaluations["table2"], results, out / "durations.png")
+    page += ["## Durations: per action, real, decided and aligned (RTVAE-Multi, seed 0)\n", "![durations](durations.png)\n"]
     manifest.write_text(out / "latents.csv", _csv(*latents))
-    page += ["## The latents: KL per latent and active units (test split, end of training)\n", _markdown(*latents)]
+    page += ["## The latents: KL per action and active units (test split, end of training)\n", _markdown(*latents)]
     curve_rows = [[panel, variant, x, f"{mean:.1f}", f"{spread:.1f}"]
                   for panel, lines in panels.items() for variant, points in lines.items() for x, mean, spread in points]
     manifest.write_text(out / "figure5.csv", _csv(["panel", "method", "x", "matched %", "spread"], curve_rows))
@@ -546,3 +657,82 @@ def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_s
     manifest.write_json(out / "results.json", [{"evaluation": e.__dict__, "seeds": r} for e, r in results.items()])
     say(f"report: {out / 'report.md'}")
     return {"tables": tables, "curves": panels, "latents": latents, "ordering": orderings}
+
+
+SWEPT = ("RTVAE-Multi", "ACTOR-Multi")  # the models whose trainer settings the sweep chooses
+SWEEP_METRIC = "accuracy_val_gen"
+
+
+def sweep(shards: str | Path, out: str | Path, overrides: list[str] = (), device: str = "cpu",
+          jobs: int | None = None, say: Callable[[str], None] = print, profile: str = "cpu") -> dict:
+    """The trainer settings of RTVAE-Multi and ACTOR-Multi, chosen on a validation split, never on a reported
+    figure: each model is trained at every ``sweep_lr`` x ``sweep_kl_weight`` (the paper's trainer settings and
+    steps, seed 0) on the train split less ``holdout`` of its videos, and scored untimed on those held-out
+    videos' windows of ``ablation_length`` frames (accuracy_val_gen, ``sweep_repetitions`` generations). The
+    highest mean wins, per model. Writes sweep.md, sweep.csv and sweep.json to ``out``; returns
+    {"header", "rows", "chosen": {variant: [settings]}}. ``stages/paper.toml`` carries the chosen settings
+    (``tuned_rtvae``, ``tuned_actor``), so the tables' runs need not repeat the sweep."""
+    p = profile_settings(profile, list(overrides))
+    out = Path(out)
+    jobs = jobs or (p["jobs"] if device == "cuda" else default_jobs())
+    paper = Paper(Path(shards), out, p, None, device, jobs, say)
+    grid = [(variant, lr, kl) for variant in SWEPT for lr in p["sweep_lr"] for kl in p["sweep_kl_weight"]]
+
+    def settings_of(lr, kl) -> list[str]:
+        return [f"lr={lr}", f"kl_weight={kl}"]
+
+    runs = []
+    for variant, lr, kl in grid:
+        model, extra = VARIANTS[variant]
+        chosen = [*p["trainer"], *settings_of(lr, kl), *extra, "seed=0", f"holdout={p['holdout']}",
+                  f"checkpoint_every={p['steps']}"]
+        made_from = {"model": model, "settings": chosen, "steps": p["steps"], "data": paper.data[False]}
+        runs.append((variant, lr, kl, out / "sweep" / f"{_slug(variant)}-lr{lr}-kl{kl}", made_from))
+    recognizer, made_from = _recognizer_folder(out, False), paper._recognizer(False)
+    jobs_ = [] if _current(recognizer, made_from) else [
+        {"name": "recogniser", "model": "recognizer", "folder": str(recognizer), "shards": str(shards),
+         "steps": made_from["steps"], "frames": made_from["frames"], "device": device, "threads": paper.threads,
+         "made_from": made_from}]
+    for variant, lr, kl, folder, made in runs:
+        if not _current(folder, made):
+            jobs_.append({"name": f"{variant}, lr {lr}, kl_weight {kl}", "model": made["model"], "folder": str(folder),
+                          "shards": str(shards), "steps": p["steps"], "overrides": made["settings"], "device": device,
+                          "threads": paper.threads, "made_from": made})
+    if jobs_:
+        say(f"training {len(jobs_)} runs, {jobs} at a time")
+        paper._pool(_train, jobs_, "trained")
+    options = {"repetitions": p["sweep_repetitions"], "limit": p["windows"], "max_actions": MAX_ACTIONS,
+               "semantic": False, "floors": False, "min_segment": p["min_segment"], "labels_from": [VALIDATION]}
+    scores, jobs_ = [], []
+    for variant, lr, kl, folder, made in runs:
+        path = folder / "eval" / f"val-{manifest.digest([options, p['ablation_length'], made_from, made])[:10]}.json"
+        scores.append(path)
+        if not path.exists():
+            jobs_.append({"name": f"{variant}, lr {lr}, kl_weight {kl}", "checkpoint": str(folder / "checkpoint.pt"),
+                          "recognizer": str(recognizer / "recognizer.pt"), "shards": str(shards),
+                          "frames": p["ablation_length"], "device": device, "threads": paper.threads,
+                          "options": options, "path": str(path)})
+    if jobs_:
+        paper._pool(_score, jobs_, "evaluated")
+    header = ["method", "lr", "kl_weight", SWEEP_METRIC, "frames_val_gen", "accuracy_val_gt", "chosen"]
+    rows, best = [], {}
+    for (variant, lr, kl, _, _), path in zip(runs, scores):
+        result = manifest.read_json(path)
+        figure = result.get("metrics", {}).get(SWEEP_METRIC)
+        rows.append([variant, lr, kl, *(_cell(over_repetitions(result, name), digits) for name, digits in
+                                         ((SWEEP_METRIC, 1), ("frames_val_gen", 2), ("accuracy_val_gt", 1))), ""])
+        if figure and (variant not in best or figure["mean"] > best[variant][0]):
+            best[variant] = (figure["mean"], len(rows) - 1, settings_of(lr, kl))
+    for variant, (_, row, _) in best.items():
+        rows[row][-1] = "yes"
+    chosen = {variant: settings for variant, (_, _, settings) in best.items()}
+    text = (f"Trainer settings chosen on the validation split ({p['holdout']:.0%} of the train videos held out; "
+            f"{p['steps']} steps, seed 0; {p['sweep_repetitions']} generations of {p['ablation_length']} frames per "
+            f"held-out window, untimed; accuracy in %, ± the t interval over the generations)\n\n"
+            + _markdown(header, rows))
+    manifest.write_text(out / "sweep.md", text)
+    manifest.write_text(out / "sweep.csv", _csv(header, rows))
+    manifest.write_json(out / "sweep.json", {"header": header, "rows": rows, "chosen": chosen})
+    say(text)
+    say("chosen: " + "; ".join(f"{v}: {' '.join(c)}" for v, c in chosen.items()))
+    return {"header": header, "rows": rows, "chosen": chosen}

@@ -5,8 +5,8 @@ alone, so a run resumed from a checkpoint continues exactly as the uninterrupted
 
 A run folder holds config.json (the settings, and any changed on resume), checkpoint.pt (written every
 ``checkpoint_every`` steps, at the end and on Ctrl-C, atomically), log.csv (the losses, the KL per
-latent and its weight, the learning rate, steps per second, and on the test split the reconstruction
-loss, the KL per latent and the share of active latent units), loss.png, and TensorBoard event files
+action and its weight, the duration loss, the learning rate, steps per second, and on the test (or
+validation) split the reconstruction loss, the KL per action and the share of active latent units), loss.png, and TensorBoard event files
 under tensorboard/ when ``torch.utils.tensorboard`` can be imported.
 """
 
@@ -33,14 +33,14 @@ from ..core import manifest
 from ..core import params as settings
 from ..core.executor import quiet
 from ..core.errors import PrepareError
-from .data import MotionDataset, collate
+from .data import VALIDATION, MotionDataset, collate
 from .model import ModelConfig, build, to_steps
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
 LOG = "log.csv"
 PLOT = "loss.png"
-COLUMNS = ["step", "loss", "rc", "kl", "kl_weight", "lr", "steps_per_s", "val_rc", "val_kl", "active", "seconds"]
+COLUMNS = ["step", "loss", "rc", "kl", "duration", "kl_weight", "lr", "steps_per_s", "val_rc", "val_kl", "active", "seconds"]
 
 
 @dataclass
@@ -53,7 +53,7 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 500  # and at the end, and on Ctrl-C
-    validate_every: int = 250  # the test split's reconstruction loss, and at the end (0: never)
+    validate_every: int = 250  # the test (or val) split's reconstruction loss, and at the end (0: never)
     balanced: bool = True  # class-balanced windows: a class drawn uniformly, then a window around one of its actions
     span_dropout: float = 0.5  # model.timing "spans": the fraction of items whose decoder is not told the spans
     warmup: int = 200  # steps of linear learning-rate warmup
@@ -63,6 +63,7 @@ class TrainConfig:
     classes: list = field(default_factory=list)  # train on these action codes only (empty: all) ...
     top_classes: int = 0  # ... and/or the N most frequent classes of the training split (0: all)
     threads: int = 0  # torch CPU threads; 0: 1 on machines with <= 2 cores, else torch's default
+    holdout: float = 0.0  # the share of train videos held out as the validation split "val" (validated on instead of test)
 
 
 class TrainingError(PrepareError):
@@ -143,7 +144,7 @@ def dataset_for(shards, split: str, model_cfg: ModelConfig, train_cfg: dict) -> 
     """The windows a model trains on (single- or multi-action, the lengths, the classes kept)."""
     return MotionDataset(shards, split, model_cfg.num_frames, "single" if model_cfg.single else "multi",
                          None if model_cfg.single else model_cfg.max_actions, model_cfg.min_frames,
-                         train_cfg.get("classes", []), train_cfg.get("top_classes", 0))
+                         train_cfg.get("classes", []), train_cfg.get("top_classes", 0), train_cfg.get("holdout", 0.0))
 
 
 def _batch(dataset: MotionDataset, cfg: TrainConfig, step: int, device) -> dict:
@@ -175,14 +176,14 @@ def _gradients(net, optimizer, batch: dict, cfg: TrainConfig, step: int, run: Pa
     torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout and the latent noise of this step
     _, losses = net(batch)
     weight = kl_weight(net.cfg, cfg, step)
-    loss = losses["rc"] + weight * losses["kl"]
+    loss = losses["rc"] + weight * losses["kl"] + losses.get("duration", 0.0)
     if not torch.isfinite(loss):
         raise TrainingError(run, f"step {step + 1}: the loss is {loss.item()} (rc {losses['rc'].item()}, "
                                  f"kl {losses['kl'].item()}); lower lr or kl_weight")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-    return {"loss": float(loss.detach()), **{k: float(losses[k].detach()) for k in ("rc", "kl")}, "kl_weight": weight}
+    return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in losses.items()}, "kl_weight": weight}
 
 
 def _save(path: Path, model, optimizer, step, model_cfg, train_cfg, dataset) -> None:
@@ -330,16 +331,18 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
 
 
 def _validation_set(shards, dataset: MotionDataset, model_cfg: ModelConfig, cfg: TrainConfig):
-    """The test split's fixed windows to validate on, or None; and a line saying which."""
+    """The fixed windows to validate on (of the validation split when one is held out, else of test), or
+    None; and a line saying which."""
+    split = VALIDATION if cfg.holdout else "test"
     if not cfg.validate_every:
         return None, "no validation (validate_every = 0)"
-    if not any(s["split"] == "test" for s in dataset.manifest["shards"]):
+    if split == "test" and not any(s["split"] == "test" for s in dataset.manifest["shards"]):
         return None, "no validation: these shards have no test split"
     try:
-        validation = dataset_for(shards, "test", model_cfg, dataclasses.asdict(cfg))
-    except PrepareError as exc:  # a test split without a sequence of the kept classes
+        validation = dataset_for(shards, split, model_cfg, dataclasses.asdict(cfg))
+    except PrepareError as exc:  # a split without a sequence of the kept classes
         return None, f"no validation: {exc}"
-    return validation, f"validation: {len(validation)} test sequences every {cfg.validate_every} steps"
+    return validation, f"validation: {len(validation)} {split} sequences every {cfg.validate_every} steps"
 
 
 def _restore(path: Path, state: dict, net, optimizer, cfg: TrainConfig, dataset: MotionDataset,
@@ -379,7 +382,8 @@ def _line(record: dict, steps: int) -> str:
     rate = record["steps_per_s"]
     eta = tqdm.format_interval((steps - record["step"]) / rate) if rate > 0 else "?"
     line = (f"step {record['step']:>6}/{steps}  loss {record['loss']:.5f}  rc {record['rc']:.5f}  "
-            f"kl {record['kl']:.2f}  lr {record['lr']:.3g}  {rate:.2f} steps/s  eta {eta}")
+            f"kl {record['kl']:.2f}" + (f"  duration {record['duration']:.4f}" if "duration" in record else "")
+            + f"  lr {record['lr']:.3g}  {rate:.2f} steps/s  eta {eta}")
     if record.get("val_rc") is None:
         return line
     return line + f"  val_rc {record['val_rc']:.5f}  val_kl {record['val_kl']:.2f}  active {record['active']:.2f}"
