@@ -12,7 +12,7 @@ from prepare.core.errors import PrepareError
 from prepare.rtvae import generate as gen
 from prepare.geometry import rotation
 from prepare.rtvae import train as trainer
-from prepare.rtvae.data import MotionDataset, collate
+from prepare.rtvae.data import MotionDataset, Selection, collate
 from prepare.rtvae.model import CausalLinearAttention, ModelConfig, build, even_bounds
 from prepare.rtvae.train import TrainingError, dataset_for, evaluate, load, train
 
@@ -409,7 +409,7 @@ def test_generation_with_spans(trained, trained_with_spans):
 
 
 def test_class_subset_and_variable_windows(shards, tmp_path):
-    data = MotionDataset(shards, "train", num_frames=60, min_frames=20, top_classes=3)
+    data = MotionDataset(shards, "train", num_frames=60, min_frames=20, keep=Selection(top_classes=3))
     assert len(data.present) == 3 and set(data.present) <= set(MotionDataset(shards, "train").present)
     rng = np.random.default_rng(0)
     lengths = [len(data.draw(rng)["x"]) for _ in range(200)]
@@ -417,7 +417,24 @@ def test_class_subset_and_variable_windows(shards, tmp_path):
     train(shards, tmp_path, "rtvae", TINY + ["classes=c097,c151", "train.steps=2"], say=lambda _: None)
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["trained_classes"] == ["c097", "c151"]
     with pytest.raises(PrepareError, match="unknown code c999"):
-        MotionDataset(shards, "train", classes=["c999"])
+        MotionDataset(shards, "train", keep=Selection(classes=("c999",)))
+
+
+def test_a_validation_split_is_held_out_of_train_by_video(shards, tmp_path):
+    everything = MotionDataset(shards, "train")
+    train_part, held = (MotionDataset(shards, split, keep=Selection(holdout=0.4)) for split in ("train", "val"))
+    videos = {split: {data.readers[r].videos[i] for r, i in data.index} for split, data in
+              (("all", everything), ("train", train_part), ("val", held))}
+    assert videos["train"] | videos["val"] == videos["all"] and not videos["train"] & videos["val"]
+    assert 0.15 < len(videos["val"]) / len(videos["all"]) < 0.65  # about 0.4 of the videos, by a stable hash
+    assert videos["val"] == {data.readers[r].videos[i] for data in [MotionDataset(shards, "val", keep=Selection(
+        holdout=0.4))] for r, i in data.index}  # the same videos every time
+    with pytest.raises(PrepareError, match="holdout share above 0"):
+        MotionDataset(shards, "val")
+    # a run with a holdout validates on the held-out videos, not on test
+    said = []
+    train(shards, tmp_path, "rtvae", TINY + ["holdout=0.4", "validate_every=2", "train.steps=2"], say=said.append)
+    assert any(f"validation: {len(held)} val sequences" in line for line in said), said
 
 
 def test_unknown_action_lists_the_known_ones(trained):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import hashlib
 from collections import Counter
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Sequence
@@ -62,34 +63,43 @@ def held_out(video: str, share: float) -> bool:
     return int.from_bytes(hashlib.sha256(video.encode()).digest()[:8], "big") / 2 ** 64 < share
 
 
+@dataclass(frozen=True)
+class Selection:
+    """Which sequences of a split a dataset keeps: the actions of ``classes`` (codes) and/or the
+    ``top_classes`` most frequent in the training split (none given: every class); ``holdout``: the share
+    of the train split's videos held out as the validation split (``held_out``)."""
+
+    classes: tuple = ()
+    top_classes: int = 0
+    holdout: float = 0.0
+
+
 class MotionDataset(Dataset):
     """The sequences of one split of a shard set that carry at least one action (of the kept classes).
 
-    ``holdout``: the share of the train split's videos held out of it (``held_out``) as the validation
-    split, ``split="val"``; train then leaves them out.
-
     mode "multi": windows with the actions in them (at most ``max_actions`` consecutive ones when given);
     mode "single": the frames of one action (ACTOR, RTVAE-Single), cut to the drawn length.
-    ``classes`` (codes) or ``top_classes`` (the N most frequent in the training split) keep a subset of
-    the classes: the actions of the others are dropped (their frames stay, unlabelled).
+    ``keep`` (a ``Selection``): a subset of the classes, whose others' actions are dropped (their frames
+    stay, unlabelled); and the share of the train split's videos held out of it (``held_out``) as the
+    validation split, ``split="val"``, which train then leaves out.
     """
 
     def __init__(self, shards: str | Path, split: str = "train", num_frames: int = 80, mode: str = "multi",
-                 max_actions: int | None = None, min_frames: int | None = None, classes=(), top_classes: int = 0,
-                 holdout: float = 0.0):
+                 max_actions: int | None = None, min_frames: int | None = None, keep: Selection = Selection()):
         self.folder = ShardFolder(shards)
         self.root, self.manifest = self.folder.root, self.folder.manifest
         self.classes, self.class_names = self.folder.classes, self.folder.class_names
         self.split, self.num_frames, self.min_frames = split, num_frames, min(min_frames or num_frames, num_frames)
         self.mode, self.max_actions = mode, max_actions
+        holdout = keep.holdout
         if split == VALIDATION and not holdout:
             raise PrepareError(self.root, "the validation split is held out of train: give a holdout share above 0")
         self.readers = self.folder.readers("train" if split == VALIDATION else split)
-        keep = self._subset(list(classes), top_classes)
+        codes = self._subset(list(keep.classes), keep.top_classes)
         self.index, self.actions = [], []
         for r, reader in enumerate(self.readers):
             for i, actions in enumerate(reader.actions):
-                kept = [a for a in actions if keep is None or a[0] in keep]
+                kept = [a for a in actions if codes is None or a[0] in codes]
                 if split in ("train", VALIDATION) and holdout and held_out(reader.videos[i], holdout) != (split == VALIDATION):
                     continue
                 if kept:

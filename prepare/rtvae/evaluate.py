@@ -72,7 +72,7 @@ import torch
 from ..core.errors import PrepareError
 from ..core.executor import progress
 from . import metrics
-from .data import VALIDATION, MotionDataset, collate, partition, rebased, spans
+from .data import VALIDATION, MotionDataset, Selection, collate, partition, rebased, spans
 from ..outputs.export import even_ends
 from .model import even_bounds, frame_ends
 from .recognition import Recognizer, features_and_predictions, frame_log_probs, load_recognizer
@@ -124,7 +124,7 @@ def conditioning_windows(shards: str | Path, split: str, frames: int, mode: str 
     index (the dataset's item)} and the dataset; ``holdout``: the share of train held out as the validation
     split (``data.MotionDataset``)."""
     actions, classes, limit, segment = which.actions, which.classes, which.limit, which.segment
-    dataset = MotionDataset(shards, split, frames, mode, max_actions, holdout=holdout)
+    dataset = MotionDataset(shards, split, frames, mode, max_actions, keep=Selection(holdout=holdout))
     allowed = None if classes is None else {dataset.classes.index(c) for c in classes if c in dataset.classes}
     windows = []
     for i in range(len(dataset)):

@@ -17,18 +17,27 @@ Tables (as in the paper):
      actions, ACTOR-Multi's M), untimed and timed; and RTVAE-Multi generating from its prior against
      decoding the posterior mean of the real windows;
   3  RTVAE-Single against ACTOR on single-action windows of each length;
-  4  the ablations at ``ablation_length`` frames: accuracy and FID;
-  5  the ablations: semantic consistency (the share of correctly matched sequences);
+  4  the ablations at ``ablation_length`` frames: accuracy and FID (and, ``table4_floors``, the accuracy
+     with wrong labels, the boundary error and the duration distance);
+  5  the ablations: semantic consistency (the share of correctly matched sequences), beside the real
+     windows' own, leave-one-out, and chance;
   6  RTVAE-Multi against ACTOR-Multi trained on the ``subset_classes`` most frequent classes of a
      second shard set (the paper's 30-class Charades comparison), when one is given, untimed and timed.
-Figure 5: semantic consistency against the length for one action (a) and four actions (b), and
-against the number of actions at ``curve_length`` frames (c). The report also gives each model's KL per
-latent and share of active latent units, and whether the paper's orderings hold, computed from the
-numbers.
+Beside table 2: ``table2_floors`` (the accuracy with the label lists reversed or swapped between windows
+of as many actions, real and generated) and ``table2_durations`` (boundary error and duration distance
+against the annotated partition; ``durations.png``). Figure 5: semantic consistency against the length
+for one action (a) and four actions (b), and against the number of actions at ``curve_length`` frames
+(c). The report also gives each model's KL per action and share of active latent units, and whether the
+paper's orderings hold, each decided on paired differences.
 
-A figure is the mean over the seeds of each seed's mean over ``repetitions`` generations, with
-1.96 sigma / sqrt(seeds) over the seeds' means (the spread that training adds); ``results.json`` keeps
-every seed's figures.
+A figure is the mean over the seeds of each seed's mean over ``repetitions`` generations, with the
+half-width of its Student-t 95 % interval over the seeds' means (ddof 1; the spread that training adds),
+and in brackets the mean over the seeds of the repetitions' own interval (what generating again adds).
+An ordering is decided on the paired differences, seed by seed, with their own t interval (``paired``,
+``decide``): "not distinguishable" when it covers 0. ``seeds`` trains the main models (``MAIN``),
+``ablation_seeds`` every other. ``table*-values.csv`` and ``results.json`` keep every seed's and
+repetition's figures. ``sweep`` (``prepare paper --sweep``) chooses the main models' lr and KL weight on
+a validation split held out of train.
 """
 
 from __future__ import annotations
@@ -310,7 +319,7 @@ class Paper:
         return {e: [manifest.read_json(self._path(e, seed)) for seed in self.seeds(e.variant)] for e in evaluations}
 
     def latents(self, variants) -> dict[str, list[dict]]:
-        """Each variant's last validation row of every seed: val_kl (KL per latent), active, val_rc."""
+        """Each variant's last validation row of every seed: val_kl (KL per action), active, val_rc."""
         from .train import LOG, read_log
 
         out = {}
@@ -440,8 +449,8 @@ def table(name: str, evaluations: list[Evaluation], results: dict[Evaluation, li
 
 
 def latent_table(latents: dict[str, list[dict]]) -> tuple[list, list]:
-    """(header, rows): each model's KL per latent (nats), share of active units and reconstruction loss,
-    on the test split at the end of training, mean ± 1.96 sigma / sqrt(seeds)."""
+    """(header, rows): each model's KL per action (nats), share of active units and reconstruction loss,
+    on the test split at the end of training, mean ± the t interval over the seeds."""
     rows = []
     for variant, seeds in latents.items():
         if seeds:

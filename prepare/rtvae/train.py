@@ -33,7 +33,7 @@ from ..core import manifest
 from ..core import params as settings
 from ..core.executor import quiet
 from ..core.errors import PrepareError
-from .data import VALIDATION, MotionDataset, collate
+from .data import VALIDATION, MotionDataset, Selection, collate
 from .model import ModelConfig, build, to_steps
 
 CHECKPOINT = "checkpoint.pt"
@@ -144,7 +144,8 @@ def dataset_for(shards, split: str, model_cfg: ModelConfig, train_cfg: dict) -> 
     """The windows a model trains on (single- or multi-action, the lengths, the classes kept)."""
     return MotionDataset(shards, split, model_cfg.num_frames, "single" if model_cfg.single else "multi",
                          None if model_cfg.single else model_cfg.max_actions, model_cfg.min_frames,
-                         train_cfg.get("classes", []), train_cfg.get("top_classes", 0), train_cfg.get("holdout", 0.0))
+                         Selection(tuple(train_cfg.get("classes", [])), train_cfg.get("top_classes", 0),
+                                   train_cfg.get("holdout", 0.0)))
 
 
 def _batch(dataset: MotionDataset, cfg: TrainConfig, step: int, device) -> dict:
