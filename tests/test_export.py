@@ -15,7 +15,8 @@ from prepare.outputs import export
 from prepare.core.errors import PrepareError
 from prepare.geometry.joints import SMPL_JOINTS, SMPL_PARENTS
 from prepare.rtvae import generate as gen
-from prepare.rtvae.train import train
+from prepare.rtvae.model import frame_ends
+from prepare.rtvae.train import load, train
 
 TINY = ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=20", "num_frames=40", "batch_size=8", "lr=3e-3",
         "log_every=1", "checkpoint_every=1000"]
@@ -283,7 +284,12 @@ def test_generate_stores_named_actions_and_their_boundaries(checkpoint, tmp_path
     result = invoke("--checkpoint", checkpoint, "--actions", f"{first},{second}", "--frames", 9, "--out",
                     tmp_path / "e.npz")
     data = np.load(tmp_path / "e.npz")
-    assert list(data["action_end"]) == [5, 9] and str(data["action_timing"]) == "even"
+    # untimed, the frames are those the model's decoder gave each action, read off the latents it drew
+    net, _ = load(checkpoint)
+    plan = net.plan(torch.tensor([state["classes"].index(c) for c in (first, second)]), 9,
+                    generator=torch.Generator().manual_seed(0))
+    assert list(data["action_end"]) == frame_ends(plan["batch"]["bounds"][0]) and data["action_end"][-1] == 9
+    assert str(data["action_timing"]) == "decided" and 0 < data["action_end"][0] < 9
 
 
 def test_generate_errors_are_one_line(checkpoint, tmp_path):
