@@ -95,3 +95,36 @@ def test_motion_score_thresholds_take_numbers_percentiles_or_nothing():
     for bad in ("filter.max_jerk=abc", "filter.max_jerk=-3", "filter.max_jerk=p101"):
         with pytest.raises(params.SettingError, match="a dataset percentile such as p99"):
             parameters([bad])
+
+
+HUGE = "1" + "0" * 400
+
+
+@pytest.mark.parametrize("text", [f"shard.fps={HUGE}", f"filter.min_length={HUGE}", f"filter.tau=-{HUGE}",
+                                  f"shard.fps=[{HUGE}]"])
+def test_a_huge_integer_is_one_line_naming_the_setting(text):
+    name = text.partition("=")[0]
+    with pytest.raises(params.SettingError) as caught:
+        parameters([text])
+    assert str(caught.value) == f"{name}: an integer of 401 digits is too large (at most {params.LARGEST}, 2**63 - 1)"
+    with pytest.raises(params.SettingError, match="401 digits is too large"):
+        params.load_trainer([f"steps={HUGE}"])
+
+
+def test_a_huge_integer_in_a_settings_file_names_the_file(tmp_path):
+    config = tmp_path / "run.toml"
+    config.write_text(f"[shard]\nfps = {HUGE}\n")
+    with pytest.raises(PrepareError, match=r"run.toml: shard.fps: an integer of 401 digits is too large"):
+        params.load(("shard",), config=config)
+
+
+def test_a_deeply_nested_toml_is_one_line(tmp_path):
+    config = tmp_path / "deep.toml"
+    config.write_text("[filter]\ntau = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(PrepareError) as caught:
+        params.load(("filter",), config=config)
+    assert str(caught.value).endswith("deep.toml: not valid TOML (nested too deeply)")
+    with pytest.raises(params.SettingError, match="must be a number"):  # the same in --set: not a value
+        parameters(["filter.tau=" + "[" * 100_000 + "]" * 100_000])
+    with pytest.raises(PrepareError, match="nested too deeply"):
+        params.trainer_config(config)

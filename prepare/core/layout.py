@@ -89,6 +89,8 @@ def read_toml(path, missing: str) -> dict:
         raise PrepareError(path, missing) from None
     except tomllib.TOMLDecodeError as exc:
         raise PrepareError(path, f"not valid TOML ({exc})") from None
+    except RecursionError:
+        raise PrepareError(path, "not valid TOML (nested too deeply)") from None
 
 
 def load(name: str, directory=MANIFESTS) -> Layout:

@@ -143,10 +143,11 @@ def parse_value(text: str) -> object:
     """A TOML literal (1.5, true, [1, 2], "x"); anything else is the bare string."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError):  # nested too deeply: not a value either
         return text.strip()
 
 
+LARGEST = 2 ** 63 - 1  # the largest integer a setting takes (numpy's int64)
 KINDS = {bool: "true or false", int: "an integer", float: "a number", str: "a word"}
 
 
@@ -177,6 +178,10 @@ def coerce(name: str, value, default) -> object:
 
     A list takes a TOML list or comma-separated words; its items have the type of the default's items.
     """
+    huge = [v for v in (value if isinstance(value, list) else [value]) if type(v) is int and abs(v) > LARGEST]
+    if huge:  # before any conversion: a float of it overflows, and no setting means a number this large
+        raise SettingError(f"{name}: an integer of {len(str(abs(huge[0])))} digits is too large "
+                           f"(at most {LARGEST}, 2**63 - 1)")
     shown = f"{name}={value!r}" if not isinstance(value, str) else f"{name}={value}"
     expected = type(default)
     if expected is list:
