@@ -431,3 +431,19 @@ def test_each_run_leaves_a_log_in_work_whatever_the_terminal_shows(charades_raw,
     assert result.exit_code == 1
     last = sorted((work / "logs").glob("run-*.log"))[-1].read_text().rstrip().splitlines()[-1]
     assert " ERROR stopped: " in last
+
+
+def test_a_video_id_a_spreadsheet_would_run_is_written_as_text(charades_raw, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw, symlinks=True)
+    annotations = raw / "Charades_v1_train.csv"
+    lines = annotations.read_text().splitlines()
+    lines.append("=1+2" + lines[1][lines[1].index(","):])  # an id with no video: rejected, and listed
+    annotations.write_text("\n".join(lines) + "\n")
+    result = CliRunner().invoke(cli.main, ["index", "--dataset", "charades", "--raw", str(raw), "--work",
+                                           str(tmp_path / "w")], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    text = (tmp_path / "w" / "index" / "videos.csv").read_text()
+    assert "\n'=1+2," in text and "\n=1+2," not in text
+    from prepare.pipeline import index
+    assert "=1+2" in {row["id"] for row in index.videos(tmp_path / "w")}  # read back as it was

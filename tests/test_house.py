@@ -36,6 +36,18 @@ def test_no_module_names_another_stages_files():
     assert not named, "read them through the stage that writes them:\n" + "\n".join(named)
 
 
+# Modules that may make a csv writer or reader of their own: the cells' one home, the trainer's log (numbers
+# only), and the readers and writer of a public format (Charades' and PROX's own files, as their tools write them).
+RAW_CSV = {"core/manifest.py", "rtvae/train.py", "formats/charades.py", "formats/prox.py"}
+
+
+def test_every_table_the_tool_writes_goes_through_the_safe_cells():
+    found = [f"{module}:{node.lineno} csv.{node.func.attr}" for module, tree in _modules() for node in ast.walk(tree)
+             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+             and isinstance(node.func.value, ast.Name) and node.func.value.id == "csv" and module not in RAW_CSV]
+    assert not found, "write and read tables with manifest.csv_writer / manifest.csv_rows:\n" + "\n".join(found)
+
+
 def test_no_function_takes_more_than_eight_parameters():
     found = []
     for module, tree in _modules():

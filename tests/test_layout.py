@@ -24,3 +24,10 @@ def test_every_shipped_layout_loads_and_names_its_inputs():
         assert not any(".." in Path(t).parts for t in (found.keypoints, found.fits, found.motion))
         if found.kind != "amass":  # mocap has no keypoints, and one motion file per BABEL sequence
             assert "{id}" in found.keypoints and found.fits_format in layout.FITS_FORMATS
+
+
+def test_the_longest_id_leaves_room_for_every_file_named_after_it():
+    longest = "a" * layout.ID_CHARACTERS
+    assert layout.safe_id(longest) and not layout.safe_id(longest + "a")
+    for suffix in (".h5", ".html"):  # extract's file and the report's page
+        assert layout.within("/work/extract", longest + suffix).name == longest + suffix

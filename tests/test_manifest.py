@@ -78,3 +78,19 @@ def test_publish_keeps_the_generation_being_read_when_work_is_a_relative_path(tm
         made.append(manifest.publish(new, link))
         assert reading is None or (reading / "manifest.json").exists()  # the generation being read stays
     assert sorted(p.name for p in link.parent.iterdir()) == [".shards.2", ".shards.3", "shards"]
+
+
+def test_csv_cells_a_spreadsheet_would_run_are_text_and_read_back_exactly():
+    import csv
+    import io
+
+    cells = ["=1+2", "+A1", "-2+3", "@SUM(A1)", "\tx", "\rx", "=cmd|' /C calc'!A0", "'quoted", "-1.5", "+3", "1e-3",
+             "plain", "", 7, -2.5]
+    text = io.StringIO()
+    manifest.csv_writer(text).writerows([["id"], *[[c] for c in cells]])
+    raw = [row[0] for row in csv.reader(io.StringIO(text.getvalue(), newline=""))][1:]  # as a spreadsheet sees them
+    # a formula (or a leading ') gets a leading '; numbers and plain text stay as they are
+    assert raw[:8] == ["'" + str(c) for c in cells[:8]]
+    assert raw[8:] == ["-1.5", "+3", "1e-3", "plain", "", "7", "-2.5"]
+    back = list(manifest.csv_rows(io.StringIO(text.getvalue(), newline="")))
+    assert [r["id"] for r in back] == [str(c) for c in cells]

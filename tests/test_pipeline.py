@@ -345,7 +345,9 @@ def test_hostile_and_malformed_rows_reject_their_video_and_the_rest_runs(charade
     train = raw / "Charades_v1_train.csv"
     lines = train.read_text().splitlines()
     s0000 = lines[1]
+    long_id = "S" + "0" * 198  # 199 characters: <id>.h5 would not be a plain file name
     lines += [s0000.replace("S0000,", "../X/S0000,", 1), s0000.replace("S0000,", "/abs/evil,", 1),
+              s0000.replace("S0000,", f"{long_id},", 1),
               s0000.replace("S0000,", "S0100,", 1).replace("c153 0.65 3.16", "c001 abc 2.0"),
               "S0101,P000,Kitchen,5"]
     lines[2] = lines[2].replace("c149 0.05 2.21", "c149 -1.5 2.21")  # S0001
@@ -355,10 +357,11 @@ def test_hostile_and_malformed_rows_reject_their_video_and_the_rest_runs(charade
     work = tmp_path / "work"
     run_all(make_context(work), "charades", raw)
     videos = {r["video"]: r for r in rows(work / "filter" / "videos.csv")}
-    for hostile in ("../X/S0000", "/abs/evil"):
+    for hostile in ("../X/S0000", "/abs/evil", long_id):
         assert videos[hostile]["status"] == "video_rejected" and "is not a plain name" in videos[hostile]["message"]
-    assert "line 9: malformed action segment 'c001 abc 2.0'" in videos["S0100"]["message"]
-    assert "line 10: has another number of fields" in videos["S0101"]["message"]
+    assert "at most 128 characters" in videos[long_id]["message"]
+    assert "line 10: malformed action segment 'c001 abc 2.0'" in videos["S0100"]["message"]
+    assert "line 11: has another number of fields" in videos["S0101"]["message"]
     assert videos["S0000"]["status"] == "video_rejected" and "listed more than once (train and test)" in \
         videos["S0000"]["message"] and len([r for r in rows(work / "index" / "videos.csv") if r["id"] == "S0000"]) == 1
     assert videos["S0001"]["status"] == "ok" and int(videos["S0001"]["kept"]) > 0  # the others are unharmed

@@ -199,6 +199,16 @@ def test_the_coverage_plot_writes_each_class_name_whole_and_apart(tmp_path, monk
     assert not any(a.overlaps(b) for a, b in zip(boxes, boxes[1:]))
 
 
+def test_a_class_name_with_dollar_signs_is_drawn_as_written(tmp_path, monkeypatch):
+    names = {"c001": r"Holding $\frac{$ a book", "c002": "Paying $5 and $6"}  # not formulas: the data's words
+    shown = {}
+    monkeypatch.setattr(pages, "_save", lambda fig, path: shown.update(fig=fig))
+    pages.coverage({"c001": 10, "c002": 5}, {"c001": 5, "c002": 1}, names, tmp_path / "c.png")
+    fig = shown["fig"]
+    fig.canvas.draw()  # a formula parser would stop here ("Expected \frac{num}{den}")
+    assert [t.get_text() for t in fig.axes[0].get_yticklabels()] == [f"{c} {names[c]}" for c in names]
+
+
 @pytest.fixture(scope="module")
 def edited_work(charades_work, tmp_path_factory):
     """The Charades sample's work folder with hostile text in its tables and a run whose rule part is both,

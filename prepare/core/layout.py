@@ -17,11 +17,15 @@ KINDS = ("charades", "prox", "amass")
 FITS_FORMATS = ("vibe", "phalp", "pare", "wham")  # the readers of prepare/formats a Charades layout's fits may be in
 
 
-SAFE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,199}")
+ID_CHARACTERS = 128  # the longest id: every file named after one (<id>.h5, <id>.html) stays a plain name
+SAFE_ID = re.compile(rf"[A-Za-z0-9][A-Za-z0-9._-]{{0,{ID_CHARACTERS - 1}}}")
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,199}")
+PLAIN = f"letters, digits, '.', '_', '-'; at most {ID_CHARACTERS} characters"  # what a plain id is, in messages
 
 
 def safe_id(text: str) -> bool:
-    """A video or recording id that is a plain file name: used in paths, it cannot leave its folder."""
+    """A video or recording id that is a plain file name, short enough that every file named after it is
+    one too: used in paths, it cannot leave its folder."""
     return SAFE_ID.fullmatch(text) is not None
 
 
@@ -31,7 +35,7 @@ def within(folder: str | os.PathLike, name: str) -> Path:
     Ids are checked where they are read (``safe_id``); this second guard keeps a bug from writing
     anywhere but inside the stage's own folder.
     """
-    if not safe_id(name):
+    if SAFE_NAME.fullmatch(name) is None:
         raise ValueError(f"{name!r} is not a plain file name; nothing is written for it under {folder}")
     return Path(folder) / name
 

@@ -1,13 +1,18 @@
-"""Stage manifests, fingerprints and atomic writes.
+"""Stage manifests, fingerprints, atomic writes and the CSV cells of every table the tool writes.
 
 Every stage writes its outputs under a temporary name, renames them when complete, and writes its
 ``_manifest.json`` last: the fingerprint of its inputs and parameters, the resolved parameters, the
 stage version and counts. A stage whose stored fingerprint matches does no work.
+
+CSV: a text cell that a spreadsheet would take for a formula (one starting with = + - @, TAB or CR that
+is not a number, e.g. a video id ``=1+2``) is written with a leading ``'``, as OWASP advises, and so is
+one that starts with ``'``, so that ``csv_rows`` reads every cell back exactly as it was.
 """
 
 from __future__ import annotations
 
 import contextlib
+import csv
 import fcntl
 import hashlib
 import io
@@ -22,6 +27,54 @@ from .errors import PrepareError
 MANIFEST = "_manifest.json"
 UMASK = os.umask(0o022)
 os.umask(UMASK)
+
+
+FORMULA = ("=", "+", "-", "@", "\t", "\r")
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def csv_cell(value):
+    """A value as the tool writes it into a CSV cell: see the module docstring."""
+    if isinstance(value, str) and (value.startswith("'") or value.startswith(FORMULA) and not _is_number(value)):
+        return "'" + value
+    return value
+
+
+def csv_value(text: str) -> str:
+    """A cell read back: the text ``csv_cell`` was given."""
+    return text[1:] if text.startswith("'") else text
+
+
+class csv_writer:
+    """``csv.writer`` with ``\n`` line ends whose text cells go through ``csv_cell``; a cell with a CR is
+    quoted (``csv`` quotes only the line end's characters, and every reader ends a row at a bare CR)."""
+
+    def __init__(self, file):
+        self._file, self._row = file, io.StringIO()
+        self._writer = csv.writer(self._row, lineterminator="\r\n")  # so that a cell's CR is quoted
+
+    def writerow(self, row) -> None:
+        self._row.seek(0)
+        self._row.truncate()
+        self._writer.writerow([csv_cell(v) for v in row])
+        self._file.write(self._row.getvalue()[:-2] + "\n")
+
+    def writerows(self, rows) -> None:
+        for row in rows:
+            self.writerow(row)
+
+
+def csv_rows(file):
+    """``csv.DictReader`` of a table the tool wrote, each cell as it was given (``csv_value``)."""
+    for row in csv.DictReader(file):
+        yield {k: csv_value(v) if isinstance(v, str) else v for k, v in row.items()}
 
 
 def digest(*parts) -> str:

@@ -165,6 +165,7 @@ def video_page(**values) -> str:
 def _pyplot():
     import matplotlib
     matplotlib.use("Agg")
+    matplotlib.rcParams["text.parse_math"] = False  # labels come from the data: "$x$" is text, not a formula
     import matplotlib.pyplot as plt
     return plt
 

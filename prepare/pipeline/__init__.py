@@ -13,7 +13,6 @@ a stage starts, and a stage that fails leaves none.
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import fcntl
 import functools
@@ -370,12 +369,12 @@ def plural(count: int, noun: str) -> str:
 
 def read_csv(path: Path) -> list[dict[str, str]]:
     with open(path, newline="", encoding="utf-8") as f:
-        return list(csv.DictReader(f))
+        return list(manifest.csv_rows(f))
 
 
 def write_csv(path: Path, columns: list[str], rows) -> None:
     with manifest.atomic_path(path) as tmp:
         with open(tmp, "w", newline="", encoding="utf-8") as f:
-            writer = csv.writer(f, lineterminator="\n")
+            writer = manifest.csv_writer(f)
             writer.writerow(columns)
             writer.writerows(rows)

@@ -20,7 +20,7 @@ from ..core import executor, manifest
 from ..rules import segments
 from ..core.errors import PrepareError
 from ..formats import amass, charades, openpose, prox, video
-from ..core.layout import Layout, load as load_layout, relative, safe_id
+from ..core.layout import PLAIN, Layout, load as load_layout, relative, safe_id
 from . import Context, Plan, Step, plural, read_csv, write_csv
 
 VERSION = 2
@@ -40,8 +40,7 @@ def _row(layout: Layout, raw: Path, video_id: str, split: str, actions, problem:
     if not safe_id(video_id):
         return {"id": video_id, "split": split, "video": "", "keypoints": "", "fits": "", "actions": "",
                 "length": "" if length is None else repr(length),
-                "problem": f"video id {video_id!r} is not a plain name (letters, digits, '.', '_', '-'); "
-                           "no file is read or written for it"}
+                "problem": f"video id {video_id!r} is not a plain name ({PLAIN}); no file is read or written for it"}
     where = {k: _rel(layout.path(raw, template, id=video_id), raw) for k, template in
              (("video", layout.color if layout.kind == "prox" else layout.videos), ("keypoints", layout.keypoints),
               ("fits", layout.fits))}
@@ -93,8 +92,8 @@ def _amass_videos(layout: Layout, raw: Path) -> tuple[list[dict], int]:
             where = _rel(motion, raw) if safe_id(seq.sid) else ""
             rows.append({"id": seq.sid, "split": split, "video": where, "keypoints": "", "fits": where,
                          "length": repr(seq.duration), "actions": segments.format_times(actions),
-                         "problem": None if where else f"BABEL sequence id {seq.sid!r} is not a plain name; no file "
-                                                       "is read or written for it"})
+                         "problem": None if where else f"BABEL sequence id {seq.sid!r} is not a plain name "
+                                                       f"({PLAIN}); no file is read or written for it"})
     if not found:
         raise PrepareError(raw, f"no annotation file found ({', '.join(layout.annotations.values())})")
     return _once(rows), absent

@@ -17,7 +17,6 @@ Writes a selection, not copies, so retuning tau never reruns extract:
 from __future__ import annotations
 
 import contextlib
-import csv
 import functools
 import io
 import json
@@ -111,7 +110,7 @@ def accounts(work: Path) -> dict[str, Account]:
 def dropped_runs(work: Path) -> Iterable[reasons.Run]:
     """frames.csv: the runs of dropped frames, a video's together (read as they are iterated)."""
     with open(table(work, "frames"), newline="", encoding="utf-8") as f:
-        yield from reasons.read_runs(csv.DictReader(f))
+        yield from reasons.read_runs(manifest.csv_rows(f))
 
 
 def dropped_actions(work: Path) -> list[dict[str, str]]:
@@ -183,7 +182,7 @@ def _details(reason: np.ndarray, why: np.ndarray, verdict: quality.FrameVerdict,
 
 def _csv(rows: Iterable[list]) -> str:
     text = io.StringIO()
-    csv.writer(text, lineterminator="\n").writerows(rows)
+    manifest.csv_writer(text).writerows(rows)
     return text.getvalue()
 
 
@@ -280,7 +279,7 @@ def work(step: Step) -> tuple[dict, dict]:
         for name, header in tables.items():
             tmp = stack.enter_context(manifest.atomic_path(step.out / f"{name}.csv"))
             files[name] = stack.enter_context(open(tmp, "w", newline="", encoding="utf-8"))
-            writers[name] = csv.writer(files[name], lineterminator="\n")
+            writers[name] = manifest.csv_writer(files[name])
             writers[name].writerow(header)
         for video in videos:
             writers["videos"].writerow(video.video)

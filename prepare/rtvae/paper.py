@@ -42,7 +42,6 @@ a validation split held out of train.
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import os
@@ -572,7 +571,7 @@ def _markdown(header: list, rows: list) -> str:
 
 def _csv(header: list, rows: list) -> str:
     text = io.StringIO()
-    writer = csv.writer(text, lineterminator="\n")
+    writer = manifest.csv_writer(text)
     writer.writerow(header)
     writer.writerows(rows)
     return text.getvalue()
