@@ -130,3 +130,30 @@ def test_a_hostile_recipe_is_refused_before_any_of_it_is_used(charades_raw, char
     deep.write_text("[" * 100_000 + "]" * 100_000)
     result = prepare("run", "--recipe", deep, "--raw", charades_raw, "--work", tmp_path / "deep")
     assert result.exit_code == 1 and result.output.count("\n") == 1, result.output
+
+
+def test_recipes_the_schema_takes_but_that_disagree_are_one_line(charades_raw, charades_work, tmp_path):
+    made = recipe.build(charades_work)
+    video = next(v for v, want in made["inputs"]["videos"].items() if isinstance(want.get("keypoints"), dict))
+
+    def crafted(change):
+        hostile = json.loads(json.dumps(made))
+        change(hostile)
+        return hostile
+
+    def keypoints(change):
+        return crafted(lambda r: change(r["inputs"]["videos"][video]["keypoints"]))
+
+    cases = {
+        "no digests": (keypoints(lambda k: k.pop("digests")), f"{video}: openpose/{video}: the same files, but the "
+                                                              "recipe gives no digest of their content to compare"),
+        "file count": (keypoints(lambda k: k.update(files=k["files"] + 1)), "other files"),
+        "huge fps": (crafted(lambda r: r["parameters"]["shard"].update(fps=10 ** 400)),
+                     "shard.fps: an integer of 401 digits is too large"),
+    }
+    for name, (hostile, problem) in cases.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(hostile))
+        result = prepare("run", "--recipe", path, "--raw", charades_raw, "--work", tmp_path / name)
+        assert result.exit_code in (1, 2) and problem in result.output and "Traceback" not in result.output, \
+            (name, result.output)

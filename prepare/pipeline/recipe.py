@@ -166,12 +166,16 @@ def _where(path: Path, want, now) -> str:
     """Which file of an input differs: for a folder, the first file whose digest changed."""
     if not (isinstance(want, dict) and isinstance(now, dict) and "files" in want and "files" in now):
         return f"{path}: {_differs(want, now)}"
-    if want["names"] != now["names"]:
-        return f"{path}: other files ({now['files']} now, {want['files']} in the recipe)"
+    if want.get("names") != now.get("names") or want.get("files") != now.get("files"):
+        return f"{path}: other files ({now.get('files')} now, {want.get('files')} in the recipe)"
+    if not isinstance(want.get("digests"), str) or not isinstance(now.get("digests"), str):
+        return f"{path}: the same files, but the recipe gives no digest of their content to compare"
     names = _files(path)
     width = 2 * SHORT
     changed = [n for i, n in enumerate(names) if want["digests"][i * width:(i + 1) * width] !=
                now["digests"][i * width:(i + 1) * width]]
+    if not changed:  # the names and each file's digest agree: what differs is the recipe's own table
+        return f"{path}: the recipe's fingerprint of it does not read as one ({_differs(want, now)})"
     more = f" and {len(changed) - 1} more" if len(changed) > 1 else ""
     return f"{path / changed[0]}: content differs{more}"
 
