@@ -58,7 +58,7 @@ def _context(how: StageOptions, body_models=None, raw=None, stage=None, keep=Tru
     those WORK keeps (``WORK/params.toml``), and are kept there when ``keep``: saying which changed."""
     from .core.executor import backend, default_jobs
     from .core.params import KEPT, keep as keep_settings
-    from .pipeline import Context, parameters
+    from .pipeline import Context, locked, parameters
     work, overrides, scheduler = how.work, how.overrides, how.scheduler
     params = parameters(overrides, how.config, work)  # every value checked first
     for text in overrides if stage else ():
@@ -66,6 +66,8 @@ def _context(how: StageOptions, body_models=None, raw=None, stage=None, keep=Tru
         if other != stage:
             raise SettingError(f"{text}: `prepare {stage}` runs the {stage} stage alone, on {other}'s outputs as they "
                                f"were made; change it with `prepare {other} --set` or `prepare run --set`")
+    if keep:  # nothing is written before WORK is held: a refused command leaves params.toml as it was
+        click.get_current_context().with_resource(locked(Path(work)))
     changed = keep_settings(Path(work), params) if keep else []
     if changed:
         click.echo(f"{Path(work) / KEPT}: {', '.join(changed)} (kept: the next runs in this WORK start from it)",

@@ -132,3 +132,23 @@ def test_two_runs_at_once_on_one_work_folder(charades_raw, charades_work, tmp_pa
         if refused:
             break
     assert refused, "the two runs never overlapped"
+
+
+def test_a_command_refused_by_the_lock_writes_nothing(charades_raw, charades_work, tmp_path):
+    import fcntl
+    import shutil
+
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    kept = work / "params.toml"
+    before = kept.read_bytes() if kept.exists() else None
+    fd = os.open(work / ".lock", os.O_RDWR | os.O_CREAT, 0o644)  # another command holds WORK
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        result = CliRunner().invoke(cli.main, ["run", "--dataset", "charades", "--raw", str(charades_raw), "--work",
+                                               str(work), "--set", "filter.tau=0.5", "--no-report"],
+                                    catch_exceptions=False)
+    finally:
+        os.close(fd)
+    assert result.exit_code == 1 and "another prepare command is working in this folder" in result.output
+    assert (kept.read_bytes() if kept.exists() else None) == before  # the refused setting is not kept
