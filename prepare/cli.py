@@ -262,7 +262,9 @@ def _run_log(work: Path):
     except BaseException as exc:
         ended = "interrupted" if isinstance(exc, (KeyboardInterrupt, StageInterrupted)) else \
             f"stopped: {type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0]}"
-        logging.getLogger("prepare").error("%s%s", ended, f"\n{exc.details}" if isinstance(exc, WorkError) else "")
+        # The run log alone: the terminal gets the command's one line (and with -v, the traceback)
+        handler.emit(logging.makeLogRecord({"msg": ended + (f"\n{exc.details}" if isinstance(exc, WorkError) else ""),
+                                            "levelno": logging.ERROR, "levelname": "ERROR"}))
         raise
     else:
         logging.getLogger("prepare").info("done")

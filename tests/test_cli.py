@@ -447,3 +447,17 @@ def test_a_video_id_a_spreadsheet_would_run_is_written_as_text(charades_raw, tmp
     assert "\n'=1+2," in text and "\n=1+2," not in text
     from prepare.pipeline import index
     assert "=1+2" in {row["id"] for row in index.videos(tmp_path / "w")}  # read back as it was
+
+
+def test_a_stopped_run_is_one_line_on_the_terminal_and_the_whole_story_in_its_log(charades_raw, tmp_path):
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "index").write_text("")  # a file where the index folder goes: the run stops
+    for quiet in (["-q"], []):
+        done = subprocess.run([sys.executable, "-m", "prepare", *quiet, "run", "--dataset", "charades", "--raw",
+                               str(charades_raw), "--work", str(work), "--no-report"], capture_output=True, text=True)
+        errors = [line for line in done.stderr.splitlines() if not line.startswith(("index ", "extract "))]
+        assert done.returncode == 1 and errors == [f"Error: {work / 'index' / '_manifest.json'}: Not a directory"], \
+            done.stderr
+    log = sorted((work / "logs").glob("run-*.log"))[-1].read_text()
+    assert " ERROR stopped: NotADirectoryError: " in log
