@@ -14,6 +14,7 @@ import h5py
 import joblib
 import numpy as np
 import pytest
+from hypothesis import example, given, settings, strategies as st
 
 from prepare.core import manifest
 from prepare.rules import quality
@@ -772,3 +773,76 @@ def test_another_joblib_stops_extract_and_rejects_no_video(charades_raw, tmp_pat
     run(ctx, "extract")
     videos = json.loads((tmp_path / "work" / "extract" / "_manifest.json").read_text())["videos"]
     assert not [v for v in videos.values() if "joblib" in v.get("message", "")]
+
+
+def test_a_degenerate_weak_camera_is_a_bad_fit_and_the_shards_stay_finite(charades_raw, tmp_path):
+    """A VIBE camera with a subnormal or tiny scale on some frames, those frames' keypoints at the image centre
+    (where such a camera projects every joint, so the 2D check agrees): the frames are bad fits, and the shards
+    hold only finite values at plausible depths (the 1 s smoothing once spread inf and NaN from them)."""
+    import joblib
+
+    raw = tmp_path / "raw"
+    shutil.copytree(charades_raw, raw)
+    fit = raw / "vibe" / "S0001" / "vibe_output.pkl"
+    tracks = joblib.load(fit)  # our own sample's file
+    track = tracks[min(tracks)]
+    frames = track["frame_ids"]
+    hit = (frames >= 40) & (frames < 70)
+    track["orig_cam"][hit, :2] = np.where(frames[hit, None] % 2 == 0, 1.4e-45, 1e-12)
+    joblib.dump(tracks, fit)
+    width, height = 320, 240
+    for frame in frames[hit]:
+        path = raw / "openpose" / "S0001" / f"S0001_{int(frame):012d}_keypoints.json"
+        data = json.loads(path.read_text())
+        data["people"] = [{**data["people"][0], "pose_keypoints_2d": [width / 2, height / 2, 0.9] * 25}]
+        path.write_text(json.dumps(data))
+    work = tmp_path / "work"
+    run_all(make_context(work), "charades", raw)
+    why = reasons(work, "S0001")
+    assert all(why.get(int(f)) == "bad_fit" for f in frames[hit]), why
+    runs = [r for r in rows(work / "filter" / "frames.csv") if r["video"] == "S0001" and r["reason"] == "bad_fit"]
+    assert any("camera places the body outside 0.3-50 m" in r["detail"] for r in runs), runs
+    placed = _sequences(work / "shards")
+    for s in placed.values():
+        assert all(np.isfinite(getattr(s, k)).all() for k in ("pose", "transl", "joints", "betas")), s.name
+        assert 0.3 <= s.transl[:, 2].min() and s.transl[:, 2].max() <= 50, s.name
+    assert shard.verify(work / "shards") == []
+
+
+class _Extract:
+    """The part of an extract file that placing a segment reads: its weak cameras and the image size."""
+
+    def __init__(self, cam, width=320, height=240):
+        self.attrs = {"projection": json.dumps({"kind": "weak"}), "width": width, "height": height}
+        self._cam = cam
+
+    def __getitem__(self, name):
+        assert name == "camera"
+        return self._cam
+
+
+SCALES = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32), st.sampled_from([1.4e-45, 1e-12, -1e-12]),
+                   st.floats(min_value=0.046875, max_value=8.0, width=32))  # 53 m to 0.31 m: either side of a bound
+
+
+@settings(max_examples=80, deadline=None)
+@example(pieces=[(8.0, 10), (0.05, 21)], shift=0.0)  # 0.31 m, then 50 m: the smoothing alone goes to -15 m
+@given(pieces=st.lists(st.tuples(SCALES, st.integers(1, 40)), min_size=1, max_size=6), shift=st.floats(-10, 10, width=32))
+def test_any_weak_camera_is_placed_finite_and_plausible_or_is_a_bad_fit(pieces, shift):
+    """Whatever the cameras' scales (subnormal to huge, any sign, NaN) with keypoints that agree with them: each
+    run of frames that extract does not call a bad fit is placed by the shard stage at finite, plausible depths."""
+    from types import SimpleNamespace
+
+    from prepare.formats import kinds
+    from prepare.rules import segments
+
+    scales = [scale for scale, frames in pieces for _ in range(frames)]  # runs of one scale: jumps between them
+    cam = np.array([[s, s, shift, 0.1] for s in scales], np.float32)  # as the extract file stores them
+    depth = (0.3, 50.0)
+    ok = kinds.placeable(cam, 320, 240, depth)
+    for a, b in segments.runs(ok):
+        n = b - a
+        data = {"transl": np.zeros((n, 3), np.float32), "joints": np.zeros((n, 25, 3), np.float32)}
+        out = shard.placed(_Extract(cam), SimpleNamespace(start=int(a), fps=30.0), data, depth)
+        assert np.isfinite(out["transl"]).all() and np.isfinite(out["joints"]).all()
+        assert depth[0] <= out["transl"][:, 2].min() and out["transl"][:, 2].max() <= depth[1]

@@ -278,3 +278,34 @@ def test_a_manifest_naming_a_shard_outside_its_folder_is_refused(tmp_path, name)
     assert any("not a plain file name in its folder" in p for p in verify(tmp_path))
     with pytest.raises(PrepareError, match="not a plain file name"):
         ShardFolder(tmp_path)
+
+
+@pytest.mark.parametrize("field, value", [("transl", np.nan), ("joints", np.inf), ("pose", -np.inf), ("betas", np.nan),
+                                          ("keypoints", np.inf)])
+def test_the_writer_refuses_motion_that_is_not_finite(tmp_path, field, value):
+    broken = sequences(np.random.default_rng(5), [6])[0]
+    getattr(broken, field).flat[3] = value  # a bug upstream: every kept frame was judged and placed
+    with pytest.raises(ValueError, match=f"sequence V0_0: (frames/)?{field} holds values that are not finite"):
+        shards.write(tmp_path / "b.h5", [broken], [("c000", "zero"), ("c001", "one")], dataset="d", split="train",
+                     body_model="smpl")
+    unknown = sequences(np.random.default_rng(5), [6])[0]
+    unknown.keypoints[2] = np.nan  # no keypoints (mocap): NaN is "unknown", and is written
+    shards.write(tmp_path / "k.h5", [unknown], [("c000", "zero"), ("c001", "one")], dataset="d", split="train",
+                 body_model="smpl")
+
+
+def test_verify_finds_values_that_are_not_finite(tmp_path):
+    from prepare.pipeline.shard import verify
+
+    folder = tmp_path / "shards"
+    folder.mkdir()
+    path = folder / "train-00000.h5"
+    shards.write(path, sequences(np.random.default_rng(0), [5, 6, 7]), [("c000", "zero"), ("c001", "one")],
+                 dataset="d", split="train", body_model="smpl")
+    with h5py.File(path, "r+") as f:  # damaged after writing, its sha256 then recorded
+        f["frames/transl"][4] = [np.nan, 0, 0]
+        f["frames/joints"][7, 3] = [np.inf, 0, 0]
+        f["frames/keypoints"][1] = np.nan  # unknown: allowed
+    _one_shard_manifest(folder, path)
+    assert verify(folder) == [f"{path}: frames/transl has 1 rows that are not finite",
+                              f"{path}: frames/joints has 1 rows that are not finite"]

@@ -64,6 +64,8 @@ RULES: dict[str, Rule] = {
     "extract.max_people": at_least(1),
     "extract.max_fit_mb": POSITIVE,
     "extract.max_keypoint_file_mb": POSITIVE,
+    "extract.min_depth_m": POSITIVE,
+    "extract.max_depth_m": POSITIVE,
     "filter.tau": POSITIVE,
     "filter.min_confidence": between(0, 1),
     "filter.max_bad_joints": at_least(0),
@@ -268,6 +270,10 @@ def resolve(stages: tuple[str, ...], overrides: tuple[str, ...] | list[str] = ()
         stage, _, name = key.partition(".")
         _put(params, stage, name, parse_value(value), stages)
         sources[stage][name] = "--set"
+    extract = params.get("extract", {})
+    if extract.get("min_depth_m", 0) >= extract.get("max_depth_m", math.inf):
+        raise SettingError(f"extract.min_depth_m={extract['min_depth_m']}: must be below extract.max_depth_m "
+                           f"({extract['max_depth_m']})")
     shard = params.get("shard", {})
     if shard.get("smooth", "none") != "none" and shard["smooth_order"] >= shard["smooth_window"]:
         raise SettingError(f"shard.smooth_order={shard['smooth_order']}: must be smaller than shard.smooth_window "

@@ -69,6 +69,13 @@ def _finite(*arrays: np.ndarray) -> np.ndarray:
     return np.logical_and.reduce([np.isfinite(a.reshape(len(a), -1)).all(axis=1) for a in arrays])
 
 
+def placeable(cam: np.ndarray, width: int, height: int, depth: tuple[float, float]) -> np.ndarray:
+    """(F,) whether weak cameras (F, 4) place the body at a plausible depth, within ``depth`` (min, max
+    metres): a degenerate camera (a scale near 0, negative, huge or not a number) does not."""
+    placed = camera.weak_depth(cam, width, height)
+    return (placed >= depth[0]) & (placed <= depth[1])
+
+
 def _bytes(megabytes: float) -> int:
     return int(megabytes * (1 << 20))
 
@@ -133,9 +140,12 @@ def charades(raw: Path, row: dict, params: dict, layout: dict, model: Callable) 
         fitted = _pinhole_smpl(functools.partial(model, "smpl"), {"pose": pose, "betas": betas, "transl": transl},
                                has_fit, missing, (width, height))
         return Inputs(people, fitted, problems)
+    near, far = params["min_depth_m"], params["max_depth_m"]
     usable, fit_why = _fit_why(has_fit, missing, {
         "joints not finite": _finite(joints), "camera not finite": _finite(cam), "pose not finite": _finite(pose),
-        "betas not finite": _finite(betas), "camera scale not positive": np.nan_to_num(cam[:, 0]) > 0})
+        "betas not finite": _finite(betas), "camera scale not positive": np.nan_to_num(cam[:, 0]) > 0,
+        f"camera places the body outside {near:g}-{far:g} m (extract.min_depth_m, max_depth_m)":
+            placeable(cam, width, height, (near, far))})
     fitted = Fitted(pose, betas, transl, joints, camera.weak_perspective(joints, cam, width, height).astype(np.float32),
                     camera.weak_pixels_per_metre(cam, width).astype(np.float32), has_fit, usable, fit_why, "smpl",
                     {"kind": "weak"}, camera=cam)

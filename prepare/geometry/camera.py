@@ -43,6 +43,12 @@ def weak_perspective_translation(cam: np.ndarray, width: int, focal: float) -> n
     return np.stack([cam[:, 2], cam[:, 3], 2 * focal / (sx * width)], axis=1)
 
 
+def weak_depth(cam: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(F,) metres: the depth at which weak cameras (F, 4) place the body, the focal length the image
+    diagonal (``weak_perspective_translation``); NaN where a camera is not finite or its scale not positive."""
+    return weak_perspective_translation(cam, width, diagonal_focal(width, height))[:, 2]
+
+
 def pinhole(points: np.ndarray, camera_matrix: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
     """Project camera-frame points (..., 3) through K and OpenCV's radial-tangential distortion."""
     x = points[..., 0] / points[..., 2]

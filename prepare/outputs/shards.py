@@ -47,6 +47,8 @@ CONVENTIONS = {
 }
 FRAME_FIELDS = {"pose": np.float32, "transl": np.float32, "joints": np.float32, "keypoints": np.float32,
                 "source_frame": np.int64}
+MOTION = ("pose", "transl", "joints")  # finite in every row: a kept frame's body is placed (betas too, per sequence)
+UNKNOWN_AS_NAN = ("keypoints",)  # NaN where there are none (mocap), never infinite; and the scores
 SEQUENCE_FIELDS = {"name": str, "video": str, "start": np.int64, "length": np.int64, "fps": np.float32,
                    "betas": np.float32, "rate": str, "source_rate": str}  # rates as rationals: "30000/1001"
 ACTION_FIELDS = {"sequence": np.int64, "label": np.int64, "start": np.int64, "end": np.int64}
@@ -163,6 +165,11 @@ class ShardWriter:
         fields = {f"frames/{name}": getattr(sequence, name) for name in FRAME_FIELDS}
         fields.update({f"frames/scores/{name}": sequence.scores[name] if name in sequence.scores
                        else np.full(len(sequence), np.nan) for name in SCORES})
+        broken = [name for name in (*MOTION, "betas") if not np.isfinite(getattr(sequence, name)).all()] + \
+            [name for name in fields if name.split("/")[-1] in UNKNOWN_AS_NAN or name.startswith("frames/scores/")
+             if np.isinf(fields[name]).any()]
+        if broken:  # a bug upstream: what the shards keep was judged and placed
+            raise ValueError(f"{self.path}: sequence {sequence.name}: {broken[0]} holds values that are not finite")
         uneven = [name for name, values in fields.items() if len(values) != len(sequence)]
         if uneven:
             raise ValueError(f"{self.path}: sequence {sequence.name} has {len(sequence)} frames but {uneven[0]} has "
@@ -394,6 +401,22 @@ class ShardReader:
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))
+
+    def not_finite(self, rows: int = 1 << 18) -> dict[str, int]:
+        """Each float table's rows that break its rule, where any do: the motion (``MOTION``, betas) must be
+        finite, the keypoints and scores never infinite (NaN: unknown); read ``rows`` rows at a time."""
+        f, found = self._frames(), {}
+        tables = {f"frames/{k}": np.isfinite for k in MOTION} | {"sequences/betas": np.isfinite}
+        tables |= {f"frames/{k}": lambda x: ~np.isinf(x) for k in UNKNOWN_AS_NAN}
+        tables |= {f"frames/scores/{k}": lambda x: ~np.isinf(x) for k in SCORES if f"frames/scores/{k}" in f}
+        for name, sound in tables.items():
+            table, bad = f[name], 0
+            for start in range(0, table.shape[0], rows):
+                chunk = table[start:start + rows]
+                bad += int((~sound(chunk).reshape(len(chunk), -1).all(1)).sum())
+            if bad:
+                found[name] = bad
+        return found
 
     def frame_rows(self) -> dict[str, int]:
         """Rows of each ``/frames`` dataset (all equal in a sound shard)."""

@@ -105,6 +105,7 @@ class Writing:
     smoothing: tuple[int, int] | None  # Savitzky–Golay (window, order), or none
     rule: FilterParams  # to measure the reprojection error before and after smoothing
     translation: str  # shard.translation: "camera" places weak-perspective fits where their cameras see them
+    depth: tuple[float, float]  # extract.min_depth_m, max_depth_m: where a weak camera may place the body
 
 
 def _smoothed(f, row: selection.Segment, data: dict, how: Writing) -> tuple[dict, dict]:
@@ -126,14 +127,18 @@ def _smoothed(f, row: selection.Segment, data: dict, how: Writing) -> tuple[dict
          "reprojection_smoothed": after[1]}
 
 
-def _placed(f, row: selection.Segment, data: dict) -> dict:
+def placed(f, row: selection.Segment, data: dict, depth: tuple[float, float]) -> dict:
     """A weak-perspective segment where its cameras place it (``extract_file.placement``), smoothed over about
-    ``PLACEMENT_S`` (a depth from a fit's scale jitters with it): added to its translation and its joints."""
+    ``PLACEMENT_S`` (a depth from a fit's scale jitters with it), its depth kept within the plausible ``depth``
+    range (min, max metres) that extract judged each frame by (smoothing overshoots where the depth jumps):
+    added to its translation and its joints."""
     transl = extract_file.placement(f, row.start, len(data["joints"]))
     if transl is None:
         return data
     window = 2 * int(row.fps * PLACEMENT_S / 2) + 1
-    transl = smooth.savgol_series(transl, window, 2).astype(np.float32)
+    transl = smooth.savgol_series(transl, window, 2)
+    transl[:, 2] = np.clip(transl[:, 2], *depth)
+    transl = transl.astype(np.float32)
     return {**data, "transl": data["transl"] + transl, "joints": data["joints"] + transl[:, None]}
 
 
@@ -147,7 +152,7 @@ def _sequence(f, row: selection.Segment, how: Writing) -> tuple[shards.Sequence,
     if how.smoothing is not None:
         data, effect = _smoothed(f, row, data, how)
     if how.translation == "camera":
-        data = _placed(f, row, data)
+        data = placed(f, row, data, how.depth)
     motion = {name: f[f"score_{name}"][a:b] for name in scores.SCORES}
     source = row.rate
     at = _positions(row, target)
@@ -217,7 +222,8 @@ def work(step: Step) -> tuple[dict, dict]:
     made_with = {s: ctx.upstream(s)["parameters"] for s in ("index", "extract", "filter")}  # as the inputs were made
     how = Writing(ctx.folder("extract"), partial, classes, dataset, params["compression"], pose_size, body_model,
                   target, None if params["smooth"] == "none" else (params["smooth_window"], params["smooth_order"]),
-                  FilterParams.from_params(made_with["filter"]), params["translation"])
+                  FilterParams.from_params(made_with["filter"]), params["translation"],
+                  (made_with["extract"]["min_depth_m"], made_with["extract"]["max_depth_m"]))
     extracted = ctx.upstream("extract")["videos"]
     jobs = [(name, rows, {r.video: extracted.get(r.video) for r in rows}) for name, rows in planned]
     written = ctx.run(functools.partial(write_shard, how), jobs, "shard")
@@ -337,6 +343,8 @@ def verify(folder: str | Path) -> list[str]:
                 for field, rows in reader.frame_rows().items():
                     if rows != n:
                         problems.append(f"{path}: frames/{field} has {rows} rows, expected {n}")
+                problems += [f"{path}: {table} has {bad} rows that are not finite" for table, bad in
+                             reader.not_finite().items()]
                 if n and (reader.starts != np.concatenate([[0], np.cumsum(reader.lengths)[:-1]])).any():
                     problems.append(f"{path}: sequences/start does not tile /frames")
         except PrepareError as exc:
