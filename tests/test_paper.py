@@ -112,3 +112,17 @@ def test_orderings_are_decided_on_paired_differences():
     assert line([50, 61, 54], [60, 70, 65]).endswith(": does not hold")
     assert "paired difference +10.0" in line([60, 70, 65], [50, 61, 54])
     assert line([60], [50]).endswith("missing)")  # one seed: no paired interval
+
+
+def test_the_sweep_chooses_on_held_out_videos_and_the_report_shows_it(charades_work, tmp_path):
+    shards, out = charades_work / "shards", tmp_path / "paper"
+    toy = [*TOY, "paper.holdout=0.5", "paper.sweep_lr=1e-3,2e-3", "paper.sweep_kl_weight=1e-3", "paper.sweep_repetitions=2"]
+    said = []
+    swept = paper.sweep(shards, out, toy, jobs=2, say=said.append)
+    assert [r[:3] for r in swept["rows"]] == [[v, lr, 1e-3] for v in paper.SWEPT for lr in (1e-3, 2e-3)]
+    assert sum(r[-1] == "yes" for r in swept["rows"]) == 2 and set(swept["chosen"]) == set(paper.SWEPT)
+    assert "accuracy_val_gen" in (out / "sweep.md").read_text() and "50% of the train videos held out" in said[-2]
+    for folder in (out / "sweep").iterdir():  # each trained on train less the held-out videos
+        assert '"holdout": 0.5' in (folder / "config.json").read_text()
+    paper.run(shards, out, TOY, jobs=2, say=lambda _: None)
+    assert "## Tuning: `prepare paper --sweep`" in (out / "report.md").read_text()

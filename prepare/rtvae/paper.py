@@ -558,7 +558,8 @@ def plot_durations(evaluations: list[Evaluation], results, path: Path) -> None:
                     ax.hist(durations, bins=np.linspace(0, e.frames, 21), histtype="step", label=label, density=True)
             ax.set(title=f"{e.frames} frames, {k} actions", xlabel="frames per action")
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
     with manifest.atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
@@ -654,6 +655,11 @@ def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_s
     plot_durations(evaluations["table2"], results, out / "durations.png")
     page += ["## Durations: per action, real, decided and aligned (RTVAE-Multi, seed 0)\n", "![durations](durations.png)\n"]
     manifest.write_text(out / "latents.csv", _csv(*latents))
+    if (out / SWEEP).exists():  # `prepare paper --sweep` into this folder: the tuning the runs' settings came from
+        swept = manifest.read_json(out / SWEEP)
+        page += ["## Tuning: `prepare paper --sweep`\n", f"{swept.get('title', '')}\n", _markdown(swept["header"], swept["rows"]),
+                 f"The runs above use RTVAE's `{' '.join(p['tuned_rtvae'])}` and ACTOR's `{' '.join(p['tuned_actor'])}` "
+                 "(`stages/paper.toml`).\n"]
     page += ["## The latents: KL per action and active units (test split, end of training)\n", _markdown(*latents)]
     curve_rows = [[panel, variant, x, f"{mean:.1f}", f"{spread:.1f}"]
                   for panel, lines in panels.items() for variant, points in lines.items() for x, mean, spread in points]
@@ -668,6 +674,7 @@ def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_s
 
 
 SWEPT = ("RTVAE-Multi", "ACTOR-Multi")  # the models whose trainer settings the sweep chooses
+SWEEP = "sweep.json"  # in the report folder, when the sweep ran there
 SWEEP_METRIC = "accuracy_val_gen"
 
 
@@ -734,13 +741,13 @@ def sweep(shards: str | Path, out: str | Path, overrides: list[str] = (), device
     for variant, (_, row, _) in best.items():
         rows[row][-1] = "yes"
     chosen = {variant: settings for variant, (_, _, settings) in best.items()}
-    text = (f"Trainer settings chosen on the validation split ({p['holdout']:.0%} of the train videos held out; "
-            f"{p['steps']} steps, seed 0; {p['sweep_repetitions']} generations of {p['ablation_length']} frames per "
-            f"held-out window, untimed; accuracy in %, ± the t interval over the generations)\n\n"
-            + _markdown(header, rows))
+    title = (f"Trainer settings chosen on the validation split ({p['holdout']:.0%} of the train videos held out; "
+             f"{p['steps']} steps, seed 0; {p['sweep_repetitions']} generations of {p['ablation_length']} frames per "
+             f"held-out window, untimed; accuracy in %, ± the t interval over the generations)")
+    text = f"{title}\n\n" + _markdown(header, rows)
     manifest.write_text(out / "sweep.md", text)
     manifest.write_text(out / "sweep.csv", _csv(header, rows))
-    manifest.write_json(out / "sweep.json", {"header": header, "rows": rows, "chosen": chosen})
+    manifest.write_json(out / SWEEP, {"title": title, "header": header, "rows": rows, "chosen": chosen})
     say(text)
     say("chosen: " + "; ".join(f"{v}: {' '.join(c)}" for v, c in chosen.items()))
     return {"header": header, "rows": rows, "chosen": chosen}
