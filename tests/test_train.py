@@ -273,3 +273,21 @@ def test_a_work_folder_given_for_its_shards_is_named_in_the_error(charades_work,
     assert result.exit_code == 1 and result.output.strip().splitlines() == [
         f"Error: {charades_work.resolve() / 'manifest.json'}: no shard manifest; did you mean {charades_work / 'shards'}?"]
     assert not (tmp_path / "run").exists()
+
+
+def test_a_second_training_into_a_running_ones_folder_is_refused(shards, tmp_path):
+    import fcntl
+
+    out = tmp_path / "run"
+    out.mkdir()
+    fd = os.open(out / trainer.LOCK, os.O_RDWR | os.O_CREAT, 0o644)  # a training of another process holds it
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(PrepareError, match="another training is running in this folder") as refused:
+            train(shards, out, "rtvae", TINY + ["train.steps=2"], say=lambda _: None)
+        assert "\n" not in str(refused.value)
+        assert not (out / trainer.CHECKPOINT).exists() and not (out / trainer.CONFIG).exists()  # nothing written
+    finally:
+        os.close(fd)
+    train(shards, out, "rtvae", TINY + ["train.steps=2"], say=lambda _: None)  # once it has ended
+    assert (out / trainer.CHECKPOINT).exists()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import fcntl
 import math
 import os
 import signal
@@ -39,6 +40,7 @@ from .model import ModelConfig, build, to_steps
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
 LOG = "log.csv"
+LOCK = ".lock"  # held while a training writes the folder
 PLOT = "loss.png"
 COLUMNS = ["step", "loss", "rc", "kl", "duration", "kl_weight", "lr", "steps_per_s", "val_rc", "val_kl", "active", "seconds"]
 
@@ -247,11 +249,29 @@ def train(shards: str | Path, out: str | Path, model: str | None = None, overrid
         resumed = (state, changes)
     else:
         model_values, cfg = configs(model, list(overrides))  # a bad setting fails before any work
-        if (out / CHECKPOINT).exists() and start != "again":
+    with _held(out):
+        if start == "new" and (out / CHECKPOINT).exists():
             raise PrepareError(out, "already holds a run (checkpoint.pt); --resume continues it, --force starts it "
                                     "again from scratch (or give another --out)")
-    with torch_threads(cfg.threads):
-        return _train(shards, out, model_values, cfg, device, resumed, say, progress)
+        with torch_threads(cfg.threads):
+            return _train(shards, out, model_values, cfg, device, resumed, say, progress)
+
+
+@contextlib.contextmanager
+def _held(out: Path):
+    """The run folder for this training alone (an advisory lock on ``out/.lock``): a second training into it,
+    started before this one ends, is refused in one line instead of mixing its files with this one's."""
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise PrepareError(out, "another training is running in this folder; wait for it to end, or give "
+                                    "another --out") from None
+        yield
+    finally:
+        os.close(fd)
 
 
 def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
