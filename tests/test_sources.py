@@ -154,3 +154,42 @@ def test_a_wham_frame_with_non_finite_values_is_read_and_judged_per_frame(tmp_pa
     assert np.isnan(back[0].trans[3]).all() and np.isinf(back[0].pose[4, 7])
     assert np.isfinite(back[0].trans[[0, 1, 2, 5]]).all()
 
+
+
+def _lazy_archive(path, frames: int, fps: float = 120.0) -> None:
+    """An AMASS-style .npz whose poses member holds ``frames`` frames of zeros, streamed in: a few hundred
+    kB on disk however many frames it declares."""
+    import io
+    import zipfile
+
+    import numpy as np
+
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+        with archive.open("poses.npy", "w", force_zip64=True) as member:
+            np.lib.format.write_array_header_1_0(member, {"descr": "<f8", "fortran_order": False,
+                                                          "shape": (frames, 156)})
+            row = bytes(156 * 8 * 1000)
+            for _ in range(frames // 1000):
+                member.write(row)
+        for name, value in (("trans", np.zeros((frames, 3))), ("betas", np.zeros(16)),
+                            ("gender", np.array("neutral")), ("mocap_framerate", np.array(fps))):
+            buffer = io.BytesIO()
+            np.save(buffer, value, allow_pickle=False)
+            archive.writestr(f"{name}.npy", buffer.getvalue())
+
+
+def test_probing_an_amass_archive_reads_no_frames(tmp_path):
+    """The index counts a motion file's frames from its array headers: an archive of a few hundred kB that
+    decompresses to 250 MB of frames costs no memory to count (it used to be read whole, 4 GB at 2 M frames)."""
+    import tracemalloc
+
+    from prepare.formats import amass
+
+    path = tmp_path / "long_poses.npz"
+    _lazy_archive(path, 200_000)
+    assert path.stat().st_size < 2 * 2**20
+    tracemalloc.start()
+    info = amass.probe(path)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert (info.fps, info.frames) == (120.0, 200_000) and peak < 8 * 2**20, peak

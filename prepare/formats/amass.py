@@ -49,11 +49,12 @@ class BabelSequence:
     actions: tuple[Action, ...]  # ordered by start, then end
 
 
-def _check_sizes(path, max_bytes: int) -> None:
+def _check_sizes(path, max_bytes: int) -> dict[str, tuple]:
     """Refuse an archive whose arrays read here would take more than ``max_bytes``, or whose array header
     claims more than its member holds, from the zip's directory and the arrays' headers, before any is read
-    (a zip member never gives more than its declared size, so a small file cannot fill memory)."""
-    total = 0
+    (a zip member never gives more than its declared size, so a small file cannot fill memory). Returns
+    the shape each array's header declares."""
+    total, shapes = 0, {}
     with zipfile.ZipFile(path) as archive:
         for name in (f"{key}.npy" for key in WANTED):
             if name not in archive.NameToInfo:
@@ -64,6 +65,7 @@ def _check_sizes(path, max_bytes: int) -> None:
                 read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
                     np.lib.format.read_array_header_2_0
                 shape, _, dtype = read_header(member)
+            shapes[name[:-4]] = tuple(shape)
             claimed = int(np.prod(shape, dtype=object)) * dtype.itemsize
             if claimed > info.file_size:
                 raise PrepareError(path, f"{name}: its header claims {claimed:,} bytes, the archive holds {info.file_size:,}")
@@ -71,6 +73,7 @@ def _check_sizes(path, max_bytes: int) -> None:
     if total > max_bytes:
         raise PrepareError(path, f"holds {total / 2**20:.0f} MB of arrays, more than the limit of "
                                  f"{max_bytes / 2**20:.0f} MB (extract.max_fit_mb)")
+    return shapes
 
 
 def read_amass(path: str | os.PathLike, max_bytes: int = MAX_BYTES) -> MotionRecord:
@@ -207,9 +210,29 @@ def category_code(index: int) -> str:
 
 
 def probe(path: str | os.PathLike):
-    """A motion file's rate and frame count, as ``video.probe`` gives a video's (no image: size 0 x 0)."""
+    """A motion file's rate and frame count, as ``video.probe`` gives a video's (no image: size 0 x 0), from
+    the archive's directory and the array headers and its one-number rate: no array of frames is read (an
+    archive of a few MB may decompress to gigabytes of frames, which the index would read only to count)."""
     from .video import VideoInfo
-    motion = read_amass(path)
-    if not len(motion):
+    try:
+        if not zipfile.is_zipfile(path):
+            raise PrepareError(path, "not a readable npz (not a zip archive of .npy arrays)")
+        shapes = _check_sizes(path, MAX_BYTES)
+        rate_key = next((k for k in RATE_KEYS if k in shapes), None)
+        if "poses" not in shapes or rate_key is None:
+            raise PrepareError(path, f"lacks {'poses' if 'poses' not in shapes else ' or '.join(RATE_KEYS)}")
+        if int(np.prod(shapes[rate_key], dtype=object)) != 1:
+            raise PrepareError(path, f"{rate_key} has shape {shapes[rate_key]}, expected one number")
+        with np.load(path, allow_pickle=False) as npz:
+            fps = float(checked(path, "", rate_key, npz[rate_key], ((), (1,)), np.float64).ravel()[0])
+    except FileNotFoundError:
+        raise PrepareError(path, "file not found") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise PrepareError(path, f"not a readable npz ({type(exc).__name__}: {first})") from None
+    frames = int(shapes["poses"][0]) if shapes["poses"] else 0
+    if not frames:
         raise PrepareError(path, "holds no frames")
-    return VideoInfo(float(motion.fps), len(motion), 0, 0)
+    if not fps > 0:
+        raise PrepareError(path, f"{rate_key} {fps} is not positive")
+    return VideoInfo(fps, frames, 0, 0)
