@@ -193,3 +193,21 @@ def test_probing_an_amass_archive_reads_no_frames(tmp_path):
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert (info.fps, info.frames) == (120.0, 200_000) and peak < 8 * 2**20, peak
+
+
+@pytest.mark.parametrize("name, problem", [
+    ("babel_v1.0_release/train.json", "babel_v1.0_release/train.json: not readable JSON: nested too deeply"),
+    ("action_label_2_idx.json", "action_label_2_idx.json: not readable JSON: nested too deeply")])
+def test_a_dataset_files_problem_names_it_relative_to_raw(prepared, tmp_path, name, problem):
+    import shutil
+
+    from click.testing import CliRunner
+
+    from prepare import cli
+
+    raw = tmp_path / "raw"
+    shutil.copytree(prepared["amass"][0], raw, symlinks=True)
+    (raw / name).write_text("[" * 100_000 + "]" * 100_000)
+    result = CliRunner().invoke(cli.main, ["index", "--dataset", "amass", "--raw", str(raw), "--work",
+                                           str(tmp_path / "w")], catch_exceptions=False)
+    assert result.exit_code == 1 and result.output == f"Error: {problem}\n", result.output

@@ -12,6 +12,7 @@ seconds, one per action category (coded as ``amass.read_categories``).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 from pathlib import Path
@@ -46,6 +47,18 @@ def _row(layout: Layout, raw: Path, video_id: str, split: str, actions, problem:
               ("fits", layout.fits))}
     return {"id": video_id, "split": split, **where, "problem": problem, "length": "" if length is None else repr(length),
             "actions": segments.format_times((a.label, a.start, a.end) for a in actions)}
+
+
+@contextlib.contextmanager
+def _named_in(raw: Path):
+    """A problem of a file under RAW (an annotation or class file) named relative to RAW, as every other
+    message names a raw file."""
+    try:
+        yield
+    except PrepareError as exc:
+        if exc.path is None or not Path(exc.path).is_relative_to(raw):
+            raise
+        raise PrepareError(_rel(Path(exc.path), raw), exc.problem) from None
 
 
 def _once(rows: list[dict]) -> list[dict]:
@@ -184,10 +197,11 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
         raise PrepareError(raw, "raw dataset folder not found")
     layout = load_layout(dataset)
     absent = None
-    if layout.kind == "amass":
-        rows, absent = _amass_videos(layout, raw)
-    else:
-        rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
+    with _named_in(raw):
+        if layout.kind == "amass":
+            rows, absent = _amass_videos(layout, raw)
+        else:
+            rows = _prox_videos(layout, raw) if layout.kind == "prox" else _charades_videos(layout, raw)
     # Here, not on a cluster: reading sizes and mtimes is cheap, and a rerun with nothing to do starts none.
     stamps = ctx.run(functools.partial(_stamp, raw), rows, "fingerprint", here=True)
     failed = next((s for s in stamps if isinstance(s, executor.Failure)), None)
@@ -196,7 +210,9 @@ def plan(step: Step, dataset: str, raw: str | os.PathLike) -> Plan:
     classes_path = raw / layout.classes
 
     def work():
-        classes = amass.read_categories(classes_path) if layout.kind == "amass" else charades.read_code_file(classes_path)
+        with _named_in(raw):
+            classes = amass.read_categories(classes_path) if layout.kind == "amass" else \
+                charades.read_code_file(classes_path)
         probe = functools.partial(_probe, raw, layout.kind, step.params["max_length_mismatch_s"])
         found = [{**p, "fingerprint": s} for p, s in zip(ctx.run(probe, rows, "index"), stamps)]
         _count_the_rest(found)
