@@ -461,3 +461,17 @@ def test_a_stopped_run_is_one_line_on_the_terminal_and_the_whole_story_in_its_lo
             done.stderr
     log = sorted((work / "logs").glob("run-*.log"))[-1].read_text()
     assert " ERROR stopped: NotADirectoryError: " in log
+
+
+def test_inspect_warns_of_a_table_edited_by_hand_as_status_does(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    for args in (["inspect", "--work", str(work)], ["inspect", "--work", str(work), "S0001"]):
+        assert "warning" not in CliRunner().invoke(cli.main, args, catch_exceptions=False).output
+    with open(work / "filter" / "frames.csv", "a") as f:
+        f.write("S0001,1,2,1,deviation,deviation,edited,1,1.0,0\n")
+    status = CliRunner().invoke(cli.main, ["status", "--work", str(work)], catch_exceptions=False).output
+    assert "filter   would run: its outputs changed since it wrote them: frames.csv changed" in status
+    for args in (["inspect", "--work", str(work)], ["inspect", "--work", str(work), "S0001"]):
+        shown = CliRunner().invoke(cli.main, args, catch_exceptions=False).output
+        assert f"warning: {work / 'filter'}: its outputs changed since it wrote them: frames.csv changed" in shown

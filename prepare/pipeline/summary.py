@@ -114,6 +114,8 @@ def video(work: str | Path, video_id: str, frames: bool = False) -> str:
     status = "" if account.status == "ok" else f" - {reasons.STATUS_TEXT.get(account.status, account.status)}"
     lines = [f"video {video_id} ({account.split}): {account.frames} frames, {account.kept} kept{status}"
              + (f": {account.message}" if status and account.message else "")]
+    if (stale := out_of_date(work)) is not None:
+        lines.append(f"warning: {stale}")
     shown = [reason for reason in REASONS if account.dropped[reason]]
     lines += [f"  {reason:<13}{account.dropped[reason]:>7,d}" for reason in shown]
     runs = _runs_of(work, video_id)
