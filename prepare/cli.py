@@ -66,6 +66,9 @@ def _context(how: StageOptions, body_models=None, raw=None, stage=None, keep=Tru
         if other != stage:
             raise SettingError(f"{text}: `prepare {stage}` runs the {stage} stage alone, on {other}'s outputs as they "
                                f"were made; change it with `prepare {other} --set` or `prepare run --set`")
+    from .pipeline.recipe import raised_by_work
+    if (raised := raised_by_work(work, params, overrides)) is not None:
+        click.echo(f"warning: {raised}", err=True)
     if keep:  # nothing is written before WORK is held: a refused command leaves params.toml as it was
         click.get_current_context().with_resource(locked(Path(work)))
     changed = keep_settings(Path(work), params) if keep else []

@@ -157,3 +157,18 @@ def test_recipes_the_schema_takes_but_that_disagree_are_one_line(charades_raw, c
         result = prepare("run", "--recipe", path, "--raw", charades_raw, "--work", tmp_path / name)
         assert result.exit_code in (1, 2) and problem in result.output and "Traceback" not in result.output, \
             (name, result.output)
+
+
+def test_a_size_cap_raised_in_work_params_is_named_in_one_line(charades_work, tmp_path):
+    import shutil
+
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    quiet = prepare("status", "--work", work)
+    assert "raises" not in quiet.output
+    (work / "params.toml").write_text("[extract]\nmax_fit_mb = 99999\n")  # a WORK from someone else
+    result = prepare("status", "--work", work)
+    line = f"warning: {work / 'params.toml'} raises extract.max_fit_mb to 99999, above this install's 4096"
+    assert result.output.count(line) == 1, result.output
+    own = prepare("status", "--work", work, "--set", "extract.max_fit_mb=99999")  # given on the command line: the user's
+    assert "raises" not in own.output

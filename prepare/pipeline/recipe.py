@@ -186,6 +186,25 @@ def parameters(recipe: dict) -> dict[str, dict]:
             if stage in BY_NAME}
 
 
+def raised_by_work(work: str | os.PathLike, params: dict[str, dict], overrides=()) -> str | None:
+    """One line when WORK's kept settings (``params.toml``) hold a size cap (``CAPS``) above this install's
+    default, as the resolved ``params`` use it, unless the command line's --set ``overrides`` set it (then it
+    is the user's own); or None. Such a file may come with a WORK folder from someone else, as a recipe does."""
+    given = {override.split("=", 1)[0].strip() for override in overrides}
+    from ..core.params import KEPT, read_toml
+    from . import parameters as defaults
+    path = Path(work) / KEPT
+    kept = read_toml(path, "") if path.is_file() else {}
+    found = defaults()
+    for key in CAPS:
+        stage, name = key.split(".")
+        value = kept.get(stage, {}).get(name) if isinstance(kept.get(stage), dict) else None
+        if key not in given and value is not None and value == params[stage][name] and value > found[stage][name]:
+            return (f"{path} raises {key} to {value}, above this install's {found[stage][name]}: a hostile input file "
+                    f"may make the tool read that much (delete the line to go back)")
+    return None
+
+
 def raised_cap(recipe: dict, overrides=()) -> str | None:
     """A size cap (``CAPS``) the recipe sets above this install's default, unless the command line's --set
     ``overrides`` set it too, as one line; or None. A recipe from someone else may lower a cap, never lift it."""
