@@ -441,7 +441,12 @@ def run(dataset, raw, how, body_models, until, no_report, recipe):
         how = dataclasses.replace(how, config=recipes.parameters(wanted))
     elif dataset is None:
         raise click.UsageError("Missing option '--dataset' (or give --recipe).")
-    ctx = _context(how, body_models, raw)
+    try:
+        ctx = _context(how, body_models, raw)
+    except PrepareError as exc:  # a bad value among the recipe's settings: name the recipe
+        if recipe is None or exc.path is not None:
+            raise
+        raise PrepareError(recipe, f"parameters: {exc.problem}") from None
     with _run_log(work):
         results = run_all(ctx, dataset, raw, "shard" if no_report else until)
         if results[-1].stage == "report":

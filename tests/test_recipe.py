@@ -148,8 +148,8 @@ def test_recipes_the_schema_takes_but_that_disagree_are_one_line(charades_raw, c
         "no digests": (keypoints(lambda k: k.pop("digests")), f"{video}: openpose/{video}: the same files, but the "
                                                               "recipe gives no digest of their content to compare"),
         "file count": (keypoints(lambda k: k.update(files=k["files"] + 1)), "other files"),
-        "huge fps": (crafted(lambda r: r["parameters"]["shard"].update(fps=10 ** 400)),
-                     "shard.fps: an integer of 401 digits is too large"),
+        "huge fps": (crafted(lambda r: r["parameters"]["shard"].update(fps=10 ** 400)),  # the recipe named
+                     "huge fps.json: parameters: shard.fps: an integer of 401 digits is too large"),
     }
     for name, (hostile, problem) in cases.items():
         path = tmp_path / f"{name}.json"
@@ -172,3 +172,13 @@ def test_a_size_cap_raised_in_work_params_is_named_in_one_line(charades_work, tm
     assert result.output.count(line) == 1, result.output
     own = prepare("status", "--work", work, "--set", "extract.max_fit_mb=99999")  # given on the command line: the user's
     assert "raises" not in own.output
+
+
+def test_a_file_name_with_a_newline_keeps_a_recipe_message_on_one_line(tmp_path):
+    folder = tmp_path / "openpose" / "S0001"
+    folder.mkdir(parents=True)
+    (folder / "a\nb.json").write_text("{}")
+    want = recipe._input(folder)
+    (folder / "a\nb.json").write_text("{ }")
+    line = recipe._where(folder, want, recipe._input(folder))
+    assert "\n" not in line and line.endswith("a\\nb.json': content differs") and line.startswith("'")

@@ -141,7 +141,7 @@ def check(recipe: dict, raw: str | os.PathLike, jobs: int = 1) -> list[str]:
     to RAW)."""
     raw = Path(raw)
     expected = recipe["inputs"]
-    problems = [f"{raw / name}: {_differs(want, _file(raw / name))}" for name, want in expected["files"].items()
+    problems = [f"{_shown(raw / name)}: {_differs(want, _file(raw / name))}" for name, want in expected["files"].items()
                 if _file(raw / name) != want]
     rows = [{"id": v, **dict.fromkeys(INPUTS, ""), **want.get("paths", {})} for v, want in expected["videos"].items()]
     found = executor.run(functools.partial(_video_inputs, raw), rows, jobs, "fingerprint")
@@ -149,8 +149,15 @@ def check(recipe: dict, raw: str | os.PathLike, jobs: int = 1) -> list[str]:
         want = expected["videos"][row["id"]]
         for kind in INPUTS:
             if want.get(kind) != now.get(kind):
-                problems.append(f"{row['id']}: {_where(raw / row[kind], want.get(kind), now.get(kind))}")
+                problems.append(f"{_shown(row['id'])}: {_where(raw / row[kind], want.get(kind), now.get(kind))}")
     return [relative(p, raw) for p in problems]
+
+
+def _shown(name) -> str:
+    """A file name or id as a message shows it: as it is, or quoted with its escapes where it holds a newline
+    or another character that is not printable (a message stays one line)."""
+    text = str(name)
+    return text if text.isprintable() else repr(text)
 
 
 def _differs(want, now) -> str:
@@ -164,20 +171,21 @@ def _differs(want, now) -> str:
 
 def _where(path: Path, want, now) -> str:
     """Which file of an input differs: for a folder, the first file whose digest changed."""
+    shown = _shown(path)
     if not (isinstance(want, dict) and isinstance(now, dict) and "files" in want and "files" in now):
-        return f"{path}: {_differs(want, now)}"
+        return f"{shown}: {_differs(want, now)}"
     if want.get("names") != now.get("names") or want.get("files") != now.get("files"):
-        return f"{path}: other files ({now.get('files')} now, {want.get('files')} in the recipe)"
+        return f"{shown}: other files ({now.get('files')} now, {want.get('files')} in the recipe)"
     if not isinstance(want.get("digests"), str) or not isinstance(now.get("digests"), str):
-        return f"{path}: the same files, but the recipe gives no digest of their content to compare"
+        return f"{shown}: the same files, but the recipe gives no digest of their content to compare"
     names = _files(path)
     width = 2 * SHORT
     changed = [n for i, n in enumerate(names) if want["digests"][i * width:(i + 1) * width] !=
                now["digests"][i * width:(i + 1) * width]]
     if not changed:  # the names and each file's digest agree: what differs is the recipe's own table
-        return f"{path}: the recipe's fingerprint of it does not read as one ({_differs(want, now)})"
+        return f"{shown}: the recipe's fingerprint of it does not read as one ({_differs(want, now)})"
     more = f" and {len(changed) - 1} more" if len(changed) > 1 else ""
-    return f"{path / changed[0]}: content differs{more}"
+    return f"{_shown(path / changed[0])}: content differs{more}"
 
 
 def parameters(recipe: dict) -> dict[str, dict]:
