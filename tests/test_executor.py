@@ -145,7 +145,7 @@ def test_a_cluster_left_without_workers_stops_the_stage_naming_the_lost_one(monk
     import threading
     import time
     distributed = pytest.importorskip("distributed")
-    monkeypatch.setattr(executor, "WORKERS_TIMEOUT_S", 1)
+    monkeypatch.setenv(executor.WORKERS_WAIT, "1")  # the setting (the default is 600 s)
     monkeypatch.setattr(executor, "POLL_S", 0.2)
     with distributed.LocalCluster(n_workers=0, dashboard_address=":0", silence_logs=50) as scheduler:
         worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", scheduler.scheduler_address,
@@ -158,9 +158,21 @@ def test_a_cluster_left_without_workers_stops_the_stage_naming_the_lost_one(monk
                 threading.Timer(2.0, os.kill, (worker.pid, signal.SIGKILL)).start()
                 started = time.monotonic()
                 with pytest.raises(WorkError, match=r"extract stopped: the Dask cluster has had no worker for 1 s "
-                                                    r"\(lost tcp://[^)]+\) while running 60"):
+                                                    r"\(lost tcp://[^)]+\) while running 60; PREPARE_DASK_WAIT_S="
+                                                    r"SECONDS waits longer"):
                     executor.run(time.sleep, [60], 1, "extract", on=cluster)
                 assert time.monotonic() - started < 30
         finally:
             worker.kill()
             worker.wait()
+
+
+def test_the_wait_for_workers_is_a_setting(monkeypatch):
+    monkeypatch.delenv(executor.WORKERS_WAIT, raising=False)
+    assert executor.workers_wait() == 600
+    monkeypatch.setenv(executor.WORKERS_WAIT, "1800")
+    assert executor.workers_wait() == 1800
+    for bad in ("0", "-5", "soon", "nan", "inf"):
+        monkeypatch.setenv(executor.WORKERS_WAIT, bad)
+        with pytest.raises(PrepareError, match=f"PREPARE_DASK_WAIT_S='{bad}': must be a number of seconds above 0"):
+            executor.workers_wait()

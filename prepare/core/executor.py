@@ -39,9 +39,25 @@ T = TypeVar("T")
 PR_SET_PDEATHSIG = 1
 INSTALL_DASK = "pip install 'prepare[dask]'"
 CONNECT_TIMEOUT_S = 30  # reaching a running scheduler
-WORKERS_TIMEOUT_S = 600  # a cluster whose workers are still being started (a batch queue) may take minutes
+WORKERS_WAIT = "PREPARE_DASK_WAIT_S"  # the setting: how long a stage waits for a Dask cluster without workers
+WORKERS_TIMEOUT_S = 600  # its default: a cluster whose workers are still being started (a batch queue) may take minutes
 POLL_S = 5  # how often a stage waiting on the cluster checks that it still has workers
 TASKS_PER_WORKER = 8  # Dask tasks per worker thread: enough to balance the load, few enough to keep overhead low
+
+
+def workers_wait() -> float:
+    """Seconds a stage waits for a Dask cluster that has no worker (``PREPARE_DASK_WAIT_S``, default
+    ``WORKERS_TIMEOUT_S``) before it stops; a value that is not a positive number is one line."""
+    text = os.environ.get(WORKERS_WAIT)
+    if text is None:
+        return WORKERS_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise PrepareError(None, f"{WORKERS_WAIT}={text!r}: must be a number of seconds above 0")
+    return value
 
 
 def _die_with_parent() -> None:
@@ -340,7 +356,7 @@ class _Dask:
                 self.client = distributed.Client(self.cluster)
             else:
                 self.client = distributed.Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
-            self.client.wait_for_workers(1, timeout=WORKERS_TIMEOUT_S)
+            self.client.wait_for_workers(1, timeout=workers_wait())
         except (OSError, TimeoutError, ValueError) as exc:
             self.close()
             raise PrepareError(None, f"cannot reach the Dask scheduler at {self.scheduler} ({exc})") from None
@@ -395,10 +411,10 @@ class _Dask:
                     alone = None
                     continue
                 alone = alone or time.monotonic()
-                if time.monotonic() - alone >= WORKERS_TIMEOUT_S:
-                    raise WorkError(f"{stopped}: the Dask cluster has had no worker for {WORKERS_TIMEOUT_S:g} s "
-                                    f"(lost {', '.join(sorted(self.workers)) or 'every worker'}) while running {item}",
-                                    "") from None
+                if time.monotonic() - alone >= (wait := workers_wait()):
+                    raise WorkError(f"{stopped}: the Dask cluster has had no worker for {wait:g} s "
+                                    f"(lost {', '.join(sorted(self.workers)) or 'every worker'}) while running {item}; "
+                                    f"{WORKERS_WAIT}=SECONDS waits longer", "") from None
 
     def close(self) -> None:
         for part in (self.client, self.cluster):
