@@ -312,23 +312,29 @@ def outputs_changed(work: Path, stage: str, fingerprint: str, folder: Path, show
 
 
 def out_of_date(work: str | os.PathLike, until: str = STAGES[-1].name) -> str | None:
-    """One line when a stage's outputs (up to ``until``) are not what it wrote (a table edited by hand) or no
-    longer follow its upstream stage's (an earlier stage was run alone since), naming the first such stage and
-    the command that brings WORK up to date."""
+    """One line when a stage's outputs (up to ``until``) no longer follow its upstream stage's (an earlier
+    stage was run alone since), naming the first such stage and the command that brings WORK up to date."""
     work = Path(work)
-    for stage in STAGES[:[s.name for s in STAGES].index(until) + 1]:
+    for stage in STAGES[1:[s.name for s in STAGES].index(until) + 1]:
         mine = manifest.read_manifest(work / stage.folder)
-        changed = mine and outputs_changed(work, stage.name, mine.get("fingerprint"), work / stage.folder)
-        if changed:
-            return (f"{work / stage.folder}: {changed}; what is shown reads them as they are now (`prepare run` "
-                    f"makes them again)")
-        if stage.upstream is None:
-            continue
         before = manifest.read_manifest(work / BY_NAME[stage.upstream].folder)
         if mine is not None and (before is None or mine.get("upstream") != before["fingerprint"]):
             later = [s.name for s in STAGES[STAGES.index(stage):]]
             return (f"{work / stage.folder} is out of date: `prepare {stage.upstream}` ran after it; "
                     f"run `prepare run` (or {', '.join(f'`prepare {n}`' for n in later)}) to bring it up to date")
+    return None
+
+
+def edited(work: str | os.PathLike) -> str | None:
+    """One line when a stage's outputs are not what it wrote (a table edited by hand), as ``status`` says it,
+    naming the first such stage; or None."""
+    work = Path(work)
+    for stage in STAGES:
+        mine = manifest.read_manifest(work / stage.folder)
+        changed = mine and outputs_changed(work, stage.name, mine.get("fingerprint"), work / stage.folder)
+        if changed:
+            return (f"{work / stage.folder}: {changed}; what is shown reads them as they are now (`prepare run` "
+                    f"makes them again)")
     return None
 
 

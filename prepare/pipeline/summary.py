@@ -9,7 +9,7 @@ from pathlib import Path
 from ..core import manifest
 from ..rules import reasons
 from ..core.errors import PrepareError
-from . import out_of_date, selection, shard
+from . import edited, out_of_date, selection, shard
 from . import report as report_stage
 from ..rules.quality import REASONS, FilterParams
 from ..rules.segments import parse_actions
@@ -44,8 +44,7 @@ def dataset(work: str | Path) -> str:
     shown = [reason for reason in REASONS if t["frames_dropped"][reason]]
     lines += [f"  {reason:<13}{share(t['frames_dropped'][reason])}" for reason in shown]
     lines += _definitions(work, shown)
-    if (stale := out_of_date(work)) is not None:
-        lines.append(f"warning: {stale}")
+    lines += [f"warning: {line}" for line in (out_of_date(work), edited(work)) if line is not None]
     lines.append(f"shards: {work / 'shards'}")
     page = report_stage.index_page(work)
     if page.exists():
@@ -114,8 +113,7 @@ def video(work: str | Path, video_id: str, frames: bool = False) -> str:
     status = "" if account.status == "ok" else f" - {reasons.STATUS_TEXT.get(account.status, account.status)}"
     lines = [f"video {video_id} ({account.split}): {account.frames} frames, {account.kept} kept{status}"
              + (f": {account.message}" if status and account.message else "")]
-    if (stale := out_of_date(work)) is not None:
-        lines.append(f"warning: {stale}")
+    lines += [f"warning: {line}" for line in (out_of_date(work), edited(work)) if line is not None]
     shown = [reason for reason in REASONS if account.dropped[reason]]
     lines += [f"  {reason:<13}{account.dropped[reason]:>7,d}" for reason in shown]
     runs = _runs_of(work, video_id)

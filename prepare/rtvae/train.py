@@ -34,6 +34,7 @@ from ..core import manifest
 from ..core import params as settings
 from ..core.executor import quiet
 from ..core.errors import PrepareError
+from ..outputs.dataset import ShardFolder
 from .data import VALIDATION, MotionDataset, Selection, collate
 from .model import ModelConfig, build, to_steps
 
@@ -249,6 +250,7 @@ def train(shards: str | Path, out: str | Path, model: str | None = None, overrid
         resumed = (state, changes)
     else:
         model_values, cfg = configs(model, list(overrides))  # a bad setting fails before any work
+    ShardFolder(shards)  # shards that are not a shard set fail before the run folder is made
     with _held(out):
         if start == "new" and (out / CHECKPOINT).exists():
             raise PrepareError(out, "already holds a run (checkpoint.pt); --resume continues it, --force starts it "
