@@ -38,8 +38,8 @@ definitions. The protocol, and the choices the paper leaves open (``EvalOptions`
   the same way makes the real and generated segment sets comparable (FID). Segments longer than the
   recogniser's training window are centre-cropped to it; a segment's root translation is re-based to its
   first frame, as in the recogniser's training windows.
-* Metrics, each over ``repetitions`` (20) generations with different seeds, reported as mean and
-  1.96 σ / √repetitions: accuracy_<split>_gt (the recogniser on the real segments; deterministic),
+* Metrics, each over ``repetitions`` (20) generations with different seeds, reported as the mean and the
+  half-width of its Student-t 95 % interval (ddof 1; ``metrics.summarise``): accuracy_<split>_gt (the recogniser on the real segments; deterministic),
   accuracy_<split>_gen, FID_tr_gen (generated train-conditioned segments against the real train
   segments), diversity and multimodality of tr_gt and tr_gen (pairs drawn with the same generator on
   both sides in a repetition, 200 pairs and 20 per class), and semantic_<split>_gen: the whole generated

@@ -20,8 +20,8 @@ multimodality(features, labels, rng, pairs=20)
 repeat(fn, times=20, seed=0) and summarise(values)
     A metric computed ``times`` times, the i-th with ``np.random.default_rng([seed, i])``: (mean, the
     half-width of its Student-t 95 % interval, t(0.975, n - 1) s / √n with s at ddof 1; nan for one value).
-    (The papers print 1.96 σ / √n with σ at ddof 0, which is narrower by a factor that grows as n falls:
-    9.2 at n = 2.)
+    The papers' normal-quantile interval with σ at ddof 0 is narrower by a factor that grows as n falls
+    (9.2 at n = 2).
 semantic_consistency(generated, generated_labels, reference, reference_labels, match="ordered", exclude=None)
     RTVAE-Multi, section 4: "the proportion of sequences whose conditioning labels match the labels of
     the closest sequence in the GT training set", from "cross-product distances between each 3D pose in
