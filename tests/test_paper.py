@@ -112,6 +112,34 @@ def test_orderings_are_decided_on_paired_differences():
     assert line([50, 61, 54], [60, 70, 65]).endswith(": does not hold")
     assert "paired difference +10.0" in line([60, 70, 65], [50, 61, 54])
     assert line([60], [50]).endswith("missing)")  # one seed: no paired interval
+    # Two seeds 0.7 apart twice over: the seeds' interval is 0, yet regenerating moves each figure by 1 point.
+    assert line([61.7, 60.7], [61.0, 60.0]).endswith("not distinguishable")
+
+
+def test_parity_holds_only_when_the_paired_interval_lies_inside_the_margin():
+    p = paper.profile_settings("cpu", ["paper.lengths=60"])
+    single, actor = paper.Evaluation("RTVAE-Single", 60), paper.Evaluation("ACTOR", 60)
+
+    def line(ours, theirs):
+        results = {single: _seeds("accuracy_tr_gen", *ours), actor: _seeds("accuracy_tr_gen", *theirs)}
+        return next(x for x in paper.ordering(p, {}, results) if "one action" in x)
+
+    assert line([76.4, 76.0, 76.2], [76.6, 76.2, 76.4]).endswith(": holds")  # a steady 0.2 points: on par
+    # Seeds that scatter: the difference is not resolved, which is not evidence of parity.
+    assert line([70, 80, 76], [76, 74, 78]).endswith("not resolved at ±5 points")
+    assert line([70, 71, 69], [80, 81, 80]).endswith(": does not hold")  # 10 points apart, steadily
+
+
+def test_figure5_shows_its_scale_and_names_the_points_it_cannot_read():
+    a, b = paper.Evaluation("RTVAE-Multi", 120, actions=2), paper.Evaluation("RTVAE-Multi", 120, actions=4)
+    scored = {a: {"semantic_tr_gen": 14, "semantic_tr_gt": 16, "semantic_tr_chance": 0.1},
+              b: {"semantic_tr_gen": 0, "semantic_tr_gt": 0, "semantic_tr_chance": 0}}
+    results = {e: [{"metrics": {k: {"mean": v / 100, "interval": 0.0} for k, v in m.items()}}] * 2
+               for e, m in scored.items()}
+    panels = paper.curves({"figure5a": [], "figure5b": [], "figure5c": [a, b]}, results)
+    assert [x for x, *_ in panels["figure5c"]["real, left out"]] == [2, 4] and "chance" in panels["figure5c"]
+    notes = paper.unreadable(panels)
+    assert len(notes) == 1 and "figure5c, x = 4" in notes[0]  # K = 2 is readable: real beats chance
 
 
 def test_the_sweep_chooses_on_held_out_videos_and_the_report_shows_it(charades_work, tmp_path):

@@ -34,7 +34,8 @@ A figure is the mean over the seeds of each seed's mean over ``repetitions`` gen
 half-width of its Student-t 95 % interval over the seeds' means (ddof 1; the spread that training adds),
 and in brackets the mean over the seeds of the repetitions' own interval (what generating again adds).
 An ordering is decided on the paired differences, seed by seed, with their own t interval (``paired``,
-``decide``): "not distinguishable" when it covers 0. ``seeds`` trains the main models (``MAIN``),
+``decide``): "not distinguishable" when it covers 0; a claim of parity holds only when that interval lies
+inside +- ``ON_PAR`` points (``decide_on_par``), not merely when it covers 0. ``seeds`` trains the main models (``MAIN``),
 ``ablation_seeds`` every other. ``table*-values.csv`` and ``results.json`` keep every seed's and
 repetition's figures. ``sweep`` (``prepare paper --sweep``) chooses the main models' lr and KL weight on
 a validation split held out of train.
@@ -370,12 +371,17 @@ def over_repetitions(result: dict, name: str) -> tuple[float, float] | None:
 
 def paired(a: list[dict] | None, b: list[dict] | None, name: str) -> tuple[float, float, int] | None:
     """The mean over the seeds both have of a's figure minus b's (same seed, same windows, same recogniser),
-    the t interval of those differences and their number; None without two pairs."""
+    the t interval of those differences and their number; None without two pairs.
+
+    The interval is never narrower than what generating again adds to that mean (the repetitions' own
+    intervals of the two figures, combined, over the square root of the pairs): with few seeds and a
+    coarse metric, seeds can differ by exactly as much and give an interval of 0 that no rerun would."""
     pairs = [(x, y) for x, y in zip(per_seed(a, name), per_seed(b, name)) if x is not None and y is not None]
     if len(pairs) < 2:
         return None
     mean, interval = spread([x - y for x, y in pairs])
-    return mean, interval, len(pairs)
+    floor = float(np.hypot(within(a, name) or 0.0, within(b, name) or 0.0)) / np.sqrt(len(pairs))
+    return mean, max(interval, floor), len(pairs)
 
 
 def decide(difference: tuple[float, float, int] | None) -> str:
@@ -384,6 +390,22 @@ def decide(difference: tuple[float, float, int] | None) -> str:
         return "missing"
     mean, interval, _ = difference
     return "above" if mean - interval > 0 else "below" if mean + interval < 0 else "not distinguishable"
+
+
+ON_PAR = 5.0  # points: two models are on par when the paired interval lies inside +- this margin
+
+
+def decide_on_par(difference: tuple[float, float, int] | None, margin: float = ON_PAR) -> str:
+    """An equivalence claim, decided on the paired interval against +- ``margin`` (the 95 % interval inside
+    the margin: two one-sided tests at 2.5 % each): "on par" inside it, "apart" wholly outside it, else "not resolved" (the interval
+    is wider than what it would need to show either), or "missing". A difference that is merely not
+    resolved is not evidence of parity."""
+    if difference is None:
+        return "missing"
+    mean, interval, _ = difference
+    low, high = mean - interval, mean + interval
+    return "on par" if -margin < low and high < margin else "apart" if low > margin or high < -margin \
+        else "not resolved"
 
 
 def _cell(value: tuple[float, float] | None, digits: int | None = None, inside: float | None = None) -> str:
@@ -473,10 +495,10 @@ def ordering(p: dict, evaluations: dict[str, list[Evaluation]], results) -> list
 
     def compare(claim: str, a, b, metric: str, wanted: str) -> str:
         difference = paired(a, b, metric)
-        found = decide(difference)
+        found = (decide_on_par if wanted == "on par" else decide)(difference)
         shown_verdict = verdict(None if found == "missing" else found == wanted)
-        if found == "not distinguishable" != wanted:
-            shown_verdict = found
+        if found in ("not distinguishable", "not resolved") and found != wanted:
+            shown_verdict = found + (f" at ±{ON_PAR:g} points" if found == "not resolved" else "")
         shown = "" if difference is None else (f"; paired difference {difference[0]:+.1f} ± {difference[1]:.1f} "
                                                f"over {difference[2]} seeds")
         values = f"{_cell(combine(a, metric))} against {_cell(combine(b, metric))}"
@@ -489,7 +511,7 @@ def ordering(p: dict, evaluations: dict[str, list[Evaluation]], results) -> list
                              "above"))
         posterior = seeds("RTVAE-Multi", n, "accuracy_tr_gen", latents="posterior")
         lines.append(compare(f"{n} frames: RTVAE-Multi generating from its prior on par with decoding the posterior "
-                             "mean (no difference resolved)", rtvae, posterior, "accuracy_tr_gen", "not distinguishable"))
+                             f"mean (within ±{ON_PAR:g} points)", rtvae, posterior, "accuracy_tr_gen", "on par"))
         posterior = seeds("RTVAE-Multi", n, "boundary_tr_gen", latents="posterior")
         gen, even = combine(posterior, "boundary_tr_gen"), combine(posterior, "boundary_tr_even")
         closer = None if gen is None or even is None else gen[0] + np.nan_to_num(gen[1]) <= 0.75 * even[0]
@@ -498,9 +520,8 @@ def ordering(p: dict, evaluations: dict[str, list[Evaluation]], results) -> list
                      f"({_cell(gen)} against {_cell(even)} frames): {verdict(closer)}")
     for n in p["lengths"]:
         single, actor = seeds("RTVAE-Single", n, "accuracy_tr_gen"), seeds("ACTOR", n, "accuracy_tr_gen")
-        line = compare(f"{n} frames, one action: RTVAE-Single on par with ACTOR (no difference resolved)", single,
-                       actor, "accuracy_tr_gen", "not distinguishable")
-        lines.append(line)
+        lines.append(compare(f"{n} frames, one action: RTVAE-Single on par with ACTOR (within ±{ON_PAR:g} points)",
+                             single, actor, "accuracy_tr_gen", "on par"))
     n = p["ablation_length"]
     for variant in ABLATIONS[1:]:
         for metric in ("accuracy_tr_gen", "semantic_tr_gen"):
@@ -509,17 +530,38 @@ def ordering(p: dict, evaluations: dict[str, list[Evaluation]], results) -> list
     return lines
 
 
+# Figure 5's scale, drawn beside the models: the real windows scored left out of their own references, and chance.
+SCALE = {"semantic_tr_gt": "real, left out", "semantic_tr_chance": "chance"}
+
+
 def curves(evaluations: dict[str, list[Evaluation]], results) -> dict[str, dict[str, list[tuple]]]:
-    """Figure 5's panels: {panel: {variant: [(x, mean, spread)]}} of semantic consistency (%)."""
+    """Figure 5's panels: {panel: {line: [(x, mean, spread)]}} of semantic consistency (%), a line per
+    variant and the two of ``SCALE`` (the same windows for every variant: taken once per x)."""
     panels = {}
     for panel in ("figure5a", "figure5b", "figure5c"):
         lines: dict[str, list[tuple]] = {}
         for e in evaluations[panel]:
-            value = combine(results[e], "semantic_tr_gen")
-            if value is not None:
-                lines.setdefault(e.variant, []).append((e.actions if panel == "figure5c" else e.frames, *value))
-        panels[panel] = lines
+            x = e.actions if panel == "figure5c" else e.frames
+            for metric, line in (("semantic_tr_gen", e.variant), *SCALE.items()):
+                value, points = combine(results[e], metric), lines.setdefault(line, [])
+                if value is not None and all(p[0] != x for p in points):
+                    points.append((x, *value))
+        panels[panel] = {line: points for line, points in lines.items() if points}
     return panels
+
+
+def unreadable(panels: dict[str, dict[str, list[tuple]]]) -> list[str]:
+    """The points of figure 5 where real motion, left out of its references, matches no more often than
+    chance: there the label lists are too unique for the metric to read any model."""
+    notes = []
+    for panel, lines in panels.items():
+        chance = {x: mean for x, mean, _ in lines.get(SCALE["semantic_tr_chance"], [])}
+        for x, real, _ in lines.get(SCALE["semantic_tr_gt"], []):
+            if x in chance and real <= chance[x]:
+                notes.append(f"- {panel}, x = {x}: the real windows left out of their references match {real:.1f} % "
+                             f"and chance {chance[x]:.1f} %: each label list is (nearly) unique among the references, "
+                             "so the metric cannot read any model here.")
+    return notes
 
 
 def values(name: str, evaluations: list[Evaluation], results: dict[Evaluation, list[dict]]) -> tuple[list, list]:
@@ -589,9 +631,12 @@ def plot(panels: dict, path: Path) -> None:
               "figure5c": ("(c) against the number of actions", "actions")}
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
     for ax, (panel, (title, xlabel)) in zip(axes, titles.items()):
-        for variant, points in panels.get(panel, {}).items():
+        for line, points in panels.get(panel, {}).items():
             x, mean, spread = (np.array(v, float) for v in zip(*points))
-            ax.errorbar(x, mean, yerr=spread, marker="o", capsize=3, label=variant)
+            if line in SCALE.values():
+                ax.plot(x, mean, ":" if line == SCALE["semantic_tr_chance"] else "--", color="0.4", label=line)
+            else:
+                ax.errorbar(x, mean, yerr=spread, marker="o", capsize=3, label=line)
         ax.set(title=title, xlabel=xlabel, ylabel="matched sequences (%)", ylim=(0, 100))
         ax.grid(alpha=0.3)
         if panels.get(panel):
@@ -665,7 +710,12 @@ def run(shards: str | Path, out: str | Path, overrides: list[str] = (), subset_s
                   for panel, lines in panels.items() for variant, points in lines.items() for x, mean, spread in points]
     manifest.write_text(out / "figure5.csv", _csv(["panel", "method", "x", "matched %", "spread"], curve_rows))
     plot(panels, out / "figure5.png")
+    notes = unreadable(panels)
     page += ["## Figure 5: semantic consistency (matched sequences, %)\n", "![figure 5](figure5.png)\n",
+             "Beside the models, two lines give the metric's scale at each point: \"real, left out\" (the real "
+             "windows, each scored without itself among the references) and \"chance\". x is the most frames a "
+             "window has, so where no sequence is longer, two lengths give the same windows.\n",
+             *(["\n".join(notes) + "\n"] if notes else []),
              _markdown(["panel", "method", "x", "matched %", "spread"], curve_rows)]
     manifest.write_text(out / "report.md", "\n".join(page))
     manifest.write_json(out / "results.json", [{"evaluation": e.__dict__, "seeds": r} for e, r in results.items()])
