@@ -3,8 +3,8 @@
 Prints frames per second for each stage and the whole run at --jobs 1 and 2 and on a LocalCluster of
 2 Dask workers, beside the floor of merely reading and parsing the same keypoint files and the contract
 floor (that, loading every fit file and writing the shards' bytes once: what any run must do); warm (medians
-of runs in alternation) and cold (after dropping the page cache, as root); the report's rate beside the
-pipeline's; the time of a no-op rerun; and peak memory at two dataset sizes (it should not grow with
+of runs in alternation) and cold (after dropping the page cache, as root); the report's and the HumanML3D
+export's rates beside the pipeline's; the time of a no-op rerun; and peak memory at two dataset sizes (it should not grow with
 the dataset).
 """
 
@@ -129,6 +129,11 @@ def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
             run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
             timings[stage.name] = time.perf_counter() - t
     timings["run"] = sum(timings[s] for s in PREPARATION)
+    from prepare.outputs import humanml3d_dataset
+
+    t = time.perf_counter()
+    humanml3d_dataset.export(Path(work) / "shards", Path(work) / "humanml3d", say=lambda _: None)
+    timings["export"] = time.perf_counter() - t
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
     shard_bytes = sum(p.stat().st_size for p in (Path(work) / "shards").glob("*.h5"))
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
@@ -235,6 +240,9 @@ def main() -> None:
         report = frames / runs[n]["timings"]["report"]
         print(f"report, {n}: {report:,.0f} frames/s = {report / (frames / runs[n]['timings']['run']):.2f} x the "
               f"whole run's")
+    export = frames / runs["jobs 1"]["timings"]["export"]
+    print(f"export --format humanml3d (one process; per input frame, as the stages): {export:,.0f} frames/s = "
+          f"{export / whole:.2f} x the whole run's (jobs 1)")
     print(f"LocalCluster of 2 workers: {runs['dask 2']['timings']['cluster_start']:.2f} s to start (not in the stages)")
     print("whole process (startup and report included): " +
           ", ".join(f"{n} {runs[n]['process']:.2f} s" for n in names))

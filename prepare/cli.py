@@ -651,6 +651,37 @@ def train(shards, out, model, steps, config, overrides, device, start):
 
 
 @main.command()
+@click.option("--format", "fmt", type=click.Choice(["humanml3d"]), default="humanml3d", show_default=True,
+              help="The dataset layout: humanml3d, the one T2M, MDM, T2M-GPT, MoMask and MotionGPT read.")
+@shards_option()
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="The dataset folder: new_joint_vecs/, new_joints/, joints/, texts/, Mean.npy, Std.npy, the split "
+                   "lists, index.csv and manifest.json. An earlier export there is replaced; any other folder "
+                   "that is not empty is refused.")
+@click.option("--body-models", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Where the SMPL / SMPL-X model files are (smpl/SMPL_NEUTRAL.pkl, smplx/SMPLX_NEUTRAL.npz) "
+                   "[default: $PREPARE_BODY_MODELS, else RAW/body_models of the WORK the shards were made in; "
+                   "without one, the SMPL rest skeleton].")
+@click.option("--val", type=click.FloatRange(0, 1, max_open=True), default=0.15, show_default=True,
+              help="The share of train videos held out as val.txt (by a stable hash of the video id, as "
+                   "train.holdout holds them out).")
+@click.option("--no-mirror", is_flag=True, help="Leave out the M-prefixed left/right mirrored copies.")
+@_domain_errors
+def export(fmt, shards, out, body_models, val, no_mirror):
+    """Write the shards as a text-to-motion dataset that other codebases train on.
+
+    Each sequence is resampled to 20 fps, its SMPL body joints turned Y up, cut into clips of 40-196 frames
+    at action boundaries, and given HumanML3D's 263 features, a caption naming its actions in order and a
+    line per action with its span. A rerun with the same shards does no work.
+
+    Example: prepare export --format humanml3d --shards build/sample/shards --out build/humanml3d
+    """
+    from .outputs import humanml3d_dataset as dataset
+    _warn_out_of_date(Path(shards).parent)
+    dataset.export(shards, out, body_models, dataset.Settings(val=val, mirror=not no_mirror), say=_say)
+
+
+@main.command()
 @click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="RUN/checkpoint.pt written by `prepare train`.")
 @click.option("--actions", required=True, metavar="ACTION[:FRAMES],...",

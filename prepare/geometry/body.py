@@ -71,7 +71,7 @@ class BodyModel:
         out = []
         with torch.no_grad():
             for start in range(0, frames, chunk):
-                batch = {k: torch.as_tensor(np.asarray(v[start:start + chunk], np.float32)) for k, v in params.items()}
+                batch = {k: torch.as_tensor(np.array(v[start:start + chunk], np.float32)) for k, v in params.items()}
                 out.append(self.model(**batch, return_verts=False).joints.numpy())
         return np.concatenate(out) if out else np.zeros((0, 0, 3), np.float32)
 
@@ -79,6 +79,13 @@ class BodyModel:
         """BODY_25 joints (F, 25, 3) of (F, k) parameter arrays."""
         found = self.all_joints(params, chunk)
         return found[:, self.to_body_25] if len(found) else np.zeros((0, 25, 3), np.float32)
+
+    def rest_joints(self, betas: np.ndarray) -> np.ndarray:
+        """(J, 3) every joint at zero pose and translation of one shape ``betas`` (B,). The kinematic joints'
+        posed positions follow from these by forward kinematics alone: the model regresses them from the
+        shaped mesh before it is posed."""
+        return self.all_joints({"global_orient": np.zeros((1, 3), np.float32),
+                                "betas": np.asarray(betas, np.float32)[None]})[0]
 
     def rest_pelvis(self, betas: np.ndarray) -> np.ndarray:
         """(N, 3) the pelvis at zero pose and translation of each shape ``betas`` (N, B): where the root

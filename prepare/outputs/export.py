@@ -103,12 +103,12 @@ def upright(pose: np.ndarray, transl: np.ndarray, points: np.ndarray, feet: Iter
 
 # --- joints ----------------------------------------------------------------------------------------
 
-def rest_kinematics(pose: np.ndarray, pelvis: np.ndarray) -> np.ndarray:
-    """SMPL joints (N, P/3, 3) of axis-angle ``pose`` (N, P) on the ``SMPL_REST`` skeleton, the pelvis at
-    ``pelvis`` (N, 3). The rest skeleton is in the SMPL frame (y up), so the joints come out in the frame
-    the global orientation maps into."""
+def rest_kinematics(pose: np.ndarray, pelvis: np.ndarray, rest=SMPL_REST) -> np.ndarray:
+    """SMPL joints (N, P/3, 3) of axis-angle ``pose`` (N, P) on a rest skeleton (J, 3) [default: ``SMPL_REST``;
+    a body model's own: ``BodyModel.rest_joints``], the pelvis at ``pelvis`` (N, 3). The rest skeleton is in
+    the SMPL frame (y up), so the joints come out in the frame the global orientation maps into."""
     count = pose.shape[1] // 3
-    rest = np.array(SMPL_REST)[:count]
+    rest = np.asarray(rest, np.float64)[:count]
     frames = len(pose)
     local = Rotation.from_rotvec(np.asarray(pose, np.float64).reshape(-1, 3))
     matrices = local.as_matrix().reshape(frames, count, 3, 3)

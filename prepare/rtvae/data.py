@@ -14,7 +14,6 @@ instances, uniformly, and a window around it; so every class is the focus of equ
 from __future__ import annotations
 
 import functools
-import hashlib
 from collections import Counter
 from dataclasses import dataclass
 from fractions import Fraction
@@ -27,6 +26,7 @@ from torch.utils.data import Dataset
 
 from ..outputs.dataset import ShardFolder, membership, pose_6d
 from ..core.errors import PrepareError
+from ..rules.splits import held_out
 
 
 def features(pose: np.ndarray, transl: np.ndarray) -> torch.Tensor:
@@ -55,12 +55,6 @@ def one_rate(rates: list[str]) -> tuple[float, list[str]]:
 
 
 VALIDATION = "val"  # the split held out of train (``holdout``): where trainer settings are chosen
-
-
-def held_out(video: str, share: float) -> bool:
-    """Whether a train video belongs to the validation split: a stable hash of its id, as a number in
-    [0, 1), is below ``share``. By video, so that no piece of a validation video is trained on."""
-    return int.from_bytes(hashlib.sha256(video.encode()).digest()[:8], "big") / 2 ** 64 < share
 
 
 @dataclass(frozen=True)

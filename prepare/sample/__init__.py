@@ -152,8 +152,8 @@ def write(dataset: str, out: str | os.PathLike, videos: int | None = None, seed:
             raise ValueError("the amass sample has the default profile only")
         _write_amass(layout, out, source, seed)
     else:
-        if layout.fits_format == "wham":
-            bodymodel.write_smpl(out / layout.body_models)
+        # WHAM's fits need it for their joints; every other layout's exports do (`prepare export --format humanml3d`)
+        bodymodel.write_smpl(out / (layout.body_models or "body_models"))
         _write_charades(layout, out, source, seed, dataset == "charades-ego", jobs)
     return out
 

@@ -112,7 +112,7 @@ def build() -> dict[str, np.ndarray]:
 def build_smpl() -> dict[str, np.ndarray]:
     """The arrays of ``SMPL_NEUTRAL.pkl``: the same body on SMPL's 24 joints and 6890 vertices."""
     mesh = _skinned(REST, SMPL_VERTICES, SMPL_EXTRA_VERTICES)
-    return {**mesh, "shapedirs": _shapedirs(mesh["v_template"], 10), "posedirs": np.zeros((SMPL_VERTICES, 3, 207)),
+    return {**mesh, "shapedirs": _shapedirs(mesh["v_template"], 10), "posedirs": np.zeros((SMPL_VERTICES, 3, 207), np.float32),
             "kintree_table": _kintree(SMPL_PARENTS)}
 
 
