@@ -120,6 +120,17 @@ def load_like_momask(root: Path, split: str, mean: np.ndarray, std: np.ndarray) 
     return items
 
 
+def load_like_momask_vq(root: Path, split: str, mean: np.ndarray, std: np.ndarray, window: int = 64) -> list:
+    """What MoMask's MotionDataset (the VQ stage's) keeps: every motion of the split at least ``window`` rows
+    long, normalised, with the number of windows it gives."""
+    kept = []
+    for name in (root / f"{split}.txt").read_text().split():
+        motion = np.load(root / "new_joint_vecs" / f"{name}.npy")
+        if motion.shape[0] >= window:
+            kept.append(((motion - mean) / std, motion.shape[0] - window))
+    return kept
+
+
 def _digests(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}
@@ -141,6 +152,10 @@ def test_the_export_loads_as_momask_reads_it_and_every_clip_is_kept(exported):
         loaded = load_like_momask(out, split, mean, std)
         assert set(names) <= set(loaded), f"{split}: skipped {set(names) - set(loaded)}"
         assert all(np.isfinite(item["motion"]).all() for item in loaded.values())
+        motions = [np.load(out / "new_joint_vecs" / f"{n}.npy") for n in names]
+        windows = load_like_momask_vq(out, split, mean, std)
+        assert len(windows) == sum(len(m) >= 64 for m in motions)  # it skips only what its window cannot fit
+        assert all(m.dtype == np.float32 and m.shape[1] == 263 and np.isfinite(m).all() for m, _ in windows)
     lists = {n: (out / f"{n}.txt").read_text().split() for n in dataset.LISTS}
     assert sorted(lists["all"]) == sorted(lists["train"] + lists["val"] + lists["test"])
     assert sorted(lists["train_val"]) == sorted(lists["train"] + lists["val"])
