@@ -113,6 +113,12 @@ def test_an_overlay_marks_the_keypoints_too_unsure_to_compare():
     assert _pixel(drawn, keypoints[3]) == overlay.UNSURE
     below = np.array([0, 2, 0])  # inside a dot's radius, off the limb lines (all at y = 40)
     assert _pixel(drawn, keypoints[0] + below) == overlay.OBSERVED and _pixel(drawn, keypoints[5] + below) == (0, 0, 0)
+    # drawn over a projected joint at the same place, the cross shows, wider than the joint's dot
+    projected[3] = keypoints[3, :2]
+    drawn = overlay.draw(np.zeros((80, 400, 3), np.uint8), keypoints, projected, min_confidence=0.1)
+    assert _pixel(drawn, keypoints[3]) == overlay.UNSURE
+    arm = (overlay.RADIUS + 2) / np.sqrt(2)  # along a diagonal of the cross, outside the dot
+    assert _pixel(drawn, keypoints[3] + np.array([arm, arm, 0])) == overlay.UNSURE
 
 
 def test_prox_report_draws_on_the_mirrored_colour_frames(prox_work):

@@ -14,6 +14,7 @@ PROJECTED = (200, 80, 255)
 MISS = (255, 255, 255)
 UNSURE = (0, 160, 255)
 RADIUS = 3
+UNSURE_SIZE = 4 * RADIUS + 3  # the cross's width in pixels: wider than a dot, so it shows around one
 
 
 def _point(p) -> tuple[int, int]:
@@ -24,9 +25,9 @@ def draw(image: np.ndarray, keypoints: np.ndarray, projected: np.ndarray, min_co
          joints=range(25)) -> np.ndarray:
     """Draw keypoints (25, 3) and projected joints (25, 2) on a copy of a BGR image.
 
-    Limbs of each skeleton are drawn thin, a white line joins each pair of corresponding joints, a keypoint
-    below ``min_confidence`` (but found) is an orange cross, and the projected joints are drawn last, so
-    the pixel at a projected joint is pink.
+    Limbs of each skeleton are drawn thin, a white line joins each pair of corresponding joints, then the
+    keypoints' dots and the projected joints' (so the pixel at a projected joint is pink), and last a keypoint
+    below ``min_confidence`` (but found) as a wide orange cross, on top of whatever lies under it.
     """
     out = image.copy()
     seen = keypoints[:, 2] >= min_confidence
@@ -43,9 +44,10 @@ def draw(image: np.ndarray, keypoints: np.ndarray, projected: np.ndarray, min_co
     for j in joints:
         if seen[j]:
             cv2.circle(out, _point(keypoints[j]), RADIUS, OBSERVED, -1)
-        elif unsure[j]:
-            cv2.drawMarker(out, _point(keypoints[j]), UNSURE, cv2.MARKER_TILTED_CROSS, 2 * RADIUS + 3, 1)
     for j in joints:
         if fitted[j]:
             cv2.circle(out, _point(projected[j]), RADIUS, PROJECTED, -1)
+    for j in joints:  # on top: a keypoint left out of the comparison must not hide under a projected joint
+        if unsure[j]:
+            cv2.drawMarker(out, _point(keypoints[j]), UNSURE, cv2.MARKER_TILTED_CROSS, UNSURE_SIZE, 2)
     return out
