@@ -61,7 +61,7 @@ class Stub:
 
     def reconstruct(self, batch, spans=False):
         self.reconstructed.append((len(batch["x"]), spans))
-        return batch["x"].clone()
+        return batch["x"].clone(), batch["ends"].float()  # the real motion, on its annotated partition
 
 
 def windows(shards):

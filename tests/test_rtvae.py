@@ -370,7 +370,7 @@ def test_the_decoder_decides_each_actions_duration(tmp_path):
         assert (first < 0.4) if order[0] == 0 else (first > 0.6), (order, shares)
     data = MotionDataset(folder, "test", num_frames=160, min_frames=160)
     batch = collate([data[i] for i in range(len(data))])
-    decided = net.boundaries(batch)
+    decided = net.reconstruct(batch)[1]
     multi = batch["label_mask"].sum(1) > 1
     inner = batch["label_mask"].clone()
     inner[torch.arange(len(inner)), batch["label_mask"].sum(1) - 1] = False  # the inner boundaries
@@ -504,11 +504,15 @@ def test_train_generate_and_evaluate_commands(shards, tmp_path):
     result = invoke("train", "--shards", shards, "--out", tmp_path, "--steps", "3", *sum((["--set", s] for s in TINY), []))
     assert result.exit_code == 0, result.output
     assert (tmp_path / "config.json").exists() and (tmp_path / "log.csv").read_text().count("\n") == 4
+    assert "note: 3 steps on 10 sequences train a smoke test of the trainer" in result.output  # the sample's 10
     checkpoint = tmp_path / "checkpoint.pt"
     result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097,c151", "--frames", "40", "--out",
                     tmp_path / "g.npz")
     assert result.exit_code == 0, result.output
     assert np.load(tmp_path / "g.npz")["pose"].shape == (40, 72)
+    ends = np.load(tmp_path / "g.npz")["action_end"]
+    assert f"c097 frames 0–{ends[0] - 1}, c151 frames {ends[0]}–39 (decided timing)" in result.output  # inclusive
+    assert "smoke test" in result.output.splitlines()[-1]
     result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097:25,c151:15", "--out", tmp_path / "s.npz")
     assert result.exit_code == 1 and "give no frame counts" in result.output and not (tmp_path / "s.npz").exists()
     result = invoke("generate", "--checkpoint", checkpoint, "--actions", "c097,c151", "--out", tmp_path / "x.npz")

@@ -76,10 +76,15 @@ def test_a_short_run_keeps_a_checkpoint_a_log_with_validation_and_a_plot(shards,
 def test_validation_only_where_asked_and_the_plot_at_intervals(shards, tmp_path, monkeypatch):
     plotted = []
     monkeypatch.setattr(trainer, "plot_log", lambda log, png: plotted.append(len(rows(log.parent))))
-    train(shards, tmp_path, "rtvae", TINY + ["train.validate_every=3", "train.steps=7"], say=quiet)
+    said = []
+    train(shards, tmp_path, "rtvae", TINY + ["train.validate_every=3", "train.steps=7"], say=said.append)
     log = rows(tmp_path)
     assert [r["step"] for r in log if r["val_rc"]] == ["3", "6", "7"]  # every 3 steps and at the end
     assert plotted == [3, 6, 7]  # redrawn at each validation, and at the end with every row
+    assert any(line.endswith("test sequences every 3 steps and at the end") for line in said), said
+    said.clear()
+    train(shards, tmp_path / "short", "rtvae", TINY + ["train.validate_every=250", "train.steps=2"], say=said.append)
+    assert any(line.endswith("test sequences at the end") for line in said), said  # not "every 250 steps"
 
 
 def test_shards_without_a_test_split_train_without_validation(shards, tmp_path):

@@ -78,9 +78,9 @@ class MotionDataset(Dataset):
     validation split, ``split="val"``, which train then leaves out.
     """
 
-    def __init__(self, shards: str | Path, split: str = "train", num_frames: int = 80, mode: str = "multi",
+    def __init__(self, shards: str | Path | ShardFolder, split: str = "train", num_frames: int = 80, mode: str = "multi",
                  max_actions: int | None = None, min_frames: int | None = None, keep: Selection = Selection()):
-        self.folder = ShardFolder(shards)
+        self.folder = shards if isinstance(shards, ShardFolder) else ShardFolder(shards)
         self.root, self.manifest = self.folder.root, self.folder.manifest
         self.classes, self.class_names = self.folder.classes, self.folder.class_names
         self.split, self.num_frames, self.min_frames = split, num_frames, min(min_frames or num_frames, num_frames)
@@ -231,17 +231,25 @@ def spans(membership: torch.Tensor) -> list[tuple[int, int]]:
     return out
 
 
-def partition(action_spans: Sequence[tuple[int, int]], frames: int) -> list[int]:
-    """Cumulative ends (K,) of a partition of ``frames`` frames that follows the ordered actions' spans."""
-    k = len(action_spans)
-    if not 0 < k <= frames:
+def each_keeps_a_frame(inner: Sequence[int], frames: int) -> list[int]:
+    """Cumulative ends (K,) of ``frames`` frames from K - 1 proposed inner ends, each moved just enough that
+    every one of the K actions keeps a frame."""
+    k = len(inner) + 1
+    if not k <= frames:
         raise ValueError(f"cannot give {k} actions a frame each in {frames} frames")
     ends = []
-    for i in range(k - 1):
-        boundary = (action_spans[i][1] + action_spans[i + 1][0]) // 2
+    for i, boundary in enumerate(inner):
         low = ends[-1] + 1 if ends else 1
-        ends.append(min(max(boundary, low), frames - (k - 1 - i)))
+        ends.append(min(max(int(boundary), low), frames - (k - 1 - i)))
     return ends + [frames]
+
+
+def partition(action_spans: Sequence[tuple[int, int]], frames: int) -> list[int]:
+    """Cumulative ends (K,) of a partition of ``frames`` frames that follows the ordered actions' spans: each
+    inner end halfway between one action's end and the next one's start."""
+    if not action_spans:
+        raise ValueError(f"cannot give 0 actions a frame each in {frames} frames")
+    return each_keeps_a_frame([(a[1] + b[0]) // 2 for a, b in zip(action_spans, action_spans[1:])], frames)
 
 
 def collate(items: list[dict]) -> dict:

@@ -74,7 +74,7 @@ from ..core.executor import progress
 from . import metrics
 from .data import VALIDATION, MotionDataset, Selection, collate, partition, rebased, spans
 from ..outputs.export import even_ends
-from .model import even_bounds, frame_ends
+from .model import frame_ends
 from .recognition import Recognizer, features_and_predictions, frame_log_probs, load_recognizer
 
 SPLIT_NAMES = {"train": "tr", "test": "test", VALIDATION: VALIDATION}
@@ -222,10 +222,7 @@ def _generate(net, windows: list[dict], options: EvalOptions, repetition: int, s
             [{"x": w["x"], "labels": torch.tensor(w["labels"]), "membership": w["membership"]} for w in chunk]).items()}
         timed = options.timing == "timed"
         if options.latents == "posterior":
-            x = net.reconstruct(batch, spans=timed)
-            decides = getattr(net, "boundaries", None)
-            bounds = batch["ends"] if timed else decides(batch) if decides else even_bounds(
-                batch["lengths"], batch["label_mask"])
+            x, bounds = net.reconstruct(batch, spans=timed)
         else:
             generator = torch.Generator(device=device).manual_seed(_seed(options.seed, repetition, split, b))
             x, bounds = net.sample(batch["labels"], batch["label_mask"], batch["lengths"], generator=generator,

@@ -16,7 +16,7 @@ import torch
 from ..core.errors import PrepareError
 from ..geometry.rotation import six_d_to_axis_angle
 from .model import frame_ends
-from .train import load, torch_threads
+from .train import load, smoke_test, torch_threads
 
 
 def parse_actions(text: str, frames: int | None) -> tuple[list[str], list[int] | None, int]:
@@ -103,7 +103,7 @@ def generate(checkpoint: str | Path, actions: list[str], frames: int, seed: int 
 
     Returns pose (N, P), transl (N, 3) in camera coordinates, actions (codes), names, ends, timing
     ("given", "decided" by the model from its latents, or "even": a model that splits the frames evenly),
-    fps and body_model."""
+    fps, body_model and note (a line when the checkpoint is a smoke test, ``train.smoke_test``)."""
     if frames < 1:
         raise PrepareError(None, "--frames must be at least 1")
     with torch_threads(0):
@@ -134,4 +134,4 @@ def _generate(checkpoint, actions, frames, seed, device, chunk, ends) -> dict:
     return {"pose": pose, "transl": transl, "actions": np.array(codes),
             "names": np.array([names[classes.index(c)] for c in codes]),
             "ends": np.array(decided, np.int64), "timing": timing, "fps": np.float32(state["fps"]),
-            "body_model": state["body_model"]}
+            "body_model": state["body_model"], "note": smoke_test(state["step"], state.get("sequences"))}

@@ -61,6 +61,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..core import params as settings
+from .data import each_keeps_a_frame
 
 EPS = 1e-6
 
@@ -542,15 +543,16 @@ class RTVAE(nn.Module):
         return memory, allowed | ~allowed.any(-1, keepdim=True)  # a frame that may see nothing sees all
 
     # -- decoder ---------------------------------------------------------------------------------
-    def queries(self, batch, start: int, membership: torch.Tensor) -> torch.Tensor:
+    def queries(self, batch, start: int, membership: torch.Tensor, place: torch.Tensor | None) -> torch.Tensor:
         """Queries (B, n, d) of the frames [start, start + n) of ``membership`` (B, n, K): the timestamp and
-        (``progress``) the frame's progress through the actions of the batch's bounds, in action units; with
-        timing "spans", also the frame's own actions where the item's spans are given (else "unknown")."""
+        (``progress``) ``place`` (B, n), the frame's progress through the actions of the batch's bounds, in
+        action units; with timing "spans", also the frame's own actions where the item's spans are given (else
+        "unknown")."""
         labels = batch["labels"]
         t = torch.arange(start, start + membership.shape[1], device=labels.device)
         q = positional(t, self.cfg.d_model).expand(len(labels), -1, -1)
         if self.cfg.progress:
-            q = q + self.place(where_in(batch["bounds"], batch["label_mask"], t)[1])
+            q = q + self.place(place)
         if not self.takes_spans:
             return q
         membership = membership.float()
@@ -562,11 +564,12 @@ class RTVAE(nn.Module):
         from the frames before. With ``pull``, cross-attention prefers the action each frame's progress
         through the batch's bounds is in."""
         t = torch.arange(start, start + membership.shape[1], device=membership.device)
+        place = where_in(batch["bounds"], batch["label_mask"], t)[1] if self.cfg.progress or self.cfg.pull else None
         distance = None
         if self.cfg.pull:
             places = torch.arange(batch["labels"].shape[1], device=membership.device)
-            distance = (where_in(batch["bounds"], batch["label_mask"], t)[1][..., None] - places) ** 2
-        h, new_state = self.queries(batch, start, membership), []
+            distance = (place[..., None] - places) ** 2
+        h, new_state = self.queries(batch, start, membership, place), []
         for layer, s in zip(self.decoder, state or [None] * len(self.decoder)):
             h, s = layer(h, mask, s, memory, allowed, distance)
             new_state.append(s)
@@ -581,16 +584,13 @@ class RTVAE(nn.Module):
         return self.scale.real(out), {"rc": rc, **losses}
 
     @torch.no_grad()
-    def boundaries(self, batch) -> torch.Tensor:
-        """(B, K) the cumulative end frames the untimed decoder decides for each item's posterior mean."""
-        batch = {**batch, "spans": torch.zeros_like(batch["spans"])}
-        return self.memory(batch, sample=False)[2]["bounds"]
-
-    @torch.no_grad()
-    def reconstruct(self, batch, spans: bool = False) -> torch.Tensor:
-        """(B, T, F) the decoding of each item's posterior mean; the decoder is told the spans only if ``spans``."""
+    def reconstruct(self, batch, spans: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T, F) the decoding of each item's posterior mean, and (B, K) the cumulative end frames its decoder
+        followed (decided by the model; the given spans' only if ``spans``)."""
         batch = {**batch, "spans": torch.full_like(batch["spans"], spans and self.takes_spans)}
-        return self.forward(batch, sample=False)[0]
+        memory, allowed, batch, _ = self.memory(batch, sample=False)
+        out, _ = self.decode(memory, allowed, batch, 0, batch["membership"], mask=batch["mask"])
+        return self.scale.real(out), batch["bounds"]
 
     def _conditions(self, labels, label_mask, lengths, ends):
         """The decoder's part of a batch for generation (no frames): the labels, lengths and any spans."""
@@ -752,8 +752,9 @@ class ActorVAE(nn.Module):
         return self.scale.real(out), {"rc": rc, "kl": latents.kl()}
 
     @torch.no_grad()
-    def reconstruct(self, batch, spans: bool = False) -> torch.Tensor:
-        return self.forward(batch, sample=False)[0]
+    def reconstruct(self, batch, spans: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T, F) the decoding of each item's posterior mean, and an even split's (B, K) ends."""
+        return self.forward(batch, sample=False)[0], even_bounds(batch["lengths"], batch["label_mask"])
 
     @torch.no_grad()
     def sample(self, labels, label_mask, lengths, generator=None, ends=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -797,12 +798,7 @@ class ActorVAE(nn.Module):
 def frame_ends(bounds: torch.Tensor) -> list[int]:
     """Whole cumulative end frames (K,) of the float ``bounds`` (K,) a decoder followed: frame t is in the
     first action whose bound exceeds it, so an end is a bound rounded up; each action keeps a frame."""
-    total = round(float(bounds[-1]))
-    ends = []
-    for k, bound in enumerate(bounds.tolist()[:-1]):
-        low = ends[-1] + 1 if ends else 1
-        ends.append(min(max(math.ceil(bound - 1e-4), low), total - (len(bounds) - 1 - k)))
-    return ends + [total]
+    return each_keeps_a_frame([math.ceil(b - 1e-4) for b in bounds.tolist()[:-1]], round(float(bounds[-1])))
 
 
 def build(cfg: ModelConfig) -> nn.Module:

@@ -300,7 +300,8 @@ def train_recognizer(shards: str | Path, out: str | Path, schedule: Schedule = S
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, lr, total_steps=steps, pct_start=0.1)
     weights = train_set.weights()
     say(f"training the recogniser ({sum(p.numel() for p in model.parameters()):,} parameters) on "
-        f"{len(train_set)} sequences, {len(train_set.classes)} classes, {steps} steps, {device}")
+        f"{len(train_set)} sequences, {len(train_set.present)} classes present (of {len(train_set.classes)}), "
+        f"{steps} steps, {device}")
     started = time.perf_counter()
     model.train()
     bar = progress(range(steps), steps, "recogniser", unit="step")

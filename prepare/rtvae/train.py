@@ -190,8 +190,20 @@ def _gradients(net, optimizer, batch: dict, cfg: TrainConfig, step: int, run: Pa
     return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in losses.items()}, "kl_weight": weight}
 
 
+SMOKE_STEPS, SMOKE_SEQUENCES = 1000, 100  # a run below either trains a smoke test, not a model to judge
+
+
+def smoke_test(steps: int, sequences: int | None) -> str | None:
+    """One line saying that a run of ``steps`` on ``sequences`` train sequences is too small to judge, or None."""
+    if steps >= SMOKE_STEPS and (sequences is None or sequences >= SMOKE_SEQUENCES):
+        return None
+    on = f"{sequences} sequences" if sequences is not None else "its sequences"
+    return (f"note: {steps} steps on {on} train a smoke test of the trainer, not a model to judge its motion by; "
+            "`make paper` trains and scores real ones on the evaluation sample (README: evaluating)")
+
+
 def _save(path: Path, model, optimizer, step, model_cfg, train_cfg, dataset) -> None:
-    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "sequences": len(dataset),
              "model_config": model_cfg.as_dict(), "train_config": dataclasses.asdict(train_cfg),
              "classes": dataset.classes, "class_names": dataset.class_names, "fps": dataset.fps,
              "trained_classes": sorted({dataset.classes[label] for labels in dataset.labels for label in labels}),
@@ -250,13 +262,13 @@ def train(shards: str | Path, out: str | Path, model: str | None = None, overrid
         resumed = (state, changes)
     else:
         model_values, cfg = configs(model, list(overrides))  # a bad setting fails before any work
-    ShardFolder(shards)  # shards that are not a shard set fail before the run folder is made
+    folder = ShardFolder(shards)  # shards that are not a shard set fail before the run folder is made
     with _held(out):
         if start == "new" and (out / CHECKPOINT).exists():
             raise PrepareError(out, "already holds a run (checkpoint.pt); --resume continues it, --force starts it "
                                     "again from scratch (or give another --out)")
         with torch_threads(cfg.threads):
-            return _train(shards, out, model_values, cfg, device, resumed, say, progress)
+            return _train(folder, out, model_values, cfg, device, resumed, say, progress)
 
 
 @contextlib.contextmanager
@@ -276,13 +288,14 @@ def _held(out: Path):
         os.close(fd)
 
 
-def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
+def _train(folder: ShardFolder, out: Path, model_values: dict, cfg: TrainConfig, device: str,
            resumed: tuple[dict, dict] | None, say, progress: bool) -> list[dict]:
-    """Train in ``out``; ``resumed``: the checkpoint's state and the settings changed on purpose, or None."""
+    """Train in ``out`` on the opened shard ``folder``; ``resumed``: the checkpoint's state and the settings
+    changed on purpose, or None."""
     state, changes = resumed or (None, {})
-    dataset = dataset_for(shards, "train", ModelConfig(**{**model_values, "num_classes": 1}), dataclasses.asdict(cfg))
+    dataset = dataset_for(folder, "train", ModelConfig(**{**model_values, "num_classes": 1}), dataclasses.asdict(cfg))
     model_cfg = ModelConfig(**{**model_values, "pose_dim": dataset.pose_dim, "num_classes": len(dataset.classes)})
-    validation, note = _validation_set(shards, dataset, model_cfg, cfg)
+    validation, note = _validation_set(folder, dataset, model_cfg, cfg)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)  # the initial weights
     net = build(model_cfg)
@@ -293,9 +306,12 @@ def _train(shards, out: Path, model_values: dict, cfg: TrainConfig, device: str,
     start = 0
     if state is not None:
         start = _restore(checkpoint_path, state, net, optimizer, cfg, dataset, changes)
-    _write_config(out, model_cfg, cfg, shards, device, start, changes)
+    _write_config(out, model_cfg, cfg, folder.root, device, start, changes)
     say(f"training {model_cfg.model} ({sum(p.numel() for p in net.parameters()):,} parameters) on "
         f"{len(dataset)} sequences, {len(dataset.present)} classes, steps {start}-{cfg.steps}, {device}")
+    small = smoke_test(cfg.steps, len(dataset))
+    if small:
+        say(small)
     if changes:
         say("changed on resuming: " + ", ".join(f"{name} {old!r} -> {new!r}" for name, (old, new) in changes.items()))
     if dataset.mixed_rates:
@@ -365,7 +381,8 @@ def _validation_set(shards, dataset: MotionDataset, model_cfg: ModelConfig, cfg:
         validation = dataset_for(shards, split, model_cfg, dataclasses.asdict(cfg))
     except PrepareError as exc:  # a split without a sequence of the kept classes
         return None, f"no validation: {exc}"
-    return validation, f"validation: {len(validation)} {split} sequences every {cfg.validate_every} steps"
+    when = "at the end" if cfg.validate_every >= cfg.steps else f"every {cfg.validate_every} steps and at the end"
+    return validation, f"validation: {len(validation)} {split} sequences {when}"
 
 
 def _restore(path: Path, state: dict, net, optimizer, cfg: TrainConfig, dataset: MotionDataset,
