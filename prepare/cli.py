@@ -711,8 +711,9 @@ def export(fmt, shards, out, body_models, val, no_mirror):
 def generate(checkpoint, actions, frames, chunk, to, seed, device):
     """Generate motion for an ordered list of actions and any number of frames.
 
-    Example: prepare generate --checkpoint build/runs/sample/checkpoint.pt --actions c097:120,c151 --frames 300
-    --out walk-sit.bvh --preview walk-sit.mp4
+    Example: prepare generate --checkpoint build/runs/sample/checkpoint.pt --actions c097,c151 --frames 300
+    --out walk-sit.bvh --preview walk-sit.mp4 (frame counts, c097:120,c151, only for a model trained with
+    model.timing=spans)
     """
     from .outputs import export
     from .rtvae import generate as gen
@@ -728,9 +729,11 @@ def generate(checkpoint, actions, frames, chunk, to, seed, device):
     names, ends, frames = gen.parse_actions(actions, frames)
     motion = gen.generate(checkpoint, names, frames, seed, device, chunk, ends)
     export.write(out, motion, fmt, body_models, say=_say)
-    spans = ", ".join(f"{code} {start}-{end}" for code, start, end in
+    spans = ", ".join(f"{code} frames {start}–{end - 1}" for code, start, end in
                       zip(motion["actions"], [0, *motion["ends"][:-1]], motion["ends"]))
     click.echo(f"wrote {frames} frames of {spans} ({motion['timing']} timing) to {out}", err=True)
+    if motion["note"]:
+        click.echo(motion["note"], err=True)
     if preview is not None:
         export.write_preview(preview, motion, body_models)
         click.echo(f"preview: {preview}", err=True)
