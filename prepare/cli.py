@@ -1,9 +1,14 @@
 """The command line: one thin command per stage over the library.
 
-Exit codes: 0 success; 1 a domain error (one line naming the file and the problem); 2 bad usage.
+Exit codes: 0 success; 1 a domain error (one line naming the file and the problem); 2 bad usage; 130 Ctrl-C
+(one line, at any moment: as a shell reports SIGINT).
 """
 
 from __future__ import annotations
+
+from .core import interrupts
+
+_LOADING = interrupts.hold_while_loading()  # what follows loads with Ctrl-C held (until the end of the module)
 
 import contextlib
 import dataclasses
@@ -31,11 +36,13 @@ def _bad_setting(exc: SettingError):
 
 
 def _domain_errors(fn):
-    """Library errors become one-line messages with exit status 1; a bad setting is bad usage (exit 2)."""
+    """Library errors become one-line messages with exit status 1; a bad setting is bad usage (exit 2);
+    Ctrl-C is one line with exit status 130."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
-            return fn(*args, **kwargs)
+            with interrupts.interruptible():
+                return fn(*args, **kwargs)
         except PrepareError as exc:
             raise click.ClickException(str(exc)) from None
         except WorkError as exc:  # not the input's fault: nothing was recorded, a rerun redoes the work
@@ -46,6 +53,12 @@ def _domain_errors(fn):
         except StageInterrupted as exc:  # Ctrl-C: as a shell reports SIGINT
             click.echo(str(exc), err=True)
             raise click.exceptions.Exit(130) from None
+        except interrupts.NotBegun:  # held while the options were read
+            click.echo(interrupts.NOT_BEGUN, err=True)
+            raise click.exceptions.Exit(interrupts.STATUS) from None
+        except KeyboardInterrupt:  # outside a stage: before the stages began, after they ended, another command
+            click.echo(interrupts.INTERRUPTED, err=True)
+            raise click.exceptions.Exit(interrupts.STATUS) from None
         except OSError as exc:  # a read-only or full WORK, a folder that cannot be read: the environment
             where = f"{exc.filename}: " if exc.filename else ""
             raise click.ClickException(f"{where}{exc.strerror or exc}") from None
@@ -210,6 +223,22 @@ SECTIONS = (("Prepare a dataset (in pipeline order)", ("sample", "index", "extra
 
 class Commands(click.Group):
     """The commands in pipeline order, in sections, each with its whole first line of help."""
+
+    def main(self, *args, **kwargs):
+        """Run a command. Ctrl-C stops its work (``interrupts.interruptible``); while it cannot stop cleanly (its
+        options are read, its workers stopped, its work folder released) Ctrl-C is held, then ends it: one line,
+        exit 130."""
+        with interrupts.holding() as came:
+            code = None
+            try:
+                return super().main(*args, **kwargs)
+            except SystemExit as exc:
+                code = exc.code
+                raise
+            finally:
+                if came() and code != interrupts.STATUS:  # not said yet
+                    click.echo(interrupts.INTERRUPTED, err=True)
+                    raise SystemExit(interrupts.STATUS)
 
     def list_commands(self, ctx):
         listed = [name for _, names in SECTIONS for name in names if name in self.commands]
@@ -891,6 +920,11 @@ for _command in main.commands.values():  # -v and -q after the subcommand too: p
                                         callback=_verbose_after_the_command, help=HELP_VERBOSE))
     _command.params.append(click.Option(["-q", "--quiet"], is_flag=True, expose_value=False, is_eager=True,
                                         callback=_quiet, help=HELP_QUIET))
+
+
+if interrupts.loaded(_LOADING):  # Ctrl-C while the modules loaded: nothing was done yet
+    click.echo(interrupts.NOT_BEGUN, err=True)
+    raise SystemExit(interrupts.STATUS)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,10 @@ call with those ``jobs`` (a command's stages), outside it each call starts its o
 ``backend(scheduler, ...)``, ``imap`` and ``run`` send the work to Dask distributed instead: ``"local"``
 starts a ``LocalCluster`` of ``jobs`` worker processes on this machine, an address
 (``tcp://HOST:8786``) uses a running cluster. Dask is imported only then.
+
+Ctrl-C is the parent's to act on: the workers start deaf to SIGINT (``interrupts``, ``_worker_start``),
+and a pass that stops (Ctrl-C, a bug, a dead worker) cancels the items not started and ends its workers
+within a bound (``_stop``), so that the command's one line comes soon, and alone.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, TypeVar
 
+from .interrupts import deaf, sigint_held
 from .errors import PrepareError, WorkError
 
 T = TypeVar("T")
@@ -43,6 +48,7 @@ WORKERS_WAIT = "PREPARE_DASK_WAIT_S"  # the setting: how long a stage waits for 
 WORKERS_TIMEOUT_S = 600  # its default: a cluster whose workers are still being started (a batch queue) may take minutes
 POLL_S = 5  # how often a stage waiting on the cluster checks that it still has workers
 TASKS_PER_WORKER = 8  # Dask tasks per worker thread: enough to balance the load, few enough to keep overhead low
+STOP_S = 2.0  # a stopped pass's items under way get this long to finish before their workers are terminated
 
 
 def workers_wait() -> float:
@@ -60,8 +66,17 @@ def workers_wait() -> float:
     return value
 
 
-def _die_with_parent() -> None:
-    """In a worker: end when the parent process dies (Linux), instead of working on for nobody."""
+def _tracker_started() -> None:
+    """Start multiprocessing's resource tracker, which spawned workers use, before Ctrl-C is held: starting
+    it unblocks SIGINT in the thread that starts it, so that the workers spawned after it would see Ctrl-C."""
+    from multiprocessing import resource_tracker
+    resource_tracker.ensure_running()
+
+
+def _worker_start() -> None:
+    """In a worker, first: ignore Ctrl-C, which the parent alone acts on (by stopping its workers), and end
+    when the parent process dies (Linux), instead of working on for nobody."""
+    deaf()
     try:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except (OSError, AttributeError):
@@ -161,23 +176,27 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
         yield from _checked((_guarded(fn, item) for item in progress(items, len(items), label)), label)
         return
     kept = isinstance(on, _Pool) and on.jobs == jobs and start == "fork"
+    if start != "fork":
+        _tracker_started()
     pool = on.get() if kept else ProcessPoolExecutor(max_workers=min(jobs, len(items)),
                                                          mp_context=multiprocessing.get_context(start),
-                                                         initializer=_die_with_parent)
+                                                         initializer=_worker_start)
     futures: collections.deque = collections.deque()
+    stopped = False
     try:
         yield from _checked(progress(_pooled(pool, fn, items, jobs, futures), len(items), label), label)
-    except BrokenProcessPool as exc:  # a worker was killed (out of memory, a signal): not the input's fault
-        if kept:
-            on.close()  # the next stage gets fresh workers
-        raise WorkError(f"{label} stopped: a worker process died ({exc})", traceback.format_exc()) from None
+    except BaseException as exc:  # Ctrl-C, a bug (WorkError), a worker that died; not a caller that reads no more
+        stopped = not isinstance(exc, GeneratorExit)
+        if isinstance(exc, BrokenProcessPool):  # a worker was killed (out of memory, a signal): not the input's fault
+            raise WorkError(f"{label} stopped: a worker process died ({exc})", traceback.format_exc()) from None
+        raise
     finally:  # a stopped stage does not wait for the rest, and no item of it runs on after it
-        for future in futures:
-            future.cancel()
-        if kept:
-            concurrent.futures.wait(futures)
-        else:
-            pool.shutdown(wait=True, cancel_futures=True)
+        if stopped or futures:
+            _stop(pool)
+            if kept:
+                on.forget(pool)  # the next stage gets fresh workers
+        elif not kept:
+            pool.shutdown(wait=True)
 
 
 def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, futures: collections.deque):
@@ -186,7 +205,7 @@ def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, fut
     The first items go one by one; the slowest of the first ``jobs`` sizes the chunks of the rest (``chunks``),
     sent while the workers still have single items to do.
     """
-    futures.extend(pool.submit(_chunk, fn, items[i:i + 1]) for i in range(min(len(items), 2 * jobs)))
+    futures.extend(_submit(pool, fn, items[i:i + 1]) for i in range(min(len(items), 2 * jobs)))
     unsent, read, slowest = len(futures), 0, 0.0  # unsent: the first item not sent yet
     while futures:
         results, seconds = futures[0].result()
@@ -195,9 +214,36 @@ def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, fut
         if isinstance(results[-1], _Broken):
             unsent = len(items)  # a bug stops the stage: send no more
         elif unsent < len(items) and read >= jobs:
-            futures.extend(pool.submit(_chunk, fn, items[a:b]) for a, b in chunks(unsent, len(items), jobs, slowest))
+            futures.extend(_submit(pool, fn, items[a:b]) for a, b in chunks(unsent, len(items), jobs, slowest))
             unsent = len(items)
         yield from results
+
+
+def _submit(pool: ProcessPoolExecutor, fn: Callable, items: list) -> concurrent.futures.Future:
+    """``_chunk(fn, items)`` sent to the pool with Ctrl-C held: the workers the pool starts for it (on its first
+    call) start deaf to SIGINT, and all of them are known to the pool, to be stopped with it."""
+    with sigint_held():
+        return pool.submit(_chunk, fn, items)
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool within a bound, with Ctrl-C held: the items not started are cancelled, those under way get
+    ``STOP_S`` to finish, then their workers are terminated; every worker is reaped, none is left behind."""
+    manager, workers = pool._executor_manager_thread, list((pool._processes or {}).values())  # none of it is public
+    with sigint_held():
+        pool.shutdown(wait=False, cancel_futures=True)
+        if manager is not None:
+            manager.join(STOP_S)  # it reaps the workers once the items under way are done
+        for worker in workers:
+            if worker.exitcode is None:
+                worker.terminate()  # the pool's thread then finds it broken, and reaps them
+        if manager is not None:
+            manager.join(STOP_S)
+        for worker in workers:  # a pool whose thread never started (or could not end), alone
+            worker.join(STOP_S)
+            if worker.exitcode is None:
+                worker.kill()
+                worker.join()
 
 
 CHUNK_ITEMS = 16  # the most items sent to a worker at once
@@ -260,13 +306,19 @@ class _Pool:
     def get(self) -> ProcessPoolExecutor:
         if self.pool is None:
             self.pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("fork"),
-                                            initializer=_die_with_parent)
+                                            initializer=_worker_start)
         return self.pool
 
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+    def forget(self, pool: ProcessPoolExecutor) -> None:
+        """``pool`` was stopped: the next call forks fresh workers."""
+        if self.pool is pool:
             self.pool = None
+
+    def close(self) -> None:
+        """Stop the workers (``_stop``: at once when idle, as at the end of a command)."""
+        if self.pool is not None:
+            pool, self.pool = self.pool, None
+            _stop(pool)
 
 
 @contextlib.contextmanager
@@ -350,9 +402,12 @@ class _Dask:
         try:
             if self.scheduler == "local":
                 # One try per task: on one machine a task that killed its worker would kill the next one too.
-                self.cluster = distributed.LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True,
-                                                        dashboard_address=":0", silence_logs=logging.ERROR,
-                                                        scheduler_kwargs={"allowed_failures": 0})
+                # Its processes start with Ctrl-C blocked, as a pool's workers do: the command stops them.
+                _tracker_started()
+                with sigint_held():
+                    self.cluster = distributed.LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True,
+                                                            dashboard_address=":0", silence_logs=logging.ERROR,
+                                                            scheduler_kwargs={"allowed_failures": 0})
                 self.client = distributed.Client(self.cluster)
             else:
                 self.client = distributed.Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)

@@ -362,15 +362,21 @@ def run_all(ctx: Context, dataset: str, raw: str | os.PathLike, until: str = STA
 
 
 def _run_all(ctx: Context, dataset: str, raw: str | os.PathLike, until: str) -> list[StageResult]:
+    """The stages in order; Ctrl-C between two of them (saying what one did) names the stage at hand."""
     results = []
     for stage in STAGES[:[s.name for s in STAGES].index(until) + 1]:
-        started = time.perf_counter()
-        result = run(ctx, stage.name, dataset, raw) if stage.name == "index" else run(ctx, stage.name)
-        counts = ", ".join(f"{k} {v}" for k, v in result.manifest.get("counts", {}).items() if isinstance(v, int))
-        ctx.say(f"{stage.name:8s} {'up to date' if result.skipped else 'done'} "
-                f"({time.perf_counter() - started:.2f} s) {counts}")
-        for note in result.notes:
-            ctx.say(f"         {note}")
+        try:
+            started = time.perf_counter()
+            result = run(ctx, stage.name, dataset, raw) if stage.name == "index" else run(ctx, stage.name)
+            counts = ", ".join(f"{k} {v}" for k, v in result.manifest.get("counts", {}).items() if isinstance(v, int))
+            ctx.say(f"{stage.name:8s} {'up to date' if result.skipped else 'done'} "
+                    f"({time.perf_counter() - started:.2f} s) {counts}")
+            for note in result.notes:
+                ctx.say(f"         {note}")
+        except StageInterrupted:
+            raise
+        except KeyboardInterrupt:
+            raise StageInterrupted(stage.name) from None
         results.append(result)
     return results
 
