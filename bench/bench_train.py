@@ -3,7 +3,10 @@
 Generation time and peak memory at 100 to 100,000 frames (each measurement in a fresh process; the
 memory is the growth of the peak resident set, or of CUDA's peak allocation, over the loaded model),
 and training throughput in sequences per second. RTVAE generates recurrently, chunk by chunk, so its
-memory should stay flat and its time grow linearly; ACTOR-Multi attends over all frames at once.
+memory should stay flat and its time grow linearly; ACTOR-Multi attends over all frames at once. Then
+the trainer's own steps per second at ``stages/train.toml``'s sizes and the paper's cpu profile's, beside
+the bound its FLOPs per step (counted by torch's FlopCounterMode) set at the measured rate of float32
+matrix products.
 """
 
 from __future__ import annotations
@@ -89,6 +92,61 @@ def throughput(name: str, shards: Path, device: str, steps: int = 30) -> float:
     return steps * 16 / (time.perf_counter() - started)
 
 
+def matmul_rate(threads: int, size: int = 512, repeats: int = 20) -> float:
+    """FLOP/s of float32 matrix products on this machine with ``threads`` torch threads (the best of a few
+    runs of ``repeats`` products of two size x size matrices): what the trainer's layers are bound by."""
+    import torch
+
+    from prepare.rtvae.train import torch_threads
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    best = 0.0
+    with torch_threads(threads), torch.no_grad():
+        for _ in range(5):
+            started = time.perf_counter()
+            for _ in range(repeats):
+                torch.mm(a, b)
+            best = max(best, 2 * size ** 3 * repeats / (time.perf_counter() - started))
+    return best
+
+
+def step_rate(shards: Path, overrides: list[str], steps: int = 20) -> dict:
+    """The trainer's own steps (its batches, losses and optimiser, with its threads) at these settings: steps/s,
+    FLOPs per step as torch's FlopCounterMode counts the forward and backward pass, and the bound a step
+    would take at the measured matrix-product rate."""
+    import dataclasses
+
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from prepare.rtvae.model import ModelConfig, build
+    from prepare.rtvae.train import _batch, _gradients, configs, dataset_for, torch_threads
+
+    values, cfg = configs("rtvae", overrides)
+    data = dataset_for(shards, "train", ModelConfig(**{**values, "num_classes": 1}), dataclasses.asdict(cfg))
+    torch.manual_seed(0)
+    net = build(ModelConfig(**{**values, "pose_dim": data.pose_dim, "num_classes": len(data.classes)})).train()
+    net.scale.fit(*data.feature_stats())
+    optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr)
+    with torch_threads(cfg.threads):
+        batch = _batch(data, cfg, 0, "cpu")
+        with FlopCounterMode(display=False) as counter:
+            _gradients(net, optimizer, batch, cfg, 0, Path("."))
+        flops = counter.get_total_flops()
+        for step in range(3):  # warm up
+            _gradients(net, optimizer, _batch(data, cfg, step, "cpu"), cfg, step, Path("."))
+            optimizer.step()
+        started = time.perf_counter()
+        for step in range(3, 3 + steps):
+            _gradients(net, optimizer, _batch(data, cfg, step, "cpu"), cfg, step, Path("."))
+            optimizer.step()
+        rate = steps / (time.perf_counter() - started)
+    return {"steps_per_s": rate, "flops": flops, "threads": torch.get_num_threads() if not cfg.threads else cfg.threads}
+
+
+SIZES = {"stages/train.toml": [], "the paper's cpu profile": None}  # None: stages/paper.toml's trainer line
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--shards", type=Path, default=ROOT / "build" / "sample" / "shards")
@@ -133,6 +191,30 @@ def main() -> None:
     print("\ntraining throughput (batch 16, 80-frame windows):")
     for name in results:
         print(f"  {name:12s} {throughput(name, args.shards, args.device):8.1f} sequences/s")
+    if args.device == "cpu":
+        bound_against(args.shards)
+
+
+def bound_against(shards: Path) -> None:
+    """The trainer's steps/s at the default and the paper's sizes beside the bound of its FLOPs."""
+    from prepare.rtvae import paper
+    from prepare.rtvae.train import configs, torch_threads
+
+    cpu = paper.profile_settings("cpu")
+    sizes = {name: overrides if overrides is not None else [*cpu["trainer"], *cpu["tuned_rtvae"]]
+             for name, overrides in SIZES.items()}
+    _, cfg = configs("rtvae")
+    with torch_threads(cfg.threads):
+        import torch
+        threads = torch.get_num_threads()
+    rate = matmul_rate(cfg.threads)
+    print(f"\ntraining against its bound (one CPU process, {threads} torch thread(s); float32 matrix products: "
+          f"{rate / 1e9:.1f} GFLOP/s measured)")
+    for name, overrides in sizes.items():
+        found = step_rate(shards, overrides)
+        bound = rate / found["flops"]
+        print(f"  {name:26s} {found['steps_per_s']:6.2f} steps/s; {found['flops'] / 1e9:6.2f} GFLOP a step "
+              f"(forward and backward): bound {bound:6.1f} steps/s, so {found['steps_per_s'] / bound:.2f} x the bound")
 
 
 if __name__ == "__main__":
