@@ -695,8 +695,9 @@ def train(shards, out, model, steps, config, overrides, device, start):
               help="The share of train videos held out as val.txt (by a stable hash of the video id, as "
                    "train.holdout holds them out).")
 @click.option("--no-mirror", is_flag=True, help="Leave out the M-prefixed left/right mirrored copies.")
+@jobs_option
 @_domain_errors
-def export(fmt, shards, out, body_models, val, no_mirror):
+def export(fmt, shards, out, body_models, val, no_mirror, jobs):
     """Write the shards as a text-to-motion dataset that other codebases train on.
 
     Each sequence is resampled to 20 fps, its SMPL body joints turned Y up, cut into clips of 40-196 frames
@@ -707,7 +708,9 @@ def export(fmt, shards, out, body_models, val, no_mirror):
     """
     from .outputs import humanml3d_dataset as dataset
     _warn_out_of_date(Path(shards).parent)
-    dataset.export(shards, out, body_models, dataset.Settings(val=val, mirror=not no_mirror), say=_say)
+    from .core.executor import default_jobs
+    dataset.export(shards, out, body_models, dataset.Settings(val=val, mirror=not no_mirror), say=_say,
+                   jobs=jobs or default_jobs())
 
 
 @main.command()

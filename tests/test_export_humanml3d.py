@@ -212,7 +212,7 @@ def test_a_rerun_does_no_work_and_a_fresh_export_gives_the_same_bytes(exported, 
     assert dataset.export(charades_work / "shards", out, say=said.append) == record
     assert said[-1].endswith("up to date (%d clips)" % record["counts"]["clips"]) and _digests(out) == before
     again = tmp_path / "again"
-    dataset.export(charades_work / "shards", again, say=lambda _: None)
+    dataset.export(charades_work / "shards", again, say=lambda _: None, jobs=2)  # in worker processes
     assert _digests(again) == before
     dataset.export(charades_work / "shards", again, settings=dataset.Settings(mirror=False), say=lambda _: None)
     assert not list((again / "texts").glob("M*")) and not list(again.parent.glob(".again.*"))  # replaced whole

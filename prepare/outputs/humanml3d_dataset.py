@@ -24,6 +24,7 @@ work, and one with other inputs gives the bytes a first run would.
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import re
@@ -269,9 +270,39 @@ def _save(path: Path, array: np.ndarray) -> None:
     path.write_bytes(buffer.getvalue())
 
 
+@functools.lru_cache(maxsize=8)
+def _reader(path: Path) -> ShardReader:
+    return ShardReader(path)  # one per shard and process: its small tables are read once
+
+
+def _model(models: Path | None, body_model: str):
+    from ..geometry.body import load_model
+
+    return load_model(models, body_model) if models is not None else None
+
+
+def clip_files(job: tuple[Path, str, int, str], models: Path | None, body_model: str, settings: Settings):
+    """One shard sequence (``job``: the shard's path, its file name, the sequence's index, the split it goes
+    to) made into its clips, each with its files' arrays [(prefix, joints, features, positions)] (a mirrored
+    copy's prefix is "M"); what of it was dropped; its frames. In a worker process, or here."""
+    path, file, index, split = job
+    sequence = _reader(path)[index]
+    clips, dropped = sequence_clips(sequence, split, file, _model(models, body_model), settings)
+    made = []
+    for clip in clips:
+        files = []
+        for prefix in ("", "M") if settings.mirror else ("",):
+            joints = humanml3d.mirror(clip.joints) if prefix else clip.joints
+            vecs = humanml3d.features(joints, settings.contact_threshold)
+            files.append((prefix, joints, vecs, humanml3d.positions(vecs)))
+        made.append((clip, files))
+    return made, dropped, len(sequence)
+
+
 def export(shards: str | Path, out: str | Path, body_models=None, settings: Settings = Settings(),
-           say: Say = print) -> dict:
-    """Write the HumanML3D dataset of a shard folder into ``out``; its manifest (the one already there when it
+           say: Say = print, jobs: int = 1) -> dict:
+    """Write the HumanML3D dataset of a shard folder into ``out`` (the sequences made into clips in ``jobs``
+    processes; the files are the same whatever their number); its manifest (the one already there when it
     is up to date)."""
     from .dataset import ShardFolder
     from ..geometry.body import FILES
@@ -283,18 +314,15 @@ def export(shards: str | Path, out: str | Path, body_models=None, settings: Sett
     inputs = {s["file"]: s["sha256"] for s in folder.manifest["shards"]}
     models = _models_folder(shards, body_models)
     model_file = models / FILES[body_model].format(gender="NEUTRAL") if models else None
-    body = f"the {body_model.upper()} body model ({model_file.name})" if model_file and model_file.is_file() else \
+    found = model_file is not None and model_file.is_file()
+    body = f"the {body_model.upper()} body model ({model_file.name})" if found else \
         "the SMPL rest skeleton (no body model found)"
     made_from = fingerprint(inputs, settings, body)
     existing = _existing(out)
     if existing is not None and existing.get("fingerprint") == made_from:
         say(f"{out}: up to date ({existing['counts']['clips']} clips)")
         return existing
-    model = None
-    if model_file and model_file.is_file():
-        from ..geometry.body import load_model
-        model = load_model(models, body_model)
-    else:
+    if not found:
         say(f"note: no {body_model.upper()} model at {model_file or 'RAW/body_models'}: the joints come from the SMPL "
             f"rest skeleton (pass --body-models DIR for the fits' own bodies)")
     nlp = english_pipeline()
@@ -308,24 +336,27 @@ def export(shards: str | Path, out: str | Path, body_models=None, settings: Sett
         shutil.rmtree(partial)
     for sub in ("joints", "new_joint_vecs", "new_joints", "texts"):
         (partial / sub).mkdir(parents=True)
+    items = []
+    for entry in folder.manifest["shards"]:
+        reader = ShardReader(folder.root / entry["file"])
+        for index, video in enumerate(reader.videos):
+            split = "val" if entry["split"] == "train" and held_out(video, settings.val) else entry["split"]
+            items.append((folder.root / entry["file"], entry["file"], index, split))
+    work = functools.partial(clip_files, models=models if found else None, body_model=body_model, settings=settings)
     rows, dropped, lists = [], [], {s: [] for s in SPLITS}
-    train_features, all_features, sequences, frames_in, number = [], [], 0, 0, 0
-    every = ((e["split"], e["file"], sequence) for e in folder.manifest["shards"]
-             for sequence in ShardReader(folder.root / e["file"]))
-    total = sum(int(e.get("sequences", 0)) for e in folder.manifest["shards"])
-    for split, file, sequence in executor.progress(every, total, "export", unit="sequence"):
-        split_of = "val" if split == "train" and held_out(sequence.video, settings.val) else split
-        clips, lost = sequence_clips(sequence, split_of, file, model, settings)
-        sequences, frames_in, dropped = sequences + 1, frames_in + len(sequence), dropped + lost
-        for clip in clips:
+    train_features, all_features, frames_in, number = [], [], 0, 0
+    for result in executor.imap(work, items, jobs, "export"):
+        if isinstance(result, executor.Failure):  # a shard that cannot be read: as a stage's reader says it
+            raise PrepareError(shards, result.message)
+        made, lost, frames = result
+        frames_in, dropped = frames_in + frames, dropped + lost
+        for clip, files in made:
             name = f"{number:06d}"
             number += 1
-            for prefix in ("", "M") if settings.mirror else ("",):
-                joints = humanml3d.mirror(clip.joints) if prefix else clip.joints
-                vecs = humanml3d.features(joints, settings.contact_threshold)
+            for prefix, joints, vecs, recovered in files:
                 _save(partial / "joints" / f"{prefix}{name}.npy", joints)
                 _save(partial / "new_joint_vecs" / f"{prefix}{name}.npy", vecs)
-                _save(partial / "new_joints" / f"{prefix}{name}.npy", humanml3d.positions(vecs))
+                _save(partial / "new_joints" / f"{prefix}{name}.npy", recovered)
                 lines = text_lines(clip.actions, len(vecs), names, nlp)
                 lines = [mirrored_text(x) for x in lines] if prefix else lines
                 (partial / "texts" / f"{prefix}{name}.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -333,6 +364,7 @@ def export(shards: str | Path, out: str | Path, body_models=None, settings: Sett
                 (train_features if clip.split == "train" else all_features).append(vecs)
             rows.append([name, clip.split, clip.shard, clip.sequence, clip.video, clip.first, clip.last,
                          clip.start, clip.stop, len(clip.joints), " ".join(f"{c}:{a}-{b}" for c, a, b in clip.actions)])
+    sequences = len(items)
     if not rows:
         shutil.rmtree(partial)
         raise PrepareError(shards, f"no clip of at least {settings.least_rows} rows at 20 fps with an action: "
