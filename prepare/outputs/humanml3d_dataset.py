@@ -155,10 +155,10 @@ def english_pipeline():
         return None
 
 
-def text_lines(clip_actions_: list[tuple[str, int, int]], frames: int, names: dict[str, str], nlp) -> list[str]:
-    """A clip's texts: the whole-clip caption (0.0#0.0), then each action's with its span in seconds inside
-    the clip, unless one action spans the whole clip."""
-    ordered = sorted(clip_actions_, key=lambda a: (a[1], a[2], a[0]))
+def text_lines(actions: list[tuple[str, int, int]], frames: int, names: dict[str, str], nlp) -> list[str]:
+    """A clip's texts of its actions [(code, start, end) frames]: the whole-clip caption (0.0#0.0), then each
+    action's with its span in seconds inside the clip, unless one action spans the whole clip."""
+    ordered = sorted(actions, key=lambda a: (a[1], a[2], a[0]))
     whole = caption([names.get(code, code) for code, _, _ in ordered])
     lines = [(whole, 0.0, 0.0)]
     for code, a, b in ordered:
@@ -219,14 +219,14 @@ def sequence_clips(sequence, split: str, shard: str, model, settings: Settings) 
     boundaries = {k for _, a, b in actions for k in (a, b)}
     cuts = cutting.cut(frames, boundaries, settings.least_rows, settings.most_rows)
     source = np.asarray(sequence.source_frame)
-    origin = Fraction(int(source[0])) / Fraction(sequence.source_rate or rate) if len(source) else Fraction(0)
+    origin = float(int(source[0]) / Fraction(sequence.source_rate or rate)) if len(source) else 0.0
 
     def place(a: int, b: int) -> dict:
-        first, last = at[a], at[b - 1]
+        """Frames [a, b) at 20 fps: their source frames (the nearest before and after), and the seconds of
+        the video their first and last lie at (a sequence's frame k is at origin + k / its rate)."""
         return {"sequence": sequence.name, "video": sequence.video, "frames": b - a,
-                "first": int(source[int(np.floor(first))]), "last": int(source[int(np.ceil(last))]),
-                "start": round(float(origin + Fraction(first).limit_denominator(10 ** 6) / rate), 3),
-                "stop": round(float(origin + Fraction(last).limit_denominator(10 ** 6) / rate), 3)}
+                "first": int(source[int(np.floor(at[a]))]), "last": int(source[int(np.ceil(at[b - 1]))]),
+                "start": round(origin + a / humanml3d.FPS, 3), "stop": round(origin + (b - 1) / humanml3d.FPS, 3)}
 
     out, dropped = [], []
     if cuts.short:
