@@ -65,7 +65,7 @@ $(EVAL_RAW)/.complete: $(VENV)/.installed $(wildcard prepare/sample/*.py)
 
 PROFILE ?= cpu
 SUBSET ?=
-paper: $(EVAL_RAW)/.complete ## The paper's tables 2-6 and figure 5 on the evaluation sample (cpu: < 100 min on 2 cores; PROFILE=gpu DEVICE=cuda: ~10 min on one H100) [PAPER= PROFILE= DEVICE= SUBSET=]
+paper: $(EVAL_RAW)/.complete ## The paper's tables 2-6 and figure 5 on the evaluation sample (cpu: under 2 hours on 2 cores, 113 min measured; PROFILE=gpu DEVICE=cuda: ~10 min on one H100) [PAPER= PROFILE= DEVICE= SUBSET=]
 	$(PREPARE) run --dataset charades --raw $(EVAL_RAW) --work $(EVAL) --no-report $(JOBS_FLAG)
 	$(PREPARE) paper --shards $(EVAL)/shards --out $(PAPER) --profile $(PROFILE) $(if $(SUBSET),--subset-shards $(SUBSET)) $(if $(DEVICE),--device $(DEVICE))
 
