@@ -278,7 +278,7 @@ def test_generate_stores_named_actions_and_their_boundaries(checkpoint, tmp_path
     assert list(data["action_start"]) == [0, 15] and list(data["action_end"]) == [15, 40]
     assert str(data["action_timing"]) == "given" and data["pose"].shape == (40, 72) and "joints" not in data
     assert "BODY_25 joints left out for want of a body model" in result.stderr
-    assert f"{first} 0-15, {second} 15-40" in result.stderr
+    assert f"{first} frames 0–14, {second} frames 15–39" in result.stderr  # inclusive, as everywhere
     from PIL import Image
     assert Image.open(tmp_path / "m.gif").n_frames == 40
     result = invoke("--checkpoint", checkpoint, "--actions", f"{first},{second}", "--frames", 9, "--out",
