@@ -39,3 +39,24 @@ def test_missing_model_files(tmp_path, monkeypatch):
         model_dir(None)
     monkeypatch.setenv("PREPARE_BODY_MODELS", str(tmp_path))
     assert model_dir(None) == tmp_path
+
+
+def test_an_smpl_model_as_arrays_is_read_without_unpickling_and_moves_as_its_pickle_does(tmp_path):
+    import pickle
+
+    arrays = bodymodel.build_smpl()
+    (tmp_path / "pkl" / "smpl").mkdir(parents=True)
+    with open(tmp_path / "pkl" / "smpl" / "SMPL_NEUTRAL.pkl", "wb") as f:
+        pickle.dump(arrays, f, protocol=4)
+    bodymodel.write_smpl(tmp_path / "npz")
+    rng = np.random.default_rng(5)
+    params = {"global_orient": rng.normal(0, 0.5, (4, 3)), "body_pose": rng.normal(0, 0.3, (4, 69)),
+              "transl": rng.normal(0, 1, (4, 3)), "betas": rng.normal(0, 1, (4, 10))}
+    from_pickle, from_arrays = BodyModel(tmp_path / "pkl", "smpl"), BodyModel(tmp_path / "npz", "smpl")
+    np.testing.assert_allclose(from_arrays.joints(params), from_pickle.joints(params), atol=1e-6)
+    # an array of Python objects would need unpickling: refused, in one line naming the file
+    bad = tmp_path / "bad" / "smpl"
+    bad.mkdir(parents=True)
+    np.savez(bad / "SMPL_NEUTRAL.npz", **{**arrays, "f": np.array([object()], dtype=object)})
+    with pytest.raises(PrepareError, match="SMPL_NEUTRAL.npz: not a usable SMPL model"):
+        BodyModel(tmp_path / "bad", "smpl")

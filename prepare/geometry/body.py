@@ -2,7 +2,8 @@
 
 Model files are licensed and never shipped: they come from ``--body-models DIR`` or the
 ``PREPARE_BODY_MODELS`` environment variable, in the smplx folder convention
-(``smplx/SMPLX_NEUTRAL.npz``, ``smpl/SMPL_NEUTRAL.pkl``).
+(``smplx/SMPLX_NEUTRAL.npz``, ``smpl/SMPL_NEUTRAL.pkl``, or an SMPL model's arrays as
+``smpl/SMPL_NEUTRAL.npz``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from .joints import BODY_POSE_SIZE, SMPL_TO_BODY_25, SMPLX_TO_BODY_25
 
 ENV = "PREPARE_BODY_MODELS"
 FILES = {"smplx": "smplx/SMPLX_{gender}.npz", "smpl": "smpl/SMPL_{gender}.pkl"}
+# Also read: an SMPL model's arrays as a plain .npz (read without unpickling; how the samples carry theirs).
+OTHER_FILES = {"smpl": "smpl/SMPL_{gender}.npz"}
 TO_BODY_25 = {"smplx": SMPLX_TO_BODY_25, "smpl": SMPL_TO_BODY_25}
 # SMPL-X inputs PROXD provides, with their sizes (hands as 12 PCA coefficients).
 SMPLX_INPUTS = {"betas": 10, "global_orient": 3, "body_pose": BODY_POSE_SIZE["smplx"], "transl": 3, "left_hand_pose": 12,
@@ -32,6 +35,14 @@ def model_dir(option: str | os.PathLike | None = None, fallback: str | os.PathLi
         if candidate:
             return Path(candidate)
     raise PrepareError(None, f"no body models: pass --body-models DIR or set {ENV}")
+
+
+def model_file(directory: str | os.PathLike, model_type: str, gender: str = "neutral") -> Path:
+    """The model file of a kind and gender in a body model folder: ``FILES``' name, else ``OTHER_FILES``' when
+    only that one is there (the first is the one named when neither is)."""
+    names = [FILES[model_type], *([OTHER_FILES[model_type]] if model_type in OTHER_FILES else [])]
+    paths = [Path(directory) / name.format(gender=gender.upper()) for name in names]
+    return next((p for p in paths if p.is_file()), paths[0])
 
 
 @functools.lru_cache(maxsize=4)
@@ -47,7 +58,7 @@ class BodyModel:
         import smplx  # torch is imported only where a body model is needed
         import torch
 
-        path = Path(directory) / FILES[model_type].format(gender=gender.upper())
+        path = model_file(directory, model_type, gender)
         if not path.exists():
             raise PrepareError(path, f"{model_type.upper()} model file not found")
         self.model_type = model_type
@@ -55,9 +66,14 @@ class BodyModel:
         # smplx reports with print(); keep that off the user's terminal.
         with contextlib.redirect_stdout(io.StringIO()):
             try:
-                self.model = smplx.create(os.fspath(directory), model_type=model_type, gender=gender,
-                                          use_pca=True, num_pca_comps=12, flat_hand_mean=False,
-                                          ext=path.suffix[1:])
+                if model_type == "smpl" and path.suffix == ".npz":  # smplx reads SMPL from a pickle only
+                    with np.load(path, allow_pickle=False) as arrays:
+                        struct = smplx.utils.Struct(**{k: arrays[k] for k in arrays.files})
+                    self.model = smplx.SMPL(os.fspath(path.parent), data_struct=struct, gender=gender)
+                else:
+                    self.model = smplx.create(os.fspath(directory), model_type=model_type, gender=gender,
+                                              use_pca=True, num_pca_comps=12, flat_hand_mean=False,
+                                              ext=path.suffix[1:])
             except (KeyError, ValueError, OSError, RuntimeError) as exc:
                 raise PrepareError(path, f"not a usable {model_type.upper()} model ({exc})") from None
         self.to_body_25 = np.asarray(TO_BODY_25[model_type])

@@ -305,7 +305,7 @@ def export(shards: str | Path, out: str | Path, body_models=None, settings: Sett
     processes; the files are the same whatever their number); its manifest (the one already there when it
     is up to date)."""
     from .dataset import ShardFolder
-    from ..geometry.body import FILES
+    from ..geometry import body as bodies
 
     settings.check()
     shards, out = Path(shards), Path(out)
@@ -313,7 +313,7 @@ def export(shards: str | Path, out: str | Path, body_models=None, settings: Sett
     body_model = folder.manifest.get("body_model", "smpl")
     inputs = {s["file"]: s["sha256"] for s in folder.manifest["shards"]}
     models = _models_folder(shards, body_models)
-    model_file = models / FILES[body_model].format(gender="NEUTRAL") if models else None
+    model_file = bodies.model_file(models, body_model) if models else None
     found = model_file is not None and model_file.is_file()
     body = f"the {body_model.upper()} body model ({model_file.name})" if found else \
         "the SMPL rest skeleton (no body model found)"

@@ -31,9 +31,9 @@ VERSION = 2
 def _body_model(raw: Path, layout: dict, body_models: str | None, kind: str, gender: str = "neutral"):
     """The layout's body model: the option, else $PREPARE_BODY_MODELS, else the layout's ``body_models``; a
     gendered model where that file is there, else the neutral one."""
-    from ..geometry.body import FILES, load_model, model_dir
+    from ..geometry.body import load_model, model_dir, model_file
     directory = model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None)
-    if not (directory / FILES[kind].format(gender=gender.upper())).exists():
+    if not model_file(directory, kind, gender).exists():
         gender = "neutral"
     return load_model(directory, kind, gender)
 
@@ -119,13 +119,13 @@ def plan(step: Step) -> Plan:
 def require_body_model(raw: Path, layout: dict, body_models: str | None) -> None:
     """Before any video: the layout's body model must be there (else every video would be rejected for it),
     or this is one line naming the file and how to give the folder."""
-    from ..geometry.body import ENV, FILES, model_dir
+    from ..geometry.body import ENV, FILES, model_dir, model_file
     kind = layout["body_model"]
     try:
         directory = model_dir(body_models, raw / layout["body_models"] if layout["body_models"] else None)
     except PrepareError:
         directory = None
-    path = directory / FILES[kind].format(gender="NEUTRAL") if directory is not None else None
+    path = model_file(directory, kind) if directory is not None else None
     if path is None or not path.is_file():
         raise PrepareError(path, f"the {kind.upper()} model file is needed for these fits and was not found: pass "
                                  f"--body-models DIR or set {ENV} (DIR/{FILES[kind].format(gender='NEUTRAL')})")

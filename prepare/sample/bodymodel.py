@@ -10,7 +10,6 @@ joints equal ``skeleton.forward`` for the same parameters.
 from __future__ import annotations
 
 import os
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -117,11 +116,12 @@ def build_smpl() -> dict[str, np.ndarray]:
 
 
 def write_smpl(directory: str | os.PathLike) -> Path:
-    """Write ``DIR/smpl/SMPL_NEUTRAL.pkl`` (a pickle of arrays, as smplx reads SMPL) and return its path."""
-    path = Path(directory) / "smpl" / "SMPL_NEUTRAL.pkl"
+    """Write ``DIR/smpl/SMPL_NEUTRAL.npz`` (the arrays of an SMPL model, compressed: its pose correctives are
+    zeros) and return its path."""
+    path = Path(directory) / "smpl" / "SMPL_NEUTRAL.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as f:
-        pickle.dump(build_smpl(), f, protocol=4)
+        np.savez_compressed(f, **build_smpl())
     return path
 
 
