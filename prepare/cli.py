@@ -1,7 +1,8 @@
 """The command line: one thin command per stage over the library.
 
-Exit codes: 0 success; 1 a domain error (one line naming the file and the problem); 2 bad usage; 130 Ctrl-C
-(one line, at any moment: as a shell reports SIGINT).
+Exit codes: 0 success; 1 a domain error (one line naming the file and the problem); 2 bad usage; 3 `status
+--exit-code`: `prepare run` would redo a stage; 130 Ctrl-C (one line, at any moment: as a shell reports SIGINT);
+141 the output's reader stopped reading (`| head`): nothing is said, as a shell reports SIGPIPE.
 """
 
 from __future__ import annotations
@@ -29,10 +30,18 @@ from .core.params import SettingError, split as split_setting, trainer_config
 from .pipeline import BY_NAME as STAGE_BY_NAME, StageInterrupted
 
 
-def _bad_setting(exc: SettingError):
+class BadSetting(click.ClickException):
     """A bad setting is bad usage: one line, exit 2."""
-    click.echo(f"Error: --set {exc}", err=True)
-    raise click.exceptions.Exit(2) from None
+
+    exit_code = 2
+
+
+def _bad_setting(exc: SettingError):
+    raise BadSetting(f"--set {exc}") from None
+
+
+PENDING = 3  # `status --exit-code`: `prepare run` would redo a stage (1 and 2 keep their meanings)
+BROKEN_PIPE = 141  # the reader of the output stopped reading (`| head`): 128 + SIGPIPE, as a shell reports it
 
 
 def _domain_errors(fn):
@@ -59,6 +68,9 @@ def _domain_errors(fn):
         except KeyboardInterrupt:  # outside a stage: before the stages began, after they ended, another command
             click.echo(interrupts.INTERRUPTED, err=True)
             raise click.exceptions.Exit(interrupts.STATUS) from None
+        except BrokenPipeError:  # the reader of stdout stopped (`| head`): quietly, as a shell reports SIGPIPE
+            sys.stdout = click.utils.PacifyFlushWrapper(sys.stdout)  # nothing left to flush at exit
+            raise click.exceptions.Exit(BROKEN_PIPE) from None
         except OSError as exc:  # a read-only or full WORK, a folder that cannot be read: the environment
             where = f"{exc.filename}: " if exc.filename else ""
             raise click.ClickException(f"{where}{exc.strerror or exc}") from None
@@ -117,6 +129,24 @@ dataset_option = click.option("--dataset", required=True, type=click.Choice(DATA
                               help="Which raw layout (manifests/<dataset>.toml).")
 raw_option = click.option("--raw", required=True, type=click.Path(exists=True, file_okay=False),
                           help="The raw dataset folder.")
+recorded_dataset_option = click.option("--dataset", type=click.Choice(DATASETS), default=None,
+                                       help="Which raw layout (manifests/<dataset>.toml) [default: the one WORK/index "
+                                            "recorded].")
+recorded_raw_option = click.option("--raw", type=click.Path(exists=True, file_okay=False), default=None,
+                                   help="The raw dataset folder [default: the one WORK/index recorded].")
+
+
+def _recorded(work: Path, dataset: str | None, raw: str | None, missing: str = "") -> tuple[str, str]:
+    """The dataset and RAW to run with, those WORK's index recorded where not given (saying so); a usage error
+    when neither gives one."""
+    from .pipeline import recorded
+    dataset, raw, said = recorded(work, dataset, raw)
+    if dataset is None or raw is None:
+        name = "--dataset" if dataset is None else "--raw"
+        raise click.UsageError(f"Missing option '{name}' ({work} has no complete index that records it{missing}).")
+    for line in said:
+        _say(line, always=line.startswith("warning:"))
+    return dataset, raw
 
 
 def _device(ctx, param, value):
@@ -124,7 +154,7 @@ def _device(ctx, param, value):
     try:
         return pick_device(value)
     except PrepareError as exc:
-        raise click.BadParameter(exc.problem.removeprefix("--device "), param_hint="--device") from None
+        raise click.BadParameter(exc.problem.removeprefix("--device "), ctx=ctx, param_hint="--device") from None
 
 
 def _trainer_settings(ctx, param, value):
@@ -138,17 +168,18 @@ def _trainer_settings(ctx, param, value):
 
 
 def _trainer_config(ctx, param, value):
-    """A trainer --config, checked first (an eager option), as the --set lines it stands for."""
-    if value is not None:
-        try:
-            _trainer_settings(ctx, param, trainer_config(value))
-        except PrepareError as exc:
-            raise click.ClickException(str(exc)) from None
+    """A trainer --config, checked first (an eager option): a bad value is the file's error (exit 1)."""
+    try:
+        trainer_config(value)
+    except PrepareError as exc:
+        raise click.ClickException(str(exc)) from None
     return value
 
 
 device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
                              callback=_device, help="auto: cuda when a CUDA device is available, else cpu.")
+unchecked_device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+                                       show_default=True, help="auto: cuda when a CUDA device is available, else cpu.")
 def shards_option(help: str = "A shards folder (with manifest.json), e.g. WORK/shards."):
     return click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
                         help=help)
@@ -217,7 +248,7 @@ stage_options = grouped("how", StageOptions, work_option, config_option, set_opt
 
 
 SECTIONS = (("Prepare a dataset (in pipeline order)", ("sample", "index", "extract", "filter", "shard", "report", "run")),
-            ("Look at and share what was prepared", ("inspect", "verify", "params", "recipe", "diff")),
+            ("Look at and share what was prepared", ("inspect", "verify", "params", "recipe", "diff", "export")),
             ("Train and evaluate", ("train", "generate", "train-recognizer", "evaluate", "paper")))
 
 
@@ -239,6 +270,18 @@ class Commands(click.Group):
                 if came() and code != interrupts.STATUS:  # not said yet
                     click.echo(interrupts.INTERRUPTED, err=True)
                     raise SystemExit(interrupts.STATUS)
+
+    def invoke(self, ctx):
+        """The command; under its --json, an error (its options' too) is also the one JSON object on stdout,
+        ``{"error": "..."}``, so that a script reading stdout learns why there is nothing else."""
+        given = list(ctx.args)  # the command's own arguments (its name aside)
+        try:
+            return super().invoke(ctx)
+        except click.ClickException as exc:
+            command = self.commands.get(ctx.invoked_subcommand or "")
+            if "--json" in given and command is not None and any(p.name == "as_json" for p in command.params):
+                click.echo(json.dumps({"error": exc.format_message()}, ensure_ascii=False))
+            raise
 
     def list_commands(self, ctx):
         listed = [name for _, names in SECTIONS for name in names if name in self.commands]
@@ -346,9 +389,9 @@ def _report(result, work):
     _warn_out_of_date(work)
 
 
-def _warn_out_of_date(work) -> None:
+def _warn_out_of_date(work, stopped: str | None = None) -> None:
     from .pipeline import out_of_date
-    if (line := out_of_date(work)) is not None:
+    if (line := out_of_date(work, stopped=stopped)) is not None:
         _say(f"warning: {line}", always=True)
 
 
@@ -381,13 +424,14 @@ def sample(dataset, out, videos, seconds, seed, profile, jobs):
 
 
 @main.command()
-@dataset_option
-@raw_option
+@recorded_dataset_option
+@recorded_raw_option
 @stage_options
 @_domain_errors
 def index(dataset, raw, how):
     """List every video with the inputs found, its rate, length and actions (WORK/index/videos.csv)."""
     from .pipeline import run as run_stage
+    dataset, raw = _recorded(how.work, dataset, raw)
     _report(run_stage(_context(how, raw=raw, stage="index"), "index", dataset, raw), how.work)
 
 
@@ -431,8 +475,10 @@ _stage_command("report", "Write the filtered-frame report: WORK/reports/index.ht
 
 @main.command()
 @click.option("--dataset", type=click.Choice(DATASETS), default=None,
-              help="Which raw layout (manifests/<dataset>.toml) [required, unless --recipe gives it].")
-@raw_option
+              help="Which raw layout (manifests/<dataset>.toml) [default: the one --recipe gives, else the one "
+                   "WORK/index recorded].")
+@click.option("--raw", type=click.Path(exists=True, file_okay=False), default=None,
+              help="The raw dataset folder [default: the one WORK/index recorded; with --recipe, required].")
 @stage_options
 @body_option
 @click.option("--until", type=click.Choice(list(STAGE_BY_NAME)), default="report", show_default=True,
@@ -445,51 +491,37 @@ _stage_command("report", "Write the filtered-frame report: WORK/reports/index.ht
 def run(dataset, raw, how, body_models, until, no_report, recipe):
     """Run every stage: index, extract, filter, shard, report.
 
-    Each stage does no work when its inputs and settings are unchanged.
+    Each stage does no work when its inputs and settings are unchanged. In a WORK made before, --dataset and
+    --raw default to those its index recorded.
     Example: prepare run --dataset charades --raw RAW --work WORK --jobs 4
     """
-    from .pipeline import recipe as recipes
     from .core.executor import default_jobs
-    from .pipeline import BY_NAME, run_all
-    wanted, work = None, how.work
-    if recipe is not None:
-        if how.config is not None:
-            raise click.UsageError("--recipe gives every setting; leave --config out")
-        wanted = recipes.read(recipe)
-        raised = recipes.raised_cap(wanted, how.overrides)
-        if raised:
-            raise PrepareError(recipe, raised)
-        dataset = dataset or wanted["dataset"]
-        if dataset != wanted["dataset"]:
-            raise click.UsageError(f"--dataset {dataset}: the recipe is of {wanted['dataset']}")
-        differs = recipes.check(wanted, raw, how.jobs or default_jobs())
-        if differs:
-            for line in differs:
-                click.echo(line, err=True)
-            raise click.ClickException(f"RAW differs from the recipe in {len(differs)} inputs (above); nothing was run")
-        how = dataclasses.replace(how, config=recipes.parameters(wanted))
-    elif dataset is None:
-        raise click.UsageError("Missing option '--dataset' (or give --recipe).")
-    try:
-        ctx = _context(how, body_models, raw)
-    except PrepareError as exc:  # a bad value among the recipe's settings: name the recipe
-        if recipe is None or exc.path is not None:
-            raise
-        raise PrepareError(recipe, f"parameters: {exc.problem}") from None
-    with _run_log(work):
-        results = run_all(ctx, dataset, raw, "shard" if no_report else until)
-        if results[-1].stage == "report":
-            # in this WORK (the manifest names the folder it was written in, which a copied WORK is not)
-            _say(f"report: {Path(work) / BY_NAME['report'].folder / Path(results[-1].manifest['index']).name}",
-                 always=True)
-        _warn_out_of_date(work)
-    if wanted is not None and results[-1].stage in ("shard", "report"):
-        differs = recipes.compare_shards(wanted, work)
-        for line in differs:
-            click.echo(line, err=True)
-        if differs:
-            raise click.ClickException(f"{len(differs)} shards differ from the recipe's (above)")
-        click.echo(f"the shards are byte-identical to the recipe's ({len(wanted['shards'])} shards)", err=True)
+    from .pipeline import recipe as recipes, run_all
+    until = "shard" if no_report else until
+
+    def context(settings=None):
+        return _context(how if settings is None else dataclasses.replace(how, config=settings), body_models, raw)
+
+    def stages(ctx, dataset):
+        with _run_log(how.work):
+            results = run_all(ctx, dataset, raw, until)
+            if results[-1].stage == "report":
+                # in this WORK (the manifest names the folder it was written in, which a copied WORK is not)
+                page = Path(results[-1].manifest["index"]).name
+                _say(f"report: {Path(how.work) / STAGE_BY_NAME['report'].folder / page}", always=True)
+            _warn_out_of_date(how.work, stopped=results[-1].stage)
+        return results
+
+    if recipe is None:
+        dataset, raw = _recorded(how.work, dataset, raw, missing="; or give --recipe")
+        stages(context(), dataset)
+        return
+    if how.config is not None:
+        raise click.UsageError("--recipe gives every setting; leave --config out")
+    if raw is None:
+        raise click.UsageError("Missing option '--raw' (the RAW to rebuild the recipe's dataset from).")
+    recipes.rebuild(recipe, raw, context, stages, dataset, how.overrides, how.jobs or default_jobs(),
+                    say=lambda line: click.echo(line, err=True))
 
 
 @main.command()
@@ -524,25 +556,32 @@ def recipe(work, out, jobs):
 @config_option
 @set_option
 @click.option("--json", "as_json", is_flag=True, help="One JSON object: each stage, whether it is up to date, why not.")
+@click.option("--exit-code", is_flag=True,
+              help=f"Exit {PENDING} when `prepare run` would redo a stage, 0 when WORK is up to date (1 and 2 keep "
+                   "their meanings: an error, bad usage).")
 @_domain_errors
-def status(work, dataset, raw, config, overrides, as_json):
+def status(work, dataset, raw, config, overrides, as_json, exit_code):
     """Say for each stage whether `prepare run` (with these settings) would redo it, and why; nothing runs.
 
-    Exits 0 either way. Example: prepare status --work build/sample --set filter.tau=1.5
+    Exits 0 either way, unless --exit-code (3: work pending), as `git diff --exit-code`.
+    Example: prepare status --work build/sample --set filter.tau=1.5
     """
-    from .core import manifest
-    from .pipeline import status as judge
-    held = manifest.read_manifest(Path(work) / "index") or {}
-    dataset, raw = dataset or held.get("dataset"), raw or held.get("raw")
+    from .pipeline import recorded, status as judge
+    dataset, raw, said = recorded(work, dataset, raw)
     if not dataset or not raw:
         raise click.UsageError(f"{work} holds no complete index: give --dataset and --raw")
+    for line in said:
+        if line.startswith("warning:"):
+            click.echo(line, err=True)
     found = judge(_context(StageOptions(work, config, overrides, None, None, False), keep=False), dataset, raw)
     if as_json:
         click.echo(json.dumps({"work": str(work), "dataset": dataset, "raw": str(raw), "stages": [
             {"stage": name, "up_to_date": reason is None, "why": reason} for name, reason in found]}, indent=2))
-        return
-    for name, reason in found:
-        click.echo(f"{name:<8} {'up to date' if reason is None else 'would run: ' + reason}")
+    else:
+        for name, reason in found:
+            click.echo(f"{name:<8} {'up to date' if reason is None else 'would run: ' + reason}")
+    if exit_code and any(reason is not None for _, reason in found):
+        raise click.exceptions.Exit(PENDING)
 
 
 @main.command()
@@ -557,11 +596,12 @@ def diff(first, second, as_json):
     when they differ. Example: prepare diff build/sample recipe.json
     """
     from .pipeline import recipe as recipes
-    lines = recipes.diff(recipes.load(first), recipes.load(second))
+    found = recipes.differences(recipes.load(first), recipes.load(second))
+    lines = [recipes.described(difference) for difference in found]
     if as_json:
-        click.echo(json.dumps({"first": str(first), "second": str(second), "same": not lines, "differences": lines},
-                              indent=2, ensure_ascii=False))
-        raise click.exceptions.Exit(1 if lines else 0)
+        click.echo(json.dumps({"first": str(first), "second": str(second), "same": not found, "differences": [
+            {**difference, "line": line} for difference, line in zip(found, lines)]}, indent=2, ensure_ascii=False))
+        raise click.exceptions.Exit(1 if found else 0)
     for line in lines:
         click.echo(line)
     if lines:
@@ -598,6 +638,8 @@ def params(stage, config, overrides, work, as_json):
                     for table, entries in load_trainer([*from_config, *overrides]).items()}
     else:
         from .core.params import resolve
+        from .pipeline import staged
+        staged(overrides)
         values, sources = resolve(tuple(STAGE_BY_NAME), overrides, config, work)
         resolved = {name: {key: (value, sources[name][key]) for key, value in values[name].items() if key != "version"}
                     for name in ([stage] if stage else list(STAGE_BY_NAME))}
@@ -651,7 +693,7 @@ def verify(shards, as_json):
 @click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", is_eager=True, callback=_trainer_settings,
               help="Override a model or training setting, e.g. --set model.latent_stats=average --set train.lr=1e-4 "
                    "(repeatable). On --resume: the settings to change on purpose.")
-@device_option
+@unchecked_device_option
 @grouped("start", _start,
          click.option("--resume", is_flag=True,
                       help="Continue from OUT/checkpoint.pt exactly where it stopped, with the run's own settings."),
@@ -667,6 +709,9 @@ def train(shards, out, model, steps, config, overrides, device, start):
     Example: prepare train --shards build/sample/shards --out build/runs/sample --steps 300
     """
     overrides = [*trainer_config(config), *overrides]  # each checked by its option, before torch loads
+    from .rtvae.runs import check_start
+    check_start(shards, out, start)  # a mistake is answered before torch loads
+    device = _device(click.get_current_context(), None, device)
     from .rtvae import train as trainer
     _warn_out_of_date(Path(shards).parent)
     try:
@@ -700,9 +745,9 @@ def train(shards, out, model, steps, config, overrides, device, start):
 def export(fmt, shards, out, body_models, val, no_mirror, jobs):
     """Write the shards as a text-to-motion dataset that other codebases train on.
 
-    Each sequence is resampled to 20 fps, its SMPL body joints turned Y up, cut into clips of 40-196 frames
-    at action boundaries, and given HumanML3D's 263 features, a caption naming its actions in order and a
-    line per action with its span. A rerun with the same shards does no work.
+    Each sequence is resampled to 20 fps, its SMPL body joints turned Y up, cut at action boundaries into clips
+    of 40-196 feature rows (41-197 frames), and given HumanML3D's 263 features, a caption naming its actions in
+    order and a line per action with its span. A rerun with the same shards does no work.
 
     Example: prepare export --format humanml3d --shards build/sample/shards --out build/humanml3d
     """

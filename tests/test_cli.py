@@ -342,8 +342,8 @@ def test_a_trainer_config_file_is_read_as_its_settings_and_set_wins_over_it(tmp_
               "'--config', sys.argv[3]])\nexcept SystemExit as exc:\n    print(exc.code, 'torch' in sys.modules)\n")
     done = subprocess.run([sys.executable, "-c", script, str(tmp_path), str(tmp_path / "run"), str(config)],
                           capture_output=True, text=True, check=True)
-    assert done.stdout.split() == ["2", "False"] and "model.d_modle: unknown setting; did you mean model.d_model?" \
-        in done.stderr
+    assert done.stdout.split() == ["1", "False"] and done.stderr.startswith(  # a bad file: its name, and exit 1
+        f"Error: {config}: model.d_modle: unknown setting; did you mean model.d_model?")
 
 
 def test_a_bad_trainer_setting_is_refused_before_torch_loads(tmp_path):

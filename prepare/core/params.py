@@ -307,15 +307,21 @@ def keep(work: Path, params: dict[str, dict]) -> list[str]:
 
 def trainer_config(path: Path | None) -> list[str]:
     """A trainer config file (TOML: ``[model]`` and ``[train]`` tables, as stages/train.toml) as the ``--set``
-    overrides it stands for, in its order; none without a file."""
+    overrides it stands for, in its order, each checked (a bad one is an error naming the file); none without a
+    file."""
     if path is None:
         return []
     data = read_toml(Path(path), "trainer config not found")
     strange = [t for t, entries in data.items() if t not in ("model", "train") or not isinstance(entries, dict)]
     if strange:
         raise PrepareError(path, f"[{strange[0]}]: a trainer config holds only [model] and [train] tables")
-    return [f"{table}.{key}={toml_value(value)}" for table, entries in data.items() for key, value in entries.items()
-            if key != "version"]
+    found = [f"{table}.{key}={toml_value(value)}" for table, entries in data.items() for key, value in entries.items()
+             if key != "version"]
+    try:  # a bad value in the file: the file's error (exit 1), not a --set (exit 2)
+        load_trainer(found)
+    except SettingError as exc:
+        raise PrepareError(path, str(exc)) from None
+    return found
 
 
 def toml_value(value) -> str:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import difflib
 import fcntl
 import functools
 import importlib
@@ -28,6 +29,7 @@ from typing import Callable
 
 from ..core import executor, manifest, params as settings
 from ..core.errors import PrepareError
+from ..core.layout import load as load_layout
 
 log = logging.getLogger("prepare")
 
@@ -54,7 +56,67 @@ BY_NAME = {s.name: s for s in STAGES}
 def parameters(overrides: tuple[str, ...] | list[str] = (), config=None, work: Path | None = None) -> dict[str, dict]:
     """Every stage's resolved parameters (stage files, the settings ``work`` keeps, a run's config file, --set),
     checked before any stage runs."""
+    staged(overrides)
     return settings.load(tuple(BY_NAME), overrides, config, work)
+
+
+def staged(overrides: tuple[str, ...] | list[str] = ()) -> None:
+    """A --set that names no stage (``tau=1.5``) is refused, with the settings that end in its name
+    (``filter.tau``), or else the closest ones."""
+    for text in overrides:
+        key = settings.split(text)[0]
+        if "." in key:
+            continue
+        names = [f"{stage}.{k}" for stage, values in settings.defaults(tuple(BY_NAME)).items() for k in values
+                 if k != "version"]
+        bare = {name.rpartition(".")[2] for name in names}
+        close = [n for n in names if n.endswith(f".{key}")] or \
+            [n for n in names if n.rpartition(".")[2] in difflib.get_close_matches(key, bare, n=3, cutoff=0.6)]
+        raise settings.SettingError(f"{key}: unknown stage {key!r} (a setting is STAGE.KEY"
+                                    + (f"); did you mean {' or '.join(close)}?" if close else
+                                       f"; stages: {', '.join(BY_NAME)})"))
+
+
+def same_dataset(layout: dict | None, held: str, asked: str) -> bool:
+    """Whether a WORK that holds the dataset ``held`` (indexed with ``layout``, as its index recorded it) is run as
+    ``asked``: the same name, or the same layout under another name (``sample`` extends ``charades`` and changes
+    nothing of it). A layout that extends another and changes where or how it reads its inputs (``wham``, whose
+    fits are WHAM's) is another dataset."""
+    if held == asked:
+        return True
+    try:
+        wanted = load_layout(asked).as_dict()
+    except PrepareError:
+        return False
+    return isinstance(layout, dict) and {k: v for k, v in layout.items() if k != "name"} == \
+        {k: v for k, v in wanted.items() if k != "name"}
+
+
+def recorded(work: str | os.PathLike, dataset: str | None = None,
+             raw: str | os.PathLike | None = None) -> tuple[str | None, str | None, list[str]]:
+    """The dataset and RAW a command in WORK runs with: those given, else those WORK's index recorded (None
+    where neither is known); and the lines to say: which were taken from the record, and a warning when a
+    given RAW is not the recorded one (the index then reads it again)."""
+    where = Path(work) / BY_NAME["index"].folder
+    try:
+        held = manifest.read_manifest(where) or {}
+    except OSError:  # no folder there to read (WORK or its index is a file): the stage says so when it runs
+        held = {}
+    taken = [f"--{name} {_shown(value)}" for name, value, given in
+             (("dataset", held.get("dataset"), dataset), ("raw", held.get("raw"), raw)) if given is None and value]
+    said = [f"using {' '.join(taken)}, as {where} recorded"] if taken else []
+    if raw is not None and held.get("raw") and Path(raw).resolve() != Path(held["raw"]):
+        said.append(f"warning: --raw {raw} is not the RAW that {where} recorded ({_shown(held['raw'])}): the index "
+                    f"reads {raw} again")
+    return dataset or held.get("dataset"), raw if raw is not None else held.get("raw"), said
+
+
+def _shown(path: str) -> str:
+    """A recorded absolute path as a message shows it: relative to the current folder when it lies inside it."""
+    try:
+        return str(Path(path).relative_to(Path.cwd())) if Path(path).is_absolute() else str(path)
+    except ValueError:
+        return str(path)
 
 
 @dataclass
@@ -231,7 +293,8 @@ def judge(ctx: Context, name: str, *args) -> Judged:
     upstream = ctx.upstream(stage.upstream) if stage.upstream else None
     step = Step(ctx, ctx.params[name], ctx.folder(name), upstream)
     held = manifest.read_manifest(step.out) if name == "index" and args else None
-    if held is not None and held.get("dataset") not in (None, args[0]):
+    if held is not None and held.get("dataset") is not None and not same_dataset(held.get("layout"), held["dataset"],
+                                                                                  args[0]):
         raise PrepareError(ctx.work, f"holds the {held['dataset']} dataset, not {args[0]}: give another --work "
                                      f"(one WORK folder per dataset run)")
     plan = module.plan(step, *args) if hasattr(module, "plan") else Plan([], functools.partial(module.work, step))
@@ -311,17 +374,22 @@ def outputs_changed(work: Path, stage: str, fingerprint: str, folder: Path, show
     return f"its outputs changed since it wrote them: {', '.join(differ[:shown])}{more}"
 
 
-def out_of_date(work: str | os.PathLike, until: str = STAGES[-1].name) -> str | None:
-    """One line when a stage's outputs (up to ``until``) no longer follow its upstream stage's (an earlier
-    stage was run alone since), naming the first such stage and the command that brings WORK up to date."""
+def out_of_date(work: str | os.PathLike, until: str = STAGES[-1].name, stopped: str | None = None) -> str | None:
+    """One line when a stage's outputs (up to ``until``) no longer follow its upstream stage's, naming the first
+    such stage, why (an earlier stage was run alone since, or ``stopped``: the run that just ended stopped
+    after that stage, before this one) and the command that brings WORK up to date."""
     work = Path(work)
-    for stage in STAGES[1:[s.name for s in STAGES].index(until) + 1]:
+    names = [s.name for s in STAGES]
+    for stage in STAGES[1:names.index(until) + 1]:
         mine = manifest.read_manifest(work / stage.folder)
         before = manifest.read_manifest(work / BY_NAME[stage.upstream].folder)
         if mine is not None and (before is None or mine.get("upstream") != before["fingerprint"]):
-            later = [s.name for s in STAGES[STAGES.index(stage):]]
+            later = ", ".join(f"`prepare {s.name}`" for s in STAGES[STAGES.index(stage):])
+            if stopped is not None and names.index(stage.name) > names.index(stopped):
+                return (f"{work / stage.folder} is out of date: this run stopped after {stopped}; `prepare run` "
+                        f"without --until or --no-report (or {later}) brings it up to date")
             return (f"{work / stage.folder} is out of date: `prepare {stage.upstream}` ran after it; "
-                    f"run `prepare run` (or {', '.join(f'`prepare {n}`' for n in later)}) to bring it up to date")
+                    f"run `prepare run` (or {later}) to bring it up to date")
     return None
 
 

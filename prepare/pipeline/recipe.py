@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 from pathlib import Path
+from typing import Callable
 
 from .. import __version__
 from ..core import executor, manifest
@@ -286,6 +287,41 @@ def _problem(recipe: dict) -> str | None:
     return None
 
 
+def rebuild(path: str | os.PathLike, raw: str | os.PathLike, context: Callable, run: Callable,
+            dataset: str | None = None, overrides=(), jobs: int = 1, say: Callable[[str], None] = print) -> list:
+    """Rebuild the dataset that the recipe at ``path`` describes, from ``raw``: the recipe read and checked (a size
+    cap it raises is refused unless the command line's --set ``overrides`` raise it too), RAW checked against its
+    fingerprints (each input that differs said, and nothing run), the stages run with its settings
+    (``context(settings)`` makes the run's context, ``run(ctx, dataset)`` runs the stages and returns their results),
+    then the shards compared with its sha256s. Returns the stages' results."""
+    recipe = read(path)
+    raised = raised_cap(recipe, overrides)
+    if raised:
+        raise PrepareError(path, raised)
+    if dataset not in (None, recipe["dataset"]):
+        raise PrepareError(path, f"a recipe of the {recipe['dataset']} dataset, not {dataset}: leave --dataset out")
+    differs = check(recipe, raw, jobs)
+    if differs:
+        for line in differs:
+            say(line)
+        raise PrepareError(None, f"RAW differs from the recipe in {len(differs)} inputs (above); nothing was run")
+    try:
+        ctx = context(parameters(recipe))
+    except PrepareError as exc:  # a bad value among the recipe's settings: name the recipe
+        if exc.path is not None:
+            raise
+        raise PrepareError(path, f"parameters: {exc.problem}") from None
+    results = run(ctx, recipe["dataset"])
+    if results[-1].stage in ("shard", "report"):
+        differs = compare_shards(recipe, ctx.work)
+        for line in differs:
+            say(line)
+        if differs:
+            raise PrepareError(None, f"{len(differs)} shards differ from the recipe's (above)")
+        say(f"the shards are byte-identical to the recipe's ({len(recipe['shards'])} shards)")
+    return results
+
+
 def compare_shards(recipe: dict, work: str | os.PathLike) -> list[str]:
     """Shards of a rebuild whose bytes differ from the recipe's, one line each."""
     built = {s["file"]: s["sha256"] for s in shard.contents(work)["shards"]}
@@ -294,37 +330,76 @@ def compare_shards(recipe: dict, work: str | os.PathLike) -> list[str]:
             for name in sorted(set(built) | set(wanted)) if built.get(name) != wanted.get(name)]
 
 
-def diff(a: dict, b: dict) -> list[str]:
-    """Where two builds (recipes, or recipes of WORK folders) differ: parameters, videos, frames kept per
-    reason, sequences, actions and shard bytes; one line each, none when they are the same."""
-    lines = []
+def differences(a: dict, b: dict) -> list[dict]:
+    """Where two builds (recipes, or recipes of WORK folders) differ, as fields: first the dataset, when they are
+    of two, then parameters, videos, frames kept per reason, sequences, actions and shard bytes; none when they
+    are the same. Each has its ``kind``, what it names (``name``, ``video``, ``reason``, ``start`` and ``end``
+    of a sequence's source frames, end excluded, ``file``), and either ``only_in`` ("first" or "second") or the
+    ``first`` and ``second`` values."""
+    found = []
+    if a["dataset"] != b["dataset"]:
+        la, lb = ({k: v for k, v in (x.get("layout") or {}).items() if k != "name"} for x in (a, b))
+        found.append({"kind": "dataset", "first": a["dataset"], "second": b["dataset"], "same_layout": la == lb})
     for stage in sorted(set(a["parameters"]) | set(b["parameters"])):
         pa, pb = a["parameters"].get(stage, {}), b["parameters"].get(stage, {})
-        lines += [f"parameter {stage}.{k}: {pa.get(k)!r} -> {pb.get(k)!r}" for k in sorted(set(pa) | set(pb))
-                  if pa.get(k) != pb.get(k)]
+        found += [{"kind": "parameter", "name": f"{stage}.{k}", "first": pa.get(k), "second": pb.get(k)}
+                  for k in sorted(set(pa) | set(pb)) if pa.get(k) != pb.get(k)]
     va, vb = {v["id"]: v for v in a["videos"]}, {v["id"]: v for v in b["videos"]}
-    lines += [f"video {v}: only in the first" for v in sorted(set(va) - set(vb))]
-    lines += [f"video {v}: only in the second" for v in sorted(set(vb) - set(va))]
-    for v in sorted(set(va) & set(vb)):
-        x, y = va[v], vb[v]
-        if (x["status"], x["kept"]) != (y["status"], y["kept"]):
-            lines.append(f"video {v}: {x['status']}, {x['kept']} kept -> {y['status']}, {y['kept']} kept")
+    found += [{"kind": "video", "video": v, "only_in": "first"} for v in sorted(set(va) - set(vb))]
+    found += [{"kind": "video", "video": v, "only_in": "second"} for v in sorted(set(vb) - set(va))]
+    found += [{"kind": "video", "video": v, "first": {"status": va[v]["status"], "kept": va[v]["kept"]},
+               "second": {"status": vb[v]["status"], "kept": vb[v]["kept"]}} for v in sorted(set(va) & set(vb))
+              if (va[v]["status"], va[v]["kept"]) != (vb[v]["status"], vb[v]["kept"])]
     ta, tb = a["totals"], b["totals"]
-    lines += [f"frames kept: {ta['frames_kept']} -> {tb['frames_kept']}"] if ta["frames_kept"] != tb["frames_kept"] else []
-    lines += [f"frames dropped as {r}: {ta['frames_dropped'].get(r, 0)} -> {tb['frames_dropped'].get(r, 0)}"
+    if ta["frames_kept"] != tb["frames_kept"]:
+        found.append({"kind": "frames_kept", "first": ta["frames_kept"], "second": tb["frames_kept"]})
+    found += [{"kind": "frames_dropped", "reason": r, "first": ta["frames_dropped"].get(r, 0),
+               "second": tb["frames_dropped"].get(r, 0)}
               for r in sorted(set(ta["frames_dropped"]) | set(tb["frames_dropped"]))
               if ta["frames_dropped"].get(r, 0) != tb["frames_dropped"].get(r, 0)]
     sa = {(s["video"], s["source_start"], s["source_end"]): s for s in a["sequences"]}
     sb = {(s["video"], s["source_start"], s["source_end"]): s for s in b["sequences"]}
-    lines += [f"sequence {k[0]} {reasons.span(k[1], k[2])}: only in the first" for k in sorted(set(sa) - set(sb))]
-    lines += [f"sequence {k[0]} {reasons.span(k[1], k[2])}: only in the second" for k in sorted(set(sb) - set(sa))]
-    lines += [f"sequence {k[0]} {reasons.span(k[1], k[2])}: actions differ" for k in sorted(set(sa) & set(sb))
+
+    def sequence(key, **more) -> dict:
+        return {"kind": "sequence", "video": key[0], "start": key[1], "end": key[2], **more}
+
+    found += [sequence(k, only_in="first") for k in sorted(set(sa) - set(sb))]
+    found += [sequence(k, only_in="second") for k in sorted(set(sb) - set(sa))]
+    found += [sequence(k, first=sa[k]["actions"], second=sb[k]["actions"]) for k in sorted(set(sa) & set(sb))
               if sa[k]["actions"] != sb[k]["actions"]]
     ha, hb = {s["file"]: s["sha256"] for s in a["shards"]}, {s["file"]: s["sha256"] for s in b["shards"]}
-    lines += [f"shard {f}: bytes differ" if f in ha and f in hb else
-              f"shard {f}: only in the {'first' if f in ha else 'second'}"
+    found += [{"kind": "shard", "file": f, "first": ha[f], "second": hb[f]} if f in ha and f in hb else
+              {"kind": "shard", "file": f, "only_in": "first" if f in ha else "second"}
               for f in sorted(set(ha) | set(hb)) if ha.get(f) != hb.get(f)]
-    return lines
+    return found
+
+
+def described(found: dict) -> str:
+    """One difference (``differences``) in one line."""
+    kind, only = found["kind"], found.get("only_in")
+    if kind == "dataset":
+        why = "the same layout under two names" if found["same_layout"] else "different datasets"
+        return f"dataset: {found['first']} -> {found['second']} ({why})"
+    if kind == "parameter":
+        return f"parameter {found['name']}: {found['first']!r} -> {found['second']!r}"
+    if kind == "video":
+        if only:
+            return f"video {found['video']}: only in the {only}"
+        x, y = found["first"], found["second"]
+        return f"video {found['video']}: {x['status']}, {x['kept']} kept -> {y['status']}, {y['kept']} kept"
+    if kind == "frames_kept":
+        return f"frames kept: {found['first']} -> {found['second']}"
+    if kind == "frames_dropped":
+        return f"frames dropped as {found['reason']}: {found['first']} -> {found['second']}"
+    if kind == "sequence":
+        return f"sequence {found['video']} {reasons.span(found['start'], found['end'])}: " + \
+            (f"only in the {only}" if only else "actions differ")
+    return f"shard {found['file']}: " + (f"only in the {only}" if only else "bytes differ")
+
+
+def diff(a: dict, b: dict) -> list[str]:
+    """Where two builds differ (``differences``), one line each, none when they are the same."""
+    return [described(found) for found in differences(a, b)]
 
 
 def load(path: str | os.PathLike) -> dict:

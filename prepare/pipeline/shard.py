@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+import os
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -26,7 +27,7 @@ from ..outputs import shards
 from ..core.errors import PrepareError
 from ..geometry.joints import POSE_SIZE
 from ..rules.quality import REASONS, FilterParams
-from . import Step, extract_file, index, plural, read_csv, selection, write_csv
+from . import BY_NAME, Step, extract_file, index, outputs_changed, plural, read_csv, selection, write_csv
 
 VERSION = 3
 PLACEMENT_S = 1.0  # a translation derived from weak cameras is smoothed over about this long (order 2)
@@ -229,7 +230,8 @@ def work(step: Step) -> tuple[dict, dict]:
     written = ctx.run(functools.partial(write_shard, how), jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
-        raise PrepareError(partial, f"writing a shard failed: {failed[0].message}")
+        message = failed[0].message.replace(os.path.join(partial, ""), os.path.join(out, ""))  # not the scratch's
+        raise PrepareError(out, f"writing a shard failed: {message}")
 
     motion = [m for info in written for m in info.pop("motion")]
     samples = [info.pop("sample") for info in written]
@@ -312,53 +314,75 @@ def notes(ctx, found: dict) -> list[str]:
 
 
 def verify(folder: str | Path) -> list[str]:
-    """Problems found re-hashing the shards against ``manifest.json`` and checking schema and accounting."""
-    folder = Path(folder).resolve()  # one generation throughout
+    """Problems found re-hashing the shards against ``manifest.json`` and checking schema and accounting, one line
+    each, naming the file as ``folder`` does (``WORK/shards/...``, not the generation it links to) and, in a WORK,
+    the command that writes a damaged shard again."""
+    given = Path(folder)
+    folder = given.resolve()  # one generation throughout
+
+    def shown(text) -> str:  # a path in the generation as a path in the folder given
+        return str(text).replace(os.path.join(folder, ""), os.path.join(given, ""))
+
     try:
         contents = manifest.read_json(folder / shards.MANIFEST)
     except FileNotFoundError:
-        return [f"{folder / shards.MANIFEST}: not found"]
-    problems = [f"{folder / shards.MANIFEST}: names the shard {str(s.get('file'))[:80]!r}: not a plain file name in "
+        return [f"{given / shards.MANIFEST}: not found"]
+    problems = [f"{given / shards.MANIFEST}: names the shard {str(s.get('file'))[:80]!r}: not a plain file name in "
                 f"its folder" for s in contents["shards"] if not shards.plain_shard_name(s.get("file"))]
     if problems:
         return problems
+    fix = _repair(given, contents)
     listed = {shard["file"] for shard in contents["shards"]}
-    problems += [f"{path}: a shard the manifest does not list" for path in sorted(folder.glob("*.h5"))
+    problems += [f"{given / path.name}: a shard the manifest does not list" for path in sorted(folder.glob("*.h5"))
                  if path.name not in listed]
     frames = sequences = 0
     for shard in contents["shards"]:
-        path = folder / shard["file"]
+        path, name = folder / shard["file"], given / shard["file"]
         if not path.exists():
-            problems.append(f"{path}: listed in the manifest but missing")
+            problems.append(f"{name}: listed in the manifest but missing{fix}")
             continue
         if manifest.sha256_file(path) != shard["sha256"]:
-            problems.append(f"{path}: sha256 differs from the manifest (the file changed or is damaged)")
+            problems.append(f"{name}: sha256 differs from the manifest (the file changed or is damaged){fix}")
             continue
         try:
             with shards.ShardReader(path) as reader:
                 n = int(reader.lengths.sum())
                 if len(reader) != shard["sequences"] or n != shard["frames"]:
-                    problems.append(f"{path}: holds {len(reader)} sequences / {n} frames, "
-                                    f"manifest says {shard['sequences']} / {shard['frames']}")
+                    problems.append(f"{name}: holds {len(reader)} sequences / {n} frames, "
+                                    f"manifest says {shard['sequences']} / {shard['frames']}{fix}")
                 for field, rows in reader.frame_rows().items():
                     if rows != n:
-                        problems.append(f"{path}: frames/{field} has {rows} rows, expected {n}")
-                problems += [f"{path}: {table} has {bad} rows that are not finite" for table, bad in
+                        problems.append(f"{name}: frames/{field} has {rows} rows, expected {n}{fix}")
+                problems += [f"{name}: {table} has {bad} rows that are not finite{fix}" for table, bad in
                              reader.not_finite().items()]
                 if n and (reader.starts != np.concatenate([[0], np.cumsum(reader.lengths)[:-1]])).any():
-                    problems.append(f"{path}: sequences/start does not tile /frames")
+                    problems.append(f"{name}: sequences/start does not tile /frames{fix}")
         except PrepareError as exc:
-            problems.append(str(exc))
+            problems.append(shown(exc) + fix)
             continue
         frames += shard["frames"]
         sequences += shard["sequences"]
     totals = contents["totals"]
     dropped = sum(totals["frames_dropped"].get(r, 0) for r in REASONS)
     if totals["frames_kept"] + dropped != totals["frames_in"]:
-        problems.append(f"{folder / shards.MANIFEST}: kept {totals['frames_kept']} + dropped {dropped} "
+        problems.append(f"{given / shards.MANIFEST}: kept {totals['frames_kept']} + dropped {dropped} "
                         f"!= frames in {totals['frames_in']}")
     written = totals.get("frames_written", totals["frames_kept"])  # they differ when resampled (shard.fps)
     if not problems and (frames != written or sequences != totals["sequences"]):
-        problems.append(f"{folder / shards.MANIFEST}: shards hold {frames} frames / {sequences} sequences, "
+        problems.append(f"{given / shards.MANIFEST}: shards hold {frames} frames / {sequences} sequences, "
                         f"totals say {written} / {totals['sequences']}")
     return problems
+
+
+def _repair(folder: Path, contents: dict) -> str:
+    """What writes a shard of ``folder`` again, when it is a WORK's shards: `prepare run`, which redoes the shard
+    stage when its outputs changed since it wrote them, else `prepare shard --force` (a file damaged in place
+    that kept its size and modification time); nothing outside a WORK."""
+    work, mine = folder.parent, BY_NAME["shard"].folder
+    found = manifest.read_manifest(work / mine)
+    if folder.name != mine or found is None or found.get("fingerprint") != contents.get("fingerprint") \
+            or manifest.read_manifest(work / BY_NAME["index"].folder) is None:
+        return ""
+    if outputs_changed(work, "shard", found["fingerprint"], work / mine):
+        return f"; `prepare run --work {work}` writes it again"
+    return f"; `prepare shard --work {work} --force` writes it again"

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import difflib
 import math
 from pathlib import Path
 
@@ -38,18 +39,23 @@ def dataset(work: str | Path) -> str:
     contents = shard.contents(work)
     t = contents["totals"]
     share = (lambda n: f"{n:>9,d}  {100 * n / t['frames_in']:5.1f} %") if t["frames_in"] else (lambda n: f"{n:>9,d}")
-    lines = [f"dataset {contents['dataset']}: {t['videos']} videos ({t['videos_rejected']} rejected), "
-             f"{t['sequences']} sequences, {t['actions']} actions in {len(contents['shards'])} shards",
-             f"  frames in  {t['frames_in']:>9,d}", f"  kept       {share(t['frames_kept'])}"]
+    lines = _warnings(work)  # first: the numbers that follow are of outputs no longer up to date
+    lines += [f"dataset {contents['dataset']}: {t['videos']} videos ({t['videos_rejected']} rejected), "
+              f"{t['sequences']} sequences, {t['actions']} actions in {len(contents['shards'])} shards",
+              f"  frames in  {t['frames_in']:>9,d}", f"  kept       {share(t['frames_kept'])}"]
     shown = [reason for reason in REASONS if t["frames_dropped"][reason]]
     lines += [f"  {reason:<13}{share(t['frames_dropped'][reason])}" for reason in shown]
     lines += _definitions(work, shown)
-    lines += [f"warning: {line}" for line in (out_of_date(work), edited(work)) if line is not None]
     lines.append(f"shards: {work / 'shards'}")
     page = report_stage.index_page(work)
     if page.exists():
         lines.append(f"report: {page}")
     return "\n".join(lines)
+
+
+def _warnings(work: Path) -> list[str]:
+    """What makes the numbers shown unlike those `prepare run` would make: a stage out of date, a table edited."""
+    return [f"warning: {line}" for line in (out_of_date(work), edited(work)) if line is not None]
 
 
 def dry_run(counts: dict, limits: dict) -> str:
@@ -90,9 +96,13 @@ def facts(work: str | Path, video_id: str | None = None) -> dict:
 def _account(work: Path, video_id: str) -> selection.Account:
     """A video's accounting (the filter's videos.csv)."""
     _need(work / "filter")
-    found = selection.accounts(work).get(video_id)
+    accounts = selection.accounts(work)
+    found = accounts.get(video_id)
     if found is None:
-        raise PrepareError(selection.table(work, "videos"), f"no video {video_id!r}")
+        score = {v: difflib.SequenceMatcher(None, video_id, v).ratio() for v in accounts}
+        close = sorted((v for v in accounts if score[v] >= 0.6), key=lambda v: (-score[v], v))[:3]
+        raise PrepareError(selection.table(work, "videos"), f"no video {video_id!r}"
+                           + (f"; did you mean {' or '.join(', '.join(close).rsplit(', ', 1))}?" if close else ""))
     return found
 
 
@@ -111,15 +121,17 @@ def video(work: str | Path, video_id: str, frames: bool = False) -> str:
     work = Path(work)
     account = _account(work, video_id)
     status = "" if account.status == "ok" else f" - {reasons.STATUS_TEXT.get(account.status, account.status)}"
-    lines = [f"video {video_id} ({account.split}): {account.frames} frames, {account.kept} kept{status}"
-             + (f": {account.message}" if status and account.message else "")]
-    lines += [f"warning: {line}" for line in (out_of_date(work), edited(work)) if line is not None]
+    lines = _warnings(work)
+    lines.append(f"video {video_id} ({account.split}): {account.frames} frames, {account.kept} kept{status}"
+                 + (f": {account.message}" if status and account.message else ""))
     shown = [reason for reason in REASONS if account.dropped[reason]]
     lines += [f"  {reason:<13}{account.dropped[reason]:>7,d}" for reason in shown]
     runs = _runs_of(work, video_id)
     lines.append(f"dropped runs ({len(runs)}):")
+    vary = "  (details vary: listed below)" if frames else "  (details vary: `--frames`)"
     lines += [f"  {r.frames}  {r.label}"
-              + (f"  {'frame ' + str(r.shown) + ': ' if r.varies else ''}{r.detail}" if r.detail else "") for r in runs]
+              + (f"  {'frame ' + str(r.shown) + ': ' if r.varies else ''}{r.detail}" if r.detail else "")
+              + (vary if r.varies else "") for r in runs]
     segments = [s for s in selection.kept_segments(work) if s.video == video_id]
     lines.append(f"segments ({len(segments)}):")
     lines += [f"  {s.name}  {reasons.span(s.start, s.end)}  "

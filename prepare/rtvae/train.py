@@ -38,11 +38,7 @@ from ..outputs.dataset import ShardFolder
 from .data import VALIDATION, MotionDataset, Selection, collate
 from .model import ModelConfig, build, to_steps
 
-CHECKPOINT = "checkpoint.pt"
-CONFIG = "config.json"
-LOG = "log.csv"
-LOCK = ".lock"  # held while a training writes the folder
-PLOT = "loss.png"
+from .runs import CHECKPOINT, CONFIG, LOCK, LOG, PLOT, check_start
 COLUMNS = ["step", "loss", "rc", "kl", "duration", "kl_weight", "lr", "steps_per_s", "val_rc", "val_kl", "active", "seconds"]
 
 
@@ -254,9 +250,8 @@ def train(shards: str | Path, out: str | Path, model: str | None = None, overrid
     out = Path(out)
     device = pick_device(device)
     resumed = None
+    check_start(shards, out, start)
     if start == "resume":
-        if not (out / CHECKPOINT).exists():
-            raise PrepareError(out / CHECKPOINT, "no checkpoint to resume from")
         state = read_checkpoint(out / CHECKPOINT)
         model_values, cfg, changes = resumed_configs(out / CHECKPOINT, state, model, list(overrides))
         resumed = (state, changes)
@@ -264,9 +259,7 @@ def train(shards: str | Path, out: str | Path, model: str | None = None, overrid
         model_values, cfg = configs(model, list(overrides))  # a bad setting fails before any work
     folder = ShardFolder(shards)  # shards that are not a shard set fail before the run folder is made
     with _held(out):
-        if start == "new" and (out / CHECKPOINT).exists():
-            raise PrepareError(out, "already holds a run (checkpoint.pt); --resume continues it, --force starts it "
-                                    "again from scratch (or give another --out)")
+        check_start(shards, out, start)  # again: another training may have begun in it meanwhile
         with torch_threads(cfg.threads):
             return _train(folder, out, model_values, cfg, device, resumed, say, progress)
 
