@@ -87,3 +87,14 @@ def test_the_settings_classes_default_to_the_stage_files():
 def test_the_known_datasets_are_the_layout_files():
     from prepare.core.layout import DATASETS, MANIFESTS
     assert set(DATASETS) == {p.name[:-len(".toml")] for p in MANIFESTS.iterdir() if p.name.endswith(".toml")}
+
+
+def test_core_imports_nothing_of_the_project_above_it():
+    """``core`` is what every part stands on: the checks of settings whose values another package knows are
+    registered by that package (``params.register``), not imported by core."""
+    climbing = []
+    for module, tree in _modules():
+        if module.startswith("core/"):
+            climbing += [f"{module}:{node.lineno}" for node in ast.walk(tree)
+                         if isinstance(node, ast.ImportFrom) and node.level >= 2]
+    assert not climbing, climbing

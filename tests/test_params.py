@@ -33,7 +33,8 @@ def test_overrides_are_typed():
     ("filter.min_length=0", "must be a number >= 1"), ("filter.excluded_joints=Nek", "names from Nose, Neck"),
     ("filter.min_confidence=1.5", "from 0 to 1"), ("extract.max_people=0", "extract.max_people=0: must be a number >= 1"),
     ("shard.shard_size_mb=-4", "must be a number > 0"), ("shard.compression=lzma", "one of none, blosc-lz4"),
-    ("report.overlays=true", "must be an integer"), ("filter.max_bad_joints=[1]", "must be an integer")])
+    ("report.overlays=true", "must be an integer"), ("filter.max_bad_joints=[1]", "must be an integer"),
+    ("filter.max_jerk=p101", "a dataset percentile such as p99")])
 def test_bad_overrides_name_the_setting_and_what_is_allowed(text, problem):
     with pytest.raises(params.SettingError, match=problem.replace("[", r"\[")):
         parameters([text])

@@ -18,10 +18,7 @@ from importlib import resources
 from typing import Callable
 
 from .errors import PrepareError
-from ..geometry.joints import BODY_25
 from .layout import read_toml
-from ..rules.scores import SCORES, is_threshold
-from ..outputs.shards import COMPRESSION
 
 STAGE_FILES = resources.files("prepare._stages")
 TRAINER = "train"  # stages/train.toml: tables [model] and [train], set as model.key or train.key
@@ -54,10 +51,10 @@ def names_from(choices: tuple[str, ...]) -> Rule:
 
 
 POSITIVE = Rule("a number > 0", lambda v: v > 0)
-THRESHOLD = Rule('"" (off), a number >= 0, or a dataset percentile such as p99', is_threshold)
 PROBABILITY = Rule("a number >= 0 and < 1", lambda v: 0 <= v < 1)
 
-# Checks beyond the type, by "table.name". A number must be finite wherever it appears.
+# Checks beyond the type, by "table.name". A number must be finite wherever it appears. A setting whose values
+# another package knows (joint names, motion scores, compressions) is checked by the rule it registers.
 RULES: dict[str, Rule] = {
     "index.max_length_mismatch_s": POSITIVE,
     "extract.match_min_confidence": between(0, 1),
@@ -71,13 +68,10 @@ RULES: dict[str, Rule] = {
     "filter.max_bad_joints": at_least(0),
     "filter.min_length": at_least(1),
     "filter.head_size_m": POSITIVE,
-    "filter.excluded_joints": names_from(BODY_25),
-    **{f"filter.max_{name}": THRESHOLD for name in SCORES},
     "report.overlays": at_least(0),
     "report.segment_overlays": at_least(0),
     "report.max_video_pages": at_least(0),
     "shard.shard_size_mb": POSITIVE,
-    "shard.compression": one_of(*COMPRESSION),
     "shard.fps": Rule("0 (each video's own rate) or a rate from 1 to 1000", lambda v: v == 0 or 1 <= v <= 1000),
     "shard.smooth": one_of("none", "savgol"),
     "shard.translation": one_of("camera", "none"),
@@ -139,6 +133,12 @@ RULES: dict[str, Rule] = {
     "train.threads": at_least(0),
     "train.holdout": between(0, 0.5),
 }
+
+
+def register(rules: dict[str, Rule]) -> None:
+    """Add the checks of settings whose vocabulary the calling package owns (``RULES``); the package that
+    runs the stages imports every such package, so that no stage setting goes unchecked."""
+    RULES.update(rules)
 
 
 def parse_value(text: str) -> object:

@@ -23,6 +23,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ..core import params as settings
 from ..core.errors import PrepareError
 from ..geometry.joints import BODY_25
 from ..core.manifest import write_bytes
@@ -54,6 +55,7 @@ SEQUENCE_FIELDS = {"name": str, "video": str, "start": np.int64, "length": np.in
 ACTION_FIELDS = {"sequence": np.int64, "label": np.int64, "start": np.int64, "end": np.int64}
 ACTION_SECONDS = ("start_seconds", "end_seconds")  # float64, NaN where the annotation's times are unknown
 COMPRESSION = ("none", "blosc-lz4", "zstd", "gzip")
+settings.register({"shard.compression": settings.one_of(*COMPRESSION)})
 # Per-frame motion scores (prepare.rules.scores), float32 at /frames/scores/<name>; NaN where unknown.
 
 

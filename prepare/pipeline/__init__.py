@@ -28,6 +28,8 @@ from pathlib import Path
 from typing import Callable
 
 from ..core import executor, manifest, params as settings
+from ..outputs import shards as _shards  # noqa: F401: these register the checks of their settings' values
+from ..rules import quality as _quality, scores as _scores  # noqa: F401
 from ..core.errors import PrepareError
 from ..core.layout import load as load_layout
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core import params as settings
 from ..geometry.joints import BODY_25
 from .segments import runs
 
@@ -125,3 +126,6 @@ def best_person(projected: np.ndarray, people: np.ndarray, count: np.ndarray, pi
     present = np.arange(people.shape[1])[None] < count[:, None]
     score = np.where(present & np.isfinite(score), score, np.inf)
     return np.argmin(score, axis=1)
+
+
+settings.register({"filter.excluded_joints": settings.names_from(BODY_25)})

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core import params as settings
 from ..geometry.joints import BODY_25, SMPL_JOINTS
 
 SCORES = ("acceleration", "jerk", "foot_skate", "joint_limits", "shape")
@@ -175,3 +176,7 @@ def rate_check(speeds: list[float], accelerations: list[float], limit: float = R
                         f"{np.exp(median):.3g}")
                 notes[i] = f"{notes[i]}; {text}" if notes[i] else text
     return notes
+
+
+THRESHOLD = settings.Rule('"" (off), a number >= 0, or a dataset percentile such as p99', is_threshold)
+settings.register({f"filter.max_{name}": THRESHOLD for name in SCORES})
