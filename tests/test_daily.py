@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 
 from prepare import cli
@@ -237,3 +238,17 @@ def test_a_recipe_rebuilds_in_one_library_call(charades_raw, charades_work, tmp_
                              lambda ctx, dataset: run_all(ctx, dataset, charades_raw, "shard"), say=said.append)
     assert [r.stage for r in results] == ["index", "extract", "filter", "shard"]
     assert said == ["the shards are byte-identical to the recipe's (2 shards)"]
+
+
+def test_training_errors_name_the_shards_as_given_not_their_generation(charades_work):
+    from prepare.core.errors import PrepareError
+    from prepare.outputs.dataset import ShardDataset
+    from prepare.rtvae.data import MotionDataset
+
+    shards = charades_work / "shards"
+    assert shards.resolve() != shards  # WORK/shards points to a generation folder
+    for make, problem in ((lambda: MotionDataset(shards, "val"), "the validation split is held out of train"),
+                          (lambda: ShardDataset(shards, "nope"), "no shards of split 'nope'")):
+        with pytest.raises(PrepareError, match=problem) as caught:
+            make()
+        assert str(caught.value).startswith(str(shards)) and ".shards." not in str(caught.value)

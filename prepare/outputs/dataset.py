@@ -76,9 +76,12 @@ class ShardFolder:
 
     def __init__(self, folder: str | os.PathLike):
         self.root = self._hold(Path(folder))
-        path = self.root / MANIFEST
+        self.shown = Path(folder)  # as given (WORK/shards, not the generation it resolves to): for messages
+        path = self.shown / MANIFEST
         try:
-            self.manifest = read_json(path)
+            self.manifest = read_json(self.root / MANIFEST)  # the generation held, whatever WORK/shards points to now
+        except PrepareError as exc:  # damaged: named as given
+            raise PrepareError(path, exc.problem) from None
         except (FileNotFoundError, NotADirectoryError):
             inner = self.root / "shards"
             if (inner / MANIFEST).is_file():  # a WORK folder given for its shards
@@ -151,7 +154,7 @@ class ShardDataset(Dataset):
         self._class_index = {code: c for c, code in enumerate(self.classes)}
         self.readers = self.folder.readers(split)
         if not self.readers:
-            raise PrepareError(self.folder.root / MANIFEST,
+            raise PrepareError(self.folder.shown / MANIFEST,
                                f"no shards of split {split!r} (splits: {', '.join(self.folder.splits) or 'none'})")
         self.index = [(r, j, start) for r, reader in enumerate(self.readers)
                       for j, length in enumerate(reader.lengths)

@@ -87,7 +87,7 @@ class MotionDataset(Dataset):
         self.mode, self.max_actions = mode, max_actions
         holdout = keep.holdout
         if split == VALIDATION and not holdout:
-            raise PrepareError(self.root, "the validation split is held out of train: give a holdout share above 0")
+            raise PrepareError(self.folder.shown, "the validation split is held out of train: give a holdout share above 0")
         self.readers = self.folder.readers("train" if split == VALIDATION else split)
         codes = self._subset(list(keep.classes), keep.top_classes)
         self.index, self.actions = [], []
@@ -100,7 +100,7 @@ class MotionDataset(Dataset):
                     self.index.append((r, i))
                     self.actions.append(kept)
         if not self.index:
-            raise PrepareError(self.root, f"no {split} sequence with an action (of the kept classes) in these shards")
+            raise PrepareError(self.folder.shown, f"no {split} sequence with an action (of the kept classes) in these shards")
         self.pose_dim = self.readers[0][0].pose.shape[1]
         self.fps, self.mixed_rates = one_rate([self.readers[r].rates[i] for r, i in self.index])
         self.labels = [[self.classes.index(a[0]) for a in actions] for actions in self.actions]
@@ -127,7 +127,7 @@ class MotionDataset(Dataset):
             return None
         unknown = [c for c in codes if c not in self.classes]
         if unknown:
-            raise PrepareError(self.root, f"classes: unknown code {', '.join(unknown)}")
+            raise PrepareError(self.folder.shown, f"classes: unknown code {', '.join(unknown)}")
         if top:  # the N most frequent action classes of the training split (ties by code)
             counts = Counter(a[0] for reader in self.folder.readers("train") for actions in reader.actions
                              for a in actions)
