@@ -349,18 +349,42 @@ def positions(features: np.ndarray) -> np.ndarray:
     return np.concatenate([root[:, None], joints], axis=1).astype(np.float32)
 
 
+class Moments:
+    """Each feature's count, mean and sum of squared deviations over rows added a block at a time (blocks
+    merged as Chan et al. merge them), so that statistics over a whole dataset need one block in memory."""
+
+    def __init__(self) -> None:
+        self.count, self.mean, self.squares = 0, np.zeros(FEATURES), np.zeros(FEATURES)
+
+    def add(self, features: np.ndarray) -> None:
+        """Add the rows of one (N, 263) array (finite, or a ValueError)."""
+        rows = _rows(features)
+        mean = rows.mean(axis=0)
+        total, delta = self.count + len(rows), mean - self.mean
+        self.squares += ((rows - mean) ** 2).sum(axis=0) + delta ** 2 * self.count * len(rows) / total
+        self.mean += delta * len(rows) / total
+        self.count = total
+
+    def mean_std(self) -> tuple[np.ndarray, np.ndarray]:
+        """See ``mean_std``."""
+        if not self.count:
+            raise ValueError("HumanML3D mean_std needs at least one feature array")
+        std = np.sqrt(self.squares / self.count)
+        for part in GROUPS.values():
+            std[part] = std[part].mean()
+        return self.mean.astype(np.float32), std.astype(np.float32)
+
+
 def mean_std(arrays: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """(263,) mean and (263,) std float32 of all rows of ``arrays`` (each (N, 263)), as HumanML3D's
     ``cal_mean_variance``: the population std, then within each of ``GROUPS`` replaced by its mean over
     the group (divided by 1: the reference scales no group). A group that never varies gets std 0. Arrays
-    that are not finite are refused (the reference leaves such files out)."""
-    if len(arrays) == 0:
-        raise ValueError("HumanML3D mean_std needs at least one feature array")
-    data = np.concatenate([_rows(a) for a in arrays], axis=0)
-    mean, std = data.mean(axis=0), data.std(axis=0)
-    for part in GROUPS.values():
-        std[part] = std[part].mean()
-    return mean.astype(np.float32), std.astype(np.float32)
+    that are not finite are refused (the reference leaves such files out). ``Moments`` does the same a
+    block at a time."""
+    moments = Moments()
+    for array in arrays:
+        moments.add(array)
+    return moments.mean_std()
 
 
 def mirror(positions: np.ndarray) -> np.ndarray:

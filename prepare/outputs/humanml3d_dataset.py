@@ -284,7 +284,8 @@ def _model(models: Path | None, body_model: str):
 def clip_files(job: tuple[Path, str, int, str], models: Path | None, body_model: str, settings: Settings):
     """One shard sequence (``job``: the shard's path, its file name, the sequence's index, the split it goes
     to) made into its clips, each with its files' arrays [(prefix, joints, features, positions)] (a mirrored
-    copy's prefix is "M"); what of it was dropped; its frames. In a worker process, or here."""
+    copy's prefix is "M"); what of it was dropped; its frames, and its frames at 20 fps. In a worker process, or
+    here."""
     path, file, index, split = job
     sequence = _reader(path)[index]
     clips, dropped = sequence_clips(sequence, split, file, _model(models, body_model), settings)
@@ -296,7 +297,18 @@ def clip_files(job: tuple[Path, str, int, str], models: Path | None, body_model:
             vecs = humanml3d.features(joints, settings.contact_threshold)
             files.append((prefix, joints, vecs, humanml3d.positions(vecs)))
         made.append((clip, files))
-    return made, dropped, len(sequence)
+    return made, dropped, len(sequence), len(_at_20_fps(sequence)[0])
+
+
+def _write_clip(folder: Path, name: str, clip: Clip, files: list, lines: list[str]) -> None:
+    """A clip's files and its mirror's (``clip_files``) under the export ``folder``, with its texts ``lines``
+    (left and right swapped for the mirror)."""
+    for prefix, joints, vecs, recovered in files:
+        _save(folder / "joints" / f"{prefix}{name}.npy", joints)
+        _save(folder / "new_joint_vecs" / f"{prefix}{name}.npy", vecs)
+        _save(folder / "new_joints" / f"{prefix}{name}.npy", recovered)
+        shown = [mirrored_text(line) for line in lines] if prefix else lines
+        (folder / "texts" / f"{prefix}{name}.txt").write_text("\n".join(shown) + "\n", encoding="utf-8")
 
 
 def export(shards: str | Path, out: str | Path, body_models=None, settings: Settings = Settings(),
@@ -338,38 +350,37 @@ def export(shards: str | Path, out: str | Path, body_models=None, settings: Sett
         (partial / sub).mkdir(parents=True)
     items = []
     for entry in folder.manifest["shards"]:
-        reader = ShardReader(folder.root / entry["file"])
-        for index, video in enumerate(reader.videos):
+        for index, video in enumerate(_reader(folder.root / entry["file"]).videos):
             split = "val" if entry["split"] == "train" and held_out(video, settings.val) else entry["split"]
             items.append((folder.root / entry["file"], entry["file"], index, split))
     work = functools.partial(clip_files, models=models if found else None, body_model=body_model, settings=settings)
     rows, dropped, lists = [], [], {s: [] for s in SPLITS}
-    train_features, all_features, frames_in, number = [], [], 0, 0
-    for result in executor.imap(work, items, jobs, "export"):
-        if isinstance(result, executor.Failure):  # a shard that cannot be read: as a stage's reader says it
-            raise PrepareError(shards, result.message)
-        made, lost, frames = result
-        frames_in, dropped = frames_in + frames, dropped + lost
-        for clip, files in made:
-            name = f"{number:06d}"
-            number += 1
-            for prefix, joints, vecs, recovered in files:
-                _save(partial / "joints" / f"{prefix}{name}.npy", joints)
-                _save(partial / "new_joint_vecs" / f"{prefix}{name}.npy", vecs)
-                _save(partial / "new_joints" / f"{prefix}{name}.npy", recovered)
-                lines = text_lines(clip.actions, len(vecs), names, nlp)
-                lines = [mirrored_text(x) for x in lines] if prefix else lines
-                (partial / "texts" / f"{prefix}{name}.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
-                lists[clip.split].append(prefix + name)
-                (train_features if clip.split == "train" else all_features).append(vecs)
-            rows.append([name, clip.split, clip.shard, clip.sequence, clip.video, clip.first, clip.last,
-                         clip.start, clip.stop, len(clip.joints), " ".join(f"{c}:{a}-{b}" for c, a, b in clip.actions)])
+    train, every = humanml3d.Moments(), humanml3d.Moments()  # the statistics, a clip at a time
+    frames_in, frames_20fps, number = 0, 0, 0
+    try:
+        for result in executor.imap(work, items, jobs, "export"):
+            if isinstance(result, executor.Failure):  # a shard that cannot be read: as a stage's reader says it
+                raise PrepareError(shards, result.message)
+            made, lost, frames, resampled = result
+            frames_in, frames_20fps, dropped = frames_in + frames, frames_20fps + resampled, dropped + lost
+            for clip, files in made:
+                name = f"{number:06d}"
+                number += 1
+                _write_clip(partial, name, clip, files, text_lines(clip.actions, len(files[0][2]), names, nlp))
+                for prefix, _, vecs, _ in files:
+                    lists[clip.split].append(prefix + name)
+                    for moments in (every, train) if clip.split == "train" else (every,):
+                        moments.add(vecs)
+                rows.append([name, clip.split, clip.shard, clip.sequence, clip.video, clip.first, clip.last,
+                             clip.start, clip.stop, len(clip.joints), " ".join(f"{c}:{a}-{b}" for c, a, b in clip.actions)])
+    finally:
+        _reader.cache_clear()  # no shard stays open in this process after the export
     sequences = len(items)
     if not rows:
         shutil.rmtree(partial)
         raise PrepareError(shards, f"no clip of at least {settings.least_rows} rows at 20 fps with an action: "
                                    "nothing to export")
-    mean, std = humanml3d.mean_std(train_features or all_features)
+    mean, std = (train if train.count else every).mean_std()
     constant = [name for name, part in humanml3d.GROUPS.items() if not std[part].any()]
     if constant:
         say(f"warning: Std.npy is 0 for {', '.join(constant)} (it never varies in these clips): loaders divide by it")
@@ -388,12 +399,12 @@ def export(shards: str | Path, out: str | Path, body_models=None, settings: Sett
         "schema": SCHEMA, "version": VERSION, "format": "humanml3d", "fingerprint": made_from,
         "shards": inputs, "settings": asdict(settings), "fps": humanml3d.FPS, "joints_from": body,
         "tokens": "spaCy en_core_web_sm" if nlp is not None else NO_TOKENS,
-        "statistics": ("Mean.npy, Std.npy over the train split's clips, mirrors included" if train_features else
+        "statistics": ("Mean.npy, Std.npy over the train split's clips, mirrors included" if train.count else
                        "Mean.npy, Std.npy over every clip: the train split has none"),
         "val": f"{settings.val:g} of the train videos (a stable hash of the video id, as train.holdout)",
         "counts": {"sequences": sequences, "clips": len(rows), "files": sum(len(v) for v in lists.values()),
                    **{s: len(v) for s, v in lists.items()}, "frames_in": frames_in,
-                   "frames_20fps": sum(r[9] for r in rows) + sum(d["frames"] for d in dropped),
+                   "frames_20fps": frames_20fps,
                    "frames_in_clips": sum(r[9] for r in rows), "frames_dropped": sum(d["frames"] for d in dropped)},
         "dropped": dropped,
     }
