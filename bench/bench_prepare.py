@@ -129,11 +129,12 @@ def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
             run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
             timings[stage.name] = time.perf_counter() - t
     timings["run"] = sum(timings[s] for s in PREPARATION)
-    from prepare.outputs import humanml3d_dataset
+    if jobs == 1 and not scheduler and not cold:  # the export's figure is the warm one-process run's
+        from prepare.outputs import humanml3d_dataset
 
-    t = time.perf_counter()
-    humanml3d_dataset.export(Path(work) / "shards", Path(work) / "humanml3d", say=lambda _: None)
-    timings["export"] = time.perf_counter() - t
+        t = time.perf_counter()
+        humanml3d_dataset.export(Path(work) / "shards", Path(work) / "humanml3d", say=lambda _: None)
+        timings["export"] = time.perf_counter() - t
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
     shard_bytes = sum(p.stat().st_size for p in (Path(work) / "shards").glob("*.h5"))
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)

@@ -176,10 +176,10 @@ def _trainer_config(ctx, param, value):
     return value
 
 
-device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
-                             callback=_device, help="auto: cuda when a CUDA device is available, else cpu.")
-unchecked_device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-                                       show_default=True, help="auto: cuda when a CUDA device is available, else cpu.")
+_DEVICE = {"type": click.Choice(["auto", "cpu", "cuda"]), "default": "auto", "show_default": True,
+           "help": "auto: cuda when a CUDA device is available, else cpu."}
+device_option = click.option("--device", callback=_device, **_DEVICE)
+unchecked_device_option = click.option("--device", **_DEVICE)  # resolved by the command, after its checks
 def shards_option(help: str = "A shards folder (with manifest.json), e.g. WORK/shards."):
     return click.option("--shards", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
                         help=help)
