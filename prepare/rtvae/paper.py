@@ -35,8 +35,8 @@ half-width of its Student-t 95 % interval over the seeds' means (ddof 1; the spr
 and in brackets the mean over the seeds of the repetitions' own interval (what generating again adds).
 An ordering is decided on the paired differences, seed by seed, with their own t interval (``paired``,
 ``decide``): "not distinguishable" when it covers 0; a claim of parity holds only when that interval lies
-inside +- ``ON_PAR`` points (``decide_on_par``), not merely when it covers 0. ``seeds`` trains the main models (``MAIN``),
-``ablation_seeds`` every other. ``table*-values.csv`` and ``results.json`` keep every seed's and
+inside +- ``ON_PAR`` points (``decide_on_par``), not merely when it covers 0. ``seeds`` trains the main
+models (``MAIN``), ``ablation_seeds`` every other. ``table*-values.csv`` and ``results.json`` keep every seed's and
 repetition's figures. ``sweep`` (``prepare paper --sweep``) chooses the main models' lr and KL weight on
 a validation split held out of train.
 """
@@ -397,9 +397,9 @@ ON_PAR = 5.0  # points: two models are on par when the paired interval lies insi
 
 def decide_on_par(difference: tuple[float, float, int] | None, margin: float = ON_PAR) -> str:
     """An equivalence claim, decided on the paired interval against +- ``margin`` (the 95 % interval inside
-    the margin: two one-sided tests at 2.5 % each): "on par" inside it, "apart" wholly outside it, else "not resolved" (the interval
-    is wider than what it would need to show either), or "missing". A difference that is merely not
-    resolved is not evidence of parity."""
+    the margin: two one-sided tests at 2.5 % each): "on par" inside it, "apart" wholly outside it, else "not
+    resolved" (the interval is wider than what it would need to show either), or "missing". A difference
+    that is merely not resolved is not evidence of parity."""
     if difference is None:
         return "missing"
     mean, interval, _ = difference
