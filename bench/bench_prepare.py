@@ -114,7 +114,7 @@ def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
 
     for stage in STAGES:  # imports are not the stages' work
         stage.load()
-    ctx = Context(Path(work), parameters(), jobs)
+    ctx = Context(Path(work), parameters(), jobs, handoff={})  # as `prepare run`: extract hands the filter its rows
     timings = {}
     with executor.backend(scheduler or None, jobs, [work, raw]) as cluster:
         ctx.backend = cluster

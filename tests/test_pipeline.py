@@ -20,7 +20,7 @@ from prepare.core import manifest
 from prepare.rules import quality
 from prepare.outputs import shards
 from prepare.core.errors import PrepareError
-from prepare.pipeline import run, run_all, selection, shard
+from prepare.pipeline import extract, extract_file, run, run_all, selection, shard
 from prepare.outputs.shards import ShardReader
 
 from conftest import make_context, official_csv
@@ -201,6 +201,67 @@ def test_retuning_tau_reruns_filter_not_extract_and_says_why(charades_work, tmp_
     assert manifest.read_manifest(work / "filter")["parameters"]["tau"] == 3.5
     drift = sum(r == "deviation" for r in reasons(work, "S0001").values())
     assert drift < sum(r == "deviation" for r in reasons(charades_work, "S0001").values())
+
+
+@pytest.mark.parametrize("thresholds", [[], ["filter.max_jerk=p99"]])
+def test_prepare_run_judges_each_video_as_it_is_extracted_and_writes_what_the_stages_alone_write(
+        thresholds, charades_raw, tmp_path, monkeypatch):
+    """The fused path: in a whole run the filter reads no extract file again (unless a threshold is a dataset
+    percentile, which needs every video first), and every table is the one the filter alone writes."""
+    alone = tmp_path / "alone"
+    run(make_context(alone, thresholds), "index", "charades", charades_raw)
+    for stage in ("extract", "filter", "shard"):
+        run(make_context(alone, thresholds), stage)
+    opened = []
+    reading = selection.filter_video
+    monkeypatch.setattr(selection, "filter_video", lambda *args: opened.append(args[-1]["id"]) or reading(*args))
+    fused = tmp_path / "fused"
+    run_all(make_context(fused, thresholds), "charades", charades_raw, "shard")
+    assert len(opened) == (0 if not thresholds else len(selection.accounts(fused)) - 1)  # one video is rejected
+    for name in ("selection", "frames", "videos", "actions_dropped"):
+        assert selection.table(fused, name).read_bytes() == selection.table(alone, name).read_bytes(), name
+    assert {p.name: p.read_bytes() for p in (fused / "shards").glob("*.h5")} == \
+        {p.name: p.read_bytes() for p in (alone / "shards").glob("*.h5")}
+
+
+def test_rows_judged_otherwise_or_from_another_extract_file_are_not_taken(charades_raw, tmp_path, monkeypatch):
+    """The filter takes the rows extract handed it only where it would judge the same way, for the extract file
+    that extract's manifest names; it judges the others again, from their files."""
+    opened = []
+    reading = selection.filter_video
+    monkeypatch.setattr(selection, "filter_video", lambda *args: opened.append(args[-1]["id"]) or reading(*args))
+    ctx = dataclasses.replace(make_context(tmp_path / "work"), handoff={})
+    run(ctx, "index", "charades", charades_raw)
+    run(ctx, "extract")
+    handed = ctx.handoff[selection.HANDOFF]["videos"]
+    handed["S0001"] = ("0" * 64, handed["S0001"][1])  # judged from another file than the one recorded
+    run(ctx, "filter")
+    assert opened == ["S0001"] and selection.HANDOFF not in ctx.handoff
+    ctx = dataclasses.replace(make_context(tmp_path / "work", ["filter.tau=2"], force=True), handoff={})
+    run(ctx, "extract")
+    ctx.params = {**ctx.params, "filter": {**ctx.params["filter"], "tau": 3.0}}  # the filter judges otherwise
+    opened.clear()
+    run(ctx, "filter")
+    assert len(opened) == len(handed)
+
+
+def test_an_extract_file_is_written_byte_for_byte_as_h5py_writes_it(tmp_path):
+    """extract_file.write's low-level calls make the bytes that h5py's create_dataset and attrs make."""
+    rng = np.random.default_rng(3)
+    data = {"keypoints": rng.normal(size=(40, 25, 3)).astype(np.float32), "status": rng.integers(0, 4, 40, np.uint8),
+            "person": rng.integers(-1, 3, 40).astype(np.int16), "why_start": np.array([0, 7, 30]),
+            "why": np.array(["", "openpose/S0001/S0001_000000000007_keypoints.json: not valid JSON (é)", "bad fit"],
+                            dtype=object), "empty": np.zeros((0, 10), np.float32)}
+    attrs = {"video": "S0001", "fps": 29.97002997002997, "frames": 40, "problems": json.dumps(["x ü"]), "note": ""}
+    with manifest.HDF5File(tmp_path / "h5py.h5", track_order=False) as f:
+        for key, value in data.items():
+            f.create_dataset(key, data=value, dtype=h5py.string_dtype() if value.dtype == object else None,
+                             track_times=False)
+        f.attrs.update(attrs)
+    extract_file.write(tmp_path / "ours.h5", data, attrs)
+    assert (tmp_path / "ours.h5").read_bytes() == (tmp_path / "h5py.h5").read_bytes()
+    with h5py.File(tmp_path / "ours.h5") as f:
+        assert f["why"].asstr()[:].tolist() == data["why"].tolist() and dict(f.attrs) == attrs
 
 
 class RunsACommand:

@@ -249,8 +249,11 @@ def _contents(names: list[str], directory: int, max_bytes: int):
 def _read(name: str, directory: int, max_bytes: int, block: int = 1 << 16) -> bytes:
     """A whole small file, opened relative to an open folder (no path joins, one read as a rule).
 
-    Only a regular file is read (not a FIFO, which would block, a device or a symbolic link), and only
-    up to ``max_bytes``.
+    A symbolic link is refused; so is what is not a regular file (a FIFO, which would block, or a device)
+    and a file over ``max_bytes``, both told by ``fstat``. A read that returns part of a block is a small
+    file's whole (an open that does not block gives a FIFO's nothing or what its writer wrote, a device a
+    full block), so ``fstat`` is asked only when a read returns nothing or a full block, as it rarely does
+    for a keypoint file: one system call fewer a frame.
     """
     try:
         fd = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=directory)
@@ -259,13 +262,18 @@ def _read(name: str, directory: int, max_bytes: int, block: int = 1 << 16) -> by
             raise PrepareError(name, "is a symbolic link; keypoint files must be regular files") from None
         raise
     try:
+        try:
+            data = os.read(fd, block)
+        except BlockingIOError:  # a FIFO with a writer that wrote nothing yet
+            data = b""
+        if 0 < len(data) < block and len(data) <= max_bytes:
+            return data
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
             raise PrepareError(name, "not a regular file")
         if info.st_size > max_bytes:
             raise PrepareError(name, f"{info.st_size:,} bytes, more than the {max_bytes:,} a keypoint file may have "
                                      "(extract.max_keypoint_file_mb)")
-        data = os.read(fd, block)
         if len(data) == block:  # rare: files with faces and hands can be larger
             parts = [data]
             while chunk := os.read(fd, block):

@@ -133,6 +133,7 @@ class Context:
     say: Callable[[str], None] = field(default=lambda message: log.info(message))
     scheduler: str | None = None  # where per-video work runs: None (a process pool), "local" or a Dask address
     backend: executor.Backend | None = None  # the pool or cluster that runs it (None: each stage starts a pool)
+    handoff: dict | None = None  # what a stage hands the next within one `prepare run` (None: nothing is handed)
 
     def run(self, fn: Callable, items, label: str, here: bool = False) -> list:
         """``[fn(item) ...]`` on this run's backend, in ``jobs`` processes (``executor.run``)."""
@@ -422,7 +423,8 @@ def stale_because(found: dict | None, version: int, params: dict) -> str:
 
 def run_all(ctx: Context, dataset: str, raw: str | os.PathLike, until: str = STAGES[-1].name) -> list[StageResult]:
     """Every stage in order up to ``until``, each saying what it did, on one backend for all: ``ctx.backend``,
-    or one opened for the run (``ctx.scheduler``)."""
+    or one opened for the run (``ctx.scheduler``); extract hands the filter what it judged (``ctx.handoff``)."""
+    ctx = dataclasses.replace(ctx, handoff={})
     with locked(ctx.work), contextlib.ExitStack() as stack:
         if ctx.backend is None:
             shared = ctx.shared_folders(raw) if ctx.scheduler else ()

@@ -21,7 +21,7 @@ from ..core.errors import PrepareError
 from ..formats import kinds
 from ..geometry.joints import NUM_BODY_25
 from ..core.layout import relative, within
-from . import Plan, Step, extract_file, index, plural
+from . import Plan, Step, extract_file, index, plural, selection
 
 log = logging.getLogger(__name__)
 
@@ -76,9 +76,10 @@ def _why_runs(raw, why: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, body_models, reuse: bool,
-                  row: dict) -> dict:
+                  judging, row: dict) -> dict:
     """Extract one video into ``out/<id>.h5`` unless ``reuse`` and a sound file with the same fingerprint is there
-    (the fingerprint sees the inputs' sizes and mtimes: ``--force`` reads them all again)."""
+    (the fingerprint sees the inputs' sizes and mtimes: ``--force`` reads them all again); with ``judging``
+    (``selection.Judging``), the filter's rows of a video extracted here are made from its data, as ``judged``."""
     target = within(out, f"{row['id']}.h5")
     fingerprint = manifest.digest(VERSION, params, row["fingerprint"])[:20]
     if reuse and target.exists() and (done := extract_file.reusable(target, fingerprint)) is not None:
@@ -99,7 +100,15 @@ def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, b
                  problems=json.dumps(problems), content=extract_file.content(data), projection=json.dumps(projection))
     if note:  # only where there is one: the files of pixel keypoints are as before
         attrs["keypoints_note"] = note
-    return extract_file.summary(attrs, data["status"], target, extract_file.write(target, data, attrs))
+    done = extract_file.summary(attrs, data["status"], target, extract_file.write(target, data, attrs))
+    if judging is not None:
+        found = selection.Extracted(data["keypoints"], data["projected"], data["pixels_per_metre"], data["status"],
+                                    extract_file.why_per_frame(data["why_start"], data["why"], attrs["frames"]),
+                                    attrs["fps"], attrs["frames"],
+                                    {name: data[f"score_{name}"] for name in judging.limits.values},
+                                    projection["kind"] != "none")
+        done["judged"] = judging.rows(found, row, row["message"] or note)
+    return done
 
 
 def _needs_body_model(layout: dict) -> bool:
@@ -137,14 +146,19 @@ def _extract_all(step: Step) -> tuple[dict, dict]:
         require_body_model(raw, layout, ctx.body_models)
     step.out.mkdir(parents=True, exist_ok=True)
     rows = [r for r in index.videos(ctx.work) if r["status"] == "ok"]
+    judging = selection.ahead(ctx)
     run = functools.partial(extract_video, raw, layout["kind"], layout, step.params, step.out,
-                            ctx.body_models, not ctx.force)
-    videos = {}
+                            ctx.body_models, not ctx.force, judging)
+    videos, judged = {}, {}
     for row, result in zip(rows, ctx.run(run, rows, "extract")):
         if isinstance(result, executor.Failure):
             videos[row["id"]] = {"status": "video_rejected", "message": relative(result.message, raw)}
         else:
+            if "judged" in result:
+                judged[row["id"]] = (result["sha256"], result.pop("judged"))
             videos[row["id"]] = {"status": "ok", **result}
+    if judging is not None:
+        ctx.handoff[selection.HANDOFF] = {"judging": judging, "videos": judged}
     ok = [v for v in videos.values() if v["status"] == "ok"]
     counts = {"videos": len(rows), "videos_rejected": len(rows) - len(ok), "frames": sum(v["frames"] for v in ok),
               **{reason: sum(v[reason] for v in ok) for reason in quality.STATUS_REASON.values()},

@@ -33,15 +33,34 @@ from ..geometry import camera
 from ..rules import quality
 
 
+STRING = h5py.string_dtype()  # variable-length UTF-8, as h5py stores a str
+_CREATE = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+_CREATE.set_obj_track_times(False)
+
+
 def write(target: Path, data: dict[str, np.ndarray], attrs: dict) -> str:
-    """Write a video's datasets and attributes to ``target`` (atomically); its sha256."""
+    """Write a video's datasets and attributes to ``target`` (atomically); its sha256.
+
+    Through h5py's low-level calls, which make the same bytes as ``create_dataset(..., track_times=False)``
+    and ``attrs[key] = value`` (a test holds them to it) at about half the cost: a file is written per video.
+    """
     written = manifest.HDF5File(target, track_order=False)
     with written as f:
         for key, value in data.items():
-            dtype = h5py.string_dtype() if value.dtype == object else None
-            f.create_dataset(key, data=value, dtype=dtype, track_times=False)
-        f.attrs.update(attrs)
+            value = np.ascontiguousarray(value, STRING if value.dtype == object else None)
+            stored, given = _types(value.dtype)
+            h5py.h5d.create(f.id, key.encode(), stored, h5py.h5s.create_simple(value.shape), dcpl=_CREATE).write(
+                h5py.h5s.ALL, h5py.h5s.ALL, value, mtype=given)
+        for key, value in attrs.items():
+            value = np.asarray(value, STRING if isinstance(value, str) else None)
+            stored, given = _types(value.dtype)
+            h5py.h5a.create(f.id, key.encode(), stored, h5py.h5s.create(h5py.h5s.SCALAR)).write(value, mtype=given)
     return written.sha256
+
+
+def _types(dtype: np.dtype):
+    """The HDF5 types a value of ``dtype`` is stored as and handed over in (they differ for strings)."""
+    return h5py.h5t.py_create(dtype, logical=True), h5py.h5t.py_create(dtype)
 
 
 def reproject(f: h5py.File, joints: np.ndarray, start: int) -> np.ndarray:
@@ -69,8 +88,12 @@ def placement(f: h5py.File, start: int, frames: int) -> np.ndarray | None:
 
 def read_why(f: h5py.File) -> np.ndarray:
     """(F,) why each frame of an extract file has its status ("" for OK frames)."""
-    starts, texts = f["why_start"][:], f["why"].asstr()[:]
-    return np.repeat(np.array(texts, dtype=object), np.diff(np.r_[starts, int(f.attrs["frames"])]))
+    return why_per_frame(f["why_start"][:], f["why"].asstr()[:], int(f.attrs["frames"]))
+
+
+def why_per_frame(starts: np.ndarray, texts, frames: int) -> np.ndarray:
+    """(frames,) texts from their runs: the run starting at ``starts[r]`` shares ``texts[r]``."""
+    return np.repeat(np.array(texts, dtype=object), np.diff(np.r_[starts, frames]))
 
 
 def content(data: dict) -> str:

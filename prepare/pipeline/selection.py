@@ -132,14 +132,43 @@ class VideoRows:
     actions: list[tuple]
 
 
+@dataclass(frozen=True)
+class Extracted:
+    """What the filter reads of a video's extract file (as ``extract_file`` describes it): its keypoints and
+    their projection, the scale, each frame's status and why, and the motion scores the thresholds are on."""
+
+    keypoints: np.ndarray
+    projected: np.ndarray
+    pixels_per_metre: np.ndarray
+    status: np.ndarray
+    why: np.ndarray
+    fps: float
+    frames: int
+    motion: dict[str, np.ndarray]
+    projects: bool  # False for mocap: nothing to compare
+
+    @classmethod
+    def read(cls, f, limits: scores.Limits) -> "Extracted":
+        """From an open extract file: the scores that ``limits`` sets thresholds on."""
+        return cls(f["keypoints"][:], f["projected"][:], f["pixels_per_metre"][:], f["status"][:],
+                   extract_file.read_why(f), float(f.attrs["fps"]), int(f.attrs["frames"]),
+                   {name: f[f"score_{name}"][:] for name in limits.values},
+                   json.loads(f.attrs["projection"])["kind"] != "none")
+
+
 def filter_video(extract_dir: Path, params: FilterParams, limits: scores.Limits, classes: dict, row: dict) -> dict:
+    """One video judged from its extract file (``judge``)."""
     with extract_file.read(extract_dir, row["id"], row.get("extracted")) as f:
-        keypoints, projected = f["keypoints"][:], f["projected"][:]
-        ppm, status, why = f["pixels_per_metre"][:], f["status"][:], extract_file.read_why(f)
-        fps, frames = float(f.attrs["fps"]), int(f.attrs["frames"])
-        motion = {name: f[f"score_{name}"][:] for name in limits.values}
-        projects = json.loads(f.attrs["projection"])["kind"] != "none"
-    verdict = quality.judge(projected, keypoints, ppm, params) if projects else _unjudged(frames, params)
+        found = Extracted.read(f, limits)
+    return filter_frames(found, params, limits, classes, row)
+
+
+def filter_frames(found: Extracted, params: FilterParams, limits: scores.Limits, classes: dict, row: dict) -> dict:
+    """One video's frames judged by the rule and the thresholds, its good runs kept with their actions."""
+    keypoints, projected, ppm, status, why = found.keypoints, found.projected, found.pixels_per_metre, \
+        found.status, found.why
+    fps, frames, motion = found.fps, found.frames, found.motion
+    verdict = quality.judge(projected, keypoints, ppm, params) if found.projects else _unjudged(frames, params)
     beyond = limits.beyond(motion)
     implausible = np.logical_or.reduce(list(beyond.values())) if beyond else None
     reason = quality.decide(status, verdict, params.min_length, implausible)
@@ -191,6 +220,50 @@ def judge_video(extract_dir: Path, params: FilterParams, limits: scores.Limits, 
     return _video_rows(row, filter_video(extract_dir, params, limits, classes, row), row["message"])
 
 
+@dataclass(frozen=True)
+class Judging:
+    """How the filter judges every video of a run: its rule, its thresholds resolved, the dataset's classes.
+
+    In `prepare run` extract's worker, which holds a video's data, judges it with this as soon as it is
+    extracted (the fused path: ``ahead``); the filter takes those rows when it would judge the same way
+    and the extract file is the one they were judged from, instead of reading every file again.
+    """
+
+    rule: FilterParams
+    limits: scores.Limits
+    classes: dict
+
+    def rows(self, found: Extracted, row: dict, message: str) -> VideoRows:
+        """A video's rows, judged from its extract data (``row``: its index row; ``message``: its videos.csv's)."""
+        return _video_rows(row, filter_frames(found, self.rule, self.limits, self.classes, row), message)
+
+
+HANDOFF = "filter"  # the key of the rows extract hands the filter in ``Context.handoff``
+
+
+def ahead(ctx) -> Judging | None:
+    """The filter's judging as it is known before extract runs, when this run hands extract's rows on
+    (``ctx.handoff``) and no threshold is a dataset percentile (those need every video's scores first)."""
+    if ctx.handoff is None:
+        return None
+    params = ctx.params["filter"]
+    settings = scores.Limits.settings(params)
+    if any(text.startswith("p") for text in settings.values()):
+        return None
+    return Judging(FilterParams.from_params(params), scores.Limits.resolve(settings, dict),
+                   index.classes(ctx.work))
+
+
+def _handed(ctx, judging: Judging, extracted: dict) -> dict[str, VideoRows]:
+    """The rows extract judged this run, by video, where they are what the filter would make now: judged
+    the same way, from the extract file its manifest names (an interrupted run's reused files were not)."""
+    found = ctx.handoff.pop(HANDOFF, None) if ctx.handoff is not None else None
+    if not found or found["judging"] != judging:
+        return {}
+    return {video: rows for video, (sha256, rows) in found["videos"].items()
+            if extracted.get(video, {}).get("sha256") == sha256}
+
+
 def _video_rows(row: dict, result, message: str) -> VideoRows:
     """One video's rows from its result (None or a Failure: the video is rejected, every frame with it)."""
     if result is None or isinstance(result, executor.Failure):
@@ -225,9 +298,11 @@ def _videos(ctx, params: dict):
     todo_ids = {r["id"] for r in todo}
     limits = scores.Limits.resolve(scores.Limits.settings(params), lambda: _samples(ctx.folder("extract"), todo))
     yield limits
-    results = ctx.imap(functools.partial(judge_video, ctx.folder("extract"), rule, limits, classes), todo, "filter")
+    handed = _handed(ctx, Judging(rule, limits, classes), extracted)
+    results = ctx.imap(functools.partial(judge_video, ctx.folder("extract"), rule, limits, classes),
+                       [r for r in todo if r["id"] not in handed], "filter")
     for row in rows:
-        result = next(results) if row["id"] in todo_ids else None
+        result = handed.pop(row["id"], None) or (next(results) if row["id"] in todo_ids else None)
         if isinstance(result, VideoRows):
             yield result
         else:  # not judged, or rejected while it was (a Failure)
