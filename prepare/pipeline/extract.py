@@ -76,7 +76,7 @@ def _why_runs(raw, why: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, body_models, reuse: bool,
-                  judging, row: dict) -> dict:
+                  row: dict, judging=None) -> dict:
     """Extract one video into ``out/<id>.h5`` unless ``reuse`` and a sound file with the same fingerprint is there
     (the fingerprint sees the inputs' sizes and mtimes: ``--force`` reads them all again); with ``judging``
     (``selection.Judging``), the filter's rows of a video extracted here are made from its data, as ``judged``."""
@@ -148,7 +148,7 @@ def _extract_all(step: Step) -> tuple[dict, dict]:
     rows = [r for r in index.videos(ctx.work) if r["status"] == "ok"]
     judging = selection.ahead(ctx)
     run = functools.partial(extract_video, raw, layout["kind"], layout, step.params, step.out,
-                            ctx.body_models, not ctx.force, judging)
+                            ctx.body_models, not ctx.force, judging=judging)
     videos, judged = {}, {}
     for row, result in zip(rows, ctx.run(run, rows, "extract")):
         if isinstance(result, executor.Failure):

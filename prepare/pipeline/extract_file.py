@@ -63,7 +63,7 @@ def _types(dtype: np.dtype):
     return h5py.h5t.py_create(dtype, logical=True), h5py.h5t.py_create(dtype)
 
 
-def reproject(f: h5py.File, joints: np.ndarray, start: int) -> np.ndarray:
+def reproject(f: ExtractFile, joints: np.ndarray, start: int) -> np.ndarray:
     """Joints (n, 25, 3) of frames ``start``.. of an extract file projected as extract projected its fit's."""
     projection = json.loads(f.attrs["projection"])
     if projection["kind"] == "none":  # mocap: nothing to project into
@@ -75,7 +75,7 @@ def reproject(f: h5py.File, joints: np.ndarray, start: int) -> np.ndarray:
     return (camera.mirror(uv, projection["mirror_width"]) if projection["mirror_width"] else uv).astype(np.float32)
 
 
-def placement(f: h5py.File, start: int, frames: int) -> np.ndarray | None:
+def placement(f: ExtractFile, start: int, frames: int) -> np.ndarray | None:
     """(frames, 3) metres: where the weak-perspective cameras of frames ``start``.. place the body in the camera
     frame (``camera.weak_perspective_translation``, the focal length the image diagonal); None for the other
     projections, whose fits carry their own translation."""
@@ -86,9 +86,9 @@ def placement(f: h5py.File, start: int, frames: int) -> np.ndarray | None:
                                                camera.diagonal_focal(width, height))
 
 
-def read_why(f: h5py.File) -> np.ndarray:
+def read_why(f: ExtractFile) -> np.ndarray:
     """(F,) why each frame of an extract file has its status ("" for OK frames)."""
-    return why_per_frame(f["why_start"][:], f["why"].asstr()[:], int(f.attrs["frames"]))
+    return why_per_frame(f["why_start"], f["why"], int(f.attrs["frames"]))
 
 
 def why_per_frame(starts: np.ndarray, texts, frames: int) -> np.ndarray:
@@ -129,7 +129,49 @@ def summary(attrs, status: np.ndarray, path: Path, sha256: str | None = None) ->
             "sha256": sha256 or manifest.sha256_file(path), "stamp": manifest.file_stamp(path)}
 
 
-def read(extract_dir: Path, video: str, recorded: dict | None) -> h5py.File:
+class ExtractFile:
+    """An extract file open for reading: ``f[name]`` is the dataset ``name`` read whole, once (strings as str;
+    through h5py's low-level calls, at a third of the cost of ``f[name][:]``: a stage reads a file per video),
+    ``f.attrs[name]`` an attribute, read once."""
+
+    def __init__(self, path: Path):
+        self._file = h5py.File(path, "r")
+        self._read: dict[str, np.ndarray] = {}
+        self.attrs = _Attributes(self._file.attrs)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self._read:
+            found = h5py.h5d.open(self._file.id, name.encode())
+            if found.dtype.kind == "O":
+                value = self._file[name].asstr()[:].astype(object)
+            else:
+                value = np.empty(found.shape, found.dtype)
+                if value.size:
+                    found.read(h5py.h5s.ALL, h5py.h5s.ALL, value)
+            self._read[name] = value
+        return self._read[name]
+
+    def __enter__(self) -> "ExtractFile":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._file.close()
+
+
+class _Attributes:
+    def __init__(self, attrs):
+        self._attrs, self._read = attrs, {}
+
+    def __getitem__(self, name: str):
+        if name not in self._read:
+            self._read[name] = self._attrs[name]
+        return self._read[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._read or name in self._attrs
+
+
+def read(extract_dir: Path, video: str, recorded: dict | None) -> ExtractFile:
     """A video's extract file, opened for reading once it is the one extract wrote: ``recorded`` is its entry
     in extract's manifest (None, or no checksum: not checked). A file with the recorded size and mtime is
     taken to be it; any other must have the recorded checksum.
@@ -141,11 +183,11 @@ def read(extract_dir: Path, video: str, recorded: dict | None) -> h5py.File:
     recorded = recorded or {}
     stamp = recorded.get("stamp")  # absent from manifests written before it was recorded
     if not recorded.get("sha256") or (stamp is not None and manifest.file_stamp(path) == stamp):
-        return h5py.File(path, "r")
+        return ExtractFile(path)
     found = manifest.sha256_file(path) if path.exists() else None
     if found != recorded["sha256"]:
         path.unlink(missing_ok=True)
         manifest.invalidate(extract_dir)
         raise WorkError(f"{path}: {'missing' if found is None else 'changed since extract wrote it'}; it is "
                         "removed and the next run makes it again")
-    return h5py.File(path, "r")
+    return ExtractFile(path)

@@ -171,19 +171,6 @@ def _sequence(f, row: selection.Segment, how: Writing) -> tuple[shards.Sequence,
         action_seconds=[x.seconds for x in frames], scores=motion), effect
 
 
-class _Video:
-    """An open extract file whose datasets are read whole on first use: a video's segments then cost one
-    read of each dataset, not one each."""
-
-    def __init__(self, f):
-        self._file, self._read, self.attrs = f, {}, f.attrs
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        if name not in self._read:
-            self._read[name] = self._file[name][:]
-        return self._read[name]
-
-
 def write_shard(how: Writing, job: tuple[str, list[selection.Segment], dict]) -> dict:
     """Write one planned shard, reading each segment's rows from its video's extract file (checked against
     its entry in extract's manifest: ``job`` holds those of its videos)."""
@@ -195,9 +182,8 @@ def write_shard(how: Writing, job: tuple[str, list[selection.Segment], dict]) ->
                             body_model=how.body_model, compression=how.compression) as writer:
         for video, pieces in itertools.groupby(rows, key=lambda r: r.video):
             with extract_file.read(how.extract_dir, video, extracted.get(video)) as f:
-                whole = _Video(f)
                 for row in pieces:
-                    sequence, effect = _sequence(whole, row, how)
+                    sequence, effect = _sequence(f, row, how)
                     writer.add(sequence)
                     motion.append(scores.motion(sequence.joints, sequence.fps))
                     sample.append({k: v[::SAMPLE_EVERY].copy() for k, v in sequence.scores.items()})
