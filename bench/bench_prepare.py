@@ -71,9 +71,9 @@ def parse_floor(raw: Path) -> tuple[int, float]:
     return frames, time.perf_counter() - started
 
 
-def contract_floor(raw: Path, shard_bytes: int) -> tuple[int, float]:
-    """Frames per second of what any run must do, one core: parse every keypoint file (as ``parse_floor``), load
-    every fit file (through the restricted unpickler, as the tool must) and write the shards' bytes once."""
+def contract_floor(raw: Path, shard_bytes: int) -> tuple[int, dict[str, float]]:
+    """The seconds of what any run must do, one core, by part: parse every keypoint file (as ``parse_floor``),
+    load every fit file (through the restricted unpickler, as the tool must) and write the shards' bytes once."""
     from prepare.formats import pickles
 
     frames, parsing = parse_floor(raw)
@@ -89,7 +89,7 @@ def contract_floor(raw: Path, shard_bytes: int) -> tuple[int, float]:
             out.write(block)
         out.write(block[:shard_bytes % len(block)])
     target.unlink()
-    return frames, parsing + loading + time.perf_counter() - started
+    return frames, {"parse": parsing, "fits": loading, "write": time.perf_counter() - started}
 
 
 def cannot_drop_caches() -> str | None:
@@ -141,6 +141,76 @@ def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
     print(json.dumps({"timings": timings, "frames": frames, "shard_bytes": shard_bytes, "peak_mb": peak / 1024}))
 
 
+# Where a frame's time goes in the warm one-process run (``--profile``): each part is the time spent in one
+# function, per input frame; a part is inside the stage above it (its rest is the stage's own Python).
+PARTS = (
+    ("index", None),
+    ("  fingerprints: a stat per keypoint file", "prepare.core.manifest:folder_stamp"),
+    ("extract", None),
+    ("  list the keypoint files", "prepare.formats.openpose:list_frames"),
+    ("  read them: open, read, close, parse", "prepare.formats.openpose:read_frames"),
+    ("  load the fit file", "prepare.formats.kinds:_subject"),
+    ("  match the person to the fit", "prepare.rules.quality:best_person"),
+    ("  motion scores", "prepare.rules.scores:frame_scores"),
+    ("  write the extract file (HDF5)", "prepare.pipeline.extract_file:write"),
+    ("  judge the frames (the filter's rows)", "prepare.pipeline.selection:filter_frames"),
+    ("filter", None),
+    ("shard", None),
+    ("  read the extract files", "prepare.pipeline.extract_file:ExtractFile.__getitem__"),
+    ("  sequences: place, resample", "prepare.pipeline.shard:_sequence"),
+    ("  motion figures (the rate check)", "prepare.rules.scores:motion"),
+    ("  write the shards (HDF5, sha256)", "prepare.outputs.shards:ShardWriter.close"),
+)
+
+
+def timed_parts() -> dict[str, float]:
+    """Wrap each part's function so that the seconds spent in it add up, by its label."""
+    import importlib
+
+    spent = dict.fromkeys(label for label, where in PARTS if where)
+    for label, where in PARTS:
+        if where is None:
+            continue
+        module, name = where.split(":")
+        owner = importlib.import_module(module)
+        *path, attribute = name.split(".")
+        for part in path:
+            owner = getattr(owner, part)
+        inner = getattr(owner, attribute)
+
+        def timed(*args, _inner=inner, _label=label, **kwargs):
+            started = time.perf_counter()
+            try:
+                return _inner(*args, **kwargs)
+            finally:
+                spent[_label] += time.perf_counter() - started
+
+        spent[label] = 0.0
+        setattr(owner, attribute, timed)
+    return spent
+
+
+def profile(raw: Path) -> None:
+    """Print where a frame's time goes, stage by stage, in one warm one-process run (as ``child`` runs it)."""
+    from prepare.pipeline import STAGES, Context, parameters, run
+
+    for stage in STAGES:
+        stage.load()
+    spent = timed_parts()
+    work = BUILD / f"work-{raw.name}-profile"
+    shutil.rmtree(work, ignore_errors=True)
+    ctx = Context(work, parameters(), 1, handoff={})
+    for stage in PREPARATION:
+        started = time.perf_counter()
+        run(ctx, stage, "charades", raw) if stage == "index" else run(ctx, stage)
+        spent[stage] = time.perf_counter() - started
+    frames = json.loads((work / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
+    print(f"\nwhere a frame's time goes (one warm run, jobs 1, {frames:,} frames; microseconds a frame):")
+    for label, _ in PARTS:
+        print(f"{label:<44}{1e6 * spent[label] / frames:>8.1f}")
+    print(f"{'whole run':<44}{1e6 * sum(spent[s] for s in PREPARATION) / frames:>8.1f}")
+
+
 def measure(raw: Path, jobs: int, scheduler: str = "", cold: bool = False) -> dict:
     work = BUILD / f"work-{raw.name}-j{jobs}{'-' + scheduler if scheduler else ''}"
     shutil.rmtree(work, ignore_errors=True)
@@ -179,24 +249,32 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--videos", type=int, default=126, help="videos in the large sample (30 s each)")
     parser.add_argument("--repeats", type=int, default=REPEATS, help="warm runs of each configuration")
+    parser.add_argument("--profile", action="store_true",
+                        help="only print where a frame's time goes, stage by stage, in one warm jobs-1 run")
     parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         raw, work, jobs, scheduler, cold = args.child
         child(raw, work, int(jobs), "" if scheduler == "-" else scheduler, cold == "cold")
         return
+    if args.profile:
+        large = raw_dataset(args.videos)
+        parse_floor(large)  # the keypoint files in the page cache, as for the warm runs
+        profile(large)
+        return
     large, small = raw_dataset(args.videos), raw_dataset(max(7, args.videos // 4))
     load_before = os.getloadavg()
     parse_floor(large)  # not counted: the warm runs should find the keypoint files in the page cache
     # The machine may be shared: the configurations run in alternation, and each figure is a median.
-    floors, contract, trials = [], [], {name: [] for name in CONFIGS}
+    floors, contract, floor_parts, trials = [], [], [], {name: [] for name in CONFIGS}
     for _ in range(args.repeats):
         frames_read, seconds = parse_floor(large)
         floors.append(frames_read / seconds)
         for name, (jobs, scheduler) in CONFIGS.items():
             trials[name].append(measure(large, jobs, scheduler))
-        frames_read, seconds = contract_floor(large, trials["jobs 1"][-1]["shard_bytes"])
-        contract.append(frames_read / seconds)
+        frames_read, parts = contract_floor(large, trials["jobs 1"][-1]["shard_bytes"])
+        contract.append(frames_read / sum(parts.values()))
+        floor_parts.append({k: v / frames_read for k, v in parts.items()})
     runs = {name: typical(found) for name, found in trials.items()}
     no_cold = cannot_drop_caches()
     cold, cold_floor = {}, None
@@ -231,6 +309,11 @@ def main() -> None:
           f"{must:,.0f} frames/s (runs: {', '.join(f'{f:,.0f}' for f in contract)})")
     print(f"whole run (index to shard), jobs 1: {whole:,.0f} frames/s = {whole / must:.2f} x the contract floor "
           f"({whole / floor:.2f} x the read + parse floor)")
+    per_frame = {k: 1e6 * median([p[k] for p in floor_parts]) for k in floor_parts[0]}
+    stages = {s: 1e6 * runs["jobs 1"]["timings"][s] / frames for s in PREPARATION}
+    print("microseconds a frame, jobs 1: " + ", ".join(f"{s} {v:.1f}" for s, v in stages.items()) +
+          f" (whole {sum(stages.values()):.1f}); the contract floor's parse {per_frame['parse']:.1f}, fits "
+          f"{per_frame['fits']:.1f}, write {per_frame['write']:.1f} (whole {sum(per_frame.values()):.1f})")
     if cold:
         for stage in ("extract", "run"):
             rate = frames / cold["jobs 1"]["timings"][stage]

@@ -176,3 +176,30 @@ def test_the_wait_for_workers_is_a_setting(monkeypatch):
         monkeypatch.setenv(executor.WORKERS_WAIT, bad)
         with pytest.raises(PrepareError, match=f"PREPARE_DASK_WAIT_S='{bad}': must be a number of seconds above 0"):
             executor.workers_wait()
+
+
+FAULTS = """
+import resource, sys
+import numpy as np
+from prepare.core import executor, memory
+block = np.random.default_rng(0).normal(size=(900, 25, 3))  # a video's joints, as float64: 0.5 MB
+def work(_):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(50):
+        (block[2:] - 2 * block[1:-1] + block[:-2]) * 900.0  # three temporaries as large
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 50
+print(work(0) if sys.argv[1] == "plain" else executor.run(work, [0])[0], memory._kept)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_per_video_work_reuses_freed_memory_instead_of_faulting_in_new_pages():
+    """A 0.5 MB temporary made afresh faults in every page of it; work run through the executor reuses them."""
+    def faults(how):
+        done = subprocess.run([sys.executable, "-c", FAULTS, how], capture_output=True, text=True, check=True)
+        count, kept = done.stdout.split()
+        return float(count), kept == "True"
+
+    plain, executed = faults("plain"), faults("executor")
+    assert plain[0] > 100 and not plain[1]
+    assert executed[0] < 5 and executed[1]

@@ -38,6 +38,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, TypeVar
 
 from .interrupts import deaf, sigint_held
+from .memory import keep_freed_memory
 from .errors import PrepareError, WorkError
 
 T = TypeVar("T")
@@ -123,6 +124,8 @@ def _name(item) -> str:
 
 
 def _guarded(fn: Callable, item):
+    """``fn(item)`` where the item is worked on (here, in a worker, on a cluster), its failure as a result."""
+    keep_freed_memory()
     try:
         return fn(item)
     except PrepareError as exc:
