@@ -184,9 +184,10 @@ import numpy as np
 from prepare.core import executor, memory
 block = np.random.default_rng(0).normal(size=(900, 25, 3))  # a video's joints, as float64: 0.5 MB
 def work(_):
+    (block[2:] - 2 * block[1:-1] + block[:-2]) * 900.0  # three temporaries as large: the first video's
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(50):
-        (block[2:] - 2 * block[1:-1] + block[:-2]) * 900.0  # three temporaries as large
+    for _ in range(50):  # the next videos'
+        (block[2:] - 2 * block[1:-1] + block[:-2]) * 900.0
     return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 50
 print(work(0) if sys.argv[1] == "plain" else executor.run(work, [0])[0], memory._kept)
 """
@@ -202,4 +203,4 @@ def test_per_video_work_reuses_freed_memory_instead_of_faulting_in_new_pages():
 
     plain, executed = faults("plain"), faults("executor")
     assert plain[0] > 100 and not plain[1]
-    assert executed[0] < 5 and executed[1]
+    assert executed[0] < 2 and executed[1]
