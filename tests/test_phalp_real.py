@@ -134,8 +134,8 @@ def test_a_real_file_keeps_its_fitted_frames_through_extract_and_the_filter_rule
     row = {"id": video, "frames": frames, "width": width, "height": height, "fps": FPS, "fingerprint": "real",
            "keypoints": f"openpose/{video}", "fits": str(fits.relative_to(raw))}
     params = parameters()
-    extract.extract_video(raw, "charades", {"fits_format": "phalp"}, params["extract"], tmp_path / "extract",
-                          None, True, row)
+    extract.extract_video(extract.Extracting(raw, "charades", {"fits_format": "phalp"}, params["extract"],
+                                             tmp_path / "extract"), row)
     with extract_file.read(tmp_path / "extract", video, None) as f:
         status, projected = f["status"][:], f["projected"][:]
         keypoints, ppm = f["keypoints"][:], f["pixels_per_metre"][:]

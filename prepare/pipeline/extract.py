@@ -11,6 +11,7 @@ import functools
 import json
 import logging
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -75,16 +76,32 @@ def _why_runs(raw, why: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts.astype(np.int64), np.array([relative(str(w), raw) for w in why[starts]], dtype=object)
 
 
-def extract_video(raw: Path, kind: str, layout: dict, params: dict, out: Path, body_models, reuse: bool,
-                  row: dict, judging=None) -> dict:
-    """Extract one video into ``out/<id>.h5`` unless ``reuse`` and a sound file with the same fingerprint is there
-    (the fingerprint sees the inputs' sizes and mtimes: ``--force`` reads them all again); with ``judging``
-    (``selection.Judging``), the filter's rows of a video extracted here are made from its data, as ``judged``."""
-    target = within(out, f"{row['id']}.h5")
+@dataclass(frozen=True)
+class Extracting:
+    """How every video of a run is extracted: from RAW (a layout of ``kind``), with extract's ``params``, into
+    ``out``; ``reuse``: a sound file with the same fingerprint is kept; with ``judging`` (``selection.Judging``),
+    the filter's rows of each video extracted are made from its data, as ``judged`` (the fused path)."""
+
+    raw: Path
+    kind: str
+    layout: dict
+    params: dict
+    out: Path
+    body_models: str | None = None
+    reuse: bool = True
+    judging: selection.Judging | None = None
+
+
+def extract_video(how: Extracting, row: dict) -> dict:
+    """Extract one video into ``out/<id>.h5`` unless a sound file with the same fingerprint is there to reuse (the
+    fingerprint sees the inputs' sizes and mtimes: ``--force`` reads them all again)."""
+    raw, kind, layout, params, judging = how.raw, how.kind, how.layout, how.params, how.judging
+    target = within(how.out, f"{row['id']}.h5")
     fingerprint = manifest.digest(VERSION, params, row["fingerprint"])[:20]
-    if reuse and target.exists() and (done := extract_file.reusable(target, fingerprint)) is not None:
+    if how.reuse and target.exists() and (done := extract_file.reusable(target, fingerprint)) is not None:
         return done
-    inputs = kinds.ADAPTERS[kind](raw, row, params, layout, functools.partial(_body_model, raw, layout, body_models))
+    inputs = kinds.ADAPTERS[kind](raw, row, params, layout, functools.partial(_body_model, raw, layout,
+                                                                              how.body_models))
     data = _assemble(raw, row, inputs, params)
     usable = ~np.isin(data["status"], (quality.NO_FIT, quality.BAD_FIT))
     motion = scores.frame_scores(data["joints"], data["pose"], data["betas"], float(row["fps"]), usable)
@@ -147,8 +164,8 @@ def _extract_all(step: Step) -> tuple[dict, dict]:
     step.out.mkdir(parents=True, exist_ok=True)
     rows = [r for r in index.videos(ctx.work) if r["status"] == "ok"]
     judging = selection.ahead(ctx)
-    run = functools.partial(extract_video, raw, layout["kind"], layout, step.params, step.out,
-                            ctx.body_models, not ctx.force, judging=judging)
+    run = functools.partial(extract_video, Extracting(raw, layout["kind"], layout, step.params, step.out,
+                                                      ctx.body_models, not ctx.force, judging))
     videos, judged = {}, {}
     for row, result in zip(rows, ctx.run(run, rows, "extract")):
         if isinstance(result, executor.Failure):
