@@ -1,7 +1,11 @@
+import warnings
+
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from prepare.rules import quality
+from prepare.geometry import vectors
 from prepare.geometry.joints import BODY_25
 
 PARAMS = quality.FilterParams()  # tau 1, min_confidence 0.1, max_bad_joints 10, head 0.2 m
@@ -100,3 +104,27 @@ def test_the_rule_from_the_stage_parameters():
                                              "min_length": 5, "head_size_m": 0.25, "excluded_joints": ["Neck"]})
     assert rule == quality.FilterParams(2.0, 0.2, 3, 5, 0.25, ("Neck",))
     assert BODY_25.index("Neck") not in rule.compared() and len(rule.compared()) == 24
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 40), st.integers(0, 25), st.sampled_from([np.float32, np.float64]), st.integers(0, 2**32 - 1))
+def test_the_median_of_each_row_is_numpys_nanmedian_to_the_bit(frames, joints, dtype, seed):
+    rng = np.random.default_rng(seed)
+    values = (rng.gamma(1.0, 2.0, (frames, joints)) * 10 ** rng.uniform(-3, 3)).astype(dtype)
+    values[rng.random(values.shape) < rng.uniform(0, 1)] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
+        expected = np.nanmedian(values, axis=1) if values.size else np.full(frames, np.nan, dtype)
+    found = quality.median_of_rows(values)
+    assert found.dtype == expected.dtype and np.array_equal(found, expected, equal_nan=True)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 30), st.sampled_from([2, 3]), st.sampled_from([np.float32, np.float64]),
+       st.integers(0, 2**32 - 1))
+def test_vector_lengths_are_numpys_norm_to_the_bit(rows, size, dtype, seed):
+    rng = np.random.default_rng(seed)
+    v = (rng.normal(size=(rows, 25, size)) * 10 ** rng.uniform(-4, 4, (rows, 25, 1))).astype(dtype)
+    v[rng.random(v.shape) < 0.05] = np.nan
+    found = vectors.lengths(v)
+    assert found.dtype == dtype and np.array_equal(found, np.linalg.norm(v, axis=-1), equal_nan=True)

@@ -7,13 +7,13 @@ when d_j > tau or its keypoint confidence is below ``min_confidence``; a frame i
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..core import params as settings
 from ..geometry.joints import BODY_25
+from ..geometry.vectors import lengths
 from .segments import runs
 
 # Reason codes (contract): exactly one per dropped frame.
@@ -48,7 +48,7 @@ def deviation(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np
               head_size_m: float) -> np.ndarray:
     """(F, J) deviation in head sizes of projected joints (F, J, 2) from keypoints (F, J, >=2)."""
     scale = pixels_per_metre * head_size_m
-    distance = np.linalg.norm(projected - keypoints[..., :2], axis=-1)
+    distance = lengths(projected - keypoints[..., :2])
     with np.errstate(divide="ignore", invalid="ignore"):
         return distance / scale[:, None]
 
@@ -86,11 +86,24 @@ def judge(projected: np.ndarray, keypoints: np.ndarray, pixels_per_metre: np.nda
     bad_joint = ~confident | ~(d <= params.tau)  # NaN deviations count as bad
     bad_joints = bad_joint.sum(axis=1)
     unsure = (~confident).sum(axis=1)
-    masked = np.where(confident & np.isfinite(d), d, np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows give NaN, as they should
-        median = np.nanmedian(masked, axis=1) if len(masked) else np.zeros(0)
+    median = median_of_rows(np.where(confident & np.isfinite(d), d, np.nan))
     return FrameVerdict(bad_joints, unsure, median, bad_joints > params.max_bad_joints, params.max_bad_joints)
+
+
+def median_of_rows(values: np.ndarray) -> np.ndarray:
+    """(F,) the median of each row of (F, J) values that are not NaN (NaN where none is): ``np.nanmedian(values,
+    axis=1)`` to the bit (the middle value, or half the sum of the two middle ones), at a sixth of its cost."""
+    if not values.size:
+        return np.full(len(values), np.nan, values.dtype)
+    ordered = np.sort(values, axis=1)  # NaN last
+    count = (~np.isnan(values)).sum(axis=1)
+    high = count // 2
+    low = np.where(count % 2 == 1, high, high - 1)
+    rows, last = np.arange(len(values)), values.shape[1] - 1
+    with np.errstate(invalid="ignore"):
+        median = (ordered[rows, low.clip(0, last)] + ordered[rows, high.clip(0, last)]) / values.dtype.type(2)
+    median[count == 0] = np.nan
+    return median
 
 
 def decide(status: np.ndarray, verdict: FrameVerdict, min_length: int, implausible: np.ndarray | None = None) -> np.ndarray:
@@ -119,7 +132,7 @@ def best_person(projected: np.ndarray, people: np.ndarray, count: np.ndarray, pi
     The score is the mean deviation over joints confident in that person, with people who share
     no confident joint with the fit ranked last. Frames without a usable projection get person 0.
     """
-    d = np.linalg.norm(people[..., :2] - projected[:, None], axis=-1) / pixels_per_metre[:, None, None]
+    d = lengths(people[..., :2] - projected[:, None]) / pixels_per_metre[:, None, None]
     confident = people[..., 2] >= min_confidence
     with np.errstate(invalid="ignore", divide="ignore"):
         score = np.where(confident, d, 0).sum(-1) / confident.sum(-1)

@@ -27,6 +27,7 @@ import numpy as np
 
 from ..core import params as settings
 from ..geometry.joints import BODY_25, SMPL_JOINTS
+from ..geometry.vectors import lengths
 
 SCORES = ("acceleration", "jerk", "foot_skate", "joint_limits", "shape")
 UNITS = {"acceleration": "m/s²", "jerk": "m/s³", "foot_skate": "m/s", "joint_limits": "joints", "shape": "z"}
@@ -58,8 +59,8 @@ def frame_scores(joints: np.ndarray, pose: np.ndarray, betas: np.ndarray, fps: f
     if frames >= 3:
         ok = _windowed(usable, range(-1, 2))
         second = (place[2:] - 2 * place[1:-1] + place[:-2]) * fps ** 2
-        out["acceleration"][1:-1] = np.where(ok[1:-1], np.linalg.norm(second, axis=-1).mean(axis=1), np.nan)
-        horizontal = np.linalg.norm((place[2:] - place[:-2])[:, FEET][..., [0, 2]], axis=-1) * fps / 2
+        out["acceleration"][1:-1] = np.where(ok[1:-1], lengths(second).mean(axis=1), np.nan)
+        horizontal = lengths((place[2:] - place[:-2])[:, FEET][..., [0, 2]]) * fps / 2
         feet = place[usable][:, FEET, 1]  # y down: the ground is where the feet go lowest, i.e. largest y
         if len(feet):
             ground = np.percentile(feet, 95)
@@ -69,10 +70,10 @@ def frame_scores(joints: np.ndarray, pose: np.ndarray, betas: np.ndarray, fps: f
     if frames >= 4:
         ok = _windowed(usable, range(-1, 3))
         third = (place[3:] - 3 * place[2:-1] + 3 * place[1:-2] - place[:-3]) * fps ** 3
-        out["jerk"][1:-2] = np.where(ok[1:-2], np.linalg.norm(third, axis=-1).mean(axis=1), np.nan)
+        out["jerk"][1:-2] = np.where(ok[1:-2], lengths(third).mean(axis=1), np.nan)
     body = np.asarray(pose, np.float64)[:, 3:].reshape(frames, -1, 3)
     limits = np.radians([JOINT_LIMITS_DEG[name] for name in SMPL_JOINTS[1:1 + body.shape[1]]])
-    angles = np.linalg.norm(body, axis=-1) if body.size else np.zeros((frames, 0))
+    angles = lengths(body) if body.size else np.zeros((frames, 0))
     out["joint_limits"] = np.where(usable, (angles > limits).sum(axis=1), np.nan)
     if usable.any():
         b = np.asarray(betas, np.float64)
@@ -152,11 +153,8 @@ def motion(joints: np.ndarray, fps: float) -> tuple[float, float]:
 def _median_norm(vectors: np.ndarray) -> float:
     """The median length of (..., 3) vectors, over those that are known (NaN where none is)."""
     with np.errstate(invalid="ignore", over="ignore"):
-        squares = vectors * vectors
-        lengths = squares[..., 0] + squares[..., 1]
-        lengths += squares[..., 2]
-        np.sqrt(lengths, out=lengths)
-    known = lengths[~np.isnan(lengths)]
+        found = lengths(vectors)
+    known = found[~np.isnan(found)]
     return float(np.median(known)) if len(known) else float("nan")
 
 
