@@ -5,7 +5,7 @@ that large afresh, or returns the heap's top to the system once a free leaves mo
 there; the next block is then new memory, and every page of it faults on first touch. A page fault costs
 about 5 microseconds on a virtual machine, so a 0.5 MB temporary costs far more than its arithmetic (130
 faults). ``keep_freed_memory`` raises both thresholds, so that the next video's arrays reuse the last one's
-pages. The process's peak memory does not change: it is the largest live set either way.
+pages. The peak stays what it was: the memory kept is memory that was in use.
 """
 
 from __future__ import annotations

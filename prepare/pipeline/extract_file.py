@@ -42,7 +42,8 @@ def write(target: Path, data: dict[str, np.ndarray], attrs: dict) -> str:
     """Write a video's datasets and attributes to ``target`` (atomically); its sha256.
 
     Through h5py's low-level calls, which make the same bytes as ``create_dataset(..., track_times=False)``
-    and ``attrs[key] = value`` (a test holds them to it) at about half the cost: a file is written per video.
+    and ``attrs[key] = value`` (a test holds them to it) at about two thirds of the cost: a file is written per
+    video.
     """
     written = manifest.HDF5File(target, track_order=False)
     with written as f:
