@@ -1,6 +1,9 @@
 import errno
 import os
 import pickle
+import subprocess
+import sys
+from pathlib import Path
 
 import joblib
 import numpy as np
@@ -209,3 +212,157 @@ def test_what_pickles_write_for_bytes_and_bytearrays_still_loads(tmp_path):
     path.write_bytes(pickle.dumps(np.zeros(1 << 18, np.float32), protocol=2))  # 1 MB of array
     with pytest.raises(PrepareError, match="limit"):
         pickles.load(path, max_bytes=1 << 19)
+
+
+class _Made:
+    """Pickles as ``func(*args)``, then given ``state`` (if any): a call and a state as numpy's own pickles hold
+    them, with the arguments and state the test chooses."""
+
+    def __init__(self, func, args, state=None):
+        self.reduced = (func, args) if state is None else (func, args, state)
+
+    def __reduce__(self):
+        return self.reduced
+
+
+def _dtype(code, state, align=False, copy=True):  # numpy.dtype(code, align, copy), then its state
+    return _Made(np.dtype, (code, align, copy), state)
+
+
+def _array(shape, dtype, data):  # _reconstruct(ndarray, (0,), b"b"), then its state, as numpy writes an array
+    return _Made(pickles._reconstruct, (np.ndarray, (0,), b"b"), (1, shape, dtype, False, data))
+
+
+FLOAT = (3, "<", None, None, None, -1, -1, 0)  # what numpy writes for float32: version, order, ..., flags
+OBJECT = (3, "|", None, None, None, -1, -1, 63)
+
+
+def _state_with_itself() -> bytes:
+    """A void dtype whose one field is the dtype itself (the memo lets the state name it): numpy then recurses
+    without end."""
+    return (b"\x80\x02cnumpy\ndtype\nX\x02\x00\x00\x00V8\x89\x88\x87Rq\x00(K\x03X\x01\x00\x00\x00|NX\x01\x00\x00\x00x"
+            b"\x85}X\x01\x00\x00\x00xh\x00K\x00\x86sK\x08K\x01K\x10tb.")
+
+
+def _void_used_then_given_objects() -> bytes:
+    """A void dtype that an array of 'A' bytes is made with, then given a field of Python objects: the array's
+    bytes are then read as pointers."""
+    void = b"cnumpy\ndtype\nX\x02\x00\x00\x00V8\x89\x88\x87Rq\x000"
+    array = (b"cnumpy._core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85C\x01b\x87R"
+             b"(K\x01K\x01\x85h\x00\x89C\x08AAAAAAAAtbq\x010")
+    objects = (b"cnumpy\ndtype\nX\x02\x00\x00\x00O8\x89\x88\x87R(K\x03X\x01\x00\x00\x00|NNNJ\xff\xff\xff\xffJ\xff\xff"
+               b"\xff\xffK?tbq\x020")
+    fields = b"h\x00(K\x03X\x01\x00\x00\x00|NX\x01\x00\x00\x00a\x85}X\x01\x00\x00\x00ah\x02K\x00\x86sK\x08K\x01K\x1btb0"
+    return b"\x80\x02" + void + array + objects + fields + b"h\x01."
+
+
+# Calls and states numpy never writes, which its dtype and array __setstate__ take unchecked: until the reader
+# refused them, each crashed the interpreter (segmentation fault), left an error numpy could not raise, raised
+# another error than the reader's one line, or loaded.
+NUMPY_NEVER_WRITES = {
+    "a float dtype flagged as holding Python objects": (_array((3,), _dtype("f4", FLOAT[:7] + (1,)), b"\0" * 12),
+                                                        "flags are not its type's"),  # the fuzzer's find
+    "a float dtype flagged as objects in a list": (_array((2,), _dtype("f8", FLOAT[:7] + (0xB1,)), b"\0" * 16),
+                                                   "flags are not its type's"),
+    "an object dtype flagged as plain bytes": (_array((2,), _dtype("O8", OBJECT[:7] + (0,)), b"A" * 16),
+                                               "flags are not its type's"),
+    "an object dtype whose memory is not zeroed": (_array((2,), _dtype("O8", OBJECT[:7] + (39,)), [1, 2]),
+                                                   "flags are not its type's"),
+    "an object array whose list is shorter than its shape": (_array((100000,), _dtype("O8", OBJECT), []),
+                                                             "list does not fill its shape"),
+    "an object array of 2**40 items": (_array((1 << 40,), _dtype("O8", OBJECT), []), "list does not fill its shape"),
+    "a field past the end of its dtype": (
+        _array((1,), _dtype("V1", (3, "|", None, ("x",), {"x": (np.dtype("f8"), 1 << 40)}, 1, 1, 16)), b"\0"),
+        "a malformed dtype state"),
+    "a field that is not a dtype": (
+        _array((1,), _dtype("V8", (3, "|", None, ("x",), {"x": ("f8", 0)}, 8, 1, 16)), b"\0" * 8), "not a dtype"),
+    "a field name without its field": (
+        _array((1,), _dtype("V8", (3, "|", None, ("x",), {}, 8, 1, 16)), b"\0" * 8), "not a dtype"),
+    "a dtype that is its own field": (_state_with_itself(), "before its own state is set"),
+    "a void dtype given Python objects after an array was made with it": (_void_used_then_given_objects(),
+                                                                          "holding Python objects"),
+    "a subarray larger than its dtype": (  # its items are read far past the array's 16 bytes
+        _array((2,), _dtype("V8", (3, "|", (np.dtype("f8"), (1 << 26,)), None, None, 8, 8, 0)), b"\0" * 16),
+        "V536870912 dtype given to a |V8 one"),
+    "a dtype's align given as a tuple": (_Made(np.dtype, ("f4", ((),), True)), "align and copy"),
+    "a scalar of no size, made without its bytes": (
+        _Made(pickles.scalar, (_dtype("V0", (3, "|", None, None, None, 0, 1, 0)),)), "scalar made from other than"),
+}
+
+LOAD_AND_USE = r"""
+import gc, os, sys
+import numpy as np
+from prepare.core.errors import PrepareError
+from prepare.formats import pickles
+
+def unraisable(info):  # numpy meets an error it cannot raise (freeing an array whose dtype says it holds objects)
+    print(f"unraisable {info.exc_type.__name__}: {info.exc_value}", flush=True)
+    os._exit(3)
+
+def use(value):  # what a reader may do with what it loads
+    if isinstance(value, dict):
+        value = list(value.values())
+    if isinstance(value, (list, tuple)):
+        for item in value:
+            use(item)
+    elif isinstance(value, np.dtype):
+        repr(value), np.zeros(2, value).tolist()
+    elif isinstance(value, (np.ndarray, np.generic)):
+        repr(value), np.array(value).tolist()
+
+sys.unraisablehook = unraisable
+try:
+    use(pickles.load(sys.argv[1]))
+except PrepareError as error:
+    print(error)
+gc.collect()
+"""
+
+
+@pytest.mark.parametrize("case", list(NUMPY_NEVER_WRITES))
+def test_a_numpy_call_or_state_numpy_never_writes_is_refused(tmp_path, case):
+    """Refused in one line naming the file, before numpy is handed it; loaded in a process of its own, so that
+    a crash fails this test rather than ending the run."""
+    made, problem = NUMPY_NEVER_WRITES[case]
+    path = tmp_path / "000.pkl"
+    path.write_bytes(made if isinstance(made, bytes) else pickle.dumps(made, protocol=2))
+    here = str(Path(pickles.__file__).parents[2])  # the process loads this checkout's reader, as the test does
+    done = subprocess.run([sys.executable, "-X", "faulthandler", "-c", LOAD_AND_USE, str(path)], capture_output=True,
+                          text=True, timeout=300, cwd=tmp_path, env={**os.environ, "PYTHONPATH": here})
+    assert done.returncode == 0, f"exit {done.returncode}: {done.stdout}{done.stderr[-3000:]}"
+    assert done.stdout.count("\n") == 1 and done.stdout.startswith(f"{path}: ") and problem in done.stdout, done.stdout
+
+
+NUMPY_WRITES = {  # the dtypes numpy pickles, every kind and form a fit file could hold
+    "float32": "f4", "float16": "f2", "big-endian float": ">f8", "complex": "c16", "int8": "i1", "uint64": "u8",
+    "bool": "?", "bytes": "S5", "unicode": "U3", "big-endian unicode": ">U2", "void": "V4", "datetime": "M8[ns]",
+    "big-endian datetime": ">M8[D]", "timedelta": "m8[10us]", "generic datetime": "M8",
+    "struct with a subarray": [("x", "<f4", (2,)), ("y", "i1")],
+    "nested struct": [("a", [("b", "f8"), ("c", ">i2", (2, 2))])],
+    "aligned struct": np.dtype([("x", "f4"), ("y", "i8")], align=True),
+    "struct with gaps": {"names": ["a", "b"], "formats": ["f4", "u1"], "offsets": [0, 12], "itemsize": 16},
+    "struct with titles": {"names": ["a"], "formats": ["f4"], "titles": ["T"], "offsets": [0], "itemsize": 8},
+    "metadata": np.dtype("f4", metadata={"k": 1}), "subarray": np.dtype(("f4", (2, 3))), "object": "O",
+}
+
+
+@pytest.mark.parametrize("protocol", [2, 5])
+@pytest.mark.parametrize("kind", list(NUMPY_WRITES))
+def test_every_dtype_numpy_writes_loads_as_pickle_loads_it(tmp_path, kind, protocol):
+    """Each loads as pickle itself loads it (the dtype's state is the one numpy writes, rebuilt and compared)."""
+    dtype = np.dtype(NUMPY_WRITES[kind])
+    array = np.zeros(3, dtype) if dtype.names or dtype.subdtype or dtype.kind == "V" else np.arange(1, 4).astype(dtype)
+    data = {"dtype": dtype, "array": array, "fortran": np.asfortranarray(np.zeros((2, 3), dtype)),
+            "scalar": None if dtype.hasobject or dtype.subdtype else array[0]}
+    path = tmp_path / "000.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=protocol))
+    back, want = pickles.load(path), pickle.loads(path.read_bytes())
+    for key in data:
+        got, expected = back[key], want[key]
+        if isinstance(expected, (np.ndarray, np.generic)):
+            assert got.shape == expected.shape and np.array_equal(got, expected)
+            assert got.tobytes() == expected.tobytes() or dtype.hasobject or dtype.names  # (a struct's padding)
+            got, expected = got.dtype, expected.dtype
+        if expected is not None:
+            assert (got == expected and got.flags == expected.flags and got.metadata == expected.metadata
+                    and got.alignment == expected.alignment and got.isalignedstruct == expected.isalignedstruct)
