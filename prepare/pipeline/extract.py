@@ -119,12 +119,7 @@ def extract_video(how: Extracting, row: dict) -> dict:
         attrs["keypoints_note"] = note
     done = extract_file.summary(attrs, data["status"], target, extract_file.write(target, data, attrs))
     if judging is not None:
-        found = selection.Extracted(data["keypoints"], data["projected"], data["pixels_per_metre"], data["status"],
-                                    extract_file.why_per_frame(data["why_start"], data["why"], attrs["frames"]),
-                                    attrs["fps"], attrs["frames"],
-                                    {name: data[f"score_{name}"] for name in judging.limits.values},
-                                    projection["kind"] != "none")
-        done["judged"] = judging.rows(found, row, row["message"] or note)
+        done["judged"] = judging.rows(selection.Extracted.of(data, attrs, judging.limits), row, row["message"] or note)
     return done
 
 

@@ -87,13 +87,9 @@ def placement(f: ExtractFile, start: int, frames: int) -> np.ndarray | None:
                                                camera.diagonal_focal(width, height))
 
 
-def read_why(f: ExtractFile) -> np.ndarray:
-    """(F,) why each frame of an extract file has its status ("" for OK frames)."""
-    return why_per_frame(f["why_start"], f["why"], int(f.attrs["frames"]))
-
-
 def why_per_frame(starts: np.ndarray, texts, frames: int) -> np.ndarray:
-    """(frames,) texts from their runs: the run starting at ``starts[r]`` shares ``texts[r]``."""
+    """(frames,) why each frame has its status ("" for OK frames), from its runs (``why_start``, ``why``): the run
+    starting at ``starts[r]`` shares ``texts[r]``."""
     return np.repeat(np.array(texts, dtype=object), np.diff(np.r_[starts, frames]))
 
 

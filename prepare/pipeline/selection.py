@@ -148,18 +148,20 @@ class Extracted:
     projects: bool  # False for mocap: nothing to compare
 
     @classmethod
-    def read(cls, f, limits: scores.Limits) -> "Extracted":
-        """From an open extract file: the scores that ``limits`` sets thresholds on."""
-        return cls(f["keypoints"][:], f["projected"][:], f["pixels_per_metre"][:], f["status"][:],
-                   extract_file.read_why(f), float(f.attrs["fps"]), int(f.attrs["frames"]),
-                   {name: f[f"score_{name}"][:] for name in limits.values},
-                   json.loads(f.attrs["projection"])["kind"] != "none")
+    def of(cls, datasets, attrs, limits: scores.Limits) -> "Extracted":
+        """From an extract file's datasets and attributes (an open ``extract_file.ExtractFile``, or those extract
+        is writing), with the scores that ``limits`` sets thresholds on."""
+        frames = int(attrs["frames"])
+        return cls(datasets["keypoints"], datasets["projected"], datasets["pixels_per_metre"], datasets["status"],
+                   extract_file.why_per_frame(datasets["why_start"], datasets["why"], frames), float(attrs["fps"]),
+                   frames, {name: datasets[f"score_{name}"] for name in limits.values},
+                   json.loads(attrs["projection"])["kind"] != "none")
 
 
 def filter_video(extract_dir: Path, params: FilterParams, limits: scores.Limits, classes: dict, row: dict) -> dict:
-    """One video judged from its extract file (``judge``)."""
+    """One video judged from its extract file (``filter_frames``)."""
     with extract_file.read(extract_dir, row["id"], row.get("extracted")) as f:
-        found = Extracted.read(f, limits)
+        found = Extracted.of(f, f.attrs, limits)
     return filter_frames(found, params, limits, classes, row)
 
 
@@ -215,9 +217,11 @@ def _csv(rows: Iterable[list]) -> str:
     return text.getvalue()
 
 
-def judge_video(extract_dir: Path, params: FilterParams, limits: scores.Limits, classes: dict, row: dict) -> VideoRows:
-    """One video's rows (``filter_video`` in a worker: the rows are made where the video is judged)."""
-    return _video_rows(row, filter_video(extract_dir, params, limits, classes, row), row["message"])
+def judge_video(extract_dir: Path, judging: "Judging", row: dict) -> VideoRows:
+    """One video's rows, judged from its extract file (``filter_video`` in a worker: the rows are made where the
+    video is judged)."""
+    found = filter_video(extract_dir, judging.rule, judging.limits, judging.classes, row)
+    return _video_rows(row, found, row["message"])
 
 
 @dataclass(frozen=True)
@@ -250,7 +254,7 @@ def ahead(ctx) -> Judging | None:
     settings = scores.Limits.settings(params)
     if any(text.startswith("p") for text in settings.values()):
         return None
-    return Judging(FilterParams.from_params(params), scores.Limits.resolve(settings, dict),
+    return Judging(FilterParams.from_params(params), scores.Limits.resolve(settings, lambda: {}),  # no percentile
                    index.classes(ctx.work))
 
 
@@ -298,8 +302,9 @@ def _videos(ctx, params: dict):
     todo_ids = {r["id"] for r in todo}
     limits = scores.Limits.resolve(scores.Limits.settings(params), lambda: _samples(ctx.folder("extract"), todo))
     yield limits
-    handed = _handed(ctx, Judging(rule, limits, classes), extracted)
-    results = ctx.imap(functools.partial(judge_video, ctx.folder("extract"), rule, limits, classes),
+    judging = Judging(rule, limits, classes)
+    handed = _handed(ctx, judging, extracted)
+    results = ctx.imap(functools.partial(judge_video, ctx.folder("extract"), judging),
                        [r for r in todo if r["id"] not in handed], "filter")
     for row in rows:
         result = handed.pop(row["id"], None) or (next(results) if row["id"] in todo_ids else None)
