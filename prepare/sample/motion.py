@@ -3,11 +3,17 @@
 A clip is a list of (class, start s, end s); the pose at time t is a standing base pose plus, for each
 action, its movement weighted by a smooth ramp in and out of the action, so transitions are smooth and
 overlapping actions blend. Poses are SMPL axis-angle (F, 72) in the SMPL canonical frame (y up).
+
+``clip`` makes the default sample's clips: once seated, the body stays seated (``performed``), and it
+stands on the floor, its height following its legs (``skeleton.stand``), so a walk keeps a foot on the
+floor and a sit goes down as far as the legs take it.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from . import skeleton
 
 # The sample's action classes: Charades codes and names, each with a movement below.
 CLASSES = {
@@ -21,6 +27,11 @@ CLASSES = {
     "c126": "Throwing something on the floor",
 }
 RAMP_S = 0.4
+WALK_VELOCITY = (0.2, 0.0, 0.5)  # m/s: towards the camera and a little aside, 0.54 m/s
+WALK = "c097"
+SIT = "c151"
+SOLO = (WALK, SIT)  # walking and sitting move the whole body: no other action overlaps their spans
+SEATED = ("c083", "c149", "c153", "c144", "c126")  # actions of the upper body, which a seated body can do
 
 L_HIP, R_HIP, SPINE1, L_KNEE, R_KNEE, SPINE2, SPINE3, NECK, HEAD = 1, 2, 3, 4, 5, 6, 9, 12, 15
 L_SHOULDER, R_SHOULDER, L_ELBOW, R_ELBOW = 16, 17, 18, 19
@@ -40,33 +51,32 @@ def base_pose(frames: int) -> np.ndarray:
     return pose
 
 
-def _gait(t, pose, transl, hz, amp, arms):
+def _gait(t, pose, hz, amp, arms):
     phase = np.sin(2 * np.pi * hz * t)
     pose[:, L_HIP, X], pose[:, R_HIP, X] = -amp * phase, amp * phase
     pose[:, L_KNEE, X] = 1.4 * amp * np.clip(phase, 0, None)
     pose[:, R_KNEE, X] = 1.4 * amp * np.clip(-phase, 0, None)
     pose[:, L_SHOULDER, X], pose[:, R_SHOULDER, X] = arms * phase, -arms * phase
-    transl[:, Y] = 0.03 * np.abs(phase)
 
 
 def walk(t, pose, transl):
-    _gait(t, pose, transl, 0.9, 0.45, 0.35)
-    pose[:, 0, Y] = 0.5 * np.sin(2 * np.pi * 0.15 * t)  # turning while walking through
-    return np.tile([0.2, 0.0, 0.5], (len(t), 1))  # towards the camera and a little aside, 0.54 m/s
+    _gait(t, pose, 0.9, 0.3, 0.35)
+    pose[:, 0, Y] = np.arctan2(WALK_VELOCITY[X], WALK_VELOCITY[Z])  # facing the way it walks
+    return np.tile(WALK_VELOCITY, (len(t), 1))
 
 
 def run(t, pose, transl):
-    _gait(t, pose, transl, 1.8, 0.8, 0.8)
+    _gait(t, pose, 1.8, 0.8, 0.8)
     pose[:, L_ELBOW, Y], pose[:, R_ELBOW, Y] = -1.2, 1.2
     pose[:, SPINE1, X] = 0.25
 
 
 def sit(t, pose, transl):
+    """Down onto a seat over 1.5 s, thighs level: with the feet on the floor the pelvis is 0.38 m lower."""
     p = _smooth(t / 1.5)
-    pose[:, L_HIP, X] = pose[:, R_HIP, X] = -1.4 * p
-    pose[:, L_KNEE, X] = pose[:, R_KNEE, X] = 1.5 * p
+    pose[:, L_HIP, X] = pose[:, R_HIP, X] = -1.57 * p
+    pose[:, L_KNEE, X] = pose[:, R_KNEE, X] = 1.7 * p
     pose[:, SPINE1, X] = 0.3 * p
-    transl[:, Y] = -0.35 * p
     transl[:, Z] = -0.15 * p
 
 
@@ -142,3 +152,17 @@ def synthesise(actions: list[tuple[str, float, float]], frames: int, fps: float,
     for joint, axis in ((SPINE1, Y), (SPINE3, X), (HEAD, Y), (0, Y)):
         pose[:, joint, axis] += 0.04 * np.sin(2 * np.pi * rng.uniform(0.1, 0.4) * t + rng.uniform(0, 2 * np.pi))
     return pose.reshape(frames, 72), transl
+
+
+def performed(actions: list[tuple[str, float, float]]) -> list[tuple[str, float, float]]:
+    """The spans the body moves through for annotated ``actions``: a sit goes on to the end of the clip (the
+    body never stands up again, so that no span holds a rise)."""
+    return [(code, start, np.inf if code == SIT else end) for code, start, end in actions]
+
+
+def clip(actions: list[tuple[str, float, float]], frames: int, fps: float,
+         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Pose (F, 72) and translation (F, 3) of a default-sample clip of these annotated actions: performed
+    (``performed``), blended (``synthesise``) and standing on the floor (``skeleton.stand``)."""
+    pose, transl = synthesise(performed(actions), frames, fps, rng)
+    return pose, skeleton.stand(pose, transl)

@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..geometry.joints import EXTRA_BODY_25, SMPL_PARENTS, SMPL_REST, SMPL_TO_BODY_25, SMPLX_PARENTS
+from ..outputs.export import SMPL_FEET
 
 REST = np.array(SMPL_REST)
 
@@ -69,6 +70,16 @@ def forward(pose: np.ndarray, transl: np.ndarray | None = None, scale: np.ndarra
     if transl is not None:
         pos = pos + transl[:, None]
     return pos, glob
+
+
+def stand(pose: np.ndarray, transl: np.ndarray) -> np.ndarray:
+    """``transl`` (F, 3) with its height (y) set so that the lowest foot joint (``SMPL_FEET``) of each frame
+    of ``pose`` is as high as at rest: the body stands on the floor whatever its legs do."""
+    feet = list(SMPL_FEET)
+    lowest = forward(pose)[0][:, feet, 1].min(axis=1)
+    out = np.array(transl, float)
+    out[:, 1] = REST[feet, 1].min() - lowest
+    return out
 
 
 def body_25(pose: np.ndarray, transl: np.ndarray | None = None, scale: np.ndarray | float = 1.0) -> np.ndarray:
