@@ -6,8 +6,10 @@ official-format annotations. A skeleton moves through each video's actions; the 
 small noise, the keypoints its projection plus pixel noise.
 
 ``profile="default"`` makes a small dataset (a few MB, seconds) to test the pipeline: 3-4 of 8
-stereotyped classes per video (``motion.py``), each video following one of the templates below, which
-plant the problems the pipeline must handle.
+stereotyped classes per video (``motion.py``), among them a walk to a seat and a sit, or a walk alone where
+the video has no room for both, each video following one of the templates below, which plant the problems
+the pipeline must handle. No walk or sit meets a planted problem or another action, so that the shards'
+walks walk on the floor and their sits go down and stay down.
 
 ``profile="eval"`` makes a dataset that can tell motion models apart (``actions.py``): 32 classes with
 clearly different movements under real Charades codes, each performance with its own speed,
@@ -55,6 +57,9 @@ PROX_SCENES = ("N3Office", "MPH11", "N3OpenArea", "BasementSittingBooth")
 TURN_TO_CAMERA = Rotation.from_rotvec([np.pi, 0, 0])  # SMPL is y up; cameras are y down, facing the body
 
 
+PAST_THE_END_S = 1.5
+
+
 @dataclass
 class Template:
     """How one sample video is made and what is wrong with it (frame ranges are [start, end))."""
@@ -73,9 +78,18 @@ class Template:
     nan_fits: tuple[int, int] | None = None
     no_fit_file: bool = False
     truncated_video: bool = False
-    bad_actions: bool = False  # one past the end, one with start > end
+    bad_actions: bool = False  # one past the end (from PAST_THE_END_S before it), one with start > end
     openpose_version: float = 1.3
     mocap_model: str = "smplh"  # AMASS: the file's model (smplh: SMPL+H G, smplx: SMPL-X G)
+
+    def planted(self) -> list[tuple[float, float]]:
+        """[start, end) seconds of each planted problem in the video: the frames it drops (drift, low confidence,
+        keypoints, fits) and the end that the bad action past the end labels."""
+        single = (*self.missing_keypoints, *self.empty_keypoints, *self.corrupt_keypoints, *self.short_keypoints)
+        ranges = [(start, end) for start, end, _ in self.drift] + list(self.low_confidence)
+        ranges += [(f, f + 1) for f in single] + [r for r in (self.missing_fits, self.nan_fits) if r]
+        past_the_end = [(self.seconds - PAST_THE_END_S, self.seconds)] if self.bad_actions else []
+        return sorted([(start / self.fps, end / self.fps) for start, end in ranges] + past_the_end)
 
 
 TEMPLATES = (
@@ -110,6 +124,11 @@ AMASS_TEMPLATES = (
 SMPL_UP_TO_Z_UP = Rotation.from_rotvec([np.pi / 2, 0, 0])  # the skeleton's y-up frame into AMASS's z-up world
 
 
+# The default sample's walks and sits: each lasts 3-3.6 s (a sit mostly seated), as long as each of the three
+# actions that `make train` generates in 300 frames; a walk to a seat stops there a second before the sit.
+SOLO_SECONDS = (3.0, 3.6)
+AT_THE_SEAT_S = 1.0
+PLAN_TRIES = 10_000  # plans drawn for a default video before its walk and sit are given up as not fitting
 PROFILES = ("default", "eval")
 EVAL_VIDEOS = 560  # the eval profile's default size: >= 100 instances of each of its 32 classes
 EVAL_FPS = 30.0
@@ -162,7 +181,7 @@ def write(dataset: str, out: str | os.PathLike, videos: int | None = None, seed:
 
 @dataclass(frozen=True)
 class _Default:
-    """The default sample: the templates in turn, 3-4 of ``motion.CLASSES`` in each video."""
+    """The default sample: the templates in turn, 3-4 of ``motion.CLASSES`` in each video (``_clip_actions``)."""
 
     templates: tuple[Template, ...]
     count: int
@@ -176,8 +195,8 @@ class _Default:
 
     def motion(self, i: int, rng: np.random.Generator, frames: int, fps: float):
         """(actions, pose, translation, betas, scale) of video ``i``."""
-        actions = _clip_actions(rng, frames / fps)
-        pose, shift = motion.synthesise(actions, frames, fps, rng)
+        actions = _clip_actions(rng, frames / fps, self.template(i).planted())
+        pose, shift = motion.clip(actions, frames, fps, rng)
         return (actions, pose, shift) + _subject(rng)
 
 
@@ -223,16 +242,68 @@ class _Eval:
 
 # --- shared pieces ---------------------------------------------------------------------------
 
-def _clip_actions(rng: np.random.Generator, seconds: float) -> list[tuple[str, float, float]]:
-    """Three or four different actions in sequence, with small overlaps and gaps (2-decimal times)."""
-    codes = rng.choice(list(motion.CLASSES), size=int(rng.integers(3, 5)), replace=False)
+def _clip_actions(rng: np.random.Generator, seconds: float,
+                  planted: list[tuple[float, float]] = ()) -> list[tuple[str, float, float]]:
+    """Three or four different actions in sequence, with small overlaps and gaps (2-decimal times): among
+    them a walk and, AT_THE_SEAT_S after it, a sit (``motion.SOLO``: a walk to a seat), or else a walk alone,
+    or neither, as far as the planted problems (``planted``: [start, end) seconds) leave room.
+
+    A walk or a sit lasts SOLO_SECONDS, whole, and has its span to itself: it overlaps no other action and
+    meets no planted problem, so that the filter keeps or drops it whole. The body stays seated after a sit
+    (``motion.performed``): only actions of the upper body (``motion.SEATED``) follow it. A plan that would
+    break this is drawn again.
+    """
+    room = _longest_clean(seconds, planted)
+    for solo in (motion.SOLO, motion.SOLO[:1], ()):
+        least = len(solo) * SOLO_SECONDS[0] + max(0, len(solo) - 1) * AT_THE_SEAT_S
+        if least > room or least + 4 - len(solo) > seconds:  # no room for them, or for the start and 3 actions
+            continue
+        for _ in range(PLAN_TRIES):
+            actions = _draw_actions(rng, seconds, solo)
+            if _fits(actions, planted):
+                return actions
+    raise ValueError(f"no plan of three or four actions of a second or more fits {seconds:g} s")
+
+
+def _longest_clean(seconds: float, planted: list[tuple[float, float]]) -> float:
+    """The longest stretch of [0, ``seconds``) that no planted problem meets."""
+    longest, clear = 0.0, 0.0  # clear: where the stretch under way began
+    for start, end in sorted(planted):
+        longest, clear = max(longest, start - clear), max(clear, end)
+    return max(longest, seconds - clear)
+
+
+def _draw_actions(rng: np.random.Generator, seconds: float, solo: tuple[str, ...]) -> list[tuple[str, float, float]]:
+    """One draw of ``_clip_actions``: the ``solo`` actions in a row, among others."""
+    others = [str(c) for c in rng.choice([c for c in motion.CLASSES if c not in motion.SOLO],
+                                          size=int(rng.integers(3, 5)) - len(solo), replace=False)]
+    at = int(rng.integers(len(others) + 1))
+    codes = others[:at] + list(solo) + others[at:]
+    lengths = {code: float(rng.uniform(*SOLO_SECONDS)) for code in solo}
     actions, t = [], float(rng.uniform(0.0, 0.8))
-    share = (seconds - t) / len(codes)
-    for code in codes:
-        length = share * float(rng.uniform(0.8, 1.1))
-        actions.append((str(code), round(t, 2), round(min(t + length, seconds), 2)))
-        t += length + float(rng.uniform(-0.3, 0.2))
+    share = (seconds - t - sum(lengths.values())) / len(others)
+    for code, after in zip(codes, codes[1:] + [""]):
+        length = lengths.get(code) or share * float(rng.uniform(0.8, 1.1))
+        actions.append((code, round(t, 2), round(min(t + length, seconds), 2)))
+        gap = float(rng.uniform(-0.3, 0.2))
+        if (code, after) == motion.SOLO:
+            gap = AT_THE_SEAT_S
+        elif {code, after} & set(motion.SOLO):
+            gap = abs(gap)
+        t += length + gap
     return actions
+
+
+def _fits(actions: list[tuple[str, float, float]], planted: list[tuple[float, float]]) -> bool:
+    """Whether every action lasts a second or more (a walk or a sit its whole length), only upper-body actions
+    follow a sit and no walk or sit meets a planted problem."""
+    codes = [code for code, _, _ in actions]
+    if any(end - start < (SOLO_SECONDS[0] if code in motion.SOLO else 1.0) for code, start, end in actions):
+        return False
+    if motion.SIT in codes and not set(codes[codes.index(motion.SIT) + 1:]) <= set(motion.SEATED):
+        return False
+    return not any(start < b and a < end for code, start, end in actions if code in motion.SOLO
+                   for a, b in planted)
 
 
 def _each(work, count: int, jobs: int):
@@ -378,9 +449,10 @@ def _write_charades_video(layout: layouts.Layout, out: Path, source, seed: int, 
         video_path.write_bytes(data[: len(data) * 2 // 5])
 
     written = [charades.Action(code, start, end) for code, start, end in actions]
-    if template.bad_actions:
-        written += [charades.Action(str(actions[-1][0]), round(seconds - 1.5, 2), round(seconds + 2.0, 2)),
-                    charades.Action(str(actions[0][0]), 8.0, 5.0)]
+    if template.bad_actions:  # of actions that leave the body where it is: a walk's or a sit's span stays its own
+        standing = [code for code, _, _ in actions if code not in motion.SOLO]
+        written += [charades.Action(standing[-1], round(seconds - PAST_THE_END_S, 2), round(seconds + 2.0, 2)),
+                    charades.Action(standing[0], 8.0, 5.0)]
     return template.split, charades.Video(
         id=video_id, length=round(seconds, 2), actions=written, subject=f"P{i % 7:03d}",
         scene=SCENES[i % len(SCENES)], quality=None if i % 5 == 2 else int(rng.integers(4, 8)),
