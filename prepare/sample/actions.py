@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .motion import (HEAD, L_ELBOW, L_HIP, L_KNEE, L_SHOULDER, NECK, R_ELBOW, R_HIP, R_KNEE, R_SHOULDER,
-                     SPINE1, SPINE2, SPINE3, X, Y, Z, _smooth, synthesise as _blend)
+                     SPINE1, SPINE2, SPINE3, X, Y, Z, _smooth, centred, synthesise as _blend)
 
 Wave = Callable[[np.ndarray, float], np.ndarray]  # (scaled time since the action started s, phase) -> (F,)
 ROOT = 0
@@ -258,9 +258,7 @@ def synthesise(instances: list[Instance], frames: int, fps: float,
     """Pose (F, 72) and translation (F, 3) of a clip; the path (x and z) is centred on the origin."""
     pose, transl = _blend([(x.code, x.start, x.end) for x in instances], frames, fps, rng,
                           [movement(x.code, x.style) for x in instances])
-    path = transl[:, [X, Z]]
-    transl[:, [X, Z]] -= (path.min(axis=0) + path.max(axis=0)) / 2
-    return pose, transl
+    return pose, centred(transl)
 
 
 # --- plans -------------------------------------------------------------------------------------

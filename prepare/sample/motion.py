@@ -27,7 +27,7 @@ CLASSES = {
     "c126": "Throwing something on the floor",
 }
 RAMP_S = 0.4
-WALK_VELOCITY = (0.2, 0.0, 0.5)  # m/s: towards the camera and a little aside, 0.54 m/s
+WALK_VELOCITY = (0.35, 0.0, 0.1)  # m/s: across the room and a little towards the camera, 0.36 m/s
 WALK = "c097"
 SIT = "c151"
 SOLO = (WALK, SIT)  # walking and sitting move the whole body: no other action overlaps their spans
@@ -160,9 +160,16 @@ def performed(actions: list[tuple[str, float, float]]) -> list[tuple[str, float,
     return [(code, start, np.inf if code == SIT else end) for code, start, end in actions]
 
 
+def centred(transl: np.ndarray) -> np.ndarray:
+    """``transl`` (F, 3) with its path (x and z) centred on the origin, in place."""
+    path = transl[:, [X, Z]]
+    transl[:, [X, Z]] -= (path.min(axis=0) + path.max(axis=0)) / 2
+    return transl
+
+
 def clip(actions: list[tuple[str, float, float]], frames: int, fps: float,
          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Pose (F, 72) and translation (F, 3) of a default-sample clip of these annotated actions: performed
-    (``performed``), blended (``synthesise``) and standing on the floor (``skeleton.stand``)."""
+    (``performed``), blended (``synthesise``), standing on the floor (``skeleton.stand``), its path centred."""
     pose, transl = synthesise(performed(actions), frames, fps, rng)
-    return pose, skeleton.stand(pose, transl)
+    return pose, centred(skeleton.stand(pose, transl))
