@@ -1,6 +1,9 @@
 """The trainer: linear attention, batches, every model and ablation learning, exact resume, generation."""
 
 import json
+from pathlib import Path
+
+import gait
 import numpy as np
 import pytest
 import torch
@@ -9,6 +12,7 @@ from click.testing import CliRunner
 from prepare import cli
 from prepare.outputs import export
 from prepare.core.errors import PrepareError
+from prepare.core.params import trainer_config
 from prepare.rtvae import generate as gen
 from prepare.geometry import rotation
 from prepare.rtvae import train as trainer
@@ -486,6 +490,18 @@ def test_generated_walking_walks(eval_shards, tmp_path):
     walk = [_pelvis_travel(tmp_path / "checkpoint.pt", "c097", seed, tmp_path) for seed in range(3)]
     laugh = [_pelvis_travel(tmp_path / "checkpoint.pt", "c149", seed, tmp_path) for seed in range(3)]
     assert np.median(walk) > 0.5 and np.median(walk) > 3 * np.median(laugh), (walk, laugh)
+
+
+def test_make_trains_walk_walks_and_its_sit_sits(shards, tmp_path):
+    """`make train`'s model (stages/train-short.toml: 300 steps on the sample's shards) and the motion it then
+    generates for c097, c151, c083 in 300 frames: the walk walks, on the floor (gait.walks), and the sit goes
+    25 cm or more down (gait.sits)."""
+    short = Path(__file__).resolve().parent.parent / "stages" / "train-short.toml"  # as the Makefile names it
+    train(shards, tmp_path, "rtvae", trainer_config(short), say=lambda _: None)
+    motion = gen.generate(tmp_path / "checkpoint.pt", ["c097", "c151", "c083"], 300)
+    (walk, sit, _) = [gait.figures(motion["pose"], motion["transl"], a, b)
+                      for a, b in zip([0, *motion["ends"][:-1]], motion["ends"])]
+    assert gait.walks(walk) and gait.sits(sit, steady=False), f"walk {walk}; sit {sit}"
 
 
 def test_bvh_export(trained, tmp_path):

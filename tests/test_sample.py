@@ -6,10 +6,13 @@ from importlib import resources
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+import gait
 from prepare import sample
 from prepare.formats import charades, openpose, prox
 from prepare.pipeline import Context, parameters, run
+from prepare.rules.segments import action_frames
 from prepare.sample import actions, motion, skeleton
 from prepare.outputs.shards import ShardReader
 
@@ -56,6 +59,42 @@ def test_each_action_moves_differently():
     for code, f in features.items():
         for clip in f[2:]:
             assert min(centroids, key=lambda c: np.linalg.norm(clip - centroids[c])) == code
+
+
+def test_default_walks_and_sits_have_their_spans_to_themselves():
+    """In every default video of every dataset, a walk or a sit overlaps no other action and meets no planted
+    problem, only upper-body actions follow a sit, and the body as written walks (gait.walks: a foot on the
+    floor, the pelvis level, forward) and sits (gait.sits: down and staying down)."""
+    found = Counter()
+    for templates, seeds in ((sample.TEMPLATES, 0), (sample.PROX_TEMPLATES, 1000), (sample.AMASS_TEMPLATES, 2000)):
+        source = sample._Default(templates, len(templates))
+        for i, template in enumerate(templates):  # each video's motion as the sample draws it
+            frames = round(template.seconds * template.fps)
+            plan, pose, shift, _, _ = source.motion(i, np.random.default_rng([0, seeds + i]), frames, template.fps)
+            pose[:, :3] = (sample.TURN_TO_CAMERA * Rotation.from_rotvec(pose[:, :3])).as_rotvec()
+            transl = sample.TURN_TO_CAMERA.apply(shift)  # camera coordinates, as the shards
+            codes = [code for code, _, _ in plan]
+            if motion.SIT in codes:
+                assert set(codes[codes.index(motion.SIT) + 1:]) <= set(motion.SEATED), plan
+            for code, start, end in plan:
+                if code not in motion.SOLO:
+                    continue
+                found[code] += 1
+                assert not any(s < end and start < e for c, s, e in plan if c != code), plan
+                assert not any(a < end and start < b for a, b in template.planted()), (plan, template.planted())
+                f = gait.figures(pose, transl, *action_frames(start, end, template.fps, frames))
+                assert (gait.walks(f) if code == motion.WALK else gait.sits(f)), f"{code} {start}-{end}: {f}"
+    assert found[motion.WALK] >= 10 and found[motion.SIT] >= 1, found
+
+
+def test_the_shards_walks_walk_on_the_floor_and_their_sits_sit(shards):
+    """Every walk of the sample's shards walks (gait.walks: its pelvis level, a foot on the floor, half a metre
+    or more forward) and every sit sits (gait.sits: 25 cm or more down, never back up): no span holds someone
+    standing up, and no piece the filter cuts the videos into cuts one."""
+    spans = gait.spans(shards)
+    bad = [f"{name} {code}: {f}" for name, code, f in spans if not (gait.walks(f) if code == gait.WALK else gait.sits(f))]
+    assert not bad, "\n".join(bad)
+    assert Counter(code for _, code, _ in spans) == {gait.WALK: 5, gait.SIT: 1}
 
 
 def test_keypoint_files_are_openpose_json(charades_raw):
@@ -182,9 +221,9 @@ def test_eval_sample_passes_the_pipeline(tmp_path):
 
 
 def test_the_samples_walking_moves_through_the_room_and_its_cameras_follow(charades_raw):
-    """Where a sample video walks, its fit's weak cameras place the body (the focal length the image diagonal,
-    as the shard stage assumes) over a metre of travel, and the keypoints, drawn through the same cameras,
-    grow as the body comes nearer."""
+    """Where a sample video walks (across the room and a little towards the camera), its fit's weak cameras
+    place the body (the focal length the image diagonal, as the shard stage assumes) over half a metre of
+    travel, and the keypoints, drawn through the same cameras, grow as the body comes nearer."""
     from prepare.geometry import camera
     from prepare.formats import fits
     walking = [(v, a) for v in charades.read_annotations(charades_raw / "Charades_v1_train.csv")
@@ -197,4 +236,4 @@ def test_the_samples_walking_moves_through_the_room_and_its_cameras_follow(chara
     width, height = sample.CHARADES_SIZE
     where = camera.weak_perspective_translation(track.cam[frames], width, camera.diagonal_focal(width, height))
     assert np.linalg.norm(where[-1] - where[0]) > 0.5  # metres
-    assert where[-1, 2] < where[0, 2] - 0.4 and track.cam[frames][-1, 0] > track.cam[frames][0, 0]  # nearer, larger
+    assert where[-1, 2] < where[0, 2] - 0.15 and track.cam[frames][-1, 0] > track.cam[frames][0, 0]  # nearer, larger
