@@ -43,7 +43,7 @@ def test_sample_index_and_run_through_the_cli(tmp_path):
     result = runner.invoke(cli.main, ["inspect", "--work", str(work)], catch_exceptions=False)
     assert result.exit_code == 0 and "frames in" in result.output
     result = runner.invoke(cli.main, ["inspect", "--work", str(work), "S0002"], catch_exceptions=False)
-    assert result.exit_code == 0 and "S0002_1  frames 50–79 (30 frames)  c151 frames 0–" in result.output
+    assert result.exit_code == 0 and "S0002_1  frames 50–79 (30 frames)  c150 frames 0–" in result.output
 
 
 BAD_SETTINGS = {"filter.tua=2": "filter.tua: unknown parameter", "filter.tau=high": "filter.tau=high: must be a number",

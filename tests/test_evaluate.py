@@ -1,6 +1,7 @@
 """The evaluation protocol on stub generators (the real models are tested in test_rtvae.py)."""
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -35,7 +36,7 @@ def recognizer(shards):
 def trained(shards, tmp_path_factory):
     """A recogniser that tells the sample's actions apart (most of them)."""
     out = tmp_path_factory.mktemp("recognizer")
-    rec.train_recognizer(shards, out, rec.Schedule(steps=100, seed=0), say=lambda _: None)
+    rec.train_recognizer(shards, out, rec.Schedule(steps=200, seed=0), say=lambda _: None)
     return rec.load_recognizer(out / rec.RECOGNIZER)[0]
 
 
@@ -64,30 +65,37 @@ class Stub:
         return batch["x"].clone(), batch["ends"].float()  # the real motion, on its annotated partition
 
 
-def windows(shards):
-    """The evaluated windows of both splits by (labels, frames): no two share them in the sample."""
-    known = {}
-    for split in ("train", "test"):
-        for w in ev.conditioning_windows(shards, split, FRAMES)[0]:
-            known[(tuple(w["labels"]), len(w["x"]))] = w
-    return known
+def windows(shards, segment: int = ev.EvalOptions.min_segment) -> list[dict]:
+    """The windows an evaluation asks the generator for, in its order (train, then test): those whose actions
+    can each have ``segment`` frames (``EvalOptions.min_segment``). Two of them may share labels and length."""
+    return [w for split in ("train", "test") for w in ev.conditioning_windows(shards, split, FRAMES,
+                                                                              which=ev.Which(segment=segment))[0]]
 
 
-def real_data_stub(shards, takes_spans: bool = False) -> Stub:
-    known = windows(shards)
-    return Stub(lambda labels, frames, ends, generator: known[(tuple(labels), frames)]["x"], takes_spans)
+def in_turn(shards, segment: int, emit):
+    """A Stub's ``make``: ``emit(window, frames)`` of each evaluated window in turn, every repetition, each
+    checked to be the one asked for."""
+    order = itertools.cycle(windows(shards, segment))
+
+    def make(labels, frames, ends, generator):
+        w = next(order)
+        assert (w["labels"], len(w["x"])) == (labels, frames)
+        return emit(w, frames)
+
+    return make
+
+
+def real_data_stub(shards, segment: int = ev.EvalOptions.min_segment, takes_spans: bool = False) -> Stub:
+    return Stub(in_turn(shards, segment, lambda w, frames: w["x"]), takes_spans)
 
 
 def first_action_stub(shards) -> Stub:
     """The real motion of the first asked action only, looped over the whole sequence."""
-    known = windows(shards)
+    def first(w, frames):
+        motion = w["x"][:w["ends"][0]]
+        return motion.repeat(-(-frames // len(motion)), 1)[:frames]
 
-    def make(labels, frames, ends, generator):
-        w = known[(tuple(labels), frames)]
-        first = w["x"][:w["ends"][0]]
-        return first.repeat(-(-frames // len(first)), 1)[:frames]
-
-    return Stub(make)
+    return Stub(in_turn(shards, ev.EvalOptions.min_segment, first))
 
 
 def test_partition_and_cut():
@@ -127,7 +135,7 @@ def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, t
     aligned = []
     align = ev.metrics.align
     monkeypatch.setattr(ev.metrics, "align", lambda *args: aligned.append(args[1]) or align(*args))
-    stub = real_data_stub(shards, takes_spans=True)
+    stub = real_data_stub(shards, segment=20, takes_spans=True)
     # min_segment above T / K of some 30-frame windows; no floors (they align the same motion with other labels)
     options = ev.EvalOptions(repetitions=2, timing=timing, min_segment=20, floors=False)
     result = ev.evaluate_model(stub, recognizer, shards, options, **QUIET)
@@ -138,10 +146,13 @@ def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, t
     n = roomy["train"] + roomy["test"]
     assert result["sequences"] == roomy and len(stub.calls) == 2 * n
     assert len(aligned) == (n + 2 * n if timing == "untimed" else 0)  # the real windows once, the generated ones
-    known = windows(shards)
-    assert all(ends == (None if timing == "untimed" else known[(tuple(labels), frames)]["ends"])
-               for labels, frames, ends in stub.calls)
-    assert set(m) == STANDARD | (UNTIMED if timing == "untimed" else set())
+    used = windows(shards, 20)
+    assert [ends for _, _, ends in stub.calls] == [None if timing == "untimed" else w["ends"] for w in used * 2]
+    # boundaries and durations are scored where a split has windows of two actions or more
+    alone = {tag for split, tag in (("train", "tr"), ("test", "test"))
+             if all(len(w["labels"]) < 2 for w in ev.conditioning_windows(shards, split, FRAMES, which=ev.Which(segment=20))[0])}
+    untimed = {name for name in UNTIMED if name.split("_")[0] in ("frames", "order") or name.split("_")[1] not in alone}
+    assert set(m) == STANDARD | (untimed if timing == "untimed" else set())
     assert all(set(v) == {"mean", "interval"} for v in m.values())
     for name in m:
         if name.endswith("_gen") and name.replace("_gen", "_gt") in m:
@@ -149,7 +160,7 @@ def test_a_stub_emitting_real_data_scores_as_the_real_data(shards, recognizer, t
     assert abs(m["fid_tr_gen"]["mean"]) < 1e-3
     # each copy is matched against the other references, as the real window is (leave-one-out): not 100 %
     assert m["semantic_tr_gen"]["mean"] == m["semantic_tr_gt"]["mean"] < 1.0
-    actions = sum(len(labels) for labels, frames in known if len(labels) * 20 <= frames)  # of the windows used
+    actions = sum(len(w["labels"]) for w in used)
     if timing == "untimed":  # every asked action is scored
         assert result["segments"]["train"] + result["segments"]["test"] == actions
     else:  # segments under min_segment frames are skipped

@@ -410,9 +410,9 @@ def test_hostile_and_malformed_rows_reject_their_video_and_the_rest_runs(charade
     long_id = "S" + "0" * 198  # 199 characters: <id>.h5 would not be a plain file name
     lines += [s0000.replace("S0000,", "../X/S0000,", 1), s0000.replace("S0000,", "/abs/evil,", 1),
               s0000.replace("S0000,", f"{long_id},", 1),
-              s0000.replace("S0000,", "S0100,", 1).replace("c153 0.65 3.16", "c001 abc 2.0"),
+              s0000.replace("S0000,", "S0100,", 1).replace("c097 0.49 3.89", "c001 abc 2.0"),
               "S0101,P000,Kitchen,5"]
-    lines[2] = lines[2].replace("c149 0.05 2.21", "c149 -1.5 2.21")  # S0001
+    lines[2] = lines[2].replace("c097 0.19 3.22", "c097 -1.5 3.22")  # S0001
     train.write_text("\ufeff" + "\r\n".join(lines) + "\r\n")  # as a spreadsheet writes it: a BOM, CRLF
     test = raw / "Charades_v1_test.csv"
     test.write_text(test.read_text() + s0000 + "\n")  # S0000 in train and in test
@@ -428,7 +428,7 @@ def test_hostile_and_malformed_rows_reject_their_video_and_the_rest_runs(charade
         videos["S0000"]["message"] and len([r for r in rows(work / "index" / "videos.csv") if r["id"] == "S0000"]) == 1
     assert videos["S0001"]["status"] == "ok" and int(videos["S0001"]["kept"]) > 0  # the others are unharmed
     first = next(a for a in rows(work / "filter" / "selection.csv") if a["video"] == "S0001")
-    assert first["start"] == "0" and first["actions"].startswith("c149 0 ")  # a negative start is clipped
+    assert first["start"] == "0" and first["actions"].startswith("c097 0 ")  # a negative start is clipped
     escaped = [p for p in tmp_path.rglob("*") if "evil" in p.name or p.name == "X"]
     assert escaped == [] and not (tmp_path / "X").exists()
     assert not any("evil" in p.name for p in (work / "reports").rglob("*"))

@@ -67,7 +67,7 @@ def test_actions_carry_the_annotations_seconds_whatever_the_rate(charades_work, 
     assert prepare("shard", "--work", work, "--set", "shard.fps=20").exit_code == 0
     made = recipe.build(work, inputs=False)
     first = next(s for s in made["sequences"] if s["name"] == "S0004_0")
-    assert first["actions"][0] == ["c149", 8, 60, 0.36, 2.98]  # frames at 20 fps, seconds as annotated
+    assert first["actions"][0] == ["c150", 13, 48, 0.62, 2.4]  # frames at 20 fps, seconds as annotated
 
 
 def test_a_recipe_cannot_make_the_check_read_outside_raw(charades_raw, charades_work, tmp_path):

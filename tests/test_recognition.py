@@ -15,7 +15,7 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="module")
 def trained(shards, tmp_path_factory):
     out = tmp_path_factory.mktemp("recognizer")
-    summary = rec.train_recognizer(shards, out, rec.Schedule(steps=150, seed=0), say=lambda _: None)
+    summary = rec.train_recognizer(shards, out, rec.Schedule(steps=200, seed=0), say=lambda _: None)
     return out, summary
 
 

@@ -239,7 +239,7 @@ def edited_work(charades_work, tmp_path_factory):
 
     edit(work / "index" / "videos.csv", rename("id"))
     edit(work / "index" / "classes.csv",
-         lambda row: row.update(name="Someone \u202eis laughing\u2066") if row["code"] == "c149" else None)
+         lambda row: row.update(name="Someone \u202eis sneezing\u2066") if row["code"] == "c153" else None)
     edit(work / "filter" / "videos.csv", lambda row: row.update(message=absolute) if row["video"] == "S0005" else None)
     edit(work / "filter" / "videos.csv", rename("video"))
     edit(work / "filter" / "frames.csv", rename("video"))
@@ -259,7 +259,7 @@ def test_hostile_video_ids_and_messages_are_escaped(edited_work):
     assert not any("img" in p.name for p in (edited_work / "reports" / "videos").iterdir())  # no page for that id
     pages = [edited_work / "reports" / "index.html", *(edited_work / "reports" / "videos").glob("*.html")]
     assert not any(c in p.read_text() for p in pages for c in "\u202e\u2066")  # reordering characters are named
-    assert "Someone &lt;U+202E&gt;is laughing&lt;U+2066&gt;" in (edited_work / "reports" / "videos" / "S0001.html").read_text()
+    assert "Someone &lt;U+202E&gt;is sneezing&lt;U+2066&gt;" in (edited_work / "reports" / "videos" / "S0001.html").read_text()
 
 
 def test_each_deviation_run_says_which_part_of_the_rule_fired(charades_work, edited_work):
@@ -414,7 +414,7 @@ def test_the_header_and_the_values_are_for_people(charades_work, charades_raw):
     assert "<td>excluded_joints</td><td>Neck, RHip, LHip</td>" in index and "[&#39;Neck" not in index
     assert "<td>c144 Fixing their hair</td>" in index  # the class name beside its code
     assert str(charades_raw) not in index and "Charades_v1_480/S0005.mp4: OpenCV cannot open" in index
-    assert "c149 Someone is laughing: frames 2–55 (54 frames)" in (charades_work / "reports" / "videos" / "S0001.html").read_text()
+    assert "c097 Walking through a doorway: frames 5–80 (76 frames)" in (charades_work / "reports" / "videos" / "S0001.html").read_text()
 
 
 def test_a_forced_rerun_writes_the_same_pages_but_the_header(charades_work, tmp_path):
