@@ -6,9 +6,9 @@ official-format annotations. A skeleton moves through each video's actions; the 
 small noise, the keypoints its projection plus pixel noise.
 
 ``profile="default"`` makes a small dataset (a few MB, seconds) to test the pipeline: 3-4 of 8
-stereotyped classes per video (``motion.py``), among them a walk to a seat and a sit, or a walk alone where
-the video has no room for both, each video following one of the templates below, which plant the problems
-the pipeline must handle. No walk or sit meets a planted problem or another action, so that the shards'
+stereotyped classes per video (``motion.py``), among them a walk to a seat and a sit, or a walk alone (or
+neither) where the video has no room for both, each video following one of the templates below, which plant
+the problems the pipeline must handle. No walk or sit meets a planted problem or another action, so that the shards'
 walks walk on the floor and their sits go down and stay down.
 
 ``profile="eval"`` makes a dataset that can tell motion models apart (``actions.py``): 32 classes with
