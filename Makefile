@@ -49,7 +49,7 @@ demo: prepare ## Prepare the embedded sample and print a summary
 	$(PREPARE) inspect --work $(WORK)
 
 RUN ?= build/runs/sample
-train: prepare ## Train RTVAE-Multi briefly on WORK's shards (300 steps: stages/train-short.toml) and generate one sequence [RUN= DEVICE=]
+train: prepare ## Train RTVAE-Multi briefly on WORK's shards (450 steps: stages/train-short.toml) and generate one sequence [RUN= DEVICE=]
 	$(PREPARE) train --shards $(WORK)/shards --out $(RUN) --config stages/train-short.toml --force $(if $(DEVICE),--device $(DEVICE))
 	$(PREPARE) evaluate --checkpoint $(RUN)/checkpoint.pt --shards $(WORK)/shards
 	$(PREPARE) generate --checkpoint $(RUN)/checkpoint.pt --actions c097,c151,c083 --frames 300 --out $(RUN)/walk-sit-reach.npz

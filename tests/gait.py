@@ -6,7 +6,7 @@ pelvis at the translation. Heights are metres up. Over a span of frames [start, 
 
 * a walk walks when its pelvis stays within ``WALK_PELVIS_M`` of its height in the first frame, its feet
   stay on the floor (in every frame the lower foot, the lowest of the ankle and foot joints
-  ``export.SMPL_FEET``, is within ``scores.CONTACT_M`` = 5 cm of the floor: the lowest that foot goes in the
+  ``joints.SMPL_FEET``, is within ``scores.CONTACT_M`` = 5 cm of the floor: the lowest that foot goes in the
   span) and its pelvis ends ``WALK_FORWARD_M`` or more ahead of where it began, along the way the body faces
   (on average over the span);
 * a sit sits when its pelvis goes ``SIT_DROP_M`` or more below where it began and, ``steady``, never rises
@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from prepare.outputs.export import SMPL_FEET, rest_kinematics
+from prepare.geometry.joints import SMPL_FEET
+from prepare.outputs.export import rest_kinematics
 from prepare.rules.scores import CONTACT_M
 
 WALK, SIT = "c097", "c151"

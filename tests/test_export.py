@@ -13,14 +13,14 @@ from scipy.spatial.transform import Rotation
 from prepare import cli
 from prepare.outputs import export
 from prepare.core.errors import PrepareError
-from prepare.geometry.joints import SMPL_JOINTS, SMPL_PARENTS
+from prepare.geometry.joints import SMPL_FEET, SMPL_JOINTS, SMPL_PARENTS
 from prepare.rtvae import generate as gen
 from prepare.rtvae.model import frame_ends
 from prepare.rtvae.train import load, train
 
 TINY = ["d_model=32", "heads=2", "ff=64", "layers=1", "min_frames=20", "num_frames=40", "batch_size=8", "lr=3e-3",
         "log_every=1", "checkpoint_every=1000"]
-HEAD, FEET = SMPL_JOINTS.index("head"), list(export.SMPL_FEET)
+HEAD, FEET = SMPL_JOINTS.index("head"), list(SMPL_FEET)
 FACING_CAMERA = Rotation.from_euler("x", 180, degrees=True)  # the SMPL body (y up, facing +z) seen from the camera
 
 

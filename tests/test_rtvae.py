@@ -493,7 +493,7 @@ def test_generated_walking_walks(eval_shards, tmp_path):
 
 
 def test_make_trains_walk_walks_and_its_sit_sits(shards, tmp_path):
-    """`make train`'s model (stages/train-short.toml: 300 steps on the sample's shards) and the motion it then
+    """`make train`'s model (stages/train-short.toml: 450 steps on the sample's shards) and the motion it then
     generates for c097, c151, c083 in 300 frames: the walk walks, on the floor (gait.walks), and the sit goes
     25 cm or more down (gait.sits)."""
     short = Path(__file__).resolve().parent.parent / "stages" / "train-short.toml"  # as the Makefile names it

@@ -52,6 +52,10 @@ BODY_POSE_SIZE = {model: size - 3 for model, size in POSE_SIZE.items()}
 
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 
+# Feet in the SMPL joint order (ankles, feet) and in BODY_25 (ankles, toes, heels): they define the ground.
+SMPL_FEET = (7, 8, 10, 11)
+BODY_25_FEET = (11, 14, 19, 20, 21, 22, 23, 24)
+
 # SMPL-X: the 22 body joints of SMPL, then jaw, eyes and 15 joints per hand.
 SMPLX_PARENTS = SMPL_PARENTS[:22] + (15, 15, 15) + tuple(
     (wrist if k == 0 else 25 + 15 * s + 3 * f + k - 1)

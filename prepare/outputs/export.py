@@ -31,7 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..core.errors import PrepareError
-from ..geometry.joints import BODY_POSE_SIZE, SMPL_JOINTS, SMPL_PARENTS, SMPL_REST
+from ..geometry.joints import BODY_25_FEET, BODY_POSE_SIZE, SMPL_FEET, SMPL_JOINTS, SMPL_PARENTS, SMPL_REST
 from ..core.manifest import atomic_path
 from .shards import CONVENTIONS
 
@@ -43,9 +43,6 @@ Z_UP = ("AMASS Z-up: x right, y away from the camera, z up (a body facing the ca
         "foot on z=0, first pelvis over x=y=0")
 CAMERA = f"{CONVENTIONS['coordinates']}, metres"  # the shards' own
 
-# Feet in the SMPL joint order (ankles, feet) and in BODY_25 (ankles, toes, heels): they define the ground.
-SMPL_FEET = (7, 8, 10, 11)
-BODY_25_FEET = (11, 14, 19, 20, 21, 22, 23, 24)
 AMASS_POSE_SIZE = 156  # SMPL-H: 52 joints x 3 (22 body joints, then 2 x 15 finger joints)
 AMASS_BETAS = 16
 # Output formats by file name (the longest matching ending wins).

@@ -40,6 +40,7 @@ import numpy as np
 from ..core import executor, manifest
 from ..core.errors import PrepareError
 from ..geometry import resample
+from ..geometry.joints import SMPL_FEET
 from ..rules import clips as cutting
 from ..rules.splits import held_out
 from . import humanml3d
@@ -205,7 +206,7 @@ def body_joints(pose: np.ndarray, transl: np.ndarray, betas: np.ndarray, model) 
 
 def sequence_clips(sequence, split: str, shard: str, model, settings: Settings) -> tuple[list[Clip], list[dict]]:
     """A shard sequence's clips, and what of it could not be one (a dict per dropped run, with its reason)."""
-    from .export import SMPL_FEET, upright
+    from .export import upright
 
     at, rate = _at_20_fps(sequence)
     count = len(humanml3d.JOINTS)

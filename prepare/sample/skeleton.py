@@ -10,8 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..geometry.joints import EXTRA_BODY_25, SMPL_PARENTS, SMPL_REST, SMPL_TO_BODY_25, SMPLX_PARENTS
-from ..outputs.export import SMPL_FEET
+from ..geometry.joints import EXTRA_BODY_25, SMPL_FEET, SMPL_PARENTS, SMPL_REST, SMPL_TO_BODY_25, SMPLX_PARENTS
 
 REST = np.array(SMPL_REST)
 
