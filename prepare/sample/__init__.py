@@ -57,7 +57,7 @@ PROX_SCENES = ("N3Office", "MPH11", "N3OpenArea", "BasementSittingBooth")
 TURN_TO_CAMERA = Rotation.from_rotvec([np.pi, 0, 0])  # SMPL is y up; cameras are y down, facing the body
 
 
-PAST_THE_END_S = 1.5
+PAST_THE_END_S = 1.5  # a template's bad action past the end starts this long before the video ends
 
 
 @dataclass
