@@ -1,4 +1,5 @@
 import pickle
+import warnings
 
 import joblib
 import numpy as np
@@ -76,6 +77,16 @@ def test_a_vibe_file_of_other_types_is_a_problem_of_that_file(tmp_path, tracks, 
     joblib.dump(tracks, tmp_path / "vibe_output.pkl")
     with pytest.raises(PrepareError, match=problem):
         fits.read_vibe(tmp_path / "vibe_output.pkl")
+
+
+def test_vibe_values_past_float32_are_read_as_infinite_without_a_warning(tmp_path):
+    huge = _vibe_track()
+    huge["pose"][2, 5] = -1e300  # float64, as VIBE writes them
+    joblib.dump({1: huge}, tmp_path / "vibe_output.pkl")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        track, = fits.read_vibe(tmp_path / "vibe_output.pkl")
+    assert track.pose[2, 5] == -np.inf and np.isfinite(np.delete(track.pose, 2, axis=0)).all()
 
 
 def test_vibe_frame_ids_stored_as_whole_floats_are_read(tmp_path):

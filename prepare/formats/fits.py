@@ -74,9 +74,16 @@ def read_vibe(path: str | os.PathLike, max_bytes: int = pickles.MAX_BYTES) -> li
             raise PrepareError(path, f"track {track_id!r}: joints3d has shape {joints.shape}, expected ({n}, 49, 3)")
         tracks.append(VibeTrack(
             track_id=int(track_id), frame_ids=arrays["frame_ids"].astype(np.int64),
-            pose=arrays["pose"].astype(np.float32), betas=arrays["betas"].astype(np.float32),
-            joints=joints[:, :NUM_BODY_25].astype(np.float32), cam=arrays["orig_cam"].astype(np.float32)))
+            pose=_float32(arrays["pose"]), betas=_float32(arrays["betas"]),
+            joints=_float32(joints[:, :NUM_BODY_25]), cam=_float32(arrays["orig_cam"])))
     return tracks
+
+
+def _float32(values: np.ndarray) -> np.ndarray:
+    """``values`` as float32, without a warning: a value past float32's range becomes infinite, which makes
+    its frame's fit unusable (``bad_fit``), as a NaN does."""
+    with np.errstate(over="ignore"):
+        return values.astype(np.float32)
 
 
 def read_proxd(path: str | os.PathLike, max_bytes: int = pickles.MAX_BYTES) -> dict[str, np.ndarray]:
