@@ -301,6 +301,33 @@ def test_missing_upstream_stage_is_a_clear_error(tmp_path):
         run(make_context(tmp_path), "shard")
 
 
+def test_shards_laid_out_and_filled_a_video_at_a_time_hold_what_one_writer_per_shard_writes(charades_work, tmp_path,
+                                                                                            monkeypatch):
+    """Uncompressed shards are laid out, then filled by the workers a video at a time; compressed ones are written
+    by one worker each. Small shards, so that a video's segments fall in two shards: the same sequences either way."""
+    monkeypatch.setattr(shard, "_frame_bytes", lambda pose_size: 6000)  # the sample's 1 MB as about 6 shards
+    made = {}
+    for compression in ("none", "gzip"):
+        work = tmp_path / compression
+        shutil.copytree(charades_work, work, symlinks=True)
+        run(make_context(work, ["shard.shard_size_mb=1", f"shard.compression={compression}"], jobs=2), "shard")
+        found = shard.contents(work)
+        sequences = shard.sequences(work)
+        readers = {s["file"]: ShardReader(work / "shards" / s["file"]) for s in found["shards"]}
+        made[compression] = found, sequences, {r["name"]: readers[r["shard"]][r["name"]] for r in sequences}
+    (laid, rows, read), (written, rows_written, read_written) = made["none"], made["gzip"]
+    assert len(laid["shards"]) > 2 and any(a["video"] == b["video"] and a["shard"] != b["shard"]
+                                           for a, b in zip(rows, rows[1:]))
+    assert rows == rows_written and laid["totals"] == written["totals"] and laid["scores"] == written["scores"]
+    assert [(s["file"], s["frames"], s["sequences"]) for s in laid["shards"]] == \
+        [(s["file"], s["frames"], s["sequences"]) for s in written["shards"]]
+    for name, sequence in read.items():
+        other = read_written[name]
+        assert sequence.actions == other.actions and np.array_equal(sequence.betas, other.betas)
+        for field in ("pose", "transl", "joints", "keypoints", "source_frame"):
+            assert np.array_equal(getattr(sequence, field), getattr(other, field), equal_nan=True), (name, field)
+
+
 def test_verify_passes_and_catches_a_flipped_byte(charades_work, tmp_path):
     folder = tmp_path / "shards"
     shutil.copytree(charades_work / "shards", folder)
@@ -321,12 +348,12 @@ def test_interrupted_shard_stage_then_rerun_gives_the_same_shards(charades_work,
     shutil.copytree(charades_work, work)
     expected = {p.name: p.read_bytes() for p in (work / "shards").iterdir()}
     shutil.rmtree(work / "shards")
-    # A child process writes the shards and is killed after its first shard, before the stage completes.
+    # A child process writes the shards and is killed after its first sequence, before the stage completes.
     code = ("from prepare.outputs import shards\n"
-            "real = shards.ShardWriter.close\n"
-            "def slow(self):\n"
-            "    real(self); import time; time.sleep(30)\n"
-            "shards.ShardWriter.close = slow\n"
+            "real = shards.Slot.fill\n"
+            "def slow(self, sequence):\n"
+            "    real(self, sequence); import time; time.sleep(30)\n"
+            "shards.Slot.fill = slow\n"
             "from prepare.pipeline import run; from conftest import make_context\n"
             f"run(make_context({str(work)!r}), 'shard')\n")
     child = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parent)
@@ -482,10 +509,13 @@ def test_leftovers_of_a_killed_run_are_swept_and_a_failed_stage_leaves_none(char
 
     from prepare.core.errors import WorkError
 
-    monkeypatch.setattr(shards.ShardWriter, "close", full_disk)
-    with pytest.raises(WorkError, match="No space left on device"):
-        run(make_context(work, ["filter.tau=2.0"], jobs=1), "shard")
-    assert not list(work.glob(".*.partial"))  # neither the old leftover nor this run's scratch folder
+    # The disk fills as a shard is laid out (here) or as a video's frames are written into it (in a worker).
+    for owner, name, raised in ((shards, "_write_at", OSError), (shards.Slot, "fill", WorkError)):
+        with monkeypatch.context() as patched:
+            patched.setattr(owner, name, full_disk)
+            with pytest.raises(raised, match="No space left on device"):
+                run(make_context(work, ["filter.tau=2.0"], jobs=1), "shard")
+        assert not list(work.glob(".*.partial"))  # neither the old leftover nor this run's scratch folder
     assert manifest.read_manifest(work / "shards") is None
 
 

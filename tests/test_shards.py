@@ -1,3 +1,4 @@
+import multiprocessing
 import pickle
 
 import h5py
@@ -47,6 +48,38 @@ def test_rows_written_a_few_at_a_time_land_where_they_belong_in_the_same_bytes(t
             assert np.array_equal(reader[i].pose, sequence.pose) and np.array_equal(reader[i].transl,
                                                                                    sequence.transl.astype(np.float32))
         assert np.array_equal(reader[1].scores["jerk"], np.arange(7.0)) and np.isnan(reader[2].scores["jerk"]).all()
+
+
+def _fill_in_a_child(slot, sequence):
+    slot.fill(sequence)
+
+
+@pytest.mark.parametrize("lengths", [[40, 7, 100, 3], [], [5]])
+def test_a_laid_out_shard_filled_in_any_order_by_any_process_has_the_writers_bytes(tmp_path, lengths):
+    written = sequences(np.random.default_rng(5), lengths)
+    for i, sequence in enumerate(written):  # what the tables hold varies as in the pipeline
+        sequence.rate, sequence.source_rate = ("30000/1001", "25") if i % 2 else ("", "")
+        sequence.action_seconds = [(0.5, 1.25), (np.nan, 2.0)] if i % 3 == 0 else []
+        sequence.scores = {"jerk": np.linspace(0, 1, len(sequence))} if i == 1 else {}
+        sequence.betas = sequence.betas.astype(np.float64)
+    classes = [("c000", "zero"), ("c001", "one")]
+    shards.write(tmp_path / "written.h5", written, classes, dataset="d", split="train", body_model="smpl")
+    slots = shards.lay_out(tmp_path / "laid.h5", [shards.entry(s) for s in written], 72, classes, dataset="d",
+                           split="train", body_model="smpl")
+    assert [s.row for s in slots] == np.cumsum([0] + lengths)[:-1].tolist()
+    context = multiprocessing.get_context("fork")
+    for slot, sequence in reversed(list(zip(slots, written))):
+        child = context.Process(target=_fill_in_a_child, args=(slot, sequence)) if slot.index == 0 else None
+        if child:
+            child.start()
+            child.join()
+            assert child.exitcode == 0
+        else:
+            slot.fill(sequence)
+    assert (tmp_path / "laid.h5").read_bytes() == (tmp_path / "written.h5").read_bytes()
+    if len(slots) > 1:
+        with pytest.raises(ValueError, match="sequence V1_0 .* is not the one laid out at row 0 \\(V0_0"):
+            slots[0].fill(written[1])
 
 
 def test_a_sequence_whose_fields_differ_in_length_is_refused_by_name(tmp_path):

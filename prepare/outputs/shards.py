@@ -117,6 +117,96 @@ def _filters(compression: str) -> dict:
 GATHER_ROWS = 1 << 14  # frames a writer gathers before writing them (about 15 MB): few writes, little memory
 
 
+@dataclass(frozen=True)
+class Entry:
+    """What a shard's tables hold of a sequence, all known before its frames: the tables are written from
+    these (``ShardWriter`` on closing, ``LaidOut`` first)."""
+
+    name: str
+    video: str
+    length: int
+    fps: float
+    rate: str
+    source_rate: str
+    actions: tuple[tuple[str, int, int], ...]
+    action_seconds: tuple[tuple[float, float], ...]
+
+
+def entry(sequence: Sequence) -> Entry:
+    """A sequence's row of the tables (its rate from its fps where it has none)."""
+    rate = sequence.rate or _rational(sequence.fps)
+    seconds = tuple(sequence.action_seconds) or ((np.nan, np.nan),) * len(sequence.actions)
+    return Entry(sequence.name, sequence.video, len(sequence), sequence.fps, rate, sequence.source_rate or rate,
+                 tuple(sequence.actions), seconds)
+
+
+def _fields(path: Path, sequence: Sequence) -> dict[str, np.ndarray]:
+    """A sequence's rows of each frame dataset (``frames/...``), checked: a bug upstream stops here."""
+    fields = {f"frames/{name}": getattr(sequence, name) for name in FRAME_FIELDS}
+    fields.update({f"frames/scores/{name}": sequence.scores[name] if name in sequence.scores
+                   else np.full(len(sequence), np.nan) for name in SCORES})
+    broken = [name for name in (*MOTION, "betas") if not np.isfinite(getattr(sequence, name)).all()] + \
+        [name for name in fields if name.split("/")[-1] in UNKNOWN_AS_NAN or name.startswith("frames/scores/")
+         if np.isinf(fields[name]).any()]
+    if broken:  # a bug upstream: what the shards keep was judged and placed
+        raise ValueError(f"{path}: sequence {sequence.name}: {broken[0]} holds values that are not finite")
+    uneven = [name for name, values in fields.items() if len(values) != len(sequence)]
+    if uneven:
+        raise ValueError(f"{path}: sequence {sequence.name} has {len(sequence)} frames but {uneven[0]} has "
+                         f"{len(fields[uneven[0]])}")
+    return fields
+
+
+class _Building:
+    """A shard's HDF5 file under construction in ``image`` (a file object): its attributes, its frame datasets
+    at their final size, and on ``tables`` the sequence, action and class tables."""
+
+    def __init__(self, image, frames: int, pose_size: int, classes: list[tuple[str, str]], *, dataset: str,
+                 split: str, body_model: str, compression: str):
+        self.classes = classes
+        self._filters = _filters(compression)
+        self.file = h5py.File(image, "w", libver="earliest")
+        self.file.attrs.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, dataset=dataset, split=split,
+                               body_model=body_model, **CONVENTIONS)
+        shapes = {"pose": (pose_size,), "transl": (3,), "joints": (25, 3), "keypoints": (25, 3), "source_frame": ()}
+        self.frames = {f"frames/{name}": self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name])
+                       for name in FRAME_FIELDS}
+        self.frames.update({f"frames/scores/{name}": self._create(f"frames/scores/{name}", (frames,), np.float32)
+                            for name in SCORES})
+
+    def _create(self, name, shape, dtype):
+        options = {}
+        if self._filters and shape[0]:
+            row = int(np.prod(shape[1:], dtype=np.int64)) * np.dtype(dtype).itemsize
+            options = dict(self._filters, chunks=(min(shape[0], max(1, (1 << 18) // row)),) + shape[1:])
+        return self.file.create_dataset(name, shape=shape, dtype=dtype, track_times=False, **options)
+
+    def _table(self, name, data, dtype):
+        if dtype is str:
+            data, dtype = np.array(data, dtype=object), h5py.string_dtype()
+        else:
+            data = np.asarray(data, dtype)
+        self.file.create_dataset(name, data=data, dtype=dtype, track_times=False)
+
+    def tables(self, entries: list[Entry], betas: np.ndarray) -> None:
+        """The sequence table (``betas``: (sequences, 10), a row each), the action table and the classes."""
+        codes = {code: i for i, (code, _) in enumerate(self.classes)}
+        starts = np.cumsum([0] + [e.length for e in entries])[:-1]
+        columns = {"name": [e.name for e in entries], "video": [e.video for e in entries], "start": starts,
+                   "length": [e.length for e in entries], "fps": [e.fps for e in entries], "betas": betas,
+                   "rate": [e.rate for e in entries], "source_rate": [e.source_rate for e in entries]}
+        for name, dtype in SEQUENCE_FIELDS.items():
+            self._table(f"sequences/{name}", columns[name], dtype)
+        table = np.array([(i, codes[c], a, b, *t) for i, e in enumerate(entries)
+                          for (c, a, b), t in zip(e.actions, e.action_seconds)], np.float64).reshape(-1, 6)
+        for j, name in enumerate(ACTION_FIELDS):
+            self._table(f"actions/{name}", table[:, j], np.int64)
+        for j, name in enumerate(ACTION_SECONDS, len(ACTION_FIELDS)):
+            self._table(f"actions/{name}", table[:, j], np.float64)
+        self._table("classes/code", [c for c, _ in self.classes], str)
+        self._table("classes/name", [n for _, n in self.classes], str)
+
+
 class ShardWriter:
     """Write one shard sequence by sequence.
 
@@ -129,62 +219,22 @@ class ShardWriter:
 
     def __init__(self, path: str | os.PathLike, frames: int, pose_size: int, classes: list[tuple[str, str]], *,
                  dataset: str, split: str, body_model: str, compression: str = "none"):
-        self.classes = classes
-        self._codes = {code: i for i, (code, _) in enumerate(classes)}
-        self._filters = _filters(compression)
         self.path = Path(path)
         self._buffer = io.BytesIO()
-        self._file = h5py.File(self._buffer, "w", libver="earliest")
-        self._file.attrs.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, dataset=dataset, split=split,
-                                body_model=body_model, **CONVENTIONS)
-        shapes = {"pose": (pose_size,), "transl": (3,), "joints": (25, 3), "keypoints": (25, 3), "source_frame": ()}
-        self._frames = {f"frames/{name}": self._create(f"frames/{name}", (frames,) + shapes[name], FRAME_FIELDS[name])
-                        for name in FRAME_FIELDS}
-        self._frames.update({f"frames/scores/{name}": self._create(f"frames/scores/{name}", (frames,), np.float32)
-                             for name in SCORES})
-        self._pending: dict[str, list[np.ndarray]] = {name: [] for name in self._frames}  # rows not yet written
+        self._building = _Building(self._buffer, frames, pose_size, classes, dataset=dataset, split=split,
+                                   body_model=body_model, compression=compression)
+        self._pending: dict[str, list[np.ndarray]] = {name: [] for name in self._building.frames}  # rows not yet written
         self.sha256: str | None = None  # the written file's, once closed
         self._rows = self._written = 0
-        self._table_rows: list[tuple[str, str, int, int, float, np.ndarray]] = []  # one per sequence
-        self._actions: list[tuple[int, int, int, int]] = []
-
-    def _create(self, name, shape, dtype):
-        options = {}
-        if self._filters and shape[0]:
-            row = int(np.prod(shape[1:], dtype=np.int64)) * np.dtype(dtype).itemsize
-            options = dict(self._filters, chunks=(min(shape[0], max(1, (1 << 18) // row)),) + shape[1:])
-        return self._file.create_dataset(name, shape=shape, dtype=dtype, track_times=False, **options)
-
-    def _table(self, name, data, dtype):
-        if dtype is str:
-            data, dtype = np.array(data, dtype=object), h5py.string_dtype()
-        else:
-            data = np.asarray(data, dtype)
-        self._file.create_dataset(name, data=data, dtype=dtype, track_times=False)
+        self._entries: list[Entry] = []
+        self._betas: list[np.ndarray] = []
 
     def add(self, sequence: Sequence) -> None:
-        rows = slice(self._rows, self._rows + len(sequence))
-        fields = {f"frames/{name}": getattr(sequence, name) for name in FRAME_FIELDS}
-        fields.update({f"frames/scores/{name}": sequence.scores[name] if name in sequence.scores
-                       else np.full(len(sequence), np.nan) for name in SCORES})
-        broken = [name for name in (*MOTION, "betas") if not np.isfinite(getattr(sequence, name)).all()] + \
-            [name for name in fields if name.split("/")[-1] in UNKNOWN_AS_NAN or name.startswith("frames/scores/")
-             if np.isinf(fields[name]).any()]
-        if broken:  # a bug upstream: what the shards keep was judged and placed
-            raise ValueError(f"{self.path}: sequence {sequence.name}: {broken[0]} holds values that are not finite")
-        uneven = [name for name, values in fields.items() if len(values) != len(sequence)]
-        if uneven:
-            raise ValueError(f"{self.path}: sequence {sequence.name} has {len(sequence)} frames but {uneven[0]} has "
-                             f"{len(fields[uneven[0]])}")
-        for name, values in fields.items():
+        for name, values in _fields(self.path, sequence).items():
             self._pending[name].append(values)
-        seconds = sequence.action_seconds or [(np.nan, np.nan)] * len(sequence.actions)
-        self._actions += [(len(self._table_rows), self._codes[c], a, b, *t)
-                          for (c, a, b), t in zip(sequence.actions, seconds)]
-        rate = sequence.rate or _rational(sequence.fps)
-        self._table_rows.append((sequence.name, sequence.video, rows.start, len(sequence), sequence.fps,
-                                 sequence.betas, rate, sequence.source_rate or rate))
-        self._rows = rows.stop
+        self._entries.append(entry(sequence))
+        self._betas.append(sequence.betas)
+        self._rows += len(sequence)
         if self._rows - self._written >= GATHER_ROWS:
             self._write_pending()
 
@@ -193,28 +243,17 @@ class ShardWriter:
         rows = slice(self._written, self._rows)
         if rows.stop > rows.start:
             for name, parts in self._pending.items():
-                self._frames[name][rows] = np.concatenate(parts) if len(parts) > 1 else parts[0]
+                self._building.frames[name][rows] = np.concatenate(parts) if len(parts) > 1 else parts[0]
                 parts.clear()
         self._written = self._rows
 
     def close(self) -> None:
-        total = self._frames["frames/pose"].shape[0]
+        total = self._building.frames["frames/pose"].shape[0]
         if self._rows != total:
             raise ValueError(f"{self.path}: {self._rows} frames added, {total} declared")
         self._write_pending()
-        columns = list(zip(*self._table_rows)) or [[]] * len(SEQUENCE_FIELDS)
-        for (name, dtype), values in zip(SEQUENCE_FIELDS.items(), columns):
-            if name == "betas":
-                values = np.stack(values) if values else np.zeros((0, 10))
-            self._table(f"sequences/{name}", list(values) if dtype is str else values, dtype)
-        table = np.array(self._actions, np.float64).reshape(-1, 6)
-        for j, name in enumerate(ACTION_FIELDS):
-            self._table(f"actions/{name}", table[:, j], np.int64)
-        for j, name in enumerate(ACTION_SECONDS, len(ACTION_FIELDS)):
-            self._table(f"actions/{name}", table[:, j], np.float64)
-        self._table("classes/code", [c for c, _ in self.classes], str)
-        self._table("classes/name", [n for _, n in self.classes], str)
-        self._file.close()
+        self._building.tables(self._entries, np.stack(self._betas) if self._betas else np.zeros((0, 10)))
+        self._building.file.close()
         self.sha256 = write_bytes(self.path, self._buffer.getbuffer())
 
     def __enter__(self):
@@ -224,7 +263,7 @@ class ShardWriter:
         if kind is None:
             self.close()
         else:
-            self._file.close()
+            self._building.file.close()
 
 
 def write(path: str | os.PathLike, sequences: list[Sequence], classes: list[tuple[str, str]], *,
@@ -235,6 +274,124 @@ def write(path: str | os.PathLike, sequences: list[Sequence], classes: list[tupl
                      body_model=body_model, compression=compression) as writer:
         for sequence in sequences:
             writer.add(sequence)
+
+
+class _Recorder(io.RawIOBase):
+    """A file object that keeps what is written to it as (offset, bytes), in order, and reads it back: a file
+    image with holes where nothing was written."""
+
+    def __init__(self):
+        self.writes: list[tuple[int, bytes]] = []
+        self.position = self.size = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        self.position = offset + {io.SEEK_SET: 0, io.SEEK_CUR: self.position, io.SEEK_END: self.size}[whence]
+        return self.position
+
+    def tell(self) -> int:
+        return self.position
+
+    def write(self, data) -> int:
+        data = bytes(data)
+        self.writes.append((self.position, data))
+        self.position += len(data)
+        self.size = max(self.size, self.position)
+        return len(data)
+
+    def readinto(self, into) -> int:
+        n = max(0, min(len(into), self.size - self.position))
+        out = bytearray(n)
+        for offset, data in self.writes:  # later writes over earlier ones, as in a file
+            lo, hi = max(offset, self.position), min(offset + len(data), self.position + n)
+            if lo < hi:
+                out[lo - self.position:hi - self.position] = data[lo - offset:hi - offset]
+        into[:n] = out
+        self.position += n
+        return n
+
+    def truncate(self, size: int | None = None) -> int:
+        self.size = self.position if size is None else size
+        return self.size
+
+
+def _write_at(fd: int, data, offset: int) -> None:
+    """All of ``data`` (bytes or a contiguous array) written at ``offset`` of the open file ``fd``."""
+    view = memoryview(data).cast("B")
+    while view:
+        done = os.pwrite(fd, view, offset)
+        view, offset = view[done:], offset + done
+
+
+@dataclass(frozen=True)
+class Slot:
+    """Where one sequence of a laid-out shard goes: its row of the tables and its first frame row. It pickles:
+    any process may fill it."""
+
+    path: Path
+    entry: Entry
+    index: int  # its row of the sequence table
+    row: int  # its first row of the frame datasets
+    offsets: dict  # {name: (dtype, byte offset in the file)} of each frame dataset and of sequences/betas
+
+    def fill(self, sequence: Sequence) -> None:
+        """Write the sequence's frames and betas in place; it must be the sequence laid out here."""
+        if (sequence.name, len(sequence)) != (self.entry.name, self.entry.length):
+            raise ValueError(f"{self.path}: sequence {sequence.name} ({len(sequence)} frames) is not the one laid out "
+                             f"at row {self.index} ({self.entry.name}, {self.entry.length} frames)")
+        fields = {**_fields(self.path, sequence), "sequences/betas": np.asarray(sequence.betas)[None]}
+        fd = os.open(self.path, os.O_WRONLY)
+        try:
+            for name, values in fields.items():
+                if len(values):
+                    dtype, offset = self.offsets[name]
+                    rows = np.ascontiguousarray(values, dtype)
+                    row = self.index if name == "sequences/betas" else self.row
+                    _write_at(fd, rows, offset + row * (rows.nbytes // len(rows)))
+        finally:
+            os.close(fd)
+
+
+def lay_out(path: str | os.PathLike, entries: list[Entry], pose_size: int, classes: list[tuple[str, str]], *,
+            dataset: str, split: str, body_model: str) -> list[Slot]:
+    """An uncompressed shard of these sequences written to ``path`` with its tables and without its frames, which
+    are holes; a ``Slot`` per sequence, to fill in any order and from any process. Once every slot is filled the
+    file holds the bytes ``ShardWriter`` writes for the same sequences. The file is incomplete until then: lay it
+    out where no reader looks.
+
+    The file is built as ``ShardWriter`` builds it, in memory (HDF5 never writes to the disk itself), with one
+    row of each frame dataset written so that the datasets' storage is placed where the writer's first write
+    places it; then its bytes are written to the disk with plain writes."""
+    image = _Recorder()
+    building = _Building(image, sum(e.length for e in entries), pose_size, classes, dataset=dataset, split=split,
+                         body_model=body_model, compression="none")
+    offsets = {}
+    for name, frames in building.frames.items():
+        if frames.shape[0]:
+            frames[0:1] = np.zeros((1,) + frames.shape[1:], frames.dtype)
+            offsets[name] = (frames.dtype, frames.id.get_offset())
+    building.tables(entries, np.zeros((len(entries), 10), np.float32))
+    if entries:
+        offsets["sequences/betas"] = (np.dtype(np.float32), building.file["sequences/betas"].id.get_offset())
+    building.file.close()
+    path = Path(path)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+    try:
+        os.ftruncate(fd, image.size)
+        for offset, data in image.writes:
+            _write_at(fd, data, offset)
+    finally:
+        os.close(fd)
+    starts = np.cumsum([0] + [e.length for e in entries])
+    return [Slot(path, e, i, int(starts[i]), offsets) for i, e in enumerate(entries)]
 
 
 def plain_shard_name(name) -> bool:

@@ -19,6 +19,7 @@ holds them rescaled to pixels; the manifest's ``message`` for the video, as filt
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from pathlib import Path
@@ -60,7 +61,13 @@ def write(target: Path, data: dict[str, np.ndarray], attrs: dict) -> str:
 
 
 def _types(dtype: np.dtype):
-    """The HDF5 types a value of ``dtype`` is stored as and handed over in (they differ for strings)."""
+    """The HDF5 types a value of ``dtype`` is stored as and handed over in (they differ for strings); made once
+    per kind of value (a file is written per video, its values of a few kinds)."""
+    return _made_types(dtype, h5py.check_string_dtype(dtype) is not None)
+
+
+@functools.lru_cache(maxsize=None)
+def _made_types(dtype: np.dtype, string: bool):  # string: an object dtype equals another whatever it holds
     return h5py.h5t.py_create(dtype, logical=True), h5py.h5t.py_create(dtype)
 
 

@@ -155,43 +155,92 @@ def _sequence(f, row: selection.Segment, how: Writing) -> tuple[shards.Sequence,
     if how.translation == "camera":
         data = placed(f, row, data, how.depth)
     motion = {name: f[f"score_{name}"][a:b] for name in scores.SCORES}
-    source = row.rate
     at = _positions(row, target)
     if at is not None:
         data = {"pose": resample.rotations(data["pose"], at), "betas": data["betas"],
                 **{k: resample.linear(data[k], at) for k in ("transl", "joints", "keypoints")}}
         motion = {name: resample.linear(values, at) for name, values in motion.items()}
-    frames = segment_actions(row, target)
-    rate = source if at is None else target
+    entry = _entry(row, target)
     return shards.Sequence(
-        name=row.name, video=row.video, fps=float(rate), betas=data["betas"].mean(axis=0),
+        name=entry.name, video=entry.video, fps=entry.fps, betas=data["betas"].mean(axis=0),
         pose=data["pose"], transl=data["transl"], joints=data["joints"], keypoints=data["keypoints"],
         source_frame=np.arange(a, b, dtype=np.int64) if at is None else a + np.rint(at).astype(np.int64),
-        actions=[(x.label, x.start, x.end) for x in frames], rate=str(rate), source_rate=str(source),
-        action_seconds=[x.seconds for x in frames], scores=motion), effect
+        actions=list(entry.actions), rate=entry.rate, source_rate=entry.source_rate,
+        action_seconds=list(entry.action_seconds), scores=motion), effect
+
+
+def _entry(row: selection.Segment, target: Fraction | None) -> shards.Entry:
+    """What a kept segment's row of its shard's tables holds, known before its frames are read."""
+    actions = segment_actions(row, target)
+    rate = row.rate if _positions(row, target) is None else target
+    return shards.Entry(row.name, row.video, frames_out(row, target), float(rate), str(rate), str(row.rate),
+                        tuple((x.label, x.start, x.end) for x in actions), tuple(x.seconds for x in actions))
+
+
+def _figures(sequence: shards.Sequence, effect: dict | None) -> dict:
+    """What the stage keeps of a sequence written: its motion (the rate check), a sample of its scores (the
+    manifest's percentiles) and what smoothing did to it."""
+    return {"motion": scores.motion(sequence.joints, sequence.fps),
+            "sample": {k: v[::SAMPLE_EVERY].copy() for k, v in sequence.scores.items()}, "effect": effect}
+
+
+def _shard_info(name: str, rows: list[selection.Segment], sha256: str, path: Path, figures: list[dict]) -> dict:
+    """What the manifest and the stage's summary need of a shard written, from its sequences' figures."""
+    return {"file": name, "split": rows[0].split, "sha256": sha256, "bytes": path.stat().st_size,
+            "sequences": len(rows), "frames": sum(f["length"] for f in figures), "motion": [f["motion"] for f in figures],
+            "sample": {k: np.concatenate([f["sample"][k] for f in figures]) for k in scores.SCORES} if figures else {},
+            "effects": [f["effect"] for f in figures if f["effect"]]}
 
 
 def write_shard(how: Writing, job: tuple[str, list[selection.Segment], dict]) -> dict:
-    """Write one planned shard, reading each segment's rows from its video's extract file (checked against
-    its entry in extract's manifest: ``job`` holds those of its videos)."""
+    """Write one planned shard in one process (a compressed shard), reading each segment's rows from its
+    video's extract file (checked against its entry in extract's manifest: ``job`` holds those of its videos)."""
     name, rows, extracted = job
     path = how.out / name
-    frames = sum(frames_out(r, how.target) for r in rows)
-    motion, sample, effects = [], [], []
-    with shards.ShardWriter(path, frames, how.pose_size, how.classes, dataset=how.dataset, split=rows[0].split,
-                            body_model=how.body_model, compression=how.compression) as writer:
+    figures = []
+    with shards.ShardWriter(path, sum(frames_out(r, how.target) for r in rows), how.pose_size, how.classes,
+                            dataset=how.dataset, split=rows[0].split, body_model=how.body_model,
+                            compression=how.compression) as writer:
         for video, pieces in itertools.groupby(rows, key=lambda r: r.video):
             with extract_file.read(how.extract_dir, video, extracted.get(video)) as f:
                 for row in pieces:
                     sequence, effect = _sequence(f, row, how)
                     writer.add(sequence)
-                    motion.append(scores.motion(sequence.joints, sequence.fps))
-                    sample.append({k: v[::SAMPLE_EVERY].copy() for k, v in sequence.scores.items()})
-                    effects += [effect] if effect else []
-    return {"file": name, "split": rows[0].split, "sha256": writer.sha256, "bytes": path.stat().st_size,
-            "sequences": len(rows), "frames": frames, "motion": motion,
-            "sample": {k: np.concatenate([s[k] for s in sample]) for k in scores.SCORES} if sample else {},
-            "effects": effects}
+                    figures.append({**_figures(sequence, effect), "length": len(sequence)})
+    return _shard_info(name, rows, writer.sha256, path, figures)
+
+
+def fill_video(how: Writing, job: tuple[str, dict | None, list[tuple[shards.Slot, selection.Segment]]]) -> list[dict]:
+    """Write one video's kept segments into their slots of the laid-out shards (an uncompressed shard is
+    filled by every worker at once, a video each), reading its extract file once (checked against ``job``'s
+    entry of extract's manifest); each sequence's figures."""
+    video, recorded, places = job
+    figures = []
+    with extract_file.read(how.extract_dir, video, recorded) as f:
+        for slot, row in places:
+            sequence, effect = _sequence(f, row, how)
+            slot.fill(sequence)
+            figures.append({**_figures(sequence, effect), "length": len(sequence)})
+    return figures
+
+
+def _write_laid_out(ctx, how: Writing, planned: list[tuple[str, list[selection.Segment]]], extracted: dict) -> list:
+    """The uncompressed shards: each laid out here with its tables, then filled by the workers a video at a
+    time (whatever the number of shards, every worker has work), then hashed."""
+    slots = [shards.lay_out(how.out / name, [_entry(r, how.target) for r in rows], how.pose_size, how.classes,
+                            dataset=how.dataset, split=rows[0].split, body_model=how.body_model)
+             for name, rows in planned]
+    places = [(slot, row) for laid, (_, rows) in zip(slots, planned) for slot, row in zip(laid, rows)]
+    jobs = [(video, extracted.get(video), list(group)) for video, group in
+            itertools.groupby(places, key=lambda place: place[1].video)]
+    filled = ctx.run(functools.partial(fill_video, how), jobs, "shard")
+    failed = next((f for f in filled if isinstance(f, executor.Failure)), None)
+    if failed:
+        return [failed]
+    figures = iter([f for video in filled for f in video])  # in the shards' order, as the places
+    hashes = ctx.run(manifest.sha256_file, [how.out / name for name, _ in planned], "shard checksums")
+    return [_shard_info(name, rows, sha256, how.out / name, [next(figures) for _ in rows])
+            for (name, rows), sha256 in zip(planned, hashes)]
 
 
 def work(step: Step) -> tuple[dict, dict]:
@@ -212,8 +261,11 @@ def work(step: Step) -> tuple[dict, dict]:
                   FilterParams.from_params(made_with["filter"]), params["translation"],
                   (made_with["extract"]["min_depth_m"], made_with["extract"]["max_depth_m"]))
     extracted = ctx.upstream("extract")["videos"]
-    jobs = [(name, rows, {r.video: extracted.get(r.video) for r in rows}) for name, rows in planned]
-    written = ctx.run(functools.partial(write_shard, how), jobs, "shard")
+    if how.compression == "none":
+        written = _write_laid_out(ctx, how, planned, extracted)
+    else:
+        jobs = [(name, rows, {r.video: extracted.get(r.video) for r in rows}) for name, rows in planned]
+        written = ctx.run(functools.partial(write_shard, how), jobs, "shard")
     failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
         message = failed[0].message.replace(os.path.join(partial, ""), os.path.join(out, ""))  # not the scratch's
