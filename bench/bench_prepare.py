@@ -159,7 +159,9 @@ PARTS = (
     ("  read the extract files", "prepare.pipeline.extract_file:ExtractFile.__getitem__"),
     ("  sequences: place, resample", "prepare.pipeline.shard:_sequence"),
     ("  motion figures (the rate check)", "prepare.rules.scores:motion"),
-    ("  write the shards (HDF5, sha256)", "prepare.outputs.shards:ShardWriter.close"),
+    ("  lay out the shards (their HDF5 tables)", "prepare.outputs.shards:lay_out"),
+    ("  write the frames into them", "prepare.outputs.shards:Slot.fill"),
+    ("  checksums of the shards (sha256)", "prepare.core.manifest:sha256_file"),
 )
 
 

@@ -1,4 +1,8 @@
-"""HDF5 motion shards, schema version 2: writer and random-access reader.
+"""HDF5 motion shards, schema version 2: writers and random-access reader.
+
+Two writers make the same bytes: ``ShardWriter`` builds a shard sequence by sequence in one process (any
+compression); ``lay_out`` writes an uncompressed shard's tables first and gives a ``Slot`` per sequence,
+which any process fills in place, in any order.
 
 Columnar: every frame of every sequence in one dataset per quantity (``/frames/*``), sequences and
 actions as tables that point into it. Written with ``track_times=False`` so equal content gives
@@ -120,7 +124,7 @@ GATHER_ROWS = 1 << 14  # frames a writer gathers before writing them (about 15 M
 @dataclass(frozen=True)
 class Entry:
     """What a shard's tables hold of a sequence, all known before its frames: the tables are written from
-    these (``ShardWriter`` on closing, ``LaidOut`` first)."""
+    these (by ``ShardWriter`` on closing, by ``lay_out`` first)."""
 
     name: str
     video: str

@@ -3,9 +3,11 @@
 With ``shard.fps`` set, every segment is resampled to that rate (``prepare.geometry.resample``) and its actions'
 frames are derived again from their annotated seconds, by the remap's rule; 0 keeps each video's rate.
 
-Segments go to shards in a fixed order (split, video, segment), about ``shard_size_mb`` each. They are
-written into a temporary folder which, once complete, becomes the generation that the link ``WORK/shards``
-points to (``manifest.publish``): a reader that resolves the folder once never mixes two generations.
+Segments go to shards in a fixed order (split, video, segment), about ``shard_size_mb`` each. Uncompressed
+shards (the default) are laid out with their tables first, then every worker fills them a video at a time,
+however few the shards; a compressed shard is written by one worker. Either way the shards are written into
+a temporary folder which, once complete, becomes the generation that the link ``WORK/shards`` points to
+(``manifest.publish``): a reader that resolves the folder once never mixes two generations.
 """
 
 from __future__ import annotations
@@ -178,9 +180,9 @@ def _entry(row: selection.Segment, target: Fraction | None) -> shards.Entry:
 
 
 def _figures(sequence: shards.Sequence, effect: dict | None) -> dict:
-    """What the stage keeps of a sequence written: its motion (the rate check), a sample of its scores (the
-    manifest's percentiles) and what smoothing did to it."""
-    return {"motion": scores.motion(sequence.joints, sequence.fps),
+    """What the stage keeps of a sequence written: its frames, its motion (the rate check), a sample of its
+    scores (the manifest's percentiles) and what smoothing did to it."""
+    return {"length": len(sequence), "motion": scores.motion(sequence.joints, sequence.fps),
             "sample": {k: v[::SAMPLE_EVERY].copy() for k, v in sequence.scores.items()}, "effect": effect}
 
 
@@ -206,7 +208,7 @@ def write_shard(how: Writing, job: tuple[str, list[selection.Segment], dict]) ->
                 for row in pieces:
                     sequence, effect = _sequence(f, row, how)
                     writer.add(sequence)
-                    figures.append({**_figures(sequence, effect), "length": len(sequence)})
+                    figures.append(_figures(sequence, effect))
     return _shard_info(name, rows, writer.sha256, path, figures)
 
 
@@ -220,7 +222,7 @@ def fill_video(how: Writing, job: tuple[str, dict | None, list[tuple[shards.Slot
         for slot, row in places:
             sequence, effect = _sequence(f, row, how)
             slot.fill(sequence)
-            figures.append({**_figures(sequence, effect), "length": len(sequence)})
+            figures.append(_figures(sequence, effect))
     return figures
 
 
