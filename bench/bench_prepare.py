@@ -47,14 +47,15 @@ def raw_dataset(videos: int) -> Path:
     return raw
 
 
-def parse_floor(raw: Path) -> tuple[int, float]:
-    """Frames per second of reading and parsing every keypoint file, nothing else (one core, one file at a time)."""
+def parse_floor(raw: Path, folders: list[Path] | None = None) -> tuple[int, float]:
+    """The frames and seconds of reading and parsing every keypoint file (of ``folders``, by default all the
+    videos'), nothing else (one core, one file at a time)."""
     import numpy as np
     import simdjson
 
     parser = simdjson.Parser()
     frames, started = 0, time.perf_counter()
-    for folder in sorted((raw / "openpose").iterdir()):
+    for folder in folders if folders is not None else sorted((raw / "openpose").iterdir()):
         with os.scandir(folder) as entries:
             for entry in entries:
                 fd = os.open(entry.path, os.O_RDONLY)
@@ -69,6 +70,22 @@ def parse_floor(raw: Path) -> tuple[int, float]:
                     pass
                 frames += 1
     return frames, time.perf_counter() - started
+
+
+def floor_scaling(raw: Path) -> float:
+    """How many times as fast the read + parse floor is when two processes share the videos as when one reads
+    them all: what a second job can give work that reads the keypoint files, on this machine, now (a virtual
+    machine's system calls may not scale with its cores)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    folders = sorted((raw / "openpose").iterdir())
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("fork")) as pool:
+        list(pool.map(abs, [1, 2]))  # both workers started
+        one = parse_floor(raw, folders)[1]
+        started = time.perf_counter()
+        list(pool.map(parse_floor, [raw, raw], [folders[0::2], folders[1::2]]))
+        return one / (time.perf_counter() - started)
 
 
 def contract_floor(raw: Path, shard_bytes: int) -> tuple[int, dict[str, float]]:
@@ -268,10 +285,11 @@ def main() -> None:
     load_before = os.getloadavg()
     parse_floor(large)  # not counted: the warm runs should find the keypoint files in the page cache
     # The machine may be shared: the configurations run in alternation, and each figure is a median.
-    floors, contract, floor_parts, trials = [], [], [], {name: [] for name in CONFIGS}
+    floors, scaling, contract, floor_parts, trials = [], [], [], [], {name: [] for name in CONFIGS}
     for _ in range(args.repeats):
         frames_read, seconds = parse_floor(large)
         floors.append(frames_read / seconds)
+        scaling.append(floor_scaling(large))
         for name, (jobs, scheduler) in CONFIGS.items():
             trials[name].append(measure(large, jobs, scheduler))
         frames_read, parts = contract_floor(large, trials["jobs 1"][-1]["shard_bytes"])
@@ -311,6 +329,9 @@ def main() -> None:
           f"{must:,.0f} frames/s (runs: {', '.join(f'{f:,.0f}' for f in contract)})")
     print(f"whole run (index to shard), jobs 1: {whole:,.0f} frames/s = {whole / must:.2f} x the contract floor "
           f"({whole / floor:.2f} x the read + parse floor)")
+    print(f"read + parse floor shared by 2 processes: {median(scaling):.2f} x as fast as in one (runs: "
+          f"{', '.join(f'{r:.2f}' for r in scaling)}), beside the whole run's 2/1 above: what a second job gives "
+          "work that reads the keypoint files on this machine")
     per_frame = {k: 1e6 * median([p[k] for p in floor_parts]) for k in floor_parts[0]}
     stages = {s: 1e6 * runs["jobs 1"]["timings"][s] / frames for s in PREPARATION}
     print("microseconds a frame, jobs 1: " + ", ".join(f"{s} {v:.1f}" for s, v in stages.items()) +
