@@ -216,8 +216,7 @@ class CausalLinearAttention(nn.Module):
         q, k = feature_map(q), feature_map(k)
         if mask is not None:
             k = k * mask[:, None, :, None]  # padded frames contribute nothing
-        causal = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()
-        weights = (q @ k.transpose(-1, -2)).masked_fill(~causal, 0.0)
+        weights = (q @ k.transpose(-1, -2)).tril_()  # causal: the same values as masking the rest, in place
         numerator, denominator = weights @ v, weights.sum(-1)
         if state is not None:
             s, z = state
