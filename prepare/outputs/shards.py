@@ -19,6 +19,7 @@ without it: it works in ``spawn`` and ``forkserver`` worker processes (PyTorch's
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 from dataclasses import dataclass, field
@@ -332,6 +333,8 @@ def _write_at(fd: int, data, offset: int) -> None:
     view = memoryview(data).cast("B")
     while view:
         done = os.pwrite(fd, view, offset)
+        if not done:  # never for a regular file, short of an error; never a loop without end
+            raise OSError(errno.EIO, f"wrote nothing at byte {offset}")
         view, offset = view[done:], offset + done
 
 
