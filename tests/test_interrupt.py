@@ -46,11 +46,16 @@ def completed(args: list[str], cwd: Path) -> str:
     return output
 
 
-def interpreter_start() -> float:
-    """Seconds Python takes to start, before any of the command's code runs (no moment of the command)."""
-    began = time.monotonic()
-    subprocess.run([sys.executable, "-c", "pass"], check=True)
-    return time.monotonic() - began
+def unguarded_start() -> float:
+    """Seconds from the start of a process to the moment the command holds Ctrl-C: Python's own start and the
+    modules imported before ``prepare.cli`` holds it (``prepare.core.interrupts``), when no program can catch
+    it (no moment of the command); the slowest of three, as a busy machine may take longer."""
+    took = []
+    for _ in range(3):
+        began = time.monotonic()
+        subprocess.run([sys.executable, "-c", "import prepare.core.interrupts"], check=True)
+        took.append(time.monotonic() - began)
+    return max(took)
 
 
 def timeline(args: list[str], cwd: Path) -> tuple[float, dict[str, float]]:
@@ -123,7 +128,7 @@ def test_ctrl_c_at_any_moment_of_a_run_is_one_line_and_exit_130_and_the_rerun_co
     # fall where they did in this uninterrupted run
     took, starts = timeline(command(charades_raw, expected, "--force"), tmp_path)
     assert set(starts) == {"index", "extract", "filter", "shard", "report"}, starts
-    early = 2 * interpreter_start()  # the first second: loading, reading the options, opening WORK
+    early = 2 * unguarded_start()  # the first second: loading, reading the options, opening WORK
     moments = sorted({round(t, 3) for t in [*(early + d for d in (0, 0.1, 0.25, 0.45, 0.7)),
                                             *(s + d for s in starts.values() for d in (-0.03, 0.01, 0.04))]
                       if 0 < t < 0.95 * took})

@@ -228,7 +228,7 @@ class ShardWriter:
         self._buffer = io.BytesIO()
         self._building = _Building(self._buffer, frames, pose_size, classes, dataset=dataset, split=split,
                                    body_model=body_model, compression=compression)
-        self._pending: dict[str, list[np.ndarray]] = {name: [] for name in self._building.frames}  # rows not yet written
+        self._pending: dict[str, list[np.ndarray]] = {name: [] for name in self._building.frames}  # not yet written
         self.sha256: str | None = None  # the written file's, once closed
         self._rows = self._written = 0
         self._entries: list[Entry] = []

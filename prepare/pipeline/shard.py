@@ -189,7 +189,8 @@ def _figures(sequence: shards.Sequence, effect: dict | None) -> dict:
 def _shard_info(name: str, rows: list[selection.Segment], sha256: str, path: Path, figures: list[dict]) -> dict:
     """What the manifest and the stage's summary need of a shard written, from its sequences' figures."""
     return {"file": name, "split": rows[0].split, "sha256": sha256, "bytes": path.stat().st_size,
-            "sequences": len(rows), "frames": sum(f["length"] for f in figures), "motion": [f["motion"] for f in figures],
+            "sequences": len(rows), "frames": sum(f["length"] for f in figures),
+            "motion": [f["motion"] for f in figures],
             "sample": {k: np.concatenate([f["sample"][k] for f in figures]) for k in scores.SCORES} if figures else {},
             "effects": [f["effect"] for f in figures if f["effect"]]}
 
