@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -58,6 +59,28 @@ def test_a_local_dask_cluster_writes_the_same_bytes_as_the_process_pool(charades
     expected, found = outputs(charades_work), outputs(tmp_path / "work")
     assert sorted(found) == sorted(expected) and any(name.endswith(".h5") for name in found)
     assert [name for name in expected if found[name] != expected[name]] == []
+
+
+def test_on_a_running_cluster_each_shard_is_written_whole_by_one_worker_in_the_same_bytes(charades_work, tmp_path,
+                                                                                          monkeypatch):
+    """A running cluster's workers may be other machines, whose shared file system need not keep their writes to
+    one file apart: there no shard is laid out for every worker to fill, and the shards are the same bytes."""
+    distributed = pytest.importorskip("distributed")
+    from conftest import make_context
+    from prepare.pipeline import run, shard
+
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    monkeypatch.setattr(shard, "_write_laid_out", lambda *args: pytest.fail("laid out for a running cluster"))
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=":0", silence_logs=50) as running:
+        with executor.backend(running.scheduler_address, 1, [work]) as cluster:
+            assert not executor.one_machine(cluster)
+            ctx = make_context(work, force=True)
+            ctx.backend = cluster
+            assert not run(ctx, "shard").skipped
+    assert outputs(work) == outputs(charades_work)
+    with executor.backend(None, 2) as pool, executor.backend("local", 2) as local:
+        assert executor.one_machine(pool) and executor.one_machine(local) and executor.one_machine(None)
 
 
 def test_on_dask_bad_input_is_a_rejection_and_a_bug_stops_the_stage(cluster):

@@ -483,3 +483,10 @@ class _Dask:
 
 
 Backend = _Pool | _Dask  # what ``backend`` yields
+
+
+def one_machine(on: Backend | None) -> bool:
+    """Whether every worker ``on`` gives work to runs on this machine (a process pool, or a ``LocalCluster``), so
+    that what they write to one file goes through one page cache; a running cluster's may be other machines,
+    whose shared file system need not keep their writes to one file apart."""
+    return not isinstance(on, _Dask) or on.scheduler == "local"

@@ -5,8 +5,9 @@ frames are derived again from their annotated seconds, by the remap's rule; 0 ke
 
 Segments go to shards in a fixed order (split, video, segment), about ``shard_size_mb`` each. Uncompressed
 shards (the default) are laid out with their tables first, then every worker fills them a video at a time,
-however few the shards; a compressed shard is written by one worker. Either way the shards are written into
-a temporary folder which, once complete, becomes the generation that the link ``WORK/shards`` points to
+however few the shards. A compressed shard, or any shard on a running Dask cluster (whose workers may be other
+machines), is written whole by one worker. The bytes are the same either way. The shards are written into a
+temporary folder which, once complete, becomes the generation that the link ``WORK/shards`` points to
 (``manifest.publish``): a reader that resolves the folder once never mixes two generations.
 """
 
@@ -264,7 +265,7 @@ def work(step: Step) -> tuple[dict, dict]:
                   FilterParams.from_params(made_with["filter"]), params["translation"],
                   (made_with["extract"]["min_depth_m"], made_with["extract"]["max_depth_m"]))
     extracted = ctx.upstream("extract")["videos"]
-    if how.compression == "none":
+    if how.compression == "none" and executor.one_machine(ctx.backend):
         written = _write_laid_out(ctx, how, planned, extracted)
     else:
         jobs = [(name, rows, {r.video: extracted.get(r.video) for r in rows}) for name, rows in planned]
