@@ -509,11 +509,11 @@ def test_leftovers_of_a_killed_run_are_swept_and_a_failed_stage_leaves_none(char
 
     from prepare.core.errors import WorkError
 
-    # The disk fills as a shard is laid out (here) or as a video's frames are written into it (in a worker).
-    for owner, name, raised in ((shards, "_write_at", OSError), (shards.Slot, "fill", WorkError)):
+    # The disk fills as a shard is laid out or as a video's frames are written into it (each in a worker).
+    for owner, name in ((shards, "_write_at"), (shards.Slot, "fill")):
         with monkeypatch.context() as patched:
             patched.setattr(owner, name, full_disk)
-            with pytest.raises(raised, match="No space left on device"):
+            with pytest.raises(WorkError, match="No space left on device"):
                 run(make_context(work, ["filter.tau=2.0"], jobs=1), "shard")
         assert not list(work.glob(".*.partial"))  # neither the old leftover nor this run's scratch folder
     assert manifest.read_manifest(work / "shards") is None

@@ -228,12 +228,21 @@ def fill_video(how: Writing, job: tuple[str, dict | None, list[tuple[shards.Slot
     return figures
 
 
+def lay_out_shard(how: Writing, planned: tuple[str, list[selection.Segment]]) -> list[shards.Slot]:
+    """A planned uncompressed shard laid out with its tables; its slots. In a worker, as the rest of the HDF5
+    work: the parent, which acts on Ctrl-C, never runs h5py's clean-up, where Python drops a KeyboardInterrupt."""
+    name, rows = planned
+    return shards.lay_out(how.out / name, [_entry(r, how.target) for r in rows], how.pose_size, how.classes,
+                          dataset=how.dataset, split=rows[0].split, body_model=how.body_model)
+
+
 def _write_laid_out(ctx, how: Writing, planned: list[tuple[str, list[selection.Segment]]], extracted: dict) -> list:
-    """The uncompressed shards: each laid out here with its tables, then filled by the workers a video at a
-    time (whatever the number of shards, every worker has work), then hashed."""
-    slots = [shards.lay_out(how.out / name, [_entry(r, how.target) for r in rows], how.pose_size, how.classes,
-                            dataset=how.dataset, split=rows[0].split, body_model=how.body_model)
-             for name, rows in planned]
+    """The uncompressed shards: each laid out with its tables, then filled by the workers a video at a time
+    (whatever the number of shards, every worker has work), then hashed."""
+    slots = ctx.run(functools.partial(lay_out_shard, how), planned, "shard tables")
+    failed = next((s for s in slots if isinstance(s, executor.Failure)), None)
+    if failed:
+        return [failed]
     places = [(slot, row) for laid, (_, rows) in zip(slots, planned) for slot, row in zip(laid, rows)]
     jobs = [(video, extracted.get(video), list(group)) for video, group in
             itertools.groupby(places, key=lambda place: place[1].video)]
