@@ -250,7 +250,8 @@ def _stop(pool: ProcessPoolExecutor) -> None:
 
 
 CHUNK_ITEMS = 16  # the most items sent to a worker at once
-CHUNK_SECONDS = 0.05  # about how long a chunk takes: longer saves round trips, shorter keeps a stop quick
+CHUNK_SECONDS = 0.2  # about how long a chunk takes: each round trip to a worker costs it about a millisecond on a
+# busy machine (0.05 s chunks made the bench's run 2 % slower at 2 jobs); a stopped stage still waits for little
 
 
 def chunks(start: int, count: int, jobs: int, item_seconds: float) -> list[tuple[int, int]]:
