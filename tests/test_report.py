@@ -455,6 +455,27 @@ def test_a_run_reads_back_from_its_row():
         ("B", 0, 4, 1, "", False)
 
 
+def test_the_timeline_draws_each_frame_where_it_lies_and_breaks_where_it_has_no_deviation():
+    tau, joints = 1.0, 8
+    median = np.array([0.5, np.nan, 1.0, 2.0, 0.0])  # frame 1 has no deviation to draw
+    bad = np.array([0, 3, 8, 8, 1])
+    geometry = pages.timeline(median, bad, [], tau, 4, joints, width=576)  # a 500-pixel plot, 100 a frame
+    left, right, top, top_bottom = geometry["left"], geometry["right"], geometry["top"], geometry["top_bottom"]
+    assert right - left == 500
+    pieces = [[tuple(map(float, p.split(","))) for p in piece.split(" L")]
+              for piece in geometry["deviation_path"].lstrip("M").split(" M")]
+    assert [[x - left for x, _ in piece] for piece in pieces] == [[50.0], [250.0, 350.0, 450.0]]  # frame centres
+    height = top_bottom - top  # 0 at the bottom of the upper panel; the ceiling, here 2 tau, at its top
+    assert [round((top_bottom - y) / height * float(geometry["ceiling"]), 1) for piece in pieces for _, y in piece] == \
+        [0.5, 1.0, 2.0, 0.0]
+    steps = re.findall(r"H([0-9.]+) V([0-9.]+)", geometry["bad_path"])
+    base, bottom = geometry["base"], geometry["bottom"]
+    assert geometry["bad_path"].startswith(f"M{left},{bottom:.1f} ")  # frame 0: no joint bad
+    assert [round(float(x) - left) for x, _ in steps] == [100, 200, 300, 400] and geometry["bad_path"].endswith(f"H{right}")
+    assert [round((bottom - float(y)) / (bottom - base) * joints) for _, y in steps] == [3, 8, 8, 1]  # from frame 1 on
+    assert pages.timeline(median[:1], bad[:1], [], tau, 4, joints)["bad_path"].count("H") == 1  # one frame: one step
+
+
 def test_overlays_go_to_every_reason_in_turn_the_longest_runs_first():
     make = lambda reason, start, length: reasons.Run("A", reason, "", start, start + length)  # noqa: E731
     runs = [make("deviation", 0, 5), make("deviation", 10, 40), make("no_fit", 60, 3), make("deviation", 70, 20),

@@ -109,8 +109,8 @@ def _nice_step(span: float, ticks: int = 10) -> float:
 def _path(x: np.ndarray, y: np.ndarray) -> str:
     """An SVG path through the finite points, broken where y is not finite."""
     parts, pen = [], "M"
-    for a, b in zip(x, y):
-        if not np.isfinite(b):
+    for a, b in zip(x.tolist(), y.tolist()):  # Python floats: a tenth of the cost of NumPy's scalars, the same text
+        if not math.isfinite(b):
             pen = "M"
             continue
         parts.append(f"{pen}{a:.1f},{b:.1f}")
@@ -131,7 +131,8 @@ def timeline(median: np.ndarray, bad_joints: np.ndarray, runs: list[reasons.Run]
     base = 8 + top_h + gap
     bottom_y = lambda n: base + bottom_h * (1 - np.asarray(n, float) / joints)  # noqa: E731
     centres = x_of(np.arange(frames) + 0.5)
-    steps = " ".join(f"H{x_of(f + 1):.1f} V{bottom_y(n):.1f}" for f, n in enumerate(bad_joints[1:]))
+    steps = " ".join(f"H{x:.1f} V{y:.1f}" for x, y in zip(x_of(np.arange(1, frames)).tolist(),
+                                                          bottom_y(bad_joints[1:]).tolist()))
     bad_path = f"M{left},{bottom_y(bad_joints[0]):.1f} {steps} H{left + plot_w}" if frames else ""
     step = max(1, int(_nice_step(frames)))
     return {
