@@ -580,6 +580,26 @@ def test_the_pool_gives_every_result_in_order_whatever_the_chunks():
         [f"video-{n}.mp4: unreadable" if n % 7 == 3 else n for n in range(300)]
 
 
+def _first_waits_for_the_last(job: tuple[Path, int, int]) -> bool:
+    """Item 0 waits (up to 20 s) for the last item's mark; the others mark that they ran."""
+    folder, n, last = job
+    if n == 0:
+        deadline = time.time() + 20
+        while not (folder / str(last)).exists() and time.time() < deadline:
+            time.sleep(0.01)
+        return (folder / str(last)).exists()
+    (folder / str(n)).touch()
+    return True
+
+
+def test_a_slow_first_item_does_not_hold_back_the_items_after_it(tmp_path):
+    from prepare.core import executor
+
+    items = [(tmp_path, n, 30) for n in range(31)]  # as the report's plots go first, beside the video pages
+    with executor.backend(None, 2) as pool:
+        assert executor.run(_first_waits_for_the_last, items, 2, "t", on=pool) == [True] * 31
+
+
 def test_a_bug_ends_its_chunk_and_the_items_after_it_do_not_run(tmp_path):
     from prepare.core import executor
 

@@ -205,21 +205,29 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
 def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, futures: collections.deque):
     """Each item's result, in order, from chunks of items sent to the pool (``futures``: those not yet read).
 
-    The first items go one by one; the slowest of the first ``jobs`` sizes the chunks of the rest (``chunks``),
-    sent while the workers still have single items to do.
+    The first items go one by one; the slowest of the first ``jobs`` of them to end, whichever they are, sizes
+    the chunks of the rest (``chunks``), sent while the workers still have single items to do. (A slow first
+    item, such as the report's plots, does not hold the rest back: the other workers go on meanwhile.)
     """
     futures.extend(_submit(pool, fn, items[i:i + 1]) for i in range(min(len(items), 2 * jobs)))
-    unsent, read, slowest = len(futures), 0, 0.0  # unsent: the first item not sent yet
+    if len(futures) < len(items):
+        ended = _first_ended(list(futures), jobs)
+        if not any(isinstance(results[-1], _Broken) for results, _ in ended):  # a bug stops the stage: send no more
+            slowest = max(seconds / len(results) for results, seconds in ended)
+            futures.extend(_submit(pool, fn, items[a:b]) for a, b in chunks(len(futures), len(items), jobs, slowest))
     while futures:
-        results, seconds = futures[0].result()
+        results, _ = futures[0].result()
         futures.popleft()
-        read, slowest = read + 1, max(slowest, seconds / len(results))
-        if isinstance(results[-1], _Broken):
-            unsent = len(items)  # a bug stops the stage: send no more
-        elif unsent < len(items) and read >= jobs:
-            futures.extend(_submit(pool, fn, items[a:b]) for a, b in chunks(unsent, len(items), jobs, slowest))
-            unsent = len(items)
         yield from results
+
+
+def _first_ended(futures: list[concurrent.futures.Future], count: int) -> list[tuple[list, float]]:
+    """The (results, seconds) of the first ``count`` of ``futures`` to end."""
+    pending, ended = set(futures), []
+    while len(ended) < count and pending:
+        done, pending = concurrent.futures.wait(pending, return_when=concurrent.futures.FIRST_COMPLETED)
+        ended += [future.result() for future in done]
+    return ended
 
 
 def _submit(pool: ProcessPoolExecutor, fn: Callable, items: list) -> concurrent.futures.Future:
