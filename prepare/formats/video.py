@@ -24,7 +24,9 @@ def _open(path) -> cv2.VideoCapture:
         raise PrepareError(path, "video not found")
     if os.path.getsize(path) == 0:
         raise PrepareError(path, "video file is empty")
-    capture = cv2.VideoCapture(os.fspath(path))
+    # One decoding thread: the tool reads a few frames of a video, a seek each, where FFmpeg's frame threads
+    # cost more than they give (here twice the time and three times the CPU); the workers are the parallelism.
+    capture = cv2.VideoCapture(os.fspath(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, 1])
     if not capture.isOpened():
         raise PrepareError(path, "OpenCV cannot open the video (unreadable or truncated)")
     return capture
