@@ -238,7 +238,7 @@ def measure(raw: Path, jobs: int, scheduler: str = "", cold: bool = False) -> di
     done = subprocess.run([sys.executable, __file__, "--child", str(raw), str(work), str(jobs), scheduler or "-",
                            "cold" if cold else "warm"], capture_output=True, text=True, check=True)
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    result["process"] = time.perf_counter() - started
+    result["process"] = time.perf_counter() - started - result["timings"].get("export", 0.0)  # as `prepare run`
     started = time.perf_counter()
     subprocess.run([str(ROOT / ".venv" / "bin" / "prepare"), "run", "--dataset", "charades", "--raw", str(raw),
                     "--work", str(work), "--jobs", str(jobs), *(["--scheduler", scheduler] if scheduler else [])],
