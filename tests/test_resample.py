@@ -3,7 +3,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from prepare import cli
 from prepare.geometry import resample
@@ -33,6 +33,19 @@ def test_slerp_of_each_joint_follows_the_formula_on_random_rotations():
             q0, q1 = (Rotation.from_rotvec(pose[f, 3 * j:3 * j + 3]).as_quat() for f in (i, i + 1))
             expected = Rotation.from_quat(slerp_by_hand(q0, q1, p - i))
             assert (Rotation.from_rotvec(found[k, j]) * expected.inv()).magnitude() < 1e-9
+
+
+@pytest.mark.parametrize("frames, joints, scale, dtype", [(2, 1, 1.0, np.float64), (37, 22, 3.0, np.float32),
+                                                         (300, 24, 0.05, np.float32), (90, 55, 1.0, np.float64)])
+def test_every_joint_at_once_gives_scipys_slerp_of_each_joint_to_the_bit(frames, joints, scale, dtype):
+    rng = np.random.default_rng(frames)
+    pose = (rng.normal(size=(frames, 3 * joints)) * scale).astype(dtype)
+    pose[: frames // 3] = 0  # a still stretch: arcs of no turn
+    at = resample.positions(frames, Fraction(30000, 1001), Fraction(20))
+    by_joint = np.stack([Slerp(np.arange(frames), Rotation.from_rotvec(pose[:, 3 * j:3 * j + 3].astype(np.float64)))(
+        at).as_rotvec() for j in range(joints)], axis=1).reshape(len(at), -1).astype(dtype)
+    found = resample.rotations(pose, at)
+    assert found.dtype == dtype and np.array_equal(found, by_joint)  # resampled shards keep their bytes
 
 
 def test_30_to_60_to_30_returns_the_input():
