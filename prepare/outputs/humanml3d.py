@@ -59,6 +59,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from ..geometry.joints import SMPL_JOINTS, SMPL_PARENTS
+from ..geometry.vectors import cross, lengths
 
 FPS = 20
 FEATURES = 263
@@ -127,7 +128,7 @@ def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     aw, av = a[..., :1], a[..., 1:]
     bw, bv = b[..., :1], b[..., 1:]
     w = aw * bw - np.sum(av * bv, axis=-1, keepdims=True)
-    return np.concatenate([w, aw * bv + bw * av + np.cross(av, bv)], axis=-1)
+    return np.concatenate([w, aw * bv + bw * av + cross(av, bv)], axis=-1)
 
 
 def _qinv(q: np.ndarray) -> np.ndarray:
@@ -138,8 +139,8 @@ def _qinv(q: np.ndarray) -> np.ndarray:
 def _qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Vectors v (..., 3) turned by unit quaternions q (..., 4), broadcast."""
     w, u = q[..., :1], q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * cross(u, v)
+    return v + w * t + cross(u, t)
 
 
 def _qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -147,14 +148,14 @@ def _qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
     Opposite directions (no unique arc) get the half turn about an axis perpendicular to u."""
     u, v = np.broadcast_arrays(u, v)
-    q = np.concatenate([1.0 + np.sum(u * v, axis=-1, keepdims=True), np.cross(u, v)], axis=-1)
-    opposite = np.linalg.norm(q, axis=-1) < 1e-9
+    q = np.concatenate([1.0 + np.sum(u * v, axis=-1, keepdims=True), cross(u, v)], axis=-1)
+    opposite = lengths(q) < 1e-9
     if opposite.any():
-        axis = np.cross(u[opposite], [1.0, 0.0, 0.0])
-        along_x = np.linalg.norm(axis, axis=-1) < 1e-3
-        axis[along_x] = np.cross(u[opposite][along_x], [0.0, 1.0, 0.0])
+        axis = cross(u[opposite], [1.0, 0.0, 0.0])
+        along_x = lengths(axis) < 1e-3
+        axis[along_x] = cross(u[opposite][along_x], [0.0, 1.0, 0.0])
         q[opposite] = np.concatenate([np.zeros((len(axis), 1)), axis], axis=-1)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return q / lengths(q)[..., None]
 
 
 def _matrix(q: np.ndarray) -> np.ndarray:
@@ -200,7 +201,7 @@ def _rows(features: np.ndarray) -> np.ndarray:
 
 def _unit(v: np.ndarray, what: str) -> np.ndarray:
     """v (..., 3) scaled to length 1; a ValueError naming ``what`` where a vector has no length."""
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    norm = lengths(v)[..., None]
     if (norm < 1e-9).any():
         raise ValueError(f"HumanML3D positions: {what} has zero length")
     return v / norm
@@ -209,8 +210,8 @@ def _unit(v: np.ndarray, what: str) -> np.ndarray:
 def bone_lengths(positions: np.ndarray) -> np.ndarray:
     """(T, 22): the length of the bone ending at each joint (0 for the root)."""
     p = np.asarray(positions, dtype=np.float64)
-    lengths = np.linalg.norm(p[:, 1:] - p[:, list(PARENTS[1:])], axis=-1)
-    return np.concatenate([np.zeros((len(p), 1)), lengths], axis=1)
+    bones = lengths(p[:, 1:] - p[:, list(PARENTS[1:])])
+    return np.concatenate([np.zeros((len(p), 1)), bones], axis=1)
 
 
 def across(positions: np.ndarray, ik: bool = False) -> np.ndarray:
@@ -226,7 +227,7 @@ def across(positions: np.ndarray, ik: bool = False) -> np.ndarray:
 
 def facing(positions: np.ndarray) -> np.ndarray:
     """(T, 3) unit directions each frame faces: up x the unit ``across`` vector, made unit."""
-    forward = np.cross(_UP, _unit(across(positions), "the across vector"))
+    forward = cross(_UP, _unit(across(positions), "the across vector"))
     return _unit(forward, "the facing (the across vector is vertical)")
 
 
@@ -240,10 +241,11 @@ def _bone_rotations(positions: np.ndarray) -> np.ndarray:
 def _place(bones: np.ndarray, root: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """(T, 22, 3): joints placed from the root (T, 3) outwards, each bone's rest ``offsets`` (22, 3) turned
     by its rotation ``bones`` (T, 21, 4) (in the world, as ``_bone_rotations``)."""
+    turned = _qrot(bones, offsets[1:])  # every bone at once; then chained outwards
     p = np.empty((len(bones), len(JOINTS), 3))
     p[:, 0] = root
     for j in range(1, len(JOINTS)):  # PARENTS[j] < j: every parent is placed first
-        p[:, j] = p[:, PARENTS[j]] + _qrot(bones[:, j - 1], offsets[j])
+        p[:, j] = p[:, PARENTS[j]] + turned[:, j - 1]
     return p
 
 
@@ -253,7 +255,7 @@ def root_rotations(positions: np.ndarray, smooth: bool = True) -> np.ndarray:
     smoothed over time (``smooth``, sigma ``SMOOTHING`` frames) before it is made unit; frame 0's is the
     identity whatever its facing (as in the reference)."""
     p = np.asarray(positions, dtype=np.float64)
-    forward = np.cross(_UP, _unit(across(p, ik=True), "the reference's across vector (shoulders minus hips)"))
+    forward = cross(_UP, _unit(across(p, ik=True), "the reference's across vector (shoulders minus hips)"))
     if smooth:
         forward = gaussian_filter1d(forward, SMOOTHING, axis=0, mode="nearest")
     r = _qbetween(_unit(forward, "the facing"), _FORWARD)
