@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .vectors import cross, lengths
+
 
 def _window(frames: int, window: int, order: int) -> int | None:
     fit = min(window, frames if frames % 2 else frames - 1)
@@ -30,10 +32,10 @@ def from_6d(six: np.ndarray) -> np.ndarray:
     """(N, J, 6) -> axis-angle (N, 3J), through Gram–Schmidt."""
     from scipy.spatial.transform import Rotation
     a, b = six[..., :3], six[..., 3:]
-    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    x = a / lengths(a)[..., None]
     b = b - (x * b).sum(-1, keepdims=True) * x
-    y = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    matrices = np.stack([x, y, np.cross(x, y)], axis=-1)
+    y = b / lengths(b)[..., None]
+    matrices = np.stack([x, y, cross(x, y)], axis=-1)
     return Rotation.from_matrix(matrices.reshape(-1, 3, 3)).as_rotvec().reshape(len(six), -1)
 
 
