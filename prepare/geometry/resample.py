@@ -46,14 +46,13 @@ def rotations(pose: np.ndarray, at: np.ndarray) -> np.ndarray:
     if len(pose) <= 1:
         return np.repeat(pose, len(at), axis=0)
     at = np.asarray(at, np.float64)
-    times = np.arange(len(pose), dtype=np.float64)
     keys = Rotation.from_rotvec(pose.reshape(len(pose), -1, 3).astype(np.float64))  # (N, J)
     starts = keys[:-1]
     arcs = (starts.inv() * keys[1:]).as_rotvec()  # (N - 1, J, 3): each key's turn to the next
-    ind = np.searchsorted(times, at) - 1  # the key at or before each position (the first key's own: 0)
-    ind[at == times[0]] = 0
+    ind = np.searchsorted(np.arange(len(pose)), at) - 1  # the key before each position (frame k: k - 1's arc, whole)
+    ind[at == 0] = 0
     if len(at) and (ind.min() < 0 or ind.max() > len(pose) - 2):
         raise ValueError(f"resampling positions must lie within [0, {len(pose) - 1}]")
-    alpha = (at - times[ind]) / np.diff(times)[ind]
+    alpha = at - ind  # the keys are a frame apart: Slerp's (t - t_i) / (t_i+1 - t_i), to the bit
     out = (starts[ind] * Rotation.from_rotvec(arcs[ind] * alpha[:, None, None])).as_rotvec()
     return out.reshape(len(at), -1).astype(pose.dtype)
