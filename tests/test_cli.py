@@ -355,6 +355,15 @@ def test_a_bad_trainer_setting_is_refused_before_torch_loads(tmp_path):
     assert done.stderr.startswith("Error: --set model.dmodel: unknown setting; did you mean model.d_model?")
 
 
+def test_a_rerun_with_nothing_to_do_imports_no_rotations_and_no_progress_bars(charades_work, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(charades_work, work, symlinks=True)
+    script = ("import sys\nfrom prepare import cli\ntry:\n    cli.main(['-q', 'run', '--work', sys.argv[1]])\n"
+              "except SystemExit as exc:\n    print(exc.code, *sorted(m for m in ('scipy.spatial', 'tqdm') if m in sys.modules))\n")
+    done = subprocess.run([sys.executable, "-c", script, str(work)], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["0"], done.stdout + done.stderr  # a quarter of a second less to start
+
+
 def test_status_says_which_stages_would_run_and_why_and_changes_nothing(charades_work, tmp_path):
     work = tmp_path / "work"
     shutil.copytree(charades_work, work, symlinks=True)

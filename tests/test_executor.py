@@ -94,6 +94,7 @@ def test_on_dask_results_come_in_order_and_the_progress_bar_follows_them(cluster
     from tqdm import tqdm
 
     bar = io.StringIO()
+    monkeypatch.setattr(executor, "shown", lambda show=None: True)  # as on a terminal
     monkeypatch.setattr(executor, "progress", lambda items, total, label: tqdm(items, total=total, desc=label,
                                                                               file=bar, mininterval=0))
     assert executor.run(abs, range(-40, 0), 1, "many", on=cluster) == list(range(40, 0, -1))

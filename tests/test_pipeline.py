@@ -600,6 +600,18 @@ def test_a_slow_first_item_does_not_hold_back_the_items_after_it(tmp_path):
         assert executor.run(_first_waits_for_the_last, items, 2, "t", on=pool) == [True] * 31
 
 
+def test_a_pass_draws_its_bar_on_a_terminal_and_without_one_does_not_even_import_tqdm():
+    script = ("import sys\nfrom prepare.core import executor\n"
+              "for jobs in (1, 2):\n    assert executor.run(abs, range(-6, 0), jobs, 't') == [6, 5, 4, 3, 2, 1]\n"
+              "print('tqdm' in sys.modules)\n")
+    hidden = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert hidden.stdout.strip() == "False" and hidden.stderr == ""  # stderr is a pipe: no bar
+    shown = subprocess.run([sys.executable, "-c", "from prepare.core import executor\n"
+                            "executor.shown = lambda show=None: True\n" + script],  # as on a terminal
+                           capture_output=True, text=True, check=True)
+    assert shown.stdout.strip() == "True" and shown.stderr.count("t:   0%|          | 0/6") == 2  # a bar a pass
+
+
 def test_a_bug_ends_its_chunk_and_the_items_after_it_do_not_run(tmp_path):
     from prepare.core import executor
 

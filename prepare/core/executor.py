@@ -152,12 +152,22 @@ def quiet() -> bool:
     return os.environ.get(QUIET) == "1"
 
 
+def shown(show: bool | None = None) -> bool:
+    """Whether a progress bar is drawn: on a terminal (or where ``show``), unless ``quiet()``."""
+    return not quiet() and (sys.stderr.isatty() if show is None else show)
+
+
 def progress(iterable, total: int, label: str, show: bool | None = None, unit: str = "video"):
     """A progress bar on a terminal (or where ``show``), nothing otherwise or when ``quiet()``."""
     from tqdm import tqdm
 
-    disable = quiet() or (not sys.stderr.isatty() if show is None else not show)
-    return tqdm(iterable, total=total, desc=label, unit=unit, disable=disable, leave=False, file=sys.stderr)
+    return tqdm(iterable, total=total, desc=label, unit=unit, disable=not shown(show), leave=False, file=sys.stderr)
+
+
+def _with_bar(iterable, total: int, label: str):
+    """``iterable`` with the progress bar of its items where one is drawn; where none is (``prepare -q``, a batch
+    job) tqdm is not even imported: that costs a command a few tens of milliseconds."""
+    return progress(iterable, total, label) if shown() else iterable
 
 
 def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: str = "", start: str = "fork",
@@ -173,10 +183,10 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     """
     items = list(items)
     if isinstance(on, _Dask) and not here and items:
-        yield from _checked(progress(on.imap(fn, items, label), len(items), label), label)
+        yield from _checked(_with_bar(on.imap(fn, items, label), len(items), label), label)
         return
     if jobs <= 1 or len(items) <= 1:
-        yield from _checked((_guarded(fn, item) for item in progress(items, len(items), label)), label)
+        yield from _checked((_guarded(fn, item) for item in _with_bar(items, len(items), label)), label)
         return
     kept = isinstance(on, _Pool) and on.jobs == jobs and start == "fork"
     if start != "fork":
@@ -187,7 +197,7 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     futures: collections.deque = collections.deque()
     stopped = False
     try:
-        yield from _checked(progress(_pooled(pool, fn, items, jobs, futures), len(items), label), label)
+        yield from _checked(_with_bar(_pooled(pool, fn, items, jobs, futures), len(items), label), label)
     except BaseException as exc:  # Ctrl-C, a bug (WorkError), a worker that died; not a caller that reads no more
         stopped = not isinstance(exc, GeneratorExit)
         if isinstance(exc, BrokenProcessPool):  # a worker was killed (out of memory, a signal): not the input's fault

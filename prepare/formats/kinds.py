@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..core.errors import PrepareError
 from ..geometry import camera
@@ -202,6 +201,8 @@ def amass(raw: Path, row: dict, params: dict, layout: dict, model: Callable) -> 
         # The root turns about the rest pelvis: the translation that places the turned body where it was.
         pelvis = body.rest_pelvis(betas[usable])
         transl[usable] = (motion.trans[usable] + pelvis) @ WORLD_TO_CAMERA.T - pelvis
+        from scipy.spatial.transform import Rotation  # imported when used, as in record.py
+
         turned = Rotation.from_matrix(WORLD_TO_CAMERA) * Rotation.from_rotvec(pose[usable, :3].astype(np.float64))
         pose[usable, :3] = turned.as_rotvec()
     usable, fit_why = _fit_why(np.ones(frames, bool), "", finite)

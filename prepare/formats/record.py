@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..core.errors import PrepareError
 from ..geometry.joints import NUM_BODY_25
@@ -91,6 +90,8 @@ class MotionRecord:
 def matrix_to_axis_angle(matrices: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> axis-angle (..., 3), float32 (angles in [0, pi]); NaN where a
     matrix holds values that are not finite."""
+    from scipy.spatial.transform import Rotation  # imported when used: a quarter of a second off a command's start
+
     matrices = np.asarray(matrices, np.float64)
     flat = matrices.reshape(-1, 3, 3)
     finite = np.isfinite(flat).all(axis=(1, 2))
@@ -102,6 +103,8 @@ def matrix_to_axis_angle(matrices: np.ndarray) -> np.ndarray:
 
 def axis_angle_to_matrix(axis_angle: np.ndarray) -> np.ndarray:
     """Axis-angle (..., 3) -> rotation matrices (..., 3, 3), float32."""
+    from scipy.spatial.transform import Rotation
+
     axis_angle = np.asarray(axis_angle, np.float64)
     flat = Rotation.from_rotvec(axis_angle.reshape(-1, 3)).as_matrix()
     return flat.reshape(axis_angle.shape[:-1] + (3, 3)).astype(np.float32)
