@@ -1,6 +1,8 @@
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import given, strategies as st
 
 from prepare.core import layout
 
@@ -24,6 +26,16 @@ def test_every_shipped_layout_loads_and_names_its_inputs():
         assert not any(".." in Path(t).parts for t in (found.keypoints, found.fits, found.motion))
         if found.kind != "amass":  # mocap has no keypoints, and one motion file per BABEL sequence
             assert "{id}" in found.keypoints and found.fits_format in layout.FITS_FORMATS
+
+
+@given(st.from_regex(layout.SAFE_ID, fullmatch=True), st.sampled_from(["/raw", "/data/My RAW/x.y", "/a/./b/"]))
+def test_a_layouts_file_relative_to_raw_is_os_relpath_of_its_path(video_id, raw):
+    for name in layout.DATASETS:
+        found = layout.load(name)
+        for template in (found.videos, found.color, found.keypoints, found.fits, "a/./b/../{id}/c/", "{id}"):
+            if template:
+                assert found.relative(template, id=video_id) == os.path.relpath(found.path(raw, template, id=video_id),
+                                                                                raw)
 
 
 def test_the_longest_id_leaves_room_for_every_file_named_after_it():

@@ -74,6 +74,13 @@ class Layout:
     def path(self, raw: str | os.PathLike, template: str, **names) -> Path:
         return Path(raw) / template.format(**names)
 
+    def relative(self, template: str, **names) -> str:
+        """``path``'s file relative to RAW, as ``os.path.relpath`` gives it (templates are relative to RAW), at a
+        sixth of its cost: an index names three files a video, 9,848 videos for Charades."""
+        name = template.format(**names)
+        assert not os.path.isabs(name), f"a layout's template is relative to RAW: {template}"
+        return os.path.normpath(name)
+
     def as_dict(self) -> dict:
         """The fields as plain data. ``LATER`` fields are left out while they hold their default, so a
         layout that does not use them keeps the form recorded in manifests and recipes before they existed

@@ -42,7 +42,7 @@ def _row(layout: Layout, raw: Path, video_id: str, split: str, actions, problem:
         return {"id": video_id, "split": split, "video": "", "keypoints": "", "fits": "", "actions": "",
                 "length": "" if length is None else repr(length),
                 "problem": f"video id {video_id!r} is not a plain name ({PLAIN}); no file is read or written for it"}
-    where = {k: _rel(layout.path(raw, template, id=video_id), raw) for k, template in
+    where = {k: layout.relative(template, id=video_id) for k, template in
              (("video", layout.color if layout.kind == "prox" else layout.videos), ("keypoints", layout.keypoints),
               ("fits", layout.fits))}
     return {"id": video_id, "split": split, **where, "problem": problem, "length": "" if length is None else repr(length),
