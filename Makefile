@@ -69,8 +69,10 @@ paper: $(EVAL_RAW)/.complete ## The paper's tables 2-6 and figure 5 on the evalu
 	$(PREPARE) run --dataset charades --raw $(EVAL_RAW) --work $(EVAL) --no-report $(JOBS_FLAG)
 	$(PREPARE) paper --shards $(EVAL)/shards --out $(PAPER) --profile $(PROFILE) $(if $(SUBSET),--subset-shards $(SUBSET)) $(if $(DEVICE),--device $(DEVICE))
 
-test: $(VENV)/.installed ## Run the tests (the full suite, as CI does)
-	$(BIN)/pytest -q
+# pytest workers (pytest-xdist); each takes a whole test file at a time, so that a file's fixtures are made once
+TEST_JOBS ?= 2
+test: $(VENV)/.installed ## Run the tests (the full suite, as CI does) in two workers, a test file at a time [TEST_JOBS=]
+	$(BIN)/pytest -q -n $(TEST_JOBS) --dist loadfile
 
 test-fast: $(VENV)/.installed ## The fast lane for the edit-test loop: the tests that prepare no dataset and train no model
 	$(BIN)/pytest -q -m "not slow"
