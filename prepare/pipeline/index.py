@@ -35,7 +35,7 @@ def _rel(path: Path, raw: Path) -> str:
     return os.path.relpath(path, raw)
 
 
-def _row(layout: Layout, raw: Path, video_id: str, split: str, actions, problem: str | None = None,
+def _row(layout: Layout, video_id: str, split: str, actions, problem: str | None = None,
          length: float | None = None) -> dict:
     """One video's row: where its inputs are. An id that is not a plain name gets no paths at all."""
     if not safe_id(video_id):
@@ -80,7 +80,7 @@ def _charades_videos(layout: Layout, raw: Path) -> list[dict]:
         path = raw / name
         if not path.exists():
             continue  # a dataset may ship one split only
-        rows += [_row(layout, raw, v.id, split, v.actions, v.problem and f"{path}: {v.problem}", v.length)
+        rows += [_row(layout, v.id, split, v.actions, v.problem and f"{path}: {v.problem}", v.length)
                  for v in charades.read_annotations(path)]
     if not rows:
         raise PrepareError(raw, f"no annotation file found ({', '.join(layout.annotations.values())})")
@@ -125,7 +125,7 @@ def _prox_videos(layout: Layout, raw: Path) -> list[dict]:
             scene, problem = prox.parse_recording_name(name)[0], None
         except PrepareError as exc:  # a folder that is not a recording: rejected with the reason, the rest go on
             scene, problem = "", exc.problem
-        rows.append(_row(layout, raw, name, "test" if scene in layout.test_scenes else "train", labels.get(name, []),
+        rows.append(_row(layout, name, "test" if scene in layout.test_scenes else "train", labels.get(name, []),
                          problem))
     return rows
 
