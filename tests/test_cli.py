@@ -359,7 +359,8 @@ def test_a_rerun_with_nothing_to_do_imports_no_rotations_and_no_progress_bars(ch
     work = tmp_path / "work"
     shutil.copytree(charades_work, work, symlinks=True)
     script = ("import sys\nfrom prepare import cli\ntry:\n    cli.main(['-q', 'run', '--work', sys.argv[1]])\n"
-              "except SystemExit as exc:\n    print(exc.code, *sorted(m for m in ('scipy.spatial', 'tqdm') if m in sys.modules))\n")
+              "except SystemExit as exc:\n"
+              "    print(exc.code, *sorted(m for m in ('scipy.spatial', 'tqdm') if m in sys.modules))\n")
     done = subprocess.run([sys.executable, "-c", script, str(work)], capture_output=True, text=True, check=True)
     assert done.stdout.split() == ["0"], done.stdout + done.stderr  # a quarter of a second less to start
 
