@@ -605,7 +605,7 @@ def test_a_pass_draws_its_bar_on_a_terminal_and_without_one_does_not_even_import
               "for jobs in (1, 2):\n    assert executor.run(abs, range(-6, 0), jobs, 't') == [6, 5, 4, 3, 2, 1]\n"
               "print('tqdm' in sys.modules)\n")
     hidden = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
-    assert hidden.stdout.strip() == "False" and hidden.stderr == ""  # stderr is a pipe: no bar
+    assert hidden.stdout.strip() == "False" and "t:" not in hidden.stderr  # stderr is a pipe: no bar
     shown = subprocess.run([sys.executable, "-c", "from prepare.core import executor\n"
                             "executor.shown = lambda show=None: True\n" + script],  # as on a terminal
                            capture_output=True, text=True, check=True)

@@ -24,8 +24,7 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.ma  # noqa: F401  np.median imports it on its first call (about 12 ms): here, at
-# import, so that forked workers have it and the parent does not stop to import it after they are done
+import numpy.ma  # noqa: F401  a process's first np.median imports it (12 ms): here, before workers are forked
 
 from ..core import params as settings
 from ..geometry.joints import BODY_25, SMPL_JOINTS
