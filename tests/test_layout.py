@@ -34,8 +34,8 @@ def test_a_layouts_file_relative_to_raw_is_os_relpath_of_its_path(video_id, raw)
         found = layout.load(name)
         for template in (found.videos, found.color, found.keypoints, found.fits, "a/./b/../{id}/c/", "{id}"):
             if template:
-                assert found.relative(template, id=video_id) == os.path.relpath(found.path(raw, template, id=video_id),
-                                                                                raw)
+                joined = os.path.join(raw, template.format(id=video_id))
+                assert found.relative(template, id=video_id) == os.path.relpath(joined, raw)
 
 
 def test_the_longest_id_leaves_room_for_every_file_named_after_it():

@@ -71,12 +71,9 @@ class Layout:
     fits_format: str = "vibe"  # Charades kind: which reader the fit files are in (FITS_FORMATS)
     motion: str = ""  # AMASS kind: the AMASS root (BABEL's feat_p is relative to it)
 
-    def path(self, raw: str | os.PathLike, template: str, **names) -> Path:
-        return Path(raw) / template.format(**names)
-
     def relative(self, template: str, **names) -> str:
-        """``path``'s file relative to RAW, as ``os.path.relpath`` gives it (templates are relative to RAW), at a
-        sixth of its cost: an index names three files a video, 9,848 videos for Charades."""
+        """A template's file relative to RAW, as ``os.path.relpath`` of RAW joined with it gives it (templates are
+        relative to RAW), at a sixth of its cost: an index names three files a video, 9,848 videos for Charades."""
         name = template.format(**names)
         assert not os.path.isabs(name), f"a layout's template is relative to RAW: {template}"
         return os.path.normpath(name)
