@@ -261,6 +261,14 @@ def typical(trials: list[dict]) -> dict:
     return out
 
 
+def interval(ratios: list[float]) -> str:
+    """Ratios measured round by round, as their mean and the half-width of its Student-t 95 % interval, and each."""
+    from prepare.rtvae.metrics import summarise
+
+    mean, half = summarise(ratios)
+    return f"{mean:.2f} x ± {half:.2f} (runs: {', '.join(f'{r:.2f}' for r in ratios)})"
+
+
 CONFIGS = {"jobs 1": (1, ""), "jobs 2": (2, ""), "dask 2": (2, "local")}  # dask 2: a LocalCluster of 2 workers
 
 
@@ -329,9 +337,10 @@ def main() -> None:
           f"{must:,.0f} frames/s (runs: {', '.join(f'{f:,.0f}' for f in contract)})")
     print(f"whole run (index to shard), jobs 1: {whole:,.0f} frames/s = {whole / must:.2f} x the contract floor "
           f"({whole / floor:.2f} x the read + parse floor)")
-    print(f"read + parse floor shared by 2 processes: {median(scaling):.2f} x as fast as in one (runs: "
-          f"{', '.join(f'{r:.2f}' for r in scaling)}), beside the whole run's 2/1 above: what a second job gives "
-          "work that reads the keypoint files on this machine")
+    scaled = [a["timings"]["run"] / b["timings"]["run"] for a, b in zip(trials["jobs 1"], trials["jobs 2"])]
+    print(f"whole run, jobs 2 / jobs 1: {interval(scaled)}; the read + parse floor shared by 2 processes in the same "
+          f"rounds: {interval(scaling)}, what a second job gives work that reads the keypoint files on this machine "
+          f"now; the run's over the floor's, round by round: {interval([r / f for r, f in zip(scaled, scaling)])}")
     per_frame = {k: 1e6 * median([p[k] for p in floor_parts]) for k in floor_parts[0]}
     stages = {s: 1e6 * runs["jobs 1"]["timings"][s] / frames for s in PREPARATION}
     print("microseconds a frame, jobs 1: " + ", ".join(f"{s} {v:.1f}" for s, v in stages.items()) +
