@@ -323,13 +323,17 @@ def main() -> None:
     print(f"cold: one run each after dropping the page cache; floor {cold_floor:,.0f} frames/s" if cold_floor
           else f"cold: skipped ({no_cold})")
     names = list(CONFIGS)
+
+    def scaling_of(stage: str) -> list[float]:  # jobs 2 over jobs 1, round by round
+        return [a["timings"][stage] / b["timings"][stage] for a, b in zip(trials["jobs 1"], trials["jobs 2"])]
+
     header = "".join(f"{n + ' warm':>14}" for n in names) + "".join(f"{n + ' cold':>14}" for n in names if cold)
     print(f"\n{'frames/s':<10}{header}{'2/1 warm':>10}")
     print(f"{'floor':<10}{floor:>14,.0f}{'':>28}" + (f"{cold_floor:>14,.0f}" if cold else ""))
     for stage in (*PREPARATION, "run", "report"):
         warm = [frames / runs[n]["timings"][stage] for n in names]
         chilled = [frames / cold[n]["timings"][stage] for n in names] if cold else []
-        pairs = median([a["timings"][stage] / b["timings"][stage] for a, b in zip(trials["jobs 1"], trials["jobs 2"])])
+        pairs = median(scaling_of(stage))
         print(f"{stage:<10}" + "".join(f"{v:>14,.0f}" for v in [*warm, *chilled]) + f"{pairs:>9.2f}x")
     whole = frames / runs["jobs 1"]["timings"]["run"]
     must = median(contract)
@@ -337,7 +341,7 @@ def main() -> None:
           f"{must:,.0f} frames/s (runs: {', '.join(f'{f:,.0f}' for f in contract)})")
     print(f"whole run (index to shard), jobs 1: {whole:,.0f} frames/s = {whole / must:.2f} x the contract floor "
           f"({whole / floor:.2f} x the read + parse floor)")
-    scaled = [a["timings"]["run"] / b["timings"]["run"] for a, b in zip(trials["jobs 1"], trials["jobs 2"])]
+    scaled = scaling_of("run")
     print(f"whole run, jobs 2 / jobs 1: {interval(scaled)}; the read + parse floor shared by 2 processes in the same "
           f"rounds: {interval(scaling)}, what a second job gives work that reads the keypoint files on this machine "
           f"now; the run's over the floor's, round by round: {interval([r / f for r, f in zip(scaled, scaling)])}")

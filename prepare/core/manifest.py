@@ -109,8 +109,8 @@ def folder_stamp(path: str | os.PathLike) -> str | None:
 
 
 def sha256_file(path: str | os.PathLike) -> str:
-    """A file's sha256, read through one reused buffer: reading a shard of tens of MB in fresh blocks instead
-    costs a fifth more, the time to map their memory."""
+    """A file's sha256, read through one reused buffer (a shard of tens of MB read in fresh 4 MB blocks took a
+    fifth longer: each block is new memory to map)."""
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
