@@ -38,6 +38,13 @@ def test_a_layouts_file_relative_to_raw_is_os_relpath_of_its_path(video_id, raw)
                 assert found.relative(template, id=video_id) == os.path.relpath(joined, raw)
 
 
+def test_a_layout_whose_files_are_not_relative_to_raw_is_refused_naming_the_field(tmp_path):
+    shipped = (layout.MANIFESTS / "charades.toml").read_text()
+    (tmp_path / "elsewhere.toml").write_text(shipped.replace('keypoints = "', 'keypoints = "/data/', 1))
+    with pytest.raises(layout.PrepareError, match=r"elsewhere.toml: bad layout \(keypoints '/data/.*' is not relative"):
+        layout.load("elsewhere", tmp_path)
+
+
 def test_the_longest_id_leaves_room_for_every_file_named_after_it():
     longest = "a" * layout.ID_CHARACTERS
     assert layout.safe_id(longest) and not layout.safe_id(longest + "a")

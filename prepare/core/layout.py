@@ -73,10 +73,9 @@ class Layout:
 
     def relative(self, template: str, **names) -> str:
         """A template's file relative to RAW, as ``os.path.relpath`` of RAW joined with it gives it (templates are
-        relative to RAW), at a sixth of its cost: an index names three files a video, 9,848 videos for Charades."""
-        name = template.format(**names)
-        assert not os.path.isabs(name), f"a layout's template is relative to RAW: {template}"
-        return os.path.normpath(name)
+        relative to RAW: ``load`` refuses others), at a sixth of its cost: an index names three files a video,
+        9,848 videos for Charades."""
+        return os.path.normpath(template.format(**names))
 
     def as_dict(self) -> dict:
         """The fields as plain data. ``LATER`` fields are left out while they hold their default, so a
@@ -101,6 +100,9 @@ def read_toml(path, missing: str) -> dict:
         raise PrepareError(path, "not valid TOML (nested too deeply)") from None
 
 
+TEMPLATES = ("videos", "color", "keypoints", "fits")  # a video's files, named from its id: relative to RAW
+
+
 def load(name: str, directory=MANIFESTS) -> Layout:
     path = directory / f"{name}.toml"
     known = ", ".join(sorted(p.name[:-5] for p in directory.iterdir() if p.name.endswith(".toml")))
@@ -119,4 +121,7 @@ def load(name: str, directory=MANIFESTS) -> Layout:
         raise PrepareError(path, f"bad layout (kind {found.kind!r} is not one of {', '.join(KINDS)})")
     if found.fits_format not in FITS_FORMATS:
         raise PrepareError(path, f"bad layout (fits_format {found.fits_format!r} is not one of {', '.join(FITS_FORMATS)})")
+    absolute = next((key for key in TEMPLATES if os.path.isabs(getattr(found, key))), None)
+    if absolute:
+        raise PrepareError(path, f"bad layout ({absolute} {getattr(found, absolute)!r} is not relative to RAW)")
     return found
