@@ -145,6 +145,8 @@ def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
             t = time.perf_counter()
             run(ctx, stage.name, "charades", raw) if stage.name == "index" else run(ctx, stage.name)
             timings[stage.name] = time.perf_counter() - t
+            if stage.name == PREPARATION[-1]:  # the pool's workers' seconds on the run's items (not the report's)
+                busy = getattr(cluster, "busy_s", None)
     timings["run"] = sum(timings[s] for s in PREPARATION)
     if jobs == 1 and not scheduler and not cold:  # the export's figure is the warm one-process run's
         from prepare.outputs import humanml3d_dataset
@@ -155,7 +157,8 @@ def child(raw: str, work: str, jobs: int, scheduler: str, cold: bool) -> None:
     frames = json.loads((Path(work) / "shards" / "manifest.json").read_text())["totals"]["frames_in"]
     shard_bytes = sum(p.stat().st_size for p in (Path(work) / "shards").glob("*.h5"))
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
-    print(json.dumps({"timings": timings, "frames": frames, "shard_bytes": shard_bytes, "peak_mb": peak / 1024}))
+    print(json.dumps({"timings": timings, "frames": frames, "shard_bytes": shard_bytes, "peak_mb": peak / 1024,
+                      "busy": busy}))
 
 
 # Where a frame's time goes in the warm one-process run (``--profile``): each part is the time spent in one
@@ -261,12 +264,12 @@ def typical(trials: list[dict]) -> dict:
     return out
 
 
-def interval(ratios: list[float]) -> str:
+def interval(ratios: list[float], unit: str = " x", digits: int = 2) -> str:
     """Ratios measured round by round, as their mean and the half-width of its Student-t 95 % interval, and each."""
     from prepare.rtvae.metrics import summarise
 
     mean, half = summarise(ratios)
-    return f"{mean:.2f} x ± {half:.2f} (runs: {', '.join(f'{r:.2f}' for r in ratios)})"
+    return f"{mean:.{digits}f}{unit} ± {half:.{digits}f} (runs: {', '.join(f'{r:.{digits}f}' for r in ratios)})"
 
 
 CONFIGS = {"jobs 1": (1, ""), "jobs 2": (2, ""), "dask 2": (2, "local")}  # dask 2: a LocalCluster of 2 workers
@@ -345,6 +348,11 @@ def main() -> None:
     print(f"whole run, jobs 2 / jobs 1: {interval(scaled)}; the read + parse floor shared by 2 processes in the same "
           f"rounds: {interval(scaling)}, what a second job gives work that reads the keypoint files on this machine "
           f"now; the run's over the floor's, round by round: {interval([r / f for r, f in zip(scaled, scaling)])}")
+    share = [t["busy"] / (2 * t["timings"]["run"]) for t in trials["jobs 2"]]
+    took = [b["busy"] / a["timings"]["run"] for a, b in zip(trials["jobs 1"], trials["jobs 2"])]
+    print(f"jobs 2 / jobs 1 = 2 x busy / slower: its workers were busy on items {interval(share, '', 3)} of the two "
+          f"cores' time (busy; the rest: the run's serial parts), their time on them summed {interval(took, ' x', 3)} "
+          f"the jobs 1 run's (slower; above 1: the same work takes longer with two processes at once)")
     per_frame = {k: 1e6 * median([p[k] for p in floor_parts]) for k in floor_parts[0]}
     stages = {s: 1e6 * runs["jobs 1"]["timings"][s] / frames for s in PREPARATION}
     print("microseconds a frame, jobs 1: " + ", ".join(f"{s} {v:.1f}" for s, v in stages.items()) +

@@ -580,6 +580,16 @@ def test_the_pool_gives_every_result_in_order_whatever_the_chunks():
         [f"video-{n}.mp4: unreadable" if n % 7 == 3 else n for n in range(300)]
 
 
+def test_a_kept_pool_sums_its_workers_seconds_on_items_over_its_passes():
+    from prepare.core import executor
+
+    with executor.backend(None, 2) as pool:
+        executor.run(time.sleep, [0.05] * 6, 2, "t", on=pool)
+        after_one = pool.busy_s
+        executor.run(time.sleep, [0.05] * 4, 2, "t", on=pool)
+    assert 0.3 <= after_one < 0.3 + 1.0 and 0.5 <= pool.busy_s < 0.5 + 1.0  # sleeps at least; not the waits between
+
+
 def _first_waits_for_the_last(job: tuple[Path, int, int]) -> bool:
     """Item 0 waits (up to 20 s) for the last item's mark; the others mark that they ran."""
     folder, n, last = job

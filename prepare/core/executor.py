@@ -197,7 +197,8 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
     futures: collections.deque = collections.deque()
     stopped = False
     try:
-        yield from _checked(_with_bar(_pooled(pool, fn, items, jobs, futures), len(items), label), label)
+        yield from _checked(_with_bar(_pooled(pool, fn, items, jobs, futures, on if kept else None), len(items),
+                                      label), label)
     except BaseException as exc:  # Ctrl-C, a bug (WorkError), a worker that died; not a caller that reads no more
         stopped = not isinstance(exc, GeneratorExit)
         if isinstance(exc, BrokenProcessPool):  # a worker was killed (out of memory, a signal): not the input's fault
@@ -212,8 +213,10 @@ def imap(fn: Callable[[T], object], items: Iterable[T], jobs: int = 1, label: st
             pool.shutdown(wait=True)
 
 
-def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, futures: collections.deque):
-    """Each item's result, in order, from chunks of items sent to the pool (``futures``: those not yet read).
+def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, futures: collections.deque,
+            kept: _Pool | None = None):
+    """Each item's result, in order, from chunks of items sent to the pool (``futures``: those not yet read); the
+    seconds the workers spent on them are added to ``kept.busy_s``.
 
     The first items go one by one; the slowest of the first ``jobs`` of them to end, whichever they are, sizes
     the chunks of the rest (``chunks``), sent while the workers still have single items to do. (A slow first
@@ -226,8 +229,10 @@ def _pooled(pool: ProcessPoolExecutor, fn: Callable, items: list, jobs: int, fut
             slowest = max(seconds / len(results) for results, seconds in ended)
             futures.extend(_submit(pool, fn, items[a:b]) for a, b in chunks(len(futures), len(items), jobs, slowest))
     while futures:
-        results, _ = futures[0].result()
+        results, seconds = futures[0].result()
         futures.popleft()
+        if kept is not None:
+            kept.busy_s += seconds
         yield from results
 
 
@@ -320,10 +325,11 @@ os.register_at_fork(after_in_child=_one_torch_thread)
 
 class _Pool:
     """The process pool of a ``backend(None, jobs)`` block: ``jobs`` workers, forked on first use, that serve
-    every stage of the block (a pass over a stage's items then starts no process)."""
+    every stage of the block (a pass over a stage's items then starts no process). ``busy_s``: the seconds its
+    workers have spent on items, all of them together (what the bench weighs against the cores' time)."""
 
     def __init__(self, jobs: int):
-        self.jobs, self.pool = jobs, None
+        self.jobs, self.pool, self.busy_s = jobs, None, 0.0
 
     def get(self) -> ProcessPoolExecutor:
         if self.pool is None:
