@@ -20,6 +20,7 @@ import os
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -236,24 +237,62 @@ def lay_out_shard(how: Writing, planned: tuple[str, list[selection.Segment]]) ->
                           dataset=how.dataset, split=rows[0].split, body_model=how.body_model)
 
 
-def _write_laid_out(ctx, how: Writing, planned: list[tuple[str, list[selection.Segment]]], extracted: dict) -> list:
+def _write_laid_out(ctx, how: Writing, planned: list[tuple[str, list[selection.Segment]]], extracted: dict,
+                    table: Path) -> tuple[list, tuple[int, int] | None]:
     """The uncompressed shards: each laid out with its tables, then filled by the workers a video at a time
-    (whatever the number of shards, every worker has work), then hashed."""
+    (whatever the number of shards, every worker has work), then hashed, while a worker writes the sequences'
+    ``table`` (``sequence_table``: what it needs is known once the shards are filled); the shards' summaries
+    and the table's (None: a failure)."""
     slots = ctx.run(functools.partial(lay_out_shard, how), planned, "shard tables")
     failed = next((s for s in slots if isinstance(s, executor.Failure)), None)
     if failed:
-        return [failed]
+        return [failed], None
     places = [(slot, row) for laid, (_, rows) in zip(slots, planned) for slot, row in zip(laid, rows)]
     jobs = [(video, extracted.get(video), list(group)) for video, group in
             itertools.groupby(places, key=lambda place: place[1].video)]
     filled = ctx.run(functools.partial(fill_video, how), jobs, "shard")
     failed = next((f for f in filled if isinstance(f, executor.Failure)), None)
     if failed:
-        return [failed]
+        return [failed], None
     figures = iter([f for video in filled for f in video])  # in the shards' order, as the places
-    hashes = ctx.run(manifest.sha256_file, [how.out / name for name, _ in planned], "shard checksums")
-    return [_shard_info(name, rows, sha256, how.out / name, [next(figures) for _ in rows])
-            for (name, rows), sha256 in zip(planned, hashes)]
+    written = [_shard_info(name, rows, "", how.out / name, [next(figures) for _ in rows]) for name, rows in planned]
+    biggest = sorted(range(len(planned)), key=lambda i: -written[i]["bytes"])  # the longest first, the table last
+    tasks = [(planned[i][0], functools.partial(manifest.sha256_file, how.out / planned[i][0])) for i in biggest]
+    motion = [m for info in written for m in info["motion"]]
+    done = ctx.run(_done, [*tasks, (table.name, functools.partial(sequence_table, table, planned, motion,
+                                                                   how.target))], "shard checksums")
+    failed = next((d for d in done if isinstance(d, executor.Failure)), None)
+    if failed:
+        return [failed], None
+    for i, sha256 in zip(biggest, done):
+        written[i]["sha256"] = sha256
+    return written, done[-1]
+
+
+def _done(task: tuple[str, Callable]):
+    """A task of a pass whose items are different work: (what it makes, named in an error; the work)."""
+    return task[1]()
+
+
+def sequence_table(path: Path, planned: list[tuple[str, list[selection.Segment]]], motion: list[tuple[float, float]],
+                   target: Fraction | None) -> tuple[int, int]:
+    """Write ``sequences.csv`` (``SEQUENCE_COLUMNS``): every sequence in the shards' order, its ``motion`` figures
+    (speed, acceleration) checked against the whole dataset's (``scores.rate_check``); (its actions, the sequences
+    flagged)."""
+    checks = scores.rate_check([m[0] for m in motion], [m[1] for m in motion])
+    rows, actions = [], 0
+    for file, group in planned:
+        start = 0
+        for row in group:
+            length, acts = frames_out(row, target), segment_actions(row, target)
+            speed, acceleration = motion[len(rows)]
+            rows.append([row.name, row.video, file, start, length, row.start, row.end, str(target or row.rate),
+                         segments.format_actions(acts), segments.format_seconds(acts), f"{speed:.4g}",
+                         f"{acceleration:.4g}", checks[len(rows)]])
+            start += length
+            actions += len(acts)
+    write_csv(path, SEQUENCE_COLUMNS, rows)
+    return actions, sum(bool(c) for c in checks)
 
 
 def work(step: Step) -> tuple[dict, dict]:
@@ -274,42 +313,27 @@ def work(step: Step) -> tuple[dict, dict]:
                   FilterParams.from_params(made_with["filter"]), params["translation"],
                   (made_with["extract"]["min_depth_m"], made_with["extract"]["max_depth_m"]))
     extracted = ctx.upstream("extract")["videos"]
+    table = partial / "sequences.csv"
     if how.compression == "none" and executor.one_machine(ctx.backend):
-        written = _write_laid_out(ctx, how, planned, extracted)
+        written, tabled = _write_laid_out(ctx, how, planned, extracted, table)
     else:
         jobs = [(name, rows, {r.video: extracted.get(r.video) for r in rows}) for name, rows in planned]
-        written = ctx.run(functools.partial(write_shard, how), jobs, "shard")
-    failed = [w for w in written if isinstance(w, executor.Failure)]
+        written, tabled = ctx.run(functools.partial(write_shard, how), jobs, "shard"), None
+    failed = [w for w in [*written, tabled] if isinstance(w, executor.Failure)]
     if failed:
         message = failed[0].message.replace(os.path.join(partial, ""), os.path.join(out, ""))  # not the scratch's
         raise PrepareError(out, f"writing a shard failed: {message}")
+    actions, flagged = tabled or sequence_table(table, planned, [m for w in written for m in w["motion"]], target)
 
-    motion = [m for info in written for m in info.pop("motion")]
+    sequences = sum(len(info.pop("motion")) for info in written)
     samples = [info.pop("sample") for info in written]
     effects = [e for info in written for e in info.pop("effects")]
-    checks = scores.rate_check([m[0] for m in motion], [m[1] for m in motion])
-    rows = []
-    for (file, group), info in zip(planned, written):
-        start = 0
-        for row in group:
-            length, actions = frames_out(row, target), segment_actions(row, target)
-            rate = target or row.rate
-            rows.append({"name": row.name, "video": row.video, "shard": file,
-                         "start": start, "length": length, "source_start": row.start,
-                         "source_end": row.end, "fps": str(rate), "actions": segments.format_actions(actions),
-                         "seconds": segments.format_seconds(actions)})
-            speed, acceleration = motion[len(rows) - 1]
-            rows[-1].update(speed_m_s=f"{speed:.4g}", acceleration_m_s2=f"{acceleration:.4g}",
-                            rate_check=checks[len(rows) - 1])
-            start += length
-    write_csv(partial / "sequences.csv", SEQUENCE_COLUMNS, ([r[c] for c in SEQUENCE_COLUMNS] for r in rows))
     counts = upstream["counts"]
     totals = {"videos": counts["videos"], "videos_rejected": counts["videos_rejected"],
               "videos_empty": counts["videos_empty"],
               "frames_in": counts["frames_in"], "frames_kept": counts["frames_kept"],
-              "frames_dropped": counts["frames_dropped"], "sequences": len(rows),
-              "frames_written": sum(w["frames"] for w in written),
-              "actions": sum(len(segments.parse_actions(r["actions"])) for r in rows)}
+              "frames_dropped": counts["frames_dropped"], "sequences": sequences,
+              "frames_written": sum(w["frames"] for w in written), "actions": actions}
     contents = {"schema": shards.SCHEMA, "schema_version": shards.SCHEMA_VERSION, "dataset": dataset,
                 "body_model": body_model, "compression": params["compression"],
                 "shards": written, "totals": totals, "classes": [{"code": c, "name": n} for c, n in classes],
@@ -318,8 +342,8 @@ def work(step: Step) -> tuple[dict, dict]:
                 "fingerprint": fingerprint}
     manifest.write_json(partial / shards.MANIFEST, contents)
     manifest.publish(partial, out)
-    return {"shards": len(written), "sequences": len(rows), "frames": totals["frames_written"],
-            "rate_flags": sum(bool(c) for c in checks)}, {}
+    return {"shards": len(written), "sequences": sequences, "frames": totals["frames_written"],
+            "rate_flags": flagged}, {}
 
 
 SAMPLE_EVERY = 8  # the score percentiles in the manifest are of every 8th frame of each sequence
