@@ -21,6 +21,7 @@ import importlib
 import logging
 import os
 import shutil
+import stat
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -353,10 +354,21 @@ def _stamps(work: Path, stage: str) -> Path:
 
 
 def outputs(folder: Path) -> dict[str, list]:
-    """The stamp (size, mtime) of every file a stage wrote in its folder, by its path there (not the manifest)."""
-    folder = folder.resolve()
-    return {path.relative_to(folder).as_posix(): manifest.file_stamp(path) for path in sorted(folder.rglob("*"))
-            if path.is_file() and path.name != manifest.MANIFEST and not path.name.endswith(".partial")}
+    """The stamp (size, mtime) of every file a stage wrote in its folder, by its path there (not the manifest), in
+    the order of the paths' parts. One ``stat`` a file: a report's folder holds hundreds."""
+    folder, found = folder.resolve(), {}
+    for top, _, names in os.walk(folder):
+        where = os.path.relpath(top, folder)
+        for name in names:
+            if name == manifest.MANIFEST or name.endswith(".partial"):
+                continue
+            try:
+                st = os.stat(os.path.join(top, name))
+            except FileNotFoundError:  # a link to nothing
+                continue
+            if stat.S_ISREG(st.st_mode):
+                found[name if where == "." else f"{where}/{name}"] = [st.st_size, st.st_mtime_ns]
+    return dict(sorted(found.items(), key=lambda item: item[0].split("/")))
 
 
 def outputs_changed(work: Path, stage: str, fingerprint: str, folder: Path, shown: int = 3) -> str | None:
