@@ -258,8 +258,7 @@ def _write_laid_out(ctx, how: Writing, planned: list[tuple[str, list[selection.S
     written = [_shard_info(name, rows, "", how.out / name, [next(figures) for _ in rows]) for name, rows in planned]
     biggest = sorted(range(len(planned)), key=lambda i: -written[i]["bytes"])  # the longest first, the table last
     tasks = [(planned[i][0], functools.partial(manifest.sha256_file, how.out / planned[i][0])) for i in biggest]
-    motion = [m for info in written for m in info["motion"]]
-    done = ctx.run(_done, [*tasks, (table.name, functools.partial(sequence_table, table, planned, motion,
+    done = ctx.run(_done, [*tasks, (table.name, functools.partial(sequence_table, table, planned, _motion(written),
                                                                    how.target))], "shard checksums")
     failed = next((d for d in done if isinstance(d, executor.Failure)), None)
     if failed:
@@ -267,6 +266,11 @@ def _write_laid_out(ctx, how: Writing, planned: list[tuple[str, list[selection.S
     for i, sha256 in zip(biggest, done):
         written[i]["sha256"] = sha256
     return written, done[-1]
+
+
+def _motion(written: list[dict]) -> list[tuple[float, float]]:
+    """Every sequence's (speed, acceleration), in the shards' order, from the shards' summaries."""
+    return [m for info in written for m in info["motion"]]
 
 
 def _done(task: tuple[str, Callable]):
@@ -319,11 +323,11 @@ def work(step: Step) -> tuple[dict, dict]:
     else:
         jobs = [(name, rows, {r.video: extracted.get(r.video) for r in rows}) for name, rows in planned]
         written, tabled = ctx.run(functools.partial(write_shard, how), jobs, "shard"), None
-    failed = [w for w in [*written, tabled] if isinstance(w, executor.Failure)]
+    failed = [w for w in written if isinstance(w, executor.Failure)]
     if failed:
         message = failed[0].message.replace(os.path.join(partial, ""), os.path.join(out, ""))  # not the scratch's
         raise PrepareError(out, f"writing a shard failed: {message}")
-    actions, flagged = tabled or sequence_table(table, planned, [m for w in written for m in w["motion"]], target)
+    actions, flagged = tabled or sequence_table(table, planned, _motion(written), target)
 
     sequences = sum(len(info.pop("motion")) for info in written)
     samples = [info.pop("sample") for info in written]
